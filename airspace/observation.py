@@ -1,0 +1,201 @@
+"""Observations (Eq. 5–8), the static action mask and the critic's global state.
+
+An observation spec has a name and a size; the model card records the name, and whoever loads a
+model refuses one whose spec is not in ``SPECS``. ``paper-24`` is exactly SPEC.md's 24 values;
+``pharos-v1`` appends the building potential-field differences of the six moves and the static
+action mask, so a policy can see walls before it hits them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .fear import HumanContext, human_context
+from .geometry import dot3
+from .params import ACTIONS, DEFAULT_PARAMS, NUM_ACTIONS, Params
+from .world import WorldBatch
+
+#: Above this fleet size per env, nearest neighbours come from a k-d tree.
+DENSE_NEIGHBOUR_LIMIT = 64
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    name: str
+    version: int
+    size: int
+    description: str
+
+
+SPECS: dict[str, ObservationSpec] = {
+    "paper-24": ObservationSpec("paper-24", 1, 24, "SPEC.md's 24 values, in order"),
+    "pharos-v1": ObservationSpec(
+        "pharos-v1", 1, 24 + 6 + NUM_ACTIONS, "paper-24 + building APF differences (6) + static mask (7)"
+    ),
+}
+
+
+def get_spec(name: str) -> ObservationSpec:
+    try:
+        return SPECS[name]
+    except KeyError:
+        raise ValueError(f"unknown observation spec {name!r}; known: {', '.join(SPECS)}") from None
+
+
+@dataclass(frozen=True)
+class Observation:
+    obs: np.ndarray
+    """(E, N, D) float32 observations."""
+    action_mask: np.ndarray
+    """(E, N, 7) statically feasible actions (in the world, not into a building; hover always)."""
+    humans: HumanContext
+    """Fear features and human collisions at these positions, reused by the reward."""
+    cells: np.ndarray
+    """(E, N, 3) cell index of each UAV."""
+    keys: np.ndarray
+    """(E, N) batch key of each UAV's cell."""
+
+
+def static_action_mask(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
+    """(E, N) cell keys → (E, N, 7): the action's target cell is in the world and not blocked."""
+    ok = ~world.blocked[keys[..., None] + world.action_offsets]
+    ok[..., 0] = True
+    return ok
+
+
+def neighbour_repulsion(positions: np.ndarray, kappa: int, floor: float) -> np.ndarray:
+    """ρ_i of Eq. 6: Σ over the κ nearest other UAVs of (p_i − p_j)/d³. (E, N, 3) → (E, N, 3).
+
+    Ties in distance are broken by the lower slot index, so the result is a function of the input.
+    """
+    E, N, _ = positions.shape
+    k = min(kappa, N - 1)
+    if k <= 0:
+        return np.zeros_like(positions)
+    if N <= DENSE_NEIGHBOUR_LIMIT:
+        diff = [positions[:, :, None, c] - positions[:, None, :, c] for c in range(3)]  # p_i − p_j
+        d2 = diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2]
+        eye = np.eye(N, dtype=bool)
+        if k < N - 1:
+            order = np.argsort(np.where(eye, np.inf, d2), axis=-1, kind="stable")[..., :k]
+            chosen = np.zeros((E, N, N), dtype=bool)
+            np.put_along_axis(chosen, order, True, axis=-1)
+        else:
+            chosen = ~eye
+        d = np.maximum(np.sqrt(d2), floor)
+        w = np.where(chosen, 1.0 / (d * d * d), 0.0)
+        return np.stack([np.sum(w * dc, axis=-1) for dc in diff], axis=-1)
+    out = np.empty_like(positions)
+    for e in range(E):  # large fleets come one env at a time; the work inside is a tree query
+        out[e] = _repulsion_tree(positions[e], k, floor)
+    return out
+
+
+def _repulsion_tree(p: np.ndarray, k: int, floor: float) -> np.ndarray:
+    N = len(p)
+    slack = 8
+    q = min(N, k + 1 + slack)
+    _, idx = cKDTree(p).query(p, k=q)
+    diff = p[:, None, :] - p[idx]  # (N, q, 3)
+    d2 = np.sum(diff * diff, axis=-1)
+    d2 = np.where(idx == np.arange(N)[:, None], np.inf, d2)  # self never counts
+    # exact order by (distance², slot index): the tree's own order among ties is unspecified
+    order = np.lexsort((idx, d2), axis=-1)
+    idx = np.take_along_axis(idx, order, axis=-1)
+    d2 = np.take_along_axis(d2, order, axis=-1)
+    diff = np.take_along_axis(diff, order[..., None], axis=1)
+    # a row whose k-th distance ties with its last candidate may have ties beyond the query
+    unsure = (q < N) & (d2[:, k - 1] >= d2[:, -1])
+    d = np.maximum(np.sqrt(d2[:, :k]), floor)
+    rho = np.sum(diff[:, :k] / d[..., None] ** 3, axis=1)
+    for i in np.flatnonzero(unsure):  # rare: recompute exactly against every UAV
+        di = p[i] - p
+        dd = np.sum(di * di, axis=-1)
+        dd[i] = np.inf
+        sel = np.argsort(dd, kind="stable")[:k]
+        rho[i] = np.sum(di[sel] / np.maximum(np.sqrt(dd[sel]), floor)[:, None] ** 3, axis=0)
+    return rho
+
+
+def neighbour_velocity(
+    world: WorldBatch, keys: np.ndarray, velocities: np.ndarray, params: Params
+) -> np.ndarray:
+    """σ_i^e of Eq. 7 for the six directions in action order: (E, N) cell keys → (E, N, 6).
+
+    At the first λ ∈ 1..Λ with a UAV j in cell p_i + λe: 0.5 + ε·sign((v_i − v_j)·e)/λ, else 0.
+    UAVs must lie inside the world.
+    """
+    E, N = keys.shape
+    own = keys.reshape(-1)
+    lam = np.arange(1, params.lookahead + 1)
+    query = keys[:, :, None, None] + lam[:, None] * world.action_offsets[1:]  # (E, N, Λ, 6)
+    j = world.occupants(own, query)
+    hit = j >= 0
+    first = np.argmax(hit, axis=2)  # the nearest λ with a UAV
+    any_hit = np.take_along_axis(hit, first[:, :, None, :], axis=2)[:, :, 0, :]
+    j = np.take_along_axis(j, first[:, :, None, :], axis=2)[:, :, 0, :]
+    along = velocities @ ACTIONS[1:].T.astype(np.float64)  # (E, N, 6): v·e for each direction
+    other = along.reshape(E * N, 6)[np.maximum(j, 0), np.arange(6)]
+    closing = along - other  # (v_i − v_j)·e
+    value = 0.5 + params.epsilon * np.sign(closing) / (first + 1)
+    return np.where(any_hit, value, 0.0)
+
+
+def building_potential_differences(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
+    """Σ_b 1/(1+d(p+e_k, b)) − Σ_b 1/(1+d(p, b)) for the six moves: (E, N) keys → (E, N, 6).
+
+    A move out of the world gets 0 (the static mask already rules it out).
+    """
+    target = keys[..., None] + world.action_offsets  # (E, N, 7), index 0 = here
+    inside = ~world.outside[target]
+    pot = world.potential(np.where(inside, target, keys[..., None]))
+    return np.where(inside[..., 1:], pot[..., 1:] - pot[..., :1], 0.0)
+
+
+def observe(
+    spec: str,
+    world: WorldBatch,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    destinations: np.ndarray,
+    human_pos: np.ndarray,
+    human_vel: np.ndarray,
+    fleet_size: int,
+    params: Params = DEFAULT_PARAMS,
+) -> Observation:
+    """Build every UAV's observation at once.
+
+    positions, velocities, destinations: (E, N, 3); human_pos, human_vel: (E, H, 2);
+    fleet_size: K, the training fleet size (id = slot mod K, κ = K − 1).
+    """
+    spec_ = get_spec(spec)
+    E, N, _ = positions.shape
+    extent = world.p_max - world.p_min
+    cells = world.cell_index(positions)
+    keys = world.keys(cells)
+    ids = np.broadcast_to((np.arange(N) % fleet_size).astype(np.float64)[None, :, None], (E, N, 1))
+    norm_pos = (positions - world.p_min) / extent
+    to_goal = (destinations - positions) / extent
+    length = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+    direction = np.where(length > 0, to_goal / np.where(length > 0, length, 1.0), 0.0)
+    manhattan = np.sum(np.abs(destinations - positions), axis=-1, keepdims=True) / extent.sum()
+    rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
+    sigma = neighbour_velocity(world, keys, velocities, params)
+    humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)
+    mask = static_action_mask(world, keys)
+    parts = [ids, norm_pos, direction, manhattan, rho, sigma, humans.fear_features]
+    if spec_.name == "pharos-v1":
+        parts += [building_potential_differences(world, keys), mask]
+    obs = np.concatenate(parts, axis=-1).astype(np.float32)
+    assert obs.shape[-1] == spec_.size
+    return Observation(obs, mask, humans, cells, keys)
+
+
+def global_state(world: WorldBatch, obs: np.ndarray) -> np.ndarray:
+    """The centralised critic's input [p_min, p_max, o_1, …, o_N]: (E, N, D) → (E, 6 + N·D)."""
+    E = obs.shape[0]
+    bounds = np.broadcast_to(np.concatenate([world.p_min, world.p_max]), (E, 6))
+    return np.concatenate([bounds, obs.reshape(E, -1)], axis=-1).astype(np.float32)

@@ -1,0 +1,203 @@
+"""The safety shield: policy preferences in, leases out that are safe by construction.
+
+Guarantees (SPEC.md, "Safety beyond the paper"), given UAVs in distinct in-world cells:
+leases are pairwise interior-disjoint, never meet a building, stay inside the world, keep the next
+cell centre at least ``human_clearance`` from every human's predicted centre, and hover is always
+possible because each UAV's current cell is reserved for it first. Deterministic.
+
+How: every UAV's current cell is reserved for it. A move may only target a cell that is free,
+not blocked, in the world and clear of humans. In rounds of claim-and-resolve, each undecided UAV
+claims its best still-possible action; where several claim one cell the highest priority wins and
+the others retry with their next choice; hover never conflicts, so at most 7 rounds are needed.
+Priority is the caller's (e.g. mission age: the UAV waiting longest for its destination goes
+first), ties to the lower slot. A UAV that sits in the cell a higher-priority UAV wants, or whose
+own cell comes too close to a human, is *pushed*: hover becomes its last resort, and it inherits
+the pusher's priority, so a lower-priority UAV backs out of a corridor instead of deadlocking it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fear import human_centres, human_pairs
+from .geometry import exclusive_space
+from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
+from .world import WorldBatch
+
+
+@dataclass(frozen=True)
+class ShieldResult:
+    actions: np.ndarray
+    """(E, N) executed action per UAV."""
+    lease_min: np.ndarray
+    """(E, N, 3) lower corner of each lease (exclusive space)."""
+    lease_max: np.ndarray
+    """(E, N, 3) upper corner."""
+    overridden: np.ndarray
+    """(E, N) the executed action is not the UAV's first preference."""
+    pushed: np.ndarray
+    """(E, N) the UAV had to make way (for a higher-priority UAV or a human)."""
+
+
+def human_distance2(
+    world: WorldBatch,
+    cells: np.ndarray,
+    human_pos: np.ndarray,
+    human_vel: np.ndarray,
+    radius: float,
+    params: Params = DEFAULT_PARAMS,
+) -> np.ndarray:
+    """(E, N, 7): squared distance from each action's target centre to the nearest human's
+    predicted centre (position + velocity·Δt at height h̄); inf beyond ``radius``."""
+    E, N, _ = cells.shape
+    out = np.full((E * N, NUM_ACTIONS), np.inf)
+    if human_pos.shape[1] and radius > 0:
+        centres = world.cell_centre(cells)
+        predicted = human_pos + human_vel * params.dt
+        pairs = human_pairs(centres, predicted, radius + world.cell, params.human_height)
+        if len(pairs.uav):
+            hc = human_centres(predicted.reshape(-1, 2)[pairs.human], params.human_height)
+            delta = hc[:, None, :] - (centres.reshape(-1, 3)[pairs.uav][:, None, :] + ACTIONS * world.cell)
+            d2 = np.sum(delta * delta, axis=-1)  # (P, 7)
+            slot = pairs.uav[:, None] * NUM_ACTIONS + np.arange(NUM_ACTIONS)
+            np.minimum.at(out.reshape(-1), slot.ravel(), d2.ravel())
+    return out.reshape(E, N, NUM_ACTIONS)
+
+
+def preference_order(preferences: np.ndarray) -> np.ndarray:
+    """(..., 7) scores → (..., 7) actions from most to least preferred (ties: lower index)."""
+    return np.argsort(-preferences, axis=-1, kind="stable")
+
+
+def shield(
+    world: WorldBatch,
+    cells: np.ndarray,
+    preferences: np.ndarray,
+    priority: np.ndarray,
+    human_pos: np.ndarray,
+    human_vel: np.ndarray,
+    params: Params = DEFAULT_PARAMS,
+    human_d2: np.ndarray | None = None,
+) -> ShieldResult:
+    """Turn preferences into safe leases.
+
+    cells: (E, N, 3) current cell of each UAV, inside the world; preferences: (E, N, 7) scores
+    (higher = preferred; actions ranked below hover are only taken when the UAV is pushed);
+    priority: (E, N), higher goes first; human_pos, human_vel: (E, H, 2); human_d2: optionally
+    ``human_distance2(..., radius=params.human_clearance)`` if the caller has it already.
+    """
+    E, N, _ = cells.shape
+    M = E * N
+    idx = np.arange(M)
+    order = preference_order(preferences)
+    rank = order.reshape(M, NUM_ACTIONS)
+    own = world.keys(cells).reshape(M)
+    cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action
+    static_ok = ~world.blocked[cand]
+    if human_d2 is None:
+        human_d2 = human_distance2(world, cells, human_pos, human_vel, params.human_clearance, params)
+    clear = human_d2.reshape(M, NUM_ACTIONS) >= params.human_clearance**2
+    occupant = world.occupants(own, cand)  # (M, 7), −1 if free
+    feasible = static_ok & clear & (occupant < 0)
+    feasible[:, HOVER] = True
+
+    # priority rank: 0 goes first
+    by_priority = np.lexsort((idx, -priority.reshape(M)))
+    prank = np.empty(M, dtype=np.int64)
+    prank[by_priority] = idx
+
+    # pushes: my first choice is a lower-priority UAV's cell, or humans crowd my own cell
+    top = rank[:, 0]
+    blocker = occupant[idx, top]
+    push = (blocker >= 0) & (blocker != idx) & static_ok[idx, top]
+    push &= prank < prank[np.maximum(blocker, 0)]
+    pushed = ~clear[:, HOVER]
+    pushed[blocker[push]] = True
+    effective = prank.copy()
+    np.minimum.at(effective, blocker[push], prank[push])
+    # a pushed UAV takes any possible move before holding
+    demoted = np.argsort(np.arange(NUM_ACTIONS) + NUM_ACTIONS * (rank == HOVER), axis=1, kind="stable")
+    rank = np.where(pushed[:, None], np.take_along_axis(rank, demoted, axis=1), rank)
+
+    chosen = np.full(M, HOVER, dtype=np.int64)
+    pointer = np.zeros(M, dtype=np.int64)
+    undecided = np.ones(M, dtype=bool)
+    claimed = np.zeros(0, dtype=np.int64)
+    for _ in range(NUM_ACTIONS):
+        act = np.flatnonzero(undecided)
+        if len(act) == 0:
+            break
+        ranked = rank[act]
+        keys = cand[act[:, None], ranked]
+        ok = feasible[act[:, None], ranked] & (np.arange(NUM_ACTIONS) >= pointer[act, None])
+        if len(claimed):
+            ok &= ~np.isin(keys, claimed)
+        ok |= ranked == HOVER  # nobody else can claim my own cell: always possible
+        first = np.argmax(ok, axis=1)
+        rows = np.arange(len(act))
+        action = ranked[rows, first]
+        key = keys[rows, first]
+        hover = action == HOVER
+        movers = np.flatnonzero(~hover)
+        # among claims on one cell, the best effective priority wins
+        by = movers[np.lexsort((effective[act[movers]], key[movers]))]
+        k_sorted = key[by]
+        head = np.ones(len(by), dtype=bool)
+        head[1:] = k_sorted[1:] != k_sorted[:-1]
+        win = hover.copy()
+        win[by[head]] = True
+        chosen[act[win]] = action[win]
+        undecided[act[win]] = False
+        pointer[act[~win]] = first[~win] + 1
+        claimed = np.concatenate([claimed, k_sorted[head]])
+
+    actions = chosen.reshape(E, N)
+    lease_min, lease_max = exclusive_space(world.cell_centre(cells), actions, world.cell)
+    overridden = actions != order[..., 0]
+    return ShieldResult(actions, lease_min, lease_max, overridden, pushed.reshape(E, N))
+
+
+@dataclass(frozen=True)
+class Conflicts:
+    """Per-env counts of unsafe leases: (E,) int arrays."""
+
+    uav_overlap: np.ndarray
+    """UAVs whose lease shares volume with another UAV's lease."""
+    building: np.ndarray
+    """UAVs whose lease meets a building."""
+    out_of_world: np.ndarray
+    """UAVs whose lease leaves the world box."""
+    human: np.ndarray
+    """UAVs whose next centre is within μ/2 of a human's centre."""
+
+    def total(self) -> np.ndarray:
+        return self.uav_overlap + self.building + self.out_of_world + self.human
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {
+            "uav_overlap": self.uav_overlap,
+            "building": self.building,
+            "out_of_world": self.out_of_world,
+            "human": self.human,
+        }
+
+
+def lease_cells(world: WorldBatch, keys: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Keys of the cells each lease covers: (E, N) own keys, actions → (E, N, 2) [here, there]."""
+    return np.stack([keys, keys + world.action_offsets[actions]], axis=-1)
+
+
+def shared_cells(cells: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """For each lease, Σ over its cells of how many *other* leases cover that cell: (E, N).
+
+    cells: (E, N, 2) from ``lease_cells``; moving: (E, N) (a hover lease covers one cell).
+    Multiplied by cell³ this is Σ_{u'≠u} I(c_u, c_u') of Eq. 1 for cell-aligned leases.
+    """
+    use = np.stack([np.ones_like(moving), moving], axis=-1)
+    flat = cells[use]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    per = np.zeros(cells.shape, dtype=np.int64)
+    per[use] = counts[inverse] - 1
+    return per.sum(axis=-1)

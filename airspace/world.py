@@ -1,0 +1,290 @@
+"""The static airspace: world box, cell grid, buildings, and batches of worlds for vectorised use.
+
+Cells are the discrete space model of SPEC.md: a world box ``[p_min, p_max]`` is cut into cubes of
+edge ``cell``; cell ``k`` along an axis has its centre at ``p_min + (k + 1/2)·cell``, so every lease
+(a union of whole cells) lies inside the box. Cells are addressed by a flat key into a grid padded
+with a few cells of "outside" on every side; a batch of E worlds adds ``env·npad`` so keys are
+unique across envs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .geometry import point_cuboid_distance
+from .params import ACTIONS, DEFAULT_PARAMS, Params
+
+#: Worlds with at most this many cells × buildings compute the potential field up front.
+EAGER_POTENTIAL_LIMIT = 20_000_000
+
+
+@dataclass(frozen=True)
+class GeoOrigin:
+    """WGS84 position of the local ENU origin (degrees, metres above the ellipsoid)."""
+
+    lat: float
+    lon: float
+    alt: float = 0.0
+
+
+class World:
+    """One static airspace: bounds, cell size, buildings and the grids derived from them.
+
+    buildings: (B, 2, 3) array of ``[min, max]`` corners, ENU metres.
+    """
+
+    def __init__(
+        self,
+        p_min: Sequence[float],
+        p_max: Sequence[float],
+        cell: float = 1.0,
+        buildings: np.ndarray | Sequence | None = None,
+        origin: GeoOrigin | None = None,
+        building_ids: Sequence[str] | None = None,
+        params: Params = DEFAULT_PARAMS,
+    ):
+        self.p_min = np.asarray(p_min, dtype=np.float64).reshape(3)
+        self.p_max = np.asarray(p_max, dtype=np.float64).reshape(3)
+        self.cell = float(cell)
+        if not np.all(np.isfinite(self.p_min)) or not np.all(np.isfinite(self.p_max)):
+            raise ValueError("world bounds must be finite")
+        if self.cell <= 0 or not np.isfinite(self.cell):
+            raise ValueError(f"cell size must be positive, got {cell}")
+        extent = (self.p_max - self.p_min) / self.cell
+        shape = np.rint(extent).astype(np.int64)
+        if np.any(shape < 1) or not np.allclose(extent, shape, atol=1e-9):
+            raise ValueError(
+                f"world extent {self.p_max - self.p_min} must be a positive whole number of cells "
+                f"of {self.cell} m"
+            )
+        self.shape = shape
+        self.ncells = int(np.prod(shape))
+        b = np.zeros((0, 2, 3)) if buildings is None else np.asarray(buildings, dtype=np.float64)
+        if b.size == 0:
+            b = np.zeros((0, 2, 3))
+        if b.ndim != 3 or b.shape[1:] != (2, 3):
+            raise ValueError(f"buildings must have shape (B, 2, 3), got {b.shape}")
+        if not np.all(np.isfinite(b)) or np.any(b[:, 1] <= b[:, 0]):
+            raise ValueError("every building needs finite corners with max > min on each axis")
+        self.buildings = b
+        self.building_ids = (
+            list(building_ids) if building_ids is not None else [f"b{i}" for i in range(len(b))]
+        )
+        if len(self.building_ids) != len(b):
+            raise ValueError("building_ids must name every building")
+        self.origin = origin
+        self.params = params
+        self._derive_grids()
+
+    # --- grids ------------------------------------------------------------------------------
+    def _derive_grids(self) -> None:
+        """Blocked cells, building hits at cell centres, destination-eligible cells, on a grid
+        padded by ``pad`` cells of "outside" on every side so neighbour lookups need no bounds
+        checks: the neighbour of key k along an axis is k ± stride.
+
+        One pass per building over the slice of cells it can affect, so the cost is proportional
+        to the buildings' (slightly enlarged) volume, not to cells × buildings.
+        """
+        p = self.params
+        self.pad = pad = max(2, p.lookahead)
+        self.padded_shape = self.shape + 2 * pad
+        px, py, pz = self.padded_shape
+        self.strides = np.array([py * pz, pz, 1], dtype=np.int64)
+        self.npad = int(px * py * pz)
+        #: key offset of each action's target cell
+        self.action_offsets = ACTIONS @ self.strides
+        inner = tuple(slice(pad, pad + n) for n in self.shape)
+        outside = np.ones(self.padded_shape, dtype=bool)
+        outside[inner] = False
+        blocked = np.zeros(self.shape, dtype=bool)
+        reach = max(p.mu / 2, p.destination_clearance)
+        near = np.full(self.shape, np.inf)  # centre → nearest building, where closer than reach
+        hits = np.zeros(self.shape, dtype=np.int32)  # buildings within μ/2 of the centre
+        eps = 1e-9
+        for lo, hi in self.buildings:
+            # cells whose cube meets the building with positive volume
+            i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
+            i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
+            if np.all(i1 > i0):
+                blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
+            # centres within `reach` of it
+            j0 = np.clip(np.floor((lo - reach - self.p_min) / self.cell - 0.5).astype(int), 0, self.shape)
+            j1 = np.clip(np.ceil((hi + reach - self.p_min) / self.cell + 0.5).astype(int), 0, self.shape)
+            if np.any(j1 <= j0):
+                continue
+            axes = [self.p_min[a] + (np.arange(j0[a], j1[a]) + 0.5) * self.cell for a in range(3)]
+            centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+            d = point_cuboid_distance(centres, lo, hi)
+            box = tuple(slice(j0[a], j1[a]) for a in range(3))
+            near[box] = np.minimum(near[box], d)
+            hits[box] += d <= p.mu / 2
+        self.outside = outside.reshape(-1)
+        full = outside.copy()
+        full[inner] = blocked
+        #: a lease may not cover these cells (buildings and everything outside the world)
+        self.blocked = full.reshape(-1)
+        padded_hits = np.zeros(self.padded_shape, dtype=np.int32)
+        padded_hits[inner] = hits
+        #: Σ_b A_{u,b} of Eq. 1 for a UAV at each cell centre
+        self.centre_collisions = padded_hits.reshape(-1)
+        dest = np.zeros(self.padded_shape, dtype=bool)
+        dest[inner] = (near >= p.destination_clearance) & ~blocked
+        self.free_keys = np.flatnonzero(~self.blocked)
+        self.destination_keys = np.flatnonzero(dest)
+        self.potential_cache = np.full(self.npad, np.nan)
+        if self.ncells * max(1, len(self.buildings)) <= EAGER_POTENTIAL_LIMIT:
+            self.potential(np.flatnonzero(~self.outside))
+
+    def potential(self, keys: np.ndarray) -> np.ndarray:
+        """Building potential field Σ_b 1/(1 + d(centre, b)) at cell keys (any shape).
+
+        Small worlds compute it for every cell up front; large ones lazily, caching what UAVs visit.
+        """
+        values = self.potential_cache[keys]
+        missing = np.isnan(values)
+        if missing.any():
+            todo = np.unique(keys[missing])
+            centres = self.cell_centre(self.key_to_index(todo))
+            d = point_cuboid_distance(centres[:, None, :], self.buildings[:, 0], self.buildings[:, 1])
+            self.potential_cache[todo] = np.sum(1.0 / (1.0 + d), axis=-1)
+            values = self.potential_cache[keys]
+        return values
+
+    # --- cells ------------------------------------------------------------------------------
+    def cell_index(self, positions: np.ndarray) -> np.ndarray:
+        """(..., 3) positions → (..., 3) integer cell indices (may lie outside the grid)."""
+        return np.floor((np.asarray(positions) - self.p_min) / self.cell).astype(np.int64)
+
+    def cell_centre(self, index: np.ndarray) -> np.ndarray:
+        """(..., 3) cell indices → (..., 3) centres in metres."""
+        return self.p_min + (np.asarray(index) + 0.5) * self.cell
+
+    def in_grid(self, index: np.ndarray) -> np.ndarray:
+        """(..., 3) cell indices → (...) whether they lie inside the world."""
+        return np.all((index >= 0) & (index < self.shape), axis=-1)
+
+    def key(self, index: np.ndarray) -> np.ndarray:
+        """(..., 3) cell indices → (...) flat keys of the padded grid.
+
+        Indices further than ``pad`` cells outside the world are clamped to the padding (still
+        outside, so never leased).
+        """
+        index = np.clip(np.asarray(index), -self.pad, self.shape + self.pad - 1) + self.pad
+        return index @ self.strides
+
+    def key_to_index(self, key: np.ndarray) -> np.ndarray:
+        """(...) flat keys → (..., 3) cell indices."""
+        key = np.asarray(key)
+        s0, s1, _ = self.strides
+        return np.stack([key // s0, (key // s1) % self.padded_shape[1], key % s1], axis=-1) - self.pad
+
+    def building_distance(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) points → (...) distance to the nearest building (inf if there is none)."""
+        if len(self.buildings) == 0:
+            return np.full(np.shape(points)[:-1], np.inf)
+        d = point_cuboid_distance(
+            np.asarray(points)[..., None, :], self.buildings[:, 0], self.buildings[:, 1]
+        )
+        return d.min(axis=-1)
+
+    def sample_cells(
+        self, rng: np.random.Generator, n: int, *, destinations: bool = True
+    ) -> np.ndarray:
+        """n distinct cell indices (n, 3), uniform over destination-eligible (or merely free) cells."""
+        pool = self.destination_keys if destinations else self.free_keys
+        if n > len(pool):
+            raise ValueError(f"cannot place {n} UAVs: the world has only {len(pool)} eligible cells")
+        return self.key_to_index(rng.choice(pool, size=n, replace=False))
+
+
+class WorldBatch:
+    """E worlds with identical bounds and cell size, stacked for batch-first computation.
+
+    Batch keys are ``env · npad + key``; every per-cell array is the worlds' arrays concatenated.
+    """
+
+    def __init__(self, worlds: Sequence[World]):
+        self.worlds = list(worlds)
+        w0 = self.worlds[0]
+        for w in self.worlds[1:]:
+            if not (
+                np.array_equal(w.p_min, w0.p_min)
+                and np.array_equal(w.p_max, w0.p_max)
+                and w.cell == w0.cell
+                and w.pad == w0.pad
+            ):
+                raise ValueError("all worlds in a batch need the same bounds and cell size")
+        self.p_min, self.p_max, self.cell, self.shape = w0.p_min, w0.p_max, w0.cell, w0.shape
+        self.npad, self.strides, self.action_offsets = w0.npad, w0.strides, w0.action_offsets
+        self.params = w0.params
+        self.num_envs = E = len(self.worlds)
+        self.env_offset = np.arange(E, dtype=np.int64) * self.npad
+        self.blocked = np.concatenate([w.blocked for w in self.worlds])
+        self.outside = np.concatenate([w.outside for w in self.worlds])
+        self.centre_collisions = np.concatenate([w.centre_collisions for w in self.worlds])
+        self._potential = np.concatenate([w.potential_cache for w in self.worlds])
+        counts = np.array([len(w.destination_keys) for w in self.worlds])
+        if np.any(counts == 0):
+            raise ValueError("a world has no cell eligible as a destination")
+        self._dest_count = counts
+        self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._dest_keys = np.concatenate([w.destination_keys for w in self.worlds])
+        #: scratch occupancy grid (slot per batch key, −1 where empty), reset after each use
+        self.occupancy = np.full(E * self.npad, -1, dtype=np.int32)
+
+    @classmethod
+    def of(cls, world: World, copies: int = 1) -> "WorldBatch":
+        return cls([world] * copies)
+
+    def keys(self, index: np.ndarray) -> np.ndarray:
+        """(E, ..., 3) cell indices → (E, ...) batch keys."""
+        local = self.worlds[0].key(index)
+        return local + self.env_offset.reshape((-1,) + (1,) * (local.ndim - 1))
+
+    def in_grid(self, index: np.ndarray) -> np.ndarray:
+        return np.all((index >= 0) & (index < self.shape), axis=-1)
+
+    def cell_index(self, positions: np.ndarray) -> np.ndarray:
+        return np.floor((positions - self.p_min) / self.cell).astype(np.int64)
+
+    def cell_centre(self, index: np.ndarray) -> np.ndarray:
+        return self.p_min + (index + 0.5) * self.cell
+
+    def key_centre(self, keys: np.ndarray) -> np.ndarray:
+        """Batch keys → cell centres (..., 3)."""
+        return self.cell_centre(self.worlds[0].key_to_index(keys % self.npad))
+
+    def potential(self, keys: np.ndarray) -> np.ndarray:
+        """The building potential field at batch keys (see ``World.potential``)."""
+        values = self._potential[keys]
+        missing = np.isnan(values)
+        if missing.any():
+            todo = np.unique(keys[missing])
+            env, local = np.divmod(todo, self.npad)
+            for e in np.unique(env):  # only worlds with cells not seen before; each is vectorised
+                sel = env == e
+                self._potential[todo[sel]] = self.worlds[e].potential(local[sel])
+            values = self._potential[keys]
+        return values
+
+    def occupants(self, own: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """Slot of the UAV whose own cell is each query key (−1 if none).
+
+        own: (M,) batch key of each UAV's cell; query: any shape. Where two UAVs share a cell the
+        lower slot is reported.
+        """
+        slots = np.arange(len(own) - 1, -1, -1)
+        self.occupancy[own[::-1]] = slots  # reversed, so the lowest slot is written last
+        found = self.occupancy[query]
+        self.occupancy[own] = -1
+        return found
+
+    def sample_destinations(self, rng: np.random.Generator, env: np.ndarray) -> np.ndarray:
+        """One destination cell index (K, 3) per entry of env (K,), uniform over eligible cells."""
+        pick = self._dest_offset[env] + np.floor(rng.random(len(env)) * self._dest_count[env]).astype(
+            np.int64
+        )
+        return self.worlds[0].key_to_index(self._dest_keys[pick])

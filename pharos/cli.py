@@ -1,0 +1,27 @@
+"""`pharos` console script (typer). Each package adds its own subcommands here."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(help="Pharos: airspace coordination for UAV fleets.", no_args_is_help=True)
+bench = typer.Typer(help="Benchmarks that print numbers.", no_args_is_help=True)
+app.add_typer(bench, name="bench")
+
+
+@bench.command("core")
+def bench_core(
+    envs: int = typer.Option(256, help="E: environments stepped together"),
+    uavs: int = typer.Option(10, help="N: UAVs per environment"),
+    steps: int = typer.Option(400, help="environment steps to time"),
+    ticks: int = typer.Option(200, help="decision ticks to time per fleet size"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Environment throughput and the per-tick decision path (observe + shield)."""
+    from airspace.bench import run_core_benchmark
+
+    run_core_benchmark(envs=envs, uavs=uavs, steps=steps, ticks=ticks, seed=seed)
+
+
+if __name__ == "__main__":
+    app()
