@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-import typer
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # benchmarks and the tick run on one core
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import typer  # noqa: E402
 
 app = typer.Typer(help="Pharos: airspace coordination for UAV fleets.", no_args_is_help=True)
 bench = typer.Typer(help="Benchmarks that print numbers.", no_args_is_help=True)

@@ -1,0 +1,98 @@
+"""`pharos bench core`: environment throughput and the per-tick decision path, as printed numbers."""
+
+from __future__ import annotations
+
+import platform
+import time
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from .env import EnvConfig, VectorEnv
+from .observation import observe
+from .shield import shield
+
+
+def env_throughput(envs: int, uavs: int, steps: int, seed: int) -> dict[str, float]:
+    """Agent-steps/s of VectorEnv in the paper setting (humans, buildings and shield on)."""
+    env = VectorEnv(EnvConfig(num_envs=envs, num_uavs=uavs, obs_spec="pharos-v1"))
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    actions = rng.integers(0, 7, size=(16, envs, uavs))
+    for i in range(10):  # warm-up: caches, first allocations
+        env.step(actions[i % 16])
+    conflicts = 0
+    start = time.perf_counter()
+    for i in range(steps):
+        conflicts += int(env.step(actions[i % 16]).executed.total().sum())
+    elapsed = time.perf_counter() - start
+    return {"agent_steps_per_s": envs * uavs * steps / elapsed, "step_ms": 1e3 * elapsed / steps,
+            "executed_conflicts": conflicts}
+
+
+def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
+    """Observe + shield for one fleet, as the service's tick runs them (no network).
+
+    The fleet flies greedily towards its destinations between ticks so the timings see a
+    realistic, changing airspace.
+    """
+    env = VectorEnv(config)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    times = []
+    conflicts = 0
+    for _ in range(ticks + 5):
+        start = time.perf_counter()
+        o = observe(env.spec.name, env.world, env.positions, env.velocity, env.destinations,
+                    env.human_pos, env.human_vel, env.fleet_size, env.params)
+        prefs = env.preferences_from_actions(np.zeros(env.cells.shape[:2], dtype=np.int64))
+        prefs += rng.random(prefs.shape) * 1e-3  # the policy's probabilities would break ties
+        result = shield(env.world, env.cells, prefs, env.mission_age, env.human_pos, env.human_vel,
+                        env.params)
+        times.append(time.perf_counter() - start)
+        assert o.obs.shape[1] == env.num_uavs
+        conflicts += int(env.step(_greedy(prefs)).executed.total().sum())
+        del result
+    t = np.array(times[5:]) * 1e3
+    return {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+            "executed_conflicts": conflicts}
+
+
+def _greedy(prefs: np.ndarray) -> np.ndarray:
+    """Best move towards the destination, as preferences (hover ranked second)."""
+    moves = prefs.copy()
+    moves[..., 0] = -np.inf
+    best = np.argmax(moves, axis=-1)
+    out = np.zeros_like(prefs)
+    out[..., 0] = 1.0
+    np.put_along_axis(out, best[..., None], 2.0, axis=-1)
+    return out
+
+
+def run_core_benchmark(envs: int, uavs: int, steps: int, ticks: int, seed: int) -> dict:
+    console = Console()
+    console.print(f"[bold]pharos bench core[/] — {platform.processor() or platform.machine()}, "
+                  f"numpy {np.__version__}, single process")
+    with console.status(f"environment: {envs}×{uavs} agents, {steps} steps"):
+        thr = env_throughput(envs, uavs, steps, seed)
+    with console.status(f"decision path: 30 UAVs, {ticks} ticks"):
+        small = decision_path(EnvConfig(num_envs=1, num_uavs=30, num_humans=10), ticks, seed)
+    with console.status(f"decision path: 1,000 UAVs + 1,000 humans, 300 m city, {ticks} ticks"):
+        large = decision_path(
+            EnvConfig(num_envs=1, num_uavs=1000, num_humans=1000, layout="city", size=(300, 300, 60),
+                      fleet_size=10, layouts=1),
+            ticks, seed)
+    table = Table(title="Pharos core benchmark")
+    for col in ("what", "setting", "result"):
+        table.add_column(col)
+    table.add_row("environment throughput", f"paper 30×30×10 m, 10 buildings, 10 humans, shield on, "
+                  f"E×N = {envs}×{uavs}",
+                  f"{thr['agent_steps_per_s']:,.0f} agent-steps/s ({thr['step_ms']:.2f} ms/step, "
+                  f"{thr['executed_conflicts']} executed conflicts)")
+    table.add_row("observe + shield", "30 UAVs, 10 humans, paper world",
+                  f"median {small['median_ms']:.3f} ms, p99 {small['p99_ms']:.3f} ms")
+    table.add_row("observe + shield", "1,000 UAVs, 1,000 humans, 300×300×60 m city (K = 10)",
+                  f"median {large['median_ms']:.3f} ms, p99 {large['p99_ms']:.3f} ms")
+    console.print(table)
+    return {"env": thr, "decision_30": small, "decision_1000": large}
