@@ -95,28 +95,39 @@ def neighbour_repulsion(positions: np.ndarray, kappa: int, floor: float) -> np.n
 
 
 def _repulsion_tree(p: np.ndarray, k: int, floor: float) -> np.ndarray:
+    """ρ for one large fleet (N, 3) from a k-d tree, exact including ties (by slot).
+
+    The tree gives the nearest q candidates per UAV. A row is settled once some candidate lies
+    beyond its k-th distance (so every UAV at or below that distance was seen); the k nearest are
+    then those strictly closer plus, among those at exactly the k-th distance, the lowest slots.
+    Unsettled rows (ties reaching past the query) are asked again with q doubled.
+    """
     N = len(p)
-    slack = 8
-    q = min(N, k + 1 + slack)
-    _, idx = cKDTree(p).query(p, k=q)
-    diff = p[:, None, :] - p[idx]  # (N, q, 3)
-    d2 = np.sum(diff * diff, axis=-1)
-    d2 = np.where(idx == np.arange(N)[:, None], np.inf, d2)  # self never counts
-    # exact order by (distance², slot index): the tree's own order among ties is unspecified
-    order = np.lexsort((idx, d2), axis=-1)
-    idx = np.take_along_axis(idx, order, axis=-1)
-    d2 = np.take_along_axis(d2, order, axis=-1)
-    diff = np.take_along_axis(diff, order[..., None], axis=1)
-    # a row whose k-th distance ties with its last candidate may have ties beyond the query
-    unsure = (q < N) & (d2[:, k - 1] >= d2[:, -1])
-    d = np.maximum(np.sqrt(d2[:, :k]), floor)
-    rho = np.sum(diff[:, :k] / d[..., None] ** 3, axis=1)
-    for i in np.flatnonzero(unsure):  # rare: recompute exactly against every UAV
-        di = p[i] - p
-        dd = np.sum(di * di, axis=-1)
-        dd[i] = np.inf
-        sel = np.argsort(dd, kind="stable")[:k]
-        rho[i] = np.sum(di[sel] / np.maximum(np.sqrt(dd[sel]), floor)[:, None] ** 3, axis=0)
+    tree = cKDTree(p)
+    rows = np.arange(N)
+    rho = np.zeros_like(p)
+    q = min(N, k + 2)
+    big = np.iinfo(np.int64).max
+    while len(rows):
+        _, idx = tree.query(p[rows], k=q)
+        idx[idx == rows[:, None]] = -1  # self never counts
+        diff = p[rows, None, :] - p[idx]
+        d2 = np.where(idx >= 0, dot3(diff, diff), np.inf)
+        kth = np.partition(d2, k - 1, axis=-1)[:, k - 1 : k]
+        settled = (q >= N) | np.any(np.isfinite(d2) & (d2 > kth), axis=-1)
+        chosen = d2 <= kth
+        extra = chosen.sum(axis=-1) > k  # ties at the k-th distance: keep the lowest slots
+        if extra.any():
+            t = np.flatnonzero(extra)
+            tie = d2[t] == kth[t]
+            need = k - (d2[t] < kth[t]).sum(axis=-1, keepdims=True)
+            cut = np.take_along_axis(np.sort(np.where(tie, idx[t], big), axis=-1), need - 1, axis=-1)
+            chosen[t] &= ~tie | (idx[t] <= cut)
+        d = np.maximum(np.sqrt(d2), floor)
+        w = np.where(chosen, 1.0 / (d * d * d), 0.0)
+        rho[rows[settled]] = np.einsum("rq,rqc->rc", w[settled], diff[settled])
+        rows = rows[~settled]
+        q = min(N, 2 * q)
     return rho
 
 
@@ -145,13 +156,14 @@ def neighbour_velocity(
 
 
 def building_potential_differences(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
-    """Σ_b 1/(1+d(p+e_k, b)) − Σ_b 1/(1+d(p, b)) for the six moves: (E, N) keys → (E, N, 6).
+    """Building potential difference φ(p + e_k) − φ(p) for the six moves: (E, N) keys → (E, N, 6).
 
-    A move out of the world gets 0 (the static mask already rules it out).
+    φ(p) = Σ_b max(0, 1/(1+d(p, b)) − 1/(1+R)), SPEC.md's APF with a cutoff R = ``apf_radius``
+    (see Params). A move out of the world gets 0 (the static mask already rules it out).
     """
     target = keys[..., None] + world.action_offsets  # (E, N, 7), index 0 = here
     inside = ~world.outside[target]
-    pot = world.potential(np.where(inside, target, keys[..., None]))
+    pot = world.potential[np.where(inside, target, keys[..., None])]
     return np.where(inside[..., 1:], pot[..., 1:] - pot[..., :1], 0.0)
 
 

@@ -46,6 +46,10 @@ class Params:
     """Distances are floored here before dividing by them."""
     human_clearance: float = 1.0
     """Shield: minimum distance from a UAV's next cell centre to a human's predicted centre, metres."""
+    apf_radius: float = 20.0
+    """Building potential field (pharos-v1): Σ_b max(0, 1/(1 + d) − 1/(1 + R)) over buildings within
+    R metres. Beyond SPEC.md's formula (no cutoff) so it stays local and cheap in large cities; for
+    R beyond the world's diagonal the move differences equal SPEC's exactly."""
     destination_clearance: float = 1.0
     """Simulated destinations lie at least this far from every building, metres."""
 

@@ -17,8 +17,6 @@ import numpy as np
 from .geometry import point_cuboid_distance
 from .params import ACTIONS, DEFAULT_PARAMS, Params
 
-#: Worlds with at most this many cells × buildings compute the potential field up front.
-EAGER_POTENTIAL_LIMIT = 20_000_000
 
 
 @dataclass(frozen=True)
@@ -103,22 +101,20 @@ class World:
         reach = max(p.mu / 2, p.destination_clearance)
         near = np.full(self.shape, np.inf)  # centre → nearest building, where closer than reach
         hits = np.zeros(self.shape, dtype=np.int32)  # buildings within μ/2 of the centre
+        potential = np.zeros(self.shape)
         eps = 1e-9
         for lo, hi in self.buildings:
+            box, d = self._near(lo, hi, p.apf_radius)
+            if box is not None:
+                potential[box] += np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + p.apf_radius), 0.0)
             # cells whose cube meets the building with positive volume
             i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
             i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
             if np.all(i1 > i0):
                 blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
-            # centres within `reach` of it
-            j0 = np.clip(np.floor((lo - reach - self.p_min) / self.cell - 0.5).astype(int), 0, self.shape)
-            j1 = np.clip(np.ceil((hi + reach - self.p_min) / self.cell + 0.5).astype(int), 0, self.shape)
-            if np.any(j1 <= j0):
+            box, d = self._near(lo, hi, reach)
+            if box is None:
                 continue
-            axes = [self.p_min[a] + (np.arange(j0[a], j1[a]) + 0.5) * self.cell for a in range(3)]
-            centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-            d = point_cuboid_distance(centres, lo, hi)
-            box = tuple(slice(j0[a], j1[a]) for a in range(3))
             near[box] = np.minimum(near[box], d)
             hits[box] += d <= p.mu / 2
         self.outside = outside.reshape(-1)
@@ -134,24 +130,20 @@ class World:
         dest[inner] = (near >= p.destination_clearance) & ~blocked
         self.free_keys = np.flatnonzero(~self.blocked)
         self.destination_keys = np.flatnonzero(dest)
-        self.potential_cache = np.full(self.npad, np.nan)
-        if self.ncells * max(1, len(self.buildings)) <= EAGER_POTENTIAL_LIMIT:
-            self.potential(np.flatnonzero(~self.outside))
+        padded_potential = np.zeros(self.padded_shape)
+        padded_potential[inner] = potential
+        #: building potential field at each cell centre (see ``apf_radius`` in Params)
+        self.potential = padded_potential.reshape(-1)
 
-    def potential(self, keys: np.ndarray) -> np.ndarray:
-        """Building potential field Σ_b 1/(1 + d(centre, b)) at cell keys (any shape).
-
-        Small worlds compute it for every cell up front; large ones lazily, caching what UAVs visit.
-        """
-        values = self.potential_cache[keys]
-        missing = np.isnan(values)
-        if missing.any():
-            todo = np.unique(keys[missing])
-            centres = self.cell_centre(self.key_to_index(todo))
-            d = point_cuboid_distance(centres[:, None, :], self.buildings[:, 0], self.buildings[:, 1])
-            self.potential_cache[todo] = np.sum(1.0 / (1.0 + d), axis=-1)
-            values = self.potential_cache[keys]
-        return values
+    def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float):
+        """The grid slice of cell centres within ``reach`` of a building, and their distances."""
+        j0 = np.clip(np.floor((lo - reach - self.p_min) / self.cell - 0.5).astype(int), 0, self.shape)
+        j1 = np.clip(np.ceil((hi + reach - self.p_min) / self.cell + 0.5).astype(int), 0, self.shape)
+        if np.any(j1 <= j0):
+            return None, None
+        axes = [self.p_min[a] + (np.arange(j0[a], j1[a]) + 0.5) * self.cell for a in range(3)]
+        d = point_cuboid_distance(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1), lo, hi)
+        return tuple(slice(j0[a], j1[a]) for a in range(3)), d
 
     # --- cells ------------------------------------------------------------------------------
     def cell_index(self, positions: np.ndarray) -> np.ndarray:
@@ -225,7 +217,7 @@ class WorldBatch:
         self.blocked = np.concatenate([w.blocked for w in self.worlds])
         self.outside = np.concatenate([w.outside for w in self.worlds])
         self.centre_collisions = np.concatenate([w.centre_collisions for w in self.worlds])
-        self._potential = np.concatenate([w.potential_cache for w in self.worlds])
+        self.potential = np.concatenate([w.potential for w in self.worlds]).astype(np.float32)
         counts = np.array([len(w.destination_keys) for w in self.worlds])
         if np.any(counts == 0):
             raise ValueError("a world has no cell eligible as a destination")
@@ -256,19 +248,6 @@ class WorldBatch:
     def key_centre(self, keys: np.ndarray) -> np.ndarray:
         """Batch keys → cell centres (..., 3)."""
         return self.cell_centre(self.worlds[0].key_to_index(keys % self.npad))
-
-    def potential(self, keys: np.ndarray) -> np.ndarray:
-        """The building potential field at batch keys (see ``World.potential``)."""
-        values = self._potential[keys]
-        missing = np.isnan(values)
-        if missing.any():
-            todo = np.unique(keys[missing])
-            env, local = np.divmod(todo, self.npad)
-            for e in np.unique(env):  # only worlds with cells not seen before; each is vectorised
-                sel = env == e
-                self._potential[todo[sel]] = self.worlds[e].potential(local[sel])
-            values = self._potential[keys]
-        return values
 
     def occupants(self, own: np.ndarray, query: np.ndarray) -> np.ndarray:
         """Slot of the UAV whose own cell is each query key (−1 if none).
