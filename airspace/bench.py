@@ -27,8 +27,11 @@ def env_throughput(envs: int, uavs: int, steps: int, seed: int) -> dict[str, flo
     for i in range(steps):
         conflicts += int(env.step(actions[i % 16]).executed.total().sum())
     elapsed = time.perf_counter() - start
-    return {"agent_steps_per_s": envs * uavs * steps / elapsed, "step_ms": 1e3 * elapsed / steps,
-            "executed_conflicts": conflicts}
+    return {
+        "agent_steps_per_s": envs * uavs * steps / elapsed,
+        "step_ms": 1e3 * elapsed / steps,
+        "executed_conflicts": conflicts,
+    }
 
 
 def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
@@ -44,19 +47,32 @@ def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
     conflicts = 0
     for _ in range(ticks + 5):
         start = time.perf_counter()
-        o = observe(env.spec.name, env.world, env.positions, env.velocity, env.destinations,
-                    env.human_pos, env.human_vel, env.fleet_size, env.params)
+        o = observe(
+            env.spec.name,
+            env.world,
+            env.positions,
+            env.velocity,
+            env.destinations,
+            env.human_pos,
+            env.human_vel,
+            env.fleet_size,
+            env.params,
+        )
         prefs = env.preferences_from_actions(np.zeros(env.cells.shape[:2], dtype=np.int64))
         prefs += rng.random(prefs.shape) * 1e-3  # the policy's probabilities would break ties
-        result = shield(env.world, env.cells, prefs, env.mission_age, env.human_pos, env.human_vel,
-                        env.params)
+        result = shield(
+            env.world, env.cells, prefs, env.mission_age, env.human_pos, env.human_vel, env.params
+        )
         times.append(time.perf_counter() - start)
         assert o.obs.shape[1] == env.num_uavs
         conflicts += int(env.step(_greedy(prefs)).executed.total().sum())
         del result
     t = np.array(times[5:]) * 1e3
-    return {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
-            "executed_conflicts": conflicts}
+    return {
+        "median_ms": float(np.median(t)),
+        "p99_ms": float(np.percentile(t, 99)),
+        "executed_conflicts": conflicts,
+    }
 
 
 def _greedy(prefs: np.ndarray) -> np.ndarray:
@@ -72,27 +88,46 @@ def _greedy(prefs: np.ndarray) -> np.ndarray:
 
 def run_core_benchmark(envs: int, uavs: int, steps: int, ticks: int, seed: int) -> dict:
     console = Console()
-    console.print(f"[bold]pharos bench core[/] — {platform.processor() or platform.machine()}, "
-                  f"numpy {np.__version__}, single process")
+    console.print(
+        f"[bold]pharos bench core[/] — {platform.processor() or platform.machine()}, "
+        f"numpy {np.__version__}, single process"
+    )
     with console.status(f"environment: {envs}×{uavs} agents, {steps} steps"):
         thr = env_throughput(envs, uavs, steps, seed)
     with console.status(f"decision path: 30 UAVs, {ticks} ticks"):
         small = decision_path(EnvConfig(num_envs=1, num_uavs=30, num_humans=10), ticks, seed)
     with console.status(f"decision path: 1,000 UAVs + 1,000 humans, 300 m city, {ticks} ticks"):
         large = decision_path(
-            EnvConfig(num_envs=1, num_uavs=1000, num_humans=1000, layout="city", size=(300, 300, 60),
-                      fleet_size=10, layouts=1),
-            ticks, seed)
+            EnvConfig(
+                num_envs=1,
+                num_uavs=1000,
+                num_humans=1000,
+                layout="city",
+                size=(300, 300, 60),
+                fleet_size=10,
+                layouts=1,
+            ),
+            ticks,
+            seed,
+        )
     table = Table(title="Pharos core benchmark")
     for col in ("what", "setting", "result"):
         table.add_column(col)
-    table.add_row("environment throughput", f"paper 30×30×10 m, 10 buildings, 10 humans, shield on, "
-                  f"E×N = {envs}×{uavs}",
-                  f"{thr['agent_steps_per_s']:,.0f} agent-steps/s ({thr['step_ms']:.2f} ms/step, "
-                  f"{thr['executed_conflicts']} executed conflicts)")
-    table.add_row("observe + shield", "30 UAVs, 10 humans, paper world",
-                  f"median {small['median_ms']:.3f} ms, p99 {small['p99_ms']:.3f} ms")
-    table.add_row("observe + shield", "1,000 UAVs, 1,000 humans, 300×300×60 m city (K = 10)",
-                  f"median {large['median_ms']:.3f} ms, p99 {large['p99_ms']:.3f} ms")
+    table.add_row(
+        "environment throughput",
+        f"paper 30×30×10 m, 10 buildings, 10 humans, shield on, E×N = {envs}×{uavs}",
+        f"{thr['agent_steps_per_s']:,.0f} agent-steps/s ({thr['step_ms']:.2f} ms/step, "
+        f"{thr['executed_conflicts']} executed conflicts)",
+    )
+    table.add_row(
+        "observe + shield",
+        "30 UAVs, 10 humans, paper world",
+        f"median {small['median_ms']:.3f} ms, p99 {small['p99_ms']:.3f} ms",
+    )
+    table.add_row(
+        "observe + shield",
+        "1,000 UAVs, 1,000 humans, 300×300×60 m city (K = 10)",
+        f"median {large['median_ms']:.3f} ms, p99 {large['p99_ms']:.3f} ms",
+    )
     console.print(table)
     return {"env": thr, "decision_30": small, "decision_1000": large}

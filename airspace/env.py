@@ -8,11 +8,11 @@ from typing import Literal
 import numpy as np
 
 from .generate import city_world, paper_world
+from .geometry import dot3, exclusive_space
 from .humans import draw_velocities, step_humans
 from .observation import Observation, get_spec, global_state, observe
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .reward import TeamReward, collision_penalty, progression, team_reward
-from .geometry import dot3, exclusive_space
 from .shield import Conflicts, human_distance2, lease_cells, preference_order, shared_cells, shield
 from .world import World, WorldBatch
 
@@ -113,10 +113,16 @@ class VectorEnv:
     def _refresh_pool(self) -> None:
         c = self.config
         if c.world is not None:
-            w = c.world if c.buildings else World(c.world.p_min, c.world.p_max, c.world.cell, None, c.world.origin, params=self.params)
+            w = (
+                c.world
+                if c.buildings
+                else World(
+                    c.world.p_min, c.world.p_max, c.world.cell, None, c.world.origin, params=self.params
+                )
+            )
             self._pool = [w]
         else:
-            seeds = self.rng.integers(0, 2**63 - 1, size=max(1, c.layouts))
+            seeds = self.rng.integers(0, 2**63 - 1, size=max(1, min(c.layouts, c.num_envs)))
             self._pool = [self._make_world(int(s)) for s in seeds]
 
     # --- episodes ---------------------------------------------------------------------------
@@ -132,16 +138,32 @@ class VectorEnv:
         E, N, H = self.num_envs, self.num_uavs, self.num_humans
         picks = self.rng.integers(0, len(self._pool), size=E)
         self.world = WorldBatch([self._pool[i] for i in picks])
-        starts = np.stack([self.world.worlds[e].sample_cells(self.rng, N, destinations=False) for e in range(E)])
+        starts = np.stack(
+            [self.world.worlds[e].sample_cells(self.rng, N, destinations=False) for e in range(E)]
+        )
         self.cells = starts
         self.velocity = np.zeros((E, N, 3))
-        self.dest_cells = self.world.sample_destinations(self.rng, np.repeat(np.arange(E), N)).reshape(E, N, 3)
+        self.dest_cells = self._new_destinations(
+            np.ones((E, N), dtype=bool), starts, np.zeros((E, N, 3), int)
+        )
         self.mission_age = np.zeros((E, N), dtype=np.int64)
         lo, hi = self.world.p_min[:2], self.world.p_max[:2]
         self.human_pos = self.rng.uniform(lo, hi, size=(E, H, 2))
         self.human_vel = draw_velocities(self.rng, (E, H))
         self.t = 0
         self._obs = self._observe()
+
+    def _new_destinations(self, which: np.ndarray, cells: np.ndarray, dest: np.ndarray) -> np.ndarray:
+        """Fresh destinations for the UAVs flagged in which (E, N), never the UAV's own cell."""
+        dest = dest.copy()
+        todo = which.copy()
+        for _ in range(16):  # a redraw is needed only when a draw hits the UAV's own cell
+            env = np.nonzero(todo)[0]
+            dest[todo] = self.world.sample_destinations(self.rng, env)
+            todo &= np.all(dest == cells, axis=-1)
+            if not todo.any():
+                break
+        return dest
 
     @property
     def positions(self) -> np.ndarray:
@@ -154,8 +176,15 @@ class VectorEnv:
 
     def _observe(self) -> Observation:
         return observe(
-            self.spec.name, self.world, self.positions, self.velocity, self.destinations,
-            self.human_pos, self.human_vel, self.fleet_size, self.params,
+            self.spec.name,
+            self.world,
+            self.positions,
+            self.velocity,
+            self.destinations,
+            self.human_pos,
+            self.human_vel,
+            self.fleet_size,
+            self.params,
         )
 
     def preferences_from_actions(self, actions: np.ndarray) -> np.ndarray:
@@ -175,7 +204,11 @@ class VectorEnv:
         actions = np.asarray(actions)
         E, N = self.num_envs, self.num_uavs
         if actions.shape == (E, N):
-            if not np.issubdtype(actions.dtype, np.integer) or actions.min() < 0 or actions.max() >= NUM_ACTIONS:
+            if (
+                not np.issubdtype(actions.dtype, np.integer)
+                or actions.min() < 0
+                or actions.max() >= NUM_ACTIONS
+            ):
                 raise ValueError("actions must be integers in 0..6")
             prefs = self.preferences_from_actions(actions)
         elif actions.shape == (E, N, NUM_ACTIONS):
@@ -183,18 +216,27 @@ class VectorEnv:
             if not np.all(np.isfinite(prefs)):
                 raise ValueError("preferences must be finite")
         else:
-            raise ValueError(f"actions must have shape {(E, N)} or {(E, N, NUM_ACTIONS)}, got {actions.shape}")
+            raise ValueError(
+                f"actions must have shape {(E, N)} or {(E, N, NUM_ACTIONS)}, got {actions.shape}"
+            )
+        if self.t >= self.config.max_steps:
+            raise RuntimeError("the episode is over (max_steps reached): call reset()")
         world, cell, params = self.world, self.world.cell, self.params
         keys = self._obs.keys
         proposed_actions = preference_order(prefs)[..., 0]
         human_d2 = human_distance2(
-            world, self.cells, self.human_pos, self.human_vel, max(params.human_clearance, params.mu / 2), params
+            world,
+            self.cells,
+            self.human_pos,
+            self.human_vel,
+            max(params.human_clearance, params.mu / 2),
+            params,
         )
-        near_human = np.take_along_axis(human_d2, proposed_actions[..., None], -1)[..., 0] <= (params.mu / 2) ** 2
+        near_human = (
+            np.take_along_axis(human_d2, proposed_actions[..., None], -1)[..., 0] <= (params.mu / 2) ** 2
+        )
         shared, building, outside = self._lease_stats(keys, proposed_actions)
-        proposed = Conflicts(
-            (shared > 0).sum(-1), building.sum(-1), outside.sum(-1), near_human.sum(-1)
-        )
+        proposed = Conflicts((shared > 0).sum(-1), building.sum(-1), outside.sum(-1), near_human.sum(-1))
         if self.config.shield:
             executed_actions = shield(
                 world, self.cells, prefs, self.mission_age, self.human_pos, self.human_vel, params, human_d2
@@ -215,7 +257,7 @@ class VectorEnv:
         r_l, r_g = progression(previous, current, self.destinations, params)
         arrived = r_l > 0
         if arrived.any():
-            self.dest_cells[arrived] = world.sample_destinations(self.rng, np.nonzero(arrived)[0])
+            self.dest_cells = self._new_destinations(arrived, self.cells, self.dest_cells)
         self.mission_age = np.where(arrived, 0, self.mission_age + 1)
         self._obs = obs = self._observe()
 

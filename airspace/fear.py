@@ -48,9 +48,7 @@ def human_pairs(uav_pos: np.ndarray, human_pos: np.ndarray, radius: float, heigh
     uavs, humans = [], []
     centres = human_centres(human_pos, height)
     for e in range(E):  # large fleets come one env at a time; the work inside is a tree query
-        got = cKDTree(uav_pos[e]).sparse_distance_matrix(
-            cKDTree(centres[e]), radius, output_type="ndarray"
-        )
+        got = cKDTree(uav_pos[e]).sparse_distance_matrix(cKDTree(centres[e]), radius, output_type="ndarray")
         uavs.append(got["i"].astype(np.int64) + e * N)
         humans.append(got["j"].astype(np.int64) + e * H)
     return Pairs(np.concatenate(uavs), np.concatenate(humans))
@@ -76,9 +74,7 @@ def fear_terms(
     safe_v = np.where(moving, v_norm, 1.0)
     cos_phi = dot3(uav_vel, delta) / (safe_v * d)
     walking = a_norm > 0
-    cos_theta = np.where(
-        walking, dot3(uav_vel, human_vel) / (safe_v * np.where(walking, a_norm, 1.0)), 0.0
-    )
+    cos_theta = np.where(walking, dot3(uav_vel, human_vel) / (safe_v * np.where(walking, a_norm, 1.0)), 0.0)
     term = (1.0 - cos_theta) * np.maximum(cos_phi, 0.0) / d
     return np.where(moving & (d <= params.fear_radius), term, 0.0)
 
@@ -140,7 +136,5 @@ def fear(
     pairs = human_pairs(uav_pos, human_pos, params.fear_radius, params.human_height)
     hc = human_centres(human_pos.reshape(-1, 2)[pairs.human], params.human_height)
     hv = human_centres(human_vel.reshape(-1, 2)[pairs.human], 0.0)
-    terms = fear_terms(
-        uav_pos.reshape(-1, 3)[pairs.uav], uav_vel.reshape(-1, 3)[pairs.uav], hc, hv, params
-    )
+    terms = fear_terms(uav_pos.reshape(-1, 3)[pairs.uav], uav_vel.reshape(-1, 3)[pairs.uav], hc, hv, params)
     return np.bincount(pairs.uav, terms, minlength=E * N).reshape(E, N)

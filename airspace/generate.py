@@ -45,8 +45,16 @@ def city_world(
             x0, y0, edge = bx + street // 2, by + street // 2, block - street
             split_x = rng.integers(0, 2) == 1
             split_y = rng.integers(0, 2) == 1
-            xs = [(x0, x0 + edge)] if not split_x else [(x0, x0 + edge // 2 - 1), (x0 + edge // 2 + 1, x0 + edge)]
-            ys = [(y0, y0 + edge)] if not split_y else [(y0, y0 + edge // 2 - 1), (y0 + edge // 2 + 1, y0 + edge)]
+            xs = (
+                [(x0, x0 + edge)]
+                if not split_x
+                else [(x0, x0 + edge // 2 - 1), (x0 + edge // 2 + 1, x0 + edge)]
+            )
+            ys = (
+                [(y0, y0 + edge)]
+                if not split_y
+                else [(y0, y0 + edge // 2 - 1), (y0 + edge // 2 + 1, y0 + edge)]
+            )
             for xa, xb in xs:
                 for ya, yb in ys:
                     height = int(rng.integers(8, min(46, sz - 5)))

@@ -30,9 +30,7 @@ def point_cuboid_distance(points: np.ndarray, c_min: np.ndarray, c_max: np.ndarr
     return np.sqrt(dot3(gap, gap))
 
 
-def exclusive_space(
-    positions: np.ndarray, actions: np.ndarray, cell: float
-) -> tuple[np.ndarray, np.ndarray]:
+def exclusive_space(positions: np.ndarray, actions: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 9: the cuboid covering a UAV's cell and the cell its action leads to.
 
     positions: (..., 3) cell centres; actions: (...) action indices. Returns (min, max), each (..., 3).

@@ -9,14 +9,13 @@ unique across envs.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from .geometry import point_cuboid_distance
 from .params import ACTIONS, DEFAULT_PARAMS, Params
-
 
 
 @dataclass(frozen=True)
@@ -53,7 +52,7 @@ class World:
             raise ValueError(f"cell size must be positive, got {cell}")
         extent = (self.p_max - self.p_min) / self.cell
         shape = np.rint(extent).astype(np.int64)
-        if np.any(shape < 1) or not np.allclose(extent, shape, atol=1e-9):
+        if np.any(shape < 1) or np.any(np.abs(extent - shape) > 1e-9 * np.maximum(shape, 1)):
             raise ValueError(
                 f"world extent {self.p_max - self.p_min} must be a positive whole number of cells "
                 f"of {self.cell} m"
@@ -182,9 +181,7 @@ class World:
         )
         return d.min(axis=-1)
 
-    def sample_cells(
-        self, rng: np.random.Generator, n: int, *, destinations: bool = True
-    ) -> np.ndarray:
+    def sample_cells(self, rng: np.random.Generator, n: int, *, destinations: bool = True) -> np.ndarray:
         """n distinct cell indices (n, 3), uniform over destination-eligible (or merely free) cells."""
         pool = self.destination_keys if destinations else self.free_keys
         if n > len(pool):
@@ -219,8 +216,6 @@ class WorldBatch:
         self.centre_collisions = np.concatenate([w.centre_collisions for w in self.worlds])
         self.potential = np.concatenate([w.potential for w in self.worlds]).astype(np.float32)
         counts = np.array([len(w.destination_keys) for w in self.worlds])
-        if np.any(counts == 0):
-            raise ValueError("a world has no cell eligible as a destination")
         self._dest_count = counts
         self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._dest_keys = np.concatenate([w.destination_keys for w in self.worlds])
@@ -228,7 +223,7 @@ class WorldBatch:
         self.occupancy = np.full(E * self.npad, -1, dtype=np.int32)
 
     @classmethod
-    def of(cls, world: World, copies: int = 1) -> "WorldBatch":
+    def of(cls, world: World, copies: int = 1) -> WorldBatch:
         return cls([world] * copies)
 
     def keys(self, index: np.ndarray) -> np.ndarray:
@@ -263,6 +258,8 @@ class WorldBatch:
 
     def sample_destinations(self, rng: np.random.Generator, env: np.ndarray) -> np.ndarray:
         """One destination cell index (K, 3) per entry of env (K,), uniform over eligible cells."""
+        if np.any(self._dest_count[env] == 0):
+            raise ValueError("a world has no cell eligible as a destination")
         pick = self._dest_offset[env] + np.floor(rng.random(len(env)) * self._dest_count[env]).astype(
             np.int64
         )

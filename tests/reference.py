@@ -262,12 +262,20 @@ def neighbour_velocity(world: RefWorld, positions, velocities, i: int, params: R
     return sigma
 
 
-def potential(p, buildings) -> float:
-    """Building artificial potential field Σ_b 1/(1 + d(p, b))."""
-    return sum(1.0 / (1.0 + point_cuboid_distance(p, lo, hi)) for lo, hi in buildings)
+def potential(p, buildings, cutoff: float = math.inf) -> float:
+    """Building artificial potential field Σ_b 1/(1 + d(p, b)) (SPEC, Extension).
+
+    With a finite cutoff R (``Params.apf_radius``, beyond SPEC): Σ_b max(0, 1/(1 + d) − 1/(1 + R)),
+    whose move differences equal SPEC's wherever every building is within R.
+    """
+    total = 0.0
+    for lo, hi in buildings:
+        d = point_cuboid_distance(p, lo, hi)
+        total += 1.0 / (1.0 + d) if cutoff == math.inf else max(0.0, 1.0 / (1.0 + d) - 1.0 / (1.0 + cutoff))
+    return total
 
 
-def potential_differences(world: RefWorld, p):
+def potential_differences(world: RefWorld, p, cutoff: float = math.inf):
     """potential(p + e_k·e) − potential(p) for the six moves; 0 where the move leaves the world."""
     here = cell_of(world, p)
     values = []
@@ -275,7 +283,8 @@ def potential_differences(world: RefWorld, p):
         if not in_world(world, add(here, e)):
             values.append(0.0)
             continue
-        values.append(potential(add(p, scale(e, world.cell)), world.buildings) - potential(p, world.buildings))
+        there = add(p, scale(e, world.cell))
+        values.append(potential(there, world.buildings, cutoff) - potential(p, world.buildings, cutoff))
     return values
 
 

@@ -9,7 +9,6 @@ observation at ~1e-5. Both the dense and the k-d tree paths of the pair searches
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import math
 from unittest import mock
 
@@ -20,7 +19,7 @@ from hypothesis import strategies as st
 
 import airspace.fear as fear_mod
 import airspace.observation as obs_mod
-from airspace import geometry, reward, shield
+from airspace import entropy, geometry, reward, shield
 from airspace.env import EnvConfig, VectorEnv
 from airspace.params import ACTIONS, Params
 from airspace.world import World, WorldBatch
@@ -277,14 +276,16 @@ def test_world_grids(data):
     """Blocked cells, A_{u,b} at cell centres, the potential field and destination-eligible cells."""
     cell, p_min, p_max, shape = data.draw(box(max_side=6))
     b = data.draw(buildings(p_min, shape, cell, max_buildings=5))
-    world = World(p_min, p_max, cell, np.array(b).reshape(-1, 2, 3))
+    params = Params(apf_radius=data.draw(st.sampled_from([20.0, 3.5, 1.0])))
+    world = World(p_min, p_max, cell, np.array(b).reshape(-1, 2, 3), params=params)
     rw = ref.RefWorld(p_min, p_max, cell, b)
     cells = ref.all_cells(rw)
     keys = world.key(np.array(cells))
     centres = [ref.cell_centre(rw, c) for c in cells]
     assert world.blocked[keys].tolist() == [ref.cell_blocked(rw, c) for c in cells]
     assert world.centre_collisions[keys].tolist() == [ref.building_hits(x, b) for x in centres]
-    np.testing.assert_allclose(world.potential(keys), [ref.potential(x, b) for x in centres], **F64)
+    want = [ref.potential(x, b, params.apf_radius) for x in centres]
+    np.testing.assert_allclose(world.potential[keys], want, **F64)
     assert sorted(world.destination_keys.tolist()) == sorted(
         int(k) for k, c in zip(keys, cells) if ref.destination_eligible(rw, c)
     )
@@ -399,18 +400,30 @@ def test_neighbour_velocity(scene):
             np.testing.assert_allclose(got[e, i], want, **F64)
 
 
+def farthest_building(rw) -> float:
+    """Largest distance from any cell centre of the world to any building."""
+    return max((ref.point_cuboid_distance(ref.cell_centre(rw, c), lo, hi)
+                for c in ref.all_cells(rw) for lo, hi in rw.buildings), default=0.0)
+
+
 @settings(max_examples=60, **SETTINGS)
-@given(scenes(n_max=6, h_max=0, max_buildings=5))
-def test_building_features(scene):
-    """pharos-v1's potential differences and static mask, at cell centres."""
+@given(scenes(n_max=6, h_max=0, max_buildings=5), st.sampled_from([20.0, 3.5]))
+def test_building_features(scene, apf_radius):
+    """pharos-v1's potential differences (SPEC's formula wherever every building lies within the
+    cutoff R, else the cut-off field of ``Params.apf_radius``) and the static mask, at cell centres.
+    The batch keeps the field in float32, hence the tolerance."""
+    scene = dict(scene, params=dataclasses.replace(scene["params"], apf_radius=apf_radius))
     world, a = scene_arrays(scene)
     keys = world.keys(world.cell_index(a["positions"]))
     pot = obs_mod.building_potential_differences(world, keys)
     mask = obs_mod.static_action_mask(world, keys)
     for e, env in enumerate(scene["envs"]):
         rw = ref_world(scene, e)
+        atol = 1e-6 * (1 + len(rw.buildings))
+        spec_applies = farthest_building(rw) + rw.cell < apf_radius
         for i, p in enumerate(env["positions"]):
-            np.testing.assert_allclose(pot[e, i], ref.potential_differences(rw, p), **F64)
+            cutoff = math.inf if spec_applies else apf_radius
+            np.testing.assert_allclose(pot[e, i], ref.potential_differences(rw, p, cutoff), rtol=1e-6, atol=atol)
             assert mask[e, i].astype(float).tolist() == ref.static_mask(rw, p)
 
 
@@ -703,18 +716,23 @@ def test_spatial_entropy_reference():
     assert math.isclose(ref.spatial_entropy(rw, traj, normalised=True), norm)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("airspace.entropy") is None, reason="airspace.entropy not written yet")
 @settings(max_examples=50, **SETTINGS)
 @given(st.data())
 def test_spatial_entropy(data):
-    entropy = pytest.importorskip("airspace.entropy")
+    """Raw and normalised H from positions rounded to cells (as indices, as keys, streamed)."""
     cell, p_min, p_max, shape = data.draw(box(max_side=4, max_z=3))
     T, N = data.draw(st.integers(1, 6)), data.draw(st.integers(1, 5))
-    idx = np.array(data.draw(st.lists(st.tuples(*[st.integers(0, s - 1) for s in shape]), min_size=T * N, max_size=T * N)))
-    traj = (np.asarray(p_min) + (idx + 0.5) * cell).reshape(T, N, 3)
+    idx = data.draw(st.lists(st.tuples(*[st.integers(0, s - 1) for s in shape]), min_size=T * N, max_size=T * N))
+    frac = data.draw(st.lists(st.tuples(*[st.floats(-0.49, 0.49)] * 3), min_size=T * N, max_size=T * N))
+    traj = (np.asarray(p_min) + (np.array(idx) + 0.5 + np.array(frac)) * cell).reshape(T, N, 3)
     world = World(p_min, p_max, cell)
     rw = ref.RefWorld(p_min, p_max, cell)
-    raw, normalised = entropy.spatial_entropy(world, traj)
     lists = [[tup(p) for p in step] for step in traj]
-    assert math.isclose(raw, ref.spatial_entropy(rw, lists), rel_tol=1e-9, abs_tol=1e-12)
-    assert math.isclose(normalised, ref.spatial_entropy(rw, lists, normalised=True), rel_tol=1e-9, abs_tol=1e-12)
+    want = (ref.spatial_entropy(rw, lists), ref.spatial_entropy(rw, lists, normalised=True))
+    cells = world.cell_index(traj)
+    acc = entropy.EntropyAccumulator(world.npad)
+    for step in world.key(cells):
+        acc.add(step)
+    for got in (entropy.spatial_entropy(cells), entropy.spatial_entropy(world.key(cells)), acc.value()):
+        assert math.isclose(got[0], want[0], rel_tol=1e-9, abs_tol=1e-12), (got, want)
+        assert math.isclose(got[1], want[1], rel_tol=1e-9, abs_tol=1e-12), (got, want)
