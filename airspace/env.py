@@ -13,7 +13,7 @@ from .humans import draw_velocities, step_humans
 from .observation import Observation, get_spec, global_state, observe
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .reward import TeamReward, collision_penalty, progression, team_reward
-from .shield import Conflicts, human_distance2, lease_cells, preference_order, shared_cells, shield
+from .shield import Conflicts, human_distance2, lease_cells, shared_cells, shield
 from .world import World, WorldBatch
 
 
@@ -223,14 +223,19 @@ class VectorEnv:
             raise RuntimeError("the episode is over (max_steps reached): call reset()")
         world, cell, params = self.world, self.world.cell, self.params
         keys = self._obs.keys
-        proposed_actions = preference_order(prefs)[..., 0]
+        proposed_actions = np.argmax(prefs, axis=-1)  # first maximum: the shield's own tie rule
+        reach = max(params.human_clearance, params.mu / 2)
+        # the observation's pairs (within r̄ + cell of today's humans) cover tomorrow's clearance
+        drift = float(np.sqrt(np.max(np.sum(self.human_vel**2, axis=-1), initial=0.0))) * params.dt
+        reuse = params.fear_radius >= reach + drift
         human_d2 = human_distance2(
             world,
             self.cells,
             self.human_pos,
             self.human_vel,
-            max(params.human_clearance, params.mu / 2),
+            reach,
             params,
+            self._obs.humans.pairs if reuse else None,
         )
         near_human = (
             np.take_along_axis(human_d2, proposed_actions[..., None], -1)[..., 0] <= (params.mu / 2) ** 2
@@ -297,7 +302,7 @@ class VectorEnv:
         world = self.world
         cells = lease_cells(world, keys, actions)
         moving = actions != HOVER
-        shared = shared_cells(cells, moving)
+        shared = shared_cells(world, cells, moving)
         there_outside = world.outside[cells[..., 1]]
         building = world.blocked[cells[..., 0]] & ~world.outside[cells[..., 0]]
         building |= moving & world.blocked[cells[..., 1]] & ~there_outside

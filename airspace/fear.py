@@ -87,6 +87,8 @@ class HumanContext:
     """(E, N, 7): F_i — fear of the current motion, then of each of the six moves (SPEC.md)."""
     collisions: np.ndarray
     """(E, N): Σ_h A_{u,h} — humans within μ/2 of the UAV's centre."""
+    pairs: Pairs
+    """The UAV–human pairs within r̄ + cell these came from (reused by the shield's clearance)."""
 
 
 def human_context(
@@ -107,21 +109,39 @@ def human_context(
     collisions = np.zeros(E * N)
     if len(pairs.uav):
         p = uav_pos.reshape(-1, 3)[pairs.uav]
-        v = uav_vel.reshape(-1, 3)[pairs.uav]
         hc = human_centres(human_pos.reshape(-1, 2)[pairs.human], params.human_height)
         hv = human_centres(human_vel.reshape(-1, 2)[pairs.human], 0.0)
-        moves = ACTIONS[1:] * cell  # (6, 3)
-        positions = np.concatenate([p[:, None, :], p[:, None, :] + moves], axis=1)  # (P, 7, 3)
-        velocities = np.concatenate(
-            [v[:, None, :], np.broadcast_to(moves / params.dt, (len(p), 6, 3))], axis=1
-        )
-        terms = fear_terms(positions, velocities, hc[:, None, :], hv[:, None, :], params)
+        delta = hc - p  # (P, 3): from the UAV to the human
+        d2 = dot3(delta, delta)
+        terms = np.empty((len(p), 7))
+        terms[:, 0] = fear_terms(p, uav_vel.reshape(-1, 3)[pairs.uav], hc, hv, params)
+        terms[:, 1:] = _move_fear(delta, d2, hv, cell, params)
         slot = pairs.uav[:, None] * 7 + np.arange(7)
         features = np.bincount(slot.ravel(), terms.ravel(), minlength=E * N * 7).reshape(E * N, 7)
-        delta = hc - p
-        hit = dot3(delta, delta) <= (params.mu / 2) ** 2
+        hit = d2 <= (params.mu / 2) ** 2
         collisions = np.bincount(pairs.uav, hit.astype(np.float64), minlength=E * N)
-    return HumanContext(features.reshape(E, N, 7), collisions.reshape(E, N))
+    return HumanContext(features.reshape(E, N, 7), collisions.reshape(E, N), pairs)
+
+
+def _move_fear(
+    delta: np.ndarray, d2: np.ndarray, human_vel: np.ndarray, cell: float, params: Params
+) -> np.ndarray:
+    """Eq. 2 summands for the six unit moves at once: (P, 3) pairs → (P, 6).
+
+    For move k with unit direction u_k the UAV ends at p + e·u_k with velocity along u_k, so
+    d_k² = |δ|² − 2e(u_k·δ) + e², cos φ_k = (u_k·δ − e)/d_k and cos θ_k = u_k·a/|a|, with
+    δ = p_h − p — the same as ``fear_terms`` at (p + e·u_k, e·u_k/Δt), in fewer operations.
+    """
+    units = ACTIONS[1:].T.astype(np.float64)  # (3, 6)
+    proj = delta @ units  # (P, 6): u_k·δ
+    d = np.maximum(
+        np.sqrt(np.maximum(d2[:, None] - 2 * cell * proj + cell * cell, 0.0)), params.distance_floor
+    )
+    cos_phi = (proj - cell) / d
+    a_norm = np.sqrt(dot3(human_vel, human_vel))[:, None]
+    cos_theta = np.where(a_norm > 0, (human_vel @ units) / np.where(a_norm > 0, a_norm, 1.0), 0.0)
+    term = (1.0 - cos_theta) * np.maximum(cos_phi, 0.0) / d
+    return np.where(d <= params.fear_radius, term, 0.0)
 
 
 def fear(

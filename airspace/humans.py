@@ -33,10 +33,9 @@ def step_humans(
 
     Returns new (positions, velocities); the inputs are not modified.
     """
-    shape = positions.shape[:-1]
-    turn = rng.random(shape) < turn_probability
-    fresh = draw_velocities(rng, shape)
-    vel = np.where(turn[..., None], fresh, velocities)
+    turn = rng.random(positions.shape[:-1]) < turn_probability
+    vel = velocities.copy()
+    vel[turn] = draw_velocities(rng, (int(turn.sum()),))
     pos = positions + vel * dt
     outside = np.any((pos < lo) | (pos > hi), axis=-1)
     pos = np.clip(pos, lo, hi)

@@ -141,18 +141,20 @@ def neighbour_velocity(
     """
     E, N = keys.shape
     own = keys.reshape(-1)
-    lam = np.arange(1, params.lookahead + 1)
-    query = keys[:, :, None, None] + lam[:, None] * world.action_offsets[1:]  # (E, N, Λ, 6)
-    j = world.occupants(own, query)
-    hit = j >= 0
-    first = np.argmax(hit, axis=2)  # the nearest λ with a UAV
-    any_hit = np.take_along_axis(hit, first[:, :, None, :], axis=2)[:, :, 0, :]
-    j = np.take_along_axis(j, first[:, :, None, :], axis=2)[:, :, 0, :]
+    offsets = world.action_offsets[1:]
+    found = np.full((E, N, 6), -1, dtype=np.int64)  # nearest UAV in each direction
+    lam = np.zeros((E, N, 6))
+    steps = np.arange(1, params.lookahead + 1)
+    occupant = world.occupants(own, keys[None, ..., None] + steps[:, None, None, None] * offsets)
+    for step in steps[::-1]:  # farthest first, so nearer hits overwrite
+        j = occupant[step - 1]
+        hit = j >= 0
+        found = np.where(hit, j, found)
+        lam = np.where(hit, step, lam)
     along = velocities @ ACTIONS[1:].T.astype(np.float64)  # (E, N, 6): v·e for each direction
-    other = along.reshape(E * N, 6)[np.maximum(j, 0), np.arange(6)]
-    closing = along - other  # (v_i − v_j)·e
-    value = 0.5 + params.epsilon * np.sign(closing) / (first + 1)
-    return np.where(any_hit, value, 0.0)
+    other = along.reshape(E * N, 6)[np.maximum(found, 0), np.arange(6)]
+    closing = along - other  # (v_i − v_j)·e, positive when they approach
+    return np.where(found >= 0, 0.5 + params.epsilon * np.sign(closing) / np.maximum(lam, 1), 0.0)
 
 
 def building_potential_differences(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
@@ -188,21 +190,26 @@ def observe(
     extent = world.p_max - world.p_min
     cells = world.cell_index(positions)
     keys = world.keys(cells)
-    ids = np.broadcast_to((np.arange(N) % fleet_size).astype(np.float64)[None, :, None], (E, N, 1))
     norm_pos = (positions - world.p_min) / extent
     to_goal = (destinations - positions) / extent
     length = np.linalg.norm(to_goal, axis=-1, keepdims=True)
     direction = np.where(length > 0, to_goal / np.where(length > 0, length, 1.0), 0.0)
-    manhattan = np.sum(np.abs(destinations - positions), axis=-1, keepdims=True) / extent.sum()
+    manhattan = np.sum(np.abs(destinations - positions), axis=-1) / extent.sum()
     rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
     sigma = neighbour_velocity(world, keys, velocities, params)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)
     mask = static_action_mask(world, keys)
-    parts = [ids, norm_pos, direction, manhattan, rho, sigma, humans.fear_features]
+    obs = np.empty((E, N, spec_.size), dtype=np.float32)
+    obs[..., 0] = np.arange(N) % fleet_size
+    obs[..., 1:4] = norm_pos
+    obs[..., 4:7] = direction
+    obs[..., 7] = manhattan
+    obs[..., 8:11] = rho
+    obs[..., 11:17] = sigma
+    obs[..., 17:24] = humans.fear_features
     if spec_.name == "pharos-v1":
-        parts += [building_potential_differences(world, keys), mask]
-    obs = np.concatenate(parts, axis=-1).astype(np.float32)
-    assert obs.shape[-1] == spec_.size
+        obs[..., 24:30] = building_potential_differences(world, keys)
+        obs[..., 30:37] = mask
     return Observation(obs, mask, humans, cells, keys)
 
 

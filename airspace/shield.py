@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fear import human_centres, human_pairs
+from .fear import Pairs, human_centres, human_pairs
 from .geometry import exclusive_space
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .world import WorldBatch
@@ -48,15 +48,19 @@ def human_distance2(
     human_vel: np.ndarray,
     radius: float,
     params: Params = DEFAULT_PARAMS,
+    pairs: Pairs | None = None,
 ) -> np.ndarray:
     """(E, N, 7): squared distance from each action's target centre to the nearest human's
-    predicted centre (position + velocity·Δt at height h̄); inf beyond ``radius``."""
+    predicted centre (position + velocity·Δt at height h̄); inf beyond ``radius`` (values beyond
+    it may also be reported). ``pairs`` may supply candidate pairs covering every human within
+    ``radius + cell`` of a predicted position, e.g. ``HumanContext.pairs`` of the same state."""
     E, N, _ = cells.shape
     out = np.full((E * N, NUM_ACTIONS), np.inf)
     if human_pos.shape[1] and radius > 0:
         centres = world.cell_centre(cells)
         predicted = human_pos + human_vel * params.dt
-        pairs = human_pairs(centres, predicted, radius + world.cell, params.human_height)
+        if pairs is None:
+            pairs = human_pairs(centres, predicted, radius + world.cell, params.human_height)
         if len(pairs.uav):
             hc = human_centres(predicted.reshape(-1, 2)[pairs.human], params.human_height)
             delta = hc[:, None, :] - (centres.reshape(-1, 3)[pairs.uav][:, None, :] + ACTIONS * world.cell)
@@ -92,7 +96,7 @@ def shield(
     M = E * N
     idx = np.arange(M)
     order = preference_order(preferences)
-    rank = order.reshape(M, NUM_ACTIONS)
+    rank = order.reshape(M, NUM_ACTIONS).copy()  # pushed rows are reordered below
     own = world.keys(cells).reshape(M)
     cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action
     static_ok = ~world.blocked[cand]
@@ -118,13 +122,38 @@ def shield(
     effective = prank.copy()
     np.minimum.at(effective, blocker[push], prank[push])
     # a pushed UAV takes any possible move before holding
-    demoted = np.argsort(np.arange(NUM_ACTIONS) + NUM_ACTIONS * (rank == HOVER), axis=1, kind="stable")
-    rank = np.where(pushed[:, None], np.take_along_axis(rank, demoted, axis=1), rank)
+    if pushed.any():
+        p = np.flatnonzero(pushed)
+        demoted = np.argsort(rank[p] == HOVER, axis=1, kind="stable")
+        rank[p] = np.take_along_axis(rank[p], demoted, axis=1)
 
+    claimed = world.claimed  # scratch flags, cleared again below
+    taken: list[np.ndarray] = []
+    try:
+        chosen = _claim_rounds(rank, cand, feasible, effective, claimed, taken)
+    finally:
+        for keys in taken:
+            claimed[keys] = False
+    actions = chosen.reshape(E, N)
+    lease_min, lease_max = exclusive_space(world.cell_centre(cells), actions, world.cell)
+    overridden = actions != order[..., 0]
+    return ShieldResult(actions, lease_min, lease_max, overridden, pushed.reshape(E, N))
+
+
+def _claim_rounds(
+    rank: np.ndarray,
+    cand: np.ndarray,
+    feasible: np.ndarray,
+    effective: np.ndarray,
+    claimed: np.ndarray,
+    taken: list[np.ndarray],
+) -> np.ndarray:
+    """Rounds of claim-and-resolve → chosen action per UAV (M,). Claimed cells are flagged in
+    ``claimed`` and their keys appended to ``taken`` (the caller clears them)."""
+    M = len(rank)
     chosen = np.full(M, HOVER, dtype=np.int64)
     pointer = np.zeros(M, dtype=np.int64)
     undecided = np.ones(M, dtype=bool)
-    claimed = np.zeros(0, dtype=np.int64)
     for _ in range(NUM_ACTIONS):
         act = np.flatnonzero(undecided)
         if len(act) == 0:
@@ -132,8 +161,8 @@ def shield(
         ranked = rank[act]
         keys = cand[act[:, None], ranked]
         ok = feasible[act[:, None], ranked] & (np.arange(NUM_ACTIONS) >= pointer[act, None])
-        if len(claimed):
-            ok &= ~np.isin(keys, claimed)
+        if taken:
+            ok &= ~claimed[keys]
         ok |= ranked == HOVER  # nobody else can claim my own cell: always possible
         first = np.argmax(ok, axis=1)
         rows = np.arange(len(act))
@@ -151,12 +180,10 @@ def shield(
         chosen[act[win]] = action[win]
         undecided[act[win]] = False
         pointer[act[~win]] = first[~win] + 1
-        claimed = np.concatenate([claimed, k_sorted[head]])
+        claimed[k_sorted[head]] = True
+        taken.append(k_sorted[head])
 
-    actions = chosen.reshape(E, N)
-    lease_min, lease_max = exclusive_space(world.cell_centre(cells), actions, world.cell)
-    overridden = actions != order[..., 0]
-    return ShieldResult(actions, lease_min, lease_max, overridden, pushed.reshape(E, N))
+    return chosen
 
 
 @dataclass(frozen=True)
@@ -189,7 +216,7 @@ def lease_cells(world: WorldBatch, keys: np.ndarray, actions: np.ndarray) -> np.
     return np.stack([keys, keys + world.action_offsets[actions]], axis=-1)
 
 
-def shared_cells(cells: np.ndarray, moving: np.ndarray) -> np.ndarray:
+def shared_cells(world: WorldBatch, cells: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """For each lease, Σ over its cells of how many *other* leases cover that cell: (E, N).
 
     cells: (E, N, 2) from ``lease_cells``; moving: (E, N) (a hover lease covers one cell).
@@ -197,7 +224,10 @@ def shared_cells(cells: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """
     use = np.stack([np.ones_like(moving), moving], axis=-1)
     flat = cells[use]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     per = np.zeros(cells.shape, dtype=np.int64)
-    per[use] = counts[inverse] - 1
+    if np.all(world.occupants(flat, flat) == np.arange(len(flat))):
+        return per.sum(axis=-1)  # no cell is covered twice (the usual case with the shield on)
+    ordered = np.sort(flat)
+    covering = np.searchsorted(ordered, flat, "right") - np.searchsorted(ordered, flat, "left")
+    per[use] = covering - 1
     return per.sum(axis=-1)

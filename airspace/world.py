@@ -221,6 +221,8 @@ class WorldBatch:
         self._dest_keys = np.concatenate([w.destination_keys for w in self.worlds])
         #: scratch occupancy grid (slot per batch key, −1 where empty), reset after each use
         self.occupancy = np.full(E * self.npad, -1, dtype=np.int32)
+        #: scratch flags of cells claimed in the shield's current round, reset after each use
+        self.claimed = np.zeros(E * self.npad, dtype=bool)
 
     @classmethod
     def of(cls, world: World, copies: int = 1) -> WorldBatch:
@@ -251,10 +253,11 @@ class WorldBatch:
         lower slot is reported.
         """
         slots = np.arange(len(own) - 1, -1, -1)
-        self.occupancy[own[::-1]] = slots  # reversed, so the lowest slot is written last
-        found = self.occupancy[query]
-        self.occupancy[own] = -1
-        return found
+        try:
+            self.occupancy[own[::-1]] = slots  # reversed, so the lowest slot is written last
+            return self.occupancy[query]
+        finally:
+            self.occupancy[own] = -1
 
     def sample_destinations(self, rng: np.random.Generator, env: np.ndarray) -> np.ndarray:
         """One destination cell index (K, 3) per entry of env (K,), uniform over eligible cells."""
