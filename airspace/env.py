@@ -267,7 +267,7 @@ class VectorEnv:
         self._obs = obs = self._observe()
 
         human_hits = obs.humans.collisions
-        p_s = collision_penalty(shared, world.centre_collisions[obs.keys], human_hits, cell)
+        p_s = collision_penalty(shared, world.centre_collisions[world.static(obs.keys)], human_hits, cell)
         p_f = obs.humans.fear_features[..., 0]  # fear of the motion just made, at the new state
         reward = team_reward(p_s, p_f, r_l, r_g, params)
         executed = Conflicts(
@@ -303,7 +303,8 @@ class VectorEnv:
         cells = lease_cells(world, keys, actions)
         moving = actions != HOVER
         shared = shared_cells(world, cells, moving)
-        there_outside = world.outside[cells[..., 1]]
-        building = world.blocked[cells[..., 0]] & ~world.outside[cells[..., 0]]
-        building |= moving & world.blocked[cells[..., 1]] & ~there_outside
+        static = world.static(cells)
+        outside, blocked = world.outside[static], world.blocked[static]
+        there_outside = outside[..., 1]
+        building = (blocked[..., 0] & ~outside[..., 0]) | (moving & blocked[..., 1] & ~there_outside)
         return shared, building, moving & there_outside

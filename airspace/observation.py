@@ -61,7 +61,7 @@ class Observation:
 
 def static_action_mask(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
     """(E, N) cell keys → (E, N, 7): the action's target cell is in the world and not blocked."""
-    ok = ~world.blocked[keys[..., None] + world.action_offsets]
+    ok = ~world.blocked[world.static(keys)[..., None] + world.action_offsets]
     ok[..., 0] = True
     return ok
 
@@ -164,8 +164,9 @@ def building_potential_differences(world: WorldBatch, keys: np.ndarray) -> np.nd
     (see Params). A move out of the world gets 0 (the static mask already rules it out).
     """
     target = keys[..., None] + world.action_offsets  # (E, N, 7), index 0 = here
+    target = world.static(target)
     inside = ~world.outside[target]
-    pot = world.potential[np.where(inside, target, keys[..., None])]
+    pot = world.potential[np.where(inside, target, target[..., :1])]
     return np.where(inside[..., 1:], pot[..., 1:] - pot[..., :1], 0.0)
 
 

@@ -99,7 +99,7 @@ def shield(
     rank = order.reshape(M, NUM_ACTIONS).copy()  # pushed rows are reordered below
     own = world.keys(cells).reshape(M)
     cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action
-    static_ok = ~world.blocked[cand]
+    static_ok = ~world.blocked[world.static(cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)]
     if human_d2 is None:
         human_d2 = human_distance2(world, cells, human_pos, human_vel, params.human_clearance, params)
     clear = human_d2.reshape(M, NUM_ACTIONS) >= params.human_clearance**2

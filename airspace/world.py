@@ -133,6 +133,7 @@ class World:
         padded_potential[inner] = potential
         #: building potential field at each cell centre (see ``apf_radius`` in Params)
         self.potential = padded_potential.reshape(-1)
+        self.potential32 = self.potential.astype(np.float32)  # what observations are made of
 
     def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float):
         """The grid slice of cell centres within ``reach`` of a building, and their distances."""
@@ -192,7 +193,8 @@ class World:
 class WorldBatch:
     """E worlds with identical bounds and cell size, stacked for batch-first computation.
 
-    Batch keys are ``env · npad + key``; every per-cell array is the worlds' arrays concatenated.
+    Batch keys are ``env · npad + key``, unique across envs (occupancy, claims). Static grids are
+    stored once per distinct world and read through ``static(keys)``.
     """
 
     def __init__(self, worlds: Sequence[World]):
@@ -211,10 +213,18 @@ class WorldBatch:
         self.params = w0.params
         self.num_envs = E = len(self.worlds)
         self.env_offset = np.arange(E, dtype=np.int64) * self.npad
-        self.blocked = np.concatenate([w.blocked for w in self.worlds])
-        self.outside = np.concatenate([w.outside for w in self.worlds])
-        self.centre_collisions = np.concatenate([w.centre_collisions for w in self.worlds])
-        self.potential = np.concatenate([w.potential for w in self.worlds]).astype(np.float32)
+        # static grids are stored once per distinct layout (envs often share one), so lookups stay
+        # in cache; ``static(keys)`` maps batch keys to keys of these arrays
+        layouts: dict[int, int] = {}
+        for w in self.worlds:
+            layouts.setdefault(id(w), len(layouts))
+        distinct = list({id(w): w for w in self.worlds}.values())
+        layout = np.array([layouts[id(w)] for w in self.worlds], dtype=np.int64)
+        self.static_shift = layout * self.npad - self.env_offset
+        self.blocked = np.concatenate([w.blocked for w in distinct])
+        self.outside = np.concatenate([w.outside for w in distinct])
+        self.centre_collisions = np.concatenate([w.centre_collisions for w in distinct])
+        self.potential = np.concatenate([w.potential32 for w in distinct])
         counts = np.array([len(w.destination_keys) for w in self.worlds])
         self._dest_count = counts
         self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -232,6 +242,10 @@ class WorldBatch:
         """(E, ..., 3) cell indices → (E, ...) batch keys."""
         local = self.worlds[0].key(index)
         return local + self.env_offset.reshape((-1,) + (1,) * (local.ndim - 1))
+
+    def static(self, keys: np.ndarray) -> np.ndarray:
+        """(E, ...) batch keys → keys into the static grids (blocked, outside, potential, ...)."""
+        return keys + self.static_shift.reshape((-1,) + (1,) * (keys.ndim - 1))
 
     def in_grid(self, index: np.ndarray) -> np.ndarray:
         return np.all((index >= 0) & (index < self.shape), axis=-1)
