@@ -140,14 +140,13 @@ def neighbour_velocity(
     UAVs must lie inside the world.
     """
     E, N = keys.shape
-    own = keys.reshape(-1)
     offsets = world.action_offsets[1:]
     found = np.full((E, N, 6), -1, dtype=np.int64)  # nearest UAV in each direction
     lam = np.zeros((E, N, 6))
     steps = np.arange(1, params.lookahead + 1)
-    occupant = world.occupants(own, keys[None, ..., None] + steps[:, None, None, None] * offsets)
+    occupant = world.occupants(keys, keys[..., None, None] + steps[:, None] * offsets)  # (E, N, Λ, 6)
     for step in steps[::-1]:  # farthest first, so nearer hits overwrite
-        j = occupant[step - 1]
+        j = occupant[:, :, step - 1]
         hit = j >= 0
         found = np.where(hit, j, found)
         lam = np.where(hit, step, lam)

@@ -190,6 +190,10 @@ class World:
         return self.key_to_index(rng.choice(pool, size=n, replace=False))
 
 
+#: Up to this many UAVs per env, occupancy is found by comparing keys instead of a scratch grid.
+DENSE_OCCUPANCY_LIMIT = 48
+
+
 class WorldBatch:
     """E worlds with identical bounds and cell size, stacked for batch-first computation.
 
@@ -261,17 +265,26 @@ class WorldBatch:
         return self.cell_centre(self.worlds[0].key_to_index(keys % self.npad))
 
     def occupants(self, own: np.ndarray, query: np.ndarray) -> np.ndarray:
-        """Slot of the UAV whose own cell is each query key (−1 if none).
+        """Slot (env·N + n) of the UAV whose own cell is each query key, −1 if none.
 
-        own: (M,) batch key of each UAV's cell; query: any shape. Where two UAVs share a cell the
-        lower slot is reported.
+        own: (E, N) batch key of each UAV's cell; query: (E, ...) batch keys of the same envs.
+        Where two UAVs share a cell the lower slot is reported. Small fleets compare keys
+        directly (cache-friendly); large ones go through a scratch grid.
         """
-        slots = np.arange(len(own) - 1, -1, -1)
+        E, N = own.shape
+        if N <= DENSE_OCCUPANCY_LIMIT:
+            flat = query.reshape(E, -1)
+            same = flat[:, :, None] == own[:, None, :]  # (E, Q, N)
+            first = np.argmax(same, axis=-1)
+            found = np.where(same.any(axis=-1), first + (np.arange(E) * N)[:, None], -1)
+            return found.reshape(query.shape)
+        flat_own = own.reshape(-1)
+        slots = np.arange(len(flat_own) - 1, -1, -1)
         try:
-            self.occupancy[own[::-1]] = slots  # reversed, so the lowest slot is written last
-            return self.occupancy[query]
+            self.occupancy[flat_own[::-1]] = slots  # reversed, so the lowest slot is written last
+            return self.occupancy[query].astype(np.int64)
         finally:
-            self.occupancy[own] = -1
+            self.occupancy[flat_own] = -1
 
     def sample_destinations(self, rng: np.random.Generator, env: np.ndarray) -> np.ndarray:
         """One destination cell index (K, 3) per entry of env (K,), uniform over eligible cells."""
