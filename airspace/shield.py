@@ -24,7 +24,7 @@ import numpy as np
 from .fear import Pairs, human_centres, human_pairs
 from .geometry import exclusive_space
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
-from .world import DENSE_OCCUPANCY_LIMIT, WorldBatch
+from .world import WorldBatch
 
 
 @dataclass(frozen=True)
@@ -222,19 +222,12 @@ def shared_cells(world: WorldBatch, cells: np.ndarray, moving: np.ndarray) -> np
     cells: (E, N, 2) from ``lease_cells``; moving: (E, N) (a hover lease covers one cell).
     Multiplied by cell³ this is Σ_{u'≠u} I(c_u, c_u') of Eq. 1 for cell-aligned leases.
     """
-    E, N, _ = cells.shape
     use = np.stack([np.ones_like(moving), moving], axis=-1)
-    per = np.zeros(cells.shape, dtype=np.int64)
-    if 2 * N <= DENSE_OCCUPANCY_LIMIT:
-        # a hover lease's second cell is its first: give it a key no cell has (comparison only)
-        keyed = np.where(use, cells, -1 - np.arange(E * N * 2).reshape(E, N, 2)).reshape(E, 2 * N)
-        clear = np.all(world.occupants(keyed, keyed) == np.arange(E * 2 * N).reshape(E, 2 * N))
-    else:
-        flat = cells[use][None]
-        clear = np.all(world.occupants(flat, flat) == np.arange(flat.shape[1]))
-    if clear:
-        return per.sum(axis=-1)  # no cell is covered twice (the usual case with the shield on)
+    per = np.zeros(cells.shape[:2], dtype=np.int64)
     flat = cells[use]
+    if np.all(world.occupants(flat[None], flat[None])[0] == np.arange(len(flat))):
+        return per  # no cell is covered twice (the usual case with the shield on)
+    per = np.zeros(cells.shape, dtype=np.int64)
     ordered = np.sort(flat)
     covering = np.searchsorted(ordered, flat, "right") - np.searchsorted(ordered, flat, "left")
     per[use] = covering - 1

@@ -190,10 +190,6 @@ class World:
         return self.key_to_index(rng.choice(pool, size=n, replace=False))
 
 
-#: Up to this many UAVs per env, occupancy is found by comparing keys instead of a scratch grid.
-DENSE_OCCUPANCY_LIMIT = 48
-
-
 class WorldBatch:
     """E worlds with identical bounds and cell size, stacked for batch-first computation.
 
@@ -268,16 +264,8 @@ class WorldBatch:
         """Slot (env·N + n) of the UAV whose own cell is each query key, −1 if none.
 
         own: (E, N) batch key of each UAV's cell; query: (E, ...) batch keys of the same envs.
-        Where two UAVs share a cell the lower slot is reported. Small fleets compare keys
-        directly (cache-friendly); large ones go through a scratch grid.
+        Where two UAVs share a cell the lower slot is reported. Uses a scratch grid, left clean.
         """
-        E, N = own.shape
-        if N <= DENSE_OCCUPANCY_LIMIT:
-            flat = query.reshape(E, -1)
-            same = flat[:, :, None] == own[:, None, :]  # (E, Q, N)
-            first = np.argmax(same, axis=-1)
-            found = np.where(same.any(axis=-1), first + (np.arange(E) * N)[:, None], -1)
-            return found.reshape(query.shape)
         flat_own = own.reshape(-1)
         slots = np.arange(len(flat_own) - 1, -1, -1)
         try:

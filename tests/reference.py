@@ -190,7 +190,7 @@ def fear_term(p_u, v_u, p_h, a_h, params: RefParams = RefParams()) -> float:
 def fear(p_u, v_u, humans, human_vels, params: RefParams = RefParams()) -> float:
     """P^f_u: Σ over humans (ground positions and velocities, 2-d) of Eq. 2's summand."""
     total = 0.0
-    for h, a in zip(humans, human_vels):
+    for h, a in zip(humans, human_vels, strict=True):
         total += fear_term(p_u, v_u, (h[0], h[1], params.human_height), (a[0], a[1], 0.0), params)
     return total
 
@@ -219,7 +219,10 @@ def team_reward(p_s, p_f, r_l, r_g, params: RefParams = RefParams()) -> float:
     total = 0.0
     for u in range(len(p_s)):
         total += (
-            -params.beta_s * p_s[u] - params.beta_f * p_f[u] + params.alpha_l * r_l[u] + params.alpha_g * r_g[u]
+            -params.beta_s * p_s[u]
+            - params.beta_f * p_f[u]
+            + params.alpha_l * r_l[u]
+            + params.alpha_g * r_g[u]
         )
     return total
 

@@ -14,6 +14,7 @@ from unittest import mock
 
 import numpy as np
 import pytest
+import reference as ref  # tests/reference.py (pytest puts tests/ on sys.path)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -24,21 +25,34 @@ from airspace.env import EnvConfig, VectorEnv
 from airspace.params import ACTIONS, Params
 from airspace.world import World, WorldBatch
 
-import reference as ref  # tests/reference.py (pytest puts tests/ on sys.path)
-
 SETTINGS = dict(
     deadline=None,
     # function_scoped_fixture: the dense/tree patch is meant to hold for every example of a test
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture],
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.function_scoped_fixture,
+    ],
 )
 F64 = dict(rtol=1e-9, atol=1e-9)
 F32 = dict(rtol=1e-5, atol=1e-5)
 
 PMINS = [(0.0, 0.0, 0.0), (-2.0, 3.0, 0.0), (0.25, -1.5, -0.5)]
 CELLS = [1.0, 0.5, 2.0]
-#: horizontal human offsets from a UAV: exactly r̄, just beyond it, exactly μ/2, coincident, ...
-HUMAN_OFFSETS = [(3.0, 4.0), (-4.0, 3.0), (0.0, 5.0), (-5.0, 0.0), (3.0, 4.0 + 1e-9), (0.25, 0.0),
-                 (0.0, -0.25), (0.15, 0.2), (0.0, 0.0), (1.0, 1.0)]
+#: horizontal human offsets from a UAV (its cell centre in scenes): exactly r̄, just beyond it,
+#: exactly μ/2, coincident, ...
+HUMAN_OFFSETS = [
+    (3.0, 4.0),
+    (-4.0, 3.0),
+    (0.0, 5.0),
+    (-5.0, 0.0),
+    (3.0, 4.0 + 1e-9),
+    (0.25, 0.0),
+    (0.0, -0.25),
+    (0.15, 0.2),
+    (0.0, 0.0),
+    (1.0, 1.0),
+]
 
 finite = dict(allow_nan=False, allow_infinity=False)
 
@@ -91,10 +105,12 @@ def buildings(draw, p_min, shape, cell, max_buildings=4):
         q = 4 if aligned else 1
         lo = [draw(st.integers(-2, 4 * shape[k])) // q * q for k in range(3)]
         size = [max(q, draw(st.integers(1, 4 * shape[k] + 2)) // q * q) for k in range(3)]
-        out.append((
-            tuple(p_min[k] + lo[k] * cell / 4 for k in range(3)),
-            tuple(p_min[k] + (lo[k] + size[k]) * cell / 4 for k in range(3)),
-        ))
+        out.append(
+            (
+                tuple(p_min[k] + lo[k] * cell / 4 for k in range(3)),
+                tuple(p_min[k] + (lo[k] + size[k]) * cell / 4 for k in range(3)),
+            )
+        )
     return tuple(out)
 
 
@@ -111,7 +127,8 @@ def velocity(draw, cell, dt):
 
 @st.composite
 def fleet(draw, n, shape, cell, p_min, dt, continuous=False):
-    """n UAVs at cell centres (or anywhere in their cell), some coincident; velocities; destinations."""
+    """n UAVs at cell centres (or anywhere in their cell), some coincident; velocities; destinations;
+    and the cell centres (anchors for humans at exact distances)."""
     cells = []
     for _ in range(n):
         if cells and draw(st.integers(0, 5)) == 0:
@@ -130,34 +147,38 @@ def fleet(draw, n, shape, cell, p_min, dt, continuous=False):
         else:
             c = tuple(draw(st.integers(0, shape[k] - 1)) for k in range(3))
             destinations.append(tuple(p_min[k] + (c[k] + 0.5) * cell for k in range(3)))
-    return positions, velocities, destinations
+    centres = [tuple(p_min[k] + (c[k] + 0.5) * cell for k in range(3)) for c in cells]
+    return positions, velocities, destinations, centres
 
 
 @st.composite
-def crowd(draw, h, positions, velocities, p_min, p_max):
-    """h humans: near a UAV at exact offsets (r̄, μ/2, 0, ...) or anywhere around the box;
-    standing, walking at random, or head-on against a UAV."""
+def crowd(draw, h, anchors, velocities, p_min, p_max):
+    """h humans: at exact horizontal offsets (r̄, μ/2, 0, ...) from a UAV's cell centre, or anywhere
+    around the box; standing, walking at random, or head-on against a UAV.
+
+    Offsets are taken from cell centres, where the arithmetic is exact, so that "exactly r̄" is
+    exact (a UAV off its centre is then not on the boundary at all, never a rounding error away)."""
     humans, vels = [], []
     for _ in range(h):
-        if positions and draw(st.booleans()):
-            i = draw(st.integers(0, len(positions) - 1))
+        if anchors and draw(st.booleans()):
+            i = draw(st.integers(0, len(anchors) - 1))
             ox, oy = draw(st.sampled_from(HUMAN_OFFSETS))
-            humans.append((positions[i][0] + ox, positions[i][1] + oy))
+            humans.append((anchors[i][0] + ox, anchors[i][1] + oy))
         else:
             humans.append((draw(coord(p_min[0] - 6, p_max[0] + 6)), draw(coord(p_min[1] - 6, p_max[1] + 6))))
         kind = draw(st.sampled_from(["stand", "walk", "head-on"]))
-        if kind == "stand" or not positions:
+        if kind == "stand" or not velocities:
             vels.append((0.0, 0.0))
         elif kind == "walk":
             vels.append((draw(coord(-2.5, 2.5)), draw(coord(-2.5, 2.5))))
         else:
-            v = velocities[draw(st.integers(0, len(positions) - 1))]
+            v = velocities[draw(st.integers(0, len(velocities) - 1))]
             vels.append((-0.1 * v[0], -0.1 * v[1]))
     return humans, vels
 
 
 @st.composite
-def scenes(draw, n_min=1, n_max=8, h_max=5, max_side=5, envs=(1, 2), continuous=False, max_buildings=4):
+def scenes(draw, n_min=1, n_max=8, h_max=5, max_side=5, envs=(1, 2, 3), continuous=False, max_buildings=4):
     """E envs sharing one box: per env its buildings, fleet and crowd; plus K and the params."""
     cell, p_min, p_max, shape = draw(box(max_side))
     params = Params(human_height=draw(st.sampled_from([1.7, 1.5])))
@@ -166,21 +187,43 @@ def scenes(draw, n_min=1, n_max=8, h_max=5, max_side=5, envs=(1, 2), continuous=
     h = draw(st.integers(0, h_max))
     envs_ = []
     for _ in range(E):
-        b = draw(buildings(p_min, shape, cell, max_buildings))
-        pos, vel, dest = draw(fleet(n, shape, cell, p_min, params.dt, continuous))
-        hum, hvel = draw(crowd(h, pos, vel, p_min, p_max))
-        envs_.append(dict(buildings=b, positions=pos, velocities=vel, destinations=dest, humans=hum, human_vels=hvel))
+        # envs may share one World object (the batch then stores its static grids once)
+        layout = draw(st.integers(0, len(envs_))) if envs_ else 0
+        b = (
+            envs_[layout]["buildings"]
+            if layout < len(envs_)
+            else draw(buildings(p_min, shape, cell, max_buildings))
+        )
+        pos, vel, dest, centres = draw(fleet(n, shape, cell, p_min, params.dt, continuous))
+        hum, hvel = draw(crowd(h, centres, vel, p_min, p_max))
+        envs_.append(
+            dict(
+                layout=layout,
+                buildings=b,
+                positions=pos,
+                velocities=vel,
+                destinations=dest,
+                humans=hum,
+                human_vels=hvel,
+            )
+        )
     k = draw(st.integers(1, n + 2))
     return dict(cell=cell, p_min=p_min, p_max=p_max, params=params, envs=envs_, fleet_size=k, n=n, h=h)
 
 
 def scene_arrays(scene):
     """Core inputs (WorldBatch and (E, ...) arrays) of a scene."""
-    worlds = [
-        World(scene["p_min"], scene["p_max"], scene["cell"], np.array(e["buildings"]).reshape(-1, 2, 3),
-              params=scene["params"])
-        for e in scene["envs"]
-    ]
+    layouts = {}
+    for env in scene["envs"]:
+        if env["layout"] not in layouts:
+            layouts[env["layout"]] = World(
+                scene["p_min"],
+                scene["p_max"],
+                scene["cell"],
+                np.array(env["buildings"]).reshape(-1, 2, 3),
+                params=scene["params"],
+            )
+    worlds = [layouts[env["layout"]] for env in scene["envs"]]
     h = scene["h"]
     arr = {
         name: np.array([e[name] for e in scene["envs"]], dtype=np.float64).reshape(len(worlds), -1, 3)
@@ -199,8 +242,10 @@ def ref_world(scene, e) -> ref.RefWorld:
 def paths(request):
     """Force the dense or the k-d tree pair searches."""
     dense = request.param == "dense"
-    with mock.patch.object(fear_mod, "DENSE_PAIR_LIMIT", 10**9 if dense else 0), \
-            mock.patch.object(obs_mod, "DENSE_NEIGHBOUR_LIMIT", 10**9 if dense else 0):
+    with (
+        mock.patch.object(fear_mod, "DENSE_PAIR_LIMIT", 10**9 if dense else 0),
+        mock.patch.object(obs_mod, "DENSE_NEIGHBOUR_LIMIT", 10**9 if dense else 0),
+    ):
         yield request.param
 
 
@@ -236,7 +281,9 @@ def test_intersection_volume(pairs):
     grid = geometry.intersection_volume(a_min[:, None], a_max[:, None], b_min[None], b_max[None])
     for i, (a, _) in enumerate(pairs):
         for j, (_, b) in enumerate(pairs):
-            assert math.isclose(grid[i, j], ref.intersection_volume(a[0], a[1], b[0], b[1]), rel_tol=1e-9, abs_tol=1e-12)
+            assert math.isclose(
+                grid[i, j], ref.intersection_volume(a[0], a[1], b[0], b[1]), rel_tol=1e-9, abs_tol=1e-12
+            )
 
 
 @settings(max_examples=200, **SETTINGS)
@@ -263,8 +310,10 @@ def test_exclusive_space(cases, cell):
         np.testing.assert_allclose(lo[i], want_lo, **F64)
         np.testing.assert_allclose(hi[i], want_hi, **F64)
         # hover: a cell cube; a move: 1 × 1 × 2 cells covering both
-        assert math.isclose(ref.intersection_volume(want_lo, want_hi, want_lo, want_hi),
-                            cell**3 * (1 if actions[i] == 0 else 2))
+        assert math.isclose(
+            ref.intersection_volume(want_lo, want_hi, want_lo, want_hi),
+            cell**3 * (1 if actions[i] == 0 else 2),
+        )
 
 
 # --- world grids --------------------------------------------------------------------------------
@@ -287,7 +336,7 @@ def test_world_grids(data):
     want = [ref.potential(x, b, params.apf_radius) for x in centres]
     np.testing.assert_allclose(world.potential[keys], want, **F64)
     assert sorted(world.destination_keys.tolist()) == sorted(
-        int(k) for k, c in zip(keys, cells) if ref.destination_eligible(rw, c)
+        int(k) for k, c in zip(keys, cells, strict=True) if ref.destination_eligible(rw, c)
     )
     # everything outside the box is blocked: one cell beyond each face
     for c in cells:
@@ -301,22 +350,32 @@ def test_world_grids(data):
 
 
 @settings(max_examples=200, **SETTINGS)
-@given(st.lists(st.tuples(vec3(-8, 8), vec3(-15, 15) | st.just((0.0, 0.0, 0.0)),
-                          st.tuples(coord(-8, 8), coord(-8, 8)) | st.sampled_from(HUMAN_OFFSETS),
-                          st.tuples(coord(-2, 2), coord(-2, 2)) | st.just((0.0, 0.0))),
-                min_size=1, max_size=30),
-       st.sampled_from([1.7, 1.5]))
+@given(
+    st.lists(
+        st.tuples(
+            vec3(-8, 8),
+            vec3(-15, 15) | st.just((0.0, 0.0, 0.0)),
+            st.tuples(coord(-8, 8), coord(-8, 8)) | st.sampled_from(HUMAN_OFFSETS),
+            st.tuples(coord(-2, 2), coord(-2, 2)) | st.just((0.0, 0.0)),
+        ),
+        min_size=1,
+        max_size=30,
+    ),
+    st.sampled_from([1.7, 1.5]),
+)
 def test_fear_terms(cases, height):
+    """One summand of Eq. 2 per (UAV position, UAV velocity, human offset, human velocity)."""
     params = Params(human_height=height)
     rp = ref_params(params)
     p = np.array([c[0] for c in cases])
     v = np.array([c[1] for c in cases])
-    hc = np.array([(c[2][0], c[2][1], height) for c in cases])
+    hc = np.array([(c[0][0] + c[2][0], c[0][1] + c[2][1], height) for c in cases])
     hv = np.array([(c[3][0], c[3][1], 0.0) for c in cases])
     got = fear_mod.fear_terms(p, v, hc, hv, params)
     for i, c in enumerate(cases):
         want = ref.fear_term(c[0], c[1], tup(hc[i]), tup(hv[i]), rp)
-        assert math.isclose(got[i], want, rel_tol=1e-9, abs_tol=1e-9 * (1 + fear_scale(c[0], [c[2]], rp))), (i, got[i], want)
+        tol = 1e-9 * (1 + fear_scale(c[0], [tup(hc[i])], rp))
+        assert math.isclose(got[i], want, rel_tol=1e-9, abs_tol=tol), (i, got[i], want)
 
 
 @pytest.mark.parametrize(
@@ -337,7 +396,7 @@ def test_fear_at_radius(offset, expected):
 
 
 @both_paths
-@settings(max_examples=40, **SETTINGS)
+@settings(max_examples=80, **SETTINGS)
 @given(scenes(n_max=12, h_max=8, continuous=True))
 def test_fear(paths, scene):
     world, a = scene_arrays(scene)
@@ -351,17 +410,23 @@ def test_fear(paths, scene):
 
 
 @both_paths
-@settings(max_examples=40, **SETTINGS)
+@settings(max_examples=80, **SETTINGS)
 @given(scenes(n_max=12, h_max=8, continuous=True))
 def test_human_context(paths, scene):
     """F_i (item 7) and Σ_h A_{u,h} (Eq. 1)."""
     world, a = scene_arrays(scene)
     rp = ref_params(scene["params"])
-    ctx = fear_mod.human_context(a["positions"], a["velocities"], a["humans"], a["human_vels"], world.cell, scene["params"])
+    ctx = fear_mod.human_context(
+        a["positions"], a["velocities"], a["humans"], a["human_vels"], world.cell, scene["params"]
+    )
     for e, env in enumerate(scene["envs"]):
         for i, p in enumerate(env["positions"]):
-            want = ref.fear_features(p, env["velocities"][i], env["humans"], env["human_vels"], world.cell, rp)
-            scale = max(fear_scale(ref.add(p, ref.scale(m, world.cell)), env["humans"], rp) for m in ref.ACTIONS)
+            want = ref.fear_features(
+                p, env["velocities"][i], env["humans"], env["human_vels"], world.cell, rp
+            )
+            scale = max(
+                fear_scale(ref.add(p, ref.scale(m, world.cell)), env["humans"], rp) for m in ref.ACTIONS
+            )
             np.testing.assert_allclose(ctx.fear_features[e, i], want, rtol=1e-9, atol=1e-9 * (1 + scale))
             assert ctx.collisions[e, i] == ref.human_hits(p, env["humans"], rp)
 
@@ -370,7 +435,7 @@ def test_human_context(paths, scene):
 
 
 @both_paths
-@settings(max_examples=40, **SETTINGS)
+@settings(max_examples=80, **SETTINGS)
 @given(scenes(n_max=14, h_max=0, continuous=True), st.booleans())
 def test_neighbour_repulsion(paths, scene, on_grid):
     """ρ_i over the κ = K−1 nearest other UAVs; ties (many on a grid) go to the lower slot."""
@@ -402,8 +467,14 @@ def test_neighbour_velocity(scene):
 
 def farthest_building(rw) -> float:
     """Largest distance from any cell centre of the world to any building."""
-    return max((ref.point_cuboid_distance(ref.cell_centre(rw, c), lo, hi)
-                for c in ref.all_cells(rw) for lo, hi in rw.buildings), default=0.0)
+    return max(
+        (
+            ref.point_cuboid_distance(ref.cell_centre(rw, c), lo, hi)
+            for c in ref.all_cells(rw)
+            for lo, hi in rw.buildings
+        ),
+        default=0.0,
+    )
 
 
 @settings(max_examples=60, **SETTINGS)
@@ -423,7 +494,9 @@ def test_building_features(scene, apf_radius):
         spec_applies = farthest_building(rw) + rw.cell < apf_radius
         for i, p in enumerate(env["positions"]):
             cutoff = math.inf if spec_applies else apf_radius
-            np.testing.assert_allclose(pot[e, i], ref.potential_differences(rw, p, cutoff), rtol=1e-6, atol=atol)
+            np.testing.assert_allclose(
+                pot[e, i], ref.potential_differences(rw, p, cutoff), rtol=1e-6, atol=atol
+            )
             assert mask[e, i].astype(float).tolist() == ref.static_mask(rw, p)
 
 
@@ -437,16 +510,29 @@ def check_observation(spec, scene_like, fleet_size, params, got_obs, got_mask=No
     for e, env in enumerate(scene_like["envs"]):
         rw = ref_world(scene_like, e)
         obs_e = [
-            ref.observation(spec, rw, env["positions"], env["velocities"], env["destinations"], env["humans"],
-                            env["human_vels"], fleet_size, i, rp)
+            ref.observation(
+                spec,
+                rw,
+                env["positions"],
+                env["velocities"],
+                env["destinations"],
+                env["humans"],
+                env["human_vels"],
+                fleet_size,
+                i,
+                rp,
+            )
             for i in range(len(env["positions"]))
         ]
         for i, want in enumerate(obs_e):
             assert len(want) == got_obs.shape[-1]
-            scale = max(fear_scale(ref.add(env["positions"][i], ref.scale(m, rw.cell)), env["humans"], rp)
-                        for m in ref.ACTIONS)
-            np.testing.assert_allclose(got_obs[e, i], want, rtol=1e-5, atol=1e-5 * (1 + scale),
-                                       err_msg=f"env {e} uav {i}")
+            scale = max(
+                fear_scale(ref.add(env["positions"][i], ref.scale(m, rw.cell)), env["humans"], rp)
+                for m in ref.ACTIONS
+            )
+            np.testing.assert_allclose(
+                got_obs[e, i], want, rtol=1e-5, atol=1e-5 * (1 + scale), err_msg=f"env {e} uav {i}"
+            )
             if got_mask is not None:
                 assert got_mask[e, i].astype(float).tolist() == ref.static_mask(rw, env["positions"][i])
         if got_state is not None:
@@ -456,12 +542,21 @@ def check_observation(spec, scene_like, fleet_size, params, got_obs, got_mask=No
 
 
 @both_paths
-@settings(max_examples=40, **SETTINGS)
+@settings(max_examples=80, **SETTINGS)
 @given(scenes(n_max=8, h_max=5), st.sampled_from(["paper-24", "pharos-v1"]))
 def test_observation(paths, scene, spec):
     world, a = scene_arrays(scene)
-    o = obs_mod.observe(spec, world, a["positions"], a["velocities"], a["destinations"], a["humans"],
-                        a["human_vels"], scene["fleet_size"], scene["params"])
+    o = obs_mod.observe(
+        spec,
+        world,
+        a["positions"],
+        a["velocities"],
+        a["destinations"],
+        a["humans"],
+        a["human_vels"],
+        scene["fleet_size"],
+        scene["params"],
+    )
     assert o.obs.dtype == np.float32
     state = obs_mod.global_state(world, o.obs)
     assert state.shape == (len(scene["envs"]), 6 + scene["n"] * o.obs.shape[-1])
@@ -469,25 +564,69 @@ def test_observation(paths, scene, spec):
 
 
 @both_paths
-@settings(max_examples=8, **SETTINGS)
+@settings(max_examples=20, **SETTINGS)
 @given(scenes(n_min=40, n_max=80, h_max=6, max_side=6, envs=(1,)), st.integers(1, 6))
 def test_observation_large_fleet(paths, scene, k):
     """N up to 80 on a small grid (many equal distances) with K ≪ N: κ-NN ties and the tree path."""
     world, a = scene_arrays(scene)
-    o = obs_mod.observe("pharos-v1", world, a["positions"], a["velocities"], a["destinations"], a["humans"],
-                        a["human_vels"], k, scene["params"])
+    o = obs_mod.observe(
+        "pharos-v1",
+        world,
+        a["positions"],
+        a["velocities"],
+        a["destinations"],
+        a["humans"],
+        a["human_vels"],
+        k,
+        scene["params"],
+    )
     check_observation("pharos-v1", scene, k, scene["params"], o.obs, o.action_mask)
 
 
 @both_paths
 @settings(max_examples=30, **SETTINGS)
-@given(scenes(n_max=8, h_max=5, continuous=True), st.sampled_from(["paper-24", "pharos-v1"]))
-def test_observation_live_positions(paths, scene, spec):
-    """Live UAVs report positions anywhere in their cell; SPEC's formulas take p itself."""
+@given(scenes(n_max=8, h_max=5, continuous=True))
+def test_observation_live_positions(paths, scene):
+    """Live UAVs report positions anywhere in their cell; SPEC's 24 values take p itself."""
     world, a = scene_arrays(scene)
-    o = obs_mod.observe(spec, world, a["positions"], a["velocities"], a["destinations"], a["humans"],
-                        a["human_vels"], scene["fleet_size"], scene["params"])
-    check_observation(spec, scene, scene["fleet_size"], scene["params"], o.obs, o.action_mask)
+    o = obs_mod.observe(
+        "paper-24",
+        world,
+        a["positions"],
+        a["velocities"],
+        a["destinations"],
+        a["humans"],
+        a["human_vels"],
+        scene["fleet_size"],
+        scene["params"],
+    )
+    check_observation("paper-24", scene, scene["fleet_size"], scene["params"], o.obs, o.action_mask)
+
+
+@settings(max_examples=30, **SETTINGS)
+@given(scenes(n_max=4, h_max=0, continuous=True, max_buildings=5))
+def test_building_features_live_positions(scene):
+    """SPEC (Extension): Σ_b 1/(1 + d(p+e_k, b)) − Σ_b 1/(1 + d(p, b)) at the UAV's own p, which
+    for a live UAV need not be its cell centre."""
+    world, a = scene_arrays(scene)
+    o = obs_mod.observe(
+        "pharos-v1",
+        world,
+        a["positions"],
+        a["velocities"],
+        a["destinations"],
+        a["humans"],
+        a["human_vels"],
+        scene["fleet_size"],
+        scene["params"],
+    )
+    for e, env in enumerate(scene["envs"]):
+        rw = ref_world(scene, e)
+        assert farthest_building(rw) + rw.cell < scene["params"].apf_radius  # the cutoff changes nothing
+        for i, p in enumerate(env["positions"]):
+            np.testing.assert_allclose(
+                o.obs[e, i, 24:30], ref.potential_differences(rw, p), **F32, err_msg=f"env {e} uav {i} at {p}"
+            )
 
 
 # --- collision penalty, progression, team reward (Eq. 1, 3, 4) -------------------------------
@@ -525,13 +664,18 @@ def test_shared_cells_is_half_intersection(case):
     cell, p_min, p_max, cells, actions = case
     world = WorldBatch.of(World(p_min, p_max, cell), 2)
     keys = world.keys(cells)
-    shared = shield.shared_cells(shield.lease_cells(world, keys, actions), actions != 0)
+    shared = shield.shared_cells(world, shield.lease_cells(world, keys, actions), actions != 0)
     rw = ref.RefWorld(p_min, p_max, cell)
     penalty = reward.collision_penalty(shared, np.zeros(shared.shape), np.zeros(shared.shape), cell)
     for e in range(2):
-        ls = [ref.exclusive_space(ref.cell_centre(rw, tuple(c)), int(a), cell) for c, a in zip(cells[e], actions[e])]
+        ls = [
+            ref.exclusive_space(ref.cell_centre(rw, tuple(c)), int(a), cell)
+            for c, a in zip(cells[e], actions[e], strict=True)
+        ]
         for u in range(len(ls)):
-            assert math.isclose(penalty[e, u], ref.collision_penalty(ls, u, 0, 0), rel_tol=1e-9, abs_tol=1e-12)
+            assert math.isclose(
+                penalty[e, u], ref.collision_penalty(ls, u, 0, 0), rel_tol=1e-9, abs_tol=1e-12
+            )
 
 
 @settings(max_examples=100, **SETTINGS)
@@ -560,8 +704,23 @@ def test_rewards(E, N, rnd):
             assert math.isclose(r_g[e, u], want_g, rel_tol=1e-9, abs_tol=1e-12)
         want = ref.team_reward(p_s[e].tolist(), p_f[e].tolist(), r_l[e].tolist(), r_g[e].tolist())
         assert math.isclose(team.total[e], want, rel_tol=1e-9, abs_tol=1e-9)
-        assert math.isclose(team.total[e], team.collision[e] + team.fear[e] + team.arrival[e] + team.progress[e],
-                            rel_tol=1e-12, abs_tol=1e-12)
+        assert math.isclose(
+            team.total[e],
+            team.collision[e] + team.fear[e] + team.arrival[e] + team.progress[e],
+            rel_tol=1e-12,
+            abs_tol=1e-12,
+        )
+
+
+@pytest.mark.parametrize("offset", [0.02, 0.019999999, 0.0, 1.0])
+def test_arrival_threshold_is_strict(offset):
+    """R^l = 1 iff d(p, p̃) < δ: exactly δ away is not an arrival."""
+    cur = np.zeros((1, 1, 3))
+    dest = np.array([[[0.0, offset, 0.0]]])
+    r_l, r_g = reward.progression(cur + 1.0, cur, dest)
+    want_l, want_g = ref.progression((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), (0.0, offset, 0.0))
+    assert r_l[0, 0] == want_l == (1.0 if offset < 0.02 else 0.0)
+    assert math.isclose(r_g[0, 0], want_g, rel_tol=1e-12)
 
 
 # --- one env step, recomputed from its before/after state ---------------------------------------
@@ -581,8 +740,12 @@ def env_state(env, e):
 
 def env_scene(env):
     w = env.world
-    return dict(p_min=tup(w.p_min), p_max=tup(w.p_max), cell=float(w.cell),
-                envs=[env_state(env, e) for e in range(env.num_envs)])
+    return dict(
+        p_min=tup(w.p_min),
+        p_max=tup(w.p_max),
+        cell=float(w.cell),
+        envs=[env_state(env, e) for e in range(env.num_envs)],
+    )
 
 
 def lease_outside(lease, rw) -> bool:
@@ -594,7 +757,7 @@ def lease_meets_building(lease, rw) -> bool:
     return any(ref.intersection_volume(*lease, lo, hi) > 0 for lo, hi in rw.buildings)
 
 
-@settings(max_examples=20, **SETTINGS)
+@settings(max_examples=50, **SETTINGS)
 @given(
     seed=st.integers(0, 2**32 - 1),
     n=st.integers(1, 10),
@@ -609,9 +772,20 @@ def lease_meets_building(lease, rw) -> bool:
 def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
     """Team reward, conflicts, leases, motion, arrivals and the next observation of each step,
     recomputed with the references from the state before and after it (SPEC: rewards at p')."""
-    config = EnvConfig(num_envs=2, num_uavs=n, num_humans=h, num_buildings=b, size=size, layouts=2,
-                       humans=h > 0, buildings=b > 0, shield=use_shield, obs_spec=spec,
-                       fleet_size=k or None, max_steps=1000)
+    config = EnvConfig(
+        num_envs=2,
+        num_uavs=n,
+        num_humans=h,
+        num_buildings=b,
+        size=size,
+        layouts=2,
+        humans=h > 0,
+        buildings=b > 0,
+        shield=use_shield,
+        obs_spec=spec,
+        fleet_size=k or None,
+        max_steps=1000,
+    )
     env = VectorEnv(config)
     params = env.params
     rp = ref_params(params)
@@ -623,7 +797,9 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
         before = env_scene(env)
         if as_preferences:
             prefs = rng.integers(0, 4, (2, n, 7)).astype(float)
-            proposed = [[int(np.argmax(prefs[e, u])) for u in range(n)] for e in range(2)]  # ties: lower index
+            proposed = [
+                [int(np.argmax(prefs[e, u])) for u in range(n)] for e in range(2)
+            ]  # ties: lower index
             res = env.step(prefs)
         else:
             acts = rng.integers(0, 7, (2, n))
@@ -651,17 +827,24 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
                 np.testing.assert_allclose(res.lease_min[e, u], leases_[u][0], **F64)
                 np.testing.assert_allclose(res.lease_max[e, u], leases_[u][1], **F64)
             # motion: p' = p + a·e, v = (p' − p)/Δt
-            p_next = [ref.add(b_e["positions"][u], ref.scale(ref.ACTIONS[executed[u]], cell)) for u in range(n)]
+            p_next = [
+                ref.add(b_e["positions"][u], ref.scale(ref.ACTIONS[executed[u]], cell)) for u in range(n)
+            ]
             np.testing.assert_allclose(a_e["positions"], p_next, **F64)
             v_next = [ref.scale(ref.sub(p_next[u], b_e["positions"][u]), 1 / params.dt) for u in range(n)]
             np.testing.assert_allclose(a_e["velocities"], v_next, **F64)
             # humans: one step of the walking model from where they were (with a fresh velocity on a turn)
             for j in range(len(a_e["humans"])):
                 v_new = a_e["human_vels"][j]
-                options = [ref.human_step(b_e["humans"][j], v, rw.p_min[:2], rw.p_max[:2], params.dt)
-                           for v in (v_new, (-v_new[0], -v_new[1]))]
-                assert any(np.allclose(o[0], a_e["humans"][j], rtol=0, atol=1e-12) and
-                           np.allclose(o[1], v_new, rtol=0, atol=0) for o in options), (e, j)
+                options = [
+                    ref.human_step(b_e["humans"][j], v, rw.p_min[:2], rw.p_max[:2], params.dt)
+                    for v in (v_new, (-v_new[0], -v_new[1]))
+                ]
+                assert any(
+                    np.allclose(o[0], a_e["humans"][j], rtol=0, atol=1e-12)
+                    and np.allclose(o[1], v_new, rtol=0, atol=0)
+                    for o in options
+                ), (e, j)
             # Eq. 1–4 at the post-step state, with the destinations the step was flown towards
             p_s, p_f, r_l, r_g = [], [], [], []
             for u in range(n):
@@ -673,7 +856,9 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
                 r_l.append(arrive)
                 r_g.append(progress)
             tol = 1e-9 * (1 + sum(abs(x) for x in p_s) * 100 + sum(p_f) * 10)
-            assert math.isclose(res.reward.total[e], ref.team_reward(p_s, p_f, r_l, r_g, rp), rel_tol=1e-9, abs_tol=tol)
+            assert math.isclose(
+                res.reward.total[e], ref.team_reward(p_s, p_f, r_l, r_g, rp), rel_tol=1e-9, abs_tol=tol
+            )
             assert math.isclose(res.reward.collision[e], -rp.beta_s * sum(p_s), rel_tol=1e-9, abs_tol=tol)
             assert math.isclose(res.reward.fear[e], -rp.beta_f * sum(p_f), rel_tol=1e-9, abs_tol=tol)
             assert math.isclose(res.reward.arrival[e], rp.alpha_l * sum(r_l), rel_tol=1e-9, abs_tol=tol)
@@ -693,9 +878,13 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
             assert ex.out_of_world[e] == sum(lease_outside(lz, rw) for lz in leases_)
             assert ex.human[e] == sum(ref.human_hits(p, a_e["humans"], rp) > 0 for p in p_next)
             pr = res.proposed
-            predicted = [(hp[0] + hv[0] * params.dt, hp[1] + hv[1] * params.dt)
-                         for hp, hv in zip(b_e["humans"], b_e["human_vels"])]
-            p_prop = [ref.add(b_e["positions"][u], ref.scale(ref.ACTIONS[proposed[e][u]], cell)) for u in range(n)]
+            predicted = [
+                (hp[0] + hv[0] * params.dt, hp[1] + hv[1] * params.dt)
+                for hp, hv in zip(b_e["humans"], b_e["human_vels"], strict=True)
+            ]
+            p_prop = [
+                ref.add(b_e["positions"][u], ref.scale(ref.ACTIONS[proposed[e][u]], cell)) for u in range(n)
+            ]
             assert pr.uav_overlap[e] == sum(ref.shared_volume(prop_leases, u) > 0 for u in range(n))
             assert pr.building[e] == sum(lease_meets_building(lz, rw) for lz in prop_leases)
             assert pr.out_of_world[e] == sum(lease_outside(lz, rw) for lz in prop_leases)
@@ -722,7 +911,9 @@ def test_spatial_entropy(data):
     """Raw and normalised H from positions rounded to cells (as indices, as keys, streamed)."""
     cell, p_min, p_max, shape = data.draw(box(max_side=4, max_z=3))
     T, N = data.draw(st.integers(1, 6)), data.draw(st.integers(1, 5))
-    idx = data.draw(st.lists(st.tuples(*[st.integers(0, s - 1) for s in shape]), min_size=T * N, max_size=T * N))
+    idx = data.draw(
+        st.lists(st.tuples(*[st.integers(0, s - 1) for s in shape]), min_size=T * N, max_size=T * N)
+    )
     frac = data.draw(st.lists(st.tuples(*[st.floats(-0.49, 0.49)] * 3), min_size=T * N, max_size=T * N))
     traj = (np.asarray(p_min) + (np.array(idx) + 0.5 + np.array(frac)) * cell).reshape(T, N, 3)
     world = World(p_min, p_max, cell)
