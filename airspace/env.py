@@ -250,7 +250,7 @@ class VectorEnv:
             executed_actions = np.where(outside, HOVER, proposed_actions)
         shared, building, outside = self._lease_stats(keys, executed_actions)
 
-        previous = self.positions
+        previous = world.cell_centre(self.cells)
         lease_min, lease_max = exclusive_space(previous, executed_actions, cell)
         move = ACTIONS[executed_actions]
         self.cells = self.cells + move
@@ -258,7 +258,7 @@ class VectorEnv:
         self.human_pos, self.human_vel = step_humans(
             self.rng, self.human_pos, self.human_vel, world.p_min[:2], world.p_max[:2], params.dt
         )
-        current = self.positions
+        current = previous + move * cell
         r_l, r_g = progression(previous, current, self.destinations, params)
         arrived = r_l > 0
         if arrived.any():

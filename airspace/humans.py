@@ -37,7 +37,7 @@ def step_humans(
     vel = velocities.copy()
     vel[turn] = draw_velocities(rng, (int(turn.sum()),))
     pos = positions + vel * dt
-    outside = np.any((pos < lo) | (pos > hi), axis=-1)
+    outside = (pos[..., 0] < lo[0]) | (pos[..., 0] > hi[0]) | (pos[..., 1] < lo[1]) | (pos[..., 1] > hi[1])
     pos = np.clip(pos, lo, hi)
     vel = np.where(outside[..., None], -vel, vel)
     return pos, vel

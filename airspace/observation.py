@@ -87,7 +87,7 @@ def neighbour_repulsion(positions: np.ndarray, kappa: int, floor: float) -> np.n
             chosen = ~eye
         d = np.maximum(np.sqrt(d2), floor)
         w = np.where(chosen, 1.0 / (d * d * d), 0.0)
-        return np.stack([np.sum(w * dc, axis=-1) for dc in diff], axis=-1)
+        return np.stack([np.einsum("enm,enm->en", w, dc) for dc in diff], axis=-1)
     out = np.empty_like(positions)
     for e in range(E):  # large fleets come one env at a time; the work inside is a tree query
         out[e] = _repulsion_tree(positions[e], k, floor)
@@ -191,10 +191,12 @@ def observe(
     cells = world.cell_index(positions)
     keys = world.keys(cells)
     norm_pos = (positions - world.p_min) / extent
-    to_goal = (destinations - positions) / extent
-    length = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+    offset = destinations - positions
+    to_goal = offset / extent
+    length = np.sqrt(dot3(to_goal, to_goal))[..., None]
     direction = np.where(length > 0, to_goal / np.where(length > 0, length, 1.0), 0.0)
-    manhattan = np.sum(np.abs(destinations - positions), axis=-1) / extent.sum()
+    gap = np.abs(offset)
+    manhattan = (gap[..., 0] + gap[..., 1] + gap[..., 2]) / extent.sum()
     rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
     sigma = neighbour_velocity(world, keys, velocities, params)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)

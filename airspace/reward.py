@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import dot3
 from .params import DEFAULT_PARAMS, Params
 
 
@@ -24,8 +25,9 @@ def progression(
     previous: np.ndarray, current: np.ndarray, destination: np.ndarray, params: Params = DEFAULT_PARAMS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 3: arrival R^l = 1[d(p, p̃) < δ] and progress R^g = d(p_prev, p̃) − d(p, p̃); (E, N, 3) → (E, N)."""
-    d_now = np.linalg.norm(destination - current, axis=-1)
-    d_before = np.linalg.norm(destination - previous, axis=-1)
+    now, before = destination - current, destination - previous
+    d_now = np.sqrt(dot3(now, now))
+    d_before = np.sqrt(dot3(before, before))
     return (d_now < params.delta).astype(np.float64), d_before - d_now
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fear import Pairs, human_centres, human_pairs
-from .geometry import exclusive_space
+from .geometry import dot3, exclusive_space
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .world import WorldBatch
 
@@ -63,6 +63,10 @@ def human_distance2(
             pairs = human_pairs(centres, predicted, radius + world.cell, params.human_height)
         if len(pairs.uav):
             hc = human_centres(predicted.reshape(-1, 2)[pairs.human], params.human_height)
+            gap = hc - centres.reshape(-1, 3)[pairs.uav]
+            near = dot3(gap, gap) <= (radius + world.cell) ** 2  # only these can reach a target
+            pairs = Pairs(pairs.uav[near], pairs.human[near])
+            hc = hc[near]
             delta = hc[:, None, :] - (centres.reshape(-1, 3)[pairs.uav][:, None, :] + ACTIONS * world.cell)
             d2 = np.sum(delta * delta, axis=-1)  # (P, 7)
             slot = pairs.uav[:, None] * NUM_ACTIONS + np.arange(NUM_ACTIONS)
@@ -95,8 +99,8 @@ def shield(
     E, N, _ = cells.shape
     M = E * N
     idx = np.arange(M)
-    order = preference_order(preferences)
-    rank = order.reshape(M, NUM_ACTIONS).copy()  # pushed rows are reordered below
+    prefs = preferences.reshape(M, NUM_ACTIONS)
+    top = np.argmax(prefs, axis=1)  # first maximum, as preference_order breaks ties
     own = world.keys(cells).reshape(M)
     cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action
     static_ok = ~world.blocked[world.static(cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)]
@@ -113,7 +117,6 @@ def shield(
     prank[by_priority] = idx
 
     # pushes: my first choice is a lower-priority UAV's cell, or humans crowd my own cell
-    top = rank[:, 0]
     blocker = occupant[idx, top]
     push = (blocker >= 0) & (blocker != idx) & static_ok[idx, top]
     push &= prank < prank[np.maximum(blocker, 0)]
@@ -121,23 +124,59 @@ def shield(
     pushed[blocker[push]] = True
     effective = prank.copy()
     np.minimum.at(effective, blocker[push], prank[push])
-    # a pushed UAV takes any possible move before holding
-    if pushed.any():
-        p = np.flatnonzero(pushed)
-        demoted = np.argsort(rank[p] == HOVER, axis=1, kind="stable")
-        rank[p] = np.take_along_axis(rank[p], demoted, axis=1)
 
     claimed = world.claimed  # scratch flags, cleared again below
     taken: list[np.ndarray] = []
     try:
-        chosen = _claim_rounds(rank, cand, feasible, effective, claimed, taken)
+        # round one needs only each UAV's first choice (a pushed UAV's first move); most are
+        # settled here, and only the rest pay for a full ranking of their preferences
+        first = top.copy()
+        if pushed.any():
+            moves = prefs[pushed, 1:]
+            first[pushed] = np.where(top[pushed] == HOVER, 1 + np.argmax(moves, axis=1), top[pushed])
+        chosen = np.full(M, HOVER, dtype=np.int64)
+        ok = feasible[idx, first]
+        win = _resolve(first, cand[idx, first], ok, effective, claimed, taken)
+        chosen[win] = first[win]
+        rest = np.flatnonzero(~win)
+        if len(rest):
+            rank = preference_order(prefs[rest])
+            if pushed[rest].any():  # a pushed UAV takes any possible move before holding
+                p = np.flatnonzero(pushed[rest])
+                demoted = np.argsort(rank[p] == HOVER, axis=1, kind="stable")
+                rank[p] = np.take_along_axis(rank[p], demoted, axis=1)
+            chosen[rest] = _claim_rounds(rank, cand[rest], feasible[rest], effective[rest], claimed, taken)
     finally:
         for keys in taken:
             claimed[keys] = False
     actions = chosen.reshape(E, N)
     lease_min, lease_max = exclusive_space(world.cell_centre(cells), actions, world.cell)
-    overridden = actions != order[..., 0]
+    overridden = actions != top.reshape(E, N)
     return ShieldResult(actions, lease_min, lease_max, overridden, pushed.reshape(E, N))
+
+
+def _resolve(
+    action: np.ndarray,
+    key: np.ndarray,
+    ok: np.ndarray,
+    effective: np.ndarray,
+    claimed: np.ndarray,
+    taken: list[np.ndarray],
+) -> np.ndarray:
+    """One claim round: each UAV claims ``key`` for ``action`` where ``ok``. Hover always wins;
+    among claims on one cell the best effective priority wins. Winning cells are flagged in
+    ``claimed`` and appended to ``taken``. Returns the winners (bool, like action)."""
+    hover = action == HOVER
+    movers = np.flatnonzero(ok & ~hover)
+    by = movers[np.lexsort((effective[movers], key[movers]))]
+    k_sorted = key[by]
+    head = np.ones(len(by), dtype=bool)
+    head[1:] = k_sorted[1:] != k_sorted[:-1]
+    win = hover.copy()
+    win[by[head]] = True
+    claimed[k_sorted[head]] = True
+    taken.append(k_sorted[head])
+    return win
 
 
 def _claim_rounds(
@@ -148,41 +187,30 @@ def _claim_rounds(
     claimed: np.ndarray,
     taken: list[np.ndarray],
 ) -> np.ndarray:
-    """Rounds of claim-and-resolve → chosen action per UAV (M,). Claimed cells are flagged in
-    ``claimed`` and their keys appended to ``taken`` (the caller clears them)."""
-    M = len(rank)
-    chosen = np.full(M, HOVER, dtype=np.int64)
-    pointer = np.zeros(M, dtype=np.int64)
-    undecided = np.ones(M, dtype=bool)
-    for _ in range(NUM_ACTIONS):
+    """Later rounds for UAVs whose first choice failed: each takes its next still-possible
+    action in ``rank`` order (A, 7), skipping the first. Returns the chosen action (A,)."""
+    A = len(rank)
+    chosen = np.full(A, HOVER, dtype=np.int64)
+    pointer = np.ones(A, dtype=np.int64)
+    undecided = np.ones(A, dtype=bool)
+    for _ in range(NUM_ACTIONS - 1):
         act = np.flatnonzero(undecided)
         if len(act) == 0:
             break
         ranked = rank[act]
         keys = cand[act[:, None], ranked]
         ok = feasible[act[:, None], ranked] & (np.arange(NUM_ACTIONS) >= pointer[act, None])
-        if taken:
-            ok &= ~claimed[keys]
+        ok &= ~claimed[keys]
         ok |= ranked == HOVER  # nobody else can claim my own cell: always possible
         first = np.argmax(ok, axis=1)
         rows = np.arange(len(act))
         action = ranked[rows, first]
-        key = keys[rows, first]
-        hover = action == HOVER
-        movers = np.flatnonzero(~hover)
-        # among claims on one cell, the best effective priority wins
-        by = movers[np.lexsort((effective[act[movers]], key[movers]))]
-        k_sorted = key[by]
-        head = np.ones(len(by), dtype=bool)
-        head[1:] = k_sorted[1:] != k_sorted[:-1]
-        win = hover.copy()
-        win[by[head]] = True
+        win = _resolve(
+            action, keys[rows, first], np.ones(len(act), dtype=bool), effective[act], claimed, taken
+        )
         chosen[act[win]] = action[win]
         undecided[act[win]] = False
         pointer[act[~win]] = first[~win] + 1
-        claimed[k_sorted[head]] = True
-        taken.append(k_sorted[head])
-
     return chosen
 
 
