@@ -174,11 +174,11 @@ class VectorEnv:
     def destinations(self) -> np.ndarray:
         return self.world.cell_centre(self.dest_cells)
 
-    def _observe(self) -> Observation:
+    def _observe(self, positions: np.ndarray | None = None) -> Observation:
         return observe(
             self.spec.name,
             self.world,
-            self.positions,
+            self.positions if positions is None else positions,
             self.velocity,
             self.destinations,
             self.human_pos,
@@ -264,7 +264,7 @@ class VectorEnv:
         if arrived.any():
             self.dest_cells = self._new_destinations(arrived, self.cells, self.dest_cells)
         self.mission_age = np.where(arrived, 0, self.mission_age + 1)
-        self._obs = obs = self._observe()
+        self._obs = obs = self._observe(current)
 
         human_hits = obs.humans.collisions
         p_s = collision_penalty(shared, world.centre_collisions[world.static(obs.keys)], human_hits, cell)
