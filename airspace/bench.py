@@ -61,7 +61,14 @@ def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
         prefs = env.preferences_from_actions(np.zeros(env.cells.shape[:2], dtype=np.int64))
         prefs += rng.random(prefs.shape) * 1e-3  # the policy's probabilities would break ties
         result = shield(
-            env.world, env.cells, prefs, env.mission_age, env.human_pos, env.human_vel, env.params
+            env.world,
+            env.cells,
+            prefs,
+            env.mission_age,
+            env.human_pos,
+            env.human_vel,
+            env.params,
+            pairs=o.humans.pairs,
         )
         times.append(time.perf_counter() - start)
         assert o.obs.shape[1] == env.num_uavs

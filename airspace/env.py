@@ -224,18 +224,14 @@ class VectorEnv:
         world, cell, params = self.world, self.world.cell, self.params
         keys = self._obs.keys
         proposed_actions = np.argmax(prefs, axis=-1)  # first maximum: the shield's own tie rule
-        reach = max(params.human_clearance, params.mu / 2)
-        # the observation's pairs (within r̄ + cell of today's humans) cover tomorrow's clearance
-        drift = float(np.sqrt(np.max(np.sum(self.human_vel**2, axis=-1), initial=0.0))) * params.dt
-        reuse = params.fear_radius >= reach + drift
         human_d2 = human_distance2(
             world,
             self.cells,
             self.human_pos,
             self.human_vel,
-            reach,
+            max(params.human_clearance, params.mu / 2),
             params,
-            self._obs.humans.pairs if reuse else None,
+            self._obs.humans.pairs,
         )
         near_human = (
             np.take_along_axis(human_d2, proposed_actions[..., None], -1)[..., 0] <= (params.mu / 2) ** 2

@@ -25,10 +25,12 @@ def human_centres(human_pos: np.ndarray, height: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Pairs:
-    """UAV–human pairs within some radius, as flat indices into (E·N) UAVs and (E·H) humans."""
+    """UAV–human pairs within ``radius``, as flat indices into (E·N) UAVs and (E·H) humans."""
 
     uav: np.ndarray
     human: np.ndarray
+    radius: float
+    """Every pair of UAV and (unmoved) human centre closer than this is listed."""
 
 
 def human_pairs(uav_pos: np.ndarray, human_pos: np.ndarray, radius: float, height: float) -> Pairs:
@@ -37,21 +39,29 @@ def human_pairs(uav_pos: np.ndarray, human_pos: np.ndarray, radius: float, heigh
     H = human_pos.shape[1]
     if N == 0 or H == 0:
         empty = np.zeros(0, dtype=np.int64)
-        return Pairs(empty, empty)
+        return Pairs(empty, empty, radius)
     if N * H <= DENSE_PAIR_LIMIT:
         dx = human_pos[:, None, :, 0] - uav_pos[:, :, None, 0]
         dy = human_pos[:, None, :, 1] - uav_pos[:, :, None, 1]
         dz = height - uav_pos[:, :, None, 2]
         d2 = dx * dx + dy * dy + dz * dz
         e, n, h = np.nonzero(d2 <= radius * radius)
-        return Pairs(e * N + n, e * H + h)
+        return Pairs(e * N + n, e * H + h, radius)
     uavs, humans = [], []
     centres = human_centres(human_pos, height)
     for e in range(E):  # large fleets come one env at a time; the work inside is a tree query
-        got = cKDTree(uav_pos[e]).sparse_distance_matrix(cKDTree(centres[e]), radius, output_type="ndarray")
-        uavs.append(got["i"].astype(np.int64) + e * N)
+        low = np.flatnonzero(np.abs(uav_pos[e, :, 2] - height) <= radius)  # humans are on the ground
+        if len(low) == 0:
+            continue
+        got = cKDTree(uav_pos[e, low]).sparse_distance_matrix(
+            cKDTree(centres[e]), radius, output_type="ndarray"
+        )
+        uavs.append(low[got["i"]] + e * N)
         humans.append(got["j"].astype(np.int64) + e * H)
-    return Pairs(np.concatenate(uavs), np.concatenate(humans))
+    if not uavs:
+        empty = np.zeros(0, dtype=np.int64)
+        return Pairs(empty, empty, radius)
+    return Pairs(np.concatenate(uavs), np.concatenate(humans), radius)
 
 
 def fear_terms(

@@ -52,20 +52,24 @@ def human_distance2(
 ) -> np.ndarray:
     """(E, N, 7): squared distance from each action's target centre to the nearest human's
     predicted centre (position + velocity·Δt at height h̄); inf beyond ``radius`` (values beyond
-    it may also be reported). ``pairs`` may supply candidate pairs covering every human within
-    ``radius + cell`` of a predicted position, e.g. ``HumanContext.pairs`` of the same state."""
+    it may also be reported). ``pairs`` may supply candidate pairs of the same state, e.g.
+    ``HumanContext.pairs``; they are used only if their radius covers ``radius`` + a cell + half a
+    cell diagonal + the farthest a human moves in a step, and found afresh otherwise."""
     E, N, _ = cells.shape
     out = np.full((E * N, NUM_ACTIONS), np.inf)
     if human_pos.shape[1] and radius > 0:
         centres = world.cell_centre(cells)
         predicted = human_pos + human_vel * params.dt
-        if pairs is None:
+        # given pairs were found around today's humans and the UAVs' (maybe off-centre) positions:
+        # they must reach tomorrow's humans from any target cell centre
+        drift = float(np.sqrt(np.max(np.sum(human_vel**2, axis=-1), initial=0.0))) * params.dt
+        if pairs is None or pairs.radius < radius + world.cell * (1 + np.sqrt(3) / 2) + drift:
             pairs = human_pairs(centres, predicted, radius + world.cell, params.human_height)
         if len(pairs.uav):
             hc = human_centres(predicted.reshape(-1, 2)[pairs.human], params.human_height)
             gap = hc - centres.reshape(-1, 3)[pairs.uav]
             near = dot3(gap, gap) <= (radius + world.cell) ** 2  # only these can reach a target
-            pairs = Pairs(pairs.uav[near], pairs.human[near])
+            pairs = Pairs(pairs.uav[near], pairs.human[near], radius + world.cell)
             hc = hc[near]
             delta = hc[:, None, :] - (centres.reshape(-1, 3)[pairs.uav][:, None, :] + ACTIONS * world.cell)
             d2 = np.sum(delta * delta, axis=-1)  # (P, 7)
@@ -88,13 +92,15 @@ def shield(
     human_vel: np.ndarray,
     params: Params = DEFAULT_PARAMS,
     human_d2: np.ndarray | None = None,
+    pairs: Pairs | None = None,
 ) -> ShieldResult:
     """Turn preferences into safe leases.
 
     cells: (E, N, 3) current cell of each UAV, inside the world; preferences: (E, N, 7) scores
     (higher = preferred; actions ranked below hover are only taken when the UAV is pushed);
     priority: (E, N), higher goes first; human_pos, human_vel: (E, H, 2); human_d2: optionally
-    ``human_distance2(..., radius=params.human_clearance)`` if the caller has it already.
+    ``human_distance2(..., radius=params.human_clearance)`` if the caller has it already, or
+    pairs: candidate UAV–human pairs for it, e.g. ``Observation.humans.pairs`` of the same state.
     """
     E, N, _ = cells.shape
     M = E * N
@@ -105,7 +111,7 @@ def shield(
     cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action
     static_ok = ~world.blocked[world.static(cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)]
     if human_d2 is None:
-        human_d2 = human_distance2(world, cells, human_pos, human_vel, params.human_clearance, params)
+        human_d2 = human_distance2(world, cells, human_pos, human_vel, params.human_clearance, params, pairs)
     clear = human_d2.reshape(M, NUM_ACTIONS) >= params.human_clearance**2
     occupant = world.occupants(own.reshape(E, N), cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)
     feasible = static_ok & clear & (occupant < 0)
