@@ -229,8 +229,8 @@ class WorldBatch:
         self._dest_count = counts
         self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._dest_keys = np.concatenate([w.destination_keys for w in self.worlds])
-        #: scratch occupancy grid (slot per batch key, −1 where empty), reset after each use
-        self.occupancy = np.full(E * self.npad, -1, dtype=np.int32)
+        #: scratch occupancy grid (slot within its env per batch key, int16 max where empty)
+        self.occupancy = np.full(E * self.npad, np.iinfo(np.int16).max, dtype=np.int16)
         #: scratch flags of cells claimed in the shield's current round, reset after each use
         self.claimed = np.zeros(E * self.npad, dtype=bool)
 
@@ -266,13 +266,23 @@ class WorldBatch:
         own: (E, N) batch key of each UAV's cell; query: (E, ...) batch keys of the same envs.
         Where two UAVs share a cell the lower slot is reported. Uses a scratch grid, left clean.
         """
-        flat_own = own.reshape(-1)
-        slots = np.arange(len(flat_own) - 1, -1, -1)
+        E, N = own.shape
+        if N >= 2**15:  # local slots do not fit the compact scratch grid
+            flat_own = own.reshape(-1)
+            found = np.full(query.shape, -1, dtype=np.int64)
+            order = np.argsort(flat_own, kind="stable")
+            pos = np.minimum(np.searchsorted(flat_own[order], query), len(order) - 1)
+            return np.where(flat_own[order][pos] == query, order[pos], found)
+        empty = np.iinfo(np.int16).max
         try:
-            self.occupancy[flat_own[::-1]] = slots  # reversed, so the lowest slot is written last
-            return self.occupancy[query].astype(np.int64)
+            # ufunc.at is unbuffered: where UAVs share a cell, the lowest slot stays, whatever
+            # order numpy writes in
+            np.minimum.at(self.occupancy, own.reshape(-1), np.tile(np.arange(N, dtype=np.int16), E))
+            found = self.occupancy[query].astype(np.int64)
         finally:
-            self.occupancy[flat_own] = -1
+            self.occupancy[own] = empty
+        env = (np.arange(E) * N).reshape((-1,) + (1,) * (query.ndim - 1))
+        return np.where(found < empty, found + env, -1)
 
     def sample_destinations(self, rng: np.random.Generator, env: np.ndarray) -> np.ndarray:
         """One destination cell index (K, 3) per entry of env (K,), uniform over eligible cells."""

@@ -148,3 +148,26 @@ def test_head_on_in_a_one_cell_corridor_both_get_through():
                 arrived_at[u] = t
     assert None not in arrived_at, f"deadlock: arrivals {arrived_at}, final cells {cells[0].tolist()}"
     assert max(arrived_at) < 60, arrived_at
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    n=st.integers(1, 120),
+    h=st.integers(1, 40),
+    seed=st.integers(0, 2**31 - 1),
+    radius=st.sampled_from([0.5, 5.0]),
+)
+def test_reusing_the_observations_human_pairs_changes_nothing(n, h, seed, radius):
+    from dataclasses import replace
+
+    from airspace.fear import human_context
+
+    params = replace(DEFAULT_PARAMS, fear_radius=radius)  # 0.5: too small to reuse, so refound
+    world = paper_world(seed, params=params)
+    cells, prefs, priority, hp, hv = random_fleet(world, n, h, seed)
+    batch = WorldBatch.of(world)
+    pairs = human_context(world.cell_centre(cells), np.zeros(cells.shape), hp, hv, 1.0, params).pairs
+    fresh = shield(batch, cells, prefs, priority, hp, hv, params)
+    reused = shield(batch, cells, prefs, priority, hp, hv, params, pairs=pairs)
+    np.testing.assert_array_equal(fresh.actions, reused.actions)
+    check_safe(world, cells, reused, hp, hv, params)
