@@ -182,6 +182,9 @@ def observe(
 ) -> Observation:
     """Build every UAV's observation at once.
 
+    Features of the discrete model (σ, the building potential differences, the static mask) use
+    the cell that contains each UAV's position; ρ and F use the positions themselves.
+
     positions, velocities, destinations: (E, N, 3); human_pos, human_vel: (E, H, 2);
     fleet_size: K, the training fleet size (id = slot mod K, κ = K − 1).
     """
