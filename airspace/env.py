@@ -13,6 +13,7 @@ from .humans import draw_velocities, step_humans
 from .observation import Observation, get_spec, global_state, observe
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .reward import TeamReward, collision_penalty, progression, team_reward
+from .scenario import Scenario
 from .shield import Conflicts, human_distance2, lease_cells, shared_cells, shield
 from .world import World, WorldBatch
 
@@ -96,6 +97,7 @@ class VectorEnv:
         self.obs_size = self.spec.size
         self.state_size = 6 + self.num_uavs * self.obs_size
         self._pool: list[World] = []
+        self._start: dict | None = None  # a scenario's initial state, when reset from one
         self.rng = np.random.default_rng()
         self.t = 0
 
@@ -126,18 +128,58 @@ class VectorEnv:
             self._pool = [self._make_world(int(s)) for s in seeds]
 
     # --- episodes ---------------------------------------------------------------------------
-    def reset(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Start new episodes in every env → obs (E, N, D), state (E, S), action masks (E, N, 7)."""
-        if seed is not None or not self._pool:
+    def reset(
+        self, seed: int | None = None, scenario: Scenario | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start new episodes in every env → obs (E, N, D), state (E, S), action masks (E, N, 7).
+
+        With a scenario, every env starts from its world, UAVs and humans (later episodes too);
+        the seed then only drives human motion and new destinations.
+        """
+        if scenario is not None:
+            self._start = self._scenario_start(scenario)
+            self.rng = np.random.default_rng(scenario.seed if seed is None else seed)
+        elif seed is not None or not self._pool:
+            self._start = None
             self.rng = np.random.default_rng(seed)
             self._refresh_pool()
         self._start_episodes()
         return self._obs.obs, global_state(self.world, self._obs.obs), self._obs.action_mask
 
+    def _scenario_start(self, scenario: Scenario) -> dict:
+        if len(scenario.uavs) != self.num_uavs:
+            raise ValueError(
+                f"the scenario has {len(scenario.uavs)} UAVs but the env was built for {self.num_uavs}"
+            )
+        world = scenario.to_world(self.params)
+        if not self.config.buildings:
+            world = World(world.p_min, world.p_max, world.cell, None, world.origin, params=self.params)
+        self._pool = [world]
+        self.num_humans = len(scenario.humans) if self.config.humans else 0
+        humans = scenario.humans[: self.num_humans]
+        return {
+            "cells": world.cell_index(np.array([u.position for u in scenario.uavs])),
+            "dest": world.cell_index(np.array([u.destination for u in scenario.uavs])),
+            "velocity": np.array([u.velocity or (0.0, 0.0, 0.0) for u in scenario.uavs], dtype=float),
+            "human_pos": np.array([h.position for h in humans], dtype=float).reshape(-1, 2),
+            "human_vel": np.array([h.velocity for h in humans], dtype=float).reshape(-1, 2),
+        }
+
     def _start_episodes(self) -> None:
         E, N, H = self.num_envs, self.num_uavs, self.num_humans
         picks = self.rng.integers(0, len(self._pool), size=E)
         self.world = WorldBatch([self._pool[i] for i in picks])
+        self.mission_age = np.zeros((E, N), dtype=np.int64)
+        self.t = 0
+        if self._start is not None:
+            start = self._start
+            self.cells = np.broadcast_to(start["cells"], (E, N, 3)).copy()
+            self.dest_cells = np.broadcast_to(start["dest"], (E, N, 3)).copy()
+            self.velocity = np.broadcast_to(start["velocity"], (E, N, 3)).copy()
+            self.human_pos = np.broadcast_to(start["human_pos"], (E, H, 2)).copy()
+            self.human_vel = np.broadcast_to(start["human_vel"], (E, H, 2)).copy()
+            self._obs = self._observe()
+            return
         starts = np.stack(
             [self.world.worlds[e].sample_cells(self.rng, N, destinations=False) for e in range(E)]
         )
@@ -146,11 +188,9 @@ class VectorEnv:
         self.dest_cells = self._new_destinations(
             np.ones((E, N), dtype=bool), starts, np.zeros((E, N, 3), int)
         )
-        self.mission_age = np.zeros((E, N), dtype=np.int64)
         lo, hi = self.world.p_min[:2], self.world.p_max[:2]
         self.human_pos = self.rng.uniform(lo, hi, size=(E, H, 2))
         self.human_vel = draw_velocities(self.rng, (E, H))
-        self.t = 0
         self._obs = self._observe()
 
     def _new_destinations(self, which: np.ndarray, cells: np.ndarray, dest: np.ndarray) -> np.ndarray:

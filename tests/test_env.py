@@ -138,3 +138,21 @@ def test_city_layout_runs():
     assert obs.shape == (1, 200, 37)
     for r in rollout(env, 5):
         assert r.executed.total().sum() == 0
+
+
+def test_reset_from_a_scenario_starts_every_env_there():
+    from airspace.scenario import paper_scenario
+
+    scenario = paper_scenario(10, seed=4)
+    env = VectorEnv(EnvConfig(num_envs=3, num_uavs=10))
+    env.reset(seed=1, scenario=scenario)
+    want = np.array([u.position for u in scenario.uavs])
+    for e in range(3):
+        np.testing.assert_allclose(env.positions[e], want)
+        np.testing.assert_allclose(env.destinations[e], [u.destination for u in scenario.uavs])
+        np.testing.assert_allclose(env.human_pos[e], [h.position for h in scenario.humans])
+    np.testing.assert_array_equal(env.world.worlds[0].buildings, scenario.to_world().buildings)
+    for r in rollout(env, 10):
+        assert r.executed.total().sum() == 0
+    with pytest.raises(ValueError, match="UAVs"):
+        VectorEnv(EnvConfig(num_envs=1, num_uavs=5)).reset(scenario=scenario)
