@@ -163,7 +163,8 @@ def fear(
 ) -> np.ndarray:
     """P^f_u of Eq. 2 for every UAV: uav_pos, uav_vel (E, N, 3); humans (E, H, 2) → (E, N)."""
     E, N, _ = uav_pos.shape
-    pairs = human_pairs(uav_pos, human_pos, params.fear_radius, params.human_height)
+    # a little slack: whether d ≤ r̄ is decided by fear_terms alone, as for the fear features
+    pairs = human_pairs(uav_pos, human_pos, params.fear_radius * (1 + 1e-9) + 1e-9, params.human_height)
     hc = human_centres(human_pos.reshape(-1, 2)[pairs.human], params.human_height)
     hv = human_centres(human_vel.reshape(-1, 2)[pairs.human], 0.0)
     terms = fear_terms(uav_pos.reshape(-1, 3)[pairs.uav], uav_vel.reshape(-1, 3)[pairs.uav], hc, hv, params)
