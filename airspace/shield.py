@@ -257,12 +257,12 @@ def shared_cells(world: WorldBatch, cells: np.ndarray, moving: np.ndarray) -> np
     Multiplied by cell³ this is Σ_{u'≠u} I(c_u, c_u') of Eq. 1 for cell-aligned leases.
     """
     use = np.stack([np.ones_like(moving), moving], axis=-1)
-    per = np.zeros(cells.shape[:2], dtype=np.int64)
     flat = cells[use]
-    if np.all(world.occupants(flat[None], flat[None])[0] == np.arange(len(flat))):
-        return per  # no cell is covered twice (the usual case with the shield on)
+    cover = world.cover  # scratch counts, cleared again below
     per = np.zeros(cells.shape, dtype=np.int64)
-    ordered = np.sort(flat)
-    covering = np.searchsorted(ordered, flat, "right") - np.searchsorted(ordered, flat, "left")
-    per[use] = covering - 1
+    try:
+        np.add.at(cover, flat, 1)
+        per[use] = cover[flat] - 1
+    finally:
+        cover[flat] = 0
     return per.sum(axis=-1)

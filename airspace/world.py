@@ -233,6 +233,8 @@ class WorldBatch:
         self.occupancy = np.full(E * self.npad, np.iinfo(np.int16).max, dtype=np.int16)
         #: scratch flags of cells claimed in the shield's current round, reset after each use
         self.claimed = np.zeros(E * self.npad, dtype=bool)
+        #: scratch count of leases covering each cell, reset after each use
+        self.cover = np.zeros(E * self.npad, dtype=np.int32)
 
     @classmethod
     def of(cls, world: World, copies: int = 1) -> WorldBatch:
