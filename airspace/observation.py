@@ -61,7 +61,11 @@ class Observation:
 
 def static_action_mask(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
     """(E, N) cell keys → (E, N, 7): the action's target cell is in the world and not blocked."""
-    ok = ~world.blocked[world.static(keys)[..., None] + world.action_offsets]
+    return _static_mask(world, world.static(keys)[..., None] + world.action_offsets)
+
+
+def _static_mask(world: WorldBatch, targets: np.ndarray) -> np.ndarray:
+    ok = ~world.blocked[targets]
     ok[..., 0] = True
     return ok
 
@@ -151,7 +155,7 @@ def neighbour_velocity(
         found = np.where(hit, j, found)
         lam = np.where(hit, step, lam)
     along = velocities @ ACTIONS[1:].T.astype(np.float64)  # (E, N, 6): v·e for each direction
-    other = along.reshape(E * N, 6)[np.maximum(found, 0), np.arange(6)]
+    other = along.reshape(-1)[np.maximum(found, 0) * 6 + np.arange(6)]
     closing = along - other  # (v_i − v_j)·e, positive when they approach
     return np.where(found >= 0, 0.5 + params.epsilon * np.sign(closing) / np.maximum(lam, 1), 0.0)
 
@@ -162,11 +166,12 @@ def building_potential_differences(world: WorldBatch, keys: np.ndarray) -> np.nd
     φ(p) = Σ_b max(0, 1/(1+d(p, b)) − 1/(1+R)), SPEC.md's APF with a cutoff R = ``apf_radius``
     (see Params). A move out of the world gets 0 (the static mask already rules it out).
     """
-    target = keys[..., None] + world.action_offsets  # (E, N, 7), index 0 = here
-    target = world.static(target)
-    inside = ~world.outside[target]
-    pot = world.potential[np.where(inside, target, target[..., :1])]
-    return np.where(inside[..., 1:], pot[..., 1:] - pot[..., :1], 0.0)
+    return _potential_differences(world, world.static(keys)[..., None] + world.action_offsets)
+
+
+def _potential_differences(world: WorldBatch, targets: np.ndarray) -> np.ndarray:
+    pot = world.potential[targets]  # (E, N, 7), index 0 = here; 0 outside the world
+    return np.where(world.outside[targets[..., 1:]], 0.0, pot[..., 1:] - pot[..., :1])
 
 
 def observe(
@@ -203,7 +208,8 @@ def observe(
     rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
     sigma = neighbour_velocity(world, keys, velocities, params)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)
-    mask = static_action_mask(world, keys)
+    targets = world.static(keys)[..., None] + world.action_offsets  # (E, N, 7) static keys
+    mask = _static_mask(world, targets)
     obs = np.empty((E, N, spec_.size), dtype=np.float32)
     obs[..., 0] = np.arange(N) % fleet_size
     obs[..., 1:4] = norm_pos
@@ -213,7 +219,7 @@ def observe(
     obs[..., 11:17] = sigma
     obs[..., 17:24] = humans.fear_features
     if spec_.name == "pharos-v1":
-        obs[..., 24:30] = building_potential_differences(world, keys)
+        obs[..., 24:30] = _potential_differences(world, targets)
         obs[..., 30:37] = mask
     return Observation(obs, mask, humans, cells, keys)
 
