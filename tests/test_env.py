@@ -85,12 +85,13 @@ def test_arrival_gives_a_new_destination_and_bonus():
     env.dest_cells = env.cells + np.array([1, 0, 0]) if env.cells[0, 0, 0] < 29 else env.cells - [1, 0, 0]
     action = 1 if env.dest_cells[0, 0, 0] > env.cells[0, 0, 0] else 2
     env._obs = env._observe()
-    old = env.dest_cells.copy()
     r = env.step(np.array([[action]]))
     assert r.arrivals[0, 0]
     assert r.reward.arrival[0] == pytest.approx(env.params.alpha_l)
     assert r.reward.progress[0] == pytest.approx(1.0)
-    assert not np.array_equal(env.dest_cells, old) or True  # a new draw may coincide by chance
+    assert not np.array_equal(env.dest_cells[0, 0], env.cells[0, 0]), "a new destination is never here"
+    world = env.world.worlds[0]
+    assert np.isin(world.key(env.dest_cells[0]), world.destination_keys).all()
     assert env.mission_age[0, 0] == 0
 
 
