@@ -106,6 +106,8 @@ def shield(
     M = E * N
     idx = np.arange(M)
     prefs = preferences.reshape(M, NUM_ACTIONS)
+    if np.isnan(prefs).any():  # a broken policy output may not pick anything; it is just unwanted
+        prefs = np.where(np.isnan(prefs), -np.inf, prefs)
     top = np.argmax(prefs, axis=1)  # first maximum, as preference_order breaks ties
     own = world.keys(cells).reshape(M)
     cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action

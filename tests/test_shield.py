@@ -171,3 +171,13 @@ def test_reusing_the_observations_human_pairs_changes_nothing(n, h, seed, radius
     reused = shield(batch, cells, prefs, priority, hp, hv, params, pairs=pairs)
     np.testing.assert_array_equal(fresh.actions, reused.actions)
     check_safe(world, cells, reused, hp, hv, params)
+
+
+def test_nan_preferences_still_give_safe_leases():
+    world = paper_world(11)
+    cells, prefs, priority, hp, hv = random_fleet(world, 200, 20, 11)
+    prefs[0, ::3] = np.nan
+    prefs[0, 1::3, 2] = np.nan
+    result = shield(WorldBatch.of(world), cells, prefs, priority, hp, hv)
+    check_safe(world, cells, result, hp, hv)
+    assert np.all(result.actions[0, ::3] == 0), "a UAV with no usable preference holds"
