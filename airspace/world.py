@@ -30,7 +30,8 @@ class GeoOrigin:
 class World:
     """One static airspace: bounds, cell size, buildings and the grids derived from them.
 
-    buildings: (B, 2, 3) array of ``[min, max]`` corners, ENU metres.
+    buildings: (B, 2, 3) array of ``[min, max]`` corners, ENU metres. Cuboids whose ids agree up
+    to a ``#`` (``"way/7#0"``, ``"way/7#1"``) are parts of one building.
     """
 
     def __init__(
@@ -96,44 +97,62 @@ class World:
         inner = tuple(slice(pad, pad + n) for n in self.shape)
         outside = np.ones(self.padded_shape, dtype=bool)
         outside[inner] = False
-        blocked = np.zeros(self.shape, dtype=bool)
+        full = outside.copy()  # blocked: buildings and everything outside the world
+        hits = np.zeros(self.padded_shape, dtype=np.int16)  # buildings within μ/2 of the centre
+        potential = np.zeros(self.padded_shape)
+        blocked, hits_in, potential_in = full[inner], hits[inner], potential[inner]  # views
         reach = max(p.mu / 2, p.destination_clearance)
-        near = np.full(self.shape, np.inf)  # centre → nearest building, where closer than reach
-        hits = np.zeros(self.shape, dtype=np.int32)  # buildings within μ/2 of the centre
-        potential = np.zeros(self.shape)
+        near = np.full(self.shape, np.inf, dtype=np.float32)  # centre → nearest building, if < reach
         eps = 1e-9
-        for lo, hi in self.buildings:
-            box, d = self._near(lo, hi, p.apf_radius)
+        # a building may be several cuboids (an imported L-shape, ids "way/7#0", "way/7#1"): its
+        # distance is the nearest of them, and it counts once in the potential field and in A_{u,b}
+        groups: dict[str, list[int]] = {}
+        for i, name in enumerate(self.building_ids):
+            groups.setdefault(name.split("#", 1)[0], []).append(i)
+        for members in groups.values():
+            for lo, hi in self.buildings[members]:
+                # cells whose cube meets the building with positive volume
+                i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
+                i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
+                if np.all(i1 > i0):
+                    blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
+            box, d = self._near_group(members, p.apf_radius)
             if box is not None:
-                potential[box] += np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + p.apf_radius), 0.0)
-            # cells whose cube meets the building with positive volume
-            i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
-            i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
-            if np.all(i1 > i0):
-                blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
-            box, d = self._near(lo, hi, reach)
-            if box is None:
-                continue
-            near[box] = np.minimum(near[box], d)
-            hits[box] += d <= p.mu / 2
+                potential_in[box] += np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + p.apf_radius), 0.0)
+            box, d = self._near_group(members, reach)
+            if box is not None:
+                near[box] = np.minimum(near[box], d)
+                hits_in[box] += d <= p.mu / 2
         self.outside = outside.reshape(-1)
-        full = outside.copy()
-        full[inner] = blocked
         #: a lease may not cover these cells (buildings and everything outside the world)
         self.blocked = full.reshape(-1)
-        padded_hits = np.zeros(self.padded_shape, dtype=np.int32)
-        padded_hits[inner] = hits
         #: Σ_b A_{u,b} of Eq. 1 for a UAV at each cell centre
-        self.centre_collisions = padded_hits.reshape(-1)
+        self.centre_collisions = hits.reshape(-1)
         dest = np.zeros(self.padded_shape, dtype=bool)
         dest[inner] = (near >= p.destination_clearance) & ~blocked
-        self.free_keys = np.flatnonzero(~self.blocked)
-        self.destination_keys = np.flatnonzero(dest)
-        padded_potential = np.zeros(self.padded_shape)
-        padded_potential[inner] = potential
+        key_type = np.int32 if self.npad < 2**31 else np.int64
+        self.free_keys = np.flatnonzero(~self.blocked).astype(key_type)
+        self.destination_keys = np.flatnonzero(dest).astype(key_type)
         #: building potential field at each cell centre (see ``apf_radius`` in Params)
-        self.potential = padded_potential.reshape(-1)
+        self.potential = potential.reshape(-1)
         self.potential32 = self.potential.astype(np.float32)  # what observations are made of
+
+    def _near_group(self, members: list[int], reach: float):
+        """Like ``_near`` for a building made of several cuboids: distance to the nearest one."""
+        if len(members) == 1:
+            lo, hi = self.buildings[members[0]]
+            return self._near(lo, hi, reach)
+        parts = [(self._near(lo, hi, reach), lo, hi) for lo, hi in self.buildings[members]]
+        parts = [(box, d) for (box, d), _, _ in parts if box is not None]
+        if not parts:
+            return None, None
+        j0 = np.min([[s.start for s in box] for box, _ in parts], axis=0)
+        j1 = np.max([[s.stop for s in box] for box, _ in parts], axis=0)
+        d_min = np.full(j1 - j0, np.inf)
+        for box, d in parts:
+            sub = tuple(slice(s.start - j0[a], s.stop - j0[a]) for a, s in enumerate(box))
+            d_min[sub] = np.minimum(d_min[sub], d)
+        return tuple(slice(j0[a], j1[a]) for a in range(3)), d_min
 
     def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float):
         """The grid slice of cell centres within ``reach`` of a building, and their distances."""

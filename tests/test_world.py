@@ -83,3 +83,25 @@ def test_city_generator_is_seeded_and_leaves_streets_free():
     # street centre lines (x in [0, 5) of each block) are free at every height
     street = np.array([[2, y, z] for y in range(120) for z in range(40)])
     assert not w1.blocked[w1.key(street)].any()
+
+
+def test_a_building_of_several_cuboids_counts_once():
+    # an L-shape as two cuboids of one building, and the same two as separate buildings
+    parts = [[[2, 2, 0], [5, 3, 4]], [[2, 3, 0], [3, 6, 4]]]
+    one = World((0, 0, 0), (10, 10, 6), 1.0, parts, building_ids=["way/1#0", "way/1#1"])
+    two = World((0, 0, 0), (10, 10, 6), 1.0, parts, building_ids=["a", "b"])
+    np.testing.assert_array_equal(one.blocked, two.blocked)
+    keys = one.key(all_cells(one))
+    assert one.potential[keys].max() < two.potential[keys].max()
+    # the potential of the L equals that of one building at the distance to its nearest part
+    from airspace.geometry import point_cuboid_distance
+
+    c = one.cell_centre(all_cells(one))
+    d = np.minimum(
+        point_cuboid_distance(c, *np.array(parts[0])), point_cuboid_distance(c, *np.array(parts[1]))
+    )
+    r = one.params.apf_radius
+    np.testing.assert_allclose(
+        one.potential[keys], np.maximum(1 / (1 + d) - 1 / (1 + r), 0), atol=1e-12
+    )
+    assert one.centre_collisions.max() == 1
