@@ -160,8 +160,12 @@ class World:
         j1 = np.clip(np.ceil((hi + reach - self.p_min) / self.cell + 0.5).astype(int), 0, self.shape)
         if np.any(j1 <= j0):
             return None, None
-        axes = [self.p_min[a] + (np.arange(j0[a], j1[a]) + 0.5) * self.cell for a in range(3)]
-        d = point_cuboid_distance(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1), lo, hi)
+        # the distance to a box is separable: per-axis gaps, then one broadcast sum (no meshgrid)
+        gap2 = []
+        for a in range(3):
+            c = self.p_min[a] + (np.arange(j0[a], j1[a]) + 0.5) * self.cell
+            gap2.append(np.maximum(np.maximum(lo[a] - c, c - hi[a]), 0.0) ** 2)
+        d = np.sqrt(gap2[0][:, None, None] + gap2[1][None, :, None] + gap2[2][None, None, :])
         return tuple(slice(j0[a], j1[a]) for a in range(3)), d
 
     # --- cells ------------------------------------------------------------------------------
