@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 from rich.console import Console
@@ -11,7 +12,11 @@ from rich.table import Table
 
 from .env import EnvConfig, VectorEnv
 from .observation import observe
+from .osm import load_map
 from .shield import shield
+
+#: The shipped real map (see maps/README.md).
+HELSINKI_BLOCK = Path(__file__).resolve().parent.parent / "maps" / "helsinki-block.json"
 
 
 def env_throughput(envs: int, uavs: int, steps: int, seed: int) -> dict[str, float]:
@@ -117,6 +122,11 @@ def run_core_benchmark(envs: int, uavs: int, steps: int, ticks: int, seed: int) 
             ticks,
             seed,
         )
+    with console.status(f"decision path: 200 UAVs + 200 humans, Helsinki block map, {ticks} ticks"):
+        world = load_map(HELSINKI_BLOCK)
+        real = decision_path(
+            EnvConfig(num_envs=1, num_uavs=200, num_humans=200, world=world, fleet_size=10), ticks, seed
+        )
     table = Table(title="Pharos core benchmark")
     for col in ("what", "setting", "result"):
         table.add_column(col)
@@ -136,5 +146,10 @@ def run_core_benchmark(envs: int, uavs: int, steps: int, ticks: int, seed: int) 
         "1,000 UAVs, 1,000 humans, 300×300×60 m city (K = 10)",
         f"median {large['median_ms']:.3f} ms, p99 {large['p99_ms']:.3f} ms",
     )
+    table.add_row(
+        "observe + shield",
+        "200 UAVs, 200 humans, Helsinki block (OpenStreetMap, 155×135×34 m)",
+        f"median {real['median_ms']:.3f} ms, p99 {real['p99_ms']:.3f} ms",
+    )
     console.print(table)
-    return {"env": thr, "decision_30": small, "decision_1000": large}
+    return {"env": thr, "decision_30": small, "decision_1000": large, "decision_helsinki": real}
