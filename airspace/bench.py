@@ -40,7 +40,8 @@ def env_throughput(envs: int, uavs: int, steps: int, seed: int) -> dict[str, flo
 
 
 def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
-    """Observe + shield for one fleet, as the service's tick runs them (no network).
+    """Observe + shield for one fleet, as the service's tick runs them (no network, no policy:
+    a stand-in for the policy's probabilities is made outside the timed part).
 
     The fleet flies greedily towards its destinations between ticks so the timings see a
     realistic, changing airspace.
@@ -51,6 +52,9 @@ def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
     times = []
     conflicts = 0
     for _ in range(ticks + 5):
+        # stand-in for the policy's probabilities (not timed): towards the goal, ties broken
+        prefs = env.preferences_from_actions(np.zeros(env.cells.shape[:2], dtype=np.int64))
+        prefs += rng.random(prefs.shape) * 1e-3
         start = time.perf_counter()
         o = observe(
             env.spec.name,
@@ -63,8 +67,6 @@ def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
             env.fleet_size,
             env.params,
         )
-        prefs = env.preferences_from_actions(np.zeros(env.cells.shape[:2], dtype=np.int64))
-        prefs += rng.random(prefs.shape) * 1e-3  # the policy's probabilities would break ties
         result = shield(
             env.world,
             env.cells,

@@ -213,6 +213,9 @@ class World:
         return self.key_to_index(rng.choice(pool, size=n, replace=False))
 
 
+_EMPTY = np.iinfo(np.int16).max  # an empty cell of the occupancy scratch grid
+
+
 class WorldBatch:
     """E worlds with identical bounds and cell size, stacked for batch-first computation.
 
@@ -253,7 +256,7 @@ class WorldBatch:
         self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._dest_keys = np.concatenate([w.destination_keys for w in self.worlds])
         #: scratch occupancy grid (slot within its env per batch key, int16 max where empty)
-        self.occupancy = np.full(E * self.npad, np.iinfo(np.int16).max, dtype=np.int16)
+        self.occupancy = np.full(E * self.npad, _EMPTY, dtype=np.int16)
         #: scratch flags of cells claimed in the shield's current round, reset after each use
         self.claimed = np.zeros(E * self.npad, dtype=bool)
         #: scratch count of leases covering each cell, reset after each use
@@ -298,11 +301,11 @@ class WorldBatch:
             order = np.argsort(flat_own, kind="stable")
             pos = np.minimum(np.searchsorted(flat_own[order], query), len(order) - 1)
             return np.where(flat_own[order][pos] == query, order[pos], found)
-        empty = np.iinfo(np.int16).max
+        empty = _EMPTY
         try:
             # ufunc.at is unbuffered: where UAVs share a cell, the lowest slot stays, whatever
             # order numpy writes in
-            np.minimum.at(self.occupancy, own.reshape(-1), np.tile(np.arange(N, dtype=np.int16), E))
+            np.minimum.at(self.occupancy, own.reshape(-1), (np.arange(E * N) % N).astype(np.int16))
             found = self.occupancy[query].astype(np.int64)
         finally:
             self.occupancy[own] = empty
