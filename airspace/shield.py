@@ -263,7 +263,7 @@ def shared_cells(world: WorldBatch, cells: np.ndarray, moving: np.ndarray) -> np
     cover = world.cover  # scratch counts, cleared again below
     per = np.zeros(cells.shape, dtype=np.int64)
     try:
-        np.add.at(cover, flat, 1)
+        np.add.at(cover, flat, np.ones(len(flat), dtype=cover.dtype))  # same dtype: the fast path
         per[use] = cover[flat] - 1
     finally:
         cover[flat] = 0
