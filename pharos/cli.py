@@ -31,5 +31,9 @@ def bench_core(
     run_core_benchmark(envs=envs, uavs=uavs, steps=steps, ticks=ticks, seed=seed)
 
 
+from policy_export.cli import register as register_training  # noqa: E402  (torch loads lazily)
+
+register_training(app, bench)  # train, export, experiments; bench train
+
 if __name__ == "__main__":
     app()
