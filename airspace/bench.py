@@ -75,7 +75,7 @@ def decision_path(config: EnvConfig, ticks: int, seed: int) -> dict[str, float]:
             env.human_pos,
             env.human_vel,
             env.params,
-            pairs=o.humans.pairs,
+            observation=o,
         )
         times.append(time.perf_counter() - start)
         assert o.obs.shape[1] == env.num_uavs

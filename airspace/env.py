@@ -280,7 +280,15 @@ class VectorEnv:
         proposed = Conflicts((shared > 0).sum(-1), building.sum(-1), outside.sum(-1), near_human.sum(-1))
         if self.config.shield:
             executed_actions = shield(
-                world, self.cells, prefs, self.mission_age, self.human_pos, self.human_vel, params, human_d2
+                world,
+                self.cells,
+                prefs,
+                self.mission_age,
+                self.human_pos,
+                self.human_vel,
+                params,
+                human_d2,
+                observation=self._obs,
             ).actions
         else:  # the world box is physical; everything else is only penalised
             executed_actions = np.where(outside, HOVER, proposed_actions)

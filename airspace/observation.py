@@ -57,6 +57,8 @@ class Observation:
     """(E, N, 3) cell index of each UAV."""
     keys: np.ndarray
     """(E, N) batch key of each UAV's cell."""
+    occupants: np.ndarray
+    """(E, N, 7) slot of the UAV in each action's target cell (−1 if none), for the shield."""
 
 
 def static_action_mask(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
@@ -136,21 +138,24 @@ def _repulsion_tree(p: np.ndarray, k: int, floor: float) -> np.ndarray:
 
 
 def neighbour_velocity(
-    world: WorldBatch, keys: np.ndarray, velocities: np.ndarray, params: Params
+    world: WorldBatch,
+    keys: np.ndarray,
+    velocities: np.ndarray,
+    params: Params,
+    occupant: np.ndarray | None = None,
 ) -> np.ndarray:
     """σ_i^e of Eq. 7 for the six directions in action order: (E, N) cell keys → (E, N, 6).
 
     At the first λ ∈ 1..Λ with a UAV j in cell p_i + λe: 0.5 + ε·sign((v_i − v_j)·e)/λ, else 0.
-    UAVs must lie inside the world.
+    UAVs must lie inside the world. ``occupant`` may give ``occupants_along(world, keys, Λ)``.
     """
     E, N = keys.shape
-    offsets = world.action_offsets[1:]
+    if occupant is None:
+        occupant = occupants_along(world, keys, params.lookahead)
     found = np.full((E, N, 6), -1, dtype=np.int64)  # nearest UAV in each direction
     lam = np.zeros((E, N, 6))
-    steps = np.arange(1, params.lookahead + 1)
-    occupant = world.occupants(keys, keys[..., None, None] + steps[:, None] * offsets)  # (E, N, Λ, 6)
-    for step in steps[::-1]:  # farthest first, so nearer hits overwrite
-        j = occupant[:, :, step - 1]
+    for step in range(params.lookahead, 0, -1):  # farthest first, so nearer hits overwrite
+        j = occupant[:, :, step - 1, 1:]
         hit = j >= 0
         found = np.where(hit, j, found)
         lam = np.where(hit, step, lam)
@@ -158,6 +163,15 @@ def neighbour_velocity(
     other = along.reshape(-1)[np.maximum(found, 0) * 6 + np.arange(6)]
     closing = along - other  # (v_i − v_j)·e, positive when they approach
     return np.where(found >= 0, 0.5 + params.epsilon * np.sign(closing) / np.maximum(lam, 1), 0.0)
+
+
+def occupants_along(world: WorldBatch, keys: np.ndarray, lookahead: int) -> np.ndarray:
+    """(E, N, Λ, 7): slot of the UAV in the cell λ steps along each action (−1 if none).
+
+    Action 0 (hover) is the UAV's own cell; λ = 1 are the cells the shield's moves target.
+    """
+    steps = np.arange(1, lookahead + 1)
+    return world.occupants(keys, keys[..., None, None] + steps[:, None] * world.action_offsets)
 
 
 def building_potential_differences(world: WorldBatch, keys: np.ndarray) -> np.ndarray:
@@ -206,7 +220,8 @@ def observe(
     gap = np.abs(offset)
     manhattan = (gap[..., 0] + gap[..., 1] + gap[..., 2]) / extent.sum()
     rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
-    sigma = neighbour_velocity(world, keys, velocities, params)
+    occupant = occupants_along(world, keys, params.lookahead)
+    sigma = neighbour_velocity(world, keys, velocities, params, occupant)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)
     targets = world.static(keys)[..., None] + world.action_offsets  # (E, N, 7) static keys
     mask = _static_mask(world, targets)
@@ -221,7 +236,7 @@ def observe(
     if spec_.name == "pharos-v1":
         obs[..., 24:30] = _potential_differences(world, targets)
         obs[..., 30:37] = mask
-    return Observation(obs, mask, humans, cells, keys)
+    return Observation(obs, mask, humans, cells, keys, occupant[:, :, 0])
 
 
 def global_state(world: WorldBatch, obs: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ the pusher's priority, so a lower-priority UAV backs out of a corridor instead o
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from .fear import Pairs, human_centres, human_pairs
 from .geometry import dot3, exclusive_space
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .world import WorldBatch
+
+if TYPE_CHECKING:
+    from .observation import Observation
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,7 @@ def shield(
     params: Params = DEFAULT_PARAMS,
     human_d2: np.ndarray | None = None,
     pairs: Pairs | None = None,
+    observation: Observation | None = None,
 ) -> ShieldResult:
     """Turn preferences into safe leases.
 
@@ -101,6 +106,8 @@ def shield(
     priority: (E, N), higher goes first; human_pos, human_vel: (E, H, 2); human_d2: optionally
     ``human_distance2(..., radius=params.human_clearance)`` if the caller has it already, or
     pairs: candidate UAV–human pairs for it, e.g. ``Observation.humans.pairs`` of the same state.
+    observation: the ``observe`` result of this same state, whose occupancy, static mask and
+    human pairs are then reused (ignored if its cells differ from ``cells``).
     """
     E, N, _ = cells.shape
     M = E * N
@@ -111,11 +118,16 @@ def shield(
     top = np.argmax(prefs, axis=1)  # first maximum, as preference_order breaks ties
     own = world.keys(cells).reshape(M)
     cand = own[:, None] + world.action_offsets  # (M, 7) target cell of each action
-    static_ok = ~world.blocked[world.static(cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)]
+    if observation is not None and np.array_equal(observation.keys.reshape(-1), own):
+        static_ok = observation.action_mask.reshape(M, NUM_ACTIONS)  # hover's entry is unused
+        occupant = observation.occupants.reshape(M, NUM_ACTIONS)
+        pairs = observation.humans.pairs if pairs is None else pairs
+    else:
+        static_ok = ~world.blocked[world.static(cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)]
+        occupant = world.occupants(own.reshape(E, N), cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)
     if human_d2 is None:
         human_d2 = human_distance2(world, cells, human_pos, human_vel, params.human_clearance, params, pairs)
     clear = human_d2.reshape(M, NUM_ACTIONS) >= params.human_clearance**2
-    occupant = world.occupants(own.reshape(E, N), cand.reshape(E, N, NUM_ACTIONS)).reshape(M, NUM_ACTIONS)
     feasible = static_ok & clear & (occupant < 0)
     feasible[:, HOVER] = True
 

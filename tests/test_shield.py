@@ -181,3 +181,25 @@ def test_nan_preferences_still_give_safe_leases():
     result = shield(WorldBatch.of(world), cells, prefs, priority, hp, hv)
     check_safe(world, cells, result, hp, hv)
     assert np.all(result.actions[0, ::3] == 0), "a UAV with no usable preference holds"
+
+
+@settings(max_examples=20, deadline=None)
+@given(n=st.integers(1, 150), h=st.integers(0, 30), seed=st.integers(0, 2**31 - 1))
+def test_reusing_the_observation_changes_nothing(n, h, seed):
+    from airspace.observation import observe
+
+    world = paper_world(seed)
+    cells, prefs, priority, hp, hv = random_fleet(world, n, h, seed)
+    batch = WorldBatch.of(world)
+    pos = world.cell_centre(cells)
+    o = observe("pharos-v1", batch, pos, np.zeros_like(pos), pos, hp, hv, 10)
+    fresh = shield(batch, cells, prefs, priority, hp, hv)
+    reused = shield(batch, cells, prefs, priority, hp, hv, observation=o)
+    np.testing.assert_array_equal(fresh.actions, reused.actions)
+    np.testing.assert_array_equal(fresh.pushed, reused.pushed)
+    # an observation of another state is not used
+    other = observe("pharos-v1", batch, np.roll(pos, 1, axis=1), np.zeros_like(pos), pos, hp, hv, 10)
+    if n > 1 and not np.array_equal(np.roll(cells, 1, axis=1), cells):
+        np.testing.assert_array_equal(
+            shield(batch, cells, prefs, priority, hp, hv, observation=other).actions, fresh.actions
+        )
