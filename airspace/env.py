@@ -208,11 +208,33 @@ class VectorEnv:
     @property
     def positions(self) -> np.ndarray:
         """(E, N, 3) UAV centres (cell centres)."""
-        return self.world.cell_centre(self.cells)
+        return self._positions
 
     @property
     def destinations(self) -> np.ndarray:
-        return self.world.cell_centre(self.dest_cells)
+        """(E, N, 3) destination cell centres."""
+        return self._destinations
+
+    # cell indices are the state; their centres are kept alongside, refreshed on every assignment
+    @property
+    def cells(self) -> np.ndarray:
+        """(E, N, 3) cell index of each UAV."""
+        return self._cells
+
+    @cells.setter
+    def cells(self, value: np.ndarray) -> None:
+        self._cells = value
+        self._positions = self.world.cell_centre(value)
+
+    @property
+    def dest_cells(self) -> np.ndarray:
+        """(E, N, 3) cell index of each UAV's destination."""
+        return self._dest_cells
+
+    @dest_cells.setter
+    def dest_cells(self, value: np.ndarray) -> None:
+        self._dest_cells = value
+        self._destinations = self.world.cell_centre(value)
 
     def _observe(self, positions: np.ndarray | None = None) -> Observation:
         return observe(
@@ -294,7 +316,7 @@ class VectorEnv:
             executed_actions = np.where(outside, HOVER, proposed_actions)
         shared, building, outside = self._lease_stats(keys, executed_actions)
 
-        previous = world.cell_centre(self.cells)
+        previous = self.positions
         lease_min, lease_max = exclusive_space(previous, executed_actions, cell)
         move = ACTIONS[executed_actions]
         self.cells = self.cells + move
