@@ -19,8 +19,12 @@ from .shield import shield
 HELSINKI_BLOCK = Path(__file__).resolve().parent.parent / "maps" / "helsinki-block.json"
 
 
-def env_throughput(envs: int, uavs: int, steps: int, seed: int) -> dict[str, float]:
-    """Agent-steps/s of VectorEnv in the paper setting (humans, buildings and shield on)."""
+def env_throughput(envs: int, uavs: int, steps: int, seed: int, blocks: int = 5) -> dict[str, float]:
+    """Agent-steps/s of VectorEnv in the paper setting (humans, buildings and shield on).
+
+    ``steps`` are timed in ``blocks`` equal blocks (episode resets included where they fall):
+    the best block is what the code can do, the median what a shared machine gave this time.
+    """
     env = VectorEnv(EnvConfig(num_envs=envs, num_uavs=uavs, obs_spec="pharos-v1"))
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -28,13 +32,18 @@ def env_throughput(envs: int, uavs: int, steps: int, seed: int) -> dict[str, flo
     for i in range(10):  # warm-up: caches, first allocations
         env.step(actions[i % 16])
     conflicts = 0
-    start = time.perf_counter()
-    for i in range(steps):
-        conflicts += int(env.step(actions[i % 16]).executed.total().sum())
-    elapsed = time.perf_counter() - start
+    per_block = max(1, steps // blocks)
+    times = []
+    for _ in range(blocks):
+        start = time.perf_counter()
+        for i in range(per_block):
+            conflicts += int(env.step(actions[i % 16]).executed.total().sum())
+        times.append((time.perf_counter() - start) / per_block)
+    best, median = min(times), float(np.median(times))
     return {
-        "agent_steps_per_s": envs * uavs * steps / elapsed,
-        "step_ms": 1e3 * elapsed / steps,
+        "agent_steps_per_s": envs * uavs / best,
+        "agent_steps_per_s_median": envs * uavs / median,
+        "step_ms": 1e3 * best,
         "executed_conflicts": conflicts,
     }
 
@@ -135,7 +144,8 @@ def run_core_benchmark(envs: int, uavs: int, steps: int, ticks: int, seed: int) 
     table.add_row(
         "environment throughput",
         f"paper 30×30×10 m, 10 buildings, 10 humans, shield on, E×N = {envs}×{uavs}",
-        f"{thr['agent_steps_per_s']:,.0f} agent-steps/s ({thr['step_ms']:.2f} ms/step, "
+        f"{thr['agent_steps_per_s']:,.0f} agent-steps/s best block, "
+        f"{thr['agent_steps_per_s_median']:,.0f} median ({thr['step_ms']:.2f} ms/step, "
         f"{thr['executed_conflicts']} executed conflicts)",
     )
     table.add_row(
