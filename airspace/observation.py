@@ -223,8 +223,12 @@ def observe(
     occupant = occupants_along(world, keys, params.lookahead)
     sigma = neighbour_velocity(world, keys, velocities, params, occupant)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)
-    targets = world.static(keys)[..., None] + world.action_offsets  # (E, N, 7) static keys
-    mask = _static_mask(world, targets)
+    static = world.static(keys)
+    if world.move_mask is not None:  # small worlds: one precomputed row per cell
+        mask = world.move_mask[static]
+    else:
+        targets = static[..., None] + world.action_offsets  # (E, N, 7) static keys
+        mask = _static_mask(world, targets)
     obs = np.empty((E, N, spec_.size), dtype=np.float32)
     obs[..., 0] = np.arange(N) % fleet_size
     obs[..., 1:4] = norm_pos
@@ -234,7 +238,10 @@ def observe(
     obs[..., 11:17] = sigma
     obs[..., 17:24] = humans.fear_features
     if spec_.name == "pharos-v1":
-        obs[..., 24:30] = _potential_differences(world, targets)
+        if world.move_potential is not None:
+            obs[..., 24:30] = world.move_potential[static]
+        else:
+            obs[..., 24:30] = _potential_differences(world, targets)
         obs[..., 30:37] = mask
     return Observation(obs, mask, humans, cells, keys, occupant[:, :, 0])
 

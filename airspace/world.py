@@ -136,6 +136,16 @@ class World:
         #: building potential field at each cell centre (see ``apf_radius`` in Params)
         self.potential = potential.reshape(-1)
         self.potential32 = self.potential.astype(np.float32)  # what observations are made of
+        self.move_mask = self.move_potential = None
+        if self.npad <= PRECOMPUTED_MOVES_LIMIT:
+            # per cell, what observations ask of its 7 action targets, as one row each: one
+            # cache-friendly gather per UAV instead of seven scattered ones (same float32 values)
+            k = np.arange(self.npad)
+            targets = np.clip(k[:, None] + self.action_offsets, 0, self.npad - 1)
+            self.move_mask = ~self.blocked[targets]
+            self.move_mask[:, 0] = True
+            pot = self.potential32[targets]
+            self.move_potential = np.where(self.outside[targets[:, 1:]], 0.0, pot[:, 1:] - pot[:, :1])
 
     def _near_group(self, members: list[int], reach: float):
         """Like ``_near`` for a building made of several cuboids: distance to the nearest one."""
@@ -214,6 +224,8 @@ class World:
 
 
 _EMPTY = np.iinfo(np.int16).max  # an empty cell of the occupancy scratch grid
+#: Worlds with at most this many (padded) cells keep per-cell rows of move features.
+PRECOMPUTED_MOVES_LIMIT = 1_000_000
 
 
 class WorldBatch:
@@ -251,6 +263,9 @@ class WorldBatch:
         self.outside = np.concatenate([w.outside for w in distinct])
         self.centre_collisions = np.concatenate([w.centre_collisions for w in distinct])
         self.potential = np.concatenate([w.potential32 for w in distinct])
+        rows = all(w.move_mask is not None for w in distinct)
+        self.move_mask = np.concatenate([w.move_mask for w in distinct]) if rows else None
+        self.move_potential = np.concatenate([w.move_potential for w in distinct]) if rows else None
         counts = np.array([len(w.destination_keys) for w in self.worlds])
         self._dest_count = counts
         self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 import airspace.fear as fear_mod
 import airspace.observation as obs_mod
+import airspace.world as world_mod
 from airspace import entropy, geometry, reward, shield
 from airspace.env import EnvConfig, VectorEnv
 from airspace.params import ACTIONS, Params
@@ -249,11 +250,13 @@ def ref_world(scene, e) -> ref.RefWorld:
 
 @pytest.fixture
 def paths(request):
-    """Force the dense or the k-d tree pair searches."""
+    """Force the dense or the k-d tree pair searches (and, with them, precomputed per-cell move
+    rows or per-target gathers for the static features)."""
     dense = request.param == "dense"
     with (
         mock.patch.object(fear_mod, "DENSE_PAIR_LIMIT", 10**9 if dense else 0),
         mock.patch.object(obs_mod, "DENSE_NEIGHBOUR_LIMIT", 10**9 if dense else 0),
+        mock.patch.object(world_mod, "PRECOMPUTED_MOVES_LIMIT", 10**9 if dense else 0),
     ):
         yield request.param
 
