@@ -1,0 +1,80 @@
+"""``pharos evaluate``: one scenario × one controller, or ``pharos evaluate paper`` for Table 2.
+
+Hooked into the ``pharos`` console script as ``app.add_typer(evaluate_app, name="evaluate")``;
+also runnable alone as ``python -m evaluation.cli ...``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+evaluate_app = typer.Typer(
+    help="Evaluate controllers on scenarios: trajectory.jsonl + metrics.json; `paper` for Table 2.",
+    invoke_without_command=True,
+)
+
+
+@evaluate_app.callback()
+def evaluate(
+    ctx: typer.Context,
+    scenario: Annotated[Path | None, typer.Option(help="a pharos.scenario/1 file")] = None,
+    controller: Annotated[str, typer.Option(help="pharos, astar, ipopt, greedy or hover")] = "pharos",
+    model: Annotated[Path | None, typer.Option(help="ONNX model (pharos) [default: the shipped one]")] = None,
+    steps: Annotated[int | None, typer.Option(help="steps to simulate [default: the scenario's]")] = None,
+    seed: Annotated[int | None, typer.Option(help="simulation seed [default: the scenario's]")] = None,
+    out: Annotated[Path | None, typer.Option(help="DIR for trajectory.jsonl and metrics.json")] = None,
+) -> None:
+    """Run one scenario with one controller and print its metrics."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if scenario is None or out is None:
+        raise typer.BadParameter("--scenario and --out are required (or use `pharos evaluate paper`)")
+    from rich.progress import Progress
+
+    from airspace.scenario import ScenarioError, load_scenario
+
+    from .controllers import make_controller
+    from .runner import run
+
+    try:
+        sc = load_scenario(scenario)
+    except (ScenarioError, OSError) as e:
+        raise typer.BadParameter(str(e), param_hint="--scenario") from None
+    try:
+        spec = make_controller(controller, model)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--controller") from None
+    total = sc.steps if steps is None else steps
+    with Progress(transient=True) as bar:
+        task = bar.add_task(f"{controller} on {scenario.name}", total=total)
+        result = run(sc, spec, steps, seed, out, str(scenario), progress=lambda t: bar.advance(task))
+    typer.echo(json.dumps(result.metrics, indent=2))
+    typer.echo(f"wrote {out / 'trajectory.jsonl'} and {out / 'metrics.json'}", err=True)
+
+
+@evaluate_app.command("paper")
+def paper(
+    out: Annotated[Path, typer.Option(help="DIR for table.md, table.csv, runs.json and the plots")],
+    seeds: Annotated[int, typer.Option(help="scenario seeds per fleet size")] = 3,
+    fleets: Annotated[str, typer.Option(help="fleet sizes")] = "10,20,30",
+    controllers: Annotated[str, typer.Option(help="controllers to compare")] = "",
+    model: Annotated[Path | None, typer.Option(help="ONNX model for pharos")] = None,
+    steps: Annotated[int, typer.Option(help="steps per episode")] = 200,
+) -> None:
+    """The paper's setting (30×30×10 m, 10 buildings, 10 humans; 10/20/30 UAVs) with every
+    controller → a table in the shape of Table 2, as Markdown and CSV, and the plots."""
+    from .paper import run_paper
+
+    names = [c for c in controllers.split(",") if c] or None
+    table = run_paper(
+        out, [int(n) for n in fleets.split(",")], seeds, names, model=model, steps=steps, echo=typer.echo
+    )
+    typer.echo(table)
+
+
+if __name__ == "__main__":
+    evaluate_app()

@@ -1,0 +1,122 @@
+"""The controllers an evaluation compares. Each maps the env's state to (E, N, 7) preferences;
+the env turns them into leases with the same bookkeeping for all, shielded only for Pharos.
+
+Pharos and the greedy and hover references are ``policy_export.evaluate``'s own decision
+functions; A-star (prioritised planning) and Ipopt (one NLP per step) are the paper's baselines.
+"""
+
+from __future__ import annotations
+
+import heapq
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from airspace import HOVER, VectorEnv
+from policy_export.evaluate import Controller, greedy, hover_all, policy_controller
+
+DEFAULT_MODEL = "models/pharos-mappo.onnx"
+
+
+@dataclass
+class ControllerSpec:
+    """A named controller and how the env must be built for it."""
+
+    name: str
+    control: Controller
+    shielded: bool
+    """Pass its preferences through the shield (Pharos) or execute them as they are (baselines)."""
+    obs_spec: str = "pharos-v1"
+    fleet_size: int | None = None
+    """K of the observation; None: the scenario's fleet size."""
+    model: str | None = None
+
+
+def astar_controller(node_budget: int = 2000) -> Controller:
+    """Prioritised planning, replanned every step (the paper's A-star baseline).
+
+    UAVs plan in slot order on the 6-connected grid with the Manhattan heuristic; a UAV planned
+    earlier reserves both cells of its lease (here and its next cell), and those cells are blocked
+    for the UAVs after it. Each search expands at most ``node_budget`` cells; when it runs out
+    the UAV heads for the expanded cell nearest its destination. The first move of the path is
+    the action.
+    """
+
+    def control(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
+        actions = np.zeros((env.num_envs, env.num_uavs), dtype=np.int64)
+        for e in range(env.num_envs):
+            world = env.world.worlds[e]
+            reserved: set[int] = set()
+            keys = world.key(env.cells[e])
+            goals = world.key(env.dest_cells[e])
+            for u in range(env.num_uavs):
+                a = _first_move(world, int(keys[u]), int(goals[u]), reserved, node_budget)
+                actions[e, u] = a
+                reserved.add(int(keys[u]))
+                reserved.add(int(keys[u] + world.action_offsets[a]))
+        return env.preferences_from_actions(actions)
+
+    return control
+
+
+def _first_move(world, start: int, goal: int, reserved: set[int], budget: int) -> int:
+    """A* over padded-grid keys from start to goal → the first action of the path (hover if none)."""
+    if start == goal:
+        return HOVER
+    blocked, offsets = world.blocked, [int(o) for o in world.action_offsets[1:]]
+    s0, s1, _ = (int(s) for s in world.strides)
+
+    def h(k: int) -> int:
+        dx = k // s0 - goal // s0
+        dy = (k // s1) % world.padded_shape[1] - (goal // s1) % world.padded_shape[1]
+        dz = k % s1 - goal % s1
+        return abs(dx) + abs(dy) + abs(dz)
+
+    first = {start: HOVER}
+    g = {start: 0}
+    frontier = [(h(start), 0, start)]
+    best, best_h = start, h(start)
+    expanded = 0
+    while frontier and expanded < budget:
+        _, cost, k = heapq.heappop(frontier)
+        if cost > g[k]:
+            continue
+        if k == goal:
+            return first[k]
+        expanded += 1
+        hk = h(k)
+        if hk < best_h:
+            best, best_h = k, hk
+        for a, off in enumerate(offsets, start=1):
+            n = k + off
+            if blocked[n] or n in reserved or g.get(n, 1 << 30) <= cost + 1:
+                continue
+            g[n] = cost + 1
+            first[n] = a if k == start else first[k]
+            heapq.heappush(frontier, (cost + 1 + h(n), cost + 1, n))
+    return first[best]
+
+
+def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> ControllerSpec:
+    """``pharos`` (ONNX model + shield), ``astar``, ``greedy`` or ``hover``."""
+    if name == "pharos":
+        from policy_export.runtime import load_policy
+
+        path = str(model or DEFAULT_MODEL)
+        policy = load_policy(path)
+        return ControllerSpec(
+            name, policy_controller(policy), True, policy.spec, policy.fleet_size, model=path
+        )
+    builders: dict[str, Callable[[], Controller]] = {
+        "greedy": lambda: greedy,
+        "hover": lambda: hover_all,
+        "astar": astar_controller,
+    }
+    if name not in builders:
+        raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+    return ControllerSpec(name, builders[name](), False)
+
+
+CONTROLLERS: tuple[str, ...] = ("pharos", "astar", "greedy", "hover")

@@ -1,0 +1,194 @@
+"""The paper's headline evaluation (SPEC.md, Table 2): every controller on the paper's scenarios,
+a table in Table 2's shape (plus reward, collisions, arrivals, time per step) and the plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from airspace.scenario import paper_scenario
+from policy_export.evaluate import EVAL_SEEDS
+
+from .controllers import CONTROLLERS, make_controller
+from .runner import run
+
+#: SPEC.md, the paper's Table 2: (method, metric) → value at 10, 20, 30 UAVs
+PAPER_TABLE: dict[tuple[str, str], tuple[float, float, float]] = {
+    ("ipopt", "hf"): (0.1720, 0.3953, 0.3131),
+    ("ipopt", "spatial_entropy"): (29.5083, 54.3881, 81.9306),
+    ("astar", "hf"): (1.0436, 1.9870, 2.6175),
+    ("astar", "spatial_entropy"): (48.9936, 93.8634, 134.0800),
+    ("pharos", "hf"): (0.4228, 0.9273, 1.4304),
+    ("pharos", "spatial_entropy"): (49.7410, 95.9659, 137.1851),
+}
+PAPER_REWARD_10 = {"pharos": 67.92, "ipopt": 42.30}
+PAPER_FLEETS = (10, 20, 30)
+
+#: table rows: key in the aggregated metrics → label
+ROWS: tuple[tuple[str, str], ...] = (
+    ("hf", "h.f."),
+    ("spatial_entropy", "s.e."),
+    ("spatial_entropy_normalised", "s.e. (normalised)"),
+    ("reward", "reward/step"),
+    ("executed", "executed conflicts"),
+    ("proposed", "proposed conflicts"),
+    ("arrivals", "arrivals"),
+    ("step_ms", "time/step ms (median)"),
+    ("step_p99_ms", "time/step ms (p99)"),
+)
+NAMES = {"pharos": "Pharos", "astar": "A-star", "ipopt": "Ipopt", "greedy": "greedy", "hover": "hover"}
+
+
+def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Means over a fleet size's episodes (conflicts and arrivals: totals per episode)."""
+
+    def mean(f: Callable[[dict[str, Any]], float]) -> float:
+        return float(np.mean([f(m) for m in runs]))
+
+    return {
+        "hf": mean(lambda m: m["hf"]),
+        "spatial_entropy": mean(lambda m: m["spatial_entropy"]),
+        "spatial_entropy_normalised": mean(lambda m: m["spatial_entropy_normalised"]),
+        "reward": mean(lambda m: m["reward_per_step"]["total"]),
+        "executed": mean(lambda m: m["executed"]["total"]),
+        "proposed": mean(lambda m: m["proposed"]["total"]),
+        "arrivals": mean(lambda m: m["arrivals"]),
+        "step_ms": mean(lambda m: m["step_ms"]["median"]),
+        "step_p99_ms": mean(lambda m: m["step_ms"]["p99"]),
+        "episodes": len(runs),
+    }
+
+
+def _paper_value(method: str, key: str, n: int) -> float | None:
+    if n not in PAPER_FLEETS:
+        return None
+    if key == "reward" and n == 10:
+        return PAPER_REWARD_10.get(method)
+    row = PAPER_TABLE.get((method, key))
+    return None if row is None else row[PAPER_FLEETS.index(n)]
+
+
+def table_rows(summary: dict[str, dict[int, dict[str, float]]]) -> list[dict[str, Any]]:
+    """Long form: one row per (method, metric, fleet size) with the paper's value where it has one."""
+    rows = []
+    for method, by_n in summary.items():
+        for key, label in ROWS:
+            for n, s in by_n.items():
+                rows.append(
+                    {
+                        "method": NAMES.get(method, method),
+                        "metric": label,
+                        "uavs": n,
+                        "value": s[key],
+                        "paper": _paper_value(method, key, n),
+                    }
+                )
+    return rows
+
+
+def markdown_table(summary: dict[str, dict[int, dict[str, float]]]) -> str:
+    """Table 2's shape: method | metric | one column per fleet size; "ours (paper …)" where the
+    paper reports a value."""
+    fleets = sorted({n for by_n in summary.values() for n in by_n})
+    lines = [
+        "| method | metric | " + " | ".join(str(n) for n in fleets) + " |",
+        "|---|---|" + "---|" * len(fleets),
+    ]
+    for method, by_n in summary.items():
+        for key, label in ROWS:
+            cells = []
+            for n in fleets:
+                value = by_n[n][key]
+                text = f"{value:.4f}" if key in ("hf", "spatial_entropy") else f"{value:.2f}"
+                paper = _paper_value(method, key, n)
+                cells.append(text if paper is None else f"{text} ({paper:g})")
+            lines.append(f"| {NAMES.get(method, method)} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot(out: Path, summary: dict, series: dict[str, dict[int, np.ndarray]]) -> None:
+    """reward.png: team reward over the steps (mean over seeds), one panel per fleet size (the
+    paper's Fig. 5 compares Pharos with Ipopt); fear_entropy.png: h.f. and s.e. bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fleets = sorted({n for by_n in series.values() for n in by_n})
+    fig, axes = plt.subplots(1, len(fleets), figsize=(5 * len(fleets), 3.6), squeeze=False)
+    for ax, n in zip(axes[0], fleets, strict=True):
+        for method, by_n in series.items():
+            ax.plot(by_n[n], label=NAMES.get(method, method), lw=1.8 if method == "pharos" else 1.0)
+        ax.set_title(f"{n} UAVs")
+        ax.set_xlabel("step")
+        ax.set_ylabel("team reward")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "reward.png", dpi=120)
+    plt.close(fig)
+
+    methods = list(summary)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    width = 0.8 / len(methods)
+    x = np.arange(len(fleets))
+    for ax, key, label in ((axes[0], "hf", "h.f. (paper units)"), (axes[1], "spatial_entropy", "s.e.")):
+        for i, method in enumerate(methods):
+            ax.bar(x + i * width, [summary[method][n][key] for n in fleets], width, label=NAMES[method])
+        ax.set_xticks(x + width * (len(methods) - 1) / 2, [f"{n} UAVs" for n in fleets])
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(out / "fear_entropy.png", dpi=120)
+    plt.close(fig)
+
+
+def run_paper(
+    out: str | os.PathLike[str],
+    fleets: Sequence[int] = PAPER_FLEETS,
+    seeds: int = 3,
+    controllers: Sequence[str] | None = None,
+    model: str | os.PathLike[str] | None = None,
+    steps: int = 200,
+    echo: Callable[[str], None] = print,
+) -> str:
+    """Every controller × fleet size × held-out scenario seed → out/{table.md, table.csv,
+    runs.json, reward.png, fear_entropy.png}; returns the Markdown table."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(controllers or CONTROLLERS)
+    specs = {name: make_controller(name, model) for name in names}
+    runs: list[dict[str, Any]] = []
+    summary: dict[str, dict[int, dict[str, float]]] = {}
+    series: dict[str, dict[int, np.ndarray]] = {}
+    for name, spec in specs.items():
+        summary[name], series[name] = {}, {}
+        for n in fleets:
+            results = []
+            for seed in EVAL_SEEDS[:seeds]:
+                r = run(paper_scenario(n, seed), spec, steps, scenario_name=f"paper_scenario({n}, {seed})")
+                results.append(r)
+                runs.append(r.metrics)
+            summary[name][n] = summarise([r.metrics for r in results])
+            series[name][n] = np.mean([r.reward for r in results], axis=0)
+            s = summary[name][n]
+            echo(
+                f"{name:7s} {n:3d} UAVs: h.f. {s['hf']:.4f} s.e. {s['spatial_entropy']:.2f} "
+                f"reward {s['reward']:.2f} executed {s['executed']:.1f} {s['step_ms']:.2f} ms/step"
+            )
+    table = markdown_table(summary)
+    (out / "table.md").write_text(table + "\n", encoding="utf-8")
+    with (out / "table.csv").open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, ["method", "metric", "uavs", "value", "paper"])
+        writer.writeheader()
+        writer.writerows(table_rows(summary))
+    (out / "runs.json").write_text(json.dumps(runs, indent=1) + "\n", encoding="utf-8")
+    plot(out, summary, series)
+    return table

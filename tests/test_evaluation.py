@@ -1,0 +1,192 @@
+"""Evaluation: trajectory round-trip, valid leases for every controller, metrics of a hand-computed
+case, A-star planning, and the CLI with tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from airspace import ACTIONS
+from airspace.generate import paper_world
+from airspace.scenario import Scenario, generate_scenario, save_scenario
+from evaluation.cli import evaluate_app
+from evaluation.controllers import CONTROLLERS, ControllerSpec, make_controller
+from evaluation.runner import run
+from evaluation.trajectory import (
+    HumanState,
+    Step,
+    TrajectoryError,
+    TrajectoryWriter,
+    UavState,
+    read_trajectory,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny() -> Scenario:
+    return generate_scenario(paper_world(3, num_buildings=3, size=(10, 10, 5)), 4, 3, seed=5, steps=15)
+
+
+def test_trajectory_round_trips(tmp_path):
+    steps = [
+        Step(
+            t=t,
+            uavs=[
+                UavState(
+                    "a",
+                    [0.5, 0.5, 0.5],
+                    [0.0, 0.0, 0.0],
+                    [3.5, 0.5, 0.5],
+                    1,
+                    {"min": [0.0, 0.0, 0.0], "max": [2.0, 1.0, 1.0]},
+                ),
+            ],
+            humans=[HumanState("h", [1.25, 2.0], [0.5, -1.0])],
+            arrivals=["a"] if t else [],
+            step_ms=0.125,
+        )
+        for t in range(3)
+    ]
+    path = tmp_path / "t.jsonl"
+    with TrajectoryWriter(path, scenario="s.json", controller="pharos", model="m.onnx") as w:
+        for s in steps:
+            w.write(s)
+    header, back = read_trajectory(path)
+    assert (header.format, header.scenario, header.controller, header.model) == (
+        "pharos.trajectory/1",
+        "s.json",
+        "pharos",
+        "m.onnx",
+    )
+    assert back == steps
+    assert json.loads(path.read_text().splitlines()[0]) == {
+        "format": "pharos.trajectory/1",
+        "scenario": "s.json",
+        "controller": "pharos",
+        "model": "m.onnx",
+    }
+
+
+def test_trajectory_errors_name_the_line(tmp_path):
+    path = tmp_path / "bad.jsonl"
+    path.write_text('{"format": "pharos.trajectory/1", "scenario": "", "controller": "x"}\n{"t": 0}\n')
+    with pytest.raises(TrajectoryError, match=":2:"):
+        read_trajectory(path)
+    path.write_text('{"format": "other"}\n')
+    with pytest.raises(TrajectoryError, match="expected 'pharos.trajectory/1'"):
+        read_trajectory(path)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_every_controller_yields_valid_leases(tiny, tmp_path, name):
+    result = run(tiny, make_controller(name), out=tmp_path, scenario_name="tiny")
+    header, steps = read_trajectory(tmp_path / "trajectory.jsonl")
+    assert header.controller == name and len(steps) == tiny.steps
+    lo, hi = np.array(tiny.world.min), np.array(tiny.world.max)
+    for t, s in enumerate(steps):
+        assert s.t == t and [u.id for u in s.uavs] == [u.id for u in tiny.uavs]
+        for u in s.uavs:
+            p, nxt = np.array(u.position), np.array(u.position) + ACTIONS[u.action]
+            assert u.lease["min"] == (np.minimum(p, nxt) - 0.5).tolist()
+            assert u.lease["max"] == (np.maximum(p, nxt) + 0.5).tolist()
+            assert np.all(np.array(u.lease["min"]) >= lo) and np.all(np.array(u.lease["max"]) <= hi)
+        if t + 1 < len(steps):  # a UAV moves to the far end of its lease
+            for u, v in zip(s.uavs, steps[t + 1].uavs, strict=True):
+                assert v.position == (np.array(u.position) + ACTIONS[u.action]).tolist()
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m == result.metrics and m["executed"]["out_of_world"] == 0
+    if name == "pharos":  # shielded: no executed conflict of any kind
+        assert m["executed"]["total"] == 0 and m["shielded"]
+
+
+def test_metrics_equal_a_hand_computed_three_uav_case():
+    # no buildings; one standing human at (5.5, 0.5); A flies +x towards it, B hovers, C flies -y
+    scenario = Scenario.model_validate(
+        {
+            "format": "pharos.scenario/1",
+            "world": {"min": [0, 0, 0], "max": [8, 8, 4], "cell": 1},
+            "buildings": [],
+            "uavs": [
+                {"id": "A", "position": [0.5, 0.5, 1.5], "destination": [3.5, 0.5, 1.5]},
+                {"id": "B", "position": [0.5, 3.5, 0.5], "destination": [6.5, 6.5, 0.5]},
+                {"id": "C", "position": [7.5, 7.5, 3.5], "destination": [7.5, 4.5, 3.5]},
+            ],
+            "humans": [{"id": "h", "position": [5.5, 0.5], "velocity": [0, 0]}],
+            "steps": 3,
+            "dt": 0.1,
+            "seed": 0,
+        }
+    )
+    scripted = np.array([[1, 0, 4]])  # +x, hover, -y
+
+    def control(obs, mask, env):
+        return env.preferences_from_actions(scripted)
+
+    m = run(scenario, ControllerSpec("script", control, shielded=False)).metrics
+    # P^f for a standing human: (1 − 0)·cos φ/d = (UAV→human)·v̂ / d²
+    fear = [4 / 16.04, 3 / 9.04, 2 / 4.04 + 4 / 23.24]  # A each step; C only at the last (d < 5)
+    reward = [2 - 2.5 * fear[0], 2 - 2.5 * fear[1], 2 + 2 * 3 - 2.5 * fear[2]]
+    assert m["hf"] == pytest.approx(25 * np.mean(fear))
+    assert m["reward_per_step"]["total"] == pytest.approx(np.mean(reward))
+    assert m["reward_per_step"]["fear"] == pytest.approx(-2.5 * np.mean(fear))
+    assert m["reward_per_step"]["arrival"] == pytest.approx(2.0)
+    assert m["reward_per_step"]["collision"] == 0.0
+    assert m["spatial_entropy"] == pytest.approx(2 * math.log(3))
+    assert m["spatial_entropy_normalised"] == pytest.approx(5 / 3 * math.log(3))
+    assert (m["arrivals"], m["progress_m"]) == (2, pytest.approx(6.0))
+    assert m["executed"]["total"] == 0 and m["proposed"]["total"] == 0
+
+
+def test_astar_goes_around_a_wall_and_arrives():
+    scenario = Scenario.model_validate(
+        {
+            "format": "pharos.scenario/1",
+            "world": {"min": [0, 0, 0], "max": [7, 5, 3], "cell": 1},
+            "buildings": [{"id": "wall", "min": [3, 0, 0], "max": [4, 4, 3]}],
+            "uavs": [{"id": "A", "position": [0.5, 0.5, 0.5], "destination": [6.5, 0.5, 0.5]}],
+            "humans": [],
+            "steps": 14,
+            "dt": 0.1,
+            "seed": 0,
+        }
+    )
+    m = run(scenario, make_controller("astar")).metrics
+    # shortest path: up the y axis past the wall's end (y = 4), across, and back: 6 + 2·4 = 14 moves
+    assert m["arrivals"] == 1 and m["executed"]["building"] == 0
+
+
+def test_cli_single_run_and_paper(tiny, tmp_path):
+    path = tmp_path / "tiny.json"
+    save_scenario(tiny, path)
+    r = CliRunner().invoke(
+        evaluate_app,
+        ["--scenario", str(path), "--controller", "greedy", "--steps", "4", "--out", str(tmp_path / "a")],
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["steps"] == 4
+    r = CliRunner().invoke(evaluate_app, ["--scenario", str(path), "--controller", "nope", "--out", "x"])
+    assert r.exit_code != 0 and "unknown controller" in r.output
+    r = CliRunner().invoke(
+        evaluate_app,
+        [
+            "paper",
+            "--out",
+            str(tmp_path / "p"),
+            "--fleets",
+            "3",
+            "--seeds",
+            "1",
+            "--steps",
+            "4",
+            "--controllers",
+            "pharos,greedy",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert "| Pharos | h.f. |" in (tmp_path / "p" / "table.md").read_text()
+    for name in ("table.csv", "runs.json", "reward.png", "fear_entropy.png"):
+        assert (tmp_path / "p" / name).exists()
