@@ -59,7 +59,7 @@ def evaluate(
 @evaluate_app.command("paper")
 def paper(
     out: Annotated[Path, typer.Option(help="DIR for table.md, table.csv, runs.json and the plots")],
-    seeds: Annotated[int, typer.Option(help="scenario seeds per fleet size")] = 3,
+    seeds: Annotated[int, typer.Option(help="held-out scenario seeds per fleet size (at most 5)")] = 5,
     fleets: Annotated[str, typer.Option(help="fleet sizes")] = "10,20,30",
     controllers: Annotated[str, typer.Option(help="controllers to compare")] = "",
     model: Annotated[Path | None, typer.Option(help="ONNX model for pharos")] = None,

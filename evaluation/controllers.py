@@ -99,8 +99,14 @@ def _first_move(world, start: int, goal: int, reserved: set[int], budget: int) -
     return first[best]
 
 
+def _ipopt() -> Controller:
+    from .ipopt import ipopt_controller  # casadi is an optional dependency
+
+    return ipopt_controller()
+
+
 def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> ControllerSpec:
-    """``pharos`` (ONNX model + shield), ``astar``, ``greedy`` or ``hover``."""
+    """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy`` or ``hover``."""
     if name == "pharos":
         from policy_export.runtime import load_policy
 
@@ -113,10 +119,11 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         "greedy": lambda: greedy,
         "hover": lambda: hover_all,
         "astar": astar_controller,
+        "ipopt": _ipopt,
     }
     if name not in builders:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
     return ControllerSpec(name, builders[name](), False)
 
 
-CONTROLLERS: tuple[str, ...] = ("pharos", "astar", "greedy", "hover")
+CONTROLLERS: tuple[str, ...] = ("pharos", "astar", "ipopt", "greedy", "hover")

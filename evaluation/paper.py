@@ -153,7 +153,7 @@ def plot(out: Path, summary: dict, series: dict[str, dict[int, np.ndarray]]) -> 
 def run_paper(
     out: str | os.PathLike[str],
     fleets: Sequence[int] = PAPER_FLEETS,
-    seeds: int = 3,
+    seeds: int = 5,
     controllers: Sequence[str] | None = None,
     model: str | os.PathLike[str] | None = None,
     steps: int = 200,

@@ -83,6 +83,8 @@ def test_trajectory_errors_name_the_line(tmp_path):
 
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_every_controller_yields_valid_leases(tiny, tmp_path, name):
+    if name == "ipopt":
+        pytest.importorskip("casadi")
     result = run(tiny, make_controller(name), out=tmp_path, scenario_name="tiny")
     header, steps = read_trajectory(tmp_path / "trajectory.jsonl")
     assert header.controller == name and len(steps) == tiny.steps
@@ -190,3 +192,12 @@ def test_cli_single_run_and_paper(tiny, tmp_path):
     assert "| Pharos | h.f. |" in (tmp_path / "p" / "table.md").read_text()
     for name in ("table.csv", "runs.json", "reward.png", "fear_entropy.png"):
         assert (tmp_path / "p" / name).exists()
+
+
+def test_ipopt_rounds_to_the_nearest_feasible_action():
+    from evaluation.ipopt import round_moves
+
+    moves = np.array([[0.1, -0.2, 0.3], [0.9, 0.2, 0.0], [0.2, -0.7, 0.6], [0.9, 0.0, 0.0]])
+    mask = np.ones((4, 7), dtype=bool)
+    mask[3, 1] = False  # +x into a wall: the next nearest is hover
+    assert round_moves(moves, mask).tolist() == [0, 1, 4, 0]
