@@ -76,5 +76,23 @@ def paper(
     typer.echo(table)
 
 
+@evaluate_app.command("scale")
+def scale(
+    out: Annotated[Path, typer.Option(help="DIR for scenario.json, CONTROLLER/metrics.json, scale.md")],
+    uavs: Annotated[int, typer.Option(help="UAVs")] = 1000,
+    humans: Annotated[int, typer.Option(help="pedestrians")] = 1000,
+    steps: Annotated[int, typer.Option(help="steps")] = 200,
+    seed: Annotated[int, typer.Option(help="city and scenario seed")] = 7,
+    controllers: Annotated[str, typer.Option(help="controllers to compare")] = "pharos,greedy",
+    model: Annotated[Path | None, typer.Option(help="ONNX model for pharos")] = None,
+    trajectory: Annotated[bool, typer.Option(help="also write each trajectory.jsonl (large)")] = False,
+) -> None:
+    """The scale run: a generated 300 m city with 1,000 UAVs and 1,000 humans."""
+    from .paper import run_scale
+
+    names = [c for c in controllers.split(",") if c]
+    typer.echo(run_scale(out, uavs, humans, steps, seed, names, model, trajectory, echo=typer.echo))
+
+
 if __name__ == "__main__":
     evaluate_app()

@@ -192,3 +192,73 @@ def run_paper(
     (out / "runs.json").write_text(json.dumps(runs, indent=1) + "\n", encoding="utf-8")
     plot(out, summary, series)
     return table
+
+
+def run_scale(
+    out: str | os.PathLike[str],
+    uavs: int = 1000,
+    humans: int = 1000,
+    steps: int = 200,
+    seed: int = 7,
+    controllers: Sequence[str] = ("pharos", "greedy"),
+    model: str | os.PathLike[str] | None = None,
+    trajectory: bool = False,
+    echo: Callable[[str], None] = print,
+) -> str:
+    """A generated 300 m street-grid city (``city_world``) with ``uavs`` UAVs and ``humans``
+    pedestrians → out/scenario.json, out/CONTROLLER/metrics.json (and trajectory.jsonl when
+    asked: about 40 MB per 200 steps of 1,000 UAVs), out/scale.md; returns the Markdown table."""
+    from airspace.generate import city_world
+    from airspace.scenario import generate_scenario, save_scenario
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = generate_scenario(city_world(seed), uavs, humans, seed=seed, steps=steps)
+    save_scenario(scenario, out / "scenario.json")
+    results = {}
+    for name in controllers:
+        target = out / name
+        r = run(
+            scenario,
+            make_controller(name, model),
+            steps,
+            out=target if trajectory else None,
+            scenario_name="scenario.json",
+        )
+        target.mkdir(parents=True, exist_ok=True)
+        (target / "metrics.json").write_text(json.dumps(r.metrics, indent=2) + "\n", encoding="utf-8")
+        results[name] = r.metrics
+        echo(f"{name}: {r.metrics['step_ms']['median']:.2f} ms/step, executed {r.metrics['executed']}")
+    rows = [
+        ("h.f.", lambda m: f"{m['hf']:.4f}"),
+        ("s.e.", lambda m: f"{m['spatial_entropy']:.2f}"),
+        ("s.e. (normalised)", lambda m: f"{m['spatial_entropy_normalised']:.3f}"),
+        ("reward/step", lambda m: f"{m['reward_per_step']['total']:.2f}"),
+        (
+            "executed conflicts (overlap/building/out/human)",
+            lambda m: "/".join(
+                str(m["executed"][k]) for k in ("uav_overlap", "building", "out_of_world", "human")
+            ),
+        ),
+        ("proposed conflicts", lambda m: str(m["proposed"]["total"])),
+        ("arrivals", lambda m: str(m["arrivals"])),
+        ("progress (m)", lambda m: f"{m['progress_m']:.1f}"),
+        (
+            "controller ms/step (median / p99)",
+            lambda m: f"{m['control_ms']['median']:.2f} / {m['control_ms']['p99']:.2f}",
+        ),
+        (
+            "step ms incl. env (median / p99)",
+            lambda m: f"{m['step_ms']['median']:.2f} / {m['step_ms']['p99']:.2f}",
+        ),
+    ]
+    lines = [
+        f"{len(scenario.buildings)} buildings, {uavs} UAVs, {humans} humans, {steps} steps, seed {seed}",
+        "",
+        "| metric | " + " | ".join(NAMES.get(n, n) for n in results) + " |",
+        "|---|" + "---|" * len(results),
+    ]
+    lines += [f"| {label} | " + " | ".join(f(m) for m in results.values()) + " |" for label, f in rows]
+    table = "\n".join(lines)
+    (out / "scale.md").write_text(table + "\n", encoding="utf-8")
+    return table

@@ -201,3 +201,26 @@ def test_ipopt_rounds_to_the_nearest_feasible_action():
     mask = np.ones((4, 7), dtype=bool)
     mask[3, 1] = False  # +x into a wall: the next nearest is hover
     assert round_moves(moves, mask).tolist() == [0, 1, 4, 0]
+
+
+def test_cli_scale_run_writes_the_metrics(tmp_path):
+    args = [
+        "scale",
+        "--out",
+        str(tmp_path),
+        "--uavs",
+        "6",
+        "--humans",
+        "4",
+        "--steps",
+        "3",
+        "--controllers",
+        "pharos,hover",
+        "--trajectory",
+    ]
+    r = CliRunner().invoke(evaluate_app, args)
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "pharos" / "metrics.json").read_text())
+    assert (m["uavs"], m["humans"], m["steps"], m["executed"]["total"]) == (6, 4, 3, 0)
+    _, steps = read_trajectory(tmp_path / "pharos" / "trajectory.jsonl")
+    assert len(steps) == 3 and "| arrivals |" in (tmp_path / "scale.md").read_text()
