@@ -23,9 +23,9 @@ def evaluate(
     ctx: typer.Context,
     scenario: Annotated[Path | None, typer.Option(help="a pharos.scenario/1 file")] = None,
     controller: Annotated[str, typer.Option(help="pharos, astar, ipopt, greedy or hover")] = "pharos",
-    model: Annotated[Path | None, typer.Option(help="ONNX model (pharos) [default: the shipped one]")] = None,
-    steps: Annotated[int | None, typer.Option(help="steps to simulate [default: the scenario's]")] = None,
-    seed: Annotated[int | None, typer.Option(help="simulation seed [default: the scenario's]")] = None,
+    model: Annotated[Path | None, typer.Option(help="ONNX model (pharos) (default: the shipped one)")] = None,
+    steps: Annotated[int | None, typer.Option(help="steps to simulate (default: the scenario's)")] = None,
+    seed: Annotated[int | None, typer.Option(help="simulation seed (default: the scenario's)")] = None,
     out: Annotated[Path | None, typer.Option(help="DIR for trajectory.jsonl and metrics.json")] = None,
 ) -> None:
     """Run one scenario with one controller and print its metrics."""
