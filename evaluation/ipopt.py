@@ -84,20 +84,18 @@ def build_problem(num_uavs: int, num_humans: int, buildings: np.ndarray, cell: f
             nxt - ca.repmat(ca.DM(b_hi).T, N, 1)
         )
         reward -= p.beta_s * ca.sum1(_below(norm(gap) - p.mu / 2))
-    if H:
-        hv = hvel
-        for h in range(H):
-            centre = ca.horzcat(hpos[h, 0] + hv[h, 0] * p.dt, hpos[h, 1] + hv[h, 1] * p.dt, p.human_height)
-            r = ca.repmat(centre, N, 1) - nxt  # UAV → human, (N, 3)
-            d = norm(r, p.distance_floor)
-            reward -= p.beta_s * ca.sum1(_below(d - p.mu / 2))  # A_{u,h}
-            v = x * (cell / p.dt)
-            speed = norm(v, 0.1)
-            a = ca.horzcat(hv[h, 0], hv[h, 1], 0)
-            cos_theta = ca.mtimes(v, a.T) / (speed * ca.sqrt(ca.sumsqr(a) + 1e-6))
-            cos_phi = ca.sum2(v * r) / (speed * d)
-            fear = (1 - cos_theta) * _softplus(cos_phi, 0.05) / d * _below(d - p.fear_radius, 0.1)
-            reward -= p.beta_f * ca.sum1(fear)
+    v = x * (cell / p.dt)
+    speed = norm(v, 0.1)
+    for h in range(H):  # fear (Eq. 2) and A_{u,h}, against the human's predicted centre
+        centre = ca.horzcat(hpos[h, 0] + hvel[h, 0] * p.dt, hpos[h, 1] + hvel[h, 1] * p.dt, p.human_height)
+        r = ca.repmat(centre, N, 1) - nxt  # UAV → human, (N, 3)
+        d = norm(r, p.distance_floor)
+        reward -= p.beta_s * ca.sum1(_below(d - p.mu / 2))
+        a = ca.horzcat(hvel[h, 0], hvel[h, 1], 0)
+        cos_theta = ca.mtimes(v, a.T) / (speed * ca.sqrt(ca.sumsqr(a) + 1e-6))
+        cos_phi = ca.sum2(v * r) / (speed * d)
+        fear = (1 - cos_theta) * _softplus(cos_phi, 0.05) / d * _below(d - p.fear_radius, 0.1)
+        reward -= p.beta_f * ca.sum1(fear)
     nlp = {"x": ca.reshape(x.T, -1, 1), "p": par, "f": -reward}
     options = {
         "ipopt.print_level": 0,
