@@ -35,5 +35,11 @@ from policy_export.cli import register as register_training  # noqa: E402  (torc
 
 register_training(app, bench)  # train, export, experiments; bench train
 
+from evaluation.cli import evaluate_app  # noqa: E402  (heavy imports happen inside the commands)
+
+app.add_typer(
+    evaluate_app, name="evaluate", help="Evaluate controllers: one scenario, `paper` (Table 2), `scale`."
+)
+
 if __name__ == "__main__":
     app()

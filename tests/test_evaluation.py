@@ -83,8 +83,6 @@ def test_trajectory_errors_name_the_line(tmp_path):
 
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_every_controller_yields_valid_leases(tiny, tmp_path, name):
-    if name == "ipopt":
-        pytest.importorskip("casadi")
     result = run(tiny, make_controller(name), out=tmp_path, scenario_name="tiny")
     header, steps = read_trajectory(tmp_path / "trajectory.jsonl")
     assert header.controller == name and len(steps) == tiny.steps
