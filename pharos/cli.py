@@ -31,6 +31,18 @@ def bench_core(
     run_core_benchmark(envs=envs, uavs=uavs, steps=steps, ticks=ticks, seed=seed)
 
 
+@bench.command("decision")
+def bench_decision(
+    model: str = typer.Option("models/pharos-mappo.onnx", help="ONNX policy with its model card"),
+    ticks: int = typer.Option(200, help="ticks to time per fleet size"),
+    seed: int = typer.Option(900001, help="paper scenario seed (held out from training)"),
+) -> None:
+    """The service's decision path with the shipped policy: observe + ONNX + shield, 10/20/30 UAVs."""
+    from evaluation.bench import run_decision_benchmark
+
+    run_decision_benchmark(model, ticks, seed)
+
+
 from policy_export.cli import register as register_training  # noqa: E402  (torch loads lazily)
 
 register_training(app, bench)  # train, export, experiments; bench train
