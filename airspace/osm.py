@@ -38,8 +38,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from .geometry import intersection_volume
-from .scenario import MAX_CELLS, Building, Id, Real, ScenarioError, WorldSpec, _Problems
+from .scenario import MAX_CELLS, Building, Id, Real, ScenarioError, WorldSpec, _check_buildings, _Problems
 from .world import GeoOrigin, World
 
 FORMAT = "pharos.map/1"
@@ -86,26 +85,7 @@ class MapFile(_Model):
         problems = _Problems("MapFile")
         if self.world.origin is None:
             problems.add(("world", "origin"), "missing", "a map needs the WGS84 origin of its frame", None)
-        first: dict[str, int] = {}
-        for i, b in enumerate(self.buildings):
-            if b.id in first:
-                problems.add(
-                    ("buildings", i, "id"),
-                    "duplicate_id",
-                    f"duplicate id {b.id!r} (also buildings.{first[b.id]}.id)",
-                    b.id,
-                )
-            first.setdefault(b.id, i)
-        lo, hi = np.array(self.world.min), np.array(self.world.max)
-        b_min = np.array([b.min for b in self.buildings]).reshape(-1, 3)
-        b_max = np.array([b.max for b in self.buildings]).reshape(-1, 3)
-        for i in np.flatnonzero(intersection_volume(b_min, b_max, lo, hi) <= 0):
-            problems.add(
-                ("buildings", int(i)),
-                "building_outside_world",
-                f"building {self.buildings[i].id!r} lies entirely outside the world box",
-                self.buildings[i].id,
-            )
+        _check_buildings(problems, self.world, self.buildings)
         problems.raise_any()
         return self
 

@@ -62,6 +62,35 @@ def _check_box(problems: _Problems, lo: tuple[float, ...], hi: tuple[float, ...]
     return not bad
 
 
+def _check_unique_ids(problems: _Problems, name: str, items: list) -> None:
+    """Report every repeated ``id`` in the list field ``name``, naming the first use."""
+    first: dict[str, int] = {}
+    for i, item in enumerate(items):
+        if item.id in first:
+            problems.add(
+                (name, i, "id"),
+                "duplicate_id",
+                f"duplicate id {item.id!r} (also {name}.{first[item.id]}.id)",
+                item.id,
+            )
+        first.setdefault(item.id, i)
+
+
+def _check_buildings(problems: _Problems, world: WorldSpec, buildings: list) -> None:
+    """Unique building ids, and no building entirely outside the world box."""
+    _check_unique_ids(problems, "buildings", buildings)
+    lo, hi = np.array(world.min), np.array(world.max)
+    b_min = np.array([b.min for b in buildings]).reshape(-1, 3)
+    b_max = np.array([b.max for b in buildings]).reshape(-1, 3)
+    for i in np.flatnonzero(intersection_volume(b_min, b_max, lo, hi) <= 0):
+        problems.add(
+            ("buildings", int(i)),
+            "building_outside_world",
+            f"building {buildings[i].id!r} lies entirely outside the world box",
+            buildings[i].id,
+        )
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -167,29 +196,13 @@ class Scenario(_Model):
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
         problems = _Problems("Scenario")
-        for name in ("buildings", "uavs", "humans"):
-            first: dict[str, int] = {}
-            for i, item in enumerate(getattr(self, name)):
-                if item.id in first:
-                    problems.add(
-                        (name, i, "id"),
-                        "duplicate_id",
-                        f"duplicate id {item.id!r} (also {name}.{first[item.id]}.id)",
-                        item.id,
-                    )
-                first.setdefault(item.id, i)
-
+        for name in ("uavs", "humans"):
+            _check_unique_ids(problems, name, getattr(self, name))
+        _check_buildings(problems, self.world, self.buildings)
         w = self.world
         lo, hi = np.array(w.min), np.array(w.max)
         b_min = np.array([b.min for b in self.buildings]).reshape(-1, 3)
         b_max = np.array([b.max for b in self.buildings]).reshape(-1, 3)
-        for i in np.flatnonzero(intersection_volume(b_min, b_max, lo, hi) <= 0):
-            problems.add(
-                ("buildings", int(i)),
-                "building_outside_world",
-                f"building {self.buildings[i].id!r} lies entirely outside the world box",
-                self.buildings[i].id,
-            )
 
         for field in ("position", "destination"):
             points = np.array([getattr(u, field) for u in self.uavs])  # (U, 3)
