@@ -53,5 +53,9 @@ app.add_typer(
     evaluate_app, name="evaluate", help="Evaluate controllers: one scenario, `paper` (Table 2), `scale`."
 )
 
+from service.cli import register as register_service  # noqa: E402  (FastAPI loads lazily)
+
+register_service(app, bench)  # serve, openapi; bench service
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,1 @@
+"""Pharos service: the online airspace coordination server (FastAPI, tick engine, stores, auth)."""

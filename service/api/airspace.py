@@ -1,0 +1,113 @@
+"""The airspace as a whole: snapshot, map, metrics, the lease audit log, the operator stream."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, WebSocket, WebSocketDisconnect
+
+from ..runtime import Mailbox, Service
+from ..schemas import Airspace, MapView, Metrics
+from .deps import Svc, Who, require_read, ws_principal
+
+router = APIRouter(prefix="/v1", tags=["airspace"])
+
+
+@router.get("/airspace", response_model=Airspace, summary="Snapshot: UAVs, leases, humans, metrics")
+async def airspace(svc: Svc, who: Who):
+    require_read(who)
+    e, now = svc.engine, time.time()
+    return {
+        "tick": e.tick,
+        "time": now,
+        "bounds": {"min": svc.world.p_min.tolist(), "max": svc.world.p_max.tolist()},
+        "cell": svc.world.cell,
+        "uavs": [e.uav_view(s, now) for s in e.slot_of.values()],
+        "humans": [
+            {"id": k, "position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
+            for k, h in e.humans.items()
+        ],
+        "metrics": svc.metrics(),
+    }
+
+
+@router.get("/airspace/map", response_model=MapView, summary="The static map: bounds and buildings")
+async def airspace_map(svc: Svc, who: Who):
+    require_read(who)
+    w = svc.world
+    origin = None if w.origin is None else {"lat": w.origin.lat, "lon": w.origin.lon, "alt": w.origin.alt}
+    return {
+        "min": w.p_min.tolist(),
+        "max": w.p_max.tolist(),
+        "cell": w.cell,
+        "origin": origin,
+        "buildings": [
+            {"id": i, "min": b[0].tolist(), "max": b[1].tolist()}
+            for i, b in zip(w.building_ids, w.buildings, strict=True)
+        ],
+    }
+
+
+@router.get(
+    "/metrics", response_model=Metrics, summary="Live metrics: h.f., spatial entropy, conflicts, tick"
+)
+async def live_metrics(svc: Svc, who: Who):
+    require_read(who)
+    return svc.metrics()
+
+
+@router.get("/leases/log", summary="The newest entries of the append-only lease log (audit)")
+async def lease_log(
+    svc: Svc,
+    who: Who,
+    count: Annotated[int, Query(ge=1, le=1000)] = 10,
+):
+    require_read(who)
+    entries = await svc.store.lease_log(count)
+    return [{"tick": int(x["tick"]), "leases": [_lease(v) for v in x["leases"]]} for x in entries]
+
+
+def _lease(v):
+    import json
+
+    return json.loads(v) if isinstance(v, (str, bytes)) else v
+
+
+@router.websocket("/airspace/ws")
+async def operator_socket(ws: WebSocket):
+    """Operator stream: a ``snapshot`` first (and whenever this socket fell behind), then one
+    ``diff`` per tick with the UAV rows that changed (``uav_fields`` names the columns)."""
+    svc: Service = ws.app.state.service
+    try:
+        require_read(ws_principal(ws))
+    except HTTPException as e:
+        await ws.close(code=4000 + e.status_code, reason=str(e.detail)[:120])
+        return
+    await ws.accept()
+    box = Mailbox()
+    svc.operator_boxes.add(box)
+    box.put(svc.operator_frame(diff=False))
+    box.tick = svc.engine.tick
+
+    async def drain() -> None:  # the client says nothing; notice when it leaves
+        with contextlib.suppress(WebSocketDisconnect, RuntimeError):
+            while True:
+                await ws.receive_text()
+
+    reader = asyncio.create_task(drain())
+    try:
+        while not reader.done():
+            getter = asyncio.create_task(box.get())
+            done, _ = await asyncio.wait({getter, reader}, return_when=asyncio.FIRST_COMPLETED)
+            if getter not in done:
+                getter.cancel()
+                break
+            await ws.send_text(getter.result())
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        svc.operator_boxes.discard(box)
+        reader.cancel()

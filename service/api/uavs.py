@@ -1,0 +1,217 @@
+"""UAVs: registry, telemetry, destination, lease (JSON and Volume4D), and the per-UAV socket."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
+
+from ..engine import EngineError
+from ..runtime import Mailbox, Service
+from ..schemas import Destination, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
+from ..volume4d import Volume4D, lease_volume4d
+from .deps import Svc, Who, engine_error, require_admin, require_read, require_uav, ws_principal
+
+router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
+log = logging.getLogger("pharos.api")
+
+
+def _slot(svc: Service, uav_id: str) -> int:
+    try:
+        return svc.engine.slot(uav_id)
+    except EngineError as e:
+        raise engine_error(e) from None
+
+
+@router.post("", status_code=201, response_model=UavCreated, summary="Register a UAV (admin)")
+async def register(body: UavCreate, svc: Svc, who: Who):
+    require_admin(who)
+    e = svc.engine
+    dest = None
+    try:
+        if body.destination is not None:
+            dest = svc.to_enu(body.destination.position, body.destination.geodetic, "destination")
+            e.check_position(dest, "destination.position")
+        slot = e.register(body.id)
+    except EngineError as err:
+        raise engine_error(err) from None
+    if dest is not None:
+        e.set_destination(body.id, dest)
+    token, rec = svc.tokens.create("uav", body.id, name=f"uav {body.id}")
+    try:
+        await svc.store.put_uav(_uav_record(svc, slot))
+        await svc.store.put_token(rec)
+    except Exception:
+        e.deregister(body.id)
+        svc.tokens.revoke(rec["id"])
+        raise
+    log.info("registered UAV %s (token %s)", body.id, rec["id"])
+    return {"uav": e.uav_view(slot, time.time()), "token": token, "token_id": rec["id"]}
+
+
+@router.get("", response_model=list[UavView], summary="Every registered UAV (operator)")
+async def list_uavs(svc: Svc, who: Who):
+    require_read(who)
+    now = time.time()
+    return [svc.engine.uav_view(s, now) for s in svc.engine.slot_of.values()]
+
+
+@router.get("/{uav_id}", response_model=UavView, summary="One UAV (its own token, or operator)")
+async def get_uav(uav_id: UavId, svc: Svc, who: Who):
+    require_uav(who, uav_id, read=True)
+    return svc.engine.uav_view(_slot(svc, uav_id), time.time())
+
+
+@router.delete("/{uav_id}", status_code=204, summary="Deregister a UAV and revoke its tokens (admin)")
+async def deregister(uav_id: UavId, svc: Svc, who: Who):
+    require_admin(who)
+    slot = _slot(svc, uav_id)
+    await svc.store.delete_uav(uav_id)
+    for token_id in svc.tokens.of_uav(uav_id):
+        svc.tokens.revoke(token_id)
+        await svc.store.delete_token(token_id)
+    for box in svc.uav_boxes.pop(slot, set()):
+        box.put("")  # wakes its sender, which closes the socket
+    svc.dirty.discard(slot)
+    svc.engine.deregister(uav_id)
+
+
+@router.post("/{uav_id}/telemetry", status_code=204, summary="Report position and velocity (own token)")
+async def telemetry(uav_id: UavId, body: Telemetry, svc: Svc, who: Who):
+    require_uav(who, uav_id)
+    _ingest(svc, uav_id, body)
+
+
+def _ingest(svc: Service, uav_id: str, body: Telemetry) -> None:
+    try:
+        position = svc.to_enu(body.position, body.geodetic, "geodetic")
+        svc.engine.ingest(uav_id, position, body.velocity, body.t)
+    except EngineError as e:
+        raise engine_error(e) from None
+    svc.dirty.add(svc.engine.slot_of[uav_id])
+
+
+@router.put("/{uav_id}/destination", response_model=UavView, summary="Set the UAV's destination")
+async def set_destination(uav_id: UavId, body: Destination, svc: Svc, who: Who):
+    require_uav(who, uav_id)
+    slot = _slot(svc, uav_id)
+    try:
+        dest = svc.to_enu(body.position, body.geodetic, "geodetic")
+        svc.engine.set_destination(uav_id, dest)
+    except EngineError as e:
+        raise engine_error(e) from None
+    await svc.store.put_uav(_uav_record(svc, slot))
+    return svc.engine.uav_view(slot, time.time())
+
+
+@router.delete("/{uav_id}/destination", response_model=UavView, summary="Clear the destination (hold)")
+async def clear_destination(uav_id: UavId, svc: Svc, who: Who):
+    require_uav(who, uav_id)
+    slot = _slot(svc, uav_id)
+    svc.engine.set_destination(uav_id, None)
+    await svc.store.put_uav(_uav_record(svc, slot))
+    return svc.engine.uav_view(slot, time.time())
+
+
+@router.get("/{uav_id}/lease", response_model=Lease, summary="The UAV's current lease")
+async def get_lease(uav_id: UavId, svc: Svc, who: Who):
+    require_uav(who, uav_id, read=True)
+    lease = svc.engine.lease_dict(_slot(svc, uav_id))
+    if lease is None:
+        raise HTTPException(404, f"UAV {uav_id!r} has no lease yet (it has not reported telemetry)")
+    return lease
+
+
+@router.get(
+    "/{uav_id}/lease/volume4d",
+    response_model=Volume4D,
+    summary="The current lease as an ASTM F3548 Volume4D (maps with a geodetic origin)",
+)
+async def get_lease_volume4d(uav_id: UavId, svc: Svc, who: Who):
+    require_uav(who, uav_id, read=True)
+    lease = svc.engine.lease_dict(_slot(svc, uav_id))
+    if lease is None:
+        raise HTTPException(404, f"UAV {uav_id!r} has no lease yet (it has not reported telemetry)")
+    if svc.frame is None:
+        raise HTTPException(409, "this map has no geodetic origin, so leases have no WGS84 form")
+    return lease_volume4d(lease["min"], lease["max"], svc.frame, lease["valid_from"], lease["valid_until"])
+
+
+@router.websocket("/{uav_id}/ws")
+async def uav_socket(ws: WebSocket, uav_id: str):
+    """Telemetry in (one JSON ``Telemetry`` per message), this UAV's lease out every tick.
+
+    Bad messages get ``{"type": "error", ...}`` and the socket stays open; auth failures close
+    it with code 4401 (no/unknown token), 4403 (another UAV's token) or 4404 (unknown UAV)."""
+    svc: Service = ws.app.state.service
+    try:
+        who = ws_principal(ws)
+        require_uav(who, uav_id)
+        slot = svc.engine.slot(uav_id)
+    except HTTPException as e:
+        await ws.close(code=4000 + e.status_code, reason=str(e.detail)[:120])
+        return
+    except EngineError as e:
+        await ws.close(code=4404, reason=e.message[:120])
+        return
+    await ws.accept()
+    box = Mailbox()
+    svc.uav_boxes.setdefault(slot, set()).add(box)
+    if svc.engine.lease_texts[slot] is not None:
+        box.put(svc.engine.lease_texts[slot])
+    sender = asyncio.create_task(_send_leases(ws, box))
+    try:
+        while True:
+            text = await ws.receive_text()
+            try:
+                body = Telemetry.model_validate_json(text)
+                _ingest(svc, uav_id, body)
+            except ValidationError as e:
+                await ws.send_text(
+                    _error(422, [(".".join(map(str, x["loc"])), x["msg"]) for x in e.errors()])
+                )
+            except HTTPException as e:
+                await ws.send_text(_error(e.status_code, [(d["field"], d["message"]) for d in e.detail]))
+            if svc.engine.ids[slot] != uav_id:
+                break  # deregistered meanwhile
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await sender
+        boxes = svc.uav_boxes.get(slot)
+        if boxes is not None:
+            boxes.discard(box)
+            if not boxes:
+                svc.uav_boxes.pop(slot, None)
+
+
+async def _send_leases(ws: WebSocket, box: Mailbox) -> None:
+    while True:
+        text = await box.get()
+        if not text:
+            await ws.close(code=4410, reason="UAV deregistered")
+            return
+        await ws.send_text(text)
+
+
+def _error(status: int, items: list[tuple[str, str]]) -> str:
+    return json.dumps(
+        {"type": "error", "status": status, "detail": [{"field": f, "message": m} for f, m in items]}
+    )
+
+
+def _uav_record(svc: Service, slot: int) -> dict:
+    e = svc.engine
+    return {
+        "id": e.ids[slot],
+        "registered_at": round(time.time(), 3),
+        "destination": e.dest[slot].tolist() if e.has_dest[slot] else None,
+        "mission_tick": int(e.mission_tick[slot]),
+    }

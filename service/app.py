@@ -1,0 +1,175 @@
+"""The app factory: ``create_app(settings)`` → a FastAPI app with the service inside."""
+
+from __future__ import annotations
+
+import logging
+import re
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from . import __doc__ as _doc
+from .api import airspace, pedestrians, tokens, uavs
+from .metrics import registry_for
+from .runtime import Service
+from .schemas import Error
+from .settings import Settings
+
+log = logging.getLogger("pharos.service")
+VERSION = "1"
+
+
+class RedactTokens(logging.Filter):
+    """Keep tokens out of logs (e.g. uvicorn's access log of ``?access_token=`` socket URLs)."""
+
+    pattern = re.compile(r"(access_token=|Bearer\s+)[^\s&\"']+", re.IGNORECASE)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.args:
+            record.args = tuple(self.pattern.sub(r"\1[redacted]", a) if isinstance(a, str) else a
+                                for a in record.args)  # fmt: skip
+        if isinstance(record.msg, str):
+            record.msg = self.pattern.sub(r"\1[redacted]", record.msg)
+        return True
+
+
+def install_redaction() -> None:
+    for name in ("uvicorn.access", "uvicorn.error", "pharos", "fastapi"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokens) for f in logger.filters):
+            logger.addFilter(RedactTokens())
+
+
+class BodyLimit:
+    """ASGI middleware: bodies over ``limit`` bytes get 413 before the app reads them (whether
+    Content-Length says so up front or a chunked body grows past it)."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for k, v in scope["headers"]:
+            if k == b"content-length":
+                try:
+                    size = int(v)
+                except ValueError:
+                    size = -1
+                if size > self.limit or size < 0:
+                    return await _too_large(send, self.limit)
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return message
+
+        started = False
+
+        async def tracking_send(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited, tracking_send)
+        except _TooLarge:
+            if not started:
+                await _too_large(send, self.limit)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _too_large(send, limit: int) -> None:
+    body = Error(error=f"request body larger than {limit} bytes").model_dump_json().encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": 413, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+def create_app(settings: Settings | None = None, service: Service | None = None) -> FastAPI:
+    settings = settings or Settings()
+    install_redaction()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        svc = service or Service(settings)
+        app.state.service = svc
+        app.state.registry = registry_for(svc)
+        await svc.start()
+        log.info(
+            "Pharos serving %s (%d buildings) with %s on the %s store, tick %g ms",
+            settings.map,
+            len(svc.world.buildings),
+            settings.model,
+            svc.store.name,
+            settings.tick_ms,
+        )
+        try:
+            yield
+        finally:
+            await svc.stop()
+
+    app = FastAPI(
+        title="Pharos",
+        version=VERSION,
+        summary="Airspace coordination for UAV fleets: exclusive-space leases every tick",
+        description=_doc,
+        lifespan=lifespan,
+        responses={
+            401: {"model": Error},
+            403: {"model": Error},
+            404: {"model": Error},
+            422: {"model": Error},
+        },
+    )
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    for r in (uavs.router, pedestrians.router, airspace.router, tokens.router):
+        app.include_router(r)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError):
+        detail = []
+        for err in exc.errors():
+            loc = [str(x) for x in err.get("loc", ())]
+            if loc and loc[0] in ("body", "query", "path", "header"):
+                loc = loc[1:] if loc[0] == "body" else loc
+            detail.append({"field": ".".join(loc) or "body", "message": err.get("msg", "invalid")})
+        return JSONResponse({"error": "invalid request", "detail": detail}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        if isinstance(exc.detail, list):
+            body = {"error": exc.detail[0]["message"] if exc.detail else "error", "detail": exc.detail}
+        else:
+            body = {"error": str(exc.detail), "detail": []}
+        return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.get("/healthz", tags=["health"], summary="The process is alive")
+    async def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"], summary="Map and model loaded, store reachable, ticking")
+    async def readyz(request: Request):
+        svc: Service | None = getattr(request.app.state, "service", None)
+        if svc is None or not svc.ready:
+            raise HTTPException(503, "not ready: starting, the store failed, or another instance leads")
+        return {"status": "ready", "tick": svc.engine.tick, "store": svc.store.name}
+
+    @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=PlainTextResponse)
+    async def prometheus(request: Request):
+        return PlainTextResponse(generate_latest(request.app.state.registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app

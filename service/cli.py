@@ -1,0 +1,114 @@
+"""``pharos serve`` and ``pharos openapi`` (and ``pharos bench service``)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .settings import DEFAULT_MAP, DEFAULT_MODEL, Settings
+
+log = logging.getLogger("pharos.service")
+Opt = typer.Option
+
+
+def settings_from(**given) -> Settings:
+    """PHAROS_* environment variables, overridden by the options actually given."""
+    return Settings(**{k: v for k, v in given.items() if v is not None})
+
+
+def ensure_admin_token(settings: Settings) -> Settings:
+    """Without an admin token (and with auth on), read ``admin_token_file`` or write a new one
+    there (mode 0600). The token itself is never printed or logged."""
+    if settings.admin_token or settings.insecure_no_auth:
+        return settings
+    from .auth import new_token
+
+    path = settings.admin_token_file
+    if path.exists():
+        token = path.read_text().strip()
+        where = f"read the admin token from {path}"
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        token = new_token()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(token + "\n")
+        where = f"wrote a new admin token to {path} (mode 0600)"
+    typer.echo(f"pharos: {where}; use it as 'Authorization: Bearer <token>'", err=True)
+    return settings.model_copy(update={"admin_token": token})
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    @app.command("serve")
+    def serve(
+        map: Annotated[
+            Path | None, Opt("--map", help=f"pharos.map/1 file [default: {DEFAULT_MAP.name}]")
+        ] = None,
+        model: Annotated[
+            Path | None, Opt("--model", help=f"ONNX policy + card [default: {DEFAULT_MODEL.name}]")
+        ] = None,
+        redis_url: Annotated[
+            str | None, Opt("--redis-url", help="redis://host:port/db (default: in-process)")
+        ] = None,
+        host: Annotated[str | None, Opt("--host", help="bind address [default: 127.0.0.1]")] = None,
+        port: Annotated[int | None, Opt("--port", help="[default: 8000]")] = None,
+        tick_ms: Annotated[float | None, Opt("--tick-ms", help="tick period in ms [default: 100]")] = None,
+        admin_token_file: Annotated[
+            Path | None, Opt("--admin-token-file", help="[default: .pharos/admin-token]")
+        ] = None,
+        insecure_no_auth: Annotated[
+            bool | None, Opt("--insecure-no-auth", help="DEVELOPMENT ONLY: no tokens, every request is admin")
+        ] = None,
+        log_level: Annotated[str | None, Opt("--log-level")] = None,
+    ) -> None:
+        """Run the airspace coordination server (REST + WebSocket, one lease per UAV per tick)."""
+        import uvicorn
+
+        from .app import create_app
+
+        settings = ensure_admin_token(
+            settings_from(
+                map=map,
+                model=model,
+                redis_url=redis_url,
+                host=host,
+                port=port,
+                tick_ms=tick_ms,
+                admin_token_file=admin_token_file,
+                insecure_no_auth=insecure_no_auth,
+                log_level=log_level,
+            )  # fmt: skip
+        )
+        logging.basicConfig(
+            level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        )
+        typer.echo(
+            f"pharos: serving on http://{settings.host}:{settings.port}  (API docs at /docs)", err=True
+        )
+        uvicorn.run(
+            create_app(settings),
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            ws_max_size=settings.max_body_bytes,
+            timeout_graceful_shutdown=5,
+        )
+
+    @app.command("openapi")
+    def openapi(out: Annotated[Path, Opt("--out")] = Path("openapi/openapi.json")) -> None:
+        """Write the service's OpenAPI document (checked for drift by the tests)."""
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(openapi_text())
+        typer.echo(f"wrote {out}")
+
+
+def openapi_text() -> str:
+    from .app import create_app
+
+    doc = create_app(Settings(insecure_no_auth=True)).openapi()
+    return json.dumps(doc, indent=2, sort_keys=True) + "\n"

@@ -1,0 +1,622 @@
+"""The tick engine: the live airspace state and the 10 Hz decision loop.
+
+Every tick: the UAVs with telemetry → ``airspace.observe`` for all of them → one batched
+onnxruntime call for those on a mission → ``airspace.shield`` → one lease per UAV. The hot state
+lives in arrays indexed by slot; the store is where it survives a restart.
+
+Lease rules (beyond SPEC.md's single step, because real telemetry lags):
+
+* A lease is valid for ``lease_ticks`` tick periods (default 2), and while it is valid its cells
+  stay reserved for its holder: no other UAV's new lease may target them. So every two leases
+  that are valid at the same moment are disjoint, provided each UAV stays inside its own lease.
+* A UAV without telemetry for ``stale_ticks`` ticks is *stale*: its lease becomes a contingency
+  volume — its last lease, grown by one cell per tick on each face up to ``contingency_margin``
+  metres into cells that nothing else holds — which everyone else avoids until it reports again.
+* A UAV reported in another UAV's cell or inside another's valid lease broke the rules: it gets
+  a hold lease of kind ``conflict``, is counted and logged; the overlap is never hidden.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from airspace.observation import observe
+from airspace.params import ACTION_NAMES, ACTIONS, HOVER, NUM_ACTIONS
+from airspace.shield import shield
+from airspace.world import World, WorldBatch
+from policy_export.runtime import Policy
+
+log = logging.getLogger("pharos.engine")
+
+KIND_NONE, KIND_NORMAL, KIND_CONTINGENCY, KIND_CONFLICT = 0, 1, 2, 3
+KIND_NAMES = ("none", "normal", "contingency", "conflict")
+STATES = ("pending", "idle", "active", "arrived", "stale", "conflict")
+PENDING, IDLE, ACTIVE, ARRIVED, STALE, CONFLICT = range(6)
+HF_SCALE = 25.0  # the paper's unit of h.f. (evaluation.runner)
+TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
+
+
+class EngineError(ValueError):
+    """A request the live state refuses; ``status`` is the HTTP status, ``field`` the input."""
+
+    def __init__(self, status: int, field: str, message: str):
+        super().__init__(message)
+        self.status, self.field, self.message = status, field, message
+
+
+@dataclass
+class TickResult:
+    tick: int
+    started: float
+    """Wall-clock time of the tick's start (unix seconds)."""
+    slots: np.ndarray
+    """Slots that received a lease this tick."""
+    texts: list[str]
+    """The lease message (JSON) of each of those slots."""
+    compute_ms: float
+    overlaps: int
+
+
+@dataclass
+class Window:
+    """Sliding sums over the last ``size`` ticks (spatial entropy, h.f.)."""
+
+    size: int
+    num_keys: int
+    counts: np.ndarray = field(init=False)
+    keys: deque = field(default_factory=deque)
+    fear: deque = field(default_factory=deque)
+    uav_steps: int = 0
+
+    def __post_init__(self) -> None:
+        self.counts = np.zeros(self.num_keys, dtype=np.int64)
+
+    def add(self, keys: np.ndarray, hf: float) -> None:
+        np.add.at(self.counts, keys, 1)
+        self.keys.append(keys)
+        self.fear.append(hf)
+        self.uav_steps += len(keys)
+        while len(self.keys) > self.size:
+            old = self.keys.popleft()
+            self.fear.popleft()
+            np.subtract.at(self.counts, old, 1)
+            self.uav_steps -= len(old)
+
+    def entropy(self) -> tuple[float, float]:
+        """Eq. 10 over the window: (raw, normalised), as ``airspace.entropy.spatial_entropy``."""
+        ticks = len(self.keys)
+        if not ticks or not self.uav_steps:
+            return 0.0, 0.0
+        c = self.counts[self.counts > 0].astype(np.float64)
+        p, q = c / ticks, c / self.uav_steps
+        return float(-np.sum(p * np.log(p))), float(-np.sum(q * np.log(q)))
+
+    def mean_fear(self) -> float:
+        return float(np.mean(self.fear)) if self.fear else 0.0
+
+
+class Engine:
+    """The live airspace. Not thread-safe: the service calls it from its event loop only."""
+
+    def __init__(
+        self,
+        world: World,
+        policy: Policy,
+        *,
+        tick_ms: float = 100.0,
+        lease_ticks: int = 2,
+        stale_ticks: int = 3,
+        contingency_margin: float = 2.0,
+        max_speed: float = 20.0,
+        max_uavs: int = 10_000,
+        max_pedestrians: int = 20_000,
+        pedestrian_ttl_max: float = 60.0,
+        window_ticks: int = 600,
+    ):
+        self.world = world
+        self.batch = WorldBatch.of(world)
+        self.policy = policy
+        self.period = tick_ms / 1000.0
+        self.lease_ticks = lease_ticks
+        self.stale_ticks = stale_ticks
+        self.margin_cells = int(math.ceil(contingency_margin / world.cell - 1e-9))
+        self.max_speed = max_speed
+        self.max_uavs = max_uavs
+        self.max_pedestrians = max_pedestrians
+        self.pedestrian_ttl_max = pedestrian_ttl_max
+        self.tick = 0
+        self.window = Window(window_ticks, world.npad)
+        self._lo = world.p_min
+        self._hi = world.p_max
+        self._lo_t = tuple(float(v) for v in world.p_min)
+        self._hi_t = tuple(float(v) for v in world.p_max)
+        self._owner = np.full(world.npad, -1, dtype=np.int64)  # scratch: holder of reserved cells
+        self._cover = np.zeros(world.npad, dtype=np.int32)  # scratch: leases per cell
+        self._alloc(64)
+        self.ids: list[str | None] = [None] * self.capacity
+        self._id_json: list[str] = [""] * self.capacity
+        self.slot_of: dict[str, int] = {}
+        self._free: list[int] = list(range(self.capacity - 1, -1, -1))
+        self.lease_texts: list[str | None] = [None] * self.capacity
+        self.humans: dict[str, tuple[float, float, float, float, float]] = {}
+        self.humans_changed = False
+        # counters read by /metrics and /v1/metrics
+        self.telemetry_total = 0
+        self.telemetry_rejected = 0
+        self.conflicts = 0
+        self.conflicts_total = 0
+        self.violations_total = 0
+        self.hf = 0.0
+        self.arrivals_total = 0
+        self.last_tick_ms = 0.0
+        self.tick_ms_history: deque[float] = deque(maxlen=window_ticks)
+        self.ticks_overrun = 0
+        self.ticks_late = 0
+
+    # --- slots -------------------------------------------------------------------------------
+
+    def _alloc(self, capacity: int) -> None:
+        old = getattr(self, "capacity", 0)
+        self.capacity = capacity
+
+        def grow(name: str, shape: tuple, fill, dtype) -> None:
+            new = np.full((capacity, *shape), fill, dtype=dtype)
+            if old:
+                new[:old] = getattr(self, name)
+            setattr(self, name, new)
+
+        grow("pos", (3,), np.nan, np.float64)
+        grow("vel", (3,), 0.0, np.float64)
+        grow("tel_t", (), np.nan, np.float64)  # the UAV's own time of its last fix
+        grow("tel_rx", (), np.nan, np.float64)  # when we accepted it
+        grow("dest", (3,), np.nan, np.float64)
+        grow("has_dest", (), False, bool)
+        grow("mission_tick", (), 0, np.int64)
+        grow("lease_lo", (3,), 0, np.int64)  # cell indices, inclusive
+        grow("lease_hi", (3,), 0, np.int64)  # cell indices, exclusive
+        grow("cont_lo", (3,), 0, np.int64)  # contingency: the volume it grows from
+        grow("cont_hi", (3,), 0, np.int64)
+        grow("cont_org_lo", (3,), 0, np.int64)  # ... and where it started (the margin's base)
+        grow("cont_org_hi", (3,), 0, np.int64)
+        grow("lease_kind", (), KIND_NONE, np.int8)
+        grow("lease_valid", (), -np.inf, np.float64)
+        grow("lease_version", (), 0, np.int64)
+        grow("lease_action", (), HOVER, np.int8)
+        grow("state", (), PENDING, np.int8)
+        grow("violations", (), 0, np.int64)
+        if old:
+            self.ids.extend([None] * (capacity - old))
+            self._id_json.extend([""] * (capacity - old))
+            self.lease_texts.extend([None] * (capacity - old))
+            self._free = list(range(capacity - 1, old - 1, -1)) + self._free
+
+    def register(self, uav_id: str) -> int:
+        if uav_id in self.slot_of:
+            raise EngineError(409, "id", f"UAV {uav_id!r} is already registered")
+        if len(self.slot_of) >= self.max_uavs:
+            raise EngineError(409, "id", f"the airspace already has max_uavs = {self.max_uavs} UAVs")
+        if not self._free:
+            self._alloc(self.capacity * 2)
+        slot = self._free.pop()
+        self.ids[slot] = uav_id
+        self._id_json[slot] = json.dumps(uav_id)
+        self.slot_of[uav_id] = slot
+        for name, value in (
+            ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
+            ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
+            ("lease_valid", -np.inf), ("lease_version", 0), ("lease_action", HOVER),
+            ("state", PENDING), ("violations", 0),
+        ):  # fmt: skip
+            getattr(self, name)[slot] = value
+        self.lease_texts[slot] = None
+        return slot
+
+    def deregister(self, uav_id: str) -> None:
+        slot = self.slot(uav_id)
+        del self.slot_of[uav_id]
+        self.ids[slot] = None
+        self.lease_texts[slot] = None
+        self.lease_kind[slot] = KIND_NONE
+        self.tel_rx[slot] = np.nan
+        self._free.append(slot)
+
+    def slot(self, uav_id: str) -> int:
+        slot = self.slot_of.get(uav_id)
+        if slot is None:
+            raise EngineError(404, "uav_id", f"unknown UAV {uav_id!r}")
+        return slot
+
+    # --- input ---------------------------------------------------------------------------------
+
+    def check_position(self, p: tuple[float, float, float] | list[float], field: str) -> tuple[int, int, int]:
+        """The cell of an ENU position, refusing positions outside the world or in a building."""
+        x, y, z = (float(v) for v in p)
+        lo, hi = self._lo_t, self._hi_t
+        if not (lo[0] <= x < hi[0] and lo[1] <= y < hi[1] and lo[2] <= z < hi[2]):
+            raise EngineError(
+                422, field, f"({x:g}, {y:g}, {z:g}) is outside the world [{list(lo)}, {list(hi)})"
+            )
+        c = self.world.cell
+        cell = (int((x - lo[0]) // c), int((y - lo[1]) // c), int((z - lo[2]) // c))
+        key = self.world.key(np.array(cell))
+        if self.world.blocked[key]:
+            raise EngineError(422, field, f"({x:g}, {y:g}, {z:g}) is in a cell occupied by a building")
+        return cell
+
+    def ingest(
+        self,
+        uav_id: str,
+        position: list[float],
+        velocity: list[float],
+        t: float | None,
+        now: float | None = None,
+    ) -> None:
+        """Accept one telemetry report (already converted to ENU); raises EngineError."""
+        now = time.time() if now is None else now
+        try:
+            slot = self.slot(uav_id)
+            vx, vy, vz = velocity
+            if vx * vx + vy * vy + vz * vz > self.max_speed**2:
+                raise EngineError(
+                    422,
+                    "velocity",
+                    f"speed {math.sqrt(vx * vx + vy * vy + vz * vz):.3g} m/s exceeds "
+                    f"max_speed {self.max_speed:g} m/s",
+                )
+            self.check_position(position, "position")
+            if t is None:
+                t = now
+            elif t > now + 5.0:
+                raise EngineError(422, "t", f"t = {t} is {t - now:.1f} s in the future (clock skew?)")
+            last = self.tel_t[slot]
+            if t < last:
+                raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
+        except EngineError:
+            self.telemetry_rejected += 1
+            raise
+        self.pos[slot] = position
+        self.vel[slot] = velocity
+        self.tel_t[slot] = t
+        self.tel_rx[slot] = now
+        self.telemetry_total += 1
+        if self.lease_kind[slot] == KIND_NORMAL and self.lease_valid[slot] > now:
+            c, lo = self.world.cell, self._lo_t
+            a, b = self.lease_lo[slot], self.lease_hi[slot]
+            tol = 1e-6
+            for i in range(3):
+                if not (lo[i] + a[i] * c - tol <= position[i] <= lo[i] + b[i] * c + tol):
+                    self.violations[slot] += 1
+                    self.violations_total += 1
+                    break
+
+    def set_destination(self, uav_id: str, position: list[float] | None) -> None:
+        slot = self.slot(uav_id)
+        if position is None:
+            self.has_dest[slot] = False
+            self.dest[slot] = np.nan
+            return
+        self.check_position(position, "position")
+        self.dest[slot] = position
+        self.has_dest[slot] = True
+        self.mission_tick[slot] = self.tick
+
+    def add_pedestrians(self, feed: str, batch: list[tuple[str, float, float, float, float]], ttl: float,
+                        now: float | None = None) -> int:  # fmt: skip
+        """batch: (id, x, y, vx, vy) in ENU; returns the number of live pedestrians."""
+        now = time.time() if now is None else now
+        if ttl > self.pedestrian_ttl_max:
+            raise EngineError(
+                422, "ttl", f"ttl {ttl:g} s exceeds pedestrian_ttl_max {self.pedestrian_ttl_max:g}"
+            )
+        lo, hi = self._lo_t, self._hi_t
+        for i, (_, x, y, vx, vy) in enumerate(batch):
+            if not (lo[0] <= x < hi[0] and lo[1] <= y < hi[1]):
+                raise EngineError(
+                    422, f"pedestrians.{i}.position", f"({x:g}, {y:g}) is outside the world's footprint"
+                )
+            if vx * vx + vy * vy > 100.0:
+                raise EngineError(422, f"pedestrians.{i}.velocity", "a pedestrian faster than 10 m/s")
+        keys = [f"{feed}/{pid}" for pid, *_ in batch]
+        new = len(set(keys) - self.humans.keys())
+        if len(self.humans) + new > self.max_pedestrians:
+            raise EngineError(
+                422,
+                "pedestrians",
+                f"{new} new pedestrians would exceed max_pedestrians {self.max_pedestrians}",
+            )
+        expires = now + ttl
+        for key, (_, x, y, vx, vy) in zip(keys, batch, strict=True):
+            self.humans[key] = (x, y, vx, vy, expires)
+        self.humans_changed = True
+        return len(self.humans)
+
+    # --- the tick ------------------------------------------------------------------------------
+
+    def step(self, now: float | None = None) -> TickResult:
+        """One tick at wall time ``now``: leases for every UAV that has reported."""
+        t0 = time.perf_counter()
+        now = time.time() if now is None else now
+        self.tick += 1
+        tick = self.tick
+        world, batch = self.world, self.batch
+        self._expire_humans(now)
+
+        ids = np.flatnonzero(~np.isnan(self.tel_rx[: self.capacity]))
+        n = len(ids)
+        if n == 0:
+            self.conflicts = 0
+            self.hf = 0.0
+            return TickResult(tick, now, ids, [], (time.perf_counter() - t0) * 1e3, 0)
+        pos = self.pos[ids]
+        cells = world.cell_index(pos)
+        keys = world.key(cells)
+        fresh = now - self.tel_rx[ids] <= self.stale_ticks * self.period + 1e-9
+        owner = self._owner
+
+        # cells of every still-valid lease stay reserved for its holder
+        held = np.flatnonzero((self.lease_kind[ids] != KIND_NONE) & (self.lease_valid[ids] > now))
+        written: list[np.ndarray] = []
+        try:
+            for i in held:
+                ck = self._cuboid_keys(self.lease_lo[ids[i]], self.lease_hi[ids[i]])
+                owner[ck] = i
+                written.append(ck)
+
+            # broken rules: two UAVs in one cell, or a UAV inside another's valid lease
+            conflict = np.zeros(n, dtype=bool)
+            order = np.argsort(keys, kind="stable")
+            dup = np.flatnonzero(keys[order][1:] == keys[order][:-1])
+            conflict[order[dup + 1]] = True  # the lower slot keeps the cell
+            inside = owner[keys]
+            conflict |= (inside >= 0) & (inside != np.arange(n))
+
+            stale = ~fresh
+            for i in np.flatnonzero(stale):
+                written.append(self._contingency(ids[i], i, cells[i], keys))
+            # the conflicting UAVs' cells are nobody else's to enter either
+            for i in np.flatnonzero(conflict & fresh):
+                owner[keys[i]] = i
+                written.append(keys[i : i + 1])
+
+            vel = self.vel[ids]
+            has_dest = self.has_dest[ids]
+            dest = np.where(has_dest[:, None], self.dest[ids], pos)
+            arrived = has_dest & np.all(world.cell_index(dest) == cells, axis=1)
+            hpos, hvel = self._human_arrays()
+            spec = self.policy.spec
+            obs = observe(
+                spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None], self.policy.fleet_size
+            )
+            # moves into cells reserved for another UAV are off the table (for policy and shield)
+            targets = keys[:, None] + world.action_offsets
+            holder = owner[targets]
+            reserved = (holder >= 0) & (holder != np.arange(n)[:, None])
+            reserved[:, HOVER] = False
+            mask = obs.action_mask[0]
+            mask &= ~reserved
+            if spec == "pharos-v1":
+                obs.obs[0, :, 30:37] = mask
+
+            fixed = stale | conflict
+            plan = fresh & has_dest & ~arrived & ~conflict
+            prefs = np.zeros((n, NUM_ACTIONS), dtype=np.float32)
+            prefs[:, HOVER] = 1.0
+            chosen = np.flatnonzero(plan)
+            if len(chosen):
+                prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
+            priority = np.where(plan, (tick - self.mission_tick[ids] + 1).astype(np.float64), 0.0)
+            priority[fixed] = TOP_PRIORITY
+            result = shield(
+                batch, cells[None], prefs[None], priority[None], hpos[None], hvel[None], observation=obs
+            )
+        finally:
+            for ck in written:
+                owner[ck] = -1
+
+        actions = result.actions[0]
+        lo = cells.copy()
+        hi = cells + 1
+        step = ACTIONS[actions].astype(np.int64)
+        lo = np.minimum(lo, cells + step)
+        hi = np.maximum(hi, cells + step + 1)
+        kind = np.where(conflict & fresh, KIND_CONFLICT, KIND_NORMAL).astype(np.int8)
+        st = np.where(has_dest, np.where(arrived, ARRIVED, ACTIVE), IDLE).astype(np.int8)
+        st[conflict] = CONFLICT
+        kind[stale] = KIND_CONTINGENCY
+        st[stale] = STALE
+        lo[stale] = self.cont_lo[ids[stale]]
+        hi[stale] = self.cont_hi[ids[stale]]
+        actions = np.where(stale, HOVER, actions)
+        target = world.cell_centre(cells + ACTIONS[actions].astype(np.int64))
+
+        overlaps = self._check(lo, hi, ids)
+        newly_arrived = arrived & (self.state[ids] == ACTIVE)
+        self.arrivals_total += int(newly_arrived.sum())
+
+        # lease records
+        changed = (
+            (self.lease_kind[ids] != kind)
+            | np.any(self.lease_lo[ids] != lo, axis=1)
+            | np.any(self.lease_hi[ids] != hi, axis=1)
+        )
+        self.lease_version[ids] += changed
+        self.lease_lo[ids] = lo
+        self.lease_hi[ids] = hi
+        self.lease_kind[ids] = kind
+        self.lease_action[ids] = actions
+        self.state[ids] = st
+        valid_until = now + self.lease_ticks * self.period
+        self.lease_valid[ids] = valid_until
+        self.cont_lo[ids[~stale]] = lo[~stale]
+        self.cont_hi[ids[~stale]] = hi[~stale]
+
+        c = world.cell
+        mins = np.round(world.p_min + lo * c, 3).tolist()
+        maxs = np.round(world.p_min + hi * c, 3).tolist()
+        tg = np.round(target, 3).tolist()
+        versions = self.lease_version[ids].tolist()
+        head = f'"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},"valid_until":{valid_until:.3f}'
+        texts = []
+        id_json = self._id_json
+        for j, s in enumerate(ids.tolist()):
+            text = (
+                f'{{"type":"lease","uav_id":{id_json[s]},{head},"version":{versions[j]},'
+                f'"kind":"{KIND_NAMES[kind[j]]}","action":"{ACTION_NAMES[actions[j]]}",'
+                f'"min":{_vec(mins[j])},"max":{_vec(maxs[j])},"target":{_vec(tg[j])}}}'
+            )
+            texts.append(text)
+            self.lease_texts[s] = text
+
+        fear = obs.humans.fear_features[0, :, 0]
+        self.hf = HF_SCALE * float(fear.sum()) / max(len(hpos), 1)
+        self.window.add(keys, self.hf)
+        ms = (time.perf_counter() - t0) * 1e3
+        return TickResult(tick, now, ids, texts, ms, overlaps)
+
+    def _cuboid_keys(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Keys of the cells [lo, hi) (cell indices)."""
+        if np.all(hi - lo <= 1):
+            return self.world.key(lo)[None]
+        axes = [np.arange(lo[i], hi[i]) for i in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        return self.world.key(grid)
+
+    def _contingency(self, slot: int, i: int, cell: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """Grow stale UAV ``slot``'s contingency volume by one cell per face where that is free;
+        writes its cells into the reservation grid and returns their keys.
+
+        It starts from the UAV's last lease (or, if its last position lies outside it, its cell)
+        and grows at most ``margin_cells`` beyond that start on each face.
+        """
+        world, owner = self.world, self._owner
+        lo, hi = self.cont_lo[slot].copy(), self.cont_hi[slot].copy()
+        if self.lease_kind[slot] != KIND_CONTINGENCY:  # just went stale
+            if self.lease_kind[slot] == KIND_NONE or not (np.all(lo <= cell) and np.all(cell < hi)):
+                lo, hi = cell.copy(), cell + 1
+            self.cont_org_lo[slot], self.cont_org_hi[slot] = lo, hi
+        org_lo, org_hi = self.cont_org_lo[slot], self.cont_org_hi[slot]
+        m = self.margin_cells
+        others = np.delete(keys, i)
+        for axis in range(3):
+            for side in (0, 1):
+                if (org_lo[axis] - lo[axis] if side == 0 else hi[axis] - org_hi[axis]) >= m:
+                    continue
+                s_lo, s_hi = lo.copy(), hi.copy()
+                if side == 0:
+                    s_lo[axis] -= 1
+                    s_hi[axis] = s_lo[axis] + 1
+                else:
+                    s_lo[axis] = hi[axis]
+                    s_hi[axis] = hi[axis] + 1
+                if s_lo[axis] < 0 or s_hi[axis] > world.shape[axis]:
+                    continue
+                slab = self._cuboid_keys(s_lo, s_hi)
+                held = owner[slab]
+                if world.blocked[slab].any() or ((held >= 0) & (held != i)).any():
+                    continue
+                if np.isin(slab, others).any():  # another UAV is there now
+                    continue
+                owner[slab] = i  # reserved at once: two stale neighbours never grow into one cell
+                if side == 0:
+                    lo[axis] -= 1
+                else:
+                    hi[axis] += 1
+        self.cont_lo[slot], self.cont_hi[slot] = lo, hi
+        ck = self._cuboid_keys(lo, hi)
+        owner[ck] = i
+        return ck
+
+    def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray) -> int:
+        """Independent check of this tick's leases: cells covered twice, or blocked or outside."""
+        cover = self._cover
+        parts = [self._cuboid_keys(lo[j], hi[j]) for j in np.flatnonzero(np.any(hi - lo > 1, axis=1))]
+        small = np.all(hi - lo <= 1, axis=1)
+        parts.append(self.world.key(lo[small]))
+        allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        np.add.at(cover, allk, 1)
+        try:
+            twice = np.flatnonzero(cover[allk] > 1)
+            overlaps = len(np.unique(allk[twice]))
+        finally:
+            cover[allk] = 0
+        bad = self.world.blocked[allk].any() or self.world.outside[allk].any()
+        self.conflicts = overlaps
+        self.conflicts_total += overlaps
+        if overlaps or bad:
+            log.error(
+                "tick %d: %d cells covered by two leases%s (UAVs left their leases or reported "
+                "inside others')",
+                self.tick,
+                overlaps,
+                ", a lease meets a building" if bad else "",
+            )
+        return overlaps
+
+    def restore_lease(self, slot: int, text: str) -> None:
+        """Take back a lease a previous run issued (from the store)."""
+        d = json.loads(text)
+        c, p0 = self.world.cell, self.world.p_min
+        self.lease_lo[slot] = np.rint((np.array(d["min"]) - p0) / c).astype(np.int64)
+        self.lease_hi[slot] = np.rint((np.array(d["max"]) - p0) / c).astype(np.int64)
+        self.cont_lo[slot], self.cont_hi[slot] = self.lease_lo[slot], self.lease_hi[slot]
+        self.cont_org_lo[slot], self.cont_org_hi[slot] = self.lease_lo[slot], self.lease_hi[slot]
+        self.lease_kind[slot] = KIND_NAMES.index(d["kind"])
+        self.lease_valid[slot] = d["valid_until"]
+        self.lease_version[slot] = d["version"]
+        self.lease_action[slot] = ACTION_NAMES.index(d["action"])
+        self.state[slot] = STALE if d["kind"] == "contingency" else self.state[slot]
+        self.lease_texts[slot] = text
+
+    # --- humans --------------------------------------------------------------------------------
+
+    def _expire_humans(self, now: float) -> None:
+        gone = [k for k, h in self.humans.items() if h[4] <= now]
+        for k in gone:
+            del self.humans[k]
+        if gone:
+            self.humans_changed = True
+
+    def _human_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.humans:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        a = np.array(list(self.humans.values()), dtype=np.float64)
+        return a[:, 0:2], a[:, 2:4]
+
+    # --- views ---------------------------------------------------------------------------------
+
+    def lease_dict(self, slot: int) -> dict | None:
+        text = self.lease_texts[slot]
+        if text is None:
+            return None
+        d = json.loads(text)
+        d.pop("type")
+        return d
+
+    def uav_view(self, slot: int, now: float) -> dict:
+        has_tel = not math.isnan(self.tel_rx[slot])
+        return {
+            "id": self.ids[slot],
+            "state": STATES[self.state[slot]],
+            "position": self.pos[slot].tolist() if has_tel else None,
+            "velocity": self.vel[slot].tolist() if has_tel else None,
+            "destination": self.dest[slot].tolist() if self.has_dest[slot] else None,
+            "telemetry_age": round(now - self.tel_rx[slot], 3) if has_tel else None,
+            "lease": self.lease_dict(slot),
+            "violations": int(self.violations[slot]),
+        }
+
+    def counts_by_state(self) -> dict[str, int]:
+        used = [s for s in self.slot_of.values()]
+        counts = np.bincount(self.state[used], minlength=len(STATES)) if used else np.zeros(len(STATES))
+        return {name: int(c) for name, c in zip(STATES, counts, strict=True)}
+
+
+def _vec(v: list[float]) -> str:
+    return f"[{v[0]},{v[1]},{v[2]}]"

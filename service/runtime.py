@@ -1,0 +1,350 @@
+"""The running service: engine + store + tokens + connections, and the tick loop that ties them.
+
+One tick: ``engine.step`` (observe → policy → shield → leases) → ``store.commit_tick`` (leases are
+durable before anyone sees them) → every UAV socket gets its lease, every operator socket a diff.
+Sockets are fed through one-slot mailboxes: a slow client skips to the newest lease instead of
+queueing old ones or holding up the tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import secrets
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from airspace.geodesy import EnuFrame
+from airspace.osm import load_map
+from airspace.scenario import load_scenario
+from airspace.world import World
+from policy_export.runtime import load_policy
+
+from .auth import Tokens
+from .engine import KIND_NAMES, STATES, Engine, EngineError
+from .settings import Settings
+from .store import LeaderLost, Store, open_store
+
+log = logging.getLogger("pharos.service")
+
+
+def load_world(path: Path) -> World:
+    """A ``pharos.map/1`` or ``pharos.scenario/1`` file's world."""
+    head = json.loads(Path(path).read_text())
+    fmt = head.get("format") if isinstance(head, dict) else None
+    if fmt == "pharos.scenario/1":
+        return load_scenario(path).to_world()
+    return load_map(path)
+
+
+class Mailbox:
+    """The newest message for one socket, and a flag that there is one."""
+
+    __slots__ = ("event", "latest", "tick")
+
+    def __init__(self) -> None:
+        self.event = asyncio.Event()
+        self.latest: str | None = None
+        self.tick = -1
+
+    def put(self, text: str) -> None:
+        self.latest = text
+        self.event.set()
+
+    async def get(self) -> str:
+        await self.event.wait()
+        self.event.clear()
+        text, self.latest = self.latest, None
+        assert text is not None
+        return text
+
+
+UAV_FIELDS = (
+    "id state x y z vx vy vz min_x min_y min_z max_x max_y max_z kind version dest_x dest_y dest_z "
+    "telemetry_age violations"
+).split()
+
+
+class Service:
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.world = load_world(settings.map)
+        self.frame = EnuFrame(self.world.origin) if self.world.origin is not None else None
+        self.policy = load_policy(settings.model, threads=settings.intra_op_threads)
+        self.engine = Engine(
+            self.world,
+            self.policy,
+            tick_ms=settings.tick_ms,
+            lease_ticks=settings.lease_ticks,
+            stale_ticks=settings.stale_ticks,
+            contingency_margin=settings.contingency_margin,
+            max_speed=settings.max_speed,
+            max_uavs=settings.max_uavs,
+            max_pedestrians=settings.max_pedestrians,
+            pedestrian_ttl_max=settings.pedestrian_ttl_max,
+        )
+        self.store: Store = open_store(settings.redis_url, settings.redis_prefix, settings.lease_log_max)
+        self.tokens = Tokens(settings.admin_token)
+        self.uav_boxes: dict[int, set[Mailbox]] = {}
+        self.operator_boxes: set[Mailbox] = set()
+        self.instance = secrets.token_hex(6)
+        self.dirty: set[int] = set()  # slots with telemetry not yet persisted
+        self.tick_ms: list[float] = []
+        self.ready = False
+        self.last_tick_at = 0.0
+        self._tasks: list[asyncio.Task] = []
+        self._op_prev: dict[str, tuple] = {}
+        self._op_humans: list | None = None
+
+    # --- life cycle ----------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        await self.store.open()
+        if not await self.store.acquire_leadership(self.instance, self._leader_ttl_ms()):
+            await self.store.close()
+            raise LeaderLost(
+                "another Pharos instance is ticking this airspace (it holds the leader key in the store); "
+                "stop it first or give this one another --redis-url / PHAROS_REDIS_PREFIX"
+            )
+        await self._restore()
+        self._tasks.append(asyncio.create_task(self._tick_loop(), name="pharos-tick"))
+        if self.settings.insecure_no_auth:
+            self._tasks.append(asyncio.create_task(self._insecure_warning(), name="pharos-insecure"))
+        self.ready = True
+
+    async def stop(self) -> None:
+        self.ready = False
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        with contextlib.suppress(Exception):
+            await self.store.release_leadership(self.instance)
+        await self.store.close()
+
+    def _leader_ttl_ms(self) -> int:
+        return int(max(3000, 20 * self.settings.tick_ms))
+
+    async def _insecure_warning(self) -> None:
+        while True:
+            log.warning("--insecure-no-auth: every request is treated as admin; never run this in production")
+            await asyncio.sleep(60)
+
+    async def _restore(self) -> None:
+        state = await self.store.load()
+        self.tokens.load({k: _record(v) for k, v in state.tokens.items()})
+        e = self.engine
+        for uav in (_record(v) for v in state.uavs.values()):
+            slot = e.register(uav["id"])
+            if uav.get("destination") is not None:
+                e.dest[slot] = uav["destination"]
+                e.has_dest[slot] = True
+                e.mission_tick[slot] = uav.get("mission_tick", 0)
+        for uav_id, tel in state.telemetry.items():
+            if uav_id in e.slot_of:
+                tel = _record(tel)
+                slot = e.slot_of[uav_id]
+                e.pos[slot], e.vel[slot] = tel["position"], tel["velocity"]
+                e.tel_t[slot], e.tel_rx[slot] = tel["t"], tel["received_at"]
+        for uav_id, text in state.leases.items():
+            if uav_id in e.slot_of:
+                e.restore_lease(e.slot_of[uav_id], text if isinstance(text, str) else json.dumps(text))
+        for key, h in state.pedestrians.items():
+            h = _record(h)
+            e.humans[key] = (*h["position"], *h["velocity"], h["expires_at"])
+        e.tick = state.tick
+        if state.uavs:
+            log.info(
+                "resumed from the %s store: %d UAVs, %d leases, %d tokens, tick %d",
+                self.store.name,
+                len(state.uavs),
+                len(state.leases),
+                len(state.tokens),
+                state.tick,
+            )
+
+    # --- the tick ------------------------------------------------------------------------------
+
+    async def _tick_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.settings.tick_ms / 1000.0
+        e = self.engine
+        due = loop.time()
+        renew_every = max(1, int(round(1.0 / period)))
+        while True:
+            start = loop.time()
+            t0 = time.perf_counter()
+            late = start - due
+            if late > period:
+                e.ticks_late += 1
+                log.warning("tick %d started %.1f ms late (the event loop was busy)", e.tick + 1, late * 1e3)
+            try:
+                if e.tick % renew_every == 0 and not await self.store.acquire_leadership(
+                    self.instance, self._leader_ttl_ms()
+                ):
+                    log.error("lost the leader key to another instance: this one stops ticking")
+                    self.ready = False
+                    return
+                result = e.step()
+                await self._commit(result)
+                self._publish(result)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a failing tick is logged and retried next period, never silent
+                log.exception("tick %d failed", e.tick)
+                self.ready = False
+            else:
+                self.ready = True
+            took = time.perf_counter() - t0
+            ms = took * 1e3
+            e.last_tick_ms = ms
+            e.tick_ms_history.append(ms)
+            self.last_tick_at = time.time()
+            if took > period:
+                e.ticks_overrun += 1
+                log.warning("tick %d took %.1f ms, more than its %.0f ms period", e.tick, ms, period * 1e3)
+            due += period
+            now = loop.time()
+            if due < now:  # late: start the next one at once, do not burst to catch up
+                due = now
+            await asyncio.sleep(due - now)
+
+    async def _commit(self, result) -> None:
+        e = self.engine
+        telemetry = {}
+        for slot in self.dirty:
+            uav_id = e.ids[slot]
+            if uav_id is not None:
+                telemetry[uav_id] = (
+                    f'{{"position":{_fvec(e.pos[slot])},"velocity":{_fvec(e.vel[slot])},'
+                    f'"t":{e.tel_t[slot]!r},"received_at":{e.tel_rx[slot]!r}}}'
+                )
+        self.dirty.clear()
+        ids = e.ids
+        leases = {ids[s]: t for s, t in zip(result.slots.tolist(), result.texts, strict=True)}
+        pedestrians = None
+        if e.humans_changed:
+            pedestrians = {
+                k: {"position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
+                for k, h in e.humans.items()
+            }
+            e.humans_changed = False
+        await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
+
+    def _publish(self, result) -> None:
+        boxes = self.uav_boxes
+        if boxes:
+            for slot, text in zip(result.slots.tolist(), result.texts, strict=True):
+                for box in boxes.get(slot, ()):
+                    box.put(text)
+        if self.operator_boxes:
+            diff = self.operator_frame(diff=True)
+            snapshot = None
+            for box in self.operator_boxes:
+                if box.tick == result.tick - 1:
+                    box.put(diff)
+                else:
+                    if snapshot is None:
+                        snapshot = self.operator_frame(diff=False)
+                    box.put(snapshot)
+                box.tick = result.tick
+        else:
+            self._op_prev.clear()
+
+    # --- views ---------------------------------------------------------------------------------
+
+    def operator_frame(self, diff: bool) -> str:
+        """The operator stream's message for this tick: a full ``snapshot`` or a ``diff`` of the
+        UAV rows that changed since the previous tick (rows as ``UAV_FIELDS``)."""
+        e = self.engine
+        now = time.time()
+        rows = {}
+        for uav_id, s in e.slot_of.items():
+            rows[uav_id] = self._row(s, now)
+        if diff:
+            changed = [r for k, r in rows.items() if self._op_prev.get(k) != r[:-2]]
+            removed = [k for k in self._op_prev if k not in rows]
+        else:
+            changed, removed = list(rows.values()), []
+        self._op_prev = {k: r[:-2] for k, r in rows.items()}
+        humans = [
+            [k, round(h[0], 2), round(h[1], 2), round(h[2], 2), round(h[3], 2)] for k, h in e.humans.items()
+        ]
+        msg: dict[str, Any] = {
+            "type": "diff" if diff else "snapshot",
+            "tick": e.tick,
+            "time": round(now, 3),
+            "uavs": changed,
+            "removed": removed,
+            "humans": humans,
+            "metrics": self.metrics(),
+        }
+        if not diff:
+            msg["uav_fields"] = UAV_FIELDS
+            msg["human_fields"] = ["id", "x", "y", "vx", "vy"]
+        return json.dumps(msg, separators=(",", ":"))
+
+    def _row(self, s: int, now: float) -> list:
+        e = self.engine
+        c, p0 = self.world.cell, self.world.p_min
+        has_tel = not math.isnan(e.tel_rx[s])
+        kind = e.lease_kind[s]
+        lo = (p0 + e.lease_lo[s] * c).tolist() if kind else [None] * 3
+        hi = (p0 + e.lease_hi[s] * c).tolist() if kind else [None] * 3
+        pos = np.round(e.pos[s], 2).tolist() if has_tel else [None] * 3
+        vel = np.round(e.vel[s], 2).tolist() if has_tel else [None] * 3
+        dest = np.round(e.dest[s], 2).tolist() if e.has_dest[s] else [None] * 3
+        return [e.ids[s], STATES[e.state[s]], *pos, *vel, *lo, *hi, KIND_NAMES[kind], int(e.lease_version[s]),
+                *dest, round(now - e.tel_rx[s], 2) if has_tel else None, int(e.violations[s])]  # fmt: skip
+
+    def metrics(self) -> dict[str, Any]:
+        e = self.engine
+        hist = np.array(e.tick_ms_history) if e.tick_ms_history else np.zeros(1)
+        raw, norm = e.window.entropy()
+        return {
+            "tick": e.tick,
+            "uavs": len(e.slot_of),
+            "by_state": e.counts_by_state(),
+            "humans": len(e.humans),
+            "human_fear": round(e.hf, 6),
+            "human_fear_avg": round(e.window.mean_fear(), 6),
+            "spatial_entropy": round(raw, 4),
+            "spatial_entropy_normalised": round(norm, 4),
+            "window_ticks": len(e.window.keys),
+            "conflicts": e.conflicts,
+            "conflicts_total": e.conflicts_total,
+            "violations_total": e.violations_total,
+            "tick_ms": round(e.last_tick_ms, 3),
+            "tick_ms_p50": round(float(np.percentile(hist, 50)), 3),
+            "tick_ms_p99": round(float(np.percentile(hist, 99)), 3),
+            "ticks_overrun": e.ticks_overrun,
+            "ticks_late": e.ticks_late,
+            "telemetry_total": e.telemetry_total,
+            "telemetry_rejected": e.telemetry_rejected,
+        }
+
+    # --- conversions ---------------------------------------------------------------------------
+
+    def to_enu(self, position: list[float] | None, geodetic: Any, field: str) -> list[float]:
+        if position is not None:
+            return position
+        if self.frame is None:
+            raise EngineError(422, field, "this map has no geodetic origin: give ENU metres as 'position'")
+        alt = getattr(geodetic, "alt", None)
+        point = [geodetic.lat, geodetic.lon, alt if alt is not None else self.world.origin.alt]
+        return self.frame.to_enu(point).reshape(3).tolist()
+
+
+def _record(v: Any) -> dict:
+    return json.loads(v) if isinstance(v, (str, bytes)) else v
+
+
+def _fvec(v: np.ndarray) -> str:
+    return f"[{float(v[0])!r},{float(v[1])!r},{float(v[2])!r}]"

@@ -1,0 +1,219 @@
+"""The wire models of the API (pydantic v2). Numbers are strict and finite: ``"1.5"``, ``NaN``
+and ``Infinity`` are refused with the offending field named."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+UavId = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9._:-]{1,64}$")]
+Scope = Literal["uav", "feed", "operator", "admin"]
+LeaseKind = Literal["normal", "contingency", "conflict"]
+UavState = Literal["pending", "idle", "active", "arrived", "stale", "conflict"]
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Geodetic(_In):
+    """WGS84 degrees, metres above the ellipsoid (only on maps with a geodetic origin)."""
+
+    lat: Annotated[float, Field(strict=True, ge=-90, le=90)]
+    lon: Annotated[float, Field(strict=True, ge=-180, le=180)]
+    alt: Finite
+
+
+class Geodetic2(_In):
+    lat: Annotated[float, Field(strict=True, ge=-90, le=90)]
+    lon: Annotated[float, Field(strict=True, ge=-180, le=180)]
+
+
+class Telemetry(_In):
+    """One position report: ENU ``position`` (metres) or ``geodetic``, exactly one of the two;
+    ``velocity`` ENU m/s; ``t`` the UAV's own unix time of the fix (server time if omitted)."""
+
+    position: Vec3 | None = None
+    geodetic: Geodetic | None = None
+    velocity: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    t: Finite | None = None
+
+    @model_validator(mode="after")
+    def _one_position(self) -> Telemetry:
+        if (self.position is None) == (self.geodetic is None):
+            raise ValueError("give exactly one of position (ENU metres) or geodetic (WGS84)")
+        return self
+
+
+class Destination(_In):
+    position: Vec3 | None = None
+    geodetic: Geodetic | None = None
+
+    @model_validator(mode="after")
+    def _one_position(self) -> Destination:
+        if (self.position is None) == (self.geodetic is None):
+            raise ValueError("give exactly one of position (ENU metres) or geodetic (WGS84)")
+        return self
+
+
+class Pedestrian(_In):
+    id: Annotated[str, StringConstraints(min_length=1, max_length=64)]
+    """Anonymous, feed-scoped id (the same person keeps it across batches)."""
+    position: Vec2 | None = None
+    geodetic: Geodetic2 | None = None
+    velocity: Vec2 = Field(default_factory=lambda: [0.0, 0.0])
+
+    @model_validator(mode="after")
+    def _one_position(self) -> Pedestrian:
+        if (self.position is None) == (self.geodetic is None):
+            raise ValueError("give exactly one of position (ENU metres) or geodetic (WGS84)")
+        return self
+
+
+class PedestrianBatch(_In):
+    pedestrians: Annotated[list[Pedestrian], Field(max_length=10_000)]
+    ttl: Annotated[float, Field(strict=True, gt=0, allow_inf_nan=False)] = 5.0
+    """Seconds each pedestrian stays without a newer report."""
+
+
+class UavCreate(_In):
+    id: UavId
+    destination: Destination | None = None
+
+
+class TokenCreate(_In):
+    scope: Scope
+    uav_id: UavId | None = None
+    """Required for (and only for) scope ``uav``."""
+    name: Annotated[str, StringConstraints(max_length=100)] = ""
+
+    @model_validator(mode="after")
+    def _uav_binding(self) -> TokenCreate:
+        if (self.scope == "uav") != (self.uav_id is not None):
+            raise ValueError("a uav token names its uav_id; other scopes must not")
+        return self
+
+
+# --- responses ------------------------------------------------------------------------------
+
+
+class Lease(BaseModel):
+    """An exclusive-space lease: the cuboid only this UAV may occupy from ``valid_from`` to
+    ``valid_until``; when it expires without a newer one, hold inside it."""
+
+    uav_id: str
+    tick: int
+    version: int
+    """Changes exactly when the cuboid (or its kind) changes."""
+    kind: LeaseKind
+    action: str
+    issued_at: float
+    valid_from: float
+    valid_until: float
+    min: list[float]
+    max: list[float]
+    target: list[float]
+    """Centre of the cell to be in at the end of the step (the far cell)."""
+
+
+class UavView(BaseModel):
+    id: str
+    state: UavState
+    position: list[float] | None
+    velocity: list[float] | None
+    destination: list[float] | None
+    telemetry_age: float | None
+    """Seconds since the last accepted telemetry."""
+    lease: Lease | None
+    violations: int
+    """Telemetry reports that were outside the UAV's own valid lease."""
+
+
+class UavCreated(BaseModel):
+    uav: UavView
+    token: str
+    """Bearer token bound to this UAV (shown once; only its hash is kept)."""
+    token_id: str
+
+
+class TokenView(BaseModel):
+    id: str
+    scope: Scope
+    uav_id: str | None
+    name: str
+    created_at: float
+
+
+class TokenCreated(TokenView):
+    token: str
+    """Shown once; only its hash is kept."""
+
+
+class Human(BaseModel):
+    id: str
+    position: list[float]
+    velocity: list[float]
+    expires_at: float
+
+
+class PedestriansAccepted(BaseModel):
+    accepted: int
+    total: int
+
+
+class Metrics(BaseModel):
+    tick: int
+    uavs: int
+    by_state: dict[str, int]
+    humans: int
+    human_fear: float
+    """h.f. of this tick, the paper's units (25 · Σ fear / humans)."""
+    human_fear_avg: float
+    """h.f. averaged over the entropy window."""
+    spatial_entropy: float
+    spatial_entropy_normalised: float
+    window_ticks: int
+    conflicts: int
+    """Cells covered by two leases in this tick: zero unless a UAV left its lease."""
+    conflicts_total: int
+    violations_total: int
+    tick_ms: float
+    tick_ms_p50: float
+    tick_ms_p99: float
+    ticks_overrun: int
+    ticks_late: int
+    telemetry_total: int
+    telemetry_rejected: int
+
+
+class MapView(BaseModel):
+    min: list[float]
+    max: list[float]
+    cell: float
+    origin: dict[str, float] | None
+    buildings: list[dict]
+    """``{id, min, max}`` of every cuboid (ENU metres)."""
+
+
+class Airspace(BaseModel):
+    tick: int
+    time: float
+    bounds: dict[str, list[float]]
+    cell: float
+    uavs: list[UavView]
+    humans: list[Human]
+    metrics: Metrics
+
+
+class ErrorItem(BaseModel):
+    field: str
+    message: str
+
+
+class Error(BaseModel):
+    error: str
+    detail: list[ErrorItem] = []

@@ -1,0 +1,48 @@
+"""Service settings: one pydantic-settings model, read from ``PHAROS_*`` environment variables and
+overridden by ``pharos serve`` options."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_MAP = ROOT / "maps" / "helsinki-block.json"
+DEFAULT_MODEL = ROOT / "models" / "pharos-mappo.onnx"
+
+
+class Settings(BaseSettings):
+    """Everything ``pharos serve`` can be told; each field is also ``PHAROS_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="PHAROS_", extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    map: Path = Field(DEFAULT_MAP, description="pharos.map/1 or pharos.scenario/1 file of the airspace")
+    model: Path = Field(DEFAULT_MODEL, description="exported ONNX actor; its .card.json must sit next to it")
+    redis_url: str | None = Field(None, description="redis://host:port/db; unset = the in-process store")
+    redis_prefix: str = Field("pharos:", description="key prefix of everything Pharos keeps in Redis")
+    lease_log_max: int = Field(100_000, ge=1, description="audit log entries (one per tick) kept in Redis")
+
+    tick_ms: float = Field(100.0, gt=0, le=10_000, description="tick period; SPEC's Δt is one tick")
+    lease_ticks: int = Field(2, ge=1, le=100, description="a lease is valid for this many tick periods")
+    stale_ticks: int = Field(3, ge=1, le=1000, description="ticks without telemetry before a UAV is stale")
+    contingency_margin: float = Field(
+        2.0, ge=0, le=50, description="metres a stale UAV's contingency volume grows around its last lease"
+    )
+    max_speed: float = Field(20.0, gt=0, description="telemetry speeds above this (m/s) are refused")
+    pedestrian_ttl_max: float = Field(60.0, gt=0, description="longest TTL (s) a feed may give a pedestrian")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="larger request bodies get 413")
+    max_uavs: int = Field(10_000, ge=1)
+    max_pedestrians: int = Field(20_000, ge=0)
+    intra_op_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads for the policy")
+
+    admin_token: str | None = Field(None, description="bootstrap admin token (kept only as a hash)")
+    admin_token_file: Path = Field(
+        Path(".pharos/admin-token"),
+        description="where a generated admin token is written (mode 0600) when none is given",
+    )
+    insecure_no_auth: bool = Field(False, description="development only: every request is admin")
+    log_level: str = "info"

@@ -1,0 +1,18 @@
+"""State stores: the in-process default and Redis (shared, persistent)."""
+
+from __future__ import annotations
+
+from .base import LeaderLost, Store, StoredState, StoreError
+from .memory import MemoryStore
+
+
+def open_store(redis_url: str | None, prefix: str = "pharos:", lease_log_max: int = 100_000) -> Store:
+    """The store the settings ask for (not yet connected: call ``await store.open()``)."""
+    if redis_url:
+        from .redis import RedisStore
+
+        return RedisStore(redis_url, prefix=prefix, lease_log_max=lease_log_max)
+    return MemoryStore(lease_log_max=lease_log_max)
+
+
+__all__ = ["LeaderLost", "MemoryStore", "Store", "StoreError", "StoredState", "open_store"]

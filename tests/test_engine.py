@@ -1,0 +1,195 @@
+"""The tick engine in-process: leases valid at the same time never overlap, stale UAVs get
+contingency volumes others avoid, rule breakers are reported (never hidden)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from airspace.osm import load_map
+from policy_export.runtime import load_policy
+from service.engine import Engine, EngineError
+from service.settings import DEFAULT_MAP, DEFAULT_MODEL
+
+WORLD = load_map(DEFAULT_MAP)
+POLICY = load_policy(DEFAULT_MODEL)
+DT = 0.1
+
+
+def engine(**kw) -> Engine:
+    return Engine(WORLD, POLICY, **kw)
+
+
+def free_cells(rng: np.random.Generator, n: int) -> np.ndarray:
+    return WORLD.sample_cells(rng, n, destinations=False)
+
+
+def centre(cell) -> list[float]:
+    return WORLD.cell_centre(np.asarray(cell)).tolist()
+
+
+def leases(e: Engine, now: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Every lease valid at ``now``: (uav, min, max) in metres."""
+    out = []
+    for uav, s in e.slot_of.items():
+        if e.lease_kind[s] and e.lease_valid[s] > now:
+            d = e.lease_dict(s)
+            out.append((uav, np.array(d["min"]), np.array(d["max"])))
+    return out
+
+
+def overlapping(ls) -> list[tuple[str, str]]:
+    """Slow reference: pairs of cuboids with a common interior (pairwise, no grids)."""
+    bad = []
+    for i in range(len(ls)):
+        for j in range(i + 1, len(ls)):
+            (a, alo, ahi), (b, blo, bhi) = ls[i], ls[j]
+            if np.all(np.minimum(ahi, bhi) - np.maximum(alo, blo) > 1e-9):
+                bad.append((a, b))
+    return bad
+
+
+def fly(e: Engine, positions: dict[str, list[float]], now: float, follow: set[str]) -> None:
+    """UAVs in ``follow`` end each step at the lease's far cell (the fleet's contract)."""
+    for uav in follow:
+        d = e.lease_dict(e.slot_of[uav])
+        if d is not None:
+            positions[uav] = d["target"]
+        e.ingest(uav, positions[uav], [0.0, 0.0, 0.0], now, now=now)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_valid_leases_never_overlap_with_lagging_and_stale_uavs(seed):
+    rng = np.random.default_rng(seed)
+    e = engine(tick_ms=100, lease_ticks=2, stale_ticks=3)
+    n = 60
+    cells = free_cells(rng, n)
+    dests = WORLD.sample_cells(rng, n)
+    positions = {}
+    for i in range(n):
+        uav = f"u{i}"
+        e.register(uav)
+        e.set_destination(uav, centre(dests[i]))
+        positions[uav] = centre(cells[i])
+    now = 1000.0
+    ids = list(positions)
+    silent: set[str] = set()
+    for t in range(120):
+        # a few UAVs lag (report their old cell) or fall silent for a while
+        follow = {u for u in ids if u not in silent and rng.random() > 0.1}
+        if t % 30 == 10:
+            silent = set(rng.choice(ids, 5, replace=False).tolist())
+        if t % 30 == 25:
+            silent = set()
+        fly(e, positions, now, follow - silent)
+        res = e.step(now)
+        assert res.overlaps == 0
+        if t % 30 == 20:
+            assert e.counts_by_state()["stale"] == 5
+        # leases of this tick and those of the previous tick still valid now: all disjoint
+        assert overlapping(leases(e, now + 1e-6)) == []
+        for uav, lo, hi in leases(e, now):
+            cells_ = WORLD.cell_index(np.array([lo + 0.5, hi - 0.5]))
+            k = WORLD.key(np.stack(np.meshgrid(*[np.arange(cells_[0][a], cells_[1][a] + 1) for a in range(3)],
+                                               indexing="ij"), -1).reshape(-1, 3))  # fmt: skip
+            assert not WORLD.blocked[k].any(), f"{uav}'s lease meets a building"
+            assert not WORLD.outside[k].any(), f"{uav}'s lease leaves the world"
+        now += DT
+    states = e.counts_by_state()
+    assert e.conflicts_total == 0 and e.violations_total == 0
+    assert states["stale"] == 0  # silent UAVs resumed
+    assert e.arrivals_total > 0
+
+
+def test_stale_uav_gets_a_growing_contingency_volume_that_others_avoid():
+    e = engine(tick_ms=100, stale_ticks=2, contingency_margin=2.0)
+    rng = np.random.default_rng(5)
+    # a UAV in open air, high above the block
+    cell = np.array([70, 60, 32])
+    assert not WORLD.blocked[WORLD.key(cell)]
+    e.register("s")
+    now = 0.0
+    e.ingest("s", centre(cell), [0, 0, 0], now, now=now)
+    e.step(now)
+    first = e.lease_dict(e.slot_of["s"])
+    assert first["kind"] == "normal"
+    grown = []
+    for _ in range(6):
+        now += DT
+        e.step(now)
+        grown.append(e.lease_dict(e.slot_of["s"]))
+    last = grown[-1]
+    assert last["kind"] == "contingency" and e.counts_by_state()["stale"] == 1
+    lo, hi = np.array(last["min"]), np.array(last["max"])
+    assert np.all(lo <= first["min"]) and np.all(hi >= first["max"])  # contains the last lease
+    assert np.all(np.array(first["min"]) - lo <= 2.0 + 1e-9) and np.all(hi - first["max"] <= 2.0 + 1e-9)
+    assert np.any(hi - lo > np.array(first["max"]) - first["min"])  # it grew
+    assert last["version"] > first["version"]
+    # a neighbour that wants to fly through the volume is kept out of it
+    e.register("n")
+    start = cell + np.array([-6, 0, 0])
+    e.set_destination("n", centre(cell + np.array([6, 0, 0])))
+    pos = centre(start)
+    for _ in range(40):
+        now += DT
+        e.ingest("n", pos, [0, 0, 0], now, now=now)
+        e.step(now)
+        d = e.lease_dict(e.slot_of["n"])
+        assert overlapping([("s", lo, hi), ("n", np.array(d["min"]), np.array(d["max"]))]) == []
+        pos = d["target"]
+    del rng
+
+
+def test_uav_in_anothers_cell_is_a_reported_conflict():
+    e = engine()
+    cell = np.array([70, 60, 32])
+    for u in ("a", "b"):
+        e.register(u)
+    e.ingest("a", centre(cell), [0, 0, 0], 0.0, now=0.0)
+    e.ingest("b", (WORLD.cell_centre(cell) + 0.2).tolist(), [0, 0, 0], 0.0, now=0.0)
+    res = e.step(0.0)
+    kinds = {u: e.lease_dict(e.slot_of[u])["kind"] for u in ("a", "b")}
+    assert sorted(kinds.values()) == ["conflict", "normal"]
+    assert res.overlaps == 1 and e.conflicts == 1
+
+
+def test_telemetry_refusals_change_nothing():
+    e = engine(max_speed=20)
+    e.register("a")
+    good = centre([70, 60, 32])
+    e.ingest("a", good, [1, 0, 0], 10.0, now=10.0)
+    s = e.slot_of["a"]
+    before = (e.pos[s].copy(), e.vel[s].copy(), e.tel_t[s], e.telemetry_total)
+    building = WORLD.buildings[0].mean(axis=0).tolist()
+    bad = [
+        ([1e6, 0, 10], [0, 0, 0], 11.0, "position", 422),
+        (building, [0, 0, 0], 11.0, "position", 422),
+        (good, [30, 0, 0], 11.0, "velocity", 422),
+        (good, [0, 0, 0], 9.0, "t", 409),  # older than the last report
+        (good, [0, 0, 0], 100.0, "t", 422),  # far in the future
+    ]
+    for pos, vel, t, field, status in bad:
+        with pytest.raises(EngineError) as err:
+            e.ingest("a", pos, vel, t, now=10.5)
+        assert (err.value.field, err.value.status) == (field, status)
+    with pytest.raises(EngineError) as err:
+        e.ingest("nobody", good, [0, 0, 0], 11.0)
+    assert err.value.status == 404
+    assert np.array_equal(e.pos[s], before[0]) and np.array_equal(e.vel[s], before[1])
+    assert e.tel_t[s] == before[2] and e.telemetry_total == before[3]
+    assert e.telemetry_rejected == len(bad) + 1
+
+
+def test_window_entropy_matches_the_batch_definition():
+    from airspace.entropy import spatial_entropy
+    from service.engine import Window
+
+    rng = np.random.default_rng(3)
+    w = Window(10, 1000)
+    history = []
+    for _ in range(25):
+        keys = rng.integers(0, 1000, size=7)
+        history.append(keys)
+        w.add(keys, 0.0)
+    expect = spatial_entropy(np.array(history[-10:]))
+    assert np.allclose(w.entropy(), expect)

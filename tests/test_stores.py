@@ -1,0 +1,243 @@
+"""The store contract, run against MemoryStore and RedisStore (a throwaway redis-server, never 6379)."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import AsyncIterator
+from uuid import uuid4
+
+import anyio
+import pytest
+import redis.asyncio as aioredis
+from redis_server import free_port, redis_url  # noqa: F401  (redis_url is the session fixture)
+
+from service.store import MemoryStore, Store, StoredState, StoreError
+from service.store.redis import SCHEMA, RedisStore
+
+pytestmark = pytest.mark.anyio
+
+LOG_MAX = 5
+
+
+@pytest.fixture
+def anyio_backend() -> str:
+    return "asyncio"
+
+
+@pytest.fixture
+def prefix() -> str:
+    return f"test-{uuid4().hex}:"
+
+
+@pytest.fixture(params=["memory", "redis"])
+async def store(request: pytest.FixtureRequest, prefix: str, anyio_backend: str) -> AsyncIterator[Store]:
+    if request.param == "memory":
+        opened: Store = MemoryStore(lease_log_max=LOG_MAX)
+    else:
+        opened = RedisStore(request.getfixturevalue("redis_url"), prefix=prefix, lease_log_max=LOG_MAX)
+    await opened.open()
+    yield opened
+    await opened.close()
+
+
+def uav(uav_id: str) -> dict:
+    return {"id": uav_id, "registered_at": 1.5, "destination": [10.0, 20.0, 30.0], "mission_tick": 0}
+
+
+def telemetry(t: float) -> dict:
+    return {"position": [1.0, 2.0, 3.0], "velocity": [0.5, 0.0, -0.25], "t": t, "received_at": t + 0.01}
+
+
+def lease(uav_id: str, tick: int) -> dict:
+    return {
+        "uav_id": uav_id,
+        "tick": tick,
+        "cells": [[tick + i, i, 2] for i in range(8)],
+        "issued_at": tick * 0.1,
+        "expires_at": tick * 0.1 + 0.5,
+    }
+
+
+async def test_fresh_store_is_empty(store: Store) -> None:
+    assert await store.load() == StoredState()
+    assert await store.lease_log() == []
+
+
+async def test_put_load_delete_uav(store: Store) -> None:
+    await store.put_uav(uav("a"))
+    await store.put_uav(uav("b"))
+    await store.commit_tick(
+        1, {"a": telemetry(1.0), "b": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, None
+    )
+    assert (await store.load()).uavs == {"a": uav("a"), "b": uav("b")}
+
+    await store.delete_uav("a")
+    await store.delete_uav("never-registered")
+    state = await store.load()
+    assert state.uavs == {"b": uav("b")}
+    assert state.telemetry == {"b": telemetry(1.0)}
+    assert state.leases == {"b": lease("b", 1)}
+
+
+async def test_put_uav_replaces(store: Store) -> None:
+    await store.put_uav(uav("a"))
+    await store.put_uav({**uav("a"), "mission_tick": 7})
+    assert (await store.load()).uavs["a"]["mission_tick"] == 7
+
+
+async def test_tokens_put_delete(store: Store) -> None:
+    tokens = [
+        {"id": f"t{i}", "hash": f"h{i}", "scope": "uav", "uav_id": "a", "created_at": 2.0, "name": None}
+        for i in range(2)
+    ]
+    for token in tokens:
+        await store.put_token(token)
+    assert (await store.load()).tokens == {"t0": tokens[0], "t1": tokens[1]}
+    await store.delete_token("t0")
+    await store.delete_token("missing")
+    assert (await store.load()).tokens == {"t1": tokens[1]}
+
+
+async def test_commit_tick_replaces_per_uav(store: Store) -> None:
+    await store.commit_tick(
+        1, {"a": telemetry(1.0), "b": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, None
+    )
+    await store.commit_tick(2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
+    await store.commit_tick(3, {}, {}, None)
+    state = await store.load()
+    assert state.telemetry == {"a": telemetry(2.0), "b": telemetry(1.0)}
+    assert state.leases == {"a": lease("a", 2), "b": lease("b", 1)}
+    assert state.tick == 3
+
+
+async def test_pedestrians_none_keeps_previous(store: Store) -> None:
+    pedestrians = {"feed-1:p7": {"position": [4.0, 5.0, 0.0], "velocity": [1.0, 0.0, 0.0], "expires_at": 9.0}}
+    await store.commit_tick(1, {}, {}, pedestrians)
+    await store.commit_tick(2, {}, {}, None)
+    assert (await store.load()).pedestrians == pedestrians
+    await store.commit_tick(3, {}, {}, {})
+    assert (await store.load()).pedestrians == {}
+
+
+async def test_lease_log_order_count_and_trimming(store: Store) -> None:
+    for tick in range(1, 9):
+        await store.commit_tick(tick, {}, {"a": lease("a", tick), "b": lease("b", tick)}, None)
+    # trimming is exact in both stores: the newest LOG_MAX entries remain
+    log = await store.lease_log(100)
+    assert [entry["tick"] for entry in log] == [4, 5, 6, 7, 8]
+    assert log[-1] == {"tick": 8, "leases": [lease("a", 8), lease("b", 8)]}
+    assert [entry["tick"] for entry in await store.lease_log(2)] == [7, 8]
+    assert await store.lease_log(0) == []
+
+
+async def test_commit_tick_timing_1000_leases(store: Store) -> None:
+    ids = [f"uav-{i:04d}" for i in range(1000)]
+    fixes = {uav_id: telemetry(0.5) for uav_id in ids}
+    for with_telemetry in (False, True):
+        durations = []
+        for tick in range(1, 41):
+            leases = {uav_id: lease(uav_id, tick) for uav_id in ids}
+            started = time.perf_counter()
+            await store.commit_tick(tick, fixes if with_telemetry else {}, leases, None)
+            durations.append(time.perf_counter() - started)
+        timed = durations[5:]  # the first commits grow the hashes and warm the connection
+        print(
+            f"\n{store.name}: commit_tick, 1000 leases{' + 1000 telemetry' if with_telemetry else ''}: "
+            f"median {statistics.median(timed) * 1e3:.2f} ms, max {max(timed) * 1e3:.2f} ms"
+        )
+    state = await store.load()
+    assert len(state.leases) == len(state.telemetry) == 1000
+    assert state.leases[ids[-1]] == lease(ids[-1], 40)
+
+
+async def test_second_redis_store_sees_everything(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
+    first = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    await first.open()
+    await first.put_uav(uav("a"))
+    await first.put_token({"id": "t0", "hash": "h", "scope": "uav", "uav_id": "a", "created_at": 1.0})
+    for tick in range(1, 4):
+        await first.commit_tick(
+            tick, {"a": telemetry(tick)}, {"a": lease("a", tick)}, {"p": {"position": [0, 0, 0]}}
+        )
+    written, written_log = await first.load(), await first.lease_log()
+    await first.close()
+
+    second = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    await second.open()
+    try:
+        assert written.tick == 3 and written.uavs and written.tokens and written.pedestrians
+        assert await second.load() == written
+        assert await second.lease_log() == written_log
+        assert [entry["tick"] for entry in written_log] == [1, 2, 3]
+    finally:
+        await second.close()
+
+
+async def test_redis_schema_written_and_checked(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
+    raw = aioredis.from_url(redis_url)
+    try:
+        store = RedisStore(redis_url, prefix=prefix)
+        await store.open()
+        await store.close()
+        assert await raw.get(f"{prefix}schema") == SCHEMA.encode()
+
+        await raw.set(f"{prefix}schema", "pharos.store/999")
+        with pytest.raises(StoreError, match=r"pharos\.store/999"):
+            await RedisStore(redis_url, prefix=prefix).open()
+    finally:
+        await raw.aclose()
+
+
+@pytest.mark.parametrize("userinfo", [":secret", "pharos:secret"])
+async def test_redis_unreachable_raises_without_password(userinfo: str, anyio_backend: str) -> None:
+    port = free_port()
+    store = RedisStore(f"redis://{userinfo}@127.0.0.1:{port}/0?password=secret")
+    started = time.monotonic()
+    with pytest.raises(StoreError) as raised:
+        await store.open()
+    assert time.monotonic() - started < 3
+    message = str(raised.value)
+    assert f"redis://127.0.0.1:{port}/0" in message
+    assert "secret" not in message
+
+
+async def test_redis_not_open_raises(redis_url: str, anyio_backend: str) -> None:  # noqa: F811
+    with pytest.raises(StoreError, match="not open"):
+        await RedisStore(redis_url).load()
+
+
+async def test_redis_leadership(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
+    a = RedisStore(redis_url, prefix=prefix)
+    b = RedisStore(redis_url, prefix=prefix)
+    await a.open()
+    await b.open()
+    try:
+        assert await a.acquire_leadership("A", 100)
+        assert not await b.acquire_leadership("B", 10_000)
+        assert await a.acquire_leadership("A", 10_000)  # renewal extends the TTL past 100 ms
+        await anyio.sleep(0.25)
+        assert not await b.acquire_leadership("B", 10_000)
+        await b.release_leadership("B")  # not the holder: A keeps the lead
+        assert not await b.acquire_leadership("B", 10_000)
+        await a.release_leadership("A")
+        assert await b.acquire_leadership("B", 10_000)
+        assert not await a.acquire_leadership("A", 10_000)
+    finally:
+        await a.close()
+        await b.close()
+
+
+async def test_redis_leadership_expires(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
+    a = RedisStore(redis_url, prefix=prefix)
+    b = RedisStore(redis_url, prefix=prefix)
+    await a.open()
+    await b.open()
+    try:
+        assert await a.acquire_leadership("A", 100)
+        assert not await b.acquire_leadership("B", 100)
+        await anyio.sleep(0.25)
+        assert await b.acquire_leadership("B", 10_000)
+    finally:
+        await a.close()
+        await b.close()
