@@ -63,33 +63,32 @@ class BodyLimit:
                 if size > self.limit or size < 0:
                     return await _too_large(send, self.limit)
         seen = 0
+        refused = False
+        started = False
 
         async def limited():
-            nonlocal seen
+            nonlocal seen, refused
+            if refused:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.limit:
-                    raise _TooLarge
+                    refused = True
+                    if not started:
+                        await _too_large(send, self.limit)
+                    return {"type": "http.disconnect"}  # the app stops reading: the client "left"
             return message
 
-        started = False
-
-        async def tracking_send(message):
+        async def guarded_send(message):
             nonlocal started
+            if refused:
+                return  # our 413 went out instead
             if message["type"] == "http.response.start":
                 started = True
             await send(message)
 
-        try:
-            await self.app(scope, limited, tracking_send)
-        except _TooLarge:
-            if not started:
-                await _too_large(send, self.limit)
-
-
-class _TooLarge(Exception):
-    pass
+        await self.app(scope, limited, guarded_send)
 
 
 async def _too_large(send, limit: int) -> None:
@@ -146,6 +145,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
             loc = [str(x) for x in err.get("loc", ())]
             if loc and loc[0] in ("body", "query", "path", "header"):
                 loc = loc[1:] if loc[0] == "body" else loc
+            if err.get("type") == "json_invalid":
+                loc = []  # the position in the text is in the message's context, not a field
             detail.append({"field": ".".join(loc) or "body", "message": err.get("msg", "invalid")})
         return JSONResponse({"error": "invalid request", "detail": detail}, status_code=422)
 

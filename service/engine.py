@@ -302,8 +302,9 @@ class Engine:
             self.has_dest[slot] = False
             self.dest[slot] = np.nan
             return
-        self.check_position(position, "position")
-        self.dest[slot] = position
+        cell = self.check_position(position, "position")
+        # the model's destinations are cells: aim at the centre of the one that holds the point
+        self.dest[slot] = self.world.cell_centre(np.array(cell))
         self.has_dest[slot] = True
         self.mission_tick[slot] = self.tick
 

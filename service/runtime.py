@@ -224,7 +224,7 @@ class Service:
             if uav_id is not None:
                 telemetry[uav_id] = (
                     f'{{"position":{_fvec(e.pos[slot])},"velocity":{_fvec(e.vel[slot])},'
-                    f'"t":{e.tel_t[slot]!r},"received_at":{e.tel_rx[slot]!r}}}'
+                    f'"t":{float(e.tel_t[slot])!r},"received_at":{float(e.tel_rx[slot])!r}}}'
                 )
         self.dirty.clear()
         ids = e.ids
@@ -339,7 +339,10 @@ class Service:
             raise EngineError(422, field, "this map has no geodetic origin: give ENU metres as 'position'")
         alt = getattr(geodetic, "alt", None)
         point = [geodetic.lat, geodetic.lon, alt if alt is not None else self.world.origin.alt]
-        return self.frame.to_enu(point).reshape(3).tolist()
+        try:
+            return self.frame.to_enu(point).reshape(3).tolist()
+        except ValueError as e:
+            raise EngineError(422, field, str(e)) from None
 
 
 def _record(v: Any) -> dict:

@@ -101,7 +101,5 @@ def test_a_building_of_several_cuboids_counts_once():
         point_cuboid_distance(c, *np.array(parts[0])), point_cuboid_distance(c, *np.array(parts[1]))
     )
     r = one.params.apf_radius
-    np.testing.assert_allclose(
-        one.potential[keys], np.maximum(1 / (1 + d) - 1 / (1 + r), 0), atol=1e-12
-    )
+    np.testing.assert_allclose(one.potential[keys], np.maximum(1 / (1 + d) - 1 / (1 + r), 0), atol=1e-12)
     assert one.centre_collisions.max() == 1

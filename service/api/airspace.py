@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, WebSocket, WebSocketDisconn
 
 from ..runtime import Mailbox, Service
 from ..schemas import Airspace, MapView, Metrics
-from .deps import Svc, Who, require_read, ws_principal
+from .deps import Svc, Who, refuse, require_read, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
 
@@ -84,7 +84,7 @@ async def operator_socket(ws: WebSocket):
     try:
         require_read(ws_principal(ws))
     except HTTPException as e:
-        await ws.close(code=4000 + e.status_code, reason=str(e.detail)[:120])
+        await refuse(ws, 4000 + e.status_code, str(e.detail))
         return
     await ws.accept()
     box = Mailbox()

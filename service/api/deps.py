@@ -71,3 +71,10 @@ def engine_error(e: EngineError) -> HTTPException:
 
 Svc = Annotated[Service, Depends(service)]
 Who = Annotated[Principal, Depends(principal)]
+
+
+async def refuse(ws: WebSocket, code: int, reason: str) -> None:
+    """Close a socket with an application code (4401, 4403, 4404) and a reason the client can
+    read; accepting first, since a close before the handshake reaches clients as a bare 403."""
+    await ws.accept()
+    await ws.close(code=code, reason=reason[:120])

@@ -15,7 +15,7 @@ from ..engine import EngineError
 from ..runtime import Mailbox, Service
 from ..schemas import Destination, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
 from ..volume4d import Volume4D, lease_volume4d
-from .deps import Svc, Who, engine_error, require_admin, require_read, require_uav, ws_principal
+from .deps import Svc, Who, engine_error, refuse, require_admin, require_read, require_uav, ws_principal
 
 router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
 log = logging.getLogger("pharos.api")
@@ -154,10 +154,10 @@ async def uav_socket(ws: WebSocket, uav_id: str):
         require_uav(who, uav_id)
         slot = svc.engine.slot(uav_id)
     except HTTPException as e:
-        await ws.close(code=4000 + e.status_code, reason=str(e.detail)[:120])
+        await refuse(ws, 4000 + e.status_code, str(e.detail))
         return
     except EngineError as e:
-        await ws.close(code=4404, reason=e.message[:120])
+        await refuse(ws, 4404, e.message)
         return
     await ws.accept()
     box = Mailbox()

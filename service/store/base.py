@@ -1,6 +1,8 @@
 """What the service keeps, and the interface every store implements.
 
-Records are JSON-ready dicts (the service's own models dump them), so a store only moves them.
+Records are JSON-ready dicts, or ``str`` holding their JSON already encoded (the engine builds
+each tick's leases and telemetry as JSON once, for the sockets and the store alike); ``load``
+gives back what was stored (a store may hand back either form: callers accept both).
 The engine holds the hot state in arrays; a store is where it survives a restart:
 
 - ``uavs``: registry, id → ``{"id", "registered_at", "destination", "mission_tick", ...}``

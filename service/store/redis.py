@@ -39,7 +39,11 @@ _encoder = json.JSONEncoder(separators=(",", ":"))
 
 
 def _dumps(value: Any) -> bytes:
-    # bytes, not str: redis-py passes bytes through untouched, which matters at thousands of fields a tick
+    """A record as JSON bytes; a ``str`` is taken as JSON the engine already encoded (leases,
+    telemetry: built once per tick for the sockets too). Bytes, not str: redis-py passes bytes
+    through untouched, which matters at thousands of fields a tick."""
+    if isinstance(value, str):
+        return value.encode()
     return _encoder.encode(value).encode()
 
 
