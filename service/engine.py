@@ -140,6 +140,10 @@ class Engine:
         self._owner = np.full(world.npad, -1, dtype=np.int64)  # scratch: holder of reserved cells
         self._cover = np.zeros(world.npad, dtype=np.int32)  # scratch: leases per cell
         self._alloc(64)
+        # lease corners and far-cell centres lie on the grid: their JSON text is looked up
+        c = world.cell
+        self._edges = [[_num(world.p_min[a] + k * c) for k in range(world.shape[a] + 1)] for a in range(3)]
+        self._mids = [[_num(world.p_min[a] + (k + 0.5) * c) for k in range(world.shape[a])] for a in range(3)]
         self.ids: list[str | None] = [None] * self.capacity
         self._id_json: list[str] = [""] * self.capacity
         self.slot_of: dict[str, int] = {}
@@ -185,6 +189,11 @@ class Engine:
         grow("cont_hi", (3,), 0, np.int64)
         grow("cont_org_lo", (3,), 0, np.int64)  # ... and where it started (the margin's base)
         grow("cont_org_hi", (3,), 0, np.int64)
+        grow("lease_far", (3,), 0, np.int64)  # the cell to be in at the end of the step
+        grow("lease_tick", (), -1, np.int64)
+        grow("prev_lo", (3,), 0, np.int64)  # the lease before, valid a while longer
+        grow("prev_hi", (3,), 0, np.int64)
+        grow("prev_valid", (), -np.inf, np.float64)
         grow("lease_kind", (), KIND_NONE, np.int8)
         grow("lease_valid", (), -np.inf, np.float64)
         grow("lease_version", (), 0, np.int64)
@@ -212,7 +221,7 @@ class Engine:
             ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
             ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
             ("lease_valid", -np.inf), ("lease_version", 0), ("lease_action", HOVER),
-            ("state", PENDING), ("violations", 0),
+            ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("prev_valid", -np.inf),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.lease_texts[slot] = None
@@ -286,15 +295,27 @@ class Engine:
         self.tel_t[slot] = t
         self.tel_rx[slot] = now
         self.telemetry_total += 1
-        if self.lease_kind[slot] == KIND_NORMAL and self.lease_valid[slot] > now:
-            c, lo = self.world.cell, self._lo_t
-            a, b = self.lease_lo[slot], self.lease_hi[slot]
-            tol = 1e-6
-            for i in range(3):
-                if not (lo[i] + a[i] * c - tol <= position[i] <= lo[i] + b[i] * c + tol):
-                    self.violations[slot] += 1
-                    self.violations_total += 1
-                    break
+        if self.lease_kind[slot] == KIND_NORMAL:
+            # a report may predate the newest lease's arrival: inside the one before is fine too
+            had_prev = self.prev_valid[slot] > -np.inf
+            inside = self._within(position, self.lease_lo[slot], self.lease_hi[slot]) or (
+                had_prev and self._within(position, self.prev_lo[slot], self.prev_hi[slot])
+            )
+            if not inside:
+                self.violations[slot] += 1
+                self.violations_total += 1
+                if self.violations[slot] in (1, 10, 100, 1000):  # a log line per decade, per UAV
+                    boxes = (self.lease_lo, self.lease_hi, self.prev_lo, self.prev_hi)
+                    cells = [a[slot].tolist() for a in boxes]
+                    log.warning(
+                        "UAV %s reported %s outside its lease (tick %d, cells %s–%s, previous %s–%s); "
+                        "%d such reports so far", uav_id, list(position), int(self.lease_tick[slot]), *cells,
+                        self.violations[slot],
+                    )  # fmt: skip
+
+    def _within(self, p: list[float], a: np.ndarray, b: np.ndarray) -> bool:
+        c, lo, tol = self.world.cell, self._lo_t, 1e-6
+        return all(lo[i] + a[i] * c - tol <= p[i] <= lo[i] + b[i] * c + tol for i in range(3))
 
     def set_destination(self, uav_id: str, position: list[float] | None) -> None:
         slot = self.slot(uav_id)
@@ -355,18 +376,35 @@ class Engine:
             self.conflicts = 0
             self.hf = 0.0
             return TickResult(tick, now, ids, [], (time.perf_counter() - t0) * 1e3, 0)
-        pos = self.pos[ids]
-        cells = world.cell_index(pos)
+        tel = self.pos[ids]
+        cells = world.cell_index(tel)
+        # the contract: a UAV inside its lease of the last tick is at that lease's far cell when
+        # this tick starts (telemetry lags by up to a report period); plan from there, and use the
+        # telemetry to check it kept to its lease
+        compliant = (
+            (self.lease_kind[ids] == KIND_NORMAL)
+            & (self.lease_tick[ids] == tick - 1)
+            & np.all((cells >= self.lease_lo[ids]) & (cells < self.lease_hi[ids]), axis=1)
+        )
+        cells[compliant] = self.lease_far[ids[compliant]]
+        pos = np.where(compliant[:, None], world.cell_centre(cells), tel)
         keys = world.key(cells)
         fresh = now - self.tel_rx[ids] <= self.stale_ticks * self.period + 1e-9
         owner = self._owner
 
         # cells of every still-valid lease stay reserved for its holder
-        held = np.flatnonzero((self.lease_kind[ids] != KIND_NONE) & (self.lease_valid[ids] > now))
+        # (counted in ticks, not seconds: a late tick must not free cells a UAV may still be in)
+        held = (self.lease_kind[ids] != KIND_NONE) & (self.lease_tick[ids] >= tick - (self.lease_ticks - 1))
+        hlo, hhi = self.lease_lo[ids], self.lease_hi[ids]
+        small = held & (np.prod(hhi - hlo, axis=1) <= 2)
         written: list[np.ndarray] = []
         try:
-            for i in held:
-                ck = self._cuboid_keys(self.lease_lo[ids[i]], self.lease_hi[ids[i]])
+            at = np.flatnonzero(small)
+            for corner in (world.key(hlo[small]), world.key(hhi[small] - 1)):  # a 1–2 cell lease
+                owner[corner] = at
+                written.append(corner)
+            for i in np.flatnonzero(held & ~small):
+                ck = self._cuboid_keys(hlo[i], hhi[i])
                 owner[ck] = i
                 written.append(ck)
 
@@ -435,7 +473,6 @@ class Engine:
         lo[stale] = self.cont_lo[ids[stale]]
         hi[stale] = self.cont_hi[ids[stale]]
         actions = np.where(stale, HOVER, actions)
-        target = world.cell_centre(cells + ACTIONS[actions].astype(np.int64))
 
         overlaps = self._check(lo, hi, ids)
         newly_arrived = arrived & (self.state[ids] == ACTIVE)
@@ -448,6 +485,12 @@ class Engine:
             | np.any(self.lease_hi[ids] != hi, axis=1)
         )
         self.lease_version[ids] += changed
+        was = self.lease_kind[ids] == KIND_NORMAL
+        self.prev_lo[ids[was]] = self.lease_lo[ids[was]]
+        self.prev_hi[ids[was]] = self.lease_hi[ids[was]]
+        self.prev_valid[ids] = np.where(was, self.lease_valid[ids], -np.inf)
+        self.lease_far[ids] = cells + ACTIONS[actions].astype(np.int64)
+        self.lease_tick[ids] = tick
         self.lease_lo[ids] = lo
         self.lease_hi[ids] = hi
         self.lease_kind[ids] = kind
@@ -458,22 +501,44 @@ class Engine:
         self.cont_lo[ids[~stale]] = lo[~stale]
         self.cont_hi[ids[~stale]] = hi[~stale]
 
-        c = world.cell
-        mins = np.round(world.p_min + lo * c, 3).tolist()
-        maxs = np.round(world.p_min + hi * c, 3).tolist()
-        tg = np.round(target, 3).tolist()
-        versions = self.lease_version[ids].tolist()
-        head = f'"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},"valid_until":{valid_until:.3f}'
-        texts = []
-        id_json = self._id_json
-        for j, s in enumerate(ids.tolist()):
-            text = (
-                f'{{"type":"lease","uav_id":{id_json[s]},{head},"version":{versions[j]},'
-                f'"kind":"{KIND_NAMES[kind[j]]}","action":"{ACTION_NAMES[actions[j]]}",'
-                f'"min":{_vec(mins[j])},"max":{_vec(maxs[j])},"target":{_vec(tg[j])}}}'
+        head = (
+            f'{{"type":"lease","uav_id":%s,"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},'
+            f'"valid_until":{valid_until:.3f},"version":%d,"kind":"%s","action":"%s",'
+            '"min":[%s,%s,%s],"max":[%s,%s,%s],"target":[%s,%s,%s]}'
+        )
+        id_json, kinds, acts = self._id_json, KIND_NAMES, ACTION_NAMES
+        (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
+        slots = ids.tolist()
+        far = cells + ACTIONS[actions].astype(np.int64)
+        texts = [
+            head
+            % (
+                id_json[s],
+                v,
+                kinds[k],
+                acts[a],
+                ex[r[0]],
+                ey[r[1]],
+                ez[r[2]],
+                ex[r[3]],
+                ey[r[4]],
+                ez[r[5]],
+                mx[r[6]],
+                my[r[7]],
+                mz[r[8]],
+            )  # fmt: skip
+            for s, v, k, a, r in zip(
+                slots,
+                self.lease_version[ids].tolist(),
+                kind.tolist(),
+                actions.tolist(),
+                np.concatenate([lo, hi, far], axis=1).tolist(),
+                strict=True,
             )
-            texts.append(text)
-            self.lease_texts[s] = text
+        ]
+        lease_texts = self.lease_texts
+        for s, text in zip(slots, texts, strict=True):
+            lease_texts[s] = text
 
         fear = obs.humans.fear_features[0, :, 0]
         self.hf = HF_SCALE * float(fear.sum()) / max(len(hpos), 1)
@@ -537,9 +602,10 @@ class Engine:
     def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray) -> int:
         """Independent check of this tick's leases: cells covered twice, or blocked or outside."""
         cover = self._cover
-        parts = [self._cuboid_keys(lo[j], hi[j]) for j in np.flatnonzero(np.any(hi - lo > 1, axis=1))]
-        small = np.all(hi - lo <= 1, axis=1)
-        parts.append(self.world.key(lo[small]))
+        small = np.prod(hi - lo, axis=1) <= 2
+        parts = [self._cuboid_keys(lo[j], hi[j]) for j in np.flatnonzero(~small)]
+        a, b = self.world.key(lo[small]), self.world.key(hi[small] - 1)
+        parts += [a, b[b != a]]  # a 1–2 cell lease: its two corner cells
         allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         np.add.at(cover, allk, 1)
         try:
@@ -572,6 +638,8 @@ class Engine:
         self.lease_valid[slot] = d["valid_until"]
         self.lease_version[slot] = d["version"]
         self.lease_action[slot] = ACTION_NAMES.index(d["action"])
+        self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
+        self.lease_tick[slot] = d["tick"]
         self.state[slot] = STALE if d["kind"] == "contingency" else self.state[slot]
         self.lease_texts[slot] = text
 
@@ -619,5 +687,6 @@ class Engine:
         return {name: int(c) for name, c in zip(STATES, counts, strict=True)}
 
 
-def _vec(v: list[float]) -> str:
-    return f"[{v[0]},{v[1]},{v[2]}]"
+def _num(v: float) -> str:
+    """A grid coordinate as JSON (to the micrometre; -0 as 0)."""
+    return repr(round(float(v), 6) + 0.0)

@@ -15,6 +15,7 @@ import logging
 import math
 import secrets
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -95,7 +96,8 @@ class Service:
         self.operator_boxes: set[Mailbox] = set()
         self.instance = secrets.token_hex(6)
         self.dirty: set[int] = set()  # slots with telemetry not yet persisted
-        self.tick_ms: list[float] = []
+        #: (tick, time, tick ms, UAVs, h.f., conflicts, telemetry so far) of the last ten minutes
+        self.history: deque[tuple] = deque(maxlen=int(600_000 / settings.tick_ms))
         self.ready = False
         self.last_tick_at = 0.0
         self._tasks: list[asyncio.Task] = []
@@ -205,8 +207,11 @@ class Service:
             took = time.perf_counter() - t0
             ms = took * 1e3
             e.last_tick_ms = ms
-            e.tick_ms_history.append(ms)
             self.last_tick_at = time.time()
+            e.tick_ms_history.append(ms)
+            at = round(self.last_tick_at, 3)
+            row = (e.tick, at, round(ms, 3), len(e.slot_of), round(e.hf, 6), e.conflicts, e.telemetry_total)
+            self.history.append(row)
             if took > period:
                 e.ticks_overrun += 1
                 log.warning("tick %d took %.1f ms, more than its %.0f ms period", e.tick, ms, period * 1e3)

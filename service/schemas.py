@@ -83,6 +83,9 @@ class PedestrianBatch(_In):
 class UavCreate(_In):
     id: UavId
     destination: Destination | None = None
+    position: Destination | None = None
+    """Where it is now (e.g. its launch pad): it holds that cell from registration on, so no
+    lease is given into it before its first telemetry."""
 
 
 class TokenCreate(_In):
@@ -188,6 +191,20 @@ class Metrics(BaseModel):
     ticks_late: int
     telemetry_total: int
     telemetry_rejected: int
+
+
+class MetricsHistory(BaseModel):
+    """Columns, one entry per tick, oldest first."""
+
+    tick: list[int]
+    time: list[float]
+    """Unix time at the end of each tick."""
+    tick_ms: list[float]
+    uavs: list[int]
+    human_fear: list[float]
+    conflicts: list[int]
+    telemetry_total: list[int]
+    """Telemetry accepted since start, as of each tick (differences give ingest rates)."""
 
 
 class MapView(BaseModel):

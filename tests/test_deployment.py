@@ -12,12 +12,15 @@ import shlex
 import tomllib
 from pathlib import Path, PurePosixPath
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import SplitResult, urlsplit
 
 import pytest
 import yaml
+from typer.main import get_command
 
+from pharos.cli import app as cli
 from policy_export.runtime import card_path
+from service.app import create_app
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -271,8 +274,9 @@ def serve_port(service: dict[str, Any], dockerfile: Dockerfile) -> int:
     return int(port) if port is not None else Settings.model_fields["port"].default
 
 
-def url_ports(argv: list[str]) -> set[int]:
-    return {urlsplit(url).port or 80 for url in re.findall(r"https?://[^\s'\"]+", " ".join(argv))}
+def urls(argv: list[str]) -> list[SplitResult]:
+    """The http(s) URLs on a command line (a probe's ``python -c`` included)."""
+    return [urlsplit(url) for url in re.findall(r"https?://[^\s'\"]+", " ".join(argv))]
 
 
 def depends_on(service: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -309,6 +313,9 @@ def test_serve_options_are_settings_and_listen_on_all_interfaces(services, docke
         if not serves(service, dockerfile):
             continue
         given = options(command(service, dockerfile)[2:])
+        serve = get_command(cli).commands["serve"]
+        accepted = {opt for param in serve.params for opt in param.opts}
+        assert not {f"--{o}" for o in given} - accepted, f"service {name}: `pharos serve` does not take them"
         unknown = sorted(o for o in given if o.replace("-", "_") not in Settings.model_fields)
         assert not unknown, f"service {name}: `pharos serve` options {unknown} are no Settings fields"
         settings = Settings(**{o.replace("-", "_"): v for o, v in given.items()})
@@ -322,31 +329,44 @@ def test_published_exposed_served_and_probed_ports_agree(pharos, dockerfile):
         f"compose publishes {container_ports(pharos)}, serve uses {port}"
     )
     assert dockerfile.exposed_ports == {port}, f"EXPOSE {dockerfile.exposed_ports}, serve uses {port}"
-    assert dockerfile.healthcheck is not None and url_ports(dockerfile.healthcheck) == {port}
-    assert "/healthz" in " ".join(dockerfile.healthcheck)
+    assert dockerfile.healthcheck is not None and {u.port or 80 for u in urls(dockerfile.healthcheck)} == {
+        port
+    }
     probe = healthcheck(pharos, dockerfile)
-    assert probe is not None and url_ports(probe) == {port}, f"compose's healthcheck {probe} misses {port}"
+    assert probe is not None and {u.port or 80 for u in urls(probe)} == {port}, (
+        f"compose's healthcheck {probe} misses {port}"
+    )
 
 
-def test_redis_url_names_the_redis_service_and_its_port(pharos, services):
+def test_health_probes_hit_routes_of_the_app(services, dockerfile):
+    routes = {route.path for route in create_app(Settings()).routes if "GET" in getattr(route, "methods", ())}
+    assert dockerfile.healthcheck and {u.path for u in urls(dockerfile.healthcheck)} == {"/healthz"}, (
+        "liveness: /healthz"
+    )
+    for name, service in services.items():
+        if serves(service, dockerfile):
+            probe = healthcheck(service, dockerfile) or []
+            assert {u.path for u in urls(probe)} and {u.path for u in urls(probe)} <= routes, (
+                f"{name} probes {{u.path for u in urls(probe)}}"
+            )
+
+
+def test_redis_url_names_the_redis_service_and_its_port(pharos, services, dockerfile):
     url = urlsplit(environment(pharos)[f"{PREFIX}REDIS_URL"])
     assert url.scheme in ("redis", "rediss")
     assert url.hostname in services, f"Redis host {url.hostname!r} is no compose service"
     redis = services[url.hostname]
     assert str(redis.get("image", "")).startswith("redis:")
-    argv = (
-        redis["command"] if isinstance(redis.get("command"), list) else shlex.split(redis.get("command", ""))
-    )
-    redis_port = int(options(argv).get("port", REDIS_DEFAULT_PORT))
+    redis_port = int(options(command(redis, dockerfile)).get("port", REDIS_DEFAULT_PORT))
     assert (url.port or REDIS_DEFAULT_PORT) == redis_port, (
         f"the URL says {url.port}, Redis listens on {redis_port}"
     )
     assert url.hostname in depends_on(pharos), "pharos must wait for its store"
 
 
-def test_redis_persists_its_data(compose, services):
+def test_redis_persists_its_data(compose, services, dockerfile):
     redis = services["redis"]
-    argv = redis["command"] if isinstance(redis["command"], list) else shlex.split(redis["command"])
+    argv = command(redis, dockerfile)
     assert options(argv).get("appendonly") == "yes", "Redis without its append-only file loses leases"
     assert options(argv).get("appendfsync", "everysec") in ("everysec", "always")
     sources = set()

@@ -10,7 +10,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Query, WebSocket, WebSocketDisconnect
 
 from ..runtime import Mailbox, Service
-from ..schemas import Airspace, MapView, Metrics
+from ..schemas import Airspace, MapView, Metrics, MetricsHistory
 from .deps import Svc, Who, refuse, require_read, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
@@ -57,6 +57,14 @@ async def airspace_map(svc: Svc, who: Who):
 async def live_metrics(svc: Svc, who: Who):
     require_read(who)
     return svc.metrics()
+
+
+@router.get("/metrics/history", response_model=MetricsHistory, summary="Per-tick metrics, last 10 minutes")
+async def metrics_history(svc: Svc, who: Who):
+    require_read(who)
+    names = ("tick", "time", "tick_ms", "uavs", "human_fear", "conflicts", "telemetry_total")
+    cols = list(zip(*svc.history, strict=True)) or [()] * len(names)
+    return dict(zip(names, map(list, cols), strict=True))
 
 
 @router.get("/leases/log", summary="The newest entries of the append-only lease log (audit)")

@@ -32,16 +32,22 @@ def _slot(svc: Service, uav_id: str) -> int:
 async def register(body: UavCreate, svc: Svc, who: Who):
     require_admin(who)
     e = svc.engine
-    dest = None
+    dest = here = None
     try:
         if body.destination is not None:
             dest = svc.to_enu(body.destination.position, body.destination.geodetic, "destination")
             e.check_position(dest, "destination.position")
+        if body.position is not None:
+            here = svc.to_enu(body.position.position, body.position.geodetic, "position")
+            e.check_position(here, "position.position")
         slot = e.register(body.id)
     except EngineError as err:
         raise engine_error(err) from None
     if dest is not None:
         e.set_destination(body.id, dest)
+    if here is not None:
+        e.ingest(body.id, here, [0.0, 0.0, 0.0], None)
+        svc.dirty.add(slot)
     token, rec = svc.tokens.create("uav", body.id, name=f"uav {body.id}")
     try:
         await svc.store.put_uav(_uav_record(svc, slot))

@@ -1,0 +1,309 @@
+"""``pharos bench service``: a real server process and N WebSocket UAV clients on loopback.
+
+Each client sends 10 Hz telemetry and flies to the far cell of every lease it receives (so the
+fleet really moves through the Helsinki block). Printed: telemetry messages/s ingested (steady
+10 Hz, and flat out), tick duration p50/p99 (server side, from its per-tick history), lease
+delivery latency p50/p99 (tick start → client receipt, both on this machine's clock), and lease
+overlaps (the server's own check, plus this benchmark's check of the lease log).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import secrets
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# --- the load generator (runs in its own process) ---------------------------------------------
+
+
+async def _client_main(spec: dict) -> dict:
+    import websockets
+
+    url, uavs = spec["url"], spec["uavs"]
+    rate, seconds, flood = spec["rate"], spec["seconds"], spec["flood_seconds"]
+    latencies: list[float] = []
+    outside = 0
+    received = 0
+    sent = 0
+    errors: list[str] = []
+    phase = {"flood": False, "stop": False}
+
+    async def one(uav_id: str, token: str, start: list[float]) -> None:
+        nonlocal outside, received, sent
+        pos = list(start)
+        prev: list[dict] = []
+        async with websockets.connect(
+            f"{url}/v1/uavs/{uav_id}/ws",
+            additional_headers={"Authorization": f"Bearer {token}"},
+            max_queue=None,
+            compression=None,
+        ) as ws:
+
+            async def reader() -> None:
+                nonlocal outside, received
+                async for text in ws:
+                    now = time.time()
+                    d = json.loads(text)
+                    if d.get("type") != "lease":
+                        if len(errors) < 5:
+                            errors.append(text[:200])
+                        continue
+                    received += 1
+                    latencies.append(now - d["issued_at"])
+                    # where it is must lie in this lease or in the one before (valid a while longer)
+                    if not (_within(pos, d) or (prev and _within(pos, prev[0]))):
+                        outside += 1
+                    prev[:] = [d]
+                    pos[:] = d["target"]  # reach the far cell by the end of the step
+
+            task = asyncio.create_task(reader())
+            await asyncio.sleep(np.random.default_rng(hash(uav_id) % 2**32).random() / rate)
+            period = 1.0 / rate
+            due = time.monotonic()
+            while not phase["stop"]:
+                msg = f'{{"position":[{pos[0]},{pos[1]},{pos[2]}]}}'
+                await ws.send(msg)
+                sent += 1
+                if phase["flood"]:
+                    if sent % 20 == 0:
+                        await asyncio.sleep(0)
+                    continue
+                due += period
+                await asyncio.sleep(max(0.0, due - time.monotonic()))
+            task.cancel()
+
+    tasks = [asyncio.create_task(one(u["id"], u["token"], u["start"])) for u in uavs]
+    await asyncio.sleep(spec["warmup"])
+    latencies.clear()
+    t0, sent0, recv0 = time.time(), sent, received
+    await asyncio.sleep(seconds)
+    t1, sent1, recv1 = time.time(), sent, received
+    steady = {"latencies": list(latencies), "sent": sent1 - sent0, "received": recv1 - recv0, "t": [t0, t1]}
+    phase["flood"] = True
+    f0, fs0 = time.time(), sent
+    await asyncio.sleep(flood)
+    f1, fs1 = time.time(), sent
+    phase["stop"] = True
+    await asyncio.gather(*tasks, return_exceptions=True)
+    return {
+        "steady": steady,
+        "flood": {"sent": fs1 - fs0, "t": [f0, f1]},
+        "outside": outside,
+        "errors": errors,
+    }
+
+
+def _within(p: list[float], lease: dict) -> bool:
+    lo, hi = lease["min"], lease["max"]
+    return all(lo[i] - 1e-6 <= p[i] <= hi[i] + 1e-6 for i in range(3))
+
+
+def client_entry(spec_path: str, out_path: str) -> None:
+    spec = json.loads(Path(spec_path).read_text())
+    try:
+        import uvloop
+
+        uvloop.install()
+    except ImportError:
+        pass
+    result = asyncio.run(_client_main(spec))
+    Path(out_path).write_text(json.dumps(result))
+
+
+# --- the driver ------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server exited ({proc.returncode}):\n{log.read_text()[-3000:]}")
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError("the server did not become ready")
+
+
+def _check_log(entries: list[dict]) -> int:
+    """Cells covered by two leases of one tick, counted over the given log entries (slow but
+    independent of the engine: every lease's cells enumerated, then counted)."""
+    bad = 0
+    for e in entries:
+        seen: dict[tuple, str] = {}
+        for lease in e["leases"]:
+            lo = np.rint(np.array(lease["min"]) * 2).astype(int)  # half-metre grid: exact for 1 m cells
+            hi = np.rint(np.array(lease["max"]) * 2).astype(int)
+            for x in range(lo[0], hi[0], 2):
+                for y in range(lo[1], hi[1], 2):
+                    for z in range(lo[2], hi[2], 2):
+                        if (x, y, z) in seen:
+                            bad += 1
+                        seen[(x, y, z)] = lease["uav_id"]
+    return bad
+
+
+def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: float, redis_url: str | None,
+            seed: int = 0) -> dict:  # fmt: skip
+    import httpx
+
+    from airspace.osm import load_map
+    from service.settings import DEFAULT_MAP
+
+    world = load_map(DEFAULT_MAP)
+    rng = np.random.default_rng(seed)
+    starts = world.cell_centre(world.sample_cells(rng, n, destinations=False))
+    dests = world.cell_centre(world.sample_cells(rng, n))
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    token = secrets.token_urlsafe(24)
+    tmp = Path(tempfile.mkdtemp(prefix="pharos-bench-"))
+    log = tmp / "server.log"
+    env = {**os.environ, "PHAROS_ADMIN_TOKEN": token, "PHAROS_LOG_LEVEL": "warning",
+           "PHAROS_TICK_MS": str(tick_ms), "PHAROS_MAX_UAVS": str(max(n, 10_000))}  # fmt: skip
+    if redis_url:
+        env["PHAROS_REDIS_URL"] = redis_url
+        env["PHAROS_REDIS_PREFIX"] = f"bench-{secrets.token_hex(4)}:"
+    with open(log, "wb") as out:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "pharos.cli", "serve", "--port", str(port)],
+            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    clients: list[subprocess.Popen] = []
+    try:
+        _wait_ready(url, server, log)
+        admin = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+        uavs = []
+        for i in range(n):
+            r = admin.post(
+                "/v1/uavs", json={"id": f"bench-{i}", "destination": {"position": dests[i].tolist()}}
+            )
+            r.raise_for_status()
+            uavs.append({"id": f"bench-{i}", "token": r.json()["token"], "start": starts[i].tolist()})
+        warmup = 4.0
+        outs = []
+        for p in range(procs):
+            spec = {
+                "url": url.replace("http", "ws"),
+                "uavs": uavs[p::procs],
+                "rate": 10.0,
+                "seconds": seconds,
+                "flood_seconds": flood_seconds,
+                "warmup": warmup,
+            }
+            sp, op = tmp / f"spec{p}.json", tmp / f"out{p}.json"
+            sp.write_text(json.dumps(spec))
+            outs.append(op)
+            code = f"from service.bench import client_entry; client_entry({str(sp)!r}, {str(op)!r})"
+            clients.append(subprocess.Popen([sys.executable, "-c", code], cwd=ROOT))
+        for c in clients:
+            c.wait(warmup + seconds + flood_seconds + 120)
+        results = [json.loads(o.read_text()) for o in outs]
+        hist = admin.get("/v1/metrics/history").json()
+        final = admin.get("/v1/metrics").json()
+        entries = admin.get("/v1/leases/log", params={"count": 20}).json()
+    finally:
+        for c in clients:
+            if c.poll() is None:
+                c.kill()
+        server.terminate()
+        if os.environ.get("PHAROS_BENCH_KEEP_LOG"):
+            print("server log:", log)
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    lat = np.concatenate([r["steady"]["latencies"] for r in results]) * 1e3
+    sent = sum(r["steady"]["sent"] for r in results)
+    received = sum(r["steady"]["received"] for r in results)
+    s0 = max(r["steady"]["t"][0] for r in results)  # the window every client was in
+    s1 = min(r["steady"]["t"][1] for r in results)
+    span = float(np.mean([r["steady"]["t"][1] - r["steady"]["t"][0] for r in results]))
+    h = {k: np.array(v) for k, v in hist.items()}
+    steady = (h["time"] >= s0) & (h["time"] <= s1)
+    tick_ms = h["tick_ms"][steady]
+    ticks = h["tick"][steady]
+
+    def ingest(t0: float, t1: float) -> float:
+        inside = np.flatnonzero((h["time"] >= t0) & (h["time"] <= t1))
+        if len(inside) < 2:
+            return float("nan")
+        a, b = inside[0], inside[-1]
+        return float((h["telemetry_total"][b] - h["telemetry_total"][a]) / (h["time"][b] - h["time"][a]))
+
+    f0 = max(r["flood"]["t"][0] for r in results)
+    f1 = min(r["flood"]["t"][1] for r in results)
+    return {
+        "uavs": n,
+        "ticks": len(ticks),
+        "ticks_missing": int(ticks[-1] - ticks[0] + 1 - len(ticks)) if len(ticks) else 0,
+        "tick_p50": float(np.percentile(tick_ms, 50)) if len(tick_ms) else float("nan"),
+        "tick_p99": float(np.percentile(tick_ms, 99)) if len(tick_ms) else float("nan"),
+        "tick_max": float(np.max(tick_ms)) if len(tick_ms) else float("nan"),
+        "sent_per_s": sent / span,
+        "ingest_steady_per_s": ingest(s0, s1),
+        "ingest_flood_per_s": ingest(f0 + 0.5, f1),
+        "leases_per_s": received / span,
+        "lease_p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+        "lease_p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "conflicts": final["conflicts_total"],
+        "conflicts_steady": int(h["conflicts"][steady].sum()),
+        "log_overlaps": _check_log(entries),
+        "outside": sum(r["outside"] for r in results),
+        "violations": final["violations_total"],
+        "rejected": final["telemetry_rejected"],
+        "overruns": final["ticks_overrun"],
+        "late": final["ticks_late"],
+        "errors": sum((r["errors"] for r in results), []),
+        "store": "redis" if redis_url else "memory",
+    }
+
+
+def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float, procs: int,
+                          tick_ms: float, redis_url: str | None) -> list[dict]:  # fmt: skip
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    rows = []
+    for n in sizes:
+        console.print(f"[bold]{n} UAV clients[/] over WebSockets on loopback, {seconds:g} s at 10 Hz, then "
+                      f"{flood_seconds:g} s flat out ({procs} client process(es))…")  # fmt: skip
+        r = run_one(n, seconds, flood_seconds, procs, tick_ms, redis_url)
+        rows.append(r)
+        console.print(r if r["errors"] else {k: v for k, v in r.items() if k != "errors"})
+    table = Table(title=f"pharos bench service ({rows[0]['store']} store, tick {tick_ms:g} ms)")
+    for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "tick p50 ms", "tick p99 ms",
+                "lease p50 ms", "lease p99 ms", "leases/s", "overlaps", "outside lease"):  # fmt: skip
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(
+            str(r["uavs"]), f"{r['sent_per_s']:,.0f}", f"{r['ingest_flood_per_s']:,.0f}",
+            f"{r['tick_p50']:.2f}", f"{r['tick_p99']:.2f}", f"{r['lease_p50']:.1f}", f"{r['lease_p99']:.1f}",
+            f"{r['leases_per_s']:,.0f}", f"{r['conflicts']}+{r['log_overlaps']}", str(r["outside"]),
+        )  # fmt: skip
+    console.print(table)
+    return rows
