@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import __doc__ as _doc
 from .api import airspace, pedestrians, tokens, uavs
+from .engine import EngineError
 from .metrics import registry_for
 from .runtime import Service
 from .schemas import Error
@@ -26,14 +27,16 @@ VERSION = "1"
 class RedactTokens(logging.Filter):
     """Keep tokens out of logs (e.g. uvicorn's access log of ``?access_token=`` socket URLs)."""
 
-    pattern = re.compile(r"(access_token=|Bearer\s+)[^\s&\"']+", re.IGNORECASE)
+    pattern = re.compile(r"(access(?:_|%5F)token=|Bearer\s+)[^\s&\"']+|pharos_[A-Za-z0-9_-]+", re.IGNORECASE)
+
+    def _clean(self, text: str) -> str:
+        return self.pattern.sub(lambda m: (m.group(1) or "") + "[redacted]", text)
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.args:
-            record.args = tuple(self.pattern.sub(r"\1[redacted]", a) if isinstance(a, str) else a
-                                for a in record.args)  # fmt: skip
+            record.args = tuple(self._clean(a) if isinstance(a, str) else a for a in record.args)
         if isinstance(record.msg, str):
-            record.msg = self.pattern.sub(r"\1[redacted]", record.msg)
+            record.msg = self._clean(record.msg)
         return True
 
 
@@ -149,6 +152,13 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
                 loc = []  # the position in the text is in the message's context, not a field
             detail.append({"field": ".".join(loc) or "body", "message": err.get("msg", "invalid")})
         return JSONResponse({"error": "invalid request", "detail": detail}, status_code=422)
+
+    @app.exception_handler(EngineError)
+    async def engine_error(request: Request, exc: EngineError):
+        return JSONResponse(
+            {"error": exc.message, "detail": [{"field": exc.field, "message": exc.message}]},
+            status_code=exc.status,
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):

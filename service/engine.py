@@ -58,6 +58,8 @@ class TickResult:
     """Wall-clock time of the tick's start (unix seconds)."""
     slots: np.ndarray
     """Slots that received a lease this tick."""
+    uav_ids: list[str]
+    """The UAV in each of those slots (a slot may be reused once the UAV is gone)."""
     texts: list[str]
     """The lease message (JSON) of each of those slots."""
     compute_ms: float
@@ -132,6 +134,9 @@ class Engine:
         self.max_pedestrians = max_pedestrians
         self.pedestrian_ttl_max = pedestrian_ttl_max
         self.tick = 0
+        self._version_seq = 0
+        #: leases of deregistered UAVs, reserved until they would have lapsed: (lo, hi, tick)
+        self._ghosts: list[tuple[np.ndarray, np.ndarray, int]] = []
         self.window = Window(window_ticks, world.npad)
         self._lo = world.p_min
         self._hi = world.p_max
@@ -191,6 +196,7 @@ class Engine:
         grow("cont_org_hi", (3,), 0, np.int64)
         grow("lease_far", (3,), 0, np.int64)  # the cell to be in at the end of the step
         grow("lease_tick", (), -1, np.int64)
+        grow("lease_issued", (), -np.inf, np.float64)
         grow("prev_lo", (3,), 0, np.int64)  # the lease before, valid a while longer
         grow("prev_hi", (3,), 0, np.int64)
         grow("prev_valid", (), -np.inf, np.float64)
@@ -229,6 +235,9 @@ class Engine:
 
     def deregister(self, uav_id: str) -> None:
         slot = self.slot(uav_id)
+        if self.lease_kind[slot] != KIND_NONE:  # the aircraft is still there until its lease lapses
+            ghost = (self.lease_lo[slot].copy(), self.lease_hi[slot].copy(), int(self.lease_tick[slot]))
+            self._ghosts.append(ghost)
         del self.slot_of[uav_id]
         self.ids[slot] = None
         self.lease_texts[slot] = None
@@ -247,13 +256,13 @@ class Engine:
     def check_position(self, p: tuple[float, float, float] | list[float], field: str) -> tuple[int, int, int]:
         """The cell of an ENU position, refusing positions outside the world or in a building."""
         x, y, z = (float(v) for v in p)
-        lo, hi = self._lo_t, self._hi_t
-        if not (lo[0] <= x < hi[0] and lo[1] <= y < hi[1] and lo[2] <= z < hi[2]):
+        lo, hi, c, shape = self._lo_t, self._hi_t, self.world.cell, self.world.shape
+        # the same arithmetic as World.cell_index, so the tick sees the very same cell
+        cell = (math.floor((x - lo[0]) / c), math.floor((y - lo[1]) / c), math.floor((z - lo[2]) / c))
+        if not all(0 <= cell[i] < shape[i] for i in range(3)):
             raise EngineError(
                 422, field, f"({x:g}, {y:g}, {z:g}) is outside the world [{list(lo)}, {list(hi)})"
             )
-        c = self.world.cell
-        cell = (int((x - lo[0]) // c), int((y - lo[1]) // c), int((z - lo[2]) // c))
         key = self.world.key(np.array(cell))
         if self.world.blocked[key]:
             raise EngineError(422, field, f"({x:g}, {y:g}, {z:g}) is in a cell occupied by a building")
@@ -361,8 +370,11 @@ class Engine:
 
     # --- the tick ------------------------------------------------------------------------------
 
-    def step(self, now: float | None = None) -> TickResult:
-        """One tick at wall time ``now``: leases for every UAV that has reported."""
+    def step(self, now: float | None = None, publish: bool = True) -> TickResult:
+        """One tick at wall time ``now``: leases for every UAV that has reported.
+
+        With ``publish=False`` the new lease texts are only returned; ``publish(result)`` makes
+        them the current ones (the service does that once the store has them)."""
         t0 = time.perf_counter()
         now = time.time() if now is None else now
         self.tick += 1
@@ -375,7 +387,7 @@ class Engine:
         if n == 0:
             self.conflicts = 0
             self.hf = 0.0
-            return TickResult(tick, now, ids, [], (time.perf_counter() - t0) * 1e3, 0)
+            return TickResult(tick, now, ids, [], [], (time.perf_counter() - t0) * 1e3, 0)
         tel = self.pos[ids]
         cells = world.cell_index(tel)
         # the contract: a UAV inside its lease of the last tick is at that lease's far cell when
@@ -386,6 +398,14 @@ class Engine:
             & (self.lease_tick[ids] == tick - 1)
             & np.all((cells >= self.lease_lo[ids]) & (cells < self.lease_hi[ids]), axis=1)
         )
+        # a UAV that has not reported since its lease was issued may be anywhere in that lease:
+        # it is issued again unchanged (it carries on to the far cell and holds there)
+        silent = (
+            (self.lease_kind[ids] == KIND_NORMAL)
+            & (self.lease_tick[ids] == tick - 1)
+            & (self.tel_rx[ids] <= self.lease_issued[ids])
+        )
+        compliant |= silent
         cells[compliant] = self.lease_far[ids[compliant]]
         pos = np.where(compliant[:, None], world.cell_centre(cells), tel)
         keys = world.key(cells)
@@ -406,6 +426,11 @@ class Engine:
             for i in np.flatnonzero(held & ~small):
                 ck = self._cuboid_keys(hlo[i], hhi[i])
                 owner[ck] = i
+                written.append(ck)
+            self._ghosts = [g for g in self._ghosts if g[2] >= tick - (self.lease_ticks - 1)]
+            for glo, ghi, _ in self._ghosts:
+                ck = self._cuboid_keys(glo, ghi)
+                owner[ck] = n  # nobody's: every UAV keeps out
                 written.append(ck)
 
             # broken rules: two UAVs in one cell, or a UAV inside another's valid lease
@@ -443,8 +468,8 @@ class Engine:
             if spec == "pharos-v1":
                 obs.obs[0, :, 30:37] = mask
 
-            fixed = stale | conflict
-            plan = fresh & has_dest & ~arrived & ~conflict
+            fixed = stale | conflict | silent
+            plan = fresh & has_dest & ~arrived & ~conflict & ~silent
             prefs = np.zeros((n, NUM_ACTIONS), dtype=np.float32)
             prefs[:, HOVER] = 1.0
             chosen = np.flatnonzero(plan)
@@ -473,6 +498,12 @@ class Engine:
         lo[stale] = self.cont_lo[ids[stale]]
         hi[stale] = self.cont_hi[ids[stale]]
         actions = np.where(stale, HOVER, actions)
+        far = cells + ACTIONS[actions].astype(np.int64)
+        keep = silent & fresh
+        lo[keep] = self.lease_lo[ids[keep]]
+        hi[keep] = self.lease_hi[ids[keep]]
+        actions[keep] = self.lease_action[ids[keep]]
+        far[keep] = cells[keep]
 
         overlaps = self._check(lo, hi, ids)
         newly_arrived = arrived & (self.state[ids] == ACTIVE)
@@ -484,13 +515,16 @@ class Engine:
             | np.any(self.lease_lo[ids] != lo, axis=1)
             | np.any(self.lease_hi[ids] != hi, axis=1)
         )
-        self.lease_version[ids] += changed
+        bump = ids[changed]  # versions are unique across the airspace and only ever grow
+        self.lease_version[bump] = self._version_seq + 1 + np.arange(len(bump))
+        self._version_seq += len(bump)
         was = self.lease_kind[ids] == KIND_NORMAL
         self.prev_lo[ids[was]] = self.lease_lo[ids[was]]
         self.prev_hi[ids[was]] = self.lease_hi[ids[was]]
         self.prev_valid[ids] = np.where(was, self.lease_valid[ids], -np.inf)
-        self.lease_far[ids] = cells + ACTIONS[actions].astype(np.int64)
+        self.lease_far[ids] = far
         self.lease_tick[ids] = tick
+        self.lease_issued[ids] = now
         self.lease_lo[ids] = lo
         self.lease_hi[ids] = hi
         self.lease_kind[ids] = kind
@@ -509,7 +543,6 @@ class Engine:
         id_json, kinds, acts = self._id_json, KIND_NAMES, ACTION_NAMES
         (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
         slots = ids.tolist()
-        far = cells + ACTIONS[actions].astype(np.int64)
         texts = [
             head
             % (
@@ -536,15 +569,22 @@ class Engine:
                 strict=True,
             )
         ]
-        lease_texts = self.lease_texts
-        for s, text in zip(slots, texts, strict=True):
-            lease_texts[s] = text
 
         fear = obs.humans.fear_features[0, :, 0]
         self.hf = HF_SCALE * float(fear.sum()) / max(len(hpos), 1)
         self.window.add(keys, self.hf)
-        ms = (time.perf_counter() - t0) * 1e3
-        return TickResult(tick, now, ids, texts, ms, overlaps)
+        uav_ids = [self.ids[s] for s in slots]
+        result = TickResult(tick, now, ids, uav_ids, texts, (time.perf_counter() - t0) * 1e3, overlaps)
+        if publish:
+            self.publish(result)
+        return result
+
+    def publish(self, result: TickResult) -> None:
+        """Make a tick's leases the current ones (what GET .../lease and new sockets see)."""
+        texts, ids = self.lease_texts, self.ids
+        for s, uav, text in zip(result.slots.tolist(), result.uav_ids, result.texts, strict=True):
+            if ids[s] == uav:
+                texts[s] = text
 
     def _cuboid_keys(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Keys of the cells [lo, hi) (cell indices)."""
@@ -637,6 +677,8 @@ class Engine:
         self.lease_kind[slot] = KIND_NAMES.index(d["kind"])
         self.lease_valid[slot] = d["valid_until"]
         self.lease_version[slot] = d["version"]
+        self._version_seq = max(self._version_seq, int(d["version"]))
+        self.lease_issued[slot] = d["issued_at"]
         self.lease_action[slot] = ACTION_NAMES.index(d["action"])
         self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
         self.lease_tick[slot] = d["tick"]

@@ -12,7 +12,6 @@ import asyncio
 import contextlib
 import json
 import logging
-import math
 import secrets
 import time
 from collections import deque
@@ -47,29 +46,39 @@ def load_world(path: Path) -> World:
 class Mailbox:
     """The newest message for one socket, and a flag that there is one."""
 
-    __slots__ = ("event", "latest", "tick")
+    __slots__ = ("closing", "event", "latest", "tick", "token_id")
 
-    def __init__(self) -> None:
+    def __init__(self, token_id: str = "") -> None:
         self.event = asyncio.Event()
         self.latest: str | None = None
         self.tick = -1
+        self.token_id = token_id
+        self.closing: tuple[int, str] | None = None
 
     def put(self, text: str) -> None:
         self.latest = text
         self.event.set()
 
-    async def get(self) -> str:
+    def close(self, code: int, reason: str) -> None:
+        """Ask the socket's sender to close it (deregistered UAV, revoked token)."""
+        self.closing = (code, reason)
+        self.event.set()
+
+    async def get(self) -> str | None:
+        """The newest message, or None once the socket is to be closed (see ``closing``)."""
         await self.event.wait()
         self.event.clear()
+        if self.closing is not None:
+            return None
         text, self.latest = self.latest, None
         assert text is not None
         return text
 
 
 UAV_FIELDS = (
-    "id state x y z vx vy vz min_x min_y min_z max_x max_y max_z kind version dest_x dest_y dest_z "
-    "telemetry_age violations"
+    "x y z vx vy vz min_x min_y min_z max_x max_y max_z version dest_x dest_y dest_z telemetry_age violations"
 ).split()
+ROW_AGE = UAV_FIELDS.index("telemetry_age")
 
 
 class Service:
@@ -194,8 +203,9 @@ class Service:
                     log.error("lost the leader key to another instance: this one stops ticking")
                     self.ready = False
                     return
-                result = e.step()
+                result = e.step(publish=False)
                 await self._commit(result)
+                e.publish(result)  # durable now: readers and sockets may see it
                 self._publish(result)
             except asyncio.CancelledError:
                 raise
@@ -215,25 +225,24 @@ class Service:
             if took > period:
                 e.ticks_overrun += 1
                 log.warning("tick %d took %.1f ms, more than its %.0f ms period", e.tick, ms, period * 1e3)
-            due += period
+            # the next tick starts one period after this one started, never sooner, even after a
+            # late tick: a lease issued now stays reserved for the lease_ticks periods it is valid
+            due = max(due + period, start + period)
             now = loop.time()
-            if due < now:  # late: start the next one at once, do not burst to catch up
-                due = now
             await asyncio.sleep(due - now)
 
     async def _commit(self, result) -> None:
         e = self.engine
         telemetry = {}
-        for slot in self.dirty:
+        dirty, self.dirty = self.dirty, set()  # reports from now on go to the next commit
+        for slot in dirty:
             uav_id = e.ids[slot]
             if uav_id is not None:
                 telemetry[uav_id] = (
                     f'{{"position":{_fvec(e.pos[slot])},"velocity":{_fvec(e.vel[slot])},'
                     f'"t":{float(e.tel_t[slot])!r},"received_at":{float(e.tel_rx[slot])!r}}}'
                 )
-        self.dirty.clear()
-        ids = e.ids
-        leases = {ids[s]: t for s, t in zip(result.slots.tolist(), result.texts, strict=True)}
+        leases = {u: t for u, t in zip(result.uav_ids, result.texts, strict=True)}
         pedestrians = None
         if e.humans_changed:
             pedestrians = {
@@ -241,14 +250,21 @@ class Service:
                 for k, h in e.humans.items()
             }
             e.humans_changed = False
-        await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
+        try:
+            await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
+        except Exception:
+            self.dirty |= dirty
+            e.humans_changed = e.humans_changed or pedestrians is not None
+            raise
 
     def _publish(self, result) -> None:
         boxes = self.uav_boxes
         if boxes:
-            for slot, text in zip(result.slots.tolist(), result.texts, strict=True):
-                for box in boxes.get(slot, ()):
-                    box.put(text)
+            ids = self.engine.ids
+            for slot, uav, text in zip(result.slots.tolist(), result.uav_ids, result.texts, strict=True):
+                if ids[slot] == uav:
+                    for box in boxes.get(slot, ()):
+                        box.put(text)
         if self.operator_boxes:
             diff = self.operator_frame(diff=True)
             snapshot = None
@@ -263,51 +279,92 @@ class Service:
         else:
             self._op_prev.clear()
 
+    def close_sockets(
+        self, token_id: str | None = None, slot: int | None = None, *, code: int, reason: str
+    ) -> None:
+        """Close the sockets opened with a token, or those of one UAV."""
+        boxes = list(self.operator_boxes) + [b for bs in self.uav_boxes.values() for b in bs]
+        if slot is not None:
+            boxes = list(self.uav_boxes.get(slot, ()))
+        for box in boxes:
+            if token_id is None or box.token_id == token_id:
+                box.close(code, reason)
+
     # --- views ---------------------------------------------------------------------------------
 
     def operator_frame(self, diff: bool) -> str:
-        """The operator stream's message for this tick: a full ``snapshot`` or a ``diff`` of the
-        UAV rows that changed since the previous tick (rows as ``UAV_FIELDS``)."""
+        """The operator stream's message for this tick: a full ``snapshot``, or a ``diff`` with
+        the UAVs whose row changed since the previous tick's frame (telemetry age alone does not
+        count) and the ids removed since. Only the tick's publish step builds diffs.
+
+        ``uavs`` is columnar: ``id``, ``state``, ``kind`` lists and ``rows`` of ``UAV_FIELDS``
+        numbers (null where unknown: no telemetry, no lease, no destination)."""
         e = self.engine
         now = time.time()
-        rows = {}
-        for uav_id, s in e.slot_of.items():
-            rows[uav_id] = self._row(s, now)
+        ids = list(e.slot_of)
+        slots = np.fromiter(e.slot_of.values(), dtype=np.int64, count=len(ids))
+        m = self._uav_matrix(slots, now)
+        state = [STATES[x] for x in e.state[slots].tolist()]
+        kind = [KIND_NAMES[x] for x in e.lease_kind[slots].tolist()]
         if diff:
-            changed = [r for k, r in rows.items() if self._op_prev.get(k) != r[:-2]]
-            removed = [k for k in self._op_prev if k not in rows]
+            key = np.nan_to_num(np.delete(m, ROW_AGE, axis=1), nan=1e300).tolist()
+            cur = {u: (st, k, *row) for u, st, k, row in zip(ids, state, kind, key, strict=True)}
+            prev = self._op_prev
+            pick = [i for i, u in enumerate(ids) if prev.get(u) != cur[u]]
+            removed = [u for u in prev if u not in cur]
+            self._op_prev = cur
         else:
-            changed, removed = list(rows.values()), []
-        self._op_prev = {k: r[:-2] for k, r in rows.items()}
-        humans = [
-            [k, round(h[0], 2), round(h[1], 2), round(h[2], 2), round(h[3], 2)] for k, h in e.humans.items()
-        ]
-        msg: dict[str, Any] = {
+            pick, removed = list(range(len(ids))), []
+        rows = json.dumps(m[pick].tolist(), separators=(",", ":")).replace("NaN", "null")
+        humans = json.dumps(
+            [
+                [k, round(h[0], 2), round(h[1], 2), round(h[2], 2), round(h[3], 2)]
+                for k, h in e.humans.items()
+            ],
+            separators=(",", ":"),
+        )
+        head: dict[str, Any] = {
             "type": "diff" if diff else "snapshot",
             "tick": e.tick,
             "time": round(now, 3),
-            "uavs": changed,
             "removed": removed,
-            "humans": humans,
             "metrics": self.metrics(),
         }
         if not diff:
-            msg["uav_fields"] = UAV_FIELDS
-            msg["human_fields"] = ["id", "x", "y", "vx", "vy"]
-        return json.dumps(msg, separators=(",", ":"))
+            head["uav_fields"] = UAV_FIELDS
+            head["human_fields"] = ["id", "x", "y", "vx", "vy"]
+        uavs = json.dumps(
+            {
+                "id": [ids[i] for i in pick],
+                "state": [state[i] for i in pick],
+                "kind": [kind[i] for i in pick],
+            },
+            separators=(",", ":"),
+        )
+        return (
+            json.dumps(head, separators=(",", ":"))[:-1]
+            + f',"uavs":{uavs[:-1]},"rows":{rows}}},"humans":{humans}}}'
+        )
 
-    def _row(self, s: int, now: float) -> list:
+    def _uav_matrix(self, slots: np.ndarray, now: float) -> np.ndarray:
+        """(n, len(UAV_FIELDS)) numbers of the given slots, NaN where unknown."""
         e = self.engine
         c, p0 = self.world.cell, self.world.p_min
-        has_tel = not math.isnan(e.tel_rx[s])
-        kind = e.lease_kind[s]
-        lo = (p0 + e.lease_lo[s] * c).tolist() if kind else [None] * 3
-        hi = (p0 + e.lease_hi[s] * c).tolist() if kind else [None] * 3
-        pos = np.round(e.pos[s], 2).tolist() if has_tel else [None] * 3
-        vel = np.round(e.vel[s], 2).tolist() if has_tel else [None] * 3
-        dest = np.round(e.dest[s], 2).tolist() if e.has_dest[s] else [None] * 3
-        return [e.ids[s], STATES[e.state[s]], *pos, *vel, *lo, *hi, KIND_NAMES[kind], int(e.lease_version[s]),
-                *dest, round(now - e.tel_rx[s], 2) if has_tel else None, int(e.violations[s])]  # fmt: skip
+        leased = (e.lease_kind[slots] != 0)[:, None]
+        has_tel = ~np.isnan(e.tel_rx[slots])[:, None]
+        return np.concatenate(
+            [
+                np.where(has_tel, np.round(e.pos[slots], 2), np.nan),
+                np.where(has_tel, np.round(e.vel[slots], 2), np.nan),
+                np.where(leased, p0 + e.lease_lo[slots] * c, np.nan),
+                np.where(leased, p0 + e.lease_hi[slots] * c, np.nan),
+                e.lease_version[slots, None].astype(np.float64),
+                np.where(e.has_dest[slots, None], np.round(e.dest[slots], 2), np.nan),
+                np.round(now - e.tel_rx[slots, None], 2),
+                e.violations[slots, None].astype(np.float64),
+            ],
+            axis=1,
+        )
 
     def metrics(self) -> dict[str, Any]:
         e = self.engine

@@ -24,7 +24,9 @@ class Settings(BaseSettings):
     model: Path = Field(DEFAULT_MODEL, description="exported ONNX actor; its .card.json must sit next to it")
     redis_url: str | None = Field(None, description="redis://host:port/db; unset = the in-process store")
     redis_prefix: str = Field("pharos:", description="key prefix of everything Pharos keeps in Redis")
-    lease_log_max: int = Field(100_000, ge=1, description="audit log entries (one per tick) kept in Redis")
+    lease_log_max: int = Field(
+        3000, ge=1, description="ticks of the audit lease log kept (one entry per tick: 5 min at 10 Hz)"
+    )
 
     tick_ms: float = Field(100.0, gt=0, le=10_000, description="tick period; SPEC's Δt is one tick")
     lease_ticks: int = Field(2, ge=1, le=100, description="a lease is valid for this many tick periods")

@@ -325,30 +325,21 @@ def test_serve_options_are_settings_and_listen_on_all_interfaces(services, docke
 
 def test_published_exposed_served_and_probed_ports_agree(pharos, dockerfile):
     port = serve_port(pharos, dockerfile)
-    assert container_ports(pharos) == {port}, (
-        f"compose publishes {container_ports(pharos)}, serve uses {port}"
-    )
+    assert container_ports(pharos) == {port}, f"compose publishes {container_ports(pharos)}, serve: {port}"
     assert dockerfile.exposed_ports == {port}, f"EXPOSE {dockerfile.exposed_ports}, serve uses {port}"
-    assert dockerfile.healthcheck is not None and {u.port or 80 for u in urls(dockerfile.healthcheck)} == {
-        port
-    }
-    probe = healthcheck(pharos, dockerfile)
-    assert probe is not None and {u.port or 80 for u in urls(probe)} == {port}, (
-        f"compose's healthcheck {probe} misses {port}"
-    )
+    for probe in (dockerfile.healthcheck, healthcheck(pharos, dockerfile)):
+        probed = {url.port or 80 for url in urls(probe or [])}
+        assert probed == {port}, f"the health probe {probe} asks port {probed}, serve uses {port}"
 
 
 def test_health_probes_hit_routes_of_the_app(services, dockerfile):
     routes = {route.path for route in create_app(Settings()).routes if "GET" in getattr(route, "methods", ())}
-    assert dockerfile.healthcheck and {u.path for u in urls(dockerfile.healthcheck)} == {"/healthz"}, (
-        "liveness: /healthz"
-    )
+    liveness = {url.path for url in urls(dockerfile.healthcheck or [])}
+    assert liveness == {"/healthz"}, f"the image's HEALTHCHECK probes {liveness}, not the liveness /healthz"
     for name, service in services.items():
         if serves(service, dockerfile):
-            probe = healthcheck(service, dockerfile) or []
-            assert {u.path for u in urls(probe)} and {u.path for u in urls(probe)} <= routes, (
-                f"{name} probes {{u.path for u in urls(probe)}}"
-            )
+            probed = {url.path for url in urls(healthcheck(service, dockerfile) or [])}
+            assert probed and probed <= routes, f"{name} probes {probed}; the app serves {sorted(routes)}"
 
 
 def test_redis_url_names_the_redis_service_and_its_port(pharos, services, dockerfile):

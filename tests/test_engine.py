@@ -3,6 +3,8 @@ contingency volumes others avoid, rule breakers are reported (never hidden)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -193,3 +195,111 @@ def test_window_entropy_matches_the_batch_definition():
         w.add(keys, 0.0)
     expect = spatial_entropy(np.array(history[-10:]))
     assert np.allclose(w.entropy(), expect)
+
+
+def test_leases_valid_at_the_same_moment_never_overlap_under_jitter_and_churn():
+    """Every pair of leases (any ticks) whose validity windows meet is disjoint, with irregular
+    (late) ticks, UAVs lagging or silent, and UAVs deregistered mid-flight and replaced."""
+    rng = np.random.default_rng(11)
+    e = engine(tick_ms=100, lease_ticks=2, stale_ticks=3)
+    n = 40
+    cells = free_cells(rng, n + 60)
+    positions: dict[str, list[float]] = {}
+    for i in range(n):
+        u = f"u{i}"
+        e.register(u)
+        e.set_destination(u, centre(WORLD.sample_cells(rng, 1)[0]))
+        positions[u] = centre(cells[i])
+    issued: list[tuple[str, float, float, np.ndarray, np.ndarray]] = []
+    now, spare = 50.0, n
+    for t in range(100):
+        follow = {u for u in positions if rng.random() > 0.15}
+        fly(e, positions, now, follow)
+        if t % 17 == 5:  # one leaves mid-flight, a newcomer appears where nobody is
+            gone = sorted(positions)[int(rng.integers(len(positions)))]
+            e.deregister(gone)
+            del positions[gone]
+            new = f"n{t}"
+            e.register(new)
+            e.set_destination(new, centre(WORLD.sample_cells(rng, 1)[0]))
+            taken = leases(e, now - 0.2)
+            while overlapping(taken + [("new", cells[spare] + WORLD.p_min, cells[spare] + WORLD.p_min + 1)]):
+                spare += 1  # a cell no valid lease covers
+            positions[new] = centre(cells[spare])
+            spare += 1
+            e.ingest(new, positions[new], [0, 0, 0], now, now=now)
+        res = e.step(now)
+        for text in res.texts:
+            d = json.loads(text)
+            issued.append(
+                (d["uav_id"], d["valid_from"], d["valid_until"], np.array(d["min"]), np.array(d["max"]))
+            )
+        now += 0.1 + (rng.random() * 0.08 if rng.random() < 0.3 else 0.0)  # late ticks
+    by_time = sorted(issued, key=lambda x: x[1])
+    bad = []
+    for i, (a, af, au, alo, ahi) in enumerate(by_time):
+        for b, bf, _, blo, bhi in by_time[i + 1 :]:
+            if bf >= au:
+                break
+            if a != b and np.all(np.minimum(ahi, bhi) - np.maximum(alo, blo) > 1e-9):
+                bad.append((a, b, af, bf))
+    assert bad == [], bad[:5]
+    assert e.conflicts_total == 0 and e.violations_total == 0
+
+
+def test_a_uav_that_stops_reporting_keeps_its_lease_and_its_cells():
+    """Link loss right after a move was granted: the lease is issued again unchanged, so the far
+    cell (where the UAV may now be) is never given to anyone else."""
+    e = engine(tick_ms=100, stale_ticks=3)
+    a_cell, b_cell = np.array([70, 60, 32]), np.array([72, 60, 32])
+    for u, c in (("a", a_cell), ("b", b_cell)):
+        e.register(u)
+        e.ingest(u, centre(c), [0, 0, 0], 0.0, now=0.0)
+    e.set_destination("a", centre(a_cell + [6, 0, 0]))
+    e.set_destination("b", centre(a_cell - [6, 0, 0]))
+    e.step(0.0)
+    first = e.lease_dict(e.slot_of["a"])
+    now = 0.0
+    for _ in range(5):  # a is silent from now on; b keeps flying toward (through) a
+        now += 0.1
+        d = e.lease_dict(e.slot_of["b"])
+        e.ingest("b", d["target"], [0, 0, 0], now, now=now)
+        e.step(now)
+        la, lb = e.lease_dict(e.slot_of["a"]), e.lease_dict(e.slot_of["b"])
+        if la["kind"] == "normal":
+            assert (la["min"], la["max"], la["version"]) == (first["min"], first["max"], first["version"])
+        else:  # stale: the contingency volume holds the whole last lease
+            assert np.all(np.array(la["min"]) <= first["min"]) and np.all(np.array(la["max"]) >= first["max"])
+        assert overlapping([("a", np.array(first["min"]), np.array(first["max"])),
+                            ("b", np.array(lb["min"]), np.array(lb["max"]))]) == []  # fmt: skip
+
+
+def test_a_deregistered_uavs_lease_stays_reserved_until_it_lapses():
+    e = engine(tick_ms=100, lease_ticks=2)
+    c = np.array([70, 60, 32])
+    e.register("gone")
+    e.ingest("gone", centre(c), [0, 0, 0], 0.0, now=0.0)
+    e.step(0.0)
+    held = e.lease_dict(e.slot_of["gone"])
+    e.deregister("gone")
+    e.register("next")  # takes the slot over; wants to fly into the cell the old one holds
+    e.ingest("next", centre(c + [1, 0, 0]), [0, 0, 0], 0.1, now=0.1)
+    e.set_destination("next", centre(c - [3, 0, 0]))
+    e.step(0.1)
+    d = e.lease_dict(e.slot_of["next"])
+    assert overlapping([("gone", np.array(held["min"]), np.array(held["max"])),
+                        ("next", np.array(d["min"]), np.array(d["max"]))]) == []  # fmt: skip
+    assert d["version"] > held["version"]  # versions never repeat, even across a re-used slot
+
+
+def test_fine_cells_map_the_same_way_at_ingest_and_in_the_tick():
+    from airspace.world import World
+
+    w = World([0, 0, 0], [2, 1, 1], cell=0.1, buildings=[[[1.0, 0, 0], [2, 1, 1]]])
+    e = Engine(w, POLICY)
+    e.register("b")
+    with pytest.raises(EngineError):
+        e.ingest("b", [1.0, 0.55, 0.55], [0, 0, 0], 0.0, now=0.0)  # x = 1.0 is the building's face
+    e.ingest("b", [0.95, 0.55, 0.55], [0, 0, 0], 0.0, now=0.0)
+    res = e.step(0.0)
+    assert res.overlaps == 0 and e.lease_dict(e.slot_of["b"])["max"][0] <= 1.0 + 1e-9

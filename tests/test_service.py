@@ -219,10 +219,28 @@ def test_sockets_uav_stream_and_operator_stream(server):
         assert json.loads(ws.recv(timeout=5))["type"] == "lease"
     with connect(f"{url}/v1/airspace/ws?access_token={server.admin_token}") as op:
         snap = json.loads(op.recv(timeout=5))
-        assert snap["type"] == "snapshot" and "ws1" in [row[0] for row in snap["uavs"]]
+        assert snap["type"] == "snapshot" and "ws1" in snap["uavs"]["id"]
+        row = snap["uavs"]["rows"][snap["uavs"]["id"].index("ws1")]
+        assert len(row) == len(snap["uav_fields"])
         diff = json.loads(op.recv(timeout=5))
         assert diff["type"] == "diff" and diff["tick"] == snap["tick"] + 1
         assert set(snap["metrics"]) >= {"human_fear", "spatial_entropy", "conflicts", "tick_ms"}
+        # the view an operator builds from snapshot + diffs keeps up, also when a UAV leaves while
+        # another operator connects
+        view = set(snap["uavs"]["id"]) | set(diff["uavs"]["id"])
+        register(admin, "brief", None)
+        admin.post("/v1/uavs/brief/telemetry", json={"position": [0.0, 30.0, 30.0]})
+        for _ in range(2):
+            d = json.loads(op.recv(timeout=5))
+            view = (view | set(d["uavs"]["id"])) - set(d["removed"])
+        assert "brief" in view
+        admin.delete("/v1/uavs/brief")
+        with connect(f"{url}/v1/airspace/ws?access_token={server.admin_token}") as op2:
+            assert "brief" not in json.loads(op2.recv(timeout=5))["uavs"]["id"]
+        for _ in range(3):
+            d = json.loads(op.recv(timeout=5))
+            view = (view | set(d["uavs"]["id"])) - set(d["removed"])
+        assert view == {u["id"] for u in admin.get("/v1/uavs").json()}
     for headers, code in (({"Authorization": "Bearer nope"}, 4401), ({}, 4401)):
         with (
             connect(f"{url}/v1/uavs/ws1/ws", additional_headers=headers) as ws,
@@ -230,13 +248,25 @@ def test_sockets_uav_stream_and_operator_stream(server):
         ):
             ws.recv(timeout=5)
         assert ws.close_code == code
+    # revoking a token closes the sockets opened with it
+    token3 = register(admin, "ws3")
+    with connect(f"{url}/v1/uavs/ws3/ws", additional_headers={"Authorization": f"Bearer {token3}"}) as ws:
+        ws.send(json.dumps({"position": [35.0, 30.0, 30.0]}))
+        assert json.loads(ws.recv(timeout=5))["type"] == "lease"
+        token_id = next(t["id"] for t in admin.get("/v1/tokens").json() if t["uav_id"] == "ws3")
+        assert admin.delete(f"/v1/tokens/{token_id}").status_code == 204
+        with pytest.raises(ConnectionClosed):
+            for _ in range(10):
+                ws.recv(timeout=5)
+    assert ws.close_code == 4401
     other = register(admin, "ws2")
     with connect(f"{url}/v1/uavs/ws1/ws", additional_headers={"Authorization": f"Bearer {other}"}) as ws:
         with pytest.raises(ConnectionClosed):
             ws.recv(timeout=5)
     assert ws.close_code == 4403
-    for u in ("ws1", "ws2"):
+    for u in ("ws1", "ws2", "ws3"):
         admin.delete(f"/v1/uavs/{u}")
+
 
 
 def test_pedestrians_volume4d_prometheus_and_no_token_in_logs(server):

@@ -71,7 +71,7 @@ async def metrics_history(svc: Svc, who: Who):
 async def lease_log(
     svc: Svc,
     who: Who,
-    count: Annotated[int, Query(ge=1, le=1000)] = 10,
+    count: Annotated[int, Query(ge=1, le=100)] = 10,
 ):
     require_read(who)
     entries = await svc.store.lease_log(count)
@@ -90,12 +90,13 @@ async def operator_socket(ws: WebSocket):
     ``diff`` per tick with the UAV rows that changed (``uav_fields`` names the columns)."""
     svc: Service = ws.app.state.service
     try:
-        require_read(ws_principal(ws))
+        who = ws_principal(ws)
+        require_read(who)
     except HTTPException as e:
         await refuse(ws, 4000 + e.status_code, str(e.detail))
         return
     await ws.accept()
-    box = Mailbox()
+    box = Mailbox(who.token_id)
     svc.operator_boxes.add(box)
     box.put(svc.operator_frame(diff=False))
     box.tick = svc.engine.tick
@@ -113,7 +114,12 @@ async def operator_socket(ws: WebSocket):
             if getter not in done:
                 getter.cancel()
                 break
-            await ws.send_text(getter.result())
+            text = getter.result()
+            if text is None:  # its token was revoked
+                code, reason = box.closing or (1000, "")
+                await ws.close(code=code, reason=reason)
+                break
+            await ws.send_text(text)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:

@@ -33,6 +33,8 @@ async def list_tokens(svc: Svc, who: Who):
 @router.delete("/{token_id}", status_code=204, summary="Revoke a token")
 async def revoke_token(token_id: str, svc: Svc, who: Who):
     require_admin(who)
-    if svc.tokens.revoke(token_id) is None:
+    if svc.tokens.get(token_id) is None:
         raise HTTPException(404, [{"field": "token_id", "message": f"unknown token {token_id!r}"}])
-    await svc.store.delete_token(token_id)
+    await svc.store.delete_token(token_id)  # the store first: a failure leaves it fully in place
+    svc.tokens.revoke(token_id)
+    svc.close_sockets(token_id, code=4401, reason="token revoked")

@@ -77,14 +77,17 @@ async def get_uav(uav_id: UavId, svc: Svc, who: Who):
 async def deregister(uav_id: UavId, svc: Svc, who: Who):
     require_admin(who)
     slot = _slot(svc, uav_id)
-    await svc.store.delete_uav(uav_id)
-    for token_id in svc.tokens.of_uav(uav_id):
-        svc.tokens.revoke(token_id)
-        await svc.store.delete_token(token_id)
-    for box in svc.uav_boxes.pop(slot, set()):
-        box.put("")  # wakes its sender, which closes the socket
-    svc.dirty.discard(slot)
+    # the engine first (no await in between): no tick can lease it or persist it again
     svc.engine.deregister(uav_id)
+    svc.dirty.discard(slot)
+    svc.close_sockets(slot=slot, code=4410, reason=f"UAV {uav_id} deregistered")
+    svc.uav_boxes.pop(slot, None)
+    tokens = svc.tokens.of_uav(uav_id)
+    for token_id in tokens:
+        svc.tokens.revoke(token_id)
+    await svc.store.delete_uav(uav_id)
+    for token_id in tokens:
+        await svc.store.delete_token(token_id)
 
 
 @router.post("/{uav_id}/telemetry", status_code=204, summary="Report position and velocity (own token)")
@@ -166,7 +169,7 @@ async def uav_socket(ws: WebSocket, uav_id: str):
         await refuse(ws, 4404, e.message)
         return
     await ws.accept()
-    box = Mailbox()
+    box = Mailbox(who.token_id)
     svc.uav_boxes.setdefault(slot, set()).add(box)
     if svc.engine.lease_texts[slot] is not None:
         box.put(svc.engine.lease_texts[slot])
@@ -183,8 +186,8 @@ async def uav_socket(ws: WebSocket, uav_id: str):
                 )
             except HTTPException as e:
                 await ws.send_text(_error(e.status_code, [(d["field"], d["message"]) for d in e.detail]))
-            if svc.engine.ids[slot] != uav_id:
-                break  # deregistered meanwhile
+            if svc.engine.ids[slot] != uav_id or box.closing is not None:
+                break  # deregistered or its token revoked meanwhile
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
@@ -201,8 +204,9 @@ async def uav_socket(ws: WebSocket, uav_id: str):
 async def _send_leases(ws: WebSocket, box: Mailbox) -> None:
     while True:
         text = await box.get()
-        if not text:
-            await ws.close(code=4410, reason="UAV deregistered")
+        if text is None:
+            code, reason = box.closing or (1000, "")
+            await ws.close(code=code, reason=reason[:120])
             return
         await ws.send_text(text)
 
