@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import __doc__ as _doc
 from .api import airspace, pedestrians, tokens, uavs
+from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .metrics import registry_for
 from .runtime import Service
@@ -183,4 +184,5 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     async def prometheus(request: Request):
         return PlainTextResponse(generate_latest(request.app.state.registry), media_type=CONTENT_TYPE_LATEST)
 
+    app.add_middleware(UavSockets, fastapi_app=app)  # outermost: the busiest path skips the rest
     return app

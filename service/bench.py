@@ -245,6 +245,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
     h = {k: np.array(v) for k, v in hist.items()}
     steady = (h["time"] >= s0) & (h["time"] <= s1)
     tick_ms = h["tick_ms"][steady]
+    step_ms = h["step_ms"][steady]
     ticks = h["tick"][steady]
 
     def ingest(t0: float, t1: float) -> float:
@@ -263,6 +264,8 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "tick_p50": float(np.percentile(tick_ms, 50)) if len(tick_ms) else float("nan"),
         "tick_p99": float(np.percentile(tick_ms, 99)) if len(tick_ms) else float("nan"),
         "tick_max": float(np.max(tick_ms)) if len(tick_ms) else float("nan"),
+        "step_p50": float(np.percentile(step_ms, 50)) if len(step_ms) else float("nan"),
+        "step_p99": float(np.percentile(step_ms, 99)) if len(step_ms) else float("nan"),
         "sent_per_s": sent / span,
         "ingest_steady_per_s": ingest(s0, s1),
         "ingest_flood_per_s": ingest(f0 + 0.5, f1),

@@ -96,6 +96,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             port=settings.port,
             log_level=settings.log_level,
             ws_max_size=settings.max_body_bytes,
+            ws=settings.ws,
             timeout_graceful_shutdown=5,
         )
 

@@ -142,7 +142,15 @@ class Engine:
         self._hi = world.p_max
         self._lo_t = tuple(float(v) for v in world.p_min)
         self._hi_t = tuple(float(v) for v in world.p_max)
+        self._shape = tuple(int(v) for v in world.shape)
+        self._strides = tuple(int(v) for v in world.strides)
+        self._blocked = world.blocked.tobytes()  # one byte per padded cell: fast scalar lookups
         self._owner = np.full(world.npad, -1, dtype=np.int64)  # scratch: holder of reserved cells
+        self._occ = np.full(world.npad, -1, dtype=np.int64)  # scratch: who is in each cell now
+        self._cont_keys: dict[int, np.ndarray] = {}  # cells of each contingency volume
+        self._cont_todo: set[int] = set()  # stale UAVs whose volume has yet to grow
+        #: contingency volumes grown per tick at most (the rest hold their last lease meanwhile)
+        self.growth_budget = 100
         self._cover = np.zeros(world.npad, dtype=np.int32)  # scratch: leases per cell
         self._alloc(64)
         # lease corners and far-cell centres lie on the grid: their JSON text is looked up
@@ -154,6 +162,9 @@ class Engine:
         self.slot_of: dict[str, int] = {}
         self._free: list[int] = list(range(self.capacity - 1, -1, -1))
         self.lease_texts: list[str | None] = [None] * self.capacity
+        #: the UAV's newest normal lease and the one before, in metres (x0 y0 z0 x1 y1 z1), for
+        #: the per-report check that it kept to them
+        self._boxes: list[tuple | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         self.humans_changed = False
         # counters read by /metrics and /v1/metrics
@@ -210,6 +221,7 @@ class Engine:
             self.ids.extend([None] * (capacity - old))
             self._id_json.extend([""] * (capacity - old))
             self.lease_texts.extend([None] * (capacity - old))
+            self._boxes.extend([None] * (capacity - old))
             self._free = list(range(capacity - 1, old - 1, -1)) + self._free
 
     def register(self, uav_id: str) -> int:
@@ -231,6 +243,7 @@ class Engine:
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.lease_texts[slot] = None
+        self._boxes[slot] = None
         return slot
 
     def deregister(self, uav_id: str) -> None:
@@ -239,6 +252,8 @@ class Engine:
             ghost = (self.lease_lo[slot].copy(), self.lease_hi[slot].copy(), int(self.lease_tick[slot]))
             self._ghosts.append(ghost)
         del self.slot_of[uav_id]
+        self._cont_keys.pop(slot, None)
+        self._cont_todo.discard(slot)
         self.ids[slot] = None
         self.lease_texts[slot] = None
         self.lease_kind[slot] = KIND_NONE
@@ -256,15 +271,16 @@ class Engine:
     def check_position(self, p: tuple[float, float, float] | list[float], field: str) -> tuple[int, int, int]:
         """The cell of an ENU position, refusing positions outside the world or in a building."""
         x, y, z = (float(v) for v in p)
-        lo, hi, c, shape = self._lo_t, self._hi_t, self.world.cell, self.world.shape
+        lo, hi, c, shape = self._lo_t, self._hi_t, self.world.cell, self._shape
         # the same arithmetic as World.cell_index, so the tick sees the very same cell
         cell = (math.floor((x - lo[0]) / c), math.floor((y - lo[1]) / c), math.floor((z - lo[2]) / c))
-        if not all(0 <= cell[i] < shape[i] for i in range(3)):
+        if not (0 <= cell[0] < shape[0] and 0 <= cell[1] < shape[1] and 0 <= cell[2] < shape[2]):
             raise EngineError(
                 422, field, f"({x:g}, {y:g}, {z:g}) is outside the world [{list(lo)}, {list(hi)})"
             )
-        key = self.world.key(np.array(cell))
-        if self.world.blocked[key]:
+        s0, s1, s2 = self._strides
+        pad = self.world.pad
+        if self._blocked[(cell[0] + pad) * s0 + (cell[1] + pad) * s1 + (cell[2] + pad) * s2]:
             raise EngineError(422, field, f"({x:g}, {y:g}, {z:g}) is in a cell occupied by a building")
         return cell
 
@@ -304,12 +320,15 @@ class Engine:
         self.tel_t[slot] = t
         self.tel_rx[slot] = now
         self.telemetry_total += 1
-        if self.lease_kind[slot] == KIND_NORMAL:
+        boxes = self._boxes[slot]
+        if boxes is not None:
             # a report may predate the newest lease's arrival: inside the one before is fine too
-            had_prev = self.prev_valid[slot] > -np.inf
-            inside = self._within(position, self.lease_lo[slot], self.lease_hi[slot]) or (
-                had_prev and self._within(position, self.prev_lo[slot], self.prev_hi[slot])
-            )
+            x, y, z = position
+            inside = False
+            for b in boxes:
+                if b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]:
+                    inside = True
+                    break
             if not inside:
                 self.violations[slot] += 1
                 self.violations_total += 1
@@ -321,10 +340,6 @@ class Engine:
                         "%d such reports so far", uav_id, list(position), int(self.lease_tick[slot]), *cells,
                         self.violations[slot],
                     )  # fmt: skip
-
-    def _within(self, p: list[float], a: np.ndarray, b: np.ndarray) -> bool:
-        c, lo, tol = self.world.cell, self._lo_t, 1e-6
-        return all(lo[i] + a[i] * c - tol <= p[i] <= lo[i] + b[i] * c + tol for i in range(3))
 
     def set_destination(self, uav_id: str, position: list[float] | None) -> None:
         slot = self.slot(uav_id)
@@ -424,7 +439,9 @@ class Engine:
                 owner[corner] = at
                 written.append(corner)
             for i in np.flatnonzero(held & ~small):
-                ck = self._cuboid_keys(hlo[i], hhi[i])
+                ck = self._cont_keys.get(int(ids[i]))
+                if ck is None or self.lease_kind[ids[i]] != KIND_CONTINGENCY:
+                    ck = self._cuboid_keys(hlo[i], hhi[i])
                 owner[ck] = i
                 written.append(ck)
             self._ghosts = [g for g in self._ghosts if g[2] >= tick - (self.lease_ticks - 1)]
@@ -442,8 +459,16 @@ class Engine:
             conflict |= (inside >= 0) & (inside != np.arange(n))
 
             stale = ~fresh
-            for i in np.flatnonzero(stale):
-                written.append(self._contingency(ids[i], i, cells[i], keys))
+            stale_at = np.flatnonzero(stale)
+            if len(stale_at):
+                occ = self._occ
+                occ[keys] = np.arange(n)  # where every UAV is now (growth keeps out of it)
+                try:
+                    budget = [self.growth_budget]
+                    for i in stale_at:
+                        written.append(self._contingency(int(ids[i]), int(i), cells[i], budget))
+                finally:
+                    occ[keys] = -1
             # the conflicting UAVs' cells are nobody else's to enter either
             for i in np.flatnonzero(conflict & fresh):
                 owner[keys[i]] = i
@@ -505,7 +530,7 @@ class Engine:
         actions[keep] = self.lease_action[ids[keep]]
         far[keep] = cells[keep]
 
-        overlaps = self._check(lo, hi, ids)
+        overlaps = self._check(lo, hi, ids, kind)
         newly_arrived = arrived & (self.state[ids] == ACTIVE)
         self.arrivals_total += int(newly_arrived.sum())
 
@@ -522,6 +547,16 @@ class Engine:
         self.prev_lo[ids[was]] = self.lease_lo[ids[was]]
         self.prev_hi[ids[was]] = self.lease_hi[ids[was]]
         self.prev_valid[ids] = np.where(was, self.lease_valid[ids], -np.inf)
+        tol = 1e-6
+        c = world.cell
+        metres = np.concatenate([world.p_min + lo * c - tol, world.p_min + hi * c + tol], axis=1).tolist()
+        boxes = self._boxes
+        for s_, k_, box in zip(ids.tolist(), kind.tolist(), metres, strict=True):
+            if k_ == KIND_NORMAL:
+                old = boxes[s_]
+                boxes[s_] = (box,) if old is None else (box, old[0])
+            else:
+                boxes[s_] = None  # contingency / conflict: no per-report check
         self.lease_far[ids] = far
         self.lease_tick[ids] = tick
         self.lease_issued[ids] = now
@@ -534,6 +569,10 @@ class Engine:
         self.lease_valid[ids] = valid_until
         self.cont_lo[ids[~stale]] = lo[~stale]
         self.cont_hi[ids[~stale]] = hi[~stale]
+        if self._cont_keys or self._cont_todo:
+            for s_ in ids[~stale].tolist():
+                self._cont_keys.pop(s_, None)
+                self._cont_todo.discard(s_)
 
         head = (
             f'{{"type":"lease","uav_id":%s,"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},'
@@ -594,58 +633,80 @@ class Engine:
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         return self.world.key(grid)
 
-    def _contingency(self, slot: int, i: int, cell: np.ndarray, keys: np.ndarray) -> np.ndarray:
-        """Grow stale UAV ``slot``'s contingency volume by one cell per face where that is free;
-        writes its cells into the reservation grid and returns their keys.
+    def _contingency(self, slot: int, i: int, cell: np.ndarray, budget: list[int]) -> np.ndarray:
+        """Stale UAV ``slot``'s contingency volume: its last lease (or, if its last position lies
+        outside that, its cell), grown once by up to ``margin_cells`` on each face into cells that
+        are in the world, free of buildings and held by nobody else. Writes its cells into the
+        reservation grid and returns their keys.
 
-        It starts from the UAV's last lease (or, if its last position lies outside it, its cell)
-        and grows at most ``margin_cells`` beyond that start on each face.
+        Growth happens once, when the UAV goes stale, for at most ``budget[0]`` UAVs per tick (a
+        restart makes every UAV stale at once); the rest hold their last lease until their turn.
         """
-        world, owner = self.world, self._owner
-        lo, hi = self.cont_lo[slot].copy(), self.cont_hi[slot].copy()
+        world, owner, occ = self.world, self._owner, self._occ
         if self.lease_kind[slot] != KIND_CONTINGENCY:  # just went stale
+            lo, hi = self.cont_lo[slot].copy(), self.cont_hi[slot].copy()
             if self.lease_kind[slot] == KIND_NONE or not (np.all(lo <= cell) and np.all(cell < hi)):
                 lo, hi = cell.copy(), cell + 1
+            self.cont_lo[slot], self.cont_hi[slot] = lo, hi
             self.cont_org_lo[slot], self.cont_org_hi[slot] = lo, hi
-        org_lo, org_hi = self.cont_org_lo[slot], self.cont_org_hi[slot]
-        m = self.margin_cells
-        others = np.delete(keys, i)
+            self._cont_keys.pop(slot, None)
+            self._cont_todo.add(slot)
+        ck = self._cont_keys.get(slot)
+        if ck is None:
+            ck = self._cont_keys[slot] = self._cuboid_keys(self.cont_lo[slot], self.cont_hi[slot])
+        owner[ck] = i
+        if slot not in self._cont_todo or budget[0] <= 0:
+            return ck
+        budget[0] -= 1
+        self._cont_todo.discard(slot)
+        lo, hi = self.cont_lo[slot].copy(), self.cont_hi[slot].copy()
         for axis in range(3):
             for side in (0, 1):
-                if (org_lo[axis] - lo[axis] if side == 0 else hi[axis] - org_hi[axis]) >= m:
-                    continue
-                s_lo, s_hi = lo.copy(), hi.copy()
-                if side == 0:
-                    s_lo[axis] -= 1
-                    s_hi[axis] = s_lo[axis] + 1
-                else:
-                    s_lo[axis] = hi[axis]
-                    s_hi[axis] = hi[axis] + 1
-                if s_lo[axis] < 0 or s_hi[axis] > world.shape[axis]:
-                    continue
-                slab = self._cuboid_keys(s_lo, s_hi)
-                held = owner[slab]
-                if world.blocked[slab].any() or ((held >= 0) & (held != i)).any():
-                    continue
-                if np.isin(slab, others).any():  # another UAV is there now
-                    continue
-                owner[slab] = i  # reserved at once: two stale neighbours never grow into one cell
-                if side == 0:
-                    lo[axis] -= 1
-                else:
-                    hi[axis] += 1
+                for _ in range(self.margin_cells):
+                    s_lo, s_hi = lo.copy(), hi.copy()
+                    if side == 0:
+                        s_lo[axis] -= 1
+                        s_hi[axis] = s_lo[axis] + 1
+                    else:
+                        s_lo[axis] = hi[axis]
+                        s_hi[axis] = hi[axis] + 1
+                    if s_lo[axis] < 0 or s_hi[axis] > world.shape[axis]:
+                        break
+                    slab = self._cuboid_keys(s_lo, s_hi)
+                    held, there = owner[slab], occ[slab]
+                    if (
+                        world.blocked[slab].any()
+                        or ((held >= 0) & (held != i)).any()
+                        or ((there >= 0) & (there != i)).any()
+                    ):
+                        break
+                    owner[slab] = i  # reserved at once: two stale neighbours never grow into one cell
+                    if side == 0:
+                        lo[axis] -= 1
+                    else:
+                        hi[axis] += 1
         self.cont_lo[slot], self.cont_hi[slot] = lo, hi
-        ck = self._cuboid_keys(lo, hi)
+        ck = self._cont_keys[slot] = self._cuboid_keys(lo, hi)
         owner[ck] = i
         return ck
 
-    def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray) -> int:
+    def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray, kind: np.ndarray) -> int:
         """Independent check of this tick's leases: cells covered twice, or blocked or outside."""
         cover = self._cover
         small = np.prod(hi - lo, axis=1) <= 2
-        parts = [self._cuboid_keys(lo[j], hi[j]) for j in np.flatnonzero(~small)]
+        cached = self._cont_keys
+        big = np.flatnonzero(~small)
+        parts = [
+            ck
+            if (ck := cached.get(int(ids[j]))) is not None and len(ck) == np.prod(hi[j] - lo[j])
+            else self._cuboid_keys(lo[j], hi[j])
+            for j in big
+        ]
+        whose = [np.full(len(p), j) for p, j in zip(parts, big, strict=True)]
+        at = np.flatnonzero(small)
         a, b = self.world.key(lo[small]), self.world.key(hi[small] - 1)
         parts += [a, b[b != a]]  # a 1–2 cell lease: its two corner cells
+        whose += [at, at[b != a]]
         allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         np.add.at(cover, allk, 1)
         try:
@@ -657,33 +718,13 @@ class Engine:
         self.conflicts = overlaps
         self.conflicts_total += overlaps
         if overlaps or bad:
+            who = np.unique(np.concatenate(whose)[twice]) if overlaps else []
+            names = [f"{self.ids[ids[j]]} ({KIND_NAMES[kind[j]]})" for j in who[:8]]
             log.error(
-                "tick %d: %d cells covered by two leases%s (UAVs left their leases or reported "
-                "inside others')",
-                self.tick,
-                overlaps,
-                ", a lease meets a building" if bad else "",
-            )
+                "tick %d: %d cells covered by two leases%s: %s (a UAV reported in another's cell or lease)",
+                self.tick, overlaps, ", a lease meets a building" if bad else "", ", ".join(names),
+            )  # fmt: skip
         return overlaps
-
-    def restore_lease(self, slot: int, text: str) -> None:
-        """Take back a lease a previous run issued (from the store)."""
-        d = json.loads(text)
-        c, p0 = self.world.cell, self.world.p_min
-        self.lease_lo[slot] = np.rint((np.array(d["min"]) - p0) / c).astype(np.int64)
-        self.lease_hi[slot] = np.rint((np.array(d["max"]) - p0) / c).astype(np.int64)
-        self.cont_lo[slot], self.cont_hi[slot] = self.lease_lo[slot], self.lease_hi[slot]
-        self.cont_org_lo[slot], self.cont_org_hi[slot] = self.lease_lo[slot], self.lease_hi[slot]
-        self.lease_kind[slot] = KIND_NAMES.index(d["kind"])
-        self.lease_valid[slot] = d["valid_until"]
-        self.lease_version[slot] = d["version"]
-        self._version_seq = max(self._version_seq, int(d["version"]))
-        self.lease_issued[slot] = d["issued_at"]
-        self.lease_action[slot] = ACTION_NAMES.index(d["action"])
-        self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
-        self.lease_tick[slot] = d["tick"]
-        self.state[slot] = STALE if d["kind"] == "contingency" else self.state[slot]
-        self.lease_texts[slot] = text
 
     # --- humans --------------------------------------------------------------------------------
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import secrets
@@ -124,6 +125,12 @@ class Service:
                 "stop it first or give this one another --redis-url / PHAROS_REDIS_PREFIX"
             )
         await self._restore()
+        # latency: what is loaded now (map grids, model, restored state) is never garbage; keep the
+        # collector from rescanning it, and collect the young generation less often (each tick
+        # allocates ~10^4 short-lived objects; a full pass over 10^5+ live ones costs 10–100 ms)
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(*self.settings.gc_threshold)
         self._tasks.append(asyncio.create_task(self._tick_loop(), name="pharos-tick"))
         if self.settings.insecure_no_auth:
             self._tasks.append(asyncio.create_task(self._insecure_warning(), name="pharos-insecure"))
@@ -196,6 +203,7 @@ class Service:
             if late > period:
                 e.ticks_late += 1
                 log.warning("tick %d started %.1f ms late (the event loop was busy)", e.tick + 1, late * 1e3)
+            result = None
             try:
                 if e.tick % renew_every == 0 and not await self.store.acquire_leadership(
                     self.instance, self._leader_ttl_ms()
@@ -220,7 +228,17 @@ class Service:
             self.last_tick_at = time.time()
             e.tick_ms_history.append(ms)
             at = round(self.last_tick_at, 3)
-            row = (e.tick, at, round(ms, 3), len(e.slot_of), round(e.hf, 6), e.conflicts, e.telemetry_total)
+            step_ms = round(result.compute_ms, 3) if result is not None else 0.0
+            row = (
+                e.tick,
+                at,
+                round(ms, 3),
+                step_ms,
+                len(e.slot_of),
+                round(e.hf, 6),
+                e.conflicts,
+                e.telemetry_total,
+            )
             self.history.append(row)
             if took > period:
                 e.ticks_overrun += 1
@@ -235,6 +253,8 @@ class Service:
         e = self.engine
         telemetry = {}
         dirty, self.dirty = self.dirty, set()  # reports from now on go to the next commit
+        if not self.store.persistent:
+            dirty = set()
         for slot in dirty:
             uav_id = e.ids[slot]
             if uav_id is not None:
@@ -244,7 +264,7 @@ class Service:
                 )
         leases = {u: t for u, t in zip(result.uav_ids, result.texts, strict=True)}
         pedestrians = None
-        if e.humans_changed:
+        if e.humans_changed and self.store.persistent:
             pedestrians = {
                 k: {"position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
                 for k, h in e.humans.items()

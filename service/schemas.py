@@ -200,6 +200,9 @@ class MetricsHistory(BaseModel):
     time: list[float]
     """Unix time at the end of each tick."""
     tick_ms: list[float]
+    """The whole tick: decide, persist, hand to the sockets."""
+    step_ms: list[float]
+    """Its decision part: observe, policy, shield, lease records."""
     uavs: list[int]
     human_fear: list[float]
     conflicts: list[int]

@@ -48,3 +48,7 @@ class Settings(BaseSettings):
     )
     insecure_no_auth: bool = Field(False, description="development only: every request is admin")
     log_level: str = "info"
+    gc_threshold: tuple[int, int, int] = Field(
+        (50_000, 50, 1000), description="gc.set_threshold for the service process (latency over memory)"
+    )
+    ws: str = Field("websockets-sansio", description="uvicorn's WebSocket implementation")

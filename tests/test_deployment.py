@@ -315,7 +315,8 @@ def test_serve_options_are_settings_and_listen_on_all_interfaces(services, docke
         given = options(command(service, dockerfile)[2:])
         serve = get_command(cli).commands["serve"]
         accepted = {opt for param in serve.params for opt in param.opts}
-        assert not {f"--{o}" for o in given} - accepted, f"service {name}: `pharos serve` does not take them"
+        refused = sorted({f"--{o}" for o in given} - accepted)
+        assert not refused, f"service {name}: `pharos serve` has no options {refused}"
         unknown = sorted(o for o in given if o.replace("-", "_") not in Settings.model_fields)
         assert not unknown, f"service {name}: `pharos serve` options {unknown} are no Settings fields"
         settings = Settings(**{o.replace("-", "_"): v for o, v in given.items()})

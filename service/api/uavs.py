@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
-import json
 import logging
 import time
 
-from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
-from pydantic import ValidationError
+from fastapi import APIRouter, HTTPException
 
 from ..engine import EngineError
-from ..runtime import Mailbox, Service
+from ..runtime import Service
 from ..schemas import Destination, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
 from ..volume4d import Volume4D, lease_volume4d
-from .deps import Svc, Who, engine_error, refuse, require_admin, require_read, require_uav, ws_principal
+from .deps import Svc, Who, engine_error, require_admin, require_read, require_uav
 
 router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
 log = logging.getLogger("pharos.api")
@@ -149,72 +145,6 @@ async def get_lease_volume4d(uav_id: UavId, svc: Svc, who: Who):
     if svc.frame is None:
         raise HTTPException(409, "this map has no geodetic origin, so leases have no WGS84 form")
     return lease_volume4d(lease["min"], lease["max"], svc.frame, lease["valid_from"], lease["valid_until"])
-
-
-@router.websocket("/{uav_id}/ws")
-async def uav_socket(ws: WebSocket, uav_id: str):
-    """Telemetry in (one JSON ``Telemetry`` per message), this UAV's lease out every tick.
-
-    Bad messages get ``{"type": "error", ...}`` and the socket stays open; auth failures close
-    it with code 4401 (no/unknown token), 4403 (another UAV's token) or 4404 (unknown UAV)."""
-    svc: Service = ws.app.state.service
-    try:
-        who = ws_principal(ws)
-        require_uav(who, uav_id)
-        slot = svc.engine.slot(uav_id)
-    except HTTPException as e:
-        await refuse(ws, 4000 + e.status_code, str(e.detail))
-        return
-    except EngineError as e:
-        await refuse(ws, 4404, e.message)
-        return
-    await ws.accept()
-    box = Mailbox(who.token_id)
-    svc.uav_boxes.setdefault(slot, set()).add(box)
-    if svc.engine.lease_texts[slot] is not None:
-        box.put(svc.engine.lease_texts[slot])
-    sender = asyncio.create_task(_send_leases(ws, box))
-    try:
-        while True:
-            text = await ws.receive_text()
-            try:
-                body = Telemetry.model_validate_json(text)
-                _ingest(svc, uav_id, body)
-            except ValidationError as e:
-                await ws.send_text(
-                    _error(422, [(".".join(map(str, x["loc"])), x["msg"]) for x in e.errors()])
-                )
-            except HTTPException as e:
-                await ws.send_text(_error(e.status_code, [(d["field"], d["message"]) for d in e.detail]))
-            if svc.engine.ids[slot] != uav_id or box.closing is not None:
-                break  # deregistered or its token revoked meanwhile
-    except (WebSocketDisconnect, RuntimeError):
-        pass
-    finally:
-        sender.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await sender
-        boxes = svc.uav_boxes.get(slot)
-        if boxes is not None:
-            boxes.discard(box)
-            if not boxes:
-                svc.uav_boxes.pop(slot, None)
-
-
-async def _send_leases(ws: WebSocket, box: Mailbox) -> None:
-    while True:
-        text = await box.get()
-        if text is None:
-            code, reason = box.closing or (1000, "")
-            await ws.close(code=code, reason=reason[:120])
-            return
-        await ws.send_text(text)
-
-
-def _error(status: int, items: list[tuple[str, str]]) -> str:
-    return json.dumps(
-        {"type": "error", "status": status, "detail": [{"field": f, "message": m} for f, m in items]}
-    )
 
 
 def _uav_record(svc: Service, slot: int) -> dict:

@@ -45,6 +45,8 @@ class Store(Protocol):
     the leases are delivered."""
 
     name: str
+    persistent: bool
+    """Whether state outlives the process (else telemetry and pedestrians are not passed)."""
 
     async def open(self) -> None: ...
 

@@ -10,6 +10,8 @@ from .base import Record, StoredState
 
 class MemoryStore:
     name = "memory"
+    #: nothing outlives the process, so the service need not hand it telemetry or pedestrians
+    persistent = False
 
     def __init__(self, lease_log_max: int = 100_000) -> None:
         self._state = StoredState()

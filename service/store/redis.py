@@ -70,6 +70,7 @@ class RedisStore:
     """
 
     name = "redis"
+    persistent = True
 
     def __init__(self, url: str, prefix: str = "pharos:", lease_log_max: int = 100_000) -> None:
         self._url = url

@@ -1,0 +1,127 @@
+"""The per-UAV WebSocket ``/v1/uavs/{id}/ws``, as raw ASGI.
+
+Telemetry in (one JSON ``Telemetry`` per message), this UAV's lease out every tick. It carries
+most of the service's messages (10 per UAV per second each way), so it skips Starlette's
+WebSocket wrapper and the middleware stack: an ASGI layer in front of the app takes these
+connections and talks to the server's ``receive``/``send`` directly.
+
+Bad messages get ``{"type": "error", ...}`` and the socket stays open; auth failures close it
+with code 4401 (no/unknown token), 4403 (another UAV's token) or 4404 (unknown UAV); a
+deregistered UAV's socket closes with 4410, a revoked token's with 4401.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import re
+from urllib.parse import parse_qs
+
+from fastapi import HTTPException
+from pydantic import ValidationError
+
+from ..engine import EngineError
+from ..runtime import Mailbox, Service
+from ..schemas import Telemetry
+from .deps import authenticate, require_uav
+
+PATH = re.compile(r"/v1/uavs/([A-Za-z0-9._:-]{1,64})/ws")
+
+
+class UavSockets:
+    """ASGI wrapper: ``/v1/uavs/{id}/ws`` here, everything else to ``app``."""
+
+    def __init__(self, app, fastapi_app):
+        self.app = app
+        self.fastapi_app = fastapi_app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "websocket" and (m := PATH.fullmatch(scope["path"])):
+            svc: Service | None = getattr(self.fastapi_app.state, "service", None)
+            if svc is not None:
+                return await serve(svc, m[1], scope, receive, send)
+        return await self.app(scope, receive, send)
+
+
+async def _close(send, code: int, reason: str) -> None:
+    await send({"type": "websocket.close", "code": code, "reason": reason[:120]})
+
+
+async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
+    message = await receive()
+    if message["type"] != "websocket.connect":
+        return
+    headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+    query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+    await send({"type": "websocket.accept"})  # accept first: clients then read our close code
+    try:
+        who = authenticate(svc, headers.get("authorization"), (query.get("access_token") or [None])[0])
+        require_uav(who, uav_id)
+        slot = svc.engine.slot(uav_id)
+    except HTTPException as e:
+        return await _close(send, 4000 + e.status_code, str(e.detail))
+    except EngineError as e:
+        return await _close(send, 4404, e.message)
+    box = Mailbox(who.token_id)
+    svc.uav_boxes.setdefault(slot, set()).add(box)
+    if svc.engine.lease_texts[slot] is not None:
+        box.put(svc.engine.lease_texts[slot])
+    sender = asyncio.create_task(_send_leases(send, box))
+    engine, ids = svc.engine, svc.engine.ids
+    validate = Telemetry.model_validate_json
+    try:
+        while True:
+            message = await receive()
+            if message["type"] != "websocket.receive":
+                break  # websocket.disconnect
+            text = message.get("text")
+            if text is None:
+                text = (message.get("bytes") or b"").decode("utf-8", "replace")
+
+            try:
+                body = validate(text)
+                position = (
+                    body.position
+                    if body.position is not None
+                    else svc.to_enu(None, body.geodetic, "geodetic")
+                )
+                engine.ingest(uav_id, position, body.velocity, body.t)
+                svc.dirty.add(slot)  # (a fresh set after each commit: never cache it)
+            except ValidationError as e:
+                errors = [(".".join(map(str, x["loc"])), x["msg"]) for x in e.errors()]
+                await send({"type": "websocket.send", "text": _error(422, errors)})
+            except EngineError as e:
+                await send({"type": "websocket.send", "text": _error(e.status, [(e.field, e.message)])})
+            if ids[slot] != uav_id or box.closing is not None:
+                break  # deregistered or its token revoked meanwhile
+    except OSError:
+        pass
+    finally:
+        if box.closing is not None and not sender.done():
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(sender, 1.0)  # let it send the close frame
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await sender
+        boxes = svc.uav_boxes.get(slot)
+        if boxes is not None:
+            boxes.discard(box)
+            if not boxes:
+                svc.uav_boxes.pop(slot, None)
+
+
+async def _send_leases(send, box: Mailbox) -> None:
+    while True:
+        text = await box.get()
+        if text is None:
+            code, reason = box.closing or (1000, "")
+            await _close(send, code, reason)
+            return
+        await send({"type": "websocket.send", "text": text})
+
+
+def _error(status: int, items: list[tuple[str, str]]) -> str:
+    return json.dumps(
+        {"type": "error", "status": status, "detail": [{"field": f, "message": m} for f, m in items]}
+    )
