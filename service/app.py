@@ -28,7 +28,7 @@ VERSION = "1"
 class RedactTokens(logging.Filter):
     """Keep tokens out of logs (e.g. uvicorn's access log of ``?access_token=`` socket URLs)."""
 
-    pattern = re.compile(r"(access(?:_|%5F)token=|Bearer\s+)[^\s&\"']+|pharos_[A-Za-z0-9_-]+", re.IGNORECASE)
+    pattern = re.compile(r"((?i:access(?:_|%5F)token=|Bearer\s+))[^\s&\"']+|pharos_[A-Za-z0-9_-]{20,}")
 
     def _clean(self, text: str) -> str:
         return self.pattern.sub(lambda m: (m.group(1) or "") + "[redacted]", text)

@@ -726,6 +726,28 @@ class Engine:
             )  # fmt: skip
         return overlaps
 
+    def restore_lease(self, slot: int, text: str) -> None:
+        """Take back a lease a previous run issued (from the store)."""
+        d = json.loads(text)
+        c, p0 = self.world.cell, self.world.p_min
+        lo = np.rint((np.array(d["min"]) - p0) / c).astype(np.int64)
+        hi = np.rint((np.array(d["max"]) - p0) / c).astype(np.int64)
+        self.lease_lo[slot], self.lease_hi[slot] = lo, hi
+        self.cont_lo[slot], self.cont_hi[slot] = lo, hi
+        self.cont_org_lo[slot], self.cont_org_hi[slot] = lo, hi  # a restart does not grow it again
+        self._cont_keys.pop(slot, None)
+        self.lease_kind[slot] = KIND_NAMES.index(d["kind"])
+        self.lease_valid[slot] = d["valid_until"]
+        self.lease_issued[slot] = d["issued_at"]
+        self.lease_version[slot] = d["version"]
+        self._version_seq = max(self._version_seq, int(d["version"]))
+        self.lease_action[slot] = ACTION_NAMES.index(d["action"])
+        self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
+        self.lease_tick[slot] = d["tick"]
+        if d["kind"] == "contingency":
+            self.state[slot] = STALE
+        self.lease_texts[slot] = text
+
     # --- humans --------------------------------------------------------------------------------
 
     def _expire_humans(self, now: float) -> None:
