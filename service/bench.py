@@ -34,13 +34,14 @@ async def _client_main(spec: dict) -> dict:
     rate, seconds, flood = spec["rate"], spec["seconds"], spec["flood_seconds"]
     latencies: list[float] = []
     outside = 0
+    missed = 0
     received = 0
     sent = 0
     errors: list[str] = []
     phase = {"flood": False, "stop": False}
 
     async def one(uav_id: str, token: str, start: list[float]) -> None:
-        nonlocal outside, received, sent
+        nonlocal outside, received, sent, missed
         pos = list(start)
         prev: list[dict] = []
         async with websockets.connect(
@@ -51,7 +52,7 @@ async def _client_main(spec: dict) -> dict:
         ) as ws:
 
             async def reader() -> None:
-                nonlocal outside, received
+                nonlocal outside, received, missed
                 async for text in ws:
                     now = time.time()
                     d = json.loads(text)
@@ -61,8 +62,12 @@ async def _client_main(spec: dict) -> dict:
                         continue
                     received += 1
                     latencies.append(now - d["issued_at"])
-                    # where it is must lie in this lease or in the one before (valid a while longer)
-                    if not (_within(pos, d) or (prev and _within(pos, prev[0]))):
+                    # where it is must lie in this lease or in the one before (valid a while longer);
+                    # after a skipped lease (a slow socket gets only the newest) it may lie in the
+                    # skipped one, which the server still reserves: counted apart, as missed
+                    if prev and d["tick"] > prev[0]["tick"] + 1:
+                        missed += d["tick"] - prev[0]["tick"] - 1
+                    elif not (_within(pos, d) or (prev and _within(pos, prev[0]))):
                         outside += 1
                     prev[:] = [d]
                     pos[:] = d["target"]  # reach the far cell by the end of the step
@@ -100,6 +105,7 @@ async def _client_main(spec: dict) -> dict:
         "steady": steady,
         "flood": {"sent": fs1 - fs0, "t": [f0, f1]},
         "outside": outside,
+        "missed": missed,
         "errors": errors,
     }
 
@@ -276,6 +282,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "conflicts_steady": int(h["conflicts"][steady].sum()),
         "log_overlaps": _check_log(entries),
         "outside": sum(r["outside"] for r in results),
+        "missed": sum(r["missed"] for r in results),
         "violations": final["violations_total"],
         "rejected": final["telemetry_rejected"],
         "overruns": final["ticks_overrun"],
