@@ -252,9 +252,14 @@ class Service:
     async def _commit(self, result) -> None:
         e = self.engine
         telemetry = {}
-        dirty, self.dirty = self.dirty, set()  # reports from now on go to the next commit
-        if not self.store.persistent:
+        # telemetry is persisted every telemetry_persist_ticks ticks (what a restart needs is the
+        # registry and the leases; positions come back with the next reports anyway)
+        if self.store.persistent and result.tick % self.settings.telemetry_persist_ticks == 0:
+            dirty, self.dirty = self.dirty, set()  # reports from now on go to the next commit
+        else:
             dirty = set()
+            if not self.store.persistent:
+                self.dirty.clear()
         for slot in dirty:
             uav_id = e.ids[slot]
             if uav_id is not None:

@@ -28,6 +28,9 @@ class Settings(BaseSettings):
         3000, ge=1, description="ticks of the audit lease log kept (one entry per tick: 5 min at 10 Hz)"
     )
 
+    telemetry_persist_ticks: int = Field(
+        10, ge=1, le=10_000, description="latest telemetry goes to the store every this many ticks"
+    )
     tick_ms: float = Field(100.0, gt=0, le=10_000, description="tick period; SPEC's Δt is one tick")
     lease_ticks: int = Field(2, ge=1, le=100, description="a lease is valid for this many tick periods")
     stale_ticks: int = Field(3, ge=1, le=1000, description="ticks without telemetry before a UAV is stale")
@@ -41,6 +44,9 @@ class Settings(BaseSettings):
     max_pedestrians: int = Field(20_000, ge=0)
     intra_op_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads for the policy")
 
+    replay: list[Path] = Field(
+        default_factory=list, description="pharos.trajectory/1 files the dashboard can replay by URL"
+    )
     admin_token: str | None = Field(None, description="bootstrap admin token (kept only as a hash)")
     admin_token_file: Path = Field(
         Path(".pharos/admin-token"),

@@ -354,3 +354,24 @@ def test_restart_against_redis_loses_nothing(tmp_path, redis_url):  # noqa: F811
         assert admin.get("/v1/metrics").json()["tick"] > last_tick
         r = s3.client(tokens["r1"]).post("/v1/uavs/r1/telemetry", json={"position": [-5.0, -5.0, 30.0]})
         assert r.status_code == 204
+
+
+def test_a_model_whose_card_does_not_match_is_refused(tmp_path):
+    card = json.loads((ROOT / "models" / "pharos-mappo.card.json").read_text())
+    model = tmp_path / "odd.onnx"
+    model.write_bytes((ROOT / "models" / "pharos-mappo.onnx").read_bytes())
+    card["actions"] = list(reversed(card["actions"]))
+    (tmp_path / "odd.card.json").write_text(json.dumps(card))
+    with pytest.raises(RuntimeError, match="action order"):
+        Server(tmp_path, model=model).start(timeout=30)
+    card["actions"] = list(reversed(card["actions"]))
+    card["observation"]["name"] = "pharos-v9"
+    (tmp_path / "odd.card.json").write_text(json.dumps(card))
+    with pytest.raises(RuntimeError, match="pharos-v9"):
+        Server(tmp_path, model=model).start(timeout=30)
+
+
+def test_insecure_mode_warns_and_needs_no_token(tmp_path):
+    with Server(tmp_path, insecure_no_auth="true") as s:
+        assert httpx.get(s.url + "/v1/metrics").status_code == 200
+        assert "--insecure-no-auth" in s.log() and "never run this in production" in s.log()
