@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: serve demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,7 +12,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## The main job (until the service lands): the core benchmark on the embedded default worlds.
+## The main job: the airspace server on the shipped map and model, in-process store.
+serve: $(STAMP)
+	$(BIN)/pharos serve
+
+## The core benchmark on the embedded default worlds.
 demo: $(STAMP)
 	$(BIN)/pharos bench core
 
