@@ -2,7 +2,9 @@
 
 Each client sends 10 Hz telemetry and flies to the far cell of every lease it receives (so the
 fleet really moves through the Helsinki block). Printed: telemetry messages/s ingested (steady
-10 Hz, and flat out), tick duration p50/p99 (server side, from its per-tick history), lease
+10 Hz, and flat out), decision time (observe → policy → shield → lease records) and whole tick
+(that, plus the store commit and handing the leases to the sockets) p50/p99, server side from
+its per-tick history; lease
 delivery latency p50/p99 (tick start → client receipt, both on this machine's clock), and lease
 overlaps (the server's own check, plus this benchmark's check of the lease log).
 """
@@ -306,14 +308,16 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
         rows.append(r)
         console.print(r if r["errors"] else {k: v for k, v in r.items() if k != "errors"})
     table = Table(title=f"pharos bench service ({rows[0]['store']} store, tick {tick_ms:g} ms)")
-    for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "tick p50 ms", "tick p99 ms",
-                "lease p50 ms", "lease p99 ms", "leases/s", "overlaps", "outside lease"):  # fmt: skip
+    for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "decide p50/p99 ms", "tick p50/p99 ms",
+                "lease p50/p99 ms", "leases/s", "overlaps", "outside lease", "skipped"):  # fmt: skip
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
             str(r["uavs"]), f"{r['sent_per_s']:,.0f}", f"{r['ingest_flood_per_s']:,.0f}",
-            f"{r['tick_p50']:.2f}", f"{r['tick_p99']:.2f}", f"{r['lease_p50']:.1f}", f"{r['lease_p99']:.1f}",
+            f"{r['step_p50']:.1f} / {r['step_p99']:.1f}", f"{r['tick_p50']:.1f} / {r['tick_p99']:.1f}",
+            f"{r['lease_p50']:.1f} / {r['lease_p99']:.1f}",
             f"{r['leases_per_s']:,.0f}", f"{r['conflicts']}+{r['log_overlaps']}", str(r["outside"]),
+            str(r["missed"]),
         )  # fmt: skip
     console.print(table)
     return rows

@@ -47,17 +47,39 @@ def load_world(path: Path) -> World:
 class Mailbox:
     """The newest message for one socket, and a flag that there is one."""
 
-    __slots__ = ("closing", "event", "latest", "tick", "token_id")
+    __slots__ = ("busy", "closing", "event", "latest", "send", "tick", "token_id")
 
-    def __init__(self, token_id: str = "") -> None:
+    def __init__(self, token_id: str = "", send=None) -> None:
         self.event = asyncio.Event()
         self.latest: str | None = None
         self.tick = -1
         self.token_id = token_id
         self.closing: tuple[int, str] | None = None
+        #: the raw ASGI send of a uvicorn ``websockets-sansio`` socket, for ``try_send``
+        self.send = send
+        #: its sender task is sending (or has a message waiting): keep to the mailbox, in order
+        self.busy = False
+
+    def try_send(self, text: str) -> bool:
+        """Send at once, without a task switch, if the socket takes it right away.
+
+        uvicorn's sansio ``send`` writes to the transport synchronously unless the transport is
+        paused (a slow reader), in which case it suspends at its very first ``await``, before
+        doing anything. So: run the coroutine one step; if it finished, the frame is written; if
+        it suspended, close it (nothing was sent) and let the mailbox carry the message."""
+        coro = self.send({"type": "websocket.send", "text": text})
+        try:
+            coro.send(None)
+        except StopIteration:
+            return True
+        except Exception:
+            return False  # a closed socket: the sender task finds out and ends
+        coro.close()
+        return False
 
     def put(self, text: str) -> None:
         self.latest = text
+        self.busy = True
         self.event.set()
 
     def close(self, code: int, reason: str) -> None:
@@ -67,7 +89,9 @@ class Mailbox:
 
     async def get(self) -> str | None:
         """The newest message, or None once the socket is to be closed (see ``closing``)."""
+        self.busy = False
         await self.event.wait()
+        self.busy = True
         self.event.clear()
         if self.closing is not None:
             return None
@@ -289,7 +313,8 @@ class Service:
             for slot, uav, text in zip(result.slots.tolist(), result.uav_ids, result.texts, strict=True):
                 if ids[slot] == uav:
                     for box in boxes.get(slot, ()):
-                        box.put(text)
+                        if box.send is None or box.busy or not box.try_send(text):
+                            box.put(text)
         if self.operator_boxes:
             diff = self.operator_frame(diff=True)
             snapshot = None

@@ -63,7 +63,8 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
         return await _close(send, 4000 + e.status_code, str(e.detail))
     except EngineError as e:
         return await _close(send, 4404, e.message)
-    box = Mailbox(who.token_id)
+    direct = svc.settings.ws == "websockets-sansio"  # see Mailbox.try_send
+    box = Mailbox(who.token_id, send if direct else None)
     svc.uav_boxes.setdefault(slot, set()).add(box)
     if svc.engine.lease_texts[slot] is not None:
         box.put(svc.engine.lease_texts[slot])
