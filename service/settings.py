@@ -25,7 +25,9 @@ class Settings(BaseSettings):
     redis_url: str | None = Field(None, description="redis://host:port/db; unset = the in-process store")
     redis_prefix: str = Field("pharos:", description="key prefix of everything Pharos keeps in Redis")
     lease_log_max: int = Field(
-        3000, ge=1, description="ticks of the audit lease log kept (one entry per tick: 5 min at 10 Hz)"
+        1200,
+        ge=1,
+        description="ticks of the audit lease log kept (one entry per tick: 2 min at 10 Hz; ~250 B per lease)",
     )
 
     telemetry_persist_ticks: int = Field(

@@ -13,9 +13,11 @@ class MemoryStore:
     #: nothing outlives the process, so the service need not hand it telemetry or pedestrians
     persistent = False
 
-    def __init__(self, lease_log_max: int = 100_000) -> None:
+    def __init__(self, lease_log_max: int = 100_000, lease_log_leases: int = 300_000) -> None:
         self._state = StoredState()
         self._log: deque[Record] = deque(maxlen=lease_log_max)
+        self._log_leases = 0
+        self._log_cap = lease_log_leases  # ~75 MB of lease text, whatever the fleet size
 
     async def open(self) -> None:
         return None
@@ -53,7 +55,12 @@ class MemoryStore:
         if pedestrians is not None:
             self._state.pedestrians = pedestrians
         self._state.tick = tick
+        if len(self._log) == self._log.maxlen:
+            self._log_leases -= len(self._log[0]["leases"])
         self._log.append({"tick": tick, "leases": list(leases.values())})
+        self._log_leases += len(leases)
+        while self._log_leases > self._log_cap and len(self._log) > 1:
+            self._log_leases -= len(self._log.popleft()["leases"])
 
     async def lease_log(self, count: int = 100) -> list[Record]:
         return list(self._log)[-count:] if count > 0 else []

@@ -1,0 +1,398 @@
+// The 3-D airspace: buildings, UAVs, humans and every lease, in the map's ENU metres (z up).
+// One instanced mesh per kind of thing, so 1,000 UAVs and their leases are a handful of draw
+// calls; instance buffers are written in place each tick and the scene renders only on change.
+//
+// A `view` (fleet.js, replay.js) is what one moment looks like: `n` UAVs with `ids`, and
+// Float32Arrays `pos`, `dest`, `lmin`, `lmax` (3 per UAV, NaN where unknown), `look` (index in
+// UAV_COLOURS) and `leaseLook` (0 no lease, 1 normal, 2 contingency, 3 conflict); `h` humans at
+// `humans` (x, y pairs).
+
+import {
+  BoxGeometry,
+  BufferAttribute,
+  BufferGeometry,
+  Color,
+  CylinderGeometry,
+  DirectionalLight,
+  DynamicDrawUsage,
+  EdgesGeometry,
+  GridHelper,
+  HemisphereLight,
+  InstancedMesh,
+  LineBasicMaterial,
+  LineSegments,
+  Mesh,
+  MeshBasicMaterial,
+  MeshLambertMaterial,
+  OrbitControls,
+  PerspectiveCamera,
+  PlaneGeometry,
+  Scene,
+  SphereGeometry,
+  Vector3,
+  WebGLRenderer,
+} from "../vendor/three.module.min.js";
+
+/** UAV colours in STATES order (fleet.js): pending, idle, active, arrived, stale, conflict. */
+export const UAV_COLOURS = ["#94a3b8", "#e2e8f0", "#22d3ee", "#4ade80", "#fbbf24", "#ff1f3d"];
+/** Lease colours by kind: (none), normal, contingency, conflict. */
+export const LEASE_COLOURS = [null, "#38bdf8", "#f59e0b", "#ff1f3d"];
+const CONFLICT = 3;
+const UAV_RADIUS = 0.6;
+// the twelve edges of the unit cube as corner-index pairs (corner bits: x, y, z)
+const EDGES = [0, 1, 2, 3, 4, 5, 6, 7, 0, 2, 1, 3, 4, 6, 5, 7, 0, 4, 1, 5, 2, 6, 3, 7];
+
+const rgb = (hex) => new Color(hex).toArray();
+const UAV_RGB = UAV_COLOURS.map(rgb);
+const LEASE_RGB = LEASE_COLOURS.map((c) => (c ? rgb(c) : [0, 0, 0]));
+
+/** An instanced mesh that grows (by doubling) to whatever count it is asked to draw. */
+class Instances {
+  constructor(scene, geometry, material, renderOrder = 0) {
+    Object.assign(this, { scene, geometry, material, renderOrder, mesh: null, capacity: 0 });
+  }
+
+  /** Room for `n` instances; returns the matrix and colour arrays to write. */
+  reserve(n) {
+    if (n > this.capacity || !this.mesh) {
+      if (this.mesh) {
+        this.scene.remove(this.mesh);
+        this.mesh.dispose();
+      }
+      this.capacity = Math.max(64, n, 2 * this.capacity);
+      const mesh = new InstancedMesh(this.geometry, this.material, this.capacity);
+      mesh.instanceMatrix.setUsage(DynamicDrawUsage);
+      mesh.instanceColor = new BufferAttribute(new Float32Array(3 * this.capacity), 3);
+      mesh.instanceColor.setUsage(DynamicDrawUsage);
+      mesh.frustumCulled = false; // the bounding sphere would be the one instance's
+      mesh.renderOrder = this.renderOrder;
+      this.scene.add(mesh);
+      this.mesh = mesh;
+    }
+    return [this.mesh.instanceMatrix.array, this.mesh.instanceColor.array];
+  }
+
+  commit(count) {
+    this.mesh.count = count;
+    this.mesh.instanceMatrix.needsUpdate = true;
+    this.mesh.instanceColor.needsUpdate = true;
+  }
+}
+
+/** Column-major translate·scale matrix into `m` at instance `i`. */
+function place(m, i, x, y, z, sx, sy, sz) {
+  const o = 16 * i;
+  m.fill(0, o, o + 16);
+  m[o] = sx;
+  m[o + 5] = sy;
+  m[o + 10] = sz;
+  m[o + 12] = x;
+  m[o + 13] = y;
+  m[o + 14] = z;
+  m[o + 15] = 1;
+}
+
+function paint(c, i, [r, g, b]) {
+  c[3 * i] = r;
+  c[3 * i + 1] = g;
+  c[3 * i + 2] = b;
+}
+
+/** Cuboid outlines, 24 vertices each, in one growable line buffer. */
+class Outlines {
+  constructor(scene, material, renderOrder = 0) {
+    this.geometry = new BufferGeometry();
+    this.lines = new LineSegments(this.geometry, material);
+    this.lines.frustumCulled = false;
+    this.lines.renderOrder = renderOrder;
+    this.capacity = 0;
+    scene.add(this.lines);
+  }
+
+  reserve(n) {
+    if (n > this.capacity || this.capacity === 0) {
+      this.capacity = Math.max(64, n, 2 * this.capacity);
+      const pos = new BufferAttribute(new Float32Array(72 * this.capacity), 3).setUsage(DynamicDrawUsage);
+      const col = new BufferAttribute(new Float32Array(72 * this.capacity), 3).setUsage(DynamicDrawUsage);
+      this.geometry.setAttribute("position", pos);
+      this.geometry.setAttribute("color", col);
+    }
+    return [this.geometry.attributes.position.array, this.geometry.attributes.color.array];
+  }
+
+  /** Write cuboid `k` from `lo`/`hi` (3 floats each at offset `o` of those arrays). */
+  static write(p, c, k, lo, hi, o, [r, g, b]) {
+    for (let e = 0; e < 24; e++) {
+      const corner = EDGES[e];
+      const at = 72 * k + 3 * e;
+      p[at] = corner & 1 ? hi[o] : lo[o];
+      p[at + 1] = corner & 2 ? hi[o + 1] : lo[o + 1];
+      p[at + 2] = corner & 4 ? hi[o + 2] : lo[o + 2];
+      c[at] = r;
+      c[at + 1] = g;
+      c[at + 2] = b;
+    }
+  }
+
+  commit(count) {
+    this.geometry.setDrawRange(0, 24 * count);
+    this.geometry.attributes.position.needsUpdate = true;
+    this.geometry.attributes.color.needsUpdate = true;
+  }
+}
+
+export class AirspaceScene {
+  constructor(container) {
+    this.container = container;
+    this.renderer = new WebGLRenderer({ antialias: true });
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+    container.appendChild(this.renderer.domElement);
+    this.scene = new Scene();
+    this.scene.background = new Color("#0b1020");
+    this.camera = new PerspectiveCamera(50, 1, 0.5, 5000);
+    this.camera.up.set(0, 0, 1);
+    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
+    this.controls.enableDamping = true;
+    this.controls.addEventListener("change", () => this.requestRender());
+    this.scene.add(new HemisphereLight("#dbeafe", "#1e293b", 2.2));
+    const sun = new DirectionalLight("#ffffff", 1.6);
+    sun.position.set(-0.4, -0.6, 1);
+    this.scene.add(sun);
+
+    const basic = (colour, opacity, extra = {}) =>
+      new MeshBasicMaterial({ color: colour, transparent: true, opacity, depthWrite: false, ...extra });
+    this.uavs = new Instances(
+      this.scene,
+      new SphereGeometry(UAV_RADIUS, 14, 10),
+      new MeshLambertMaterial({ color: "#ffffff" }),
+    );
+    const human = new CylinderGeometry(0.35, 0.35, 1.8, 10).rotateX(Math.PI / 2).translate(0, 0, 0.9);
+    this.humans = new Instances(this.scene, human, new MeshLambertMaterial({ color: "#f472b6" }));
+    const box = new BoxGeometry(1, 1, 1);
+    this.leases = new Instances(this.scene, box, basic("#ffffff", 0.13), 1);
+    // conflicts show through buildings and everything else, more opaque, drawn last
+    this.conflicts = new Instances(this.scene, box, basic("#ffffff", 0.55, { depthTest: false }), 3);
+    const lineMaterial = (opacity, extra = {}) =>
+      new LineBasicMaterial({ vertexColors: true, transparent: true, opacity, ...extra });
+    this.leaseEdges = new Outlines(this.scene, lineMaterial(0.55), 2);
+    this.conflictEdges = new Outlines(this.scene, lineMaterial(1, { depthTest: false }), 4);
+
+    const marker = basic("#ffffff", 0.9, { wireframe: true });
+    this.selected = new Mesh(new SphereGeometry(UAV_RADIUS * 2.2, 16, 10), marker);
+    this.selectedDest = new Mesh(new SphereGeometry(UAV_RADIUS * 1.2, 8, 6), basic("#4ade80", 0.9, { wireframe: true }));
+    this.selectedLine = new LineSegments(
+      new BufferGeometry().setAttribute("position", new BufferAttribute(new Float32Array(6), 3)),
+      new LineBasicMaterial({ color: "#4ade80", transparent: true, opacity: 0.8 }),
+    );
+    for (const m of [this.selected, this.selectedDest, this.selectedLine]) {
+      m.visible = false;
+      this.scene.add(m);
+    }
+    this.ground = null;
+    this.buildings = null;
+    this.view = null;
+    this.frames = 0;
+    this.pending = false;
+    new ResizeObserver(() => this.resize()).observe(container);
+    this.resize();
+  }
+
+  resize() {
+    const { clientWidth: w, clientHeight: h } = this.container;
+    if (!w || !h) return;
+    this.renderer.setSize(w, h);
+    this.camera.aspect = w / h;
+    this.camera.updateProjectionMatrix();
+    this.requestRender();
+  }
+
+  requestRender() {
+    if (this.pending) return;
+    this.pending = true;
+    requestAnimationFrame(() => {
+      this.pending = false;
+      this.controls.update(); // while damping: dispatches "change", which asks for the next frame
+      this.renderer.render(this.scene, this.camera);
+      this.container.dataset.frames = ++this.frames;
+    });
+  }
+
+  /** The ground and the buildings of a map (GET /v1/airspace/map), and the camera on it. */
+  setMap(map) {
+    for (const old of [this.buildings, this.buildingEdges]) {
+      if (old) this.scene.remove(old);
+    }
+    const count = map.buildings.length;
+    const mesh = new InstancedMesh(
+      new BoxGeometry(1, 1, 1),
+      new MeshLambertMaterial({ color: "#64748b" }),
+      Math.max(count, 1),
+    );
+    const edges = new EdgesGeometry(new BoxGeometry(1, 1, 1)).attributes.position.array;
+    const lines = new Float32Array(edges.length * count);
+    map.buildings.forEach((b, i) => {
+      const s = [0, 1, 2].map((k) => b.max[k] - b.min[k]);
+      const c = [0, 1, 2].map((k) => (b.max[k] + b.min[k]) / 2);
+      place(mesh.instanceMatrix.array, i, ...c, ...s);
+      for (let v = 0; v < edges.length; v += 3) {
+        for (let k = 0; k < 3; k++) lines[i * edges.length + v + k] = c[k] + edges[v + k] * s[k];
+      }
+    });
+    mesh.count = count;
+    mesh.instanceMatrix.needsUpdate = true;
+    mesh.frustumCulled = false;
+    this.buildings = mesh;
+    this.buildingEdges = new LineSegments(
+      new BufferGeometry().setAttribute("position", new BufferAttribute(lines, 3)),
+      new LineBasicMaterial({ color: "#cbd5e1", transparent: true, opacity: 0.35 }),
+    );
+    this.scene.add(mesh, this.buildingEdges);
+    this.setBounds(map.min, map.max);
+  }
+
+  showBuildings(on) {
+    for (const m of [this.buildings, this.buildingEdges]) if (m) m.visible = on;
+    this.requestRender();
+  }
+
+  /** A ground plate and grid under [min, max], and the camera looking at it all. */
+  setBounds(min, max, fitCamera = true) {
+    if (this.ground) this.scene.remove(...this.ground);
+    const dx = max[0] - min[0];
+    const dy = max[1] - min[1];
+    const cx = (min[0] + max[0]) / 2;
+    const cy = (min[1] + max[1]) / 2;
+    const plate = new Mesh(new PlaneGeometry(dx, dy), new MeshLambertMaterial({ color: "#111827" }));
+    plate.position.set(cx, cy, min[2] - 0.02);
+    const size = Math.max(dx, dy);
+    const divisions = Math.max(1, Math.round(size / 10));
+    const grid = new GridHelper(divisions * 10, divisions, "#334155", "#1f2937");
+    grid.rotation.x = Math.PI / 2; // GridHelper lies in x-z; ours is the x-y ground
+    grid.position.set(cx, cy, min[2] - 0.01);
+    this.ground = [plate, grid];
+    this.scene.add(plate, grid);
+    if (fitCamera) {
+      const height = max[2] - min[2];
+      this.controls.target.set(cx, cy, min[2] + height / 4);
+      this.camera.position.set(cx + 0.15 * size, cy - 0.95 * size, min[2] + 0.75 * size);
+      this.camera.far = 20 * size;
+      this.camera.updateProjectionMatrix();
+      this.controls.update();
+    }
+    this.requestRender();
+  }
+
+  /** Draw one moment (see the view format at the top); `selected` is a UAV index or -1. */
+  update(view, selected = -1) {
+    this.view = view;
+    const n = view.n;
+    const { pos, lmin, lmax, look, leaseLook } = view;
+    const [um, uc] = this.uavs.reserve(n);
+    const [lm, lc] = this.leases.reserve(n);
+    const [le, lec] = this.leaseEdges.reserve(n);
+    let leases = 0;
+    let conflicts = 0;
+    let visible = 0;
+    for (let i = 0; i < n; i++) {
+      const o = 3 * i;
+      if (Number.isNaN(pos[o])) {
+        place(um, i, 0, 0, 0, 0, 0, 0); // no telemetry yet: nowhere to draw it
+      } else {
+        place(um, i, pos[o], pos[o + 1], pos[o + 2], 1, 1, 1);
+        visible++;
+      }
+      paint(uc, i, UAV_RGB[look[i]]);
+      const kind = leaseLook[i];
+      if (kind === 0 || kind === CONFLICT) continue;
+      place(lm, leases, ...centreSize(lmin, lmax, o));
+      paint(lc, leases, LEASE_RGB[kind]);
+      Outlines.write(le, lec, leases, lmin, lmax, o, LEASE_RGB[kind]);
+      leases++;
+    }
+    this.uavs.commit(n);
+    this.leases.commit(leases);
+    this.leaseEdges.commit(leases);
+    for (let i = 0; i < n; i++) if (leaseLook[i] === CONFLICT) conflicts++;
+    const [cm, cc] = this.conflicts.reserve(conflicts);
+    const [ce, cec] = this.conflictEdges.reserve(conflicts);
+    for (let i = 0, k = 0; i < n; i++) {
+      if (leaseLook[i] !== CONFLICT) continue;
+      place(cm, k, ...centreSize(lmin, lmax, 3 * i));
+      paint(cc, k, LEASE_RGB[CONFLICT]);
+      Outlines.write(ce, cec, k++, lmin, lmax, 3 * i, LEASE_RGB[CONFLICT]);
+    }
+    this.conflicts.commit(conflicts);
+    this.conflictEdges.commit(conflicts);
+
+    const [hm, hc] = this.humans.reserve(view.h);
+    for (let j = 0; j < view.h; j++) {
+      place(hm, j, view.humans[2 * j], view.humans[2 * j + 1], 0, 1, 1, 1);
+      paint(hc, j, [1, 1, 1]);
+    }
+    this.humans.commit(view.h);
+    this.highlight(selected);
+    Object.assign(this.container.dataset, {
+      uavs: n,
+      visibleUavs: visible,
+      leases: leases + conflicts,
+      conflictLeases: conflicts,
+      humans: view.h,
+    });
+    this.requestRender();
+  }
+
+  highlight(i) {
+    const v = this.view;
+    const on = v !== null && i >= 0 && i < v.n && !Number.isNaN(v.pos[3 * i]);
+    this.selected.visible = on;
+    const hasDest = on && !Number.isNaN(v.dest[3 * i]);
+    this.selectedDest.visible = this.selectedLine.visible = hasDest;
+    if (on) this.selected.position.fromArray(v.pos, 3 * i);
+    if (hasDest) {
+      this.selectedDest.position.fromArray(v.dest, 3 * i);
+      const line = this.selectedLine.geometry.attributes.position;
+      line.array.set(v.pos.subarray(3 * i, 3 * i + 3), 0);
+      line.array.set(v.dest.subarray(3 * i, 3 * i + 3), 3);
+      line.needsUpdate = true;
+    }
+    this.requestRender();
+  }
+
+  /** Where UAV `i` is on the page (client pixels), or null when it is not drawn or behind us. */
+  screenOf(i) {
+    const v = this.view;
+    if (!v || i < 0 || i >= v.n || Number.isNaN(v.pos[3 * i])) return null;
+    const p = new Vector3().fromArray(v.pos, 3 * i).project(this.camera);
+    if (p.z > 1) return null;
+    const r = this.renderer.domElement.getBoundingClientRect();
+    return { x: r.left + ((p.x + 1) / 2) * r.width, y: r.top + ((1 - p.y) / 2) * r.height };
+  }
+
+  /** The UAV drawn nearest to a click (within 16 px), or -1: screen-space, so small UAVs far
+   * away are as easy to hit as near ones. */
+  pick(clientX, clientY) {
+    const v = this.view;
+    if (!v) return -1;
+    let best = -1;
+    let bestD = 16 * 16;
+    for (let i = 0; i < v.n; i++) {
+      const s = this.screenOf(i);
+      if (!s) continue;
+      const d = (s.x - clientX) ** 2 + (s.y - clientY) ** 2;
+      if (d < bestD) [best, bestD] = [i, d];
+    }
+    return best;
+  }
+}
+
+/** [cx, cy, cz, sx, sy, sz] of the cuboid at offset `o` of `lo`/`hi`. */
+function centreSize(lo, hi, o) {
+  return [
+    (lo[o] + hi[o]) / 2,
+    (lo[o + 1] + hi[o + 1]) / 2,
+    (lo[o + 2] + hi[o + 2]) / 2,
+    hi[o] - lo[o],
+    hi[o + 1] - lo[o + 1],
+    hi[o + 2] - lo[o + 2],
+  ];
+}
