@@ -27,7 +27,7 @@ class Settings(BaseSettings):
     lease_log_max: int = Field(
         1200,
         ge=1,
-        description="ticks of the audit lease log kept (one entry per tick: 2 min at 10 Hz; ~250 B per lease)",
+        description="ticks of the audit lease log kept (an entry per tick: 2 min at 10 Hz; ~250 B a lease)",
     )
 
     telemetry_persist_ticks: int = Field(
