@@ -20,8 +20,12 @@ serve: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/pharos bench core
 
+## The browser tests drive the system Chromium (Playwright's own download cannot work offline).
+/usr/bin/chromium:
+	apt-get install -y chromium || (apt-get update && apt-get install -y chromium)
+
 ## Lint, then the whole test suite.
-test: $(STAMP)
+test: $(STAMP) /usr/bin/chromium
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -n 2 -q
 
