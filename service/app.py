@@ -13,7 +13,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import __doc__ as _doc
-from .api import airspace, pedestrians, tokens, uavs
+from .api import airspace, dashboard, pedestrians, tokens, uavs
 from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .metrics import registry_for
@@ -139,7 +139,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         },
     )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    for r in (uavs.router, pedestrians.router, airspace.router, tokens.router):
+    for r in (uavs.router, pedestrians.router, airspace.router, tokens.router, dashboard.router):
         app.include_router(r)
 
     @app.exception_handler(RequestValidationError)

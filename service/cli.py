@@ -64,6 +64,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         insecure_no_auth: Annotated[
             bool | None, Opt("--insecure-no-auth", help="DEVELOPMENT ONLY: no tokens, every request is admin")
         ] = None,
+        replay: Annotated[
+            list[Path] | None,
+            Opt("--replay", help="pharos.trajectory/1 file the dashboard may replay (repeatable)"),
+        ] = None,
         log_level: Annotated[str | None, Opt("--log-level")] = None,
     ) -> None:
         """Run the airspace coordination server (REST + WebSocket, one lease per UAV per tick)."""
@@ -82,6 +86,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 admin_token_file=admin_token_file,
                 insecure_no_auth=insecure_no_auth,
                 log_level=log_level,
+                replay=replay or None,
             )  # fmt: skip
         )
         logging.basicConfig(

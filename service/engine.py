@@ -68,7 +68,12 @@ class TickResult:
 
 @dataclass
 class Window:
-    """Sliding sums over the last ``size`` ticks (spatial entropy, h.f.)."""
+    """Sliding sums over the last ``size`` ticks (spatial entropy, h.f.).
+
+    Entropy is kept incrementally through S = Σ_q c_q ln c_q over the cell counts c_q, so reading
+    it costs nothing per tick: with T ticks and C = Σ c_q UAV-steps, raw H = (C ln T − S) / T and
+    normalised H = ln C − S / C (Eq. 10 with P_q = c_q / T, and c_q / C).
+    """
 
     size: int
     num_keys: int
@@ -76,32 +81,49 @@ class Window:
     keys: deque = field(default_factory=deque)
     fear: deque = field(default_factory=deque)
     uav_steps: int = 0
+    s: float = 0.0
+    _since_exact: int = 0
 
     def __post_init__(self) -> None:
         self.counts = np.zeros(self.num_keys, dtype=np.int64)
 
+    def _change(self, keys: np.ndarray, sign: int) -> None:
+        u, k = np.unique(keys, return_counts=True)
+        old = self.counts[u]
+        new = old + sign * k
+        self.counts[u] = new
+        self.s += float(np.sum(_clogc(new)) - np.sum(_clogc(old)))
+
     def add(self, keys: np.ndarray, hf: float) -> None:
-        np.add.at(self.counts, keys, 1)
+        self._change(keys, 1)
         self.keys.append(keys)
         self.fear.append(hf)
         self.uav_steps += len(keys)
         while len(self.keys) > self.size:
             old = self.keys.popleft()
             self.fear.popleft()
-            np.subtract.at(self.counts, old, 1)
+            self._change(old, -1)
             self.uav_steps -= len(old)
+        self._since_exact += 1
+        if self._since_exact >= max(self.size, 100):  # keep rounding from piling up
+            c = self.counts[self.counts > 0].astype(np.float64)
+            self.s = float(np.sum(c * np.log(c)))
+            self._since_exact = 0
 
     def entropy(self) -> tuple[float, float]:
         """Eq. 10 over the window: (raw, normalised), as ``airspace.entropy.spatial_entropy``."""
-        ticks = len(self.keys)
-        if not ticks or not self.uav_steps:
+        ticks, steps = len(self.keys), self.uav_steps
+        if not ticks or not steps:
             return 0.0, 0.0
-        c = self.counts[self.counts > 0].astype(np.float64)
-        p, q = c / ticks, c / self.uav_steps
-        return float(-np.sum(p * np.log(p))), float(-np.sum(q * np.log(q)))
+        return (steps * np.log(ticks) - self.s) / ticks, float(np.log(steps) - self.s / steps)
 
     def mean_fear(self) -> float:
         return float(np.mean(self.fear)) if self.fear else 0.0
+
+
+def _clogc(c: np.ndarray) -> np.ndarray:
+    c = c.astype(np.float64)
+    return np.where(c > 0, c * np.log(np.maximum(c, 1.0)), 0.0)
 
 
 class Engine:

@@ -130,7 +130,7 @@ class Service:
         self.operator_boxes: set[Mailbox] = set()
         self.instance = secrets.token_hex(6)
         self.dirty: set[int] = set()  # slots with telemetry not yet persisted
-        #: (tick, time, tick ms, UAVs, h.f., conflicts, telemetry so far) of the last ten minutes
+        #: (tick, time, tick ms, step ms, UAVs, h.f., entropy, conflicts, telemetry so far), 10 minutes
         self.history: deque[tuple] = deque(maxlen=int(600_000 / settings.tick_ms))
         self.ready = False
         self.last_tick_at = 0.0
@@ -260,6 +260,7 @@ class Service:
                 step_ms,
                 len(e.slot_of),
                 round(e.hf, 6),
+                round(e.window.entropy()[0], 4),
                 e.conflicts,
                 e.telemetry_total,
             )

@@ -205,6 +205,8 @@ class MetricsHistory(BaseModel):
     """Its decision part: observe, policy, shield, lease records."""
     uavs: list[int]
     human_fear: list[float]
+    spatial_entropy: list[float]
+    """Raw spatial entropy over the window, as of each tick."""
     conflicts: list[int]
     telemetry_total: list[int]
     """Telemetry accepted since start, as of each tick (differences give ingest rates)."""

@@ -189,12 +189,12 @@ def test_window_entropy_matches_the_batch_definition():
     rng = np.random.default_rng(3)
     w = Window(10, 1000)
     history = []
-    for _ in range(25):
-        keys = rng.integers(0, 1000, size=7)
+    for t in range(250):
+        keys = rng.integers(0, 40, size=7)  # few cells: repeats within and across ticks
         history.append(keys)
         w.add(keys, 0.0)
-    expect = spatial_entropy(np.array(history[-10:]))
-    assert np.allclose(w.entropy(), expect)
+        expect = spatial_entropy(np.array(history[-10:]))
+        assert np.allclose(w.entropy(), expect, rtol=1e-9, atol=1e-9), t
 
 
 def test_leases_valid_at_the_same_moment_never_overlap_under_jitter_and_churn():

@@ -62,7 +62,8 @@ async def live_metrics(svc: Svc, who: Who):
 @router.get("/metrics/history", response_model=MetricsHistory, summary="Per-tick metrics, last 10 minutes")
 async def metrics_history(svc: Svc, who: Who):
     require_read(who)
-    names = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "conflicts", "telemetry_total")
+    names = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "spatial_entropy", "conflicts",
+             "telemetry_total")  # fmt: skip
     cols = list(zip(*svc.history, strict=True)) or [()] * len(names)
     return dict(zip(names, map(list, cols), strict=True))
 

@@ -5,7 +5,9 @@ Everything under ``service/dashboard/`` is served as committed; only ``vendor/th
 (three.js + OrbitControls, tree-shaken) is built, and serving or testing never needs npm. After
 changing ``dashboard/vendor.js`` or the versions in ``dashboard/package.json``, rebuild it with::
 
-    cd dashboard && npm ci && npm run build
+    cd dashboard && npm ci && npm run build    # reproducible: same versions, same bytes
+
+(``npm run format`` / ``npm run check`` there run Prettier over the page's own sources.)
 """
 
 from __future__ import annotations
@@ -100,7 +102,9 @@ async def replay(name: str, svc: Svc, who: Who):
     require_read(who)
     path = replay_names(svc.settings.replay).get(name)
     if path is None:
-        raise HTTPException(404, [{"field": "name", "message": f"no replay named {name!r} (see /v1/replays)"}])
+        raise HTTPException(
+            404, [{"field": "name", "message": f"no replay named {name!r} (see /v1/replays)"}]
+        )
     if not path.is_file():
         raise HTTPException(404, [{"field": "name", "message": f"replay {name!r}: its file is gone"}])
     return FileResponse(path, media_type="application/x-ndjson", headers={"Cache-Control": CACHE})

@@ -20,7 +20,9 @@ export const token = {
 export function explain(status, detail) {
   if (status === 401) {
     return (
-      "401 — the server refused this token (" + (detail || "unknown or revoked") + "). " +
+      "401 — the server refused this token (" +
+      (detail || "unknown or revoked") +
+      "). " +
       "Paste an operator or admin token; `pharos serve` writes its admin token to .pharos/admin-token."
     );
   }
@@ -34,7 +36,10 @@ export async function get(path) {
   if (t) headers.Authorization = "Bearer " + t;
   let response;
   try {
-    response = await fetch(new URL(path, document.baseURI), { headers, cache: "no-cache" });
+    response = await fetch(new URL(path, document.baseURI), {
+      headers,
+      cache: "no-cache",
+    });
   } catch (e) {
     throw new ApiError(0, "the server cannot be reached (" + e.message + ")");
   }

@@ -98,6 +98,8 @@ export class Fleet {
   view() {
     const n = this.n;
     const v = (this._view = ensureView(this._view, n, this.humans.length));
+    v.ids = this.ids;
+    if (this.col === null) return v; // no snapshot yet: nothing
     const { rows, width: w, col } = this;
     const groups = [
       [v.pos, col.x, col.y, col.z],
@@ -119,7 +121,6 @@ export class Fleet {
       v.humans[2 * j] = h[1];
       v.humans[2 * j + 1] = h[2];
     });
-    v.ids = this.ids;
     return v;
   }
 

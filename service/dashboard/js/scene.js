@@ -15,9 +15,9 @@ import {
   CylinderGeometry,
   DirectionalLight,
   DynamicDrawUsage,
-  EdgesGeometry,
   GridHelper,
   HemisphereLight,
+  InstancedBufferAttribute,
   InstancedMesh,
   LineBasicMaterial,
   LineSegments,
@@ -37,24 +37,34 @@ import {
 export const UAV_COLOURS = ["#94a3b8", "#e2e8f0", "#22d3ee", "#4ade80", "#fbbf24", "#ff1f3d"];
 /** Lease colours by kind: (none), normal, contingency, conflict. */
 export const LEASE_COLOURS = [null, "#38bdf8", "#f59e0b", "#ff1f3d"];
+export const HUMAN_COLOUR = "#f472b6";
 const CONFLICT = 3;
-const UAV_RADIUS = 0.6;
+const UAV_RADIUS = 0.7;
 // the twelve edges of the unit cube as corner-index pairs (corner bits: x, y, z)
 const EDGES = [0, 1, 2, 3, 4, 5, 6, 7, 0, 2, 1, 3, 4, 6, 5, 7, 0, 4, 1, 5, 2, 6, 3, 7];
 
 const rgb = (hex) => new Color(hex).toArray();
 const UAV_RGB = UAV_COLOURS.map(rgb);
 const LEASE_RGB = LEASE_COLOURS.map((c) => (c ? rgb(c) : [0, 0, 0]));
+const BUILDING_EDGE_RGB = rgb("#cbd5e1");
 
 /** An instanced mesh that grows (by doubling) to whatever count it is asked to draw. */
 class Instances {
   constructor(scene, geometry, material, renderOrder = 0) {
-    Object.assign(this, { scene, geometry, material, renderOrder, mesh: null, capacity: 0 });
+    Object.assign(this, {
+      scene,
+      geometry,
+      material,
+      renderOrder,
+      mesh: null,
+      capacity: 0,
+    });
   }
 
   /** Room for `n` instances; returns the matrix and colour arrays to write. */
   reserve(n) {
     if (n > this.capacity || !this.mesh) {
+      const visible = this.mesh ? this.mesh.visible : true;
       if (this.mesh) {
         this.scene.remove(this.mesh);
         this.mesh.dispose();
@@ -62,10 +72,11 @@ class Instances {
       this.capacity = Math.max(64, n, 2 * this.capacity);
       const mesh = new InstancedMesh(this.geometry, this.material, this.capacity);
       mesh.instanceMatrix.setUsage(DynamicDrawUsage);
-      mesh.instanceColor = new BufferAttribute(new Float32Array(3 * this.capacity), 3);
+      mesh.instanceColor = new InstancedBufferAttribute(new Float32Array(3 * this.capacity), 3);
       mesh.instanceColor.setUsage(DynamicDrawUsage);
       mesh.frustumCulled = false; // the bounding sphere would be the one instance's
       mesh.renderOrder = this.renderOrder;
+      mesh.visible = visible;
       this.scene.add(mesh);
       this.mesh = mesh;
     }
@@ -98,13 +109,16 @@ function paint(c, i, [r, g, b]) {
   c[3 * i + 2] = b;
 }
 
-/** Cuboid outlines, 24 vertices each, in one growable line buffer. */
+/** Cuboid outlines (12 edges each) in one growable line buffer; with `beacon`, also a line from
+ * the ground up to each cuboid, which finds a small conflict in a big map. */
 class Outlines {
-  constructor(scene, material, renderOrder = 0) {
+  constructor(scene, material, renderOrder = 0, beacon = false) {
     this.geometry = new BufferGeometry();
     this.lines = new LineSegments(this.geometry, material);
     this.lines.frustumCulled = false;
     this.lines.renderOrder = renderOrder;
+    this.stride = 3 * (beacon ? 26 : 24); // floats per cuboid
+    this.beacon = beacon;
     this.capacity = 0;
     scene.add(this.lines);
   }
@@ -112,30 +126,39 @@ class Outlines {
   reserve(n) {
     if (n > this.capacity || this.capacity === 0) {
       this.capacity = Math.max(64, n, 2 * this.capacity);
-      const pos = new BufferAttribute(new Float32Array(72 * this.capacity), 3).setUsage(DynamicDrawUsage);
-      const col = new BufferAttribute(new Float32Array(72 * this.capacity), 3).setUsage(DynamicDrawUsage);
+      const size = this.stride * this.capacity;
+      const pos = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
+      const col = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
       this.geometry.setAttribute("position", pos);
       this.geometry.setAttribute("color", col);
     }
-    return [this.geometry.attributes.position.array, this.geometry.attributes.color.array];
   }
 
-  /** Write cuboid `k` from `lo`/`hi` (3 floats each at offset `o` of those arrays). */
-  static write(p, c, k, lo, hi, o, [r, g, b]) {
+  /** Outline `k`: the cuboid at offset `o` of `lo`/`hi` (3 floats each there). */
+  write(k, lo, hi, o, [r, g, b]) {
+    const p = this.geometry.attributes.position.array;
+    const c = this.geometry.attributes.color.array;
+    const at = this.stride * k;
     for (let e = 0; e < 24; e++) {
       const corner = EDGES[e];
-      const at = 72 * k + 3 * e;
-      p[at] = corner & 1 ? hi[o] : lo[o];
-      p[at + 1] = corner & 2 ? hi[o + 1] : lo[o + 1];
-      p[at + 2] = corner & 4 ? hi[o + 2] : lo[o + 2];
-      c[at] = r;
-      c[at + 1] = g;
-      c[at + 2] = b;
+      p[at + 3 * e] = corner & 1 ? hi[o] : lo[o];
+      p[at + 3 * e + 1] = corner & 2 ? hi[o + 1] : lo[o + 1];
+      p[at + 3 * e + 2] = corner & 4 ? hi[o + 2] : lo[o + 2];
+    }
+    if (this.beacon) {
+      const x = (lo[o] + hi[o]) / 2;
+      const y = (lo[o + 1] + hi[o + 1]) / 2;
+      p.set([x, y, 0, x, y, lo[o + 2]], at + 72);
+    }
+    for (let v = at; v < at + this.stride; v += 3) {
+      c[v] = r;
+      c[v + 1] = g;
+      c[v + 2] = b;
     }
   }
 
   commit(count) {
-    this.geometry.setDrawRange(0, 24 * count);
+    this.geometry.setDrawRange(0, (this.stride / 3) * count);
     this.geometry.attributes.position.needsUpdate = true;
     this.geometry.attributes.color.needsUpdate = true;
   }
@@ -144,7 +167,11 @@ class Outlines {
 export class AirspaceScene {
   constructor(container) {
     this.container = container;
-    this.renderer = new WebGLRenderer({ antialias: true });
+    // a CPU renderer (SwiftShader, llvmpipe: no GPU, or a VM) spends more on multisampling than
+    // on everything else in this scene; it goes without
+    const software = softwareGl();
+    container.dataset.softwareGl = software;
+    this.renderer = new WebGLRenderer({ antialias: !software });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
     container.appendChild(this.renderer.domElement);
     this.scene = new Scene();
@@ -159,37 +186,55 @@ export class AirspaceScene {
     sun.position.set(-0.4, -0.6, 1);
     this.scene.add(sun);
 
+    const lineMaterial = (opacity, extra = {}) =>
+      new LineBasicMaterial({
+        vertexColors: true,
+        transparent: true,
+        opacity,
+        ...extra,
+      });
     const basic = (colour, opacity, extra = {}) =>
-      new MeshBasicMaterial({ color: colour, transparent: true, opacity, depthWrite: false, ...extra });
+      new MeshBasicMaterial({
+        color: colour,
+        transparent: true,
+        opacity,
+        depthWrite: false,
+        ...extra,
+      });
     this.uavs = new Instances(
       this.scene,
       new SphereGeometry(UAV_RADIUS, 14, 10),
       new MeshLambertMaterial({ color: "#ffffff" }),
     );
     const human = new CylinderGeometry(0.35, 0.35, 1.8, 10).rotateX(Math.PI / 2).translate(0, 0, 0.9);
-    this.humans = new Instances(this.scene, human, new MeshLambertMaterial({ color: "#f472b6" }));
+    this.humans = new Instances(this.scene, human, new MeshLambertMaterial({ color: HUMAN_COLOUR }));
     const box = new BoxGeometry(1, 1, 1);
+    this.buildings = new Instances(this.scene, box, new MeshLambertMaterial({ color: "#64748b" }));
+    this.buildingEdges = new Outlines(this.scene, lineMaterial(0.35));
     this.leases = new Instances(this.scene, box, basic("#ffffff", 0.13), 1);
     // conflicts show through buildings and everything else, more opaque, drawn last
     this.conflicts = new Instances(this.scene, box, basic("#ffffff", 0.55, { depthTest: false }), 3);
-    const lineMaterial = (opacity, extra = {}) =>
-      new LineBasicMaterial({ vertexColors: true, transparent: true, opacity, ...extra });
     this.leaseEdges = new Outlines(this.scene, lineMaterial(0.55), 2);
-    this.conflictEdges = new Outlines(this.scene, lineMaterial(1, { depthTest: false }), 4);
+    this.conflictEdges = new Outlines(this.scene, lineMaterial(1, { depthTest: false }), 4, true);
 
     const marker = basic("#ffffff", 0.9, { wireframe: true });
     this.selected = new Mesh(new SphereGeometry(UAV_RADIUS * 2.2, 16, 10), marker);
-    this.selectedDest = new Mesh(new SphereGeometry(UAV_RADIUS * 1.2, 8, 6), basic("#4ade80", 0.9, { wireframe: true }));
+    const destMarker = basic("#4ade80", 0.9, { wireframe: true });
+    this.selectedDest = new Mesh(new SphereGeometry(UAV_RADIUS * 1.2, 8, 6), destMarker);
     this.selectedLine = new LineSegments(
       new BufferGeometry().setAttribute("position", new BufferAttribute(new Float32Array(6), 3)),
-      new LineBasicMaterial({ color: "#4ade80", transparent: true, opacity: 0.8 }),
+      new LineBasicMaterial({
+        color: "#4ade80",
+        transparent: true,
+        opacity: 0.8,
+      }),
     );
     for (const m of [this.selected, this.selectedDest, this.selectedLine]) {
       m.visible = false;
       this.scene.add(m);
     }
     this.ground = null;
-    this.buildings = null;
+    this.bounds = null; // [min, max] the camera was last fitted to
     this.view = null;
     this.frames = 0;
     this.pending = false;
@@ -219,66 +264,51 @@ export class AirspaceScene {
 
   /** The ground and the buildings of a map (GET /v1/airspace/map), and the camera on it. */
   setMap(map) {
-    for (const old of [this.buildings, this.buildingEdges]) {
-      if (old) this.scene.remove(old);
-    }
     const count = map.buildings.length;
-    const mesh = new InstancedMesh(
-      new BoxGeometry(1, 1, 1),
-      new MeshLambertMaterial({ color: "#64748b" }),
-      Math.max(count, 1),
-    );
-    const edges = new EdgesGeometry(new BoxGeometry(1, 1, 1)).attributes.position.array;
-    const lines = new Float32Array(edges.length * count);
+    const [m, c] = this.buildings.reserve(count);
+    this.buildingEdges.reserve(count);
     map.buildings.forEach((b, i) => {
-      const s = [0, 1, 2].map((k) => b.max[k] - b.min[k]);
-      const c = [0, 1, 2].map((k) => (b.max[k] + b.min[k]) / 2);
-      place(mesh.instanceMatrix.array, i, ...c, ...s);
-      for (let v = 0; v < edges.length; v += 3) {
-        for (let k = 0; k < 3; k++) lines[i * edges.length + v + k] = c[k] + edges[v + k] * s[k];
-      }
+      place(m, i, ...centreSize(b.min, b.max, 0));
+      paint(c, i, [1, 1, 1]);
+      this.buildingEdges.write(i, b.min, b.max, 0, BUILDING_EDGE_RGB);
     });
-    mesh.count = count;
-    mesh.instanceMatrix.needsUpdate = true;
-    mesh.frustumCulled = false;
-    this.buildings = mesh;
-    this.buildingEdges = new LineSegments(
-      new BufferGeometry().setAttribute("position", new BufferAttribute(lines, 3)),
-      new LineBasicMaterial({ color: "#cbd5e1", transparent: true, opacity: 0.35 }),
-    );
-    this.scene.add(mesh, this.buildingEdges);
+    this.buildings.commit(count);
+    this.buildingEdges.commit(count);
     this.setBounds(map.min, map.max);
   }
 
   showBuildings(on) {
-    for (const m of [this.buildings, this.buildingEdges]) if (m) m.visible = on;
+    this.buildings.mesh.visible = this.buildingEdges.lines.visible = on;
     this.requestRender();
   }
 
   /** A ground plate and grid under [min, max], and the camera looking at it all. */
-  setBounds(min, max, fitCamera = true) {
+  setBounds(min, max) {
     if (this.ground) this.scene.remove(...this.ground);
-    const dx = max[0] - min[0];
-    const dy = max[1] - min[1];
-    const cx = (min[0] + max[0]) / 2;
-    const cy = (min[1] + max[1]) / 2;
+    const [dx, dy] = [max[0] - min[0], max[1] - min[1]];
+    const [cx, cy] = [(min[0] + max[0]) / 2, (min[1] + max[1]) / 2];
     const plate = new Mesh(new PlaneGeometry(dx, dy), new MeshLambertMaterial({ color: "#111827" }));
     plate.position.set(cx, cy, min[2] - 0.02);
-    const size = Math.max(dx, dy);
-    const divisions = Math.max(1, Math.round(size / 10));
+    const divisions = Math.max(1, Math.round(Math.max(dx, dy) / 10));
     const grid = new GridHelper(divisions * 10, divisions, "#334155", "#1f2937");
     grid.rotation.x = Math.PI / 2; // GridHelper lies in x-z; ours is the x-y ground
     grid.position.set(cx, cy, min[2] - 0.01);
     this.ground = [plate, grid];
     this.scene.add(plate, grid);
-    if (fitCamera) {
-      const height = max[2] - min[2];
-      this.controls.target.set(cx, cy, min[2] + height / 4);
-      this.camera.position.set(cx + 0.15 * size, cy - 0.95 * size, min[2] + 0.75 * size);
-      this.camera.far = 20 * size;
-      this.camera.updateProjectionMatrix();
-      this.controls.update();
-    }
+    this.fit(min, max);
+  }
+
+  /** The camera south of [min, max] and above it, far enough back to see all of it. */
+  fit(min, max) {
+    this.bounds = [min, max];
+    const centre = new Vector3().fromArray(min).add(new Vector3().fromArray(max)).multiplyScalar(0.5);
+    const radius = Math.max(5, new Vector3().fromArray(max).sub(new Vector3().fromArray(min)).length() / 2);
+    const distance = (0.9 * radius) / Math.tan(((this.camera.fov / 2) * Math.PI) / 180);
+    this.controls.target.copy(centre);
+    this.camera.position.copy(centre).addScaledVector(new Vector3(0.15, -0.75, 0.65).normalize(), distance);
+    this.camera.far = 20 * (radius + distance);
+    this.camera.updateProjectionMatrix();
+    this.controls.update();
     this.requestRender();
   }
 
@@ -289,7 +319,7 @@ export class AirspaceScene {
     const { pos, lmin, lmax, look, leaseLook } = view;
     const [um, uc] = this.uavs.reserve(n);
     const [lm, lc] = this.leases.reserve(n);
-    const [le, lec] = this.leaseEdges.reserve(n);
+    this.leaseEdges.reserve(n);
     let leases = 0;
     let conflicts = 0;
     let visible = 0;
@@ -306,7 +336,7 @@ export class AirspaceScene {
       if (kind === 0 || kind === CONFLICT) continue;
       place(lm, leases, ...centreSize(lmin, lmax, o));
       paint(lc, leases, LEASE_RGB[kind]);
-      Outlines.write(le, lec, leases, lmin, lmax, o, LEASE_RGB[kind]);
+      this.leaseEdges.write(leases, lmin, lmax, o, LEASE_RGB[kind]);
       leases++;
     }
     this.uavs.commit(n);
@@ -314,12 +344,12 @@ export class AirspaceScene {
     this.leaseEdges.commit(leases);
     for (let i = 0; i < n; i++) if (leaseLook[i] === CONFLICT) conflicts++;
     const [cm, cc] = this.conflicts.reserve(conflicts);
-    const [ce, cec] = this.conflictEdges.reserve(conflicts);
+    this.conflictEdges.reserve(conflicts);
     for (let i = 0, k = 0; i < n; i++) {
       if (leaseLook[i] !== CONFLICT) continue;
       place(cm, k, ...centreSize(lmin, lmax, 3 * i));
       paint(cc, k, LEASE_RGB[CONFLICT]);
-      Outlines.write(ce, cec, k++, lmin, lmax, 3 * i, LEASE_RGB[CONFLICT]);
+      this.conflictEdges.write(k++, lmin, lmax, 3 * i, LEASE_RGB[CONFLICT]);
     }
     this.conflicts.commit(conflicts);
     this.conflictEdges.commit(conflicts);
@@ -365,7 +395,10 @@ export class AirspaceScene {
     const p = new Vector3().fromArray(v.pos, 3 * i).project(this.camera);
     if (p.z > 1) return null;
     const r = this.renderer.domElement.getBoundingClientRect();
-    return { x: r.left + ((p.x + 1) / 2) * r.width, y: r.top + ((1 - p.y) / 2) * r.height };
+    return {
+      x: r.left + ((p.x + 1) / 2) * r.width,
+      y: r.top + ((1 - p.y) / 2) * r.height,
+    };
   }
 
   /** The UAV drawn nearest to a click (within 16 px), or -1: screen-space, so small UAVs far
@@ -383,6 +416,16 @@ export class AirspaceScene {
     }
     return best;
   }
+}
+
+/** Whether WebGL here is drawn on the CPU (what a throwaway context says its renderer is). */
+function softwareGl() {
+  const gl = document.createElement("canvas").getContext("webgl2");
+  if (!gl) return false;
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  gl.getExtension("WEBGL_lose_context")?.loseContext();
+  return /swiftshader|llvmpipe|softpipe|software/i.test(name);
 }
 
 /** [cx, cy, cz, sx, sy, sz] of the cuboid at offset `o` of `lo`/`hi`. */

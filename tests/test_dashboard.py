@@ -1,0 +1,392 @@
+"""The operator dashboard in a real browser: the system Chromium (Playwright) against a live
+``pharos serve`` with a small simulated fleet that follows its leases over REST.
+
+Screenshots go to ``test-artifacts/dashboard/``; with ``PHAROS_UPDATE_SCREENSHOT=1`` the live view
+also becomes ``docs/figures/dashboard.png``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from service_server import ROOT, Server
+
+from evaluation.trajectory import HumanState, Step, TrajectoryWriter, UavState
+
+sync_api = pytest.importorskip("playwright.sync_api")
+CHROMIUM = Path("/usr/bin/chromium")
+if not CHROMIUM.exists():
+    pytest.skip("the dashboard tests drive the system Chromium at /usr/bin/chromium", allow_module_level=True)
+
+ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+    "--disable-sync", "--no-first-run",
+    "--enable-unsafe-swiftshader",  # WebGL on the CPU (SwiftShader), without the fallback warning
+]  # fmt: skip
+ARTIFACTS = ROOT / "test-artifacts" / "dashboard"
+FLEET = 20
+ROGUES = ("rogue-a", "rogue-b")  # report from one cell: a conflict that lasts
+ROGUE_AT = [60.0, 55.0, 30.5]
+REPLAY_STEPS = 40
+
+
+def write_trajectory(path: Path, steps: int, uavs: int, overlap_last: bool) -> Path:
+    """UAVs flying +x in rows at 28.5 m; with ``overlap_last`` the last step gives u1 u0's lease."""
+    with TrajectoryWriter(path, scenario="test-grid", controller="scripted") as w:
+        for t in range(steps):
+            states = []
+            for i in range(uavs):
+                x, y = -40.0 + (i % 40) * 2 + t, -40.0 + (i // 40) * 2
+                lo, hi = [x - 0.5, y - 0.5, 28.0], [x + 1.5, y + 0.5, 29.0]
+                if overlap_last and i == 1 and t == steps - 1:
+                    lo, hi = states[0].lease["min"], states[0].lease["max"]
+                states.append(
+                    UavState(f"u{i}", [x, y, 28.5], [10.0, 0, 0], [40.0, y, 28.5], 1, {"min": lo, "max": hi})
+                )
+            humans = [HumanState("p0", [float(t) / 4, 3.0], [2.5, 0.0])]
+            w.write(Step(t=t, uavs=states, humans=humans, arrivals=["u2"] if t == steps - 1 else []))
+    return path
+
+
+class FleetPilot(threading.Thread):
+    """Flies every UAV to the far cell of each new lease, back and forth between two points, and
+    reports every UAV's position each round (≥ 10 Hz); the rogues keep reporting one shared cell.
+    While ``park`` is set, each UAV's destination is where it was (so it arrives and hovers)."""
+
+    def __init__(self, server: Server, starts: dict, goals: dict):
+        super().__init__(daemon=True)
+        self.server, self.starts, self.goals = server, starts, goals
+        self.halt = threading.Event()
+        self.park = threading.Event()
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self._fly()
+        except BaseException as e:  # seen by the test, not lost in the thread
+            self.error = e
+
+    def _fly(self) -> None:
+        admin = self.server.client()
+        at = dict(self.starts) | dict.fromkeys(ROGUES, ROGUE_AT)
+        seen: dict[str, int] = {}
+        parked = False
+        while not self.halt.is_set():
+            if self.park.is_set() != parked:
+                parked = self.park.is_set()
+                for uid in self.goals:
+                    goal = at[uid] if parked else self.goals[uid]
+                    r = admin.put(f"/v1/uavs/{uid}/destination", json={"position": goal})
+                    assert r.status_code == 200, r.text
+            for u in admin.get("/v1/airspace").json()["uavs"]:
+                uid, lease = u["id"], u["lease"]
+                if uid not in ROGUES and lease is not None and lease["tick"] > seen.get(uid, -1):
+                    seen[uid] = lease["tick"]
+                    at[uid] = lease["target"]
+                admin.post(f"/v1/uavs/{uid}/telemetry", json={"position": at[uid]})
+                if u["state"] == "arrived" and not parked:  # and back again
+                    self.starts[uid], self.goals[uid] = self.goals[uid], self.starts[uid]
+                    admin.put(f"/v1/uavs/{uid}/destination", json={"position": self.goals[uid]})
+            time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dashboard")
+    (tmp / "run").mkdir()
+    replay = write_trajectory(tmp / "run" / "trajectory.jsonl", REPLAY_STEPS, 3, overlap_last=True)
+    # stale after 1 s, not 0.3: the pilot shares two CPUs with a browser rendering WebGL on them
+    with Server(tmp, tick_ms=100, stale_ticks=10, replay=json.dumps([str(replay)])) as s:
+        s.replay_file = replay
+        yield s
+
+
+@pytest.fixture(scope="module")
+def fleet(server):
+    admin = server.client()
+    rng = np.random.default_rng(7)
+    cells = rng.choice(120 * 100, size=2 * FLEET, replace=False)
+    points = [[float(c % 120 - 60), float(c // 120 - 50), 26.5 + 2 * (k % 4)] for k, c in enumerate(cells)]
+    starts = {f"uav-{i:02d}": points[i] for i in range(FLEET)}
+    goals = {f"uav-{i:02d}": points[FLEET + i] for i in range(FLEET)}
+    for uid in starts:
+        r = admin.post("/v1/uavs", json={"id": uid, "position": {"position": starts[uid]},
+                                         "destination": {"position": goals[uid]}})  # fmt: skip
+        assert r.status_code == 201, r.text
+        assert admin.post(f"/v1/uavs/{uid}/telemetry", json={"position": starts[uid]}).status_code == 204
+    for uid in ROGUES:
+        assert admin.post("/v1/uavs", json={"id": uid}).status_code == 201
+    walkers = [{"id": f"walker-{i}", "position": [10.0 * i, 0.0], "velocity": [0.5, 0.0]} for i in range(3)]
+    assert admin.post("/v1/pedestrians", json={"pedestrians": walkers, "ttl": 60}).status_code == 200
+    pilot = FleetPilot(server, starts, goals)
+    pilot.start()
+    yield pilot
+    pilot.halt.set()
+    pilot.join(5)
+    assert pilot.error is None, f"the fleet pilot failed: {pilot.error!r}"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
+        yield b
+        b.close()
+
+
+class Page:
+    """A fresh tab that records console errors, page errors and requests off the server's origin."""
+
+    def __init__(self, browser, server: Server):
+        self.page = browser.new_page(viewport={"width": 1280, "height": 800})
+        self.errors: list[str] = []
+        self.foreign: list[str] = []
+        self.api: list[tuple[str, str | None]] = []  # (url, Authorization) of each REST call
+        self.sockets: list[str] = []
+        self.page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.on(
+            "request",
+            lambda r: (
+                r.url.startswith((server.url, server.url.replace("http", "ws"), "data:"))
+                or self.foreign.append(r.url)
+            ),
+        )
+        self.page.on(
+            "request",
+            lambda r: "/v1/" in r.url and self.api.append((r.url, r.headers.get("authorization"))),
+        )
+        self.page.on("websocket", lambda ws: self.sockets.append(ws.url))
+        self.page.goto(server.url + "/")
+
+    def data(self, selector: str, name: str) -> str | None:
+        return self.page.get_attribute(selector, f"data-{name}")
+
+    def wait(self, js: str, timeout_s: float = 10.0) -> None:
+        self.page.wait_for_function(f"() => {js}", timeout=timeout_s * 1000, polling=50)
+
+    def allow(self, text: str) -> None:
+        """Forget the console errors that contain ``text`` (the browser logs refused requests)."""
+        self.errors = [e for e in self.errors if text not in e]
+
+    def login(self, token: str) -> None:
+        self.page.fill("#token", token)
+        self.page.click("#auth button[type=submit]")
+
+    def close(self) -> None:
+        self.page.close()
+        assert not self.errors, f"console errors: {self.errors}"
+        assert not self.foreign, f"fetched from elsewhere: {self.foreign}"
+
+
+@pytest.fixture
+def tab(browser, server):
+    page = Page(browser, server)
+    yield page
+    page.close()
+
+
+def operator_token(server: Server) -> str:
+    r = server.client().post("/v1/tokens", json={"scope": "operator", "name": "dashboard test"})
+    assert r.status_code == 201, r.text
+    return r.json()["token"]
+
+
+def snap(page, name: str):
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    path = ARTIFACTS / f"{name}.png"
+    page.screenshot(path=str(path))
+    return path
+
+
+def colours_near(page, point: dict, r: int = 10) -> np.ndarray:
+    """(k, 3) RGB of the pixels within ``r`` of a point of the page, from a real screenshot (so
+    through WebGL); a UAV flies a cell (~5 px here) per tick, so look around where it was."""
+    png = page.screenshot(clip={"x": point["x"] - r, "y": point["y"] - r, "width": 2 * r, "height": 2 * r})
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=int).reshape(-1, 3)
+
+
+def shows(pixels: np.ndarray, colour: str) -> bool:
+    """Some pixels are that colour (or a shade of it, lit or under a translucent lease)."""
+    r, g, b = pixels.T
+    match = {
+        "red": (r > 150) & (r > 2 * g) & (r > 2 * b),
+        "cyan": (g > r + 60) & (b > r + 60),
+        "green": (g > r + 60) & (g > b + 30),
+    }[colour]
+    return bool(match.sum() >= 4)
+
+
+def test_static_files_and_replay_routes(server):
+    c = server.client()
+    index = c.get("/")
+    assert index.status_code == 200 and "text/html" in index.headers["content-type"]
+    assert "default-src 'self'" in index.headers["content-security-policy"]
+    js = c.get("/dashboard/js/main.js")
+    assert js.status_code == 200 and "javascript" in js.headers["content-type"]
+    assert js.headers["cache-control"] == "no-cache"
+    again = c.get("/dashboard/js/main.js", headers={"If-None-Match": js.headers["etag"]})
+    assert again.status_code == 304
+    for bad in ("/dashboard/../settings.py", "/dashboard/%2e%2e/settings.py", "/dashboard/nope.js"):
+        assert c.get(bad).status_code == 404, bad
+    listed = c.get("/v1/replays").json()
+    assert listed == [
+        {"name": "trajectory.jsonl", "url": f"{server.url}/v1/replays/trajectory.jsonl",
+         "bytes": server.replay_file.stat().st_size}
+    ]  # fmt: skip
+    body = c.get(listed[0]["url"])
+    assert body.status_code == 200 and body.text == server.replay_file.read_text()
+    assert c.get("/v1/replays/other.jsonl").json()["detail"][0]["field"] == "name"
+    assert server.client("wrong").get("/v1/replays").status_code == 401
+    feed = c.post("/v1/tokens", json={"scope": "feed", "name": "f"}).json()["token"]
+    assert server.client(feed).get(listed[0]["url"]).status_code == 403
+
+
+def test_replay_names_are_the_shortest_unique_tails(tmp_path):
+    from service.api.dashboard import replay_names
+
+    a, b, c = tmp_path / "x" / "run" / "t.jsonl", tmp_path / "y" / "run" / "t.jsonl", tmp_path / "z.jsonl"
+    assert replay_names([a, b, c, a]) == {"x/run/t.jsonl": a, "y/run/t.jsonl": b, "z.jsonl": c}
+
+
+def test_a_refused_token_says_so(tab):
+    tab.wait("document.getElementById('message').textContent.includes('Paste an operator or admin token')")
+    tab.login("not-a-token")
+    tab.wait("document.getElementById('message').textContent.startsWith('401')")
+    assert tab.data("#connection", "state") == "refused"
+    tab.allow("status of 401")
+
+
+def test_live_fleet(tab, server, fleet):
+    t0 = time.monotonic()
+    token = operator_token(server)
+    tab.login(token)
+    n = FLEET + len(ROGUES)
+    tab.wait(f"document.getElementById('scene').dataset.visibleUavs == {n}", 15)
+    tab.wait("document.getElementById('stat-conflicts').dataset.value > 0")  # the rogues
+    assert {auth for _, auth in tab.api} == {f"Bearer {token}"}
+    assert {u for u, _ in tab.api} >= {f"{server.url}/v1/{p}" for p in ("airspace/map", "metrics/history")}
+    assert tab.sockets == [f"{server.url.replace('http', 'ws')}/v1/airspace/ws?access_token={token}"]
+    page = tab.page
+    first = page.evaluate(f"Array.from(window.pharos.scene.view.pos.slice(0, {3 * n}))")
+    shot1 = snap(page, "live-1")
+    tick = int(tab.data("#scene", "tick"))
+    tab.wait(f"document.getElementById('scene').dataset.tick >= {tick + 10}")
+    second = page.evaluate(f"Array.from(window.pharos.scene.view.pos.slice(0, {3 * n}))")
+    shot2 = snap(page, "live-2")
+    moved = np.linalg.norm(np.reshape(first, (n, 3)) - np.reshape(second, (n, 3)), axis=1)
+    assert (moved > 0.5).sum() >= FLEET // 2, f"UAVs did not move on screen: {moved}"
+    assert shot1.read_bytes() != shot2.read_bytes()
+
+    # the stats panel says what GET /v1/airspace says (to within a tick's change)
+    admin = server.client()
+    for _ in range(20):
+        air = admin.get("/v1/airspace").json()
+        shown = {k: page.get_attribute(f"#stat-{k}", "data-value") for k in ("uavs", "conflicts")}
+        if shown == {"uavs": str(len(air["uavs"])), "conflicts": str(air["metrics"]["conflicts"])}:
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(
+            f"panel {shown} vs airspace {len(air['uavs'])} UAVs, {air['metrics']['conflicts']}"
+        )
+    assert air["metrics"]["uavs"] == n and air["metrics"]["conflicts"] >= 1
+    tab.wait("document.getElementById('scene').dataset.conflictLeases >= 1")  # drawn in red
+    assert int(tab.data("#scene", "leases")) == n
+    assert tab.data("#scene", "humans") == "3" and tab.data("#stat-humans", "value") == "3"
+    assert float(tab.data("#scene", "update-ms")) < 50
+
+    # colours as drawn, with the fleet parked (a UAV crosses ~5 px a tick here): the UAV that stands
+    # most apart on screen among those above the roofs (nothing hides them from the camera there)
+    # is green once it has arrived, the rogues red
+    fleet.park.set()
+    tab.wait(f"window.pharos.fleet.metrics.by_state.arrived == {FLEET}")
+    page.wait_for_timeout(300)  # its positions drawn
+    where = page.evaluate(
+        "(({ scene: s, screenOf }) => s.view.ids.map((id, i) => [id, screenOf(id), s.view.pos[3 * i + 2]]))"
+        "(window.pharos)"
+    )
+    pts = {uid: (p["x"], p["y"]) for uid, p, z in where if p and uid not in ROGUES and z > 24.5}
+    uid = max(pts, key=lambda u: min(np.hypot(*np.subtract(pts[u], p)) for v, p in pts.items() if v != u))
+    screen = f"window.pharos.screenOf('{uid}')"
+    assert shows(colours_near(page, page.evaluate(screen)), "green"), "an arrived UAV is green"
+    assert shows(colours_near(page, page.evaluate(f"window.pharos.screenOf('{ROGUES[1]}')")), "red")
+    page.mouse.click(**page.evaluate(screen))  # → its details
+    page.wait_for_selector("#selection:not([hidden])")
+    assert page.text_content("#selection-id") == uid
+    fields = page.text_content("#selection-fields")
+    assert "Telemetry age" in fields and "Lease min" in fields and "Destination" in fields
+    fleet.park.clear()
+    tab.wait(f"window.pharos.fleet.metrics.by_state.active >= {FLEET // 2}")
+    page.wait_for_timeout(300)  # a frame with the selection marker for the picture
+    shot = snap(page, "selected")
+    if os.environ.get("PHAROS_UPDATE_SCREENSHOT") == "1":
+        shutil.copyfile(shot, ROOT / "docs" / "figures" / "dashboard.png")
+    # the plot has a point per tick since the server started: the history it was seeded with, then
+    # the stream's (without the seed it would have only the ticks since the page connected)
+    points, tick = page.evaluate("[window.pharos.plot.t.length, window.pharos.fleet.tick]")
+    assert points >= 0.9 * tick - 5, (points, tick)
+    print(f"live view: {time.monotonic() - t0:.1f} s")
+
+
+def test_replay_from_the_server_a_file_and_a_drop(tab, server):
+    page = tab.page
+    tab.login(operator_token(server))
+    page.wait_for_selector("#replay-server:not([hidden])")
+    page.click("#replay-load")
+    tab.wait(f"document.getElementById('replay').dataset.steps == {REPLAY_STEPS}")
+    assert tab.data("body", "mode") == "replay" and tab.data("#replay", "step") == "0"
+    assert tab.data("#scene", "uavs") == "3" and tab.data("#scene", "conflict-leases") == "0"
+    assert tab.data("#scene", "humans") == "1"
+    page.select_option("#replay-speed", "16")
+    page.click("#replay-play")
+    tab.wait("document.getElementById('replay').dataset.state == 'ended'", 10)
+    assert tab.data("#replay", "step") == str(REPLAY_STEPS - 1)
+    assert tab.data("#scene", "conflict-leases") == "2"  # the planted overlap, in red
+    at = page.evaluate("['u0', 'u2'].map(id => window.pharos.screenOf(id))")
+    assert shows(colours_near(page, at[0], 4), "red"), "overlapping leases are red"
+    assert shows(colours_near(page, at[1], 4), "green"), "a UAV arriving is green"
+    snap(page, "replay-end")
+
+    # the slider seeks; back to live shows the fleet again
+    page.fill("#replay-slider", "5")
+    assert tab.data("#replay", "step") == "5"
+    page.click("#replay-exit")
+    assert tab.data("body", "mode") == "live"
+
+    # a file from the picker, then a bigger one dropped on the page (1,000 UAVs)
+    page.set_input_files("#replay-file", str(server.replay_file))
+    tab.wait(f"document.getElementById('replay').dataset.steps == {REPLAY_STEPS}")
+    big = write_trajectory(server.replay_file.with_name("big.jsonl"), 10, 1000, overlap_last=False)
+    page.evaluate(
+        """text => {
+            const data = new DataTransfer();
+            data.items.add(new File([text], "big.jsonl"));
+            window.dispatchEvent(new DragEvent("drop", {dataTransfer: data, cancelable: true}));
+        }""",
+        big.read_text(),
+    )
+    tab.wait("document.getElementById('replay').dataset.steps == 10")
+    assert tab.data("#scene", "uavs") == "1000"
+    page.click("#replay-play")
+    tab.wait("document.getElementById('replay').dataset.state == 'ended'", 10)
+    assert tab.data("#scene", "leases") == "1000"
+    assert float(tab.data("#scene", "update-ms")) < 100  # a step of 1,000 (~1 ms here): no O(n²)
+    snap(page, "replay-1000")
+
+
+def test_a_broken_trajectory_names_its_line(tab, tmp_path):
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"format": "pharos.trajectory/1", "scenario": "s", "controller": "c"}\n{"t": 0}\n')
+    tab.page.set_input_files("#replay-file", str(bad))
+    tab.wait("document.getElementById('message').textContent.includes('line 2')")
+    assert tab.data("body", "mode") == "live"
