@@ -142,7 +142,15 @@ class Service:
 
     async def start(self) -> None:
         await self.store.open()
-        if not await self.store.acquire_leadership(self.instance, self._leader_ttl_ms()):
+        ttl = self._leader_ttl_ms()
+        # a predecessor that died without letting go holds the key until it lapses: wait that out
+        deadline = time.monotonic() + 1.5 * ttl / 1000
+        while not (got := await self.store.acquire_leadership(self.instance, ttl)):
+            if time.monotonic() > deadline:
+                break
+            log.warning("the leader key is held by another instance; waiting up to %.0f s", 1.5 * ttl / 1000)
+            await asyncio.sleep(0.5)
+        if not got:
             await self.store.close()
             raise LeaderLost(
                 "another Pharos instance is ticking this airspace (it holds the leader key in the store); "

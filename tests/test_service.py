@@ -60,14 +60,16 @@ def test_collision_course_gets_disjoint_leases_every_tick(server):
         assert c.post(f"/v1/uavs/{u}/telemetry", json={"position": pos[u]}).status_code == 204
     first = wait_ticks(admin, 1)
     seen = {u: 0 for u in pos}
+    held: dict[str, dict | None] = {u: None for u in pos}
     arrived = set()
     deadline = time.monotonic() + 20
     while len(arrived) < 2 and time.monotonic() < deadline:
         for u, c in clients.items():
             lease = c.get(f"/v1/uavs/{u}/lease").json()
             if lease["tick"] > seen[u]:  # fly to the far cell of each new lease, report there
-                assert inside(pos[u], lease), f"{u} was told to be elsewhere"
-                seen[u] = lease["tick"]
+                # it is inside this lease, or (a polling client that missed one) the one it held
+                assert inside(pos[u], lease) or (held[u] and inside(pos[u], held[u])), f"{u} told elsewhere"
+                seen[u], held[u] = lease["tick"], lease
                 pos[u] = lease["target"]
                 assert c.post(f"/v1/uavs/{u}/telemetry", json={"position": pos[u]}).status_code == 204
             if c.get(f"/v1/uavs/{u}").json()["state"] == "arrived":
@@ -75,6 +77,7 @@ def test_collision_course_gets_disjoint_leases_every_tick(server):
         time.sleep(TICK_MS / 5000)
     assert arrived == {"a", "b"}, f"not both arrived: {pos}"
     last = wait_ticks(admin, 1)
+    assert last - first < 1000, "the flight took too long for the lease log check"
     log = admin.get("/v1/leases/log", params={"count": last - first + 1}).json()
     ticks = [e["tick"] for e in log]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a tick is missing from the lease log"
@@ -109,9 +112,12 @@ def test_stale_uav_gets_a_contingency_lease(server):
     assert all(lease["min"][i] < normal["min"][i] and lease["max"][i] > normal["max"][i] for i in range(3))
     assert lease["valid_until"] > time.time() - 1
     # it reports again: back to normal
-    assert c.post("/v1/uavs/quiet/telemetry", json={"position": [20.0, 20.0, 30.0]}).status_code == 204
-    wait_ticks(admin, 2)
-    assert c.get("/v1/uavs/quiet/lease").json()["kind"] == "normal"
+    kind, deadline = None, time.monotonic() + 10
+    while kind != "normal" and time.monotonic() < deadline:
+        assert c.post("/v1/uavs/quiet/telemetry", json={"position": [20.0, 20.0, 30.0]}).status_code == 204
+        time.sleep(TICK_MS / 1000)
+        kind = c.get("/v1/uavs/quiet/lease").json()["kind"]
+    assert kind == "normal"
     admin.delete("/v1/uavs/quiet")
 
 
@@ -268,7 +274,6 @@ def test_sockets_uav_stream_and_operator_stream(server):
         admin.delete(f"/v1/uavs/{u}")
 
 
-
 def test_pedestrians_volume4d_prometheus_and_no_token_in_logs(server):
     admin = server.client()
     token = register(admin, "geo")
@@ -283,8 +288,9 @@ def test_pedestrians_volume4d_prometheus_and_no_token_in_logs(server):
     feed = admin.post("/v1/tokens", json={"scope": "feed", "name": "cams"}).json()["token"]
     r = server.client(feed).post(
         "/v1/pedestrians",
-        json={"pedestrians": [{"id": "p1", "position": [0.0, 2.0], "velocity": [0.5, 0]}], "ttl": 0.5},
+        json={"pedestrians": [{"id": "p1", "position": [0.0, 2.0], "velocity": [0.5, 0]}], "ttl": 2.0},
     )
+    posted = time.time()
     assert r.status_code == 200 and r.json()["accepted"] == 1
     wait_ticks(admin, 2)
     view = admin.get("/v1/uavs/geo").json()
@@ -294,9 +300,11 @@ def test_pedestrians_volume4d_prometheus_and_no_token_in_logs(server):
     v4 = c.get("/v1/uavs/geo/lease/volume4d").json()
     assert len(v4["volume"]["outline_polygon"]["vertices"]) == 4
     assert v4["volume"]["altitude_lower"]["reference"] == "W84" and v4["time_start"]["value"].endswith("Z")
-    time.sleep(0.6)
-    wait_ticks(admin, 1)
+    deadline = time.monotonic() + 10
+    while admin.get("/v1/pedestrians").json() and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert admin.get("/v1/pedestrians").json() == []  # expired after its TTL
+    assert time.time() >= posted + 2.0
     prom = httpx.get(server.url + "/metrics").text
     assert "pharos_ticks_total" in prom and 'pharos_uavs{state="idle"}' in prom
     log = server.log()

@@ -72,7 +72,7 @@ async def metrics_history(svc: Svc, who: Who):
 async def lease_log(
     svc: Svc,
     who: Who,
-    count: Annotated[int, Query(ge=1, le=100)] = 10,
+    count: Annotated[int, Query(ge=1, le=1000)] = 10,
 ):
     require_read(who)
     entries = await svc.store.lease_log(count)
