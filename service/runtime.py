@@ -135,6 +135,7 @@ class Service:
         self.ready = False
         self.last_tick_at = 0.0
         self._tasks: list[asyncio.Task] = []
+        self._stopping = False
         self._op_prev: dict[str, tuple] = {}
         self._op_humans: list | None = None
 
@@ -170,11 +171,17 @@ class Service:
 
     async def stop(self) -> None:
         self.ready = False
+        self._stopping = True  # the tick loop also ends on this, should a cancellation get lost
+        for _ in range(10):  # redis-py can swallow a cancellation mid-command: cancel again
+            pending = [t for t in self._tasks if not t.done()]
+            if not pending:
+                break
+            for task in pending:
+                task.cancel()
+            await asyncio.wait(pending, timeout=0.5)
         for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            if task.done() and not task.cancelled() and task.exception() is not None:
+                log.error("%s ended with %r", task.get_name(), task.exception())
         with contextlib.suppress(Exception):
             await self.store.release_leadership(self.instance)
         await self.store.close()
@@ -228,7 +235,7 @@ class Service:
         e = self.engine
         due = loop.time()
         renew_every = max(1, int(round(1.0 / period)))
-        while True:
+        while not self._stopping:
             start = loop.time()
             t0 = time.perf_counter()
             late = start - due

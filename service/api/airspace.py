@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
 from ..runtime import Mailbox, Service
 from ..schemas import Airspace, MapView, Metrics, MetricsHistory
@@ -76,13 +77,14 @@ async def lease_log(
 ):
     require_read(who)
     entries = await svc.store.lease_log(count)
-    return [{"tick": int(x["tick"]), "leases": [_lease(v) for v in x["leases"]]} for x in entries]
+    # the stored leases are JSON already: joined, not decoded and encoded again (this may be
+    # 10^5 leases, and the event loop ticks meanwhile)
+    parts = (f'{{"tick":{int(x["tick"])},"leases":[{",".join(map(_text, x["leases"]))}]}}' for x in entries)
+    return Response("[" + ",".join(parts) + "]", media_type="application/json")
 
 
-def _lease(v):
-    import json
-
-    return json.loads(v) if isinstance(v, (str, bytes)) else v
+def _text(v) -> str:
+    return v if isinstance(v, str) else v.decode() if isinstance(v, bytes) else json.dumps(v)
 
 
 @router.websocket("/airspace/ws")
