@@ -57,5 +57,11 @@ from service.cli import register as register_service  # noqa: E402  (FastAPI loa
 
 register_service(app, bench)  # serve, openapi; bench service
 
+from clients.cli import register as register_clients  # noqa: E402
+from clients.mavlink.cli import register as register_mavlink  # noqa: E402
+
+register_clients(app)  # fleet, pedestrians
+register_mavlink(app)  # sim-vehicle, bridge
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,468 @@
+"""``pharos fleet``: N simulated UAVs that fly only inside their leases, all in one event loop.
+
+Each UAV registers at a free cell of the server's map with a destination, opens its socket, and
+on every lease flies the straight line from where it is to the lease's ``target`` (by way of the
+nearest point of the lease if it is not inside it yet), arriving one tick period after the
+lease's ``valid_from``. It reports position and velocity at 10 Hz, holds where it is when a
+lease lapses without a newer one, and gets a new destination when the server says it arrived
+(a hover lease at its destination). The fleet checks itself: every reported position must lie
+in the UAV's newest lease or in the one before while that is still valid.
+
+    report = run_fleet("http://127.0.0.1:8000", 50, admin_token, seconds=30)
+    assert not report.violations
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import secrets
+import signal
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from airspace.world import GeoOrigin, World
+
+from .sdk import APIError, AsyncPharosClient, Lease, MapView, NotFound, UavSocket
+
+Vec3 = tuple[float, float, float]
+DEFAULT_PERIOD = 0.1  # seconds: the server's default tick, until leases show the real one
+
+
+@dataclass
+class FleetConfig:
+    """What ``run_fleet`` simulates."""
+
+    server: str
+    """Base URL of the Pharos server."""
+    uavs: int
+    """How many UAVs to fly."""
+    token: str
+    """Admin token (registers and deregisters the UAVs, sets their destinations)."""
+    seconds: float | None = None
+    """Stop after this long (None: until SIGINT/SIGTERM or the ``stop`` event)."""
+    seed: int | None = None
+    """Seed of start cells and destinations (None: a fresh one)."""
+    keep: bool = False
+    """Leave the UAVs registered at the end."""
+    prefix: str = "sim"
+    """UAV ids are ``{prefix}-{run}-{k}``, ``run`` a random tag of this run."""
+    rate: float = 10.0
+    """Telemetry reports per second per UAV."""
+    radius: float = 40.0
+    """New destinations are drawn within this many metres (at least ``min_trip`` away)."""
+    min_trip: float = 5.0
+    max_speed: float = 18.0
+    """m/s: a UAV that got its lease late arrives late rather than fly faster than this (the
+    server refuses reports faster than its max_speed, 20 m/s by default)."""
+    status_every: float = 1.0
+    """Seconds between status lines."""
+
+
+@dataclass(frozen=True)
+class Violation:
+    uav_id: str
+    t: float
+    position: Vec3
+    lease_tick: int
+    lease_min: Vec3
+    lease_max: Vec3
+
+    def __str__(self) -> str:
+        p = ", ".join(f"{v:.3f}" for v in self.position)
+        return (
+            f"violation: {self.uav_id} reported ({p}) at {self.t:.3f} outside its lease of tick "
+            f"{self.lease_tick} {list(self.lease_min)}–{list(self.lease_max)} (and the one before)"
+        )
+
+
+@dataclass
+class FleetReport:
+    uav_ids: list[str]
+    seconds: float
+    arrivals: int = 0
+    leases: int = 0
+    reports: int = 0
+    holds: int = 0
+    """Leases that lapsed without a newer one (the UAV held where it was)."""
+    refused: list[str] = field(default_factory=list)
+    """What the server refused: reports (its error messages) and new destinations."""
+    violations: list[Violation] = field(default_factory=list)
+    lost: dict[str, str] = field(default_factory=dict)
+    """UAVs whose session ended early, and why."""
+    latency: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    """Seconds from each lease's issue to its being flown (the newest 100,000)."""
+
+    def latency_ms(self) -> tuple[float, float, float]:
+        """Lease latency p50, p99 and max in milliseconds (zeros before the first lease)."""
+        if not self.latency:
+            return 0.0, 0.0, 0.0
+        p50, p99, top = np.percentile(np.array(self.latency), [50, 99, 100]) * 1e3
+        return float(p50), float(p99), float(top)
+
+    def status(self, elapsed: float, leases_per_s: float) -> str:
+        """One line: UAVs flying, arrivals, leases/s and their latency, reports, violations."""
+        return (
+            f"fleet {elapsed:6.1f} s: {len(self.uav_ids) - len(self.lost)} UAVs · {self.arrivals} arrivals · "
+            f"{leases_per_s:.0f} leases/s (p99 {self.latency_ms()[1]:.0f} ms) · {self.reports} reports · "
+            f"{len(self.violations)} violations"
+            + (f" · {len(self.refused)} refused" if self.refused else "")
+            + (f" · {len(self.lost)} lost" if self.lost else "")
+        )
+
+
+def world_from_map(view: MapView) -> World:
+    """The ``World`` of the server's ``GET /v1/airspace/map``."""
+    buildings = np.array([[b.min, b.max] for b in view.buildings], dtype=np.float64).reshape(-1, 2, 3)
+    origin = None if view.origin is None else GeoOrigin(view.origin.lat, view.origin.lon, view.origin.alt)
+    return World(view.min, view.max, view.cell, buildings, origin, [b.id for b in view.buildings])
+
+
+class Flight:
+    """A piecewise-linear path in time: at ``times[k]`` at ``points[k]``, holding at the first point
+    before and at the last point after."""
+
+    __slots__ = ("points", "times")
+
+    def __init__(self, times: Sequence[float], points: Sequence[Vec3]):
+        self.times, self.points = list(times), list(points)
+
+    @classmethod
+    def hold(cls, at: Vec3, t: float) -> Flight:
+        return cls([t], [at])
+
+    @classmethod
+    def through(cls, points: Sequence[Vec3], start: float, duration: float) -> Flight:
+        """Through ``points`` at constant speed, from ``start`` for ``duration`` seconds."""
+        lengths = [math.dist(a, b) for a, b in zip(points, points[1:], strict=False)]
+        total = sum(lengths)
+        if total == 0.0:
+            return cls.hold(points[-1], start)
+        times, t = [start], start
+        for length in lengths:
+            t += duration * length / total
+            times.append(t)
+        return cls(times, points)
+
+    def at(self, t: float) -> tuple[Vec3, Vec3]:
+        """Position and velocity at time ``t``."""
+        times, points = self.times, self.points
+        if t <= times[0] or len(times) == 1:
+            return points[0], (0.0, 0.0, 0.0)
+        for k in range(1, len(times)):
+            if t < times[k]:
+                t0, t1, a, b = times[k - 1], times[k], points[k - 1], points[k]
+                s, dt = (t - t0) / (t1 - t0), t1 - t0
+                pos = (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s)
+                return pos, ((b[0] - a[0]) / dt, (b[1] - a[1]) / dt, (b[2] - a[2]) / dt)
+        return points[-1], (0.0, 0.0, 0.0)
+
+
+def plan(here: Vec3, lease: Lease, now: float, period: float, max_speed: float) -> Flight:
+    """The flight for a new lease: from ``here`` to the lease's nearest point (``here`` itself if
+    it is inside; on a face shared with the lease before otherwise), then straight to the target,
+    arriving at ``valid_from + period``, or later if that would take more than ``max_speed``.
+
+    Both legs stay in the leases: ``here`` lies in the lease before, and the nearest point of
+    two intersecting boxes' second box to a point of the first lies in both."""
+    entry = tuple(min(max(here[i], lease.min[i]), lease.max[i]) for i in range(3))
+    points = [here, entry, lease.target]
+    length = math.dist(here, entry) + math.dist(entry, lease.target)
+    duration = max(lease.valid_from + period - now, length / max_speed)
+    return Flight.through(points, now, duration)
+
+
+class TickClock:
+    """The server's tick period, from the gaps between consecutive leases (the median of the
+    last few: ticks are never closer than a period, but a late one stretches a gap)."""
+
+    def __init__(self, default: float = DEFAULT_PERIOD, window: int = 32):
+        self.gaps: deque[float] = deque(maxlen=window)
+        self.period = default
+
+    def observe(self, before: Lease, lease: Lease) -> None:
+        ticks = lease.tick - before.tick
+        if ticks > 0:
+            gap = (lease.valid_from - before.valid_from) / ticks
+            if 0.0 < gap < 10.0:
+                self.gaps.append(gap)
+                self.period = statistics.median(self.gaps)
+
+
+class Destinations:
+    """Destination-eligible cell centres of the world, drawn near a UAV, one UAV per cell."""
+
+    def __init__(self, world: World, rng: np.random.Generator):
+        self.rng = rng
+        self.centres = world.cell_centre(world.key_to_index(world.destination_keys))  # (K, 3)
+        self.taken: set[Vec3] = set()
+
+    def draw(self, near: Vec3, radius: float, min_trip: float) -> Vec3:
+        """A free cell centre between ``min_trip`` and ``radius`` metres from ``near``: random
+        candidates first (cheap: this runs in the event loop), then every cell if none fits."""
+        for pool in (self.rng.integers(0, len(self.centres), size=256), np.arange(len(self.centres))):
+            d2 = np.sum((self.centres[pool] - np.asarray(near)) ** 2, axis=1)
+            for k in pool[(d2 <= radius * radius) & (d2 >= min_trip * min_trip)]:
+                c = tuple(float(v) for v in self.centres[k])
+                if c not in self.taken:
+                    self.taken.add(c)
+                    return c
+        raise RuntimeError(f"no free destination between {min_trip} and {radius} m of {near}")
+
+    def release(self, c: Vec3 | None) -> None:
+        self.taken.discard(c)
+
+
+class SimUav:
+    """One simulated UAV: its leases, its flight, its reports.
+
+    Leases and reports share one task, and every lease already received is flown before the next
+    report goes out: a report sent after a lease was issued tells the server the UAV is on its way
+    to that lease's target, so it must not go out while the lease waits unread.
+    """
+
+    def __init__(self, fleet: Fleet, uav_id: str, token: str, start: Vec3, destination: Vec3):
+        self.fleet, self.id, self.token = fleet, uav_id, token
+        self.destination: Vec3 | None = destination
+        self.flight = Flight.hold(start, time.time())
+        self.lease: Lease | None = None
+        self.before: Lease | None = None
+        self.lapsed = False
+        self.mission: asyncio.Task | None = None  # the new destination being sent
+
+    async def run(self, client: AsyncPharosClient) -> None:
+        f = self.fleet
+        loop = asyncio.get_running_loop()
+        period = 1.0 / f.config.rate
+        due = loop.time() + f.rng.random() * period  # each UAV reports on its own phase
+        async with client.uav_socket(self.id, token=self.token) as socket:
+            try:
+                while True:
+                    try:
+                        lease = await socket.next_lease(timeout=max(0.0, due - loop.time()))
+                    except TimeoutError:
+                        if socket.pending:
+                            continue  # queued while the timeout fired: fly it first
+                        await self.report(socket)
+                        due = max(due + period, loop.time())  # after a stall, carry on, no burst
+                        continue
+                    except APIError as e:
+                        if socket.failure is not None:
+                            raise  # the session is over (deregistered, token revoked, ...)
+                        f.report.refused.append(f"{self.id}: {e}")
+                        continue
+                    self.on_lease(lease, client)
+            finally:
+                if self.mission is not None:
+                    self.mission.cancel()
+
+    def on_lease(self, lease: Lease, client: AsyncPharosClient) -> None:
+        f, now = self.fleet, time.time()
+        f.report.leases += 1
+        f.report.latency.append(now - lease.issued_at)
+        if self.lease is not None:
+            f.clock.observe(self.lease, lease)
+        self.before, self.lease, self.lapsed = self.lease, lease, False
+        here, _ = self.flight.at(now)
+        self.flight = plan(here, lease, now, f.clock.period, f.config.max_speed)
+        arrived = (
+            lease.action == "hover" and self.destination is not None and _same(lease.target, self.destination)
+        )
+        if arrived and (self.mission is None or self.mission.done()):
+            f.report.arrivals += 1
+            f.destinations.release(self.destination)
+            self.destination = f.destinations.draw(lease.target, f.config.radius, f.config.min_trip)
+            self.mission = asyncio.create_task(client.set_destination(self.id, self.destination))
+            self.mission.add_done_callback(self._mission_sent)
+
+    def _mission_sent(self, task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            self.fleet.report.refused.append(f"{self.id}: new destination: {task.exception()}")
+
+    async def report(self, socket: UavSocket) -> None:
+        f, now = self.fleet, time.time()
+        lease = self.lease
+        if lease is not None and now > lease.valid_until and not self.lapsed:
+            self.lapsed = True  # no newer lease in time: hold where it was (inside this one)
+            f.report.holds += 1
+            here, _ = self.flight.at(lease.valid_until)
+            self.flight = Flight.hold(here, now)
+        position, velocity = self.flight.at(now)
+        self.check(position, now)
+        await socket.send_telemetry(position, velocity=velocity, t=now)
+        f.report.reports += 1
+
+    def check(self, p: Vec3, now: float) -> None:
+        lease, before = self.lease, self.before
+        if lease is None or lease.contains(p):
+            return
+        if before is not None and now <= before.valid_until and before.contains(p):
+            return
+        v = Violation(self.id, now, p, lease.tick, lease.min, lease.max)
+        self.fleet.violation(v)
+
+
+def _same(a: Sequence[float], b: Sequence[float]) -> bool:
+    return all(abs(a[i] - b[i]) < 1e-6 for i in range(3))
+
+
+class Fleet:
+    def __init__(self, config: FleetConfig, echo: Callable[[str], None] | None):
+        self.config, self.echo = config, echo
+        seed = config.seed if config.seed is not None else secrets.randbits(32)
+        self.rng = np.random.default_rng(seed)
+        self.clock = TickClock()
+        self.report = FleetReport([], 0.0)
+        self.destinations: Destinations | None = None
+
+    def violation(self, v: Violation) -> None:
+        self.report.violations.append(v)
+        if self.echo is not None and len(self.report.violations) <= 20:
+            self.echo(str(v))
+
+    async def fly(self, stop: asyncio.Event) -> FleetReport:
+        c, report = self.config, self.report
+        async with AsyncPharosClient(c.server, c.token) as admin:
+            view, others = await admin.map(), await admin.list_uavs()
+            # grids of the whole map: built off the event loop, which may be flying other things
+            world = await asyncio.to_thread(world_from_map, view)
+            self.destinations = await asyncio.to_thread(Destinations, world, self.rng)
+            starts = await asyncio.to_thread(self._free_starts, world, others, c.uavs)
+            run = secrets.token_hex(2)
+            uavs: list[SimUav] = []
+            gate = asyncio.Semaphore(16)
+
+            async def register(k: int, start: Vec3) -> None:
+                destination = self.destinations.draw(start, c.radius, c.min_trip)
+                uav_id = f"{c.prefix}-{run}-{k:03d}"
+                report.uav_ids.append(uav_id)  # before asking: an interrupted request may have done it
+                async with gate:
+                    reg = await admin.register_uav(uav_id, position=start, destination=destination)
+                uavs.append(SimUav(self, uav_id, reg.token, start, destination))
+
+            tasks: dict[str, asyncio.Task] = {}
+            t0 = time.monotonic()
+            try:
+                registering = [asyncio.create_task(register(k, start)) for k, start in enumerate(starts)]
+                try:
+                    await asyncio.gather(*registering)
+                except BaseException:  # one failed: the others stop, and the error is the first one
+                    for task in registering:
+                        task.cancel()
+                    await asyncio.gather(*registering, return_exceptions=True)
+                    raise
+                for uav in uavs:
+                    tasks[uav.id] = task = asyncio.create_task(uav.run(admin), name=f"uav {uav.id}")
+                    task.add_done_callback(lambda t, u=uav.id: self._ended(u, t))
+                await self._monitor(stop, t0)
+            finally:
+                for task in tasks.values():
+                    task.cancel()
+                await asyncio.gather(*tasks.values(), return_exceptions=True)
+                report.seconds = time.monotonic() - t0
+                if not c.keep:
+                    await asyncio.gather(*(self._deregister(admin, u) for u in report.uav_ids))
+        if self.echo is not None:
+            self.echo(report.status(report.seconds, report.leases / max(report.seconds, 1e-9)))
+            for line in report.refused[:10]:
+                self.echo(f"refused: {line}")
+            if len(report.violations) > 20:
+                self.echo(f"... {len(report.violations) - 20} more violations")
+        return report
+
+    async def _monitor(self, stop: asyncio.Event, t0: float) -> None:
+        c, report = self.config, self.report
+        last_t, last_leases = time.monotonic(), report.leases
+        while not stop.is_set():
+            timeout = c.status_every
+            if c.seconds is not None:
+                timeout = min(timeout, c.seconds - (time.monotonic() - t0))
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), max(timeout, 0.0))
+            now = time.monotonic()
+            if self.echo is not None and now - last_t >= c.status_every * 0.999:
+                self.echo(report.status(now - t0, (report.leases - last_leases) / (now - last_t)))
+                last_t, last_leases = now, report.leases
+            if c.seconds is not None and now - t0 >= c.seconds:
+                return
+
+    def _free_starts(self, world: World, others: list, n: int) -> list[Vec3]:
+        """n distinct destination-eligible cell centres that no other UAV is in or holds."""
+        held: set[tuple[int, int, int]] = set()
+        for u in others:
+            if u.position is not None:
+                held.add(tuple(int(v) for v in world.cell_index(np.array(u.position))))
+            if u.lease is not None:
+                lo = world.cell_index(np.array(u.lease.min) + world.cell / 2)
+                hi = world.cell_index(np.array(u.lease.max) - world.cell / 2)
+                held.update(_cells(lo, hi))
+        starts: list[Vec3] = []
+        for index in world.key_to_index(self.rng.permutation(world.destination_keys)):
+            if tuple(int(v) for v in index) not in held:
+                starts.append(tuple(float(v) for v in world.cell_centre(index)))
+                if len(starts) == n:
+                    return starts
+        raise RuntimeError(f"the map has only {len(starts)} free cells for {n} UAVs")
+
+    def _ended(self, uav_id: str, task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            e = task.exception()
+            self.report.lost[uav_id] = f"{type(e).__name__}: {e}"
+            if self.echo is not None:
+                self.echo(f"lost: {uav_id}: {type(e).__name__}: {e}")
+
+    async def _deregister(self, admin: AsyncPharosClient, uav_id: str) -> None:
+        with contextlib.suppress(NotFound):
+            await admin.deregister_uav(uav_id)
+
+
+def _cells(lo: np.ndarray, hi: np.ndarray) -> list[tuple[int, int, int]]:
+    """Cell indices of the box [lo, hi] (inclusive)."""
+    return [
+        (x, y, z)
+        for x in range(int(lo[0]), int(hi[0]) + 1)
+        for y in range(int(lo[1]), int(hi[1]) + 1)
+        for z in range(int(lo[2]), int(hi[2]) + 1)
+    ]
+
+
+async def fly_fleet(
+    config: FleetConfig, *, stop: asyncio.Event | None = None, echo: Callable[[str], None] | None = print
+) -> FleetReport:
+    """Fly a fleet in the running event loop until ``config.seconds`` pass or ``stop`` is set;
+    SIGINT/SIGTERM set it too when this runs in the main thread."""
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
+    for sig in signals:
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        return await Fleet(config, echo).fly(stop)
+    finally:
+        for sig in signals:
+            loop.remove_signal_handler(sig)
+
+
+def run_fleet(
+    server: str, uavs: int, token: str, *, echo: Callable[[str], None] | None = print, **options
+) -> FleetReport:
+    """Fly ``uavs`` simulated UAVs against ``server`` (admin ``token``) in a new event loop
+    (uvloop when installed); ``options`` are the other ``FleetConfig`` fields."""
+    config = FleetConfig(server=server, uavs=uavs, token=token, **options)
+    with asyncio.Runner(loop_factory=_loop_factory()) as runner:
+        return runner.run(fly_fleet(config, echo=echo))
+
+
+def _loop_factory() -> Callable[[], asyncio.AbstractEventLoop] | None:
+    try:
+        import uvloop
+    except ImportError:
+        return None
+    return uvloop.new_event_loop

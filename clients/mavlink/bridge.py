@@ -1,0 +1,416 @@
+"""MAVLink ↔ Pharos: each vehicle on a MAVLink link becomes a UAV of the server; its position goes
+up as telemetry, and each lease comes back down as a geofence (``fence`` mode) or a position
+target (``guided`` mode).
+
+>>> bridge = Bridge(BridgeConfig("udpin:127.0.0.1:14550", "http://127.0.0.1:8000", admin_token))
+>>> asyncio.run(bridge.run())            # until bridge.stop(), or SIGINT/SIGTERM through serve()
+
+Vehicles. A system id that sends HEARTBEATs from an autopilot is UAV ``f"{prefix}{sysid}"``. At its
+first GLOBAL_POSITION_INT the bridge registers it there (so its cell is reserved) when the token
+may (admin); an id that is already registered is served as it is. Token scopes: admin registers
+any vehicle and reads the map origin (each new UAV's socket then uses that UAV's own token);
+a uav token serves only the already registered UAV it is bound to (other vehicles are refused
+with 4403 and left alone) and cannot read the map, so the origin must be given (``origin``).
+A vehicle without a HEARTBEAT for ``stale_after`` seconds is stale: its telemetry stops (the
+server gives it a contingency lease) until HEARTBEATs come back.
+
+Altitudes. GLOBAL_POSITION_INT.alt is above mean sea level, the server wants ellipsoidal heights:
+h = alt + ``geoid_height`` (the geoid's height above the ellipsoid where the fleet flies, e.g.
+about 18 m in Helsinki; 0 for ``pharos sim-vehicle``, which reports ellipsoidal heights as
+``alt``). relative_alt is not used: it is relative to a home the server does not know.
+Fences, targets and telemetry go through the same conversion, so the round trip is exact.
+
+Leases. ``fence``: when a lease's ``version`` changes its cuboid is uploaded as one inclusion
+polygon (the four ENU corners, in WGS84) with the floor and ceiling in the same items (see
+``_mav``); the fence counts once MISSION_ACK accepted arrives (``fence_confirmed_version``),
+and only then does the vehicle get the lease's target (SET_POSITION_TARGET_GLOBAL_INT), so it is
+never sent outside the fence it holds. ``guided``: the target of every lease, once per tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+from airspace.geodesy import EnuFrame
+from airspace.world import GeoOrigin
+from clients.sdk import AsyncPharosClient, Conflict, Forbidden, Lease, PharosError, ValidationFailed
+
+from ._mav import POSITION_ONLY, RETRIES, TIMEOUT, Fence, connect, deg_e7, fence_items, mavlink
+
+log = logging.getLogger("pharos.mavlink.bridge")
+
+SYSID = 255  # the bridge is a ground station
+COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
+FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+LOCAL_VELOCITY_MAX_AGE = 0.5
+"""LOCAL_POSITION_NED's velocity (float m/s) is used while this fresh, else GLOBAL_POSITION_INT's (cm/s)."""
+REGISTER_RETRY = 5.0
+UPLOAD_BACKOFF = 1.0
+"""Seconds before a refused or timed-out fence is tried again."""
+HOUSEKEEPING = 0.25
+
+
+class BridgeError(Exception):
+    """The bridge cannot start: no map origin, a token that cannot read it, no MAVLink link."""
+
+
+@dataclass
+class BridgeConfig:
+    mavlink: str
+    """pymavlink connection: ``udpin:127.0.0.1:14550``, ``udpout:host:port``, ``tcp:host:port``, serial."""
+    server: str
+    """Pharos base URL, e.g. ``http://127.0.0.1:8000``."""
+    token: str
+    """Admin (registers vehicles), or one UAV's token (serves only that UAV; needs ``origin``)."""
+    mode: Literal["fence", "guided"] = "fence"
+    """How leases reach the vehicles: geofence uploads plus targets, or position targets only."""
+    uav_prefix: str = "mav-"
+    """UAV id of system id N: ``f"{uav_prefix}{N}"``."""
+    origin: GeoOrigin | None = None
+    """The map's WGS84 origin; read from GET /v1/airspace/map when not given."""
+    geoid_height: float = 0.0
+    """Metres the geoid lies above the ellipsoid: ellipsoidal height = MAVLink alt + this."""
+    stale_after: float = 3.0
+    """Seconds without a HEARTBEAT before a vehicle is stale."""
+
+
+@dataclass
+class Vehicle:
+    """What the bridge knows about one system id."""
+
+    sysid: int
+    compid: int
+    uav_id: str
+    last_heartbeat: float
+    stale: bool = False
+    position: tuple[float, float, float] | None = None
+    """ENU metres of the map, from the newest GLOBAL_POSITION_INT."""
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    fix_time: float = 0.0
+    """Unix time the newest fix arrived (the telemetry's ``t``)."""
+    local_velocity: tuple[float, float, float] | None = None
+    local_velocity_at: float = -math.inf
+    lease: Lease | None = None
+    """The newest lease."""
+    fence_confirmed_version: int | None = None
+    """Version of the lease whose fence the vehicle accepted last (fence mode)."""
+    off_map: bool = False
+    registered_at: float = -math.inf
+    telemetry_sent: int = 0
+    fresh: asyncio.Event = field(default_factory=asyncio.Event)
+    have_fix: asyncio.Event = field(default_factory=asyncio.Event)
+    mission_inbox: asyncio.Queue = field(default_factory=asyncio.Queue)
+    uploading: bool = False
+    upload_failed_at: float = -math.inf
+    tasks: set[asyncio.Task] = field(default_factory=set)
+
+
+def lease_fence(lo, hi, frame: EnuFrame, geoid_height: float = 0.0) -> Fence:
+    """The geofence of the ENU cuboid ``[lo, hi]``: its four corners counter-clockwise (seen from
+    above) in WGS84, floor and ceiling above mean sea level (taken at the footprint's centre; the
+    tangent plane's curvature changes them by under a millimetre across a lease)."""
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    geo = frame.to_geodetic(
+        [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0], [cx, cy, z0], [cx, cy, z1]]
+    )
+    return Fence(geo[:4, :2], float(geo[4, 2] - geoid_height), float(geo[5, 2] - geoid_height))
+
+
+class Bridge:
+    """Serves every vehicle of one MAVLink link against one Pharos server (see the module docstring)."""
+
+    def __init__(self, config: BridgeConfig):
+        if config.mode not in ("fence", "guided"):
+            raise ValueError(f"mode must be 'fence' or 'guided', got {config.mode!r}")
+        self.config = config
+        self.vehicles: dict[int, Vehicle] = {}
+        self.frame: EnuFrame | None = None
+        self._conn = None
+        self._client: AsyncPharosClient | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._boot = time.monotonic()
+        self.ready = threading.Event()
+        """Set once the MAVLink link is open (for threads that start a bridge and wait for it)."""
+
+    # --- life cycle -----------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Serve until ``stop()``."""
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        cfg = self.config
+        async with AsyncPharosClient(cfg.server, cfg.token) as client:
+            self._client = client
+            self.frame = EnuFrame(cfg.origin or await self._map_origin(client))
+            try:
+                self._conn = connect(cfg.mavlink, SYSID, COMPID)
+            except (OSError, ValueError) as e:
+                raise BridgeError(f"cannot open the MAVLink link {cfg.mavlink!r}: {e}") from e
+            self._loop.add_reader(self._conn.fd, self._on_readable)
+            housekeeping = asyncio.create_task(self._housekeeping())
+            self.ready.set()
+            log.info("bridge %s ↔ %s (%s mode)", cfg.mavlink, cfg.server, cfg.mode)
+            try:
+                await self._stop.wait()
+            finally:
+                self._loop.remove_reader(self._conn.fd)
+                tasks = [housekeeping, *(t for v in self.vehicles.values() for t in v.tasks)]
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+                self._conn.close()
+                log.info("bridge stopped")
+
+    def stop(self) -> None:
+        """Ask ``run()`` to return (from any thread)."""
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+
+    @staticmethod
+    async def _map_origin(client: AsyncPharosClient) -> GeoOrigin:
+        try:
+            origin = (await client.map()).origin
+        except Forbidden as e:
+            raise BridgeError(
+                f"this token cannot read the map ({e}); give the map's origin (--origin)"
+            ) from e
+        except PharosError as e:
+            raise BridgeError(f"cannot read the map from {client.base_url}: {e}") from e
+        if origin is None:
+            raise BridgeError(
+                "the server's map has no geodetic origin, so MAVLink positions have no place on it"
+            )
+        return GeoOrigin(origin.lat, origin.lon, origin.alt)
+
+    async def _housekeeping(self) -> None:
+        next_heartbeat = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_heartbeat:
+                self._conn.mav.heartbeat_send(
+                    mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+                )
+                next_heartbeat = now + 1.0
+            for v in self.vehicles.values():
+                if not v.stale and now - v.last_heartbeat > self.config.stale_after:
+                    v.stale = True
+                    log.warning("%s (system %d) is stale: no HEARTBEAT for %.1f s; its telemetry stops",
+                                v.uav_id, v.sysid, now - v.last_heartbeat)  # fmt: skip
+            await asyncio.sleep(HOUSEKEEPING)
+
+    # --- MAVLink in -----------------------------------------------------------------------------
+
+    def _on_readable(self) -> None:
+        while (msg := self._conn.recv_msg()) is not None:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                continue
+            sysid = msg.get_srcSystem()
+            v = self.vehicles.get(sysid)
+            if kind == "HEARTBEAT":
+                self._on_heartbeat(msg, v)
+            elif v is None or msg.get_srcComponent() != v.compid:
+                continue
+            elif kind == "GLOBAL_POSITION_INT":
+                self._on_position(msg, v)
+            elif kind == "LOCAL_POSITION_NED":
+                v.local_velocity = (msg.vy, msg.vx, -msg.vz)  # NED → ENU
+                v.local_velocity_at = time.monotonic()
+            elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
+                if (
+                    v.uploading
+                    and msg.mission_type == FENCE
+                    and msg.target_system == SYSID
+                    and msg.target_component in (0, COMPID)
+                ):
+                    v.mission_inbox.put_nowait(msg)
+
+    def _on_heartbeat(self, msg, v: Vehicle | None) -> None:
+        if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return  # another ground station or a router, not a vehicle
+        now = time.monotonic()
+        if v is None:
+            sysid = msg.get_srcSystem()
+            v = Vehicle(sysid, msg.get_srcComponent(), f"{self.config.uav_prefix}{sysid}", now)
+            self.vehicles[sysid] = v
+            _spawn(v, self._serve(v), f"bridge {v.uav_id}")
+            log.info("vehicle %d (component %d) seen: UAV %s", sysid, v.compid, v.uav_id)
+        elif msg.get_srcComponent() != v.compid:
+            return
+        v.last_heartbeat = now
+        if v.stale:
+            v.stale = False
+            log.info("%s (system %d) is back: HEARTBEATs again", v.uav_id, v.sysid)
+
+    def _on_position(self, msg, v: Vehicle) -> None:
+        geo = [msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3 + self.config.geoid_height]
+        try:
+            enu = self.frame.to_enu(geo)
+        except ValueError as e:  # e.g. the zeros of an autopilot without a GPS fix: said once
+            if not v.off_map:
+                log.warning("%s: positions ignored until they lie on the map: %s", v.uav_id, e)
+            v.off_map = True
+            return
+        v.off_map = False
+        now = time.monotonic()
+        if now - v.local_velocity_at <= LOCAL_VELOCITY_MAX_AGE:
+            velocity = v.local_velocity
+        else:
+            velocity = (msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01)  # cm/s NED → m/s ENU
+        v.position, v.velocity, v.fix_time = tuple(enu.tolist()), velocity, time.time()
+        v.have_fix.set()
+        if not v.stale:
+            v.fresh.set()
+
+    # --- the server -----------------------------------------------------------------------------
+
+    async def _serve(self, v: Vehicle) -> None:
+        """Register the vehicle if need be, then carry its telemetry up and its leases down."""
+        token = await self._register(v)
+        try:
+            async with self._client.uav_socket(v.uav_id, token=token, reconnects=None) as socket:
+                _spawn(v, self._send_telemetry(v, socket), f"telemetry {v.uav_id}")
+                while True:
+                    try:
+                        lease = await socket.next_lease()
+                    except (ValidationFailed, Conflict) as e:
+                        log.warning("%s: telemetry refused: %s", v.uav_id, e)
+                        continue
+                    self._on_lease(v, lease)
+        except PharosError as e:  # 4401/4403/4404/4410: this token cannot serve this UAV
+            log.error("%s is not served: %s", v.uav_id, e)
+
+    async def _register(self, v: Vehicle) -> str | None:
+        """Register the vehicle where it is; its own token, or None to use the bridge's."""
+        await v.have_fix.wait()
+        while True:
+            try:
+                reg = await self._client.register_uav(v.uav_id, position=v.position)
+            except Conflict:
+                log.info("%s is already registered: serving it", v.uav_id)
+                return None
+            except Forbidden:
+                return None  # not an admin token: the UAV must exist, and the token must be its own
+            except PharosError as e:  # outside the world, in a building, or no server yet
+                log.error("%s cannot be registered at %s: %s; trying again in %g s",
+                          v.uav_id, v.position, e, REGISTER_RETRY)  # fmt: skip
+                await asyncio.sleep(REGISTER_RETRY)
+            else:
+                # the server took the registration as a report: older fixes would be refused (409)
+                v.fresh.clear()
+                v.registered_at = time.time()
+                log.info("registered %s at %s", v.uav_id, [round(c, 2) for c in v.position])
+                return reg.token
+
+    async def _send_telemetry(self, v: Vehicle, socket) -> None:
+        while True:
+            await v.fresh.wait()
+            v.fresh.clear()
+            if v.stale or v.fix_time <= v.registered_at:
+                continue
+            await socket.send_telemetry(v.position, velocity=v.velocity, t=v.fix_time)
+            v.telemetry_sent += 1
+
+    # --- leases down ----------------------------------------------------------------------------
+
+    def _on_lease(self, v: Vehicle, lease: Lease) -> None:
+        v.lease = lease
+        if self.config.mode == "guided":
+            self._send_target(v, lease)
+        elif lease.version == v.fence_confirmed_version:
+            self._send_target(v, lease)
+        elif not v.uploading and time.monotonic() - v.upload_failed_at >= UPLOAD_BACKOFF:
+            v.uploading = True
+            _spawn(v, self._push_fences(v), f"fence {v.uav_id}")
+
+    async def _push_fences(self, v: Vehicle) -> None:
+        """Upload the newest lease's fence until the vehicle holds the current one."""
+        try:
+            while v.lease is not None and v.lease.version != v.fence_confirmed_version:
+                lease = v.lease
+                fence = lease_fence(lease.min, lease.max, self.frame, self.config.geoid_height)
+                began = time.monotonic()
+                if not await self._upload(v, fence):
+                    v.upload_failed_at = time.monotonic()
+                    return
+                log.debug("%s holds the fence of lease version %d (%.1f ms)", v.uav_id, lease.version,
+                          (time.monotonic() - began) * 1e3)  # fmt: skip
+                v.fence_confirmed_version = lease.version
+                if v.lease.version == lease.version:
+                    self._send_target(v, v.lease)
+        finally:
+            v.uploading = False
+
+    async def _upload(self, v: Vehicle, fence: Fence) -> bool:
+        """One fence upload through the mission protocol; True once the vehicle accepted it."""
+        items = fence_items(fence, v.sysid, v.compid)
+        inbox = v.mission_inbox
+        while not inbox.empty():
+            inbox.get_nowait()  # answers to an earlier upload
+        last = mavlink.MAVLink_mission_count_message(v.sysid, v.compid, len(items), FENCE)
+        sent_all = False
+        retries = 0
+        self._conn.mav.send(last)
+        while True:
+            try:
+                msg = await asyncio.wait_for(inbox.get(), TIMEOUT)
+            except TimeoutError:
+                retries += 1
+                if retries > RETRIES:
+                    log.warning("%s: fence upload timed out", v.uav_id)
+                    return False
+                self._conn.mav.send(last)
+                continue
+            if msg.get_type() == "MISSION_ACK":
+                if msg.type == mavlink.MAV_MISSION_ACCEPTED:
+                    if sent_all:
+                        return True
+                    continue  # a late answer to an earlier upload
+                name = mavlink.enums["MAV_MISSION_RESULT"][msg.type].name
+                log.warning("%s: fence refused by the vehicle (%s)", v.uav_id, name)
+                return False
+            if 0 <= msg.seq < len(items):
+                last = items[msg.seq]
+                sent_all |= msg.seq == len(items) - 1
+                retries = 0
+                self._conn.mav.send(last)
+
+    def _send_target(self, v: Vehicle, lease: Lease) -> None:
+        lat, lon, h = self.frame.to_geodetic(lease.target).tolist()
+        self._conn.mav.set_position_target_global_int_send(
+            int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF, v.sysid, v.compid,
+            mavlink.MAV_FRAME_GLOBAL_INT, POSITION_ONLY, deg_e7(lat), deg_e7(lon),
+            h - self.config.geoid_height, 0, 0, 0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+
+
+def _spawn(v: Vehicle, coro, name: str) -> None:
+    task = asyncio.create_task(coro, name=name)
+    v.tasks.add(task)
+    task.add_done_callback(v.tasks.discard)
+
+
+# --- command line -------------------------------------------------------------------------------
+
+
+async def serve(config: BridgeConfig) -> None:
+    """Run a bridge until SIGINT or SIGTERM."""
+    bridge = Bridge(config)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, bridge.stop)
+    try:
+        await bridge.run()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(Exception):
+                loop.remove_signal_handler(sig)

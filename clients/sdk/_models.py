@@ -1,0 +1,247 @@
+"""Typed views of the server's JSON. Unknown fields are ignored and enumerations (states, kinds,
+actions) are plain strings, so a newer server that adds some does not break an older SDK."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class Lease(_Model):
+    """An exclusive-space lease: the cuboid ``[min, max]`` (ENU metres) only this UAV may occupy
+    from ``valid_from`` to ``valid_until`` (unix s). Be at ``target`` one tick after ``valid_from``;
+    hold inside the lease if no newer one comes before ``valid_until``."""
+
+    uav_id: str
+    tick: int
+    version: int
+    """Changes exactly when the cuboid or the kind changes."""
+    kind: str
+    """``normal``, ``contingency`` (the UAV went silent) or ``conflict`` (it broke the rules)."""
+    action: str
+    """``hover``, ``+x``, ``-x``, ``+y``, ``-y``, ``+z`` or ``-z``."""
+    issued_at: float
+    valid_from: float
+    valid_until: float
+    min: Vec3
+    max: Vec3
+    target: Vec3
+    """Centre of the far cell: where to be at the end of the step."""
+
+    def contains(self, point: Sequence[float], tol: float = 1e-6) -> bool:
+        """Whether an ENU point lies in the cuboid (faces included, ``tol`` metres of slack)."""
+        return all(self.min[i] - tol <= point[i] <= self.max[i] + tol for i in range(3))
+
+    def valid_at(self, t: float | None = None) -> bool:
+        """Whether the lease holds at unix time ``t`` (now by default)."""
+        t = time.time() if t is None else t
+        return self.valid_from <= t <= self.valid_until
+
+
+class Uav(_Model):
+    id: str
+    state: str
+    """``pending``, ``idle``, ``active``, ``arrived``, ``stale`` or ``conflict``."""
+    position: Vec3 | None
+    velocity: Vec3 | None
+    destination: Vec3 | None
+    telemetry_age: float | None
+    """Seconds since the last accepted telemetry (None before the first)."""
+    lease: Lease | None
+    violations: int
+    """Telemetry reports that were outside the UAV's own valid lease."""
+
+
+class Registration(_Model):
+    """What registering a UAV returns: its view and its bearer token (shown only this once)."""
+
+    uav: Uav
+    token: str
+    token_id: str
+
+
+class Token(_Model):
+    id: str
+    scope: str
+    """``uav``, ``feed``, ``operator`` or ``admin``."""
+    uav_id: str | None
+    name: str
+    created_at: float
+
+
+class TokenCreated(Token):
+    token: str
+    """The secret itself, shown only this once."""
+
+
+class LatLon(_Model):
+    """A point on the ground, WGS84 degrees."""
+
+    lat: float
+    lon: float
+
+
+class Pedestrian(_Model):
+    """One pedestrian of a feed batch: ENU ground ``position`` (x, y) or ``geodetic``, and ENU
+    ground ``velocity`` (m/s). Keep ``id`` across batches for the same person."""
+
+    id: str
+    position: Vec2 | None = None
+    geodetic: LatLon | None = None
+    velocity: Vec2 = (0.0, 0.0)
+
+
+class Human(_Model):
+    """A live pedestrian as the server holds it (ids are prefixed by the feed's token id)."""
+
+    id: str
+    position: Vec2
+    velocity: Vec2
+    expires_at: float
+
+
+class PedestriansAccepted(_Model):
+    accepted: int
+    total: int
+    """Live pedestrians in the airspace after this batch."""
+
+
+class Metrics(_Model):
+    tick: int
+    uavs: int
+    by_state: dict[str, int]
+    humans: int
+    human_fear: float
+    human_fear_avg: float
+    spatial_entropy: float
+    spatial_entropy_normalised: float
+    window_ticks: int
+    conflicts: int
+    conflicts_total: int
+    violations_total: int
+    tick_ms: float
+    tick_ms_p50: float
+    tick_ms_p99: float
+    ticks_overrun: int
+    ticks_late: int
+    telemetry_total: int
+    telemetry_rejected: int
+
+
+class MetricsHistory(_Model):
+    """Columns, one entry per tick of the last ten minutes, oldest first."""
+
+    tick: list[int]
+    time: list[float]
+    tick_ms: list[float]
+    step_ms: list[float]
+    uavs: list[int]
+    human_fear: list[float]
+    spatial_entropy: list[float] = []
+    conflicts: list[int]
+    telemetry_total: list[int]
+
+
+class GeoPoint(_Model):
+    """WGS84 degrees and metres above the ellipsoid."""
+
+    lat: float
+    lon: float
+    alt: float = 0.0
+
+
+class Building(_Model):
+    id: str
+    min: Vec3
+    max: Vec3
+
+
+class MapView(_Model):
+    """The static airspace: world box, cell edge, geodetic origin of the ENU frame, buildings."""
+
+    min: Vec3
+    max: Vec3
+    cell: float
+    origin: GeoPoint | None
+    buildings: list[Building]
+
+
+class Bounds(_Model):
+    min: Vec3
+    max: Vec3
+
+
+class Airspace(_Model):
+    """A snapshot of the whole airspace."""
+
+    tick: int
+    time: float
+    bounds: Bounds
+    cell: float
+    uavs: list[Uav]
+    humans: list[Human]
+    metrics: Metrics
+
+
+class LeaseLogEntry(_Model):
+    """One tick of the append-only lease log: every lease issued in it."""
+
+    tick: int
+    leases: list[Lease]
+
+
+class LatLng(_Model):
+    lat: float
+    lng: float
+
+
+class Altitude(_Model):
+    value: float
+    reference: str = "W84"
+    units: str = "M"
+
+
+class Polygon(_Model):
+    vertices: list[LatLng]
+
+
+class Volume3D(_Model):
+    outline_polygon: Polygon
+    altitude_lower: Altitude
+    altitude_upper: Altitude
+
+
+class Time(_Model):
+    value: str
+    """RFC 3339 in UTC, e.g. ``2026-01-01T12:00:00.000Z``."""
+    format: str = "RFC3339"
+
+
+class Volume4D(_Model):
+    """A lease as an ASTM F3548 ``Volume4D`` (polygon form)."""
+
+    volume: Volume3D
+    time_start: Time
+    time_end: Time
+
+
+class Health(_Model):
+    status: str
+
+
+class Readiness(_Model):
+    """``ready`` is False while the server starts, lost its store, or another instance leads."""
+
+    ready: bool
+    tick: int | None = None
+    store: str | None = None
+    reason: str | None = Field(None, description="why not ready")
