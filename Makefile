@@ -16,9 +16,9 @@ $(STAMP): pyproject.toml
 serve: $(STAMP)
 	$(BIN)/pharos serve
 
-## The core benchmark on the embedded default worlds.
+## The whole system: server, simulated fleet, pedestrian feed, a MAVLink vehicle via the bridge.
 demo: $(STAMP)
-	$(BIN)/pharos bench core
+	$(BIN)/pharos demo
 
 ## The browser tests drive the system Chromium (Playwright's own download cannot work offline).
 /usr/bin/chromium:
@@ -33,7 +33,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-bench: demo
+bench: $(STAMP)
+	$(BIN)/pharos bench core
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

@@ -35,9 +35,9 @@ async def airspace(svc: Svc, who: Who):
     }
 
 
-@router.get("/airspace/map", response_model=MapView, summary="The static map: bounds and buildings")
+@router.get("/airspace/map", response_model=MapView, summary="The static map (any token)")
 async def airspace_map(svc: Svc, who: Who):
-    require_read(who)
+    del who  # static and public knowledge, but only for callers the service knows
     w = svc.world
     origin = None if w.origin is None else {"lat": w.origin.lat, "lon": w.origin.lon, "alt": w.origin.alt}
     return {
