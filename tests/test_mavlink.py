@@ -22,7 +22,7 @@ from service_server import ROOT, Server
 
 from airspace.geodesy import EnuFrame
 from airspace.world import GeoOrigin
-from clients.mavlink import Bridge, BridgeConfig, BridgeError, Fence, SimVehicle, lease_fence
+from clients.mavlink import Bridge, BridgeConfig, Fence, SimVehicle, lease_fence
 from clients.mavlink._mav import POSITION_ONLY, connect, fence_items, mavlink
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
@@ -468,10 +468,8 @@ def test_uav_token_serves_only_its_own_vehicle(server, frame):
     admin = server.client()
     body = {"id": "mav-41", "position": {"position": [-20.0, -50.0, 28.5]}}
     token = admin.post("/v1/uavs", json=body).json()["token"]
-    with pytest.raises(BridgeError, match="--origin"):  # a uav token cannot read the map
-        asyncio.run(Bridge(BridgeConfig("udpin:127.0.0.1:0", server.url, token)).run())
     port = udp_port()
-    config = BridgeConfig(f"udpin:127.0.0.1:{port}", server.url, token, origin=frame.origin)
+    config = BridgeConfig(f"udpin:127.0.0.1:{port}", server.url, token)  # any token may read the map
     with contextlib.ExitStack() as stack:
         bridge = stack.enter_context(running_bridge(config))
         own, other = (

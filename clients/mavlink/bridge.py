@@ -10,7 +10,7 @@ first GLOBAL_POSITION_INT the bridge registers it there (so its cell is reserved
 may (admin); an id that is already registered is served as it is. Token scopes: admin registers
 any vehicle and reads the map origin (each new UAV's socket then uses that UAV's own token);
 a uav token serves only the already registered UAV it is bound to (other vehicles are refused
-with 4403 and left alone) and cannot read the map, so the origin must be given (``origin``).
+with 4403 and left alone). ``origin`` overrides the map's own origin.
 A vehicle without a HEARTBEAT for ``stale_after`` seconds is stale: its telemetry stops (the
 server gives it a contingency lease) until HEARTBEATs come back.
 

@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
         server: Annotated[str, Opt("--server", help="Pharos base URL, e.g. http://127.0.0.1:8000")],
         token: Annotated[
             str,
-            Opt(envvar="PHAROS_TOKEN", help="admin (registers vehicles), or one UAV's own (needs --origin)"),
+            Opt(envvar="PHAROS_TOKEN", help="admin (registers vehicles), or one UAV's own"),
         ],
         mode: Annotated[
             Mode, Opt(help="fence: geofence uploads + targets; guided: targets only")
