@@ -184,8 +184,9 @@ class Engine:
         self.slot_of: dict[str, int] = {}
         self._free: list[int] = list(range(self.capacity - 1, -1, -1))
         self.lease_texts: list[str | None] = [None] * self.capacity
-        #: the UAV's newest normal lease and the one before, in metres (x0 y0 z0 x1 y1 z1), for
-        #: the per-report check that it kept to them
+        #: the UAV's three newest normal leases, in metres (x0 y0 z0 x1 y1 z1), for the per-report
+        #: check that it kept to them (a report may come from a UAV that has not yet received the
+        #: newest one or two: it holds inside the last it has)
         self._boxes: list[tuple | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         self.humans_changed = False
@@ -344,7 +345,7 @@ class Engine:
         self.telemetry_total += 1
         boxes = self._boxes[slot]
         if boxes is not None:
-            # a report may predate the newest lease's arrival: inside the one before is fine too
+            # a report may predate the newest leases' arrival: inside one of the last three is fine
             x, y, z = position
             inside = False
             for b in boxes:
@@ -576,7 +577,7 @@ class Engine:
         for s_, k_, box in zip(ids.tolist(), kind.tolist(), metres, strict=True):
             if k_ == KIND_NORMAL:
                 old = boxes[s_]
-                boxes[s_] = (box,) if old is None else (box, old[0])
+                boxes[s_] = (box,) if old is None else (box, *old[:2])
             else:
                 boxes[s_] = None  # contingency / conflict: no per-report check
         self.lease_far[ids] = far
