@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from playwright import sync_api
 from service_server import ROOT, Server
 
 from evaluation.trajectory import HumanState, Step, TrajectoryWriter, UavState
 
-sync_api = pytest.importorskip("playwright.sync_api")
 CHROMIUM = Path("/usr/bin/chromium")
-if not CHROMIUM.exists():
-    pytest.skip("the dashboard tests drive the system Chromium at /usr/bin/chromium", allow_module_level=True)
+if not CHROMIUM.exists():  # never skip silently: `make test` installs it (apt-get install -y chromium)
+    raise RuntimeError("the dashboard tests drive /usr/bin/chromium: apt-get install -y chromium")
 
 ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
