@@ -160,8 +160,6 @@ class Engine:
         #: leases of deregistered UAVs, reserved until they would have lapsed: (lo, hi, tick)
         self._ghosts: list[tuple[np.ndarray, np.ndarray, int]] = []
         self.window = Window(window_ticks, world.npad)
-        self._lo = world.p_min
-        self._hi = world.p_max
         self._lo_t = tuple(float(v) for v in world.p_min)
         self._hi_t = tuple(float(v) for v in world.p_max)
         self._shape = tuple(int(v) for v in world.shape)
@@ -231,11 +229,7 @@ class Engine:
         grow("lease_far", (3,), 0, np.int64)  # the cell to be in at the end of the step
         grow("lease_tick", (), -1, np.int64)
         grow("lease_issued", (), -np.inf, np.float64)
-        grow("prev_lo", (3,), 0, np.int64)  # the lease before, valid a while longer
-        grow("prev_hi", (3,), 0, np.int64)
-        grow("prev_valid", (), -np.inf, np.float64)
         grow("lease_kind", (), KIND_NONE, np.int8)
-        grow("lease_valid", (), -np.inf, np.float64)
         grow("lease_version", (), 0, np.int64)
         grow("lease_action", (), HOVER, np.int8)
         grow("state", (), PENDING, np.int8)
@@ -261,8 +255,8 @@ class Engine:
         for name, value in (
             ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
             ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
-            ("lease_valid", -np.inf), ("lease_version", 0), ("lease_action", HOVER),
-            ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("prev_valid", -np.inf),
+            ("lease_version", 0), ("lease_action", HOVER),
+            ("state", PENDING), ("violations", 0), ("lease_tick", -1),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.lease_texts[slot] = None
@@ -356,12 +350,10 @@ class Engine:
                 self.violations[slot] += 1
                 self.violations_total += 1
                 if self.violations[slot] in (1, 10, 100, 1000):  # a log line per decade, per UAV
-                    boxes = (self.lease_lo, self.lease_hi, self.prev_lo, self.prev_hi)
-                    cells = [a[slot].tolist() for a in boxes]
                     log.warning(
-                        "UAV %s reported %s outside its lease (tick %d, cells %s–%s, previous %s–%s); "
-                        "%d such reports so far", uav_id, list(position), int(self.lease_tick[slot]), *cells,
-                        self.violations[slot],
+                        "UAV %s reported %s outside its three newest leases (tick %d, metres %s); "
+                        "%d such reports so far", uav_id, list(position), int(self.lease_tick[slot]),
+                        [[round(v, 3) for v in b] for b in boxes], self.violations[slot],
                     )  # fmt: skip
 
     def set_destination(self, uav_id: str, position: list[float] | None) -> None:
@@ -566,10 +558,6 @@ class Engine:
         bump = ids[changed]  # versions are unique across the airspace and only ever grow
         self.lease_version[bump] = self._version_seq + 1 + np.arange(len(bump))
         self._version_seq += len(bump)
-        was = self.lease_kind[ids] == KIND_NORMAL
-        self.prev_lo[ids[was]] = self.lease_lo[ids[was]]
-        self.prev_hi[ids[was]] = self.lease_hi[ids[was]]
-        self.prev_valid[ids] = np.where(was, self.lease_valid[ids], -np.inf)
         tol = 1e-6
         c = world.cell
         metres = np.concatenate([world.p_min + lo * c - tol, world.p_min + hi * c + tol], axis=1).tolist()
@@ -589,7 +577,6 @@ class Engine:
         self.lease_action[ids] = actions
         self.state[ids] = st
         valid_until = now + self.lease_ticks * self.period
-        self.lease_valid[ids] = valid_until
         self.cont_lo[ids[~stale]] = lo[~stale]
         self.cont_hi[ids[~stale]] = hi[~stale]
         if self._cont_keys or self._cont_todo:
@@ -760,7 +747,6 @@ class Engine:
         self.cont_org_lo[slot], self.cont_org_hi[slot] = lo, hi  # a restart does not grow it again
         self._cont_keys.pop(slot, None)
         self.lease_kind[slot] = KIND_NAMES.index(d["kind"])
-        self.lease_valid[slot] = d["valid_until"]
         self.lease_issued[slot] = d["issued_at"]
         self.lease_version[slot] = d["version"]
         self._version_seq = max(self._version_seq, int(d["version"]))

@@ -34,8 +34,8 @@ def leases(e: Engine, now: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Every lease valid at ``now``: (uav, min, max) in metres."""
     out = []
     for uav, s in e.slot_of.items():
-        if e.lease_kind[s] and e.lease_valid[s] > now:
-            d = e.lease_dict(s)
+        d = e.lease_dict(s)
+        if d is not None and d["valid_until"] > now:
             out.append((uav, np.array(d["min"]), np.array(d["max"])))
     return out
 
