@@ -72,10 +72,14 @@ def _static_mask(world: WorldBatch, targets: np.ndarray) -> np.ndarray:
     return ok
 
 
-def neighbour_repulsion(positions: np.ndarray, kappa: int, floor: float) -> np.ndarray:
+def neighbour_repulsion(
+    positions: np.ndarray, kappa: int, floor: float, wanted: np.ndarray | None = None
+) -> np.ndarray:
     """ρ_i of Eq. 6: Σ over the κ nearest other UAVs of (p_i − p_j)/d³. (E, N, 3) → (E, N, 3).
 
     Ties in distance are broken by the lower slot index, so the result is a function of the input.
+    ``wanted`` (E, N) bool: only those rows are computed (from every UAV's position); the others
+    are 0. The service asks only for the UAVs the policy is run for.
     """
     E, N, _ = positions.shape
     k = min(kappa, N - 1)
@@ -93,25 +97,30 @@ def neighbour_repulsion(positions: np.ndarray, kappa: int, floor: float) -> np.n
             chosen = ~eye
         d = np.maximum(np.sqrt(d2), floor)
         w = np.where(chosen, 1.0 / (d * d * d), 0.0)
-        return np.stack([np.einsum("enm,enm->en", w, dc) for dc in diff], axis=-1)
+        rho = np.stack([np.einsum("enm,enm->en", w, dc) for dc in diff], axis=-1)
+        return rho if wanted is None else np.where(wanted[..., None], rho, 0.0)
     out = np.empty_like(positions)
     for e in range(E):  # large fleets come one env at a time; the work inside is a tree query
-        out[e] = _repulsion_tree(positions[e], k, floor)
+        rows = None if wanted is None else np.flatnonzero(wanted[e])
+        out[e] = _repulsion_tree(positions[e], k, floor, rows)
     return out
 
 
-def _repulsion_tree(p: np.ndarray, k: int, floor: float) -> np.ndarray:
+def _repulsion_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray | None = None) -> np.ndarray:
     """ρ for one large fleet (N, 3) from a k-d tree, exact including ties (by slot).
 
     The tree gives the nearest q candidates per UAV. A row is settled once some candidate lies
     beyond its k-th distance (so every UAV at or below that distance was seen); the k nearest are
     then those strictly closer plus, among those at exactly the k-th distance, the lowest slots.
-    Unsettled rows (ties reaching past the query) are asked again with q doubled.
+    Unsettled rows (ties reaching past the query) are asked again with q doubled. Only ``rows``
+    (default: all) are computed; the others are 0.
     """
     N = len(p)
-    tree = cKDTree(p)
-    rows = np.arange(N)
     rho = np.zeros_like(p)
+    rows = np.arange(N) if rows is None else rows
+    if len(rows) == 0:
+        return rho
+    tree = cKDTree(p)
     q = min(N, k + 2)
     big = np.iinfo(np.int64).max
     while len(rows):
@@ -198,6 +207,7 @@ def observe(
     human_vel: np.ndarray,
     fleet_size: int,
     params: Params = DEFAULT_PARAMS,
+    rho_wanted: np.ndarray | None = None,
 ) -> Observation:
     """Build every UAV's observation at once.
 
@@ -206,6 +216,8 @@ def observe(
 
     positions, velocities, destinations: (E, N, 3); human_pos, human_vel: (E, H, 2);
     fleet_size: K, the training fleet size (id = slot mod K, κ = K − 1).
+    rho_wanted: (E, N) bool, the UAVs whose ρ is needed (default all); the others' ρ is 0, so
+    their observations must not be fed to a policy.
     """
     spec_ = get_spec(spec)
     E, N, _ = positions.shape
@@ -219,7 +231,7 @@ def observe(
     direction = np.where(length > 0, to_goal / np.where(length > 0, length, 1.0), 0.0)
     gap = np.abs(offset)
     manhattan = (gap[..., 0] + gap[..., 1] + gap[..., 2]) / extent.sum()
-    rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
+    rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor, rho_wanted)
     occupant = occupants_along(world, keys, params.lookahead)
     sigma = neighbour_velocity(world, keys, velocities, params, occupant)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)

@@ -2,11 +2,12 @@
 
 Each client sends 10 Hz telemetry and flies to the far cell of every lease it receives (so the
 fleet really moves through the Helsinki block). Printed: telemetry messages/s ingested (steady
-10 Hz, and flat out), decision time (observe → policy → shield → lease records) and whole tick
-(that, plus the store commit and handing the leases to the sockets) p50/p99, server side from
-its per-tick history; lease
-delivery latency p50/p99 (tick start → client receipt, both on this machine's clock), and lease
-overlaps (the server's own check, plus this benchmark's check of the lease log).
+10 Hz, and flat out); server side, from its per-tick history, p50/p99 of the decision
+(observe → policy → shield → lease records), the tick (that, plus the store commit and making the
+leases current) and the fan-out after it (writing each lease frame to its socket); lease
+delivery latency p50/p99 (tick start → client receipt, both on this machine's clock, so it
+includes all three), and lease overlaps (the server's own check, plus this benchmark's check of
+the lease log).
 """
 
 from __future__ import annotations
@@ -254,6 +255,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
     steady = (h["time"] >= s0) & (h["time"] <= s1)
     tick_ms = h["tick_ms"][steady]
     step_ms = h["step_ms"][steady]
+    fanout_ms = h["fanout_ms"][steady]
     ticks = h["tick"][steady]
 
     def ingest(t0: float, t1: float) -> float:
@@ -274,6 +276,9 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "tick_max": float(np.max(tick_ms)) if len(tick_ms) else float("nan"),
         "step_p50": float(np.percentile(step_ms, 50)) if len(step_ms) else float("nan"),
         "step_p99": float(np.percentile(step_ms, 99)) if len(step_ms) else float("nan"),
+        "fanout_p50": float(np.percentile(fanout_ms, 50)) if len(fanout_ms) else float("nan"),
+        "fanout_p99": float(np.percentile(fanout_ms, 99)) if len(fanout_ms) else float("nan"),
+        "tick_fanout_p99": float(np.percentile(tick_ms + fanout_ms, 99)) if len(tick_ms) else float("nan"),
         "sent_per_s": sent / span,
         "ingest_steady_per_s": ingest(s0, s1),
         "ingest_flood_per_s": ingest(f0 + 0.5, f1),
@@ -309,12 +314,14 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
         console.print(r if r["errors"] else {k: v for k, v in r.items() if k != "errors"})
     table = Table(title=f"pharos bench service ({rows[0]['store']} store, tick {tick_ms:g} ms)")
     for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "decide p50/p99 ms", "tick p50/p99 ms",
-                "lease p50/p99 ms", "leases/s", "overlaps", "outside lease", "skipped"):  # fmt: skip
+                "fan-out p50/p99 ms", "lease p50/p99 ms", "leases/s", "overlaps", "outside lease",
+                "skipped"):  # fmt: skip
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
             str(r["uavs"]), f"{r['sent_per_s']:,.0f}", f"{r['ingest_flood_per_s']:,.0f}",
             f"{r['step_p50']:.1f} / {r['step_p99']:.1f}", f"{r['tick_p50']:.1f} / {r['tick_p99']:.1f}",
+            f"{r['fanout_p50']:.1f} / {r['fanout_p99']:.1f}",
             f"{r['lease_p50']:.1f} / {r['lease_p99']:.1f}",
             f"{r['leases_per_s']:,.0f}", f"{r['conflicts']}+{r['log_overlaps']}", str(r["outside"]),
             str(r["missed"]),

@@ -182,10 +182,9 @@ class Engine:
         self.slot_of: dict[str, int] = {}
         self._free: list[int] = list(range(self.capacity - 1, -1, -1))
         self.lease_texts: list[str | None] = [None] * self.capacity
-        #: the UAV's three newest normal leases, in metres (x0 y0 z0 x1 y1 z1), for the per-report
-        #: check that it kept to them (a report may come from a UAV that has not yet received the
-        #: newest one or two: it holds inside the last it has)
-        self._boxes: list[tuple | None] = [None] * self.capacity
+        #: the per-report check's view of ``box_hist`` (below) as lists, built at a UAV's first
+        #: report after each tick: (tick, boxes), so the tick itself does no per-UAV Python work
+        self._box_cache: list[tuple[int, list] | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         self.humans_changed = False
         # counters read by /metrics and /v1/metrics
@@ -234,11 +233,16 @@ class Engine:
         grow("lease_action", (), HOVER, np.int8)
         grow("state", (), PENDING, np.int8)
         grow("violations", (), 0, np.int64)
+        #: the UAV's three newest normal leases, in metres (x0 y0 z0 x1 y1 z1), newest first, for
+        #: the per-report check that it kept to them (a report may come from a UAV that has not
+        #: yet received the newest one or two: it holds inside the last it has); box_n are valid
+        grow("box_hist", (3, 6), 0.0, np.float64)
+        grow("box_n", (), 0, np.int64)
         if old:
             self.ids.extend([None] * (capacity - old))
             self._id_json.extend([""] * (capacity - old))
             self.lease_texts.extend([None] * (capacity - old))
-            self._boxes.extend([None] * (capacity - old))
+            self._box_cache.extend([None] * (capacity - old))
             self._free = list(range(capacity - 1, old - 1, -1)) + self._free
 
     def register(self, uav_id: str) -> int:
@@ -256,11 +260,11 @@ class Engine:
             ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
             ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
             ("lease_version", 0), ("lease_action", HOVER),
-            ("state", PENDING), ("violations", 0), ("lease_tick", -1),
+            ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("box_n", 0),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.lease_texts[slot] = None
-        self._boxes[slot] = None
+        self._box_cache[slot] = None
         return slot
 
     def deregister(self, uav_id: str) -> None:
@@ -337,8 +341,11 @@ class Engine:
         self.tel_t[slot] = t
         self.tel_rx[slot] = now
         self.telemetry_total += 1
-        boxes = self._boxes[slot]
-        if boxes is not None:
+        cached = self._box_cache[slot]
+        if cached is None or cached[0] != self.tick:  # the first report since the last tick
+            cached = self._box_cache[slot] = (self.tick, self.box_hist[slot, : self.box_n[slot]].tolist())
+        boxes = cached[1]
+        if boxes:
             # a report may predate the newest leases' arrival: inside one of the last three is fine
             x, y, z = position
             inside = False
@@ -495,9 +502,12 @@ class Engine:
             arrived = has_dest & np.all(world.cell_index(dest) == cells, axis=1)
             hpos, hvel = self._human_arrays()
             spec = self.policy.spec
+            fixed = stale | conflict | silent
+            plan = fresh & has_dest & ~arrived & ~conflict & ~silent
             obs = observe(
-                spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None], self.policy.fleet_size
-            )
+                spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None], self.policy.fleet_size,
+                rho_wanted=plan[None],  # only the policy reads ρ
+            )  # fmt: skip
             # moves into cells reserved for another UAV are off the table (for policy and shield)
             targets = keys[:, None] + world.action_offsets
             holder = owner[targets]
@@ -508,8 +518,6 @@ class Engine:
             if spec == "pharos-v1":
                 obs.obs[0, :, 30:37] = mask
 
-            fixed = stale | conflict | silent
-            plan = fresh & has_dest & ~arrived & ~conflict & ~silent
             prefs = np.zeros((n, NUM_ACTIONS), dtype=np.float32)
             prefs[:, HOVER] = 1.0
             chosen = np.flatnonzero(plan)
@@ -560,14 +568,13 @@ class Engine:
         self._version_seq += len(bump)
         tol = 1e-6
         c = world.cell
-        metres = np.concatenate([world.p_min + lo * c - tol, world.p_min + hi * c + tol], axis=1).tolist()
-        boxes = self._boxes
-        for s_, k_, box in zip(ids.tolist(), kind.tolist(), metres, strict=True):
-            if k_ == KIND_NORMAL:
-                old = boxes[s_]
-                boxes[s_] = (box,) if old is None else (box, *old[:2])
-            else:
-                boxes[s_] = None  # contingency / conflict: no per-report check
+        normal = ids[kind == KIND_NORMAL]
+        bh = self.box_hist
+        bh[normal, 1:] = bh[normal, :2]
+        bh[normal, 0, :3] = world.p_min + lo[kind == KIND_NORMAL] * c - tol
+        bh[normal, 0, 3:] = world.p_min + hi[kind == KIND_NORMAL] * c + tol
+        self.box_n[normal] = np.minimum(self.box_n[normal] + 1, 3)
+        self.box_n[ids[kind != KIND_NORMAL]] = 0  # contingency / conflict: no per-report check
         self.lease_far[ids] = far
         self.lease_tick[ids] = tick
         self.lease_issued[ids] = now
@@ -593,22 +600,8 @@ class Engine:
         (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
         slots = ids.tolist()
         texts = [
-            head
-            % (
-                id_json[s],
-                v,
-                kinds[k],
-                acts[a],
-                ex[r[0]],
-                ey[r[1]],
-                ez[r[2]],
-                ex[r[3]],
-                ey[r[4]],
-                ez[r[5]],
-                mx[r[6]],
-                my[r[7]],
-                mz[r[8]],
-            )  # fmt: skip
+            head % (id_json[s], v, kinds[k], acts[a], ex[r[0]], ey[r[1]], ez[r[2]], ex[r[3]], ey[r[4]], ez[r[5]],
+                    mx[r[6]], my[r[7]], mz[r[8]])  # fmt: skip
             for s, v, k, a, r in zip(
                 slots,
                 self.lease_version[ids].tolist(),
@@ -718,17 +711,18 @@ class Engine:
         parts += [a, b[b != a]]  # a 1–2 cell lease: its two corner cells
         whose += [at, at[b != a]]
         allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-        np.add.at(cover, allk, 1)
-        try:
-            twice = np.flatnonzero(cover[allk] > 1)
-            overlaps = len(np.unique(allk[twice]))
-        finally:
-            cover[allk] = 0
+        ordered = np.sort(allk)
+        overlaps = len(np.unique(ordered[1:][ordered[1:] == ordered[:-1]]))  # cells listed twice
         bad = self.world.blocked[allk].any() or self.world.outside[allk].any()
         self.conflicts = overlaps
         self.conflicts_total += overlaps
         if overlaps or bad:
-            who = np.unique(np.concatenate(whose)[twice]) if overlaps else []
+            who: list | np.ndarray = []
+            if overlaps:  # whose leases they are (the rare path: counted per cell)
+                np.add.at(cover, allk, 1)
+                twice = np.flatnonzero(cover[allk] > 1)
+                cover[allk] = 0
+                who = np.unique(np.concatenate(whose)[twice])
             names = [f"{self.ids[ids[j]]} ({KIND_NAMES[kind[j]]})" for j in who[:8]]
             log.error(
                 "tick %d: %d cells covered by two leases%s: %s (a UAV reported in another's cell or lease)",

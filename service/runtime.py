@@ -130,10 +130,12 @@ class Service:
         self.operator_boxes: set[Mailbox] = set()
         self.instance = secrets.token_hex(6)
         self.dirty: set[int] = set()  # slots with telemetry not yet persisted
-        #: (tick, time, tick ms, step ms, UAVs, h.f., entropy, conflicts, telemetry so far), 10 minutes
+        #: (tick, time, tick ms, step ms, UAVs, h.f., entropy, conflicts, telemetry so far, fan-out
+        #: ms), 10 minutes
         self.history: deque[tuple] = deque(maxlen=int(600_000 / settings.tick_ms))
         self.ready = False
         self.last_tick_at = 0.0
+        self.last_fanout_ms = 0.0
         self._tasks: list[asyncio.Task] = []
         self._stopping = False
         self._op_prev: dict[str, tuple] = {}
@@ -242,7 +244,7 @@ class Service:
             if late > period:
                 e.ticks_late += 1
                 log.warning("tick %d started %.1f ms late (the event loop was busy)", e.tick + 1, late * 1e3)
-            result = None
+            result, ready_at = None, None
             try:
                 if e.tick % renew_every == 0 and not await self.store.acquire_leadership(
                     self.instance, self._leader_ttl_ms()
@@ -253,6 +255,7 @@ class Service:
                 result = e.step(publish=False)
                 await self._commit(result)
                 e.publish(result)  # durable now: readers and sockets may see it
+                ready_at = time.perf_counter()
                 self._publish(result)
             except asyncio.CancelledError:
                 raise
@@ -261,9 +264,14 @@ class Service:
                 self.ready = False
             else:
                 self.ready = True
-            took = time.perf_counter() - t0
-            ms = took * 1e3
+            # the tick: decide, persist, make current; the fan-out (writing each UAV's frame) is
+            # timed apart, and the two together are what must fit in the period
+            done = time.perf_counter()
+            took = done - t0
+            ms = ((ready_at or done) - t0) * 1e3
+            fanout_ms = (done - ready_at) * 1e3 if ready_at is not None else 0.0
             e.last_tick_ms = ms
+            self.last_fanout_ms = fanout_ms
             self.last_tick_at = time.time()
             e.tick_ms_history.append(ms)
             at = round(self.last_tick_at, 3)
@@ -278,11 +286,13 @@ class Service:
                 round(e.window.entropy()[0], 4),
                 e.conflicts,
                 e.telemetry_total,
+                round(fanout_ms, 3),
             )
             self.history.append(row)
             if took > period:
                 e.ticks_overrun += 1
-                log.warning("tick %d took %.1f ms, more than its %.0f ms period", e.tick, ms, period * 1e3)
+                log.warning("tick %d took %.1f ms + %.1f ms fan-out, more than its %.0f ms period",
+                            e.tick, ms, fanout_ms, period * 1e3)  # fmt: skip
             # the next tick starts one period after this one started, never sooner, even after a
             # late tick: a lease issued now stays reserved for the lease_ticks periods it is valid
             due = max(due + period, start + period)
@@ -323,6 +333,7 @@ class Service:
             raise
 
     def _publish(self, result) -> None:
+        """The fan-out: each new lease to its UAV's sockets, then the operators' frames."""
         boxes = self.uav_boxes
         if boxes:
             ids = self.engine.ids
@@ -452,6 +463,7 @@ class Service:
             "tick_ms": round(e.last_tick_ms, 3),
             "tick_ms_p50": round(float(np.percentile(hist, 50)), 3),
             "tick_ms_p99": round(float(np.percentile(hist, 99)), 3),
+            "fanout_ms": round(self.last_fanout_ms, 3),
             "ticks_overrun": e.ticks_overrun,
             "ticks_late": e.ticks_late,
             "telemetry_total": e.telemetry_total,

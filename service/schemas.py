@@ -187,6 +187,8 @@ class Metrics(BaseModel):
     tick_ms: float
     tick_ms_p50: float
     tick_ms_p99: float
+    fanout_ms: float
+    """The last tick's fan-out (its leases written to the sockets), after tick_ms."""
     ticks_overrun: int
     ticks_late: int
     telemetry_total: int
@@ -200,7 +202,7 @@ class MetricsHistory(BaseModel):
     time: list[float]
     """Unix time at the end of each tick."""
     tick_ms: list[float]
-    """The whole tick: decide, persist, hand to the sockets."""
+    """The tick: decide, persist, make the leases current (GET and new sockets see them)."""
     step_ms: list[float]
     """Its decision part: observe, policy, shield, lease records."""
     uavs: list[int]
@@ -210,6 +212,8 @@ class MetricsHistory(BaseModel):
     conflicts: list[int]
     telemetry_total: list[int]
     """Telemetry accepted since start, as of each tick (differences give ingest rates)."""
+    fanout_ms: list[float]
+    """After the tick: writing each UAV's new lease to its sockets and the operators' frames."""
 
 
 class MapView(BaseModel):

@@ -462,6 +462,11 @@ def test_neighbour_repulsion(paths, scene, on_grid):
         for i in range(len(plist)):
             atol = 1e-9 + 1e-12 * repulsion_scale(plist, i, scene["params"])
             np.testing.assert_allclose(got[e, i], ref.repulsion(plist, i, k - 1), rtol=1e-9, atol=atol)
+    # only some rows asked for (what the service does): those rows are the same, the rest 0
+    wanted = np.random.default_rng(len(pos[0])).random(pos.shape[:2]) < 0.5
+    part = obs_mod.neighbour_repulsion(pos, k - 1, scene["params"].distance_floor, wanted)
+    np.testing.assert_array_equal(part[wanted], got[wanted])
+    assert not part[~wanted].any()
 
 
 @settings(max_examples=60, **SETTINGS)
