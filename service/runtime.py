@@ -44,10 +44,64 @@ def load_world(path: Path) -> World:
     return load_map(path)
 
 
+class RawFrames:
+    """Text frames written straight to the transport of one uvicorn ``websockets-sansio`` socket.
+
+    The fan-out writes ~10^4 lease frames a second; through the ASGI ``send`` each costs a
+    coroutine, an event wait, a websockets ``Frame`` and its serialisation (~9 µs of Python on top
+    of the ~4 µs system call). A server-to-client text frame is just a 2–10 byte header and the
+    UTF-8 text (RFC 6455 §5.2: FIN, opcode 1, no mask), so it is built here and written whole,
+    between any of the server's own frames (pings, closes). A connection with permessage-deflate
+    still reads it: a frame without RSV1 is an uncompressed message (RFC 7692 §6), and the
+    compressor's context never sees it.
+    """
+
+    __slots__ = ("conn", "open", "proto", "transport")
+
+    def __init__(self, proto) -> None:
+        from websockets.protocol import State
+
+        self.proto = proto
+        self.conn = proto.conn
+        self.transport = proto.transport
+        self.open = State.OPEN
+
+    @classmethod
+    def of(cls, send) -> RawFrames | None:
+        """For the ``send`` of a uvicorn sansio socket, None for anything else."""
+        proto = getattr(send, "__self__", None)
+        needed = ("conn", "transport", "writable", "close_sent", "disconnected")
+        if proto is None or not all(hasattr(proto, a) for a in needed) or proto.transport is None:
+            return None
+        if not hasattr(proto.conn, "state"):
+            return None
+        return cls(proto)
+
+    def write(self, text: str) -> bool:
+        """Write one text frame now; False (nothing written) when the socket is paused by a slow
+        reader, closing or gone."""
+        p = self.proto
+        if p.disconnected or p.close_sent or not p.writable.is_set() or self.conn.state is not self.open:
+            return False
+        data = text.encode()
+        n = len(data)
+        if n < 126:
+            head = bytes((0x81, n))
+        elif n < 65536:
+            head = b"\x81\x7e" + n.to_bytes(2, "big")
+        else:
+            head = b"\x81\x7f" + n.to_bytes(8, "big")
+        try:
+            self.transport.write(head + data)
+        except (OSError, RuntimeError):
+            return False  # the connection is going away: the sender task finds out and ends
+        return True
+
+
 class Mailbox:
     """The newest message for one socket, and a flag that there is one."""
 
-    __slots__ = ("busy", "closing", "event", "latest", "send", "tick", "token_id")
+    __slots__ = ("busy", "closing", "event", "latest", "raw", "send", "tick", "token_id")
 
     def __init__(self, token_id: str = "", send=None) -> None:
         self.event = asyncio.Event()
@@ -57,6 +111,7 @@ class Mailbox:
         self.closing: tuple[int, str] | None = None
         #: the raw ASGI send of a uvicorn ``websockets-sansio`` socket, for ``try_send``
         self.send = send
+        self.raw = RawFrames.of(send) if send is not None else None
         #: its sender task is sending (or has a message waiting): keep to the mailbox, in order
         self.busy = False
 
@@ -66,7 +121,10 @@ class Mailbox:
         uvicorn's sansio ``send`` writes to the transport synchronously unless the transport is
         paused (a slow reader), in which case it suspends at its very first ``await``, before
         doing anything. So: run the coroutine one step; if it finished, the frame is written; if
-        it suspended, close it (nothing was sent) and let the mailbox carry the message."""
+        it suspended, close it (nothing was sent) and let the mailbox carry the message.
+        (With ``RawFrames`` for the socket, the frame is written straight to the transport.)"""
+        if self.raw is not None:
+            return self.raw.write(text)
         coro = self.send({"type": "websocket.send", "text": text})
         try:
             coro.send(None)
