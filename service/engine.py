@@ -600,8 +600,8 @@ class Engine:
         (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
         slots = ids.tolist()
         texts = [
-            head % (id_json[s], v, kinds[k], acts[a], ex[r[0]], ey[r[1]], ez[r[2]], ex[r[3]], ey[r[4]], ez[r[5]],
-                    mx[r[6]], my[r[7]], mz[r[8]])  # fmt: skip
+            head % (id_json[s], v, kinds[k], acts[a], ex[r[0]], ey[r[1]], ez[r[2]],
+                    ex[r[3]], ey[r[4]], ez[r[5]], mx[r[6]], my[r[7]], mz[r[8]])  # fmt: skip
             for s, v, k, a, r in zip(
                 slots,
                 self.lease_version[ids].tolist(),
