@@ -177,6 +177,9 @@ class Engine:
         c = world.cell
         self._edges = [[_num(world.p_min[a] + k * c) for k in range(world.shape[a] + 1)] for a in range(3)]
         self._mids = [[_num(world.p_min[a] + (k + 0.5) * c) for k in range(world.shape[a])] for a in range(3)]
+        self._kind_action = [
+            [f',"kind":"{k}","action":"{a}","min":[' for a in ACTION_NAMES] for k in KIND_NAMES
+        ]
         self.ids: list[str | None] = [None] * self.capacity
         self._id_json: list[str] = [""] * self.capacity
         self.slot_of: dict[str, int] = {}
@@ -591,17 +594,19 @@ class Engine:
                 self._cont_keys.pop(s_, None)
                 self._cont_todo.discard(s_)
 
-        head = (
-            f'{{"type":"lease","uav_id":%s,"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},'
-            f'"valid_until":{valid_until:.3f},"version":%d,"kind":"%s","action":"%s",'
-            '"min":[%s,%s,%s],"max":[%s,%s,%s],"target":[%s,%s,%s]}'
+        # one f-string per lease (BUILD_STRING: about half the time of %-formatting 13 fields);
+        # grid coordinates come from per-axis text tables, kind + action from a small table
+        h0 = '{"type":"lease","uav_id":'
+        h1 = (
+            f',"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},'
+            f'"valid_until":{valid_until:.3f},"version":'
         )
-        id_json, kinds, acts = self._id_json, KIND_NAMES, ACTION_NAMES
+        id_json, ka = self._id_json, self._kind_action
         (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
         slots = ids.tolist()
         texts = [
-            head % (id_json[s], v, kinds[k], acts[a], ex[r[0]], ey[r[1]], ez[r[2]],
-                    ex[r[3]], ey[r[4]], ez[r[5]], mx[r[6]], my[r[7]], mz[r[8]])  # fmt: skip
+            f'{h0}{id_json[s]}{h1}{v}{ka[k][a]}{ex[r[0]]},{ey[r[1]]},{ez[r[2]]}],"max":[{ex[r[3]]},{ey[r[4]]},'
+            f'{ez[r[5]]}],"target":[{mx[r[6]]},{my[r[7]]},{mz[r[8]]}]}}'
             for s, v, k, a, r in zip(
                 slots,
                 self.lease_version[ids].tolist(),
