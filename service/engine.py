@@ -14,6 +14,11 @@ Lease rules (beyond SPEC.md's single step, because real telemetry lags):
   metres into cells that nothing else holds — which everyone else avoids until it reports again.
 * A UAV reported in another UAV's cell or inside another's valid lease broke the rules: it gets
   a hold lease of kind ``conflict``, is counted and logged; the overlap is never hidden.
+* A UAV that reported inside its last lease is planned from that lease's far cell (it gets
+  there by the end of the step). One that has not reported since the lease was issued, or whose
+  report acknowledges an older lease (``lease_version``: the newest it has received, so it may
+  not have started the move yet), gets the same lease again, so its cells stay reserved until it
+  has the lease; without ``lease_version`` a report after the issue counts as having it.
 """
 
 from __future__ import annotations
@@ -236,6 +241,7 @@ class Engine:
         grow("lease_action", (), HOVER, np.int8)
         grow("state", (), PENDING, np.int8)
         grow("violations", (), 0, np.int64)
+        grow("ack", (), -1, np.int64)  # lease version the last report acknowledged; -1: none given
         #: the UAV's three newest normal leases, in metres (x0 y0 z0 x1 y1 z1), newest first, for
         #: the per-report check that it kept to them (a report may come from a UAV that has not
         #: yet received the newest one or two: it holds inside the last it has); box_n are valid
@@ -263,7 +269,7 @@ class Engine:
             ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
             ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
             ("lease_version", 0), ("lease_action", HOVER),
-            ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("box_n", 0),
+            ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("box_n", 0), ("ack", -1),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.lease_texts[slot] = None
@@ -315,8 +321,11 @@ class Engine:
         velocity: list[float],
         t: float | None,
         now: float | None = None,
+        lease_version: int | None = None,
     ) -> None:
-        """Accept one telemetry report (already converted to ENU); raises EngineError."""
+        """Accept one telemetry report (already converted to ENU); raises EngineError.
+
+        ``lease_version``: the newest lease the UAV has received (see the module docstring)."""
         now = time.time() if now is None else now
         try:
             slot = self.slot(uav_id)
@@ -336,6 +345,12 @@ class Engine:
             last = self.tel_t[slot]
             if t < last:
                 raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
+            if lease_version is not None and lease_version > int(self.lease_version[slot]):
+                raise EngineError(
+                    422, "lease_version",
+                    f"lease_version {lease_version} was never issued to {uav_id} (newest: "
+                    f"{int(self.lease_version[slot])})",
+                )  # fmt: skip
         except EngineError:
             self.telemetry_rejected += 1
             raise
@@ -343,6 +358,7 @@ class Engine:
         self.vel[slot] = velocity
         self.tel_t[slot] = t
         self.tel_rx[slot] = now
+        self.ack[slot] = -1 if lease_version is None else lease_version
         self.telemetry_total += 1
         cached = self._box_cache[slot]
         if cached is None or cached[0] != self.tick:  # the first report since the last tick
@@ -438,12 +454,14 @@ class Engine:
             & (self.lease_tick[ids] == tick - 1)
             & np.all((cells >= self.lease_lo[ids]) & (cells < self.lease_hi[ids]), axis=1)
         )
-        # a UAV that has not reported since its lease was issued may be anywhere in that lease:
-        # it is issued again unchanged (it carries on to the far cell and holds there)
+        # a UAV that has not reported since its lease was issued, or says it has not received it
+        # yet, may be anywhere in that lease: it is issued again unchanged (it carries on to the
+        # far cell and holds there)
+        ack = self.ack[ids]
         silent = (
             (self.lease_kind[ids] == KIND_NORMAL)
             & (self.lease_tick[ids] == tick - 1)
-            & (self.tel_rx[ids] <= self.lease_issued[ids])
+            & ((self.tel_rx[ids] <= self.lease_issued[ids]) | ((ack >= 0) & (ack < self.lease_version[ids])))
         )
         compliant |= silent
         cells[compliant] = self.lease_far[ids[compliant]]

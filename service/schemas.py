@@ -35,12 +35,19 @@ class Geodetic2(_In):
 
 class Telemetry(_In):
     """One position report: ENU ``position`` (metres) or ``geodetic``, exactly one of the two;
-    ``velocity`` ENU m/s; ``t`` the UAV's own unix time of the fix (server time if omitted)."""
+    ``velocity`` ENU m/s; ``t`` the UAV's own unix time of the fix (server time if omitted);
+    ``lease_version`` the version of the newest lease the UAV has received (recommended)."""
 
     position: Vec3 | None = None
     geodetic: Geodetic | None = None
     velocity: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     t: Finite | None = None
+    lease_version: Annotated[int, Field(strict=True, ge=0)] | None = None
+    """The newest lease this UAV has received and is flying (0: none yet; versions start at 1).
+    Until a report acknowledges the
+    current lease, the server issues that lease again unchanged (its cells stay reserved) instead
+    of planning the next move from its far cell; without it, any report after a lease was issued
+    counts as having received it."""
 
     @model_validator(mode="after")
     def _one_position(self) -> Telemetry:

@@ -303,3 +303,53 @@ def test_fine_cells_map_the_same_way_at_ingest_and_in_the_tick():
     e.ingest("b", [0.95, 0.55, 0.55], [0, 0, 0], 0.0, now=0.0)
     res = e.step(0.0)
     assert res.overlaps == 0 and e.lease_dict(e.slot_of["b"])["max"][0] <= 1.0 + 1e-9
+
+
+def test_late_lease_delivery_with_acknowledgements_keeps_every_uav_inside_its_reserved_cells():
+    """Leases reach their UAVs 0–3 ticks late; each UAV flies the newest lease it has and says
+    which (``lease_version``). Simulated truth: during every step a UAV occupies its cell and the
+    far cell of the lease it follows. Those cells always lie in a lease of its own valid for the
+    whole step (so nobody else may be granted them), and no two UAVs ever occupy one cell."""
+    rng = np.random.default_rng(5)
+    e = engine(tick_ms=100, lease_ticks=2, stale_ticks=3)
+    n = 40
+    cells = free_cells(rng, n)
+    pos = {f"u{i}": centre(cells[i]) for i in range(n)}
+    for i, u in enumerate(pos):
+        e.register(u)
+        e.set_destination(u, centre(WORLD.sample_cells(rng, 1)[0]))
+    inbox: dict[str, list[tuple[int, dict]]] = {u: [] for u in pos}  # (due tick, lease)
+    have: dict[str, dict] = {}  # the newest lease each UAV has received
+    valid: dict[str, list[dict]] = {u: [] for u in pos}  # every lease issued to it
+    now, late = 100.0, 0
+    for t in range(80):
+        occupied: dict[tuple, str] = {}
+        for u in pos:
+            for due, d in [x for x in inbox[u] if x[0] <= t]:
+                inbox[u].remove((due, d))
+                if u not in have or d["version"] >= have[u]["version"]:
+                    have[u] = d
+            near = tuple(WORLD.cell_index(np.array(pos[u])).tolist())
+            far = tuple(WORLD.cell_index(np.array(have[u]["target"])).tolist()) if u in have else near
+            for c in {near, far}:
+                assert occupied.setdefault(c, u) == u, (t, u, occupied[c], c)  # one UAV per cell
+                inside = [
+                    d for d in valid[u]
+                    if d["valid_from"] <= now + 1e-9 and d["valid_until"] >= now + 0.1 - 1e-9
+                    and np.all(WORLD.cell_centre(np.array(c)) > d["min"])
+                    and np.all(WORLD.cell_centre(np.array(c)) < d["max"])
+                ]  # fmt: skip
+                assert inside or t == 0, (t, u, c, "occupied outside its reserved cells")
+            e.ingest(u, pos[u], [0, 0, 0], now, now=now,
+                     lease_version=have[u]["version"] if u in have else 0)  # fmt: skip
+            pos[u] = centre(far)  # there by the end of the step
+        res = e.step(now)
+        for text in res.texts:
+            d = json.loads(text)
+            delay = int(rng.choice([0, 0, 1, 2, 3]))
+            late += delay > 0
+            inbox[d["uav_id"]].append((t + 1 + delay, d))
+            valid[d["uav_id"]].append(d)
+        now += 0.1
+    assert late > 500 and e.conflicts_total == 0 and e.violations_total == 0
+    assert sum(e.lease_version[e.slot_of[u]] > 0 for u in pos) == n

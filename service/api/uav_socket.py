@@ -87,7 +87,7 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
                     if body.position is not None
                     else svc.to_enu(None, body.geodetic, "geodetic")
                 )
-                engine.ingest(uav_id, position, body.velocity, body.t)
+                engine.ingest(uav_id, position, body.velocity, body.t, lease_version=body.lease_version)
                 svc.dirty.add(slot)  # (a fresh set after each commit: never cache it)
             except ValidationError as e:
                 errors = [(".".join(map(str, x["loc"])), x["msg"]) for x in e.errors()]

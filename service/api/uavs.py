@@ -95,7 +95,7 @@ async def telemetry(uav_id: UavId, body: Telemetry, svc: Svc, who: Who):
 def _ingest(svc: Service, uav_id: str, body: Telemetry) -> None:
     try:
         position = svc.to_enu(body.position, body.geodetic, "geodetic")
-        svc.engine.ingest(uav_id, position, body.velocity, body.t)
+        svc.engine.ingest(uav_id, position, body.velocity, body.t, lease_version=body.lease_version)
     except EngineError as e:
         raise engine_error(e) from None
     svc.dirty.add(svc.engine.slot_of[uav_id])
