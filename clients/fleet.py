@@ -224,8 +224,8 @@ class SimUav:
     """One simulated UAV: its leases, its flight, its reports.
 
     Leases and reports share one task, and every lease already received is flown before the next
-    report goes out: a report sent after a lease was issued tells the server the UAV is on its way
-    to that lease's target, so it must not go out while the lease waits unread.
+    report goes out; each report names the lease it flies (``lease_version``), so a lease that
+    arrives late only holds the UAV a tick longer, it never sends the server's plan ahead of it.
     """
 
     def __init__(self, fleet: Fleet, uav_id: str, token: str, start: Vec3, destination: Vec3):
@@ -296,7 +296,9 @@ class SimUav:
             self.flight = Flight.hold(here, now)
         position, velocity = self.flight.at(now)
         self.check(position, now)
-        await socket.send_telemetry(position, velocity=velocity, t=now)
+        # the lease it flies: the server plans its next move only once it knows the UAV has it
+        version = lease.version if lease is not None else 0
+        await socket.send_telemetry(position, velocity=velocity, t=now, lease_version=version)
         f.report.reports += 1
 
     def check(self, p: Vec3, now: float) -> None:

@@ -102,6 +102,9 @@ class Vehicle:
     """The newest lease."""
     fence_confirmed_version: int | None = None
     """Version of the lease whose fence the vehicle accepted last (fence mode)."""
+    flying_version: int = 0
+    """Version of the lease whose target went to the vehicle last (0: none yet): what its
+    telemetry acknowledges, so the server plans its next move only once the vehicle flies this."""
     off_map: bool = False
     registered_at: float = -math.inf
     telemetry_sent: int = 0
@@ -317,7 +320,9 @@ class Bridge:
             v.fresh.clear()
             if v.stale or v.fix_time <= v.registered_at:
                 continue
-            await socket.send_telemetry(v.position, velocity=v.velocity, t=v.fix_time)
+            await socket.send_telemetry(
+                v.position, velocity=v.velocity, t=v.fix_time, lease_version=v.flying_version
+            )
             v.telemetry_sent += 1
 
     # --- leases down ----------------------------------------------------------------------------
@@ -385,6 +390,7 @@ class Bridge:
                 self._conn.mav.send(last)
 
     def _send_target(self, v: Vehicle, lease: Lease) -> None:
+        v.flying_version = max(v.flying_version, lease.version)
         lat, lon, h = self.frame.to_geodetic(lease.target).tolist()
         self._conn.mav.set_position_target_global_int_send(
             int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF, v.sysid, v.compid,

@@ -124,12 +124,19 @@ def _place(where: Place, what: str) -> dict[str, Any]:
     return {"position": _numbers(where, 3, f"{what} (ENU metres, or a GeoPoint)")}
 
 
-def _telemetry(position: Place, velocity: Sequence[float], t: float | None) -> dict[str, Any]:
-    return {
+def _telemetry(
+    position: Place, velocity: Sequence[float], t: float | None, lease_version: int | None = None
+) -> dict[str, Any]:
+    body = {
         **_place(position, "position"),
         "velocity": _numbers(velocity, 3, "velocity"),
         "t": time.time() if t is None else _numbers([t], 1, "t")[0],
     }
+    if lease_version is not None:
+        if isinstance(lease_version, bool) or not isinstance(lease_version, int) or lease_version < 0:
+            raise ValueError(f"lease_version must be a lease's version (an int >= 0), not {lease_version!r}")
+        body["lease_version"] = lease_version
+    return body
 
 
 def _pedestrian(p: Pedestrian | Mapping[str, Any]) -> dict[str, Any]:
@@ -167,8 +174,12 @@ class _Calls:
         return _Call("GET", _uav(uav_id), _model(Uav))
 
     @staticmethod
-    def send_telemetry(uav_id: str, position: Place, velocity: Sequence[float], t: float | None) -> _Call:
-        return _Call("POST", _uav(uav_id) + "/telemetry", None, _telemetry(position, velocity, t))
+    def send_telemetry(
+        uav_id: str, position: Place, velocity: Sequence[float], t: float | None, lease_version: int | None
+    ) -> _Call:
+        return _Call(
+            "POST", _uav(uav_id) + "/telemetry", None, _telemetry(position, velocity, t, lease_version)
+        )
 
     @staticmethod
     def set_destination(uav_id: str, destination: Place) -> _Call:
@@ -399,10 +410,13 @@ class PharosClient(_Base):
         *,
         velocity: Sequence[float] = (0.0, 0.0, 0.0),
         t: float | None = None,
+        lease_version: int | None = None,
     ) -> None:
         """Report a position (ENU metres, or a ``GeoPoint``) and ENU velocity (m/s). ``t`` is the
-        fix's unix time, the local clock's now if not given (which makes a resend safe)."""
-        self._send(_Calls.send_telemetry(uav_id, position, velocity, t))
+        fix's unix time, the local clock's now if not given (which makes a resend safe).
+        ``lease_version``: the newest lease the UAV has received (0: none yet); recommended, so
+        the server plans its next move only once it has the current lease."""
+        self._send(_Calls.send_telemetry(uav_id, position, velocity, t, lease_version))
 
     def set_destination(self, uav_id: str, destination: Place) -> Uav:
         """Send the UAV to a destination (it snaps to the centre of the cell that holds it)."""
@@ -594,8 +608,9 @@ class AsyncPharosClient(_Base):
         *,
         velocity: Sequence[float] = (0.0, 0.0, 0.0),
         t: float | None = None,
+        lease_version: int | None = None,
     ) -> None:
-        await self._send(_Calls.send_telemetry(uav_id, position, velocity, t))
+        await self._send(_Calls.send_telemetry(uav_id, position, velocity, t, lease_version))
 
     async def set_destination(self, uav_id: str, destination: Place) -> Uav:
         return await self._send(_Calls.set_destination(uav_id, destination))
@@ -802,12 +817,18 @@ class UavSocket:
                 await self._wake.wait()
 
     async def send_telemetry(
-        self, position: Place, *, velocity: Sequence[float] = (0.0, 0.0, 0.0), t: float | None = None
+        self,
+        position: Place,
+        *,
+        velocity: Sequence[float] = (0.0, 0.0, 0.0),
+        t: float | None = None,
+        lease_version: int | None = None,
     ) -> None:
-        """Report a position and velocity (``t`` stamped now if not given). While the connection is
-        down this waits for the reconnect and sends then; the server's verdict on a bad report
-        comes back through ``next_lease``."""
-        text = json.dumps(_telemetry(position, velocity, t))
+        """Report a position and velocity (``t`` stamped now if not given) and the newest lease
+        received (``lease_version``, recommended). While the connection is down this waits for
+        the reconnect and sends then; the server's verdict on a bad report comes back through
+        ``next_lease``."""
+        text = json.dumps(_telemetry(position, velocity, t, lease_version))
         while True:
             ws = await self._until_open()
             try:
