@@ -98,7 +98,8 @@ function showStats(m) {
   set("stat-uavs", String(m.uavs));
   set(
     "stat-tick-ms",
-    `${m.tick_ms.toFixed(1)} ms (p50 ${m.tick_ms_p50.toFixed(1)}, p99 ${m.tick_ms_p99.toFixed(1)})`,
+    `${m.tick_ms.toFixed(1)} ms (p50 ${m.tick_ms_p50.toFixed(1)}, p99 ${m.tick_ms_p99.toFixed(1)})` +
+      ` + ${(m.fanout_ms ?? 0).toFixed(1)} ms fan-out`,
     m.tick_ms,
   );
   set("stat-hf", `${m.human_fear.toFixed(4)} (window mean ${m.human_fear_avg.toFixed(4)})`, m.human_fear);
