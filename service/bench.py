@@ -12,7 +12,6 @@ the lease log).
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 import secrets
@@ -27,107 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-# --- the load generator (runs in its own process) ---------------------------------------------
-
-
-async def _client_main(spec: dict) -> dict:
-    import websockets
-
-    url, uavs = spec["url"], spec["uavs"]
-    rate, seconds, flood = spec["rate"], spec["seconds"], spec["flood_seconds"]
-    latencies: list[float] = []
-    outside = 0
-    missed = 0
-    received = 0
-    sent = 0
-    errors: list[str] = []
-    phase = {"flood": False, "stop": False}
-
-    async def one(uav_id: str, token: str, start: list[float]) -> None:
-        nonlocal outside, received, sent, missed
-        pos = list(start)
-        prev: list[dict] = []
-        async with websockets.connect(
-            f"{url}/v1/uavs/{uav_id}/ws",
-            additional_headers={"Authorization": f"Bearer {token}"},
-            max_queue=None,
-            compression=None,
-        ) as ws:
-
-            async def reader() -> None:
-                nonlocal outside, received, missed
-                async for text in ws:
-                    now = time.time()
-                    d = json.loads(text)
-                    if d.get("type") != "lease":
-                        if len(errors) < 5:
-                            errors.append(text[:200])
-                        continue
-                    received += 1
-                    latencies.append(now - d["issued_at"])
-                    # where it is must lie in this lease or in the one before (valid a while longer);
-                    # after a skipped lease (a slow socket gets only the newest) it may lie in the
-                    # skipped one, which the server still reserves: counted apart, as missed
-                    if prev and d["tick"] > prev[0]["tick"] + 1:
-                        missed += d["tick"] - prev[0]["tick"] - 1
-                    elif not (_within(pos, d) or (prev and _within(pos, prev[0]))):
-                        outside += 1
-                    prev[:] = [d]
-                    pos[:] = d["target"]  # reach the far cell by the end of the step
-
-            task = asyncio.create_task(reader())
-            await asyncio.sleep(np.random.default_rng(hash(uav_id) % 2**32).random() / rate)
-            period = 1.0 / rate
-            due = time.monotonic()
-            while not phase["stop"]:
-                msg = f'{{"position":[{pos[0]},{pos[1]},{pos[2]}]}}'
-                await ws.send(msg)
-                sent += 1
-                if phase["flood"]:
-                    if sent % 20 == 0:
-                        await asyncio.sleep(0)
-                    continue
-                due += period
-                await asyncio.sleep(max(0.0, due - time.monotonic()))
-            task.cancel()
-
-    tasks = [asyncio.create_task(one(u["id"], u["token"], u["start"])) for u in uavs]
-    await asyncio.sleep(spec["warmup"])
-    latencies.clear()
-    t0, sent0, recv0 = time.time(), sent, received
-    await asyncio.sleep(seconds)
-    t1, sent1, recv1 = time.time(), sent, received
-    steady = {"latencies": list(latencies), "sent": sent1 - sent0, "received": recv1 - recv0, "t": [t0, t1]}
-    phase["flood"] = True
-    f0, fs0 = time.time(), sent
-    await asyncio.sleep(flood)
-    f1, fs1 = time.time(), sent
-    phase["stop"] = True
-    await asyncio.gather(*tasks, return_exceptions=True)
-    return {
-        "steady": steady,
-        "flood": {"sent": fs1 - fs0, "t": [f0, f1]},
-        "outside": outside,
-        "missed": missed,
-        "errors": errors,
-    }
-
-
-def _within(p: list[float], lease: dict) -> bool:
-    lo, hi = lease["min"], lease["max"]
-    return all(lo[i] - 1e-6 <= p[i] <= hi[i] + 1e-6 for i in range(3))
-
-
-def client_entry(spec_path: str, out_path: str) -> None:
-    spec = json.loads(Path(spec_path).read_text())
-    try:
-        import uvloop
-
-        uvloop.install()
-    except ImportError:
-        pass
-    result = asyncio.run(_client_main(spec))
-    Path(out_path).write_text(json.dumps(result))
+# The load generator runs in its own process: ``service.bench_client`` (a lean RFC 6455 client;
+# the websockets library's per-message cost made 1,000 UAVs in one process the bottleneck).
 
 
 # --- the driver ------------------------------------------------------------------------------
@@ -226,7 +126,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
             sp, op = tmp / f"spec{p}.json", tmp / f"out{p}.json"
             sp.write_text(json.dumps(spec))
             outs.append(op)
-            code = f"from service.bench import client_entry; client_entry({str(sp)!r}, {str(op)!r})"
+            code = f"from service.bench_client import client_entry; client_entry({str(sp)!r}, {str(op)!r})"
             clients.append(subprocess.Popen([sys.executable, "-c", code], cwd=ROOT))
         for c in clients:
             c.wait(warmup + seconds + flood_seconds + 120)

@@ -315,7 +315,7 @@ def test_late_lease_delivery_with_acknowledgements_keeps_every_uav_inside_its_re
     n = 40
     cells = free_cells(rng, n)
     pos = {f"u{i}": centre(cells[i]) for i in range(n)}
-    for i, u in enumerate(pos):
+    for u in pos:
         e.register(u)
         e.set_destination(u, centre(WORLD.sample_cells(rng, 1)[0]))
     inbox: dict[str, list[tuple[int, dict]]] = {u: [] for u in pos}  # (due tick, lease)

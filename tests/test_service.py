@@ -155,10 +155,10 @@ def test_bad_inputs_get_4xx_naming_the_problem_and_change_nothing(server):
         (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "t": time.time() + 3600}, 422, "t"),
         (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "t": 1.0}, 409, "t"),
         (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "wind": 3}, 422, "wind"),
-        (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "lease_version": 10**6}, 422, "lease_version"),
-        (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "lease_version": -1}, 422, "lease_version"),
-        (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "lease_version": "1"}, 422, "lease_version"),
-        (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "lease_version": True}, 422, "lease_version"),
+        *[
+            (a, "/v1/uavs/good/telemetry", {"position": [0, 0, 30], "lease_version": v}, 422, "lease_version")
+            for v in (10**6, -1, "1", True)  # never issued, negative, a string, a bool
+        ],
         (a, "/v1/uavs/good/telemetry", "[1, 2, 3]", 422, "body"),
         (a, "/v1/uavs/good/telemetry", "{not json", 422, "body"),
         (a, "/v1/uavs/ghost/telemetry", {"position": [0, 0, 30]}, 403, None),  # not its UAV
