@@ -192,7 +192,7 @@ class Engine:
         self.lease_texts: list[str | None] = [None] * self.capacity
         #: the per-report check's view of ``box_hist`` (below) as lists, built at a UAV's first
         #: report after each tick: (tick, boxes), so the tick itself does no per-UAV Python work
-        self._box_cache: list[tuple[int, list] | None] = [None] * self.capacity
+        self._box_cache: list[tuple[int, list, int] | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         self.humans_changed = False
         # counters read by /metrics and /v1/metrics
@@ -247,6 +247,7 @@ class Engine:
         #: yet received the newest one or two: it holds inside the last it has); box_n are valid
         grow("box_hist", (3, 6), 0.0, np.float64)
         grow("box_n", (), 0, np.int64)
+        grow("box_version", (3,), 0, np.int64)  # the version of each of those leases
         if old:
             self.ids.extend([None] * (capacity - old))
             self._id_json.extend([""] * (capacity - old))
@@ -362,9 +363,13 @@ class Engine:
         self.telemetry_total += 1
         cached = self._box_cache[slot]
         if cached is None or cached[0] != self.tick:  # the first report since the last tick
-            cached = self._box_cache[slot] = (self.tick, self.box_hist[slot, : self.box_n[slot]].tolist())
+            k = self.box_n[slot]
+            oldest = int(self.box_version[slot, k - 1]) if k else 0
+            cached = self._box_cache[slot] = (self.tick, self.box_hist[slot, :k].tolist(), oldest)
         boxes = cached[1]
-        if boxes:
+        # a report that says it flies a lease older than these was delayed on its way: the tick
+        # holds such a UAV in its current lease, but where it was then cannot be checked here
+        if boxes and not (lease_version is not None and 0 < lease_version < cached[2]):
             # a report may predate the newest leases' arrival: inside one of the last three is fine
             x, y, z = position
             inside = False
@@ -592,9 +597,11 @@ class Engine:
         normal = ids[kind == KIND_NORMAL]
         bh = self.box_hist
         bh[normal, 1:] = bh[normal, :2]
+        self.box_version[normal, 1:] = self.box_version[normal, :2]
         bh[normal, 0, :3] = world.p_min + lo[kind == KIND_NORMAL] * c - tol
         bh[normal, 0, 3:] = world.p_min + hi[kind == KIND_NORMAL] * c + tol
         self.box_n[normal] = np.minimum(self.box_n[normal] + 1, 3)
+        self.box_version[normal, 0] = self.lease_version[normal]
         self.box_n[ids[kind != KIND_NORMAL]] = 0  # contingency / conflict: no per-report check
         self.lease_far[ids] = far
         self.lease_tick[ids] = tick

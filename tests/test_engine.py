@@ -353,3 +353,27 @@ def test_late_lease_delivery_with_acknowledgements_keeps_every_uav_inside_its_re
         now += 0.1
     assert late > 500 and e.conflicts_total == 0 and e.violations_total == 0
     assert sum(e.lease_version[e.slot_of[u]] > 0 for u in pos) == n
+
+
+def test_violations_count_reports_outside_the_newest_leases_unless_they_name_an_older_one():
+    e = engine(tick_ms=100)
+    c = np.array([70, 60, 32])
+    e.register("a")
+    e.set_destination("a", centre(c + [8, 0, 0]))
+    now, start = 0.0, centre(c)
+    e.ingest("a", start, [0, 0, 0], now, now=now, lease_version=0)
+    first = None
+    for _ in range(6):  # fly four leases, acknowledging each
+        e.step(now)
+        d = e.lease_dict(e.slot_of["a"])
+        first = first or d
+        now += 0.1
+        e.ingest("a", d["target"], [0, 0, 0], now, now=now, lease_version=d["version"])
+    assert e.violations_total == 0 and d["version"] > first["version"] + 2
+    # a report held up on its way: it names the first lease and lies in it, far behind
+    e.ingest("a", start, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=first["version"])
+    assert e.violations_total == 0
+    # the same position claiming the current lease (or no lease at all) is outside it
+    e.ingest("a", start, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=d["version"])
+    e.ingest("a", start, [0, 0, 0], now + 0.03, now=now + 0.03)
+    assert e.violations_total == 2

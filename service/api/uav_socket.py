@@ -27,6 +27,8 @@ from ..schemas import Telemetry
 from .deps import authenticate, require_uav
 
 PATH = re.compile(r"/v1/uavs/([A-Za-z0-9._:-]{1,64})/ws")
+#: messages per socket per tick handled without yielding (a UAV at 10 Hz sends one)
+BURST = 20
 
 
 class UavSockets:
@@ -71,9 +73,18 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
     sender = asyncio.create_task(_send_leases(send, box))
     engine, ids = svc.engine, svc.engine.ids
     validate = Telemetry.model_validate_json
+    tick, count = -1, 0
     try:
         while True:
             message = await receive()
+            # a socket with a backlog (far above 10 Hz) takes turns with the others and with the
+            # tick: queued messages come back from receive() without a task switch, so a flood
+            # on 1,000 sockets would otherwise run for a long time before the tick's turn
+            if engine.tick != tick:
+                tick, count = engine.tick, 0
+            count += 1
+            if count > BURST:
+                await asyncio.sleep(0)
             if message["type"] != "websocket.receive":
                 break  # websocket.disconnect
             text = message.get("text")
