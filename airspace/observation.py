@@ -121,7 +121,7 @@ def _repulsion_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray | None
     if len(rows) == 0:
         return rho
     tree = cKDTree(p)
-    q = min(N, k + 2)
+    q = min(N, k + 3)  # self + k + 2: on a lattice, ties at the k-th distance rarely reach past it
     big = np.iinfo(np.int64).max
     while len(rows):
         _, idx = tree.query(p[rows], k=q)
