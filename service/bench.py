@@ -107,8 +107,13 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         admin = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
         uavs = []
         for i in range(n):
-            r = admin.post(
-                "/v1/uavs", json={"id": f"bench-{i}", "destination": {"position": dests[i].tolist()}}
+            r = admin.post(  # registered where it starts: its cell is held before it connects
+                "/v1/uavs",
+                json={
+                    "id": f"bench-{i}",
+                    "position": {"position": starts[i].tolist()},
+                    "destination": {"position": dests[i].tolist()},
+                },
             )
             r.raise_for_status()
             uavs.append({"id": f"bench-{i}", "token": r.json()["token"], "start": starts[i].tolist()})

@@ -10,8 +10,10 @@ Lease rules (beyond SPEC.md's single step, because real telemetry lags):
   stay reserved for its holder: no other UAV's new lease may target them. So every two leases
   that are valid at the same moment are disjoint, provided each UAV stays inside its own lease.
 * A UAV without telemetry for ``stale_ticks`` ticks is *stale*: its lease becomes a contingency
-  volume — its last lease, grown by one cell per tick on each face up to ``contingency_margin``
-  metres into cells that nothing else holds — which everyone else avoids until it reports again.
+  volume — its last lease, grown once on each face by up to ``contingency_margin`` metres into
+  cells that nothing else holds — which everyone else avoids until it reports again.
+  (One registered at a position that has not reported yet holds just its cell: it is known to be
+  where it was put.)
 * A UAV reported in another UAV's cell or inside another's valid lease broke the rules: it gets
   a hold lease of kind ``conflict``, is counted and logged; the overlap is never hidden.
 * A UAV that reported inside its last lease is planned from that lease's far cell (it gets
@@ -242,6 +244,7 @@ class Engine:
         grow("state", (), PENDING, np.int8)
         grow("violations", (), 0, np.int64)
         grow("ack", (), -1, np.int64)  # lease version the last report acknowledged; -1: none given
+        grow("flown", (), False, bool)  # has sent telemetry (not only a position at registration)
         #: the UAV's three newest normal leases, in metres (x0 y0 z0 x1 y1 z1), newest first, for
         #: the per-report check that it kept to them (a report may come from a UAV that has not
         #: yet received the newest one or two: it holds inside the last it has); box_n are valid
@@ -271,6 +274,7 @@ class Engine:
             ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
             ("lease_version", 0), ("lease_action", HOVER),
             ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("box_n", 0), ("ack", -1),
+            ("flown", False),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.lease_texts[slot] = None
@@ -323,10 +327,13 @@ class Engine:
         t: float | None,
         now: float | None = None,
         lease_version: int | None = None,
+        registration: bool = False,
     ) -> None:
         """Accept one telemetry report (already converted to ENU); raises EngineError.
 
-        ``lease_version``: the newest lease the UAV has received (see the module docstring)."""
+        ``lease_version``: the newest lease the UAV has received (see the module docstring).
+        ``registration``: the position given when it was registered (its launch pad), not a
+        report of its own: until it reports, a stale UAV's contingency volume does not grow."""
         now = time.time() if now is None else now
         try:
             slot = self.slot(uav_id)
@@ -360,6 +367,7 @@ class Engine:
         self.tel_t[slot] = t
         self.tel_rx[slot] = now
         self.ack[slot] = -1 if lease_version is None else lease_version
+        self.flown[slot] |= not registration
         self.telemetry_total += 1
         cached = self._box_cache[slot]
         if cached is None or cached[0] != self.tick:  # the first report since the last tick
@@ -689,6 +697,9 @@ class Engine:
             ck = self._cont_keys[slot] = self._cuboid_keys(self.cont_lo[slot], self.cont_hi[slot])
         owner[ck] = i
         if slot not in self._cont_todo or budget[0] <= 0:
+            return ck
+        if not self.flown[slot]:  # placed at registration, never reported: it is where it was put
+            self._cont_todo.discard(slot)
             return ck
         budget[0] -= 1
         self._cont_todo.discard(slot)

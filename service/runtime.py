@@ -270,6 +270,7 @@ class Service:
                 slot = e.slot_of[uav_id]
                 e.pos[slot], e.vel[slot] = tel["position"], tel["velocity"]
                 e.tel_t[slot], e.tel_rx[slot] = tel["t"], tel["received_at"]
+                e.flown[slot] = True  # (whether it came from a registration is not stored)
         for uav_id, text in state.leases.items():
             if uav_id in e.slot_of:
                 e.restore_lease(e.slot_of[uav_id], text if isinstance(text, str) else json.dumps(text))

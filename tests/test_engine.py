@@ -377,3 +377,20 @@ def test_violations_count_reports_outside_the_newest_leases_unless_they_name_an_
     e.ingest("a", start, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=d["version"])
     e.ingest("a", start, [0, 0, 0], now + 0.03, now=now + 0.03)
     assert e.violations_total == 2
+
+
+def test_a_uav_placed_at_registration_that_has_not_reported_holds_just_its_cell():
+    """Registered at its pad, its client not connected yet: stale, but where it is is known, so
+    its contingency volume does not grow into cells others may register in meanwhile."""
+    e = engine(tick_ms=100, stale_ticks=3, contingency_margin=2)
+    pad, flier = np.array([70, 60, 32]), np.array([60, 60, 32])
+    e.register("pad")
+    e.ingest("pad", centre(pad), [0, 0, 0], None, now=0.0, registration=True)
+    e.register("flier")
+    e.ingest("flier", centre(flier), [0, 0, 0], 0.0, now=0.0)
+    for t in range(6):
+        e.step(t * 0.1)
+    for u, grows in (("pad", False), ("flier", True)):
+        d = e.lease_dict(e.slot_of[u])
+        size = np.prod(np.array(d["max"]) - np.array(d["min"]))
+        assert d["kind"] == "contingency" and (size > 1.5) == grows, (u, d)

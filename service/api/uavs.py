@@ -42,7 +42,7 @@ async def register(body: UavCreate, svc: Svc, who: Who):
     if dest is not None:
         e.set_destination(body.id, dest)
     if here is not None:
-        e.ingest(body.id, here, [0.0, 0.0, 0.0], None)
+        e.ingest(body.id, here, [0.0, 0.0, 0.0], None, registration=True)
         svc.dirty.add(slot)
     token, rec = svc.tokens.create("uav", body.id, name=f"uav {body.id}")
     try:
