@@ -12,8 +12,8 @@ Lease rules (beyond SPEC.md's single step, because real telemetry lags):
 * A UAV without telemetry for ``stale_ticks`` ticks is *stale*: its lease becomes a contingency
   volume — its last lease, grown once on each face by up to ``contingency_margin`` metres into
   cells that nothing else holds — which everyone else avoids until it reports again.
-  (One registered at a position that has not reported yet holds just its cell: it is known to be
-  where it was put.)
+  (One registered at a position that has not reported yet holds just its cell, and is not
+  planned to move until it reports: it is known to be where it was put.)
 * A UAV reported in another UAV's cell or inside another's valid lease broke the rules: it gets
   a hold lease of kind ``conflict``, is counted and logged; the overlap is never hidden.
 * A UAV that reported inside its last lease is planned from that lease's far cell (it gets
@@ -537,7 +537,8 @@ class Engine:
             hpos, hvel = self._human_arrays()
             spec = self.policy.spec
             fixed = stale | conflict | silent
-            plan = fresh & has_dest & ~arrived & ~conflict & ~silent
+            # (one placed at registration holds until it reports: nobody flies its lease before)
+            plan = fresh & has_dest & ~arrived & ~conflict & ~silent & self.flown[ids]
             obs = observe(
                 spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None], self.policy.fleet_size,
                 rho_wanted=plan[None],  # only the policy reads ρ

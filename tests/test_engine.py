@@ -388,8 +388,12 @@ def test_a_uav_placed_at_registration_that_has_not_reported_holds_just_its_cell(
     e.ingest("pad", centre(pad), [0, 0, 0], None, now=0.0, registration=True)
     e.register("flier")
     e.ingest("flier", centre(flier), [0, 0, 0], 0.0, now=0.0)
+    e.set_destination("pad", centre(pad + [5, 0, 0]))
     for t in range(6):
         e.step(t * 0.1)
+        if t < 3:  # fresh, but it has not reported: it holds (nobody would fly a move yet)
+            d = e.lease_dict(e.slot_of["pad"])
+            assert d["action"] == "hover" and np.allclose(d["min"], WORLD.p_min + pad * WORLD.cell), d
     for u, grows in (("pad", False), ("flier", True)):
         d = e.lease_dict(e.slot_of[u])
         size = np.prod(np.array(d["max"]) - np.array(d["min"]))
