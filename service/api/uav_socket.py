@@ -83,7 +83,7 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
             if engine.tick != tick:
                 tick, count = engine.tick, 0
             count += 1
-            if count > BURST:
+            if count > BURST and count % 4 == 0:  # past the burst, a turn every 4 messages
                 await asyncio.sleep(0)
             if message["type"] != "websocket.receive":
                 break  # websocket.disconnect
