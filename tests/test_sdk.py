@@ -92,7 +92,7 @@ def test_every_rest_method_against_a_live_server(server):
     ticks = []
     for lease in uav.leases("sdk-1"):
         ticks.append(lease.tick)
-        uav.send_telemetry("sdk-1", lease.target)
+        uav.send_telemetry("sdk-1", lease.target, lease_version=lease.version)  # the lease it flies
         if len(ticks) == 4:
             break
     assert ticks == sorted(set(ticks))
@@ -127,7 +127,8 @@ def test_every_rest_method_against_a_live_server(server):
     m = until(lambda: (m := admin.metrics()).humans == 1 and m)
     assert m.uavs == 1 and m.conflicts_total == 0 and m.telemetry_total >= 5
     hist = admin.metrics_history()
-    assert len(hist.tick) == len(hist.tick_ms) > 0 and hist.tick == sorted(hist.tick)
+    assert len(hist.tick) == len(hist.tick_ms) == len(hist.fanout_ms) > 0 and hist.tick == sorted(hist.tick)
+    assert m.fanout_ms >= 0 and all(f >= 0 for f in hist.fanout_ms)
     log = admin.lease_log(5)
     assert len(log) == 5 and all(e.leases[0].uav_id == "sdk-1" for e in log if e.leases)
     assert "pharos_ticks_total" in admin.prometheus()
@@ -166,6 +167,11 @@ def test_errors_are_exceptions_of_the_matching_class(server):
     assert e.value.fields == ["position"]
     with pytest.raises(ValueError, match="finite"):
         a.send_telemetry("err-a", (float("nan"), 0.0, 30.5))  # refused before it is sent
+    with pytest.raises(ValidationFailed) as e:
+        a.send_telemetry("err-a", (0.0, 0.0, 30.5), lease_version=10**6)  # never issued to it
+    assert e.value.fields == ["lease_version"]
+    with pytest.raises(ValueError, match="lease_version"):
+        a.send_telemetry("err-a", (0.0, 0.0, 30.5), lease_version=-1)
     with pytest.raises(ValidationFailed) as e:
         admin.register_uav("bad id")
     assert e.value.fields == ["id"]

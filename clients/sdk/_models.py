@@ -131,6 +131,8 @@ class Metrics(_Model):
     tick_ms: float
     tick_ms_p50: float
     tick_ms_p99: float
+    fanout_ms: float = 0.0
+    """After the tick: its leases written to the sockets (0 from servers that predate it)."""
     ticks_overrun: int
     ticks_late: int
     telemetry_total: int
@@ -149,6 +151,7 @@ class MetricsHistory(_Model):
     spatial_entropy: list[float] = []
     conflicts: list[int]
     telemetry_total: list[int]
+    fanout_ms: list[float] = []
 
 
 class GeoPoint(_Model):
