@@ -747,11 +747,8 @@ class Engine:
             else self._cuboid_keys(lo[j], hi[j])
             for j in big
         ]
-        whose = [np.full(len(p), j) for p, j in zip(parts, big, strict=True)]
-        at = np.flatnonzero(small)
         a, b = self.world.key(lo[small]), self.world.key(hi[small] - 1)
         parts += [a, b[b != a]]  # a 1–2 cell lease: its two corner cells
-        whose += [at, at[b != a]]
         allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         ordered = np.sort(allk)
         overlaps = len(np.unique(ordered[1:][ordered[1:] == ordered[:-1]]))  # cells listed twice
@@ -761,6 +758,9 @@ class Engine:
         if overlaps or bad:
             who: list | np.ndarray = []
             if overlaps:  # whose leases they are (the rare path: counted per cell)
+                at = np.flatnonzero(small)
+                whose = [np.full(len(p), j) for p, j in zip(parts[: len(big)], big, strict=True)]
+                whose += [at, at[b != a]]
                 np.add.at(cover, allk, 1)
                 twice = np.flatnonzero(cover[allk] > 1)
                 cover[allk] = 0
