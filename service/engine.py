@@ -21,6 +21,10 @@ Lease rules (beyond SPEC.md's single step, because real telemetry lags):
   report acknowledges an older lease (``lease_version``: the newest it has received, so it may
   not have started the move yet), gets the same lease again, so its cells stay reserved until it
   has the lease; without ``lease_version`` a report after the issue counts as having it.
+* A report is a *violation* if it lies outside the lease it names and the one before that
+  (it flies the named one from where the one before left it) or, naming none, outside the
+  UAV's three newest leases (it may not have received the newest one or two). One naming a
+  lease older than the four newest was delayed on its way and is not checked.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ STATES = ("pending", "idle", "active", "arrived", "stale", "conflict")
 PENDING, IDLE, ACTIVE, ARRIVED, STALE, CONFLICT = range(6)
 HF_SCALE = 25.0  # the paper's unit of h.f. (evaluation.runner)
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
+BOX_DEPTH = 4  # leases kept per UAV for the per-report check (see ``Engine.ingest``)
 
 
 class EngineError(ValueError):
@@ -193,8 +198,8 @@ class Engine:
         self._free: list[int] = list(range(self.capacity - 1, -1, -1))
         self.lease_texts: list[str | None] = [None] * self.capacity
         #: the per-report check's view of ``box_hist`` (below) as lists, built at a UAV's first
-        #: report after each tick: (tick, boxes), so the tick itself does no per-UAV Python work
-        self._box_cache: list[tuple[int, list, int] | None] = [None] * self.capacity
+        #: report after each tick: (tick, boxes, versions), so the tick itself does no per-UAV Python work
+        self._box_cache: list[tuple[int, list, list] | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         self.humans_changed = False
         # counters read by /metrics and /v1/metrics
@@ -245,12 +250,11 @@ class Engine:
         grow("violations", (), 0, np.int64)
         grow("ack", (), -1, np.int64)  # lease version the last report acknowledged; -1: none given
         grow("flown", (), False, bool)  # has sent telemetry (not only a position at registration)
-        #: the UAV's three newest normal leases, in metres (x0 y0 z0 x1 y1 z1), newest first, for
-        #: the per-report check that it kept to them (a report may come from a UAV that has not
-        #: yet received the newest one or two: it holds inside the last it has); box_n are valid
-        grow("box_hist", (3, 6), 0.0, np.float64)
+        #: the UAV's newest BOX_DEPTH normal leases (distinct versions), in metres (x0 y0 z0 x1 y1
+        #: z1), newest first, for the per-report check that it kept to them; box_n are valid
+        grow("box_hist", (BOX_DEPTH, 6), 0.0, np.float64)
         grow("box_n", (), 0, np.int64)
-        grow("box_version", (3,), 0, np.int64)  # the version of each of those leases
+        grow("box_version", (BOX_DEPTH,), 0, np.int64)  # the version of each of those leases
         if old:
             self.ids.extend([None] * (capacity - old))
             self._id_json.extend([""] * (capacity - old))
@@ -372,13 +376,22 @@ class Engine:
         cached = self._box_cache[slot]
         if cached is None or cached[0] != self.tick:  # the first report since the last tick
             k = self.box_n[slot]
-            oldest = int(self.box_version[slot, k - 1]) if k else 0
-            cached = self._box_cache[slot] = (self.tick, self.box_hist[slot, :k].tolist(), oldest)
+            cached = self._box_cache[slot] = (
+                self.tick, self.box_hist[slot, :k].tolist(), self.box_version[slot, :k].tolist()
+            )  # fmt: skip
         boxes = cached[1]
-        # a report that says it flies a lease older than these was delayed on its way: the tick
-        # holds such a UAV in its current lease, but where it was then cannot be checked here
-        if boxes and not (lease_version is not None and 0 < lease_version < cached[2]):
-            # a report may predate the newest leases' arrival: inside one of the last three is fine
+        if lease_version:
+            # it flies that lease, from where the one before left it: inside either is fine. One
+            # older than these (or not a normal lease) was delayed on its way: the tick holds such
+            # a UAV in its current lease, but where it was then cannot be checked here
+            try:
+                j = cached[2].index(lease_version)
+                boxes = boxes[j : j + 2]
+            except ValueError:
+                boxes = []
+        else:  # it may not have received the newest one or two: inside one of the last three
+            boxes = boxes[:3]
+        if boxes:
             x, y, z = position
             inside = False
             for b in boxes:
@@ -390,7 +403,7 @@ class Engine:
                 self.violations_total += 1
                 if self.violations[slot] in (1, 10, 100, 1000):  # a log line per decade, per UAV
                     log.warning(
-                        "UAV %s reported %s outside its three newest leases (tick %d, metres %s); "
+                        "UAV %s reported %s outside its leases (tick %d, metres %s); "
                         "%d such reports so far", uav_id, list(position), int(self.lease_tick[slot]),
                         [[round(v, 3) for v in b] for b in boxes], self.violations[slot],
                     )  # fmt: skip
@@ -603,13 +616,14 @@ class Engine:
         self._version_seq += len(bump)
         tol = 1e-6
         c = world.cell
-        normal = ids[kind == KIND_NORMAL]
+        new = changed & (kind == KIND_NORMAL)  # a normal lease with a new version
+        normal = ids[new]
         bh = self.box_hist
-        bh[normal, 1:] = bh[normal, :2]
-        self.box_version[normal, 1:] = self.box_version[normal, :2]
-        bh[normal, 0, :3] = world.p_min + lo[kind == KIND_NORMAL] * c - tol
-        bh[normal, 0, 3:] = world.p_min + hi[kind == KIND_NORMAL] * c + tol
-        self.box_n[normal] = np.minimum(self.box_n[normal] + 1, 3)
+        bh[normal, 1:] = bh[normal, :-1]
+        self.box_version[normal, 1:] = self.box_version[normal, :-1]
+        bh[normal, 0, :3] = world.p_min + lo[new] * c - tol
+        bh[normal, 0, 3:] = world.p_min + hi[new] * c + tol
+        self.box_n[normal] = np.minimum(self.box_n[normal] + 1, BOX_DEPTH)
         self.box_version[normal, 0] = self.lease_version[normal]
         self.box_n[ids[kind != KIND_NORMAL]] = 0  # contingency / conflict: no per-report check
         self.lease_far[ids] = far

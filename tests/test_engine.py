@@ -379,6 +379,33 @@ def test_violations_count_reports_outside_the_newest_leases_unless_they_name_an_
     assert e.violations_total == 2
 
 
+def test_a_report_may_lie_in_the_lease_it_names_or_the_one_before_however_late_it_comes():
+    """The fleet's case under load: it has lease B, is still on its way out of A, and its report
+    reaches the server after two more leases were issued. Inside A or B is no violation; the
+    same point naming the newest lease is."""
+    e = engine(tick_ms=100)
+    c = np.array([70, 60, 32])
+    e.register("a")
+    e.set_destination("a", centre(c + [8, 0, 0]))
+    now = 0.0
+    e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=0)
+    got = []
+    for _ in range(4):  # four leases, each acknowledged from its far cell
+        e.step(now)
+        d = e.lease_dict(e.slot_of["a"])
+        got.append(d)
+        now += 0.1
+        e.ingest("a", d["target"], [0, 0, 0], now, now=now, lease_version=d["version"])
+    assert len({d["version"] for d in got}) == 4 and e.violations_total == 0
+    a, b = got[0], got[1]
+    in_a_only = [a["min"][i] + 0.5 for i in range(3)]  # A's start cell: not in B
+    assert not all(b["min"][i] <= in_a_only[i] <= b["max"][i] for i in range(3))
+    e.ingest("a", in_a_only, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=b["version"])
+    assert e.violations_total == 0
+    e.ingest("a", in_a_only, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=got[3]["version"])
+    assert e.violations_total == 1
+
+
 def test_a_uav_placed_at_registration_that_has_not_reported_holds_just_its_cell():
     """Registered at its pad, its client not connected yet: stale, but where it is is known, so
     its contingency volume does not grow into cells others may register in meanwhile."""
