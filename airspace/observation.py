@@ -107,19 +107,27 @@ def neighbour_repulsion(
 
 
 def _repulsion_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray | None = None) -> np.ndarray:
-    """ρ for one large fleet (N, 3) from a k-d tree, exact including ties (by slot).
-
-    The tree gives the nearest q candidates per UAV. A row is settled once some candidate lies
-    beyond its k-th distance (so every UAV at or below that distance was seen); the k nearest are
-    then those strictly closer plus, among those at exactly the k-th distance, the lowest slots.
-    Unsettled rows (ties reaching past the query) are asked again with q doubled. Only ``rows``
-    (default: all) are computed; the others are 0.
-    """
-    N = len(p)
+    """ρ for one large fleet (N, 3) from a k-d tree, exact including ties (by slot). Only
+    ``rows`` (default: all) are computed; the others are 0."""
     rho = np.zeros_like(p)
-    rows = np.arange(N) if rows is None else rows
-    if len(rows) == 0:
-        return rho
+    rows = np.arange(len(p)) if rows is None else rows
+    if len(rows):
+        rho[rows] = _knn_tree(p, k, floor, rows)[0]
+    return rho
+
+
+def _knn_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray):
+    """The k nearest other points of ``p[rows]`` and their ρ, from a k-d tree, exact including
+    ties (by index): (ρ (R, 3), neighbours (R, k) indices into p, k-th squared distance (R,)).
+
+    The tree gives the nearest q candidates per row. A row is settled once some candidate lies
+    beyond its k-th distance (so every point at or below that distance was seen); the k nearest are
+    then those strictly closer plus, among those at exactly the k-th distance, the lowest indices.
+    Unsettled rows (ties reaching past the query) are asked again with q doubled.
+    """
+    N, R = len(p), len(rows)
+    rho, nbr, kth_out = np.empty((R, 3)), np.empty((R, k), dtype=np.int64), np.empty(R)
+    at = np.arange(R)  # where each row still asked for goes in the output
     tree = cKDTree(p)
     q = min(N, k + 3)  # self + k + 2: on a lattice, ties at the k-th distance rarely reach past it
     big = np.iinfo(np.int64).max
@@ -131,7 +139,7 @@ def _repulsion_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray | None
         kth = np.partition(d2, k - 1, axis=-1)[:, k - 1 : k]
         settled = (q >= N) | np.any(np.isfinite(d2) & (d2 > kth), axis=-1)
         chosen = d2 <= kth
-        extra = chosen.sum(axis=-1) > k  # ties at the k-th distance: keep the lowest slots
+        extra = chosen.sum(axis=-1) > k  # ties at the k-th distance: keep the lowest indices
         if extra.any():
             t = np.flatnonzero(extra)
             tie = d2[t] == kth[t]
@@ -140,10 +148,92 @@ def _repulsion_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray | None
             chosen[t] &= ~tie | (idx[t] <= cut)
         d = np.maximum(np.sqrt(d2), floor)
         w = np.where(chosen, 1.0 / (d * d * d), 0.0)
-        rho[rows[settled]] = np.einsum("rq,rqc->rc", w[settled], diff[settled])
-        rows = rows[~settled]
+        done = at[settled]
+        rho[done] = np.einsum("rq,rqc->rc", w[settled], diff[settled])
+        nbr[done] = idx[settled][chosen[settled]].reshape(-1, k)  # exactly k chosen per row
+        kth_out[done] = kth[settled, 0]
+        rows, at = rows[~settled], at[~settled]
         q = min(N, 2 * q)
-    return rho
+    return rho, nbr, kth_out
+
+
+@dataclass(frozen=True)
+class Neighbours:
+    """ρ and the κ nearest neighbours of some points of a set, kept so that the next set, where a
+    few points moved, came or went, is searched again only where that can change the answer
+    (``repulsion_update``)."""
+
+    keys: np.ndarray
+    """(N,) ascending: each point's identity (the service's slots); ties go to the lower key."""
+    p: np.ndarray
+    """(N, 3) the positions."""
+    k: int
+    floor: float
+    rows: np.ndarray
+    """(R,) the points whose neighbours are known, as indices into ``keys``."""
+    nbr: np.ndarray
+    """(R, k) their k nearest other points (indices into ``keys``)."""
+    kth: np.ndarray
+    """(R,) the squared distance to the k-th of them."""
+    rho: np.ndarray
+    """(R, 3) their ρ."""
+
+
+def repulsion_update(
+    prev: Neighbours | None, keys: np.ndarray, p: np.ndarray, kappa: int, floor: float, wanted: np.ndarray
+) -> tuple[np.ndarray, Neighbours]:
+    """ρ of Eq. 6 for the ``wanted`` (N,) rows of the points ``p`` (N, 3) named by ``keys`` (N,
+    ascending), reusing ``prev`` wherever it still holds; the other rows are 0. Returns ρ (N, 3)
+    and what was found, for the next call.
+
+    Exact, like ``neighbour_repulsion``: a row keeps its old answer only if it did not move, none
+    of its k nearest moved or went, and no point that moved or came lies within its old k-th
+    distance (ties included, since a newcomer with a lower key may win one). Then its k nearest,
+    and so its ρ, are the same; every other wanted row is searched again.
+    """
+    N = len(p)
+    k = min(kappa, N - 1)
+    rho = np.zeros_like(p)
+    want = np.flatnonzero(wanted)
+    if k <= 0 or len(want) == 0:
+        return rho, Neighbours(keys, p, k, floor, want[:0], np.zeros((0, max(k, 0)), np.int64),
+                               np.zeros(0), np.zeros((0, 3)))  # fmt: skip
+    reuse = np.zeros(0, dtype=np.int64)
+    if prev is not None and prev.k == k and prev.floor == floor and len(prev.rows):
+        old = np.minimum(np.searchsorted(prev.keys, keys), len(prev.keys) - 1)
+        present = prev.keys[old] == keys
+        old = np.where(present, old, -1)  # each point's index in prev, −1 if it came since
+        changed = ~present | np.any(prev.p[old] != p, axis=1)  # came or moved
+        new_of_old = np.full(len(prev.keys), -1, dtype=np.int64)
+        new_of_old[old[present]] = np.flatnonzero(present)
+        left = new_of_old < 0  # went
+        left[old[present & changed]] = True  # or moved
+        prow = np.full(len(prev.keys), -1, dtype=np.int64)
+        prow[prev.rows] = np.arange(len(prev.rows))
+        pr = np.where(present, prow[np.maximum(old, 0)], -1)  # each point's row in prev, or −1
+        cand = want[~changed[want] & (pr[want] >= 0)]
+        r = pr[cand]
+        ok = ~np.any(left[prev.nbr[r]], axis=1)
+        moved = np.flatnonzero(changed)
+        if len(moved) and ok.any():
+            gap = p[cand[ok], None, :] - p[None, moved, :]
+            ok[ok] = ~np.any(dot3(gap, gap) <= prev.kth[r[ok], None], axis=1)
+        reuse, r = cand[ok], r[ok]
+        rho[reuse] = prev.rho[r]
+        nbr_reused, kth_reused = new_of_old[prev.nbr[r]], prev.kth[r]
+    search = np.setdiff1d(want, reuse, assume_unique=True)
+    if len(search):
+        found = _knn_tree(p, k, floor, search)
+        rho[search] = found[0]
+    if len(reuse) == 0:
+        return rho, Neighbours(keys, p, k, floor, search, found[1], found[2], found[0])
+    if len(search) == 0:
+        return rho, Neighbours(keys, p, k, floor, reuse, nbr_reused, kth_reused, rho[reuse])
+    rows = np.concatenate([reuse, search])
+    return rho, Neighbours(
+        keys, p, k, floor, rows, np.concatenate([nbr_reused, found[1]]),
+        np.concatenate([kth_reused, found[2]]), rho[rows],
+    )  # fmt: skip
 
 
 def neighbour_velocity(
@@ -207,7 +297,7 @@ def observe(
     human_vel: np.ndarray,
     fleet_size: int,
     params: Params = DEFAULT_PARAMS,
-    rho_wanted: np.ndarray | None = None,
+    rho: np.ndarray | None = None,
 ) -> Observation:
     """Build every UAV's observation at once.
 
@@ -216,8 +306,8 @@ def observe(
 
     positions, velocities, destinations: (E, N, 3); human_pos, human_vel: (E, H, 2);
     fleet_size: K, the training fleet size (id = slot mod K, κ = K − 1).
-    rho_wanted: (E, N) bool, the UAVs whose ρ is needed (default all); the others' ρ is 0, so
-    their observations must not be fed to a policy.
+    rho: (E, N, 3) ρ already found (e.g. by ``repulsion_update`` for the UAVs a policy is run
+    for); default: computed here for every UAV.
     """
     spec_ = get_spec(spec)
     E, N, _ = positions.shape
@@ -231,7 +321,8 @@ def observe(
     direction = np.where(length > 0, to_goal / np.where(length > 0, length, 1.0), 0.0)
     gap = np.abs(offset)
     manhattan = (gap[..., 0] + gap[..., 1] + gap[..., 2]) / extent.sum()
-    rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor, rho_wanted)
+    if rho is None:
+        rho = neighbour_repulsion(positions, fleet_size - 1, params.distance_floor)
     occupant = occupants_along(world, keys, params.lookahead)
     sigma = neighbour_velocity(world, keys, velocities, params, occupant)
     humans = human_context(positions, velocities, human_pos, human_vel, world.cell, params)

@@ -161,6 +161,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
     tick_ms = h["tick_ms"][steady]
     step_ms = h["step_ms"][steady]
     fanout_ms = h["fanout_ms"][steady]
+    prepare_ms = h["prepare_ms"][steady]
     ticks = h["tick"][steady]
 
     def ingest(t0: float, t1: float) -> float:
@@ -184,6 +185,8 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "fanout_p50": float(np.percentile(fanout_ms, 50)) if len(fanout_ms) else float("nan"),
         "fanout_p99": float(np.percentile(fanout_ms, 99)) if len(fanout_ms) else float("nan"),
         "tick_fanout_p99": float(np.percentile(tick_ms + fanout_ms, 99)) if len(tick_ms) else float("nan"),
+        "prepare_p50": float(np.percentile(prepare_ms, 50)) if len(prepare_ms) else float("nan"),
+        "prepare_p99": float(np.percentile(prepare_ms, 99)) if len(prepare_ms) else float("nan"),
         "sent_per_s": sent / span,
         "ingest_steady_per_s": ingest(s0, s1),
         "ingest_flood_per_s": ingest(f0 + 0.5, f1),
@@ -219,14 +222,15 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
         console.print(r if r["errors"] else {k: v for k, v in r.items() if k != "errors"})
     table = Table(title=f"pharos bench service ({rows[0]['store']} store, tick {tick_ms:g} ms)")
     for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "decide p50/p99 ms", "tick p50/p99 ms",
-                "fan-out p50/p99 ms", "lease p50/p99 ms", "leases/s", "overlaps", "outside lease",
-                "skipped"):  # fmt: skip
+                "fan-out p50/p99 ms", "prepare p50/p99 ms", "lease p50/p99 ms", "leases/s", "overlaps",
+                "outside lease", "skipped"):  # fmt: skip
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
             str(r["uavs"]), f"{r['sent_per_s']:,.0f}", f"{r['ingest_flood_per_s']:,.0f}",
             f"{r['step_p50']:.1f} / {r['step_p99']:.1f}", f"{r['tick_p50']:.1f} / {r['tick_p99']:.1f}",
             f"{r['fanout_p50']:.1f} / {r['fanout_p99']:.1f}",
+            f"{r['prepare_p50']:.1f} / {r['prepare_p99']:.1f}",
             f"{r['lease_p50']:.1f} / {r['lease_p99']:.1f}",
             f"{r['leases_per_s']:,.0f}", f"{r['conflicts']}+{r['log_overlaps']}", str(r["outside"]),
             str(r["missed"]),

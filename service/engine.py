@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from airspace.observation import observe
-from airspace.params import ACTION_NAMES, ACTIONS, HOVER, NUM_ACTIONS
+from airspace.observation import Neighbours, observe, repulsion_update
+from airspace.params import ACTION_NAMES, ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS
 from airspace.shield import shield
 from airspace.world import World, WorldBatch
 from policy_export.runtime import Policy
@@ -201,6 +201,9 @@ class Engine:
         #: report after each tick: (tick, boxes, versions), so the tick itself does no per-UAV Python work
         self._box_cache: list[tuple[int, list, list] | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
+        #: the κ nearest neighbours found last (by the last tick or by ``prepare``), for ρ
+        self._neighbours: Neighbours | None = None
+        self.last_prepare_ms = 0.0
         self.humans_changed = False
         # counters read by /metrics and /v1/metrics
         self.telemetry_total = 0
@@ -552,9 +555,14 @@ class Engine:
             fixed = stale | conflict | silent
             # (one placed at registration holds until it reports: nobody flies its lease before)
             plan = fresh & has_dest & ~arrived & ~conflict & ~silent & self.flown[ids]
+            # only the policy reads ρ; the neighbours found before (by ``prepare``) are reused
+            # wherever they still hold
+            rho, self._neighbours = repulsion_update(
+                self._neighbours, ids, pos, self.policy.fleet_size - 1, DEFAULT_PARAMS.distance_floor, plan
+            )  # fmt: skip
             obs = observe(
                 spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None], self.policy.fleet_size,
-                rho_wanted=plan[None],  # only the policy reads ρ
+                rho=rho[None],
             )  # fmt: skip
             # moves into cells reserved for another UAV are off the table (for policy and shield)
             targets = keys[:, None] + world.action_offsets
@@ -673,6 +681,30 @@ class Engine:
         if publish:
             self.publish(result)
         return result
+
+    def prepare(self) -> float:
+        """Between ticks (optional: the service calls it after the fan-out), find the neighbours
+        the next tick's ρ will need, on the guess that every UAV holding a normal lease of this
+        tick reports inside it, so the next tick plans it from the lease's far cell. The next
+        tick searches again only where the guess was wrong (see ``repulsion_update``), so this
+        takes the κ-nearest-neighbour search out of the tick. Returns the milliseconds taken."""
+        t0 = time.perf_counter()
+        ids = np.flatnonzero(~np.isnan(self.tel_rx[: self.capacity]))
+        if len(ids) < 2:
+            return 0.0
+        world = self.world
+        cells = world.cell_index(self.pos[ids])
+        held = (self.lease_kind[ids] == KIND_NORMAL) & (self.lease_tick[ids] == self.tick)
+        cells[held] = self.lease_far[ids[held]]
+        pos = np.where(held[:, None], world.cell_centre(cells), self.pos[ids])
+        dest = self.dest[ids]
+        wanted = self.has_dest[ids] & self.flown[ids]
+        wanted[wanted] &= np.any(world.cell_index(dest[wanted]) != cells[wanted], axis=1)  # not there
+        _, self._neighbours = repulsion_update(
+            self._neighbours, ids, pos, self.policy.fleet_size - 1, DEFAULT_PARAMS.distance_floor, wanted
+        )  # fmt: skip
+        self.last_prepare_ms = (time.perf_counter() - t0) * 1e3
+        return self.last_prepare_ms
 
     def publish(self, result: TickResult) -> None:
         """Make a tick's leases the current ones (what GET .../lease and new sockets see)."""

@@ -194,6 +194,7 @@ class Service:
         self.ready = False
         self.last_tick_at = 0.0
         self.last_fanout_ms = 0.0
+        self.last_prepare_ms = 0.0
         self._tasks: list[asyncio.Task] = []
         self._stopping = False
         self._op_prev: dict[str, tuple] = {}
@@ -324,9 +325,15 @@ class Service:
             else:
                 self.ready = True
             # the tick: decide, persist, make current; the fan-out (writing each UAV's frame) is
-            # timed apart, and the two together are what must fit in the period
+            # timed apart, and so is preparing the next tick; together they must fit in the period
             done = time.perf_counter()
-            took = done - t0
+            prepare_ms = 0.0
+            if result is not None:
+                try:
+                    prepare_ms = e.prepare()
+                except Exception:  # only a head start lost: the next tick searches itself
+                    log.exception("preparing tick %d failed", e.tick + 1)
+            took = time.perf_counter() - t0
             ms = ((ready_at or done) - t0) * 1e3
             fanout_ms = (done - ready_at) * 1e3 if ready_at is not None else 0.0
             e.last_tick_ms = ms
@@ -346,12 +353,15 @@ class Service:
                 e.conflicts,
                 e.telemetry_total,
                 round(fanout_ms, 3),
+                round(prepare_ms, 3),
             )
             self.history.append(row)
+            self.last_prepare_ms = prepare_ms
             if took > period:
                 e.ticks_overrun += 1
-                log.warning("tick %d took %.1f ms + %.1f ms fan-out, more than its %.0f ms period",
-                            e.tick, ms, fanout_ms, period * 1e3)  # fmt: skip
+                log.warning("tick %d took %.1f ms + %.1f ms fan-out + %.1f ms preparing the next, "
+                            "more than its %.0f ms period", e.tick, ms, fanout_ms, prepare_ms,
+                            period * 1e3)  # fmt: skip
             # the next tick starts one period after this one started, never sooner, even after a
             # late tick: a lease issued now stays reserved for the lease_ticks periods it is valid
             due = max(due + period, start + period)
@@ -523,6 +533,7 @@ class Service:
             "tick_ms_p50": round(float(np.percentile(hist, 50)), 3),
             "tick_ms_p99": round(float(np.percentile(hist, 99)), 3),
             "fanout_ms": round(self.last_fanout_ms, 3),
+            "prepare_ms": round(self.last_prepare_ms, 3),
             "ticks_overrun": e.ticks_overrun,
             "ticks_late": e.ticks_late,
             "telemetry_total": e.telemetry_total,

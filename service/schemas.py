@@ -196,6 +196,9 @@ class Metrics(BaseModel):
     tick_ms_p99: float
     fanout_ms: float
     """The last tick's fan-out (its leases written to the sockets), after tick_ms."""
+    prepare_ms: float
+    """After the fan-out: the head start on the next tick (its neighbour search, on the guess
+    that every UAV keeps to its lease)."""
     ticks_overrun: int
     ticks_late: int
     telemetry_total: int
@@ -221,6 +224,8 @@ class MetricsHistory(BaseModel):
     """Telemetry accepted since start, as of each tick (differences give ingest rates)."""
     fanout_ms: list[float]
     """After the tick: writing each UAV's new lease to its sockets and the operators' frames."""
+    prepare_ms: list[float]
+    """After the fan-out: the head start on the next tick."""
 
 
 class MapView(BaseModel):

@@ -4,11 +4,14 @@ contingency volumes others avoid, rule breakers are reported (never hidden)."""
 from __future__ import annotations
 
 import json
+from unittest import mock
 
 import numpy as np
 import pytest
 
+import airspace.observation as obs_mod
 from airspace.osm import load_map
+from airspace.params import DEFAULT_PARAMS
 from policy_export.runtime import load_policy
 from service.engine import Engine, EngineError
 from service.settings import DEFAULT_MAP, DEFAULT_MODEL
@@ -101,6 +104,65 @@ def test_valid_leases_never_overlap_with_lagging_and_stale_uavs(seed):
     assert e.conflicts_total == 0 and e.violations_total == 0
     assert states["stale"] == 0  # silent UAVs resumed
     assert e.arrivals_total > 0
+
+
+def test_preparing_between_ticks_changes_no_lease():
+    """``prepare`` (the service's head start on the next tick's neighbour search) is only a
+    head start: with UAVs that lag, fall silent, come and go, every lease is the one a tick
+    without it gives, and the search it saves is real."""
+    rng = np.random.default_rng(11)
+    n = 150
+    cells, dests = free_cells(rng, n), WORLD.sample_cells(rng, n)
+    plain, prepared = engine(tick_ms=100), engine(tick_ms=100)
+    positions = {f"u{i}": centre(cells[i]) for i in range(n)}
+    for e in (plain, prepared):
+        for i, uav in enumerate(positions):
+            e.register(uav)
+            e.set_destination(uav, centre(dests[i]))
+    ids, now, texts = list(positions), 1000.0, {}
+    real = obs_mod._knn_tree
+    searched = {"plain": 0, "prepared": 0}
+
+    def checked_observe(*args, rho, **kw):  # every ρ the policy reads is a fresh search's
+        with mock.patch.object(obs_mod, "_knn_tree", side_effect=real):
+            fresh = obs_mod.neighbour_repulsion(args[2], POLICY.fleet_size - 1, DEFAULT_PARAMS.distance_floor)
+        asked = np.any(rho != 0, axis=-1)
+        np.testing.assert_allclose(rho[asked], fresh[asked], rtol=1e-12, atol=1e-15)
+        return obs_mod.observe(*args, rho=rho, **kw)
+
+    for t in range(60):
+        follow = {u for u in ids if rng.random() > 0.1}  # the rest lag: report their old cell
+        if t == 30:  # two go, two come
+            for e in (plain, prepared):
+                for uav in ids[:2]:
+                    e.deregister(uav)
+            for uav, c, d in zip(ids[:2], free_cells(rng, 2), WORLD.sample_cells(rng, 2), strict=True):
+                positions[uav] = centre(c)
+                for e in (plain, prepared):
+                    e.register(uav)
+                    e.set_destination(uav, centre(d))
+        for name, e in (("plain", plain), ("prepared", prepared)):
+            pos = dict(positions)
+            fly(e, pos, now, follow)
+
+            def spy(p, k, floor, rows, name=name):
+                searched[name] += len(rows)
+                return real(p, k, floor, rows)
+
+            with (
+                mock.patch.object(obs_mod, "_knn_tree", side_effect=spy),
+                mock.patch("service.engine.observe", side_effect=checked_observe),
+            ):
+                res = e.step(now)
+            texts[name] = dict(zip(res.uav_ids, res.texts, strict=True))
+            if name == "prepared":
+                with mock.patch.object(obs_mod, "_knn_tree", side_effect=real):
+                    e.prepare()
+        positions = pos
+        assert texts["prepared"] == texts["plain"], f"tick {t}"
+        now += DT
+    assert prepared.arrivals_total > 0
+    assert searched["prepared"] < searched["plain"] / 3, searched
 
 
 def test_stale_uav_gets_a_growing_contingency_volume_that_others_avoid():

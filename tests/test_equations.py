@@ -469,6 +469,69 @@ def test_neighbour_repulsion(paths, scene, on_grid):
     assert not part[~wanted].any()
 
 
+@settings(max_examples=150, **SETTINGS)
+@given(st.integers(0, 2**32 - 1), st.booleans(), st.integers(1, 11))
+def test_repulsion_update_reuses_only_what_still_holds(seed, lattice, kappa):
+    """ρ from ``repulsion_update`` after points moved, came and went (the service's ticks, and
+    its guess between them) is the slow reference's, row by row, for the rows asked for."""
+    rng = np.random.default_rng(seed)
+    floor = 0.5
+
+    def points(n):  # a lattice (cell centres: many ties) or anywhere
+        return rng.integers(0, 5, size=(n, 3)) + 0.5 if lattice else rng.random((n, 3)) * 5
+
+    n = int(rng.integers(2, 40))
+    keys = np.sort(rng.choice(100, n, replace=False))
+    p = points(n).astype(float)
+    prev = None
+    for _ in range(4):  # a chain of updates, each from the last one's result
+        wanted = rng.random(len(keys)) < 0.7
+        rho, prev = obs_mod.repulsion_update(prev, keys, p, kappa, floor, wanted)
+        plist = [tup(q) for q in p]
+        for i in np.flatnonzero(wanted):
+            atol = 1e-12 * (1 + repulsion_scale(plist, i, ref.RefParams(distance_floor=floor)))
+            want = ref.repulsion(plist, i, kappa, ref.RefParams(distance_floor=floor))
+            np.testing.assert_allclose(rho[i], want, rtol=1e-9, atol=atol)
+        assert not rho[~wanted].any()
+        # then some move (a cell or anywhere), some go, some come
+        stay = rng.random(len(keys)) < 0.9
+        keys, p = keys[stay], p[stay]
+        step = rng.random(len(keys)) < 0.15
+        p[step] = p[step] + ACTIONS[rng.integers(0, 7, step.sum())] if lattice else points(step.sum())
+        come = rng.choice(np.setdiff1d(np.arange(100), keys), int(rng.integers(0, 3)), replace=False)
+        keys, p = np.concatenate([keys, come]), np.concatenate([p, points(len(come))])
+        order = np.argsort(keys)
+        keys, p = keys[order], p[order]
+        if len(keys) < 2:
+            break
+
+
+def test_repulsion_update_searches_only_where_something_changed():
+    """Reuse is real: with nothing changed nothing is searched; one point moving makes only the
+    rows it can affect search again (and each planted bug in the checks gives a wrong ρ)."""
+    rng = np.random.default_rng(3)
+    keys = np.arange(400)
+    p = rng.random((400, 3)) * 100
+    wanted = np.ones(400, dtype=bool)
+    _, prev = obs_mod.repulsion_update(None, keys, p, 9, 0.5, wanted)
+    with mock.patch.object(obs_mod, "_knn_tree", side_effect=AssertionError("searched")):
+        rho, _ = obs_mod.repulsion_update(prev, keys, p.copy(), 9, 0.5, wanted)
+    np.testing.assert_array_equal(rho, prev.rho)
+    moved = p.copy()
+    moved[7] += 3.0
+    searched = []
+    real = obs_mod._knn_tree
+
+    def spy(pts, k, floor, rows):
+        searched.append(len(rows))
+        return real(pts, k, floor, rows)
+
+    with mock.patch.object(obs_mod, "_knn_tree", side_effect=spy):
+        rho, _ = obs_mod.repulsion_update(prev, keys, moved, 9, 0.5, wanted)
+    assert 1 <= searched[0] < 60, searched
+    np.testing.assert_allclose(rho, obs_mod.neighbour_repulsion(moved[None], 9, 0.5)[0], rtol=1e-12)
+
+
 @settings(max_examples=60, **SETTINGS)
 @given(scenes(n_max=14, h_max=0, continuous=True))
 def test_neighbour_velocity(scene):

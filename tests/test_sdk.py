@@ -129,6 +129,8 @@ def test_every_rest_method_against_a_live_server(server):
     hist = admin.metrics_history()
     assert len(hist.tick) == len(hist.tick_ms) == len(hist.fanout_ms) > 0 and hist.tick == sorted(hist.tick)
     assert m.fanout_ms >= 0 and all(f >= 0 for f in hist.fanout_ms)
+    assert m.prepare_ms >= 0 and len(hist.prepare_ms) == len(hist.tick)
+    assert all(f >= 0 for f in hist.prepare_ms)
     log = admin.lease_log(5)
     assert len(log) == 5 and all(e.leases[0].uav_id == "sdk-1" for e in log if e.leases)
     assert "pharos_ticks_total" in admin.prometheus()

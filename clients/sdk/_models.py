@@ -132,6 +132,7 @@ class Metrics(_Model):
     tick_ms_p50: float
     tick_ms_p99: float
     fanout_ms: float = 0.0
+    prepare_ms: float = 0.0
     """After the tick: its leases written to the sockets (0 from servers that predate it)."""
     ticks_overrun: int
     ticks_late: int
@@ -152,6 +153,7 @@ class MetricsHistory(_Model):
     conflicts: list[int]
     telemetry_total: list[int]
     fanout_ms: list[float] = []
+    prepare_ms: list[float] = []
 
 
 class GeoPoint(_Model):

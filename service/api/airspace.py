@@ -64,7 +64,7 @@ async def live_metrics(svc: Svc, who: Who):
 async def metrics_history(svc: Svc, who: Who):
     require_read(who)
     names = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "spatial_entropy", "conflicts",
-             "telemetry_total", "fanout_ms")  # fmt: skip
+             "telemetry_total", "fanout_ms", "prepare_ms")  # fmt: skip
     cols = list(zip(*svc.history, strict=True)) or [()] * len(names)
     return dict(zip(names, map(list, cols), strict=True))
 
