@@ -659,17 +659,13 @@ class Engine:
         )
         id_json, ka = self._id_json, self._kind_action
         (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
-        slots = ids.tolist()
+        slots, versions = ids.tolist(), self.lease_version[ids].tolist()
+        corners = np.concatenate([lo, hi, far], axis=1).T.tolist()  # 9 flat lists: no list per lease
         texts = [
-            f'{h0}{id_json[s]}{h1}{v}{ka[k][a]}{ex[r[0]]},{ey[r[1]]},{ez[r[2]]}],"max":[{ex[r[3]]},{ey[r[4]]},'
-            f'{ez[r[5]]}],"target":[{mx[r[6]]},{my[r[7]]},{mz[r[8]]}]}}'
-            for s, v, k, a, r in zip(
-                slots,
-                self.lease_version[ids].tolist(),
-                kind.tolist(),
-                actions.tolist(),
-                np.concatenate([lo, hi, far], axis=1).tolist(),
-                strict=True,
+            f'{h0}{id_json[s]}{h1}{v}{ka[k][a]}{ex[x0]},{ey[y0]},{ez[z0]}],"max":[{ex[x1]},{ey[y1]},'
+            f'{ez[z1]}],"target":[{mx[x2]},{my[y2]},{mz[z2]}]}}'
+            for s, v, k, a, x0, y0, z0, x1, y1, z1, x2, y2, z2 in zip(
+                slots, versions, kind.tolist(), actions.tolist(), *corners, strict=True
             )
         ]
 
