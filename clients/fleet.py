@@ -92,6 +92,9 @@ class FleetReport:
     reports: int = 0
     holds: int = 0
     """Leases that lapsed without a newer one (the UAV held where it was)."""
+    too_late: int = 0
+    """Leases that came too late to be flown within their validity (not taken: the UAV kept to
+    the one it had and went on naming it, so the server issued the lease again)."""
     refused: list[str] = field(default_factory=list)
     """What the server refused: reports (its error messages) and new destinations."""
     violations: list[Violation] = field(default_factory=list)
@@ -113,6 +116,7 @@ class FleetReport:
             f"fleet {elapsed:6.1f} s: {len(self.uav_ids) - len(self.lost)} UAVs · {self.arrivals} arrivals · "
             f"{leases_per_s:.0f} leases/s (p99 {self.latency_ms()[1]:.0f} ms) · {self.reports} reports · "
             f"{len(self.violations)} violations"
+            + (f" · {self.too_late} too late to fly" if self.too_late else "")
             + (f" · {len(self.refused)} refused" if self.refused else "")
             + (f" · {len(self.lost)} lost" if self.lost else "")
         )
@@ -226,6 +230,7 @@ class SimUav:
     Leases and reports share one task, and every lease already received is flown before the next
     report goes out; each report names the lease it flies (``lease_version``), so a lease that
     arrives late only holds the UAV a tick longer, it never sends the server's plan ahead of it.
+    A lease that arrives too late to reach its target while it is valid is not flown at all.
     """
 
     def __init__(self, fleet: Fleet, uav_id: str, token: str, start: Vec3, destination: Vec3):
@@ -269,9 +274,15 @@ class SimUav:
         f.report.latency.append(now - lease.issued_at)
         if self.lease is not None:
             f.clock.observe(self.lease, lease)
-        self.before, self.lease, self.lapsed = self.lease, lease, False
         here, _ = self.flight.at(now)
-        self.flight = plan(here, lease, now, f.clock.period, f.config.max_speed)
+        flight = plan(here, lease, now, f.clock.period, f.config.max_speed)
+        if flight.times[-1] > lease.valid_until:
+            # it cannot reach the target while the lease is valid (the server plans the next
+            # lease from there): not taken; reports go on naming the one before, and the server
+            # issues this one again, with a fresh validity, until one is named
+            f.report.too_late += 1
+            return
+        self.before, self.lease, self.lapsed, self.flight = self.lease, lease, False, flight
         arrived = (
             lease.action == "hover" and self.destination is not None and _same(lease.target, self.destination)
         )

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from service_server import ROOT, Server
 
-from clients.fleet import FleetReport, run_fleet
-from clients.sdk import LeaseLogEntry, PharosClient
+from clients.fleet import Fleet, FleetConfig, FleetReport, SimUav, run_fleet
+from clients.sdk import Lease, LeaseLogEntry, PharosClient
 
 TICK_MS = 100
 CLI = "import typer; from clients.cli import register; app = typer.Typer(); register(app); app()"
@@ -90,6 +90,31 @@ def test_fifty_uavs_fly_thirty_seconds_without_overlaps_or_leaving_their_leases(
             f"ticks {prev.tick}/{cur.tick}"
         )
     assert admin.list_uavs() == [], "the fleet deregisters its UAVs"
+
+
+def test_a_lease_too_late_to_fly_is_not_taken():
+    """A lease that reaches the UAV too late to get to its target while it is valid is not
+    flown: the UAV holds in the lease it has and goes on naming it (the server issues the late
+    one again with a fresh validity, and that copy is flown)."""
+    fleet = Fleet(FleetConfig("http://127.0.0.1:9", 1, "-"), None)
+    now = time.time()
+    start = (0.5, 0.5, 10.5)
+    uav = SimUav(fleet, "u", "-", start, (9.5, 0.5, 10.5))
+
+    def lease(version, valid_from, lo, hi, target):
+        return Lease(uav_id="u", tick=version, version=version, kind="normal", action="+x",
+                     issued_at=valid_from, valid_from=valid_from, valid_until=valid_from + 0.2,
+                     min=lo, max=hi, target=target)  # fmt: skip
+
+    first = lease(1, now - 0.05, (0, 0, 10), (2, 1, 11), (1.5, 0.5, 10.5))
+    uav.on_lease(first, client=None)
+    assert uav.lease is first and fleet.report.too_late == 0
+    late = lease(2, now - 0.19, (1, 0, 10), (3, 1, 11), (2.5, 0.5, 10.5))  # 10 ms of it left
+    uav.on_lease(late, client=None)
+    assert uav.lease is first and fleet.report.too_late == 1  # kept to the first one
+    again = late.model_copy(update={"tick": 3, "valid_from": now, "valid_until": now + 0.2})
+    uav.on_lease(again, client=None)
+    assert uav.lease is again and uav.before is first and fleet.report.too_late == 1
 
 
 def test_pedestrian_feed_posts_batches_that_the_server_keeps(server):
