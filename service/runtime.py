@@ -182,7 +182,9 @@ class Service:
             max_pedestrians=settings.max_pedestrians,
             pedestrian_ttl_max=settings.pedestrian_ttl_max,
         )
-        self.store: Store = open_store(settings.redis_url, settings.redis_prefix, settings.lease_log_max)
+        self.store: Store = open_store(
+            settings.redis_url, settings.redis_prefix, settings.lease_log_max, settings.redis_commit_timeout
+        )
         self.tokens = Tokens(settings.admin_token)
         self.uav_boxes: dict[int, set[Mailbox]] = {}
         self.operator_boxes: set[Mailbox] = set()

@@ -24,6 +24,9 @@ class Settings(BaseSettings):
     model: Path = Field(DEFAULT_MODEL, description="exported ONNX actor; its .card.json must sit next to it")
     redis_url: str | None = Field(None, description="redis://host:port/db; unset = the in-process store")
     redis_prefix: str = Field("pharos:", description="key prefix of everything Pharos keeps in Redis")
+    redis_commit_timeout: float = Field(
+        1.0, gt=0, le=30, description="seconds a tick's commit to Redis may block the service (then it fails)"
+    )
     lease_log_max: int = Field(
         1200,
         ge=1,

@@ -241,3 +241,31 @@ async def test_redis_leadership_expires(redis_url: str, prefix: str, anyio_backe
     finally:
         await a.close()
         await b.close()
+
+
+async def test_redis_commit_that_stalls_fails_within_its_timeout(
+    redis_url: str,  # noqa: F811
+    prefix: str,
+    anyio_backend: str,
+) -> None:
+    """The tick's commit blocks the event loop (see ``RedisStore.commit_tick``), so a stalled
+    Redis must cost at most ``commit_timeout``; the failed tick stores nothing, the next one all."""
+    raw = aioredis.from_url(redis_url)
+    store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX, commit_timeout=0.3)
+    await store.open()
+    try:
+        await store.commit_tick(1, {}, {"a": lease("a", 1)}, None)
+        await raw.execute_command("CLIENT", "PAUSE", 1500, "WRITE")
+        started = time.monotonic()
+        with pytest.raises(StoreError, match="committing tick 2"):
+            await store.commit_tick(2, {}, {"a": lease("a", 2), "b": lease("b", 2)}, None)
+        assert time.monotonic() - started < 1.0
+        await raw.execute_command("CLIENT", "UNPAUSE")
+        assert (await store.load()).leases == {"a": lease("a", 1)}  # not half of tick 2
+        await store.commit_tick(3, {}, {"a": lease("a", 3), "b": lease("b", 3)}, None)
+        state = await store.load()
+        assert state.tick == 3 and state.leases == {"a": lease("a", 3), "b": lease("b", 3)}
+    finally:
+        await raw.execute_command("CLIENT", "UNPAUSE")
+        await store.close()
+        await raw.aclose()

@@ -6,12 +6,14 @@ from .base import LeaderLost, Store, StoredState, StoreError
 from .memory import MemoryStore
 
 
-def open_store(redis_url: str | None, prefix: str = "pharos:", lease_log_max: int = 100_000) -> Store:
+def open_store(
+    redis_url: str | None, prefix: str = "pharos:", lease_log_max: int = 100_000, commit_timeout: float = 1.0
+) -> Store:
     """The store the settings ask for (not yet connected: call ``await store.open()``)."""
     if redis_url:
         from .redis import RedisStore
 
-        return RedisStore(redis_url, prefix=prefix, lease_log_max=lease_log_max)
+        return RedisStore(redis_url, prefix, lease_log_max=lease_log_max, commit_timeout=commit_timeout)
     return MemoryStore(lease_log_max=lease_log_max)
 
 

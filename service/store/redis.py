@@ -8,6 +8,7 @@ from contextlib import contextmanager
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+import redis
 import redis.asyncio as aioredis
 from redis.exceptions import RedisError
 
@@ -72,11 +73,15 @@ class RedisStore:
     name = "redis"
     persistent = True
 
-    def __init__(self, url: str, prefix: str = "pharos:", lease_log_max: int = 100_000) -> None:
+    def __init__(
+        self, url: str, prefix: str = "pharos:", lease_log_max: int = 100_000, commit_timeout: float = 1.0
+    ) -> None:
         self._url = url
         self._safe_url = _safe_url(url)
         self._lease_log_max = lease_log_max
+        self._commit_timeout = commit_timeout
         self._redis: aioredis.Redis | None = None
+        self._sync: redis.Redis | None = None  # the tick's commit (see ``commit_tick``)
         self._uavs = f"{prefix}uavs"
         self._tokens = f"{prefix}tokens"
         self._telemetry = f"{prefix}telemetry"
@@ -122,10 +127,16 @@ class RedisStore:
             await client.aclose()
             raise
         self._redis = client
+        self._sync = redis.Redis.from_url(
+            self._url, decode_responses=False, socket_connect_timeout=5, socket_timeout=self._commit_timeout
+        )  # fmt: skip
         self._acquire = client.register_script(_ACQUIRE)
         self._release = client.register_script(_RELEASE)
 
     async def close(self) -> None:
+        if self._sync is not None:
+            sync, self._sync = self._sync, None
+            sync.close()
         if self._redis is not None:
             client, self._redis = self._redis, None
             await client.aclose()
@@ -176,25 +187,31 @@ class RedisStore:
         leases: dict[str, Record],
         pedestrians: dict[str, Record] | None,
     ) -> None:
+        """One MULTI/EXEC, sent and awaited *blocking* (at most ``commit_timeout`` seconds; past
+        that the tick fails, is logged and the next one commits again). The tick's leases go out
+        only once they are stored, and awaiting the reply on the event loop let it first serve a
+        round of every socket's telemetry: in ``pharos bench service`` at 1,000 UAVs the tick
+        took 15.7/33.2 ms p50/p99 that way against 9.6/17.5 ms blocking (the commit itself
+        is about 3 ms)."""
         # each lease is encoded once; the log entry is the same JSON texts joined into a list
         lease_json = {uav_id.encode(): _dumps(lease) for uav_id, lease in leases.items()}
-        with self._errors(f"committing tick {tick}"):
-            async with self._client.pipeline(transaction=True) as pipe:
-                if telemetry:
-                    pipe.hset(self._telemetry, mapping={k.encode(): _dumps(v) for k, v in telemetry.items()})
-                if lease_json:
-                    pipe.hset(self._leases, mapping=lease_json)
-                if pedestrians is not None:
-                    pipe.set(self._pedestrians, _dumps(pedestrians))
-                pipe.set(self._tick, int(tick))
-                # exact trimming: once full, each entry pushes one out (cheap); the log matches MemoryStore's
-                pipe.xadd(
-                    self._log,
-                    {"tick": int(tick), "leases": b"[" + b",".join(lease_json.values()) + b"]"},
-                    maxlen=self._lease_log_max,
-                    approximate=False,
-                )
-                await pipe.execute()
+        self._client  # noqa: B018  (raises unless open)
+        with self._errors(f"committing tick {tick}"), self._sync.pipeline(transaction=True) as pipe:
+            if telemetry:
+                pipe.hset(self._telemetry, mapping={k.encode(): _dumps(v) for k, v in telemetry.items()})
+            if lease_json:
+                pipe.hset(self._leases, mapping=lease_json)
+            if pedestrians is not None:
+                pipe.set(self._pedestrians, _dumps(pedestrians))
+            pipe.set(self._tick, int(tick))
+            # exact trimming: once full, each entry pushes one out (cheap); the log matches MemoryStore's
+            pipe.xadd(
+                self._log,
+                {"tick": int(tick), "leases": b"[" + b",".join(lease_json.values()) + b"]"},
+                maxlen=self._lease_log_max,
+                approximate=False,
+            )
+            pipe.execute()
 
     async def lease_log(self, count: int = 100) -> list[Record]:
         if count <= 0:
