@@ -269,3 +269,30 @@ async def test_redis_commit_that_stalls_fails_within_its_timeout(
         await raw.execute_command("CLIENT", "UNPAUSE")
         await store.close()
         await raw.aclose()
+
+
+async def test_redis_commit_refused_by_redis_is_a_store_error(
+    redis_url: str,  # noqa: F811
+    prefix: str,
+    anyio_backend: str,
+) -> None:
+    """A command of the tick's transaction that Redis refuses (here: the leases key holds a
+    string) fails the commit as a StoreError naming Redis's complaint, and the connection stays
+    usable (every reply was read). Redis runs the rest of a MULTI/EXEC regardless: no rollback."""
+    raw = aioredis.from_url(redis_url)
+    store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    await store.open()
+    try:
+        await store.commit_tick(1, {"a": telemetry(1.0)}, {"a": lease("a", 1)}, None)
+        await raw.delete(f"{prefix}leases")
+        await raw.set(f"{prefix}leases", "not a hash")
+        with pytest.raises(StoreError, match="committing tick 2.*WRONGTYPE"):
+            await store.commit_tick(2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
+        await raw.delete(f"{prefix}leases")
+        await store.commit_tick(3, {"a": telemetry(3.0)}, {"a": lease("a", 3)}, None)
+        state = await store.load()
+        assert state.tick == 3 and state.leases == {"a": lease("a", 3)}
+        assert state.telemetry == {"a": telemetry(3.0)}
+    finally:
+        await store.close()
+        await raw.aclose()

@@ -10,7 +10,8 @@ from urllib.parse import urlsplit, urlunsplit
 
 import redis
 import redis.asyncio as aioredis
-from redis.exceptions import RedisError
+from hiredis import pack_command
+from redis.exceptions import RedisError, ResponseError
 
 from .base import Record, StoredState, StoreError
 
@@ -37,6 +38,10 @@ return 0
 
 
 _encoder = json.JSONEncoder(separators=(",", ":"))
+
+
+def _flat(mapping: dict[bytes, bytes]) -> list[bytes]:
+    return [x for pair in mapping.items() for x in pair]
 
 
 def _dumps(value: Any) -> bytes:
@@ -195,23 +200,48 @@ class RedisStore:
         is about 3 ms)."""
         # each lease is encoded once; the log entry is the same JSON texts joined into a list
         lease_json = {uav_id.encode(): _dumps(lease) for uav_id, lease in leases.items()}
+        commands: list[tuple] = [(b"MULTI",)]
+        if telemetry:
+            encoded = {k.encode(): _dumps(v) for k, v in telemetry.items()}
+            commands.append((b"HSET", self._telemetry.encode(), *_flat(encoded)))
+        if lease_json:
+            commands.append((b"HSET", self._leases.encode(), *_flat(lease_json)))
+        if pedestrians is not None:
+            commands.append((b"SET", self._pedestrians.encode(), _dumps(pedestrians)))
+        commands.append((b"SET", self._tick.encode(), b"%d" % tick))
+        # exact trimming: once full, each entry pushes one out (cheap); the log matches MemoryStore's
+        log_entry = b"[" + b",".join(lease_json.values()) + b"]"
+        commands.append((b"XADD", self._log.encode(), b"MAXLEN", b"%d" % self._lease_log_max, b"*",
+                         b"tick", b"%d" % tick, b"leases", log_entry))  # fmt: skip
+        commands.append((b"EXEC",))
         self._client  # noqa: B018  (raises unless open)
-        with self._errors(f"committing tick {tick}"), self._sync.pipeline(transaction=True) as pipe:
-            if telemetry:
-                pipe.hset(self._telemetry, mapping={k.encode(): _dumps(v) for k, v in telemetry.items()})
-            if lease_json:
-                pipe.hset(self._leases, mapping=lease_json)
-            if pedestrians is not None:
-                pipe.set(self._pedestrians, _dumps(pedestrians))
-            pipe.set(self._tick, int(tick))
-            # exact trimming: once full, each entry pushes one out (cheap); the log matches MemoryStore's
-            pipe.xadd(
-                self._log,
-                {"tick": int(tick), "leases": b"[" + b",".join(lease_json.values()) + b"]"},
-                maxlen=self._lease_log_max,
-                approximate=False,
-            )
-            pipe.execute()
+        with self._errors(f"committing tick {tick}"):
+            self._transaction(commands)
+
+    def _transaction(self, commands: list[tuple]) -> None:
+        """Send MULTI … EXEC packed by hiredis in one write and read every reply (redis-py's
+        pipeline spent 1.6 ms a tick encoding 2,000 arguments one by one, already bytes)."""
+        pool = self._sync.connection_pool
+        conn = pool.get_connection()
+        try:
+            conn.send_packed_command([b"".join([pack_command(c) for c in commands])])
+            failed = None
+            for _ in commands[:-1]:  # +OK, then +QUEUED each: all read, so the connection stays in step
+                try:
+                    conn.read_response()
+                except ResponseError as exc:
+                    failed = failed or exc
+            replies = conn.read_response()  # EXEC: one reply per command, or EXECABORT
+            if failed is not None:
+                raise failed
+            for reply in replies:
+                if isinstance(reply, ResponseError):
+                    raise reply
+        except BaseException:
+            conn.disconnect()  # whatever is still unread must not reach the next command
+            raise
+        finally:
+            pool.release(conn)
 
     async def lease_log(self, count: int = 100) -> list[Record]:
         if count <= 0:
