@@ -13,6 +13,7 @@ import contextlib
 import gc
 import json
 import logging
+import math
 import secrets
 import time
 from collections import deque
@@ -199,6 +200,10 @@ class Service:
         self.last_prepare_ms = 0.0
         self._tasks: list[asyncio.Task] = []
         self._stopping = False
+        #: the loop time the next tick is due: once it has come, socket handlers wait for the tick
+        #: (``tick_passed``) instead of taking their turn before it
+        self.tick_due = math.inf
+        self._gate: asyncio.Future | None = None
         self._op_prev: dict[str, tuple] = {}
         self._op_humans: list | None = None
 
@@ -293,7 +298,28 @@ class Service:
 
     # --- the tick ------------------------------------------------------------------------------
 
+    async def tick_passed(self) -> None:
+        """Wait until the tick that is due has run (see ``tick_due``). Under a telemetry flood
+        every socket has messages ready, and each turn of the event loop serves them all before a
+        due timer's callback: at 1,000 sockets the flood phase of ``pharos bench service`` started
+        ticks 120–750 ms late. Handlers that find the tick due step aside here instead."""
+        if self._gate is None:
+            self._gate = asyncio.get_running_loop().create_future()
+        await self._gate
+
+    def _open_gate(self, next_due: float) -> None:
+        self.tick_due = next_due
+        if self._gate is not None:
+            self._gate.set_result(None)
+            self._gate = None
+
     async def _tick_loop(self) -> None:
+        try:
+            await self._ticks()
+        finally:  # no handler may wait for a tick that will not come
+            self._open_gate(math.inf)
+
+    async def _ticks(self) -> None:
         loop = asyncio.get_running_loop()
         period = self.settings.tick_ms / 1000.0
         e = self.engine
@@ -367,6 +393,7 @@ class Service:
             # the next tick starts one period after this one started, never sooner, even after a
             # late tick: a lease issued now stays reserved for the lease_ticks periods it is valid
             due = max(due + period, start + period)
+            self._open_gate(due)
             now = loop.time()
             await asyncio.sleep(due - now)
 

@@ -74,12 +74,17 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
     engine, ids = svc.engine, svc.engine.ids
     validate = Telemetry.model_validate_json
     tick, count = -1, 0
+    clock = asyncio.get_running_loop().time
     try:
         while True:
+            # a socket with a backlog (far above 10 Hz) takes turns with the others and gives way
+            # to the tick: queued messages come back from receive() without a task switch, so a
+            # flood on 1,000 sockets would otherwise run for a long time before the tick's turn.
+            # Giving way before receive(): the server reads more from a socket only once its
+            # queue is empty, so a socket waiting here does not make the loop parse new frames
+            if clock() >= svc.tick_due:
+                await svc.tick_passed()
             message = await receive()
-            # a socket with a backlog (far above 10 Hz) takes turns with the others and with the
-            # tick: queued messages come back from receive() without a task switch, so a flood
-            # on 1,000 sockets would otherwise run for a long time before the tick's turn
             if engine.tick != tick:
                 tick, count = engine.tick, 0
             count += 1
