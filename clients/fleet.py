@@ -176,10 +176,8 @@ def plan(here: Vec3, lease: Lease, now: float, period: float, max_speed: float) 
 
     Both legs stay in the leases: ``here`` lies in the lease before, and the nearest point of
     two intersecting boxes' second box to a point of the first lies in both."""
-    entry = tuple(min(max(here[i], lease.min[i]), lease.max[i]) for i in range(3))
-    points = [here, entry, lease.target]
-    length = math.dist(here, entry) + math.dist(entry, lease.target)
-    duration = max(lease.valid_from + period - now, length / max_speed)
+    points = [here, lease.entry(here), lease.target]
+    duration = max(lease.valid_from + period - now, lease.path_length(here) / max_speed)
     return Flight.through(points, now, duration)
 
 

@@ -24,6 +24,8 @@ from airspace.geodesy import EnuFrame
 from airspace.world import GeoOrigin
 from clients.mavlink import Bridge, BridgeConfig, Fence, SimVehicle, lease_fence
 from clients.mavlink._mav import POSITION_ONLY, connect, fence_items, mavlink
+from clients.mavlink.bridge import Vehicle
+from clients.sdk import Lease
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 CLI = [
@@ -242,6 +244,50 @@ def test_simulator_flies_to_its_target_without_leaving_its_fence():
     assert np.all(inside(after[back:], *second, 0.01)), "it left its second fence"
 
 
+def test_bridge_sends_no_target_the_vehicle_cannot_reach_before_its_lease_lapses():
+    """Guided mode, straight into a pymavlink ground station: a lease whose target is farther than
+    ``speed`` covers before it lapses is not flown (no target, not named by the telemetry)."""
+    gcs = Gcs()
+    frame = EnuFrame(HOME)
+    bridge = Bridge(
+        BridgeConfig("udpin:127.0.0.1:0", "http://127.0.0.1:9", "token", mode="guided", speed=10.0)
+    )
+    bridge.frame, bridge._conn = frame, connect(f"udpout:127.0.0.1:{gcs.port}", 255, 190)
+    v = Vehicle(1, 1, "mav-1", time.monotonic(), position=(0.0, 0.0, 30.0))
+
+    def lease(version: int, target_x: float, lapses_in: float) -> Lease:
+        now = time.time()
+        return Lease(
+            uav_id="mav-1", tick=version, version=version, kind="normal", action="+x", issued_at=now,
+            valid_from=now - 0.02, valid_until=now + lapses_in, min=(-0.5, -0.5, 29.5),
+            max=(target_x + 0.5, 0.5, 30.5), target=(target_x, 0.0, 30.0),
+        )  # fmt: skip
+
+    def target() -> np.ndarray | None:
+        try:
+            m = gcs.recv("SET_POSITION_TARGET_GLOBAL_INT", timeout=0.3)
+        except AssertionError:
+            return None
+        return frame.to_enu([m.lat_int * 1e-7, m.lon_int * 1e-7, m.alt])
+
+    try:
+        bridge._on_lease(v, lease(1, 1.0, 0.15))  # 1 m at 10 m/s: 100 ms, 150 ms left
+        np.testing.assert_allclose(target(), [1.0, 0.0, 30.0], atol=0.02)
+        assert (v.flying_version, v.too_late) == (1, 0)
+        bridge._on_lease(v, lease(2, 2.0, 0.15))  # 2 m: 200 ms, too late
+        assert target() is None and (v.flying_version, v.too_late) == (1, 1)
+        bridge._on_lease(v, lease(2, 0.0, -0.01))  # lapsed, however near
+        assert target() is None and (v.flying_version, v.too_late) == (1, 2)
+        bridge._on_lease(v, lease(2, 2.0, 0.25))  # issued again with a fresh validity: flown
+        np.testing.assert_allclose(target(), [2.0, 0.0, 30.0], atol=0.02)
+        assert (v.flying_version, v.too_late) == (2, 2)
+    finally:
+        bridge._conn.close()
+        gcs.conn.close()
+    with pytest.raises(ValueError, match="speed"):
+        Bridge(BridgeConfig("udpin:127.0.0.1:0", "http://127.0.0.1:9", "token", speed=0.0))
+
+
 # --- end to end through a real server -----------------------------------------------------------
 
 
@@ -378,7 +424,9 @@ def test_fence_mode_end_to_end(server, frame, tmp_path, route):
         else:
             vehicle_port = bridge_port
         bridge = stack.enter_context(
-            running_bridge(BridgeConfig(f"udpin:127.0.0.1:{bridge_port}", server.url, server.admin_token))
+            running_bridge(
+                BridgeConfig(f"udpin:127.0.0.1:{bridge_port}", server.url, server.admin_token, speed=SPEED)
+            )
         )
         start = frame.to_geodetic([0.3, y + 0.2, 28.2])  # off the cell centre: it flies there first
         sim = stack.enter_context(running_sim(f"udpout:127.0.0.1:{vehicle_port}", sysid, *start, speed=SPEED))
@@ -403,7 +451,9 @@ def test_guided_mode_moves_only_within_leases(server, frame):
     admin = server.client()
     port = udp_port()
     rows = {21: -10.0, 22: 10.0}
-    config = BridgeConfig(f"udpin:127.0.0.1:{port}", server.url, server.admin_token, mode="guided")
+    config = BridgeConfig(
+        f"udpin:127.0.0.1:{port}", server.url, server.admin_token, mode="guided", speed=SPEED
+    )
     with contextlib.ExitStack() as stack:
         bridge = stack.enter_context(running_bridge(config))
         sims = {

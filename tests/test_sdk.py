@@ -12,8 +12,11 @@ import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+import numpy as np
 import pytest
 import redis
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from redis_server import redis_url  # noqa: F401  (fixture)
 from service_server import Server, free_port
 
@@ -502,3 +505,35 @@ def test_connection_refused_is_a_transport_error_after_the_retries():
                     pass
 
     asyncio.run(main())
+
+
+# --- lease geometry -----------------------------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    corner=st.tuples(*[st.floats(-50, 50)] * 3),
+    size=st.tuples(*[st.floats(0.5, 4)] * 3),
+    point=st.tuples(*[st.floats(-60, 60)] * 3),
+    where=st.tuples(*[st.floats(0, 1)] * 3),
+)
+def test_a_lease_path_enters_by_the_nearest_point_then_goes_to_the_target(corner, size, point, where):
+    lo = np.asarray(corner)
+    hi = lo + np.asarray(size)
+    target = lo + np.asarray(where) * (hi - lo)
+    now = time.time()
+    lease = Lease(
+        uav_id="u", tick=1, version=1, kind="normal", action="+x", issued_at=now, valid_from=now,
+        valid_until=now + 0.2, min=tuple(lo), max=tuple(hi), target=tuple(target),
+    )  # fmt: skip
+    # slow reference: the nearest of a 41³ grid of the cuboid's points, by brute force
+    axes = [np.linspace(lo[i], hi[i], 41) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    nearest = grid[np.argmin(np.linalg.norm(grid - point, axis=1))]
+    spacing = float(np.linalg.norm((hi - lo) / 40))
+    np.testing.assert_allclose(lease.entry(point), nearest, atol=spacing)
+    assert lease.contains(lease.entry(point))
+    reference = np.linalg.norm(nearest - point) + np.linalg.norm(target - nearest)
+    assert lease.path_length(point) == pytest.approx(reference, abs=2 * spacing)
+    if lease.contains(point):
+        assert lease.path_length(point) == pytest.approx(math.dist(point, target))

@@ -25,6 +25,10 @@ polygon (the four ENU corners, in WGS84) with the floor and ceiling in the same 
 ``_mav``); the fence counts once MISSION_ACK accepted arrives (``fence_confirmed_version``),
 and only then does the vehicle get the lease's target (SET_POSITION_TARGET_GLOBAL_INT), so it is
 never sent outside the fence it holds. ``guided``: the target of every lease, once per tick.
+Either way a lease whose target the vehicle cannot reach at ``speed`` before the lease lapses
+(one that came late, or whose fence took long to upload) is not flown: its target is not sent and
+the telemetry goes on naming the lease before, so the server issues it again with a fresh
+validity; the vehicle holds at the target it has, inside the lease before.
 """
 
 from __future__ import annotations
@@ -80,6 +84,9 @@ class BridgeConfig:
     """Metres the geoid lies above the ellipsoid: ellipsoidal height = MAVLink alt + this."""
     stale_after: float = 3.0
     """Seconds without a HEARTBEAT before a vehicle is stale."""
+    speed: float = 10.0
+    """The vehicles' cruise speed, m/s (ArduCopter: WPNAV_SPEED / 100, 10 by default): a lease
+    whose target cannot be reached at this speed while it is valid is not flown."""
 
 
 @dataclass
@@ -108,6 +115,8 @@ class Vehicle:
     off_map: bool = False
     registered_at: float = -math.inf
     telemetry_sent: int = 0
+    too_late: int = 0
+    """Leases not flown: the vehicle could not have reached their target while they were valid."""
     fresh: asyncio.Event = field(default_factory=asyncio.Event)
     have_fix: asyncio.Event = field(default_factory=asyncio.Event)
     mission_inbox: asyncio.Queue = field(default_factory=asyncio.Queue)
@@ -134,6 +143,8 @@ class Bridge:
     def __init__(self, config: BridgeConfig):
         if config.mode not in ("fence", "guided"):
             raise ValueError(f"mode must be 'fence' or 'guided', got {config.mode!r}")
+        if not (math.isfinite(config.speed) and config.speed > 0):
+            raise ValueError(f"speed must be a positive number of m/s, got {config.speed}")
         self.config = config
         self.vehicles: dict[int, Vehicle] = {}
         self.frame: EnuFrame | None = None
@@ -390,6 +401,14 @@ class Bridge:
                 self._conn.mav.send(last)
 
     def _send_target(self, v: Vehicle, lease: Lease) -> None:
+        now = time.time()
+        metres = lease.path_length(v.position) if v.position is not None else 0.0
+        if now + metres / self.config.speed > lease.valid_until:
+            v.too_late += 1
+            log.debug("%s: lease %d (version %d) not flown: its target is %.1f m away and it lapses in "
+                      "%.0f ms", v.uav_id, lease.tick, lease.version, metres,
+                      (lease.valid_until - now) * 1e3)  # fmt: skip
+            return
         v.flying_version = max(v.flying_version, lease.version)
         lat, lon, h = self.frame.to_geodetic(lease.target).tolist()
         self._conn.mav.set_position_target_global_int_send(

@@ -73,6 +73,9 @@ def register(app: typer.Typer) -> None:
             float, Opt(help="metres the geoid lies above the ellipsoid (ellipsoidal = MAVLink alt + this)")
         ] = 0.0,
         stale_after: Annotated[float, Opt(min=0.1, help="seconds without HEARTBEAT before stale")] = 3.0,
+        speed: Annotated[
+            float, Opt(min=0.1, help="cruise speed, m/s: leases the vehicles cannot fly in time are not sent")
+        ] = 10.0,
         log_level: Annotated[str, Opt(help="debug, info, warning, error")] = "info",
     ) -> None:
         """Bridge MAVLink vehicles to a Pharos server: telemetry up, leases down."""
@@ -83,7 +86,7 @@ def register(app: typer.Typer) -> None:
         _logging(log_level)
         config = BridgeConfig(
             mavlink, server, token, mode=mode.value, uav_prefix=uav_prefix, origin=_origin(origin),
-            geoid_height=geoid_height, stale_after=stale_after,
+            geoid_height=geoid_height, stale_after=stale_after, speed=speed,
         )  # fmt: skip
         try:
             asyncio.run(serve(config))

@@ -3,6 +3,7 @@ actions) are plain strings, so a newer server that adds some does not break an o
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 
@@ -40,6 +41,16 @@ class Lease(_Model):
     def contains(self, point: Sequence[float], tol: float = 1e-6) -> bool:
         """Whether an ENU point lies in the cuboid (faces included, ``tol`` metres of slack)."""
         return all(self.min[i] - tol <= point[i] <= self.max[i] + tol for i in range(3))
+
+    def entry(self, point: Sequence[float]) -> Vec3:
+        """The point of the cuboid nearest to ``point`` (``point`` itself when it is inside)."""
+        return tuple(min(max(point[i], self.min[i]), self.max[i]) for i in range(3))
+
+    def path_length(self, point: Sequence[float]) -> float:
+        """Metres from ``point`` to ``target`` the way a UAV keeps to its leases: into the cuboid
+        by its nearest point, then straight to the target (the cuboid is convex)."""
+        entry = self.entry(point)
+        return math.dist(point, entry) + math.dist(entry, self.target)
 
     def valid_at(self, t: float | None = None) -> bool:
         """Whether the lease holds at unix time ``t`` (now by default)."""
