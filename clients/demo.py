@@ -140,12 +140,13 @@ def run_demo(config: DemoConfig, out=sys.stdout) -> int:
         if config.mavlink:
             port = _free_udp_port()
             origin = admin.map().origin
+            speed = "12"  # m/s: the simulated vehicle flies it, the bridge plans with it
             demo.spawn("bridge", "bridge", "--mavlink", f"udpin:127.0.0.1:{port}", "--server", demo.url,
-                       "--token", token, "--mode", "fence", "--speed", "12")  # fmt: skip
+                       "--token", token, "--mode", "fence", "--speed", speed)  # fmt: skip
             # above the rooftops (buildings end below 25 m here), a little off the origin
             demo.spawn("sim-vehicle", "sim-vehicle", "--mavlink", f"udpout:127.0.0.1:{port}", "--sysid", "1",
                        "--lat", f"{origin.lat:.7f}", "--lon", f"{origin.lon + 0.0001:.7f}",
-                       "--alt", f"{origin.alt + 30.5:.2f}", "--speed", "12")  # fmt: skip
+                       "--alt", f"{origin.alt + 30.5:.2f}", "--speed", speed)  # fmt: skip
             mav_id = "mav-1"
         print(f"Pharos demo: dashboard {demo.url}/ · API {demo.url}/docs · token in {config.token_file}",
               file=out)  # fmt: skip
