@@ -21,8 +21,8 @@ Lease rules (beyond SPEC.md's single step, because real telemetry lags):
   report acknowledges an older lease (``lease_version``: the newest it has received, so it may
   not have started the move yet), gets the same lease again, so its cells stay reserved until it
   has the lease; without ``lease_version`` a report after the issue counts as having it.
-* A report is a *violation* if it lies outside the lease it names and the one before that
-  (it flies the named one from where the one before left it) or, naming none, outside the
+* A report is a *violation* if it lies outside the lease it names and the one before that, of
+  whatever kind (it flies the named one from where the one before left it) or, naming none, outside the
   UAV's three newest leases (it may not have received the newest one or two). One naming a
   lease older than the four newest was delayed on its way and is not checked.
 """
@@ -253,7 +253,7 @@ class Engine:
         grow("violations", (), 0, np.int64)
         grow("ack", (), -1, np.int64)  # lease version the last report acknowledged; -1: none given
         grow("flown", (), False, bool)  # has sent telemetry (not only a position at registration)
-        #: the UAV's newest BOX_DEPTH normal leases (distinct versions), in metres (x0 y0 z0 x1 y1
+        #: the UAV's newest BOX_DEPTH leases (distinct versions, any kind), in metres (x0 y0 z0 x1 y1
         #: z1), newest first, for the per-report check that it kept to them; box_n are valid
         grow("box_hist", (BOX_DEPTH, 6), 0.0, np.float64)
         grow("box_n", (), 0, np.int64)
@@ -385,7 +385,7 @@ class Engine:
         boxes = cached[1]
         if lease_version:
             # it flies that lease, from where the one before left it: inside either is fine. One
-            # older than these (or not a normal lease) was delayed on its way: the tick holds such
+            # older than these was delayed on its way: the tick holds such
             # a UAV in its current lease, but where it was then cannot be checked here
             try:
                 j = cached[2].index(lease_version)
@@ -624,16 +624,15 @@ class Engine:
         self._version_seq += len(bump)
         tol = 1e-6
         c = world.cell
-        new = changed & (kind == KIND_NORMAL)  # a normal lease with a new version
-        normal = ids[new]
+        # every new version, of any kind: a UAV given a normal lease after a contingency (or
+        # conflict) one flies into it from where that one held it
         bh = self.box_hist
-        bh[normal, 1:] = bh[normal, :-1]
-        self.box_version[normal, 1:] = self.box_version[normal, :-1]
-        bh[normal, 0, :3] = world.p_min + lo[new] * c - tol
-        bh[normal, 0, 3:] = world.p_min + hi[new] * c + tol
-        self.box_n[normal] = np.minimum(self.box_n[normal] + 1, BOX_DEPTH)
-        self.box_version[normal, 0] = self.lease_version[normal]
-        self.box_n[ids[kind != KIND_NORMAL]] = 0  # contingency / conflict: no per-report check
+        bh[bump, 1:] = bh[bump, :-1]
+        self.box_version[bump, 1:] = self.box_version[bump, :-1]
+        bh[bump, 0, :3] = world.p_min + lo[changed] * c - tol
+        bh[bump, 0, 3:] = world.p_min + hi[changed] * c + tol
+        self.box_n[bump] = np.minimum(self.box_n[bump] + 1, BOX_DEPTH)
+        self.box_version[bump, 0] = self.lease_version[bump]
         self.lease_far[ids] = far
         self.lease_tick[ids] = tick
         self.lease_issued[ids] = now
@@ -831,6 +830,12 @@ class Engine:
         self.lease_action[slot] = ACTION_NAMES.index(d["action"])
         self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
         self.lease_tick[slot] = d["tick"]
+        # the per-report check knows it too: the UAV flies the next lease from where this one is
+        self.box_hist[slot, 0, :3] = np.array(d["min"]) - 1e-6
+        self.box_hist[slot, 0, 3:] = np.array(d["max"]) + 1e-6
+        self.box_version[slot, 0] = d["version"]
+        self.box_n[slot] = 1
+        self._box_cache[slot] = None
         if d["kind"] == "contingency":
             self.state[slot] = STALE
         self.lease_texts[slot] = text

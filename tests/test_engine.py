@@ -487,3 +487,66 @@ def test_a_uav_placed_at_registration_that_has_not_reported_holds_just_its_cell(
         d = e.lease_dict(e.slot_of[u])
         size = np.prod(np.array(d["max"]) - np.array(d["min"]))
         assert d["kind"] == "contingency" and (size > 1.5) == grows, (u, d)
+
+
+def test_a_uav_flying_out_of_its_contingency_volume_into_a_new_lease_is_no_violation():
+    """The fleet's case on a busy machine: its reports stall past ``stale_ticks``, it gets a
+    contingency volume, then reports again and gets a normal lease; on its way into that lease
+    it is still in the contingency volume, and its reports name the new lease."""
+    e = engine(tick_ms=100, stale_ticks=2, contingency_margin=2.0)
+    c = np.array([70, 60, 32])
+    e.register("a")
+    e.set_destination("a", centre(c + [8, 0, 0]))
+    now = 0.0
+    e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=0)
+    e.step(now)
+    moving = e.lease_dict(e.slot_of["a"])
+    assert moving["kind"] == "normal" and moving["target"] != centre(c)
+    e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=moving["version"])
+    for _ in range(4):  # no reports: stale
+        now += DT
+        e.step(now)
+    cont = e.lease_dict(e.slot_of["a"])
+    assert cont["kind"] == "contingency"
+    # it reports again from its start cell, and is to hold there: a one-cell lease
+    e.set_destination("a", None)
+    now += DT
+    e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=cont["version"])
+    e.step(now)
+    hold = e.lease_dict(e.slot_of["a"])
+    assert hold["kind"] == "normal" and hold["action"] == "hover"
+    # it had flown on to the moving lease's target: inside the contingency volume, not the new lease
+    p = moving["target"]
+    assert not all(hold["min"][i] <= p[i] <= hold["max"][i] for i in range(3))
+    assert all(cont["min"][i] <= p[i] <= cont["max"][i] for i in range(3))
+    e.ingest("a", p, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=hold["version"])
+    assert e.violations_total == 0
+    # outside both is one
+    out = [cont["max"][0] + 1.0, p[1], p[2]]
+    e.ingest("a", out, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=hold["version"])
+    assert e.violations_total == 1
+
+
+def test_a_restored_lease_is_the_one_before_for_the_per_report_check():
+    """After a restart the UAV flies its next lease from where the restored one left it."""
+    e = engine(tick_ms=100)
+    c = np.array([70, 60, 32])
+    e.register("a")
+    e.set_destination("a", centre(c + [8, 0, 0]))
+    e.ingest("a", centre(c), [0, 0, 0], 0.0, now=0.0, lease_version=0)
+    e.step(0.0)
+    text = e.lease_texts[e.slot_of["a"]]
+    old = json.loads(text)
+    again = engine(tick_ms=100)
+    slot = again.register("a")
+    again.restore_lease(slot, text)
+    again.set_destination("a", None)
+    # it reports from the lease's start cell, naming it, and gets a hold there
+    again.ingest("a", centre(c), [0, 0, 0], 0.1, now=0.1, lease_version=old["version"])
+    again.step(0.1)
+    hold = again.lease_dict(slot)
+    assert hold["version"] > old["version"] and hold["action"] == "hover"
+    p = old["target"]  # still on its way out of the restored lease
+    assert not all(hold["min"][i] <= p[i] <= hold["max"][i] for i in range(3))
+    again.ingest("a", p, [0, 0, 0], 0.11, now=0.11, lease_version=hold["version"])
+    assert again.violations_total == 0

@@ -72,7 +72,7 @@ def test_fifty_uavs_fly_thirty_seconds_without_overlaps_or_leaving_their_leases(
     assert report.leases > 50 * 25 * 10 * 0.9, report  # ~ one lease per UAV per tick
     assert sum("violations" in line for line in lines) >= 25, "a status line every second"
     m = admin.metrics()
-    warned = [line for line in server.log().splitlines() if "outside its three" in line or "conflict" in line]
+    warned = [line for line in server.log().splitlines() if "outside its leases" in line or "conflict" in line]
     assert m.conflicts_total == 0 and m.violations_total == 0, "\n".join([str(m), *warned[:10]])
     assert m.telemetry_rejected == 0, m
 
