@@ -168,3 +168,38 @@ def test_fleet_command_stops_cleanly_on_sigint(server):
     assert proc.returncode == 0, out
     assert "3 UAVs" in out and "0 violations" in out, out
     assert admin.list_uavs() == [], "deregistered on the way out"
+
+
+def test_a_fleet_that_stalls_past_stale_ticks_gets_contingency_volumes_and_flies_on_inside_them(server):
+    """A busy client machine: the fleet's process is stopped for 0.5 s (five ticks, past
+    ``stale_ticks``) twice. Its UAVs go stale and get contingency volumes; when it resumes they
+    fly from there into their next leases, and neither side counts a report outside a lease."""
+    admin = PharosClient(server.url, server.admin_token)
+    before = admin.metrics()
+    cmd = [sys.executable, "-c", CLI, "fleet", "--uavs", "20", "--server", server.url, "--seed", "11",
+           "--seconds", "9"]  # fmt: skip
+    env = {**os.environ, "PHAROS_ADMIN_TOKEN": server.admin_token}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    stale = []
+    try:
+        deadline = time.monotonic() + 20
+        while admin.metrics().by_state["active"] < 10 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        for _ in range(2):
+            time.sleep(1.5)
+            proc.send_signal(signal.SIGSTOP)
+            try:
+                time.sleep(0.5)
+                stale.append(admin.metrics().by_state["stale"])
+            finally:
+                proc.send_signal(signal.SIGCONT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        proc.kill()
+    after = admin.metrics()
+    assert proc.returncode == 0, out
+    assert min(stale) >= 10, f"the stalls made {stale} UAVs stale"
+    assert "20 UAVs" in out and "0 violations" in out, out
+    warned = [line for line in server.log().splitlines() if "outside its leases" in line]
+    assert after.violations_total == before.violations_total, "\n".join(warned[-10:])
+    assert after.conflicts_total == before.conflicts_total
