@@ -172,7 +172,15 @@ class Page:
         return self.page.get_attribute(selector, f"data-{name}")
 
     def wait(self, js: str, timeout_s: float = 10.0) -> None:
-        self.page.wait_for_function(f"() => {js}", timeout=timeout_s * 1000, polling=50)
+        try:
+            self.page.wait_for_function(f"() => {js}", timeout=timeout_s * 1000, polling=50)
+        except sync_api.TimeoutError:  # say what was waited for, and what the page showed instead
+            shown = self.page.evaluate(
+                "() => ({scene: {...(document.getElementById('scene') || {}).dataset},"
+                " states: window.pharos && window.pharos.fleet && window.pharos.fleet.metrics"
+                " ? window.pharos.fleet.metrics.by_state : null})"
+            )
+            raise AssertionError(f"{timeout_s:g} s without {js}; the page: {shown}") from None
 
     def allow(self, text: str) -> None:
         """Forget the console errors that contain ``text`` (the browser logs refused requests)."""

@@ -72,7 +72,7 @@ def test_fifty_uavs_fly_thirty_seconds_without_overlaps_or_leaving_their_leases(
     assert report.leases > 50 * 25 * 10 * 0.9, report  # ~ one lease per UAV per tick
     assert sum("violations" in line for line in lines) >= 25, "a status line every second"
     m = admin.metrics()
-    warned = [line for line in server.log().splitlines() if "outside its leases" in line or "conflict" in line]
+    warned = [ln for ln in server.log().splitlines() if "outside its leases" in ln or "conflict" in ln]
     assert m.conflicts_total == 0 and m.violations_total == 0, "\n".join([str(m), *warned[:10]])
     assert m.telemetry_rejected == 0, m
 
@@ -179,7 +179,9 @@ def test_a_fleet_that_stalls_past_stale_ticks_gets_contingency_volumes_and_flies
     cmd = [sys.executable, "-c", CLI, "fleet", "--uavs", "20", "--server", server.url, "--seed", "11",
            "--seconds", "9"]  # fmt: skip
     env = {**os.environ, "PHAROS_ADMIN_TOKEN": server.admin_token}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     stale = []
     try:
         deadline = time.monotonic() + 20
