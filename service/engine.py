@@ -22,9 +22,9 @@ Lease rules (beyond SPEC.md's single step, because real telemetry lags):
   not have started the move yet), gets the same lease again, so its cells stay reserved until it
   has the lease; without ``lease_version`` a report after the issue counts as having it.
 * A report is a *violation* if it lies outside the lease it names and the one before that, of
-  whatever kind (it flies the named one from where the one before left it) or, naming none, outside the
-  UAV's three newest leases (it may not have received the newest one or two). One naming a
-  lease older than the four newest was delayed on its way and is not checked.
+  whatever kind (it flies the named one from where the one before left it) or, naming none,
+  outside the UAV's three newest leases (it may not have received the newest one or two). One
+  naming a lease older than the four newest was delayed on its way and is not checked.
 """
 
 from __future__ import annotations
@@ -53,6 +53,7 @@ PENDING, IDLE, ACTIVE, ARRIVED, STALE, CONFLICT = range(6)
 HF_SCALE = 25.0  # the paper's unit of h.f. (evaluation.runner)
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
 BOX_DEPTH = 4  # leases kept per UAV for the per-report check (see ``Engine.ingest``)
+BOX_TOL = 1e-6  # metres the per-report check's boxes are widened by (rounding of the lease text)
 
 
 class EngineError(ValueError):
@@ -622,15 +623,14 @@ class Engine:
         bump = ids[changed]  # versions are unique across the airspace and only ever grow
         self.lease_version[bump] = self._version_seq + 1 + np.arange(len(bump))
         self._version_seq += len(bump)
-        tol = 1e-6
         c = world.cell
         # every new version, of any kind: a UAV given a normal lease after a contingency (or
         # conflict) one flies into it from where that one held it
         bh = self.box_hist
         bh[bump, 1:] = bh[bump, :-1]
         self.box_version[bump, 1:] = self.box_version[bump, :-1]
-        bh[bump, 0, :3] = world.p_min + lo[changed] * c - tol
-        bh[bump, 0, 3:] = world.p_min + hi[changed] * c + tol
+        bh[bump, 0, :3] = world.p_min + lo[changed] * c - BOX_TOL
+        bh[bump, 0, 3:] = world.p_min + hi[changed] * c + BOX_TOL
         self.box_n[bump] = np.minimum(self.box_n[bump] + 1, BOX_DEPTH)
         self.box_version[bump, 0] = self.lease_version[bump]
         self.lease_far[ids] = far
@@ -831,8 +831,8 @@ class Engine:
         self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
         self.lease_tick[slot] = d["tick"]
         # the per-report check knows it too: the UAV flies the next lease from where this one is
-        self.box_hist[slot, 0, :3] = np.array(d["min"]) - 1e-6
-        self.box_hist[slot, 0, 3:] = np.array(d["max"]) + 1e-6
+        self.box_hist[slot, 0, :3] = np.array(d["min"]) - BOX_TOL
+        self.box_hist[slot, 0, 3:] = np.array(d["max"]) + BOX_TOL
         self.box_version[slot, 0] = d["version"]
         self.box_n[slot] = 1
         self._box_cache[slot] = None
