@@ -54,6 +54,11 @@ def overlapping(ls) -> list[tuple[str, str]]:
     return bad
 
 
+def in_lease(d: dict, p) -> bool:
+    """Whether point ``p`` lies in the lease ``d`` (faces included)."""
+    return all(d["min"][i] <= p[i] <= d["max"][i] for i in range(3))
+
+
 def fly(e: Engine, positions: dict[str, list[float]], now: float, follow: set[str]) -> None:
     """UAVs in ``follow`` end each step at the lease's far cell (the fleet's contract)."""
     for uav in follow:
@@ -461,7 +466,7 @@ def test_a_report_may_lie_in_the_lease_it_names_or_the_one_before_however_late_i
     assert len({d["version"] for d in got}) == 4 and e.violations_total == 0
     a, b = got[0], got[1]
     in_a_only = [a["min"][i] + 0.5 for i in range(3)]  # A's start cell: not in B
-    assert not all(b["min"][i] <= in_a_only[i] <= b["max"][i] for i in range(3))
+    assert not in_lease(b, in_a_only)
     e.ingest("a", in_a_only, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=b["version"])
     assert e.violations_total == 0
     e.ingest("a", in_a_only, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=got[3]["version"])
@@ -517,8 +522,8 @@ def test_a_uav_flying_out_of_its_contingency_volume_into_a_new_lease_is_no_viola
     assert hold["kind"] == "normal" and hold["action"] == "hover"
     # it had flown on to the moving lease's target: inside the contingency volume, not the new lease
     p = moving["target"]
-    assert not all(hold["min"][i] <= p[i] <= hold["max"][i] for i in range(3))
-    assert all(cont["min"][i] <= p[i] <= cont["max"][i] for i in range(3))
+    assert not in_lease(hold, p)
+    assert in_lease(cont, p)
     e.ingest("a", p, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=hold["version"])
     assert e.violations_total == 0
     # outside both is one
@@ -547,6 +552,6 @@ def test_a_restored_lease_is_the_one_before_for_the_per_report_check():
     hold = again.lease_dict(slot)
     assert hold["version"] > old["version"] and hold["action"] == "hover"
     p = old["target"]  # still on its way out of the restored lease
-    assert not all(hold["min"][i] <= p[i] <= hold["max"][i] for i in range(3))
+    assert not in_lease(hold, p)
     again.ingest("a", p, [0, 0, 0], 0.11, now=0.11, lease_version=hold["version"])
     assert again.violations_total == 0

@@ -27,6 +27,15 @@ def server(tmp_path_factory):
         yield s
 
 
+def fleet_process(server: Server, *args: str) -> subprocess.Popen:
+    """``pharos fleet ARGS`` against ``server``, the admin token from the environment."""
+    cmd = [sys.executable, "-c", CLI, "fleet", "--server", server.url, *args]
+    env = {**os.environ, "PHAROS_ADMIN_TOKEN": server.admin_token}
+    return subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+
+
 def overlapping_pairs(a: list, b: list, same_tick: bool) -> list[tuple[str, str]]:
     """Pairs of leases of different UAVs, one from ``a`` and one from ``b``, whose cuboids share
     interior (positive volume)."""
@@ -149,11 +158,7 @@ def test_pedestrian_feed_posts_batches_that_the_server_keeps(server):
 
 def test_fleet_command_stops_cleanly_on_sigint(server):
     admin = PharosClient(server.url, server.admin_token)
-    cmd = [sys.executable, "-c", CLI, "fleet", "--uavs", "3", "--server", server.url, "--seed", "5"]
-    env = {**os.environ, "PHAROS_ADMIN_TOKEN": server.admin_token}  # the token from the environment
-    proc = subprocess.Popen(
-        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
+    proc = fleet_process(server, "--uavs", "3", "--seed", "5")
     try:
         flying = lambda: [u for u in admin.list_uavs() if u.lease is not None and u.id.startswith("sim-")]  # noqa: E731
         deadline = time.monotonic() + 20
@@ -176,12 +181,7 @@ def test_a_fleet_that_stalls_past_stale_ticks_gets_contingency_volumes_and_flies
     fly from there into their next leases, and neither side counts a report outside a lease."""
     admin = PharosClient(server.url, server.admin_token)
     before = admin.metrics()
-    cmd = [sys.executable, "-c", CLI, "fleet", "--uavs", "20", "--server", server.url, "--seed", "11",
-           "--seconds", "9"]  # fmt: skip
-    env = {**os.environ, "PHAROS_ADMIN_TOKEN": server.admin_token}
-    proc = subprocess.Popen(
-        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
+    proc = fleet_process(server, "--uavs", "20", "--seed", "11", "--seconds", "9")
     stale = []
     try:
         deadline = time.monotonic() + 20
