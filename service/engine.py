@@ -813,6 +813,40 @@ class Engine:
             )  # fmt: skip
         return overlaps
 
+    def restore_uav(
+        self,
+        uav_id: str,
+        *,
+        destination: list[float] | None = None,
+        mission_tick: int = 0,
+        telemetry: dict | None = None,
+        lease_text: str | None = None,
+    ) -> int:
+        """Take back a UAV a previous run knew (from the store): its registration, destination,
+        last telemetry (``position``, ``velocity``, ``t``, ``received_at``) and last lease."""
+        slot = self.register(uav_id)
+        if destination is not None:
+            self.dest[slot] = destination
+            self.has_dest[slot] = True
+            self.mission_tick[slot] = mission_tick
+        if telemetry is not None:
+            self.pos[slot], self.vel[slot] = telemetry["position"], telemetry["velocity"]
+            self.tel_t[slot], self.tel_rx[slot] = telemetry["t"], telemetry["received_at"]
+            self.flown[slot] = True  # (whether it came from a registration is not stored)
+        if lease_text is not None:
+            self.restore_lease(slot, lease_text)
+        return slot
+
+    def restore_pedestrian(
+        self, key: str, position: list[float], velocity: list[float], expires_at: float
+    ) -> None:
+        self.humans[key] = (*position, *velocity, expires_at)
+        self.humans_changed = True
+
+    def resume_at(self, tick: int) -> None:
+        """Carry on counting ticks from a previous run's last one (lease ticks stay increasing)."""
+        self.tick = int(tick)
+
     def restore_lease(self, slot: int, text: str) -> None:
         """Take back a lease a previous run issued (from the store)."""
         d = json.loads(text)
