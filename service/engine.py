@@ -891,6 +891,10 @@ class Engine:
 
     # --- views ---------------------------------------------------------------------------------
 
+    def lease_text(self, slot: int) -> str | None:
+        """The current lease message (JSON) of ``slot``, as sent to its socket; None before one."""
+        return self.lease_texts[slot]
+
     def lease_dict(self, slot: int) -> dict | None:
         text = self.lease_texts[slot]
         if text is None:
