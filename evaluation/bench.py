@@ -11,9 +11,9 @@ from rich.table import Table
 
 from airspace.env import EnvConfig, VectorEnv
 from airspace.observation import observe
+from airspace.policy import load_policy
 from airspace.scenario import paper_scenario
 from airspace.shield import shield
-from policy_export.runtime import load_policy
 
 
 def decision_times(model: str, fleets: tuple[int, ...], ticks: int, seed: int) -> dict[int, dict[str, float]]:

@@ -108,7 +108,7 @@ def _ipopt() -> Controller:
 def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> ControllerSpec:
     """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy`` or ``hover``."""
     if name == "pharos":
-        from policy_export.runtime import load_policy
+        from airspace.policy import load_policy
 
         path = str(model or DEFAULT_MODEL)
         policy = load_policy(path)

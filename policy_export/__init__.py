@@ -1,5 +1,6 @@
 """Offline training of the Pharos policy (torch MAPPO, HAPPO, HATRPO on the vectorised core
-environment), its ONNX export with a model card, and a torch-free runtime that loads the export.
+environment) and its ONNX export with a model card (the card's contract and the torch-free loader
+are the core's ``airspace.policy``).
 
 Importing this package imports neither torch nor onnxruntime; the modules that need them do.
 """

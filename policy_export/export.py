@@ -19,9 +19,9 @@ from torch import nn
 
 from airspace.observation import get_spec
 from airspace.params import ACTION_NAMES, NUM_ACTIONS
+from airspace.policy import CARD_FORMAT, INPUTS, OUTPUT, card_path, check_card, load_policy
 
 from . import algorithm
-from .runtime import CARD_FORMAT, INPUTS, OUTPUT, card_path, check_card, load_policy
 
 #: ONNX opset of every export (onnxruntime ≥ 1.14 runs it).
 OPSET = 18
@@ -75,8 +75,8 @@ def export_run(
             "file": out.name,
             "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
             "opset": OPSET,
-            "inputs": {"obs": ["B", spec.size, "float32"], "action_mask": ["B", NUM_ACTIONS, "bool"]},
-            "outputs": {"probabilities": ["B", NUM_ACTIONS, "float32"]},
+            "inputs": {INPUTS[0]: ["B", spec.size, "float32"], INPUTS[1]: ["B", NUM_ACTIONS, "bool"]},
+            "outputs": {OUTPUT: ["B", NUM_ACTIONS, "float32"]},
         },
         "observation": {"name": spec.name, "version": spec.version, "size": spec.size},
         "fleet_size": args["env"]["uavs"],

@@ -18,8 +18,8 @@ import pytest
 import yaml
 from typer.main import get_command
 
+from airspace.policy import card_path
 from pharos.cli import app as cli
-from policy_export.runtime import card_path
 from service.app import create_app
 from service.settings import Settings
 

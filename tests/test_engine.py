@@ -12,7 +12,7 @@ import pytest
 import airspace.observation as obs_mod
 from airspace.osm import load_map
 from airspace.params import DEFAULT_PARAMS
-from policy_export.runtime import load_policy
+from airspace.policy import load_policy
 from service.engine import Engine, EngineError
 from service.settings import DEFAULT_MAP, DEFAULT_MODEL
 

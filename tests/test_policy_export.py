@@ -10,9 +10,9 @@ import pytest
 import torch  # noqa: E402  (the train extra; a missing install must fail, not skip)
 
 from airspace.params import ACTION_NAMES  # noqa: E402
+from airspace.policy import CARD_FORMAT, ModelCardError, check_card  # noqa: E402
 from policy_export.common import Actor, AgentActors  # noqa: E402
 from policy_export.export import OPSET, export_onnx  # noqa: E402
-from policy_export.runtime import CARD_FORMAT, ModelCardError, check_card  # noqa: E402
 
 
 def random_batch(rng: np.random.Generator, batch: int, size: int, agents: int):
@@ -87,7 +87,7 @@ def test_the_runtime_and_the_evaluation_never_import_torch():
     import sys
 
     code = (
-        "import sys, policy_export.runtime, policy_export.evaluate, policy_export.cli; "
+        "import sys, airspace.policy, policy_export.evaluate, policy_export.cli; "
         "assert 'torch' not in sys.modules, 'torch was imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

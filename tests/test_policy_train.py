@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner  # noqa: E402
 
+from airspace.policy import load_policy  # noqa: E402
 from policy_export.cli import train_app  # noqa: E402
-from policy_export.runtime import load_policy  # noqa: E402
 
 TINY = ["--uavs", "3", "--humans", "2", "--envs", "8", "--quiet", "--set", "rollout_steps=10"]
 
