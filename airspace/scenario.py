@@ -359,6 +359,11 @@ def generate_scenario(
     )
 
 
+#: Held-out ``paper_scenario`` seeds, which no training run sees (training draws its worlds from
+#: 63-bit seeds of its own generator): the shipped model's evaluation and the paper's table use them.
+EVAL_SEEDS: tuple[int, ...] = (900_001, 900_002, 900_003, 900_004, 900_005)
+
+
 def paper_scenario(num_uavs: int, seed: int) -> Scenario:
     """The paper's evaluation setting: 30×30×10 m, 10 buildings, 10 humans, 200 steps of 0.1 s."""
     return generate_scenario(paper_world(seed), num_uavs, num_humans=10, seed=seed)

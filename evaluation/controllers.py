@@ -1,8 +1,9 @@
 """The controllers an evaluation compares. Each maps the env's state to (E, N, 7) preferences;
 the env turns them into leases with the same bookkeeping for all, shielded only for Pharos.
 
-Pharos and the greedy and hover references are ``policy_export.evaluate``'s own decision
-functions; A-star (prioritised planning) and Ipopt (one NLP per step) are the paper's baselines.
+Pharos and the greedy and hover references are the core's ``airspace.controllers`` (as in the
+model card's evaluation); A-star (prioritised planning) and Ipopt (one NLP per step) are the
+paper's baselines.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from airspace import HOVER, VectorEnv
-from policy_export.evaluate import Controller, greedy, hover_all, policy_controller
+from airspace.controllers import Controller, greedy, hover_all, policy_controller
 
 DEFAULT_MODEL = "models/pharos-mappo.onnx"
 

@@ -12,8 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from airspace.scenario import paper_scenario
-from policy_export.evaluate import EVAL_SEEDS
+from airspace.scenario import EVAL_SEEDS, paper_scenario
 
 from .controllers import CONTROLLERS, make_controller
 from .runner import run

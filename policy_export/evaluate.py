@@ -3,61 +3,23 @@
 scenarios no training run sees (``paper_scenario(n, seed)`` at held-out seeds; training draws its
 worlds from 63-bit seeds of its own generator).
 
-Torch-free: a policy runs through ``runtime.load_policy``. Also the two reference controllers,
-hover-all and greedy-to-destination.
+Torch-free: a policy runs through ``airspace.policy.load_policy``; the controllers are
+``airspace.controllers``.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-from airspace import ACTIONS, HOVER, EnvConfig, VectorEnv
+from airspace import EnvConfig, VectorEnv
+from airspace.controllers import Controller
 from airspace.entropy import spatial_entropy
-from airspace.scenario import paper_scenario
+from airspace.scenario import EVAL_SEEDS, paper_scenario
 
-#: Held-out scenario seeds of the shipped model's evaluation.
-EVAL_SEEDS: tuple[int, ...] = (900_001, 900_002, 900_003, 900_004, 900_005)
 FLEET_SIZES: tuple[int, ...] = (10, 20, 30)
-
-#: controller(obs (E, N, D), action_mask (E, N, 7), env) → preferences (E, N, 7) for the shield
-Controller = Callable[[np.ndarray, np.ndarray, VectorEnv], np.ndarray]
-
-
-def hover_all(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
-    prefs = np.zeros(mask.shape)
-    prefs[..., HOVER] = 1.0
-    return prefs
-
-
-def greedy(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
-    """Each UAV prefers the statically feasible move that most reduces its distance to its
-    destination; hover when none does. The rest of the ranking (for the shield) is by progress."""
-    to_goal = env.destinations - env.positions  # (E, N, 3)
-    after = to_goal[..., None, :] - ACTIONS * env.world.cell  # (E, N, 7, 3)
-    progress = np.linalg.norm(to_goal, axis=-1)[..., None] - np.linalg.norm(after, axis=-1)
-    return np.where(mask, progress, -10.0)
-
-
-def random_feasible(seed: int) -> Controller:
-    """Uniformly random preferences over the statically feasible actions (a random walk)."""
-    rng = np.random.default_rng(seed)
-
-    def control(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
-        return np.where(mask, rng.random(mask.shape), -1.0)
-
-    return control
-
-
-def policy_controller(policy: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> Controller:
-    """A policy's action probabilities are the shield's preferences (as in the service)."""
-
-    def control(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
-        return policy(obs, mask).astype(np.float64)
-
-    return control
 
 
 def run_scenario(

@@ -111,7 +111,10 @@ def evaluate_card(
     """The exported model (through onnxruntime), a freshly initialised actor of the same shape
     (run the same way: its probabilities are the preferences), a random walk over the feasible
     actions and the two reference controllers, on the held-out scenarios with the shield on."""
-    from .evaluate import EVAL_SEEDS, evaluate, greedy, hover_all, policy_controller, random_feasible
+    from airspace.controllers import greedy, hover_all, policy_controller, random_feasible
+    from airspace.scenario import EVAL_SEEDS
+
+    from .evaluate import evaluate
 
     policy = load_policy(model)
     torch.manual_seed(0)

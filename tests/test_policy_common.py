@@ -8,6 +8,7 @@ import pytest
 import torch  # noqa: E402  (the train extra; a missing install must fail, not skip)
 import typer
 
+from airspace.controllers import greedy, hover_all  # noqa: E402
 from policy_export.cli import apply_overrides  # noqa: E402
 from policy_export.common import (  # noqa: E402
     Actor,
@@ -19,7 +20,7 @@ from policy_export.common import (  # noqa: E402
     advantages,
     sample,
 )
-from policy_export.evaluate import greedy, hover_all, run_scenario  # noqa: E402
+from policy_export.evaluate import run_scenario  # noqa: E402
 from policy_export.mappo import Args  # noqa: E402
 
 
