@@ -9,7 +9,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import typer  # noqa: E402
 
-from airspace.osm import map_app  # noqa: E402  (osmium itself is imported only to import a map)
+from pharos.maps import map_app  # noqa: E402  (osmium itself is imported only to import a map)
 
 app = typer.Typer(help="Pharos: airspace coordination for UAV fleets.", no_args_is_help=True)
 bench = typer.Typer(help="Benchmarks that print numbers.", no_args_is_help=True)

@@ -21,12 +21,12 @@ from airspace.osm import (
     building_extent,
     import_map,
     load_map,
-    map_app,
     merge_rectangles,
     parse_lengths,
     rasterise,
     read_map,
 )
+from pharos.maps import map_app
 
 DATA = Path(__file__).parent / "data"
 ROOT = Path(__file__).parent.parent
