@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
-    from .geodesy import EnuFrame  # noqa: F401  (wgs84_footprint, below)
+    from .geodesy import EnuFrame
     from .world import World
 
 TOL = 1e-6
@@ -233,3 +233,25 @@ class LeaseFollower:
             return (0.0, 0.0, 0.0)
         a, b, span = self._from, lease.target, self._arrive - self._start
         return ((b[0] - a[0]) / span, (b[1] - a[1]) / span, (b[2] - a[2]) / span)
+
+
+# --- WGS84 -------------------------------------------------------------------------------------
+
+
+def wgs84_footprint(
+    mn: Sequence[float], mx: Sequence[float], frame: EnuFrame
+) -> tuple[np.ndarray, float, float]:
+    """The WGS84 shape that contains the ENU box [mn, mx]: its footprint's four corners at the
+    floor, counter-clockwise from the south-west, as (lat, lon) degrees (4, 2), and the lowest
+    floor and highest ceiling corner's height above the WGS84 ellipsoid (metres).
+
+    The one altitude rule of the protocol (Volume4D and the MAVLink fence both use it): the
+    extreme heights over all eight corners, since the tangent plane's "up" is not the
+    ellipsoid's away from the origin, so the volume contains the box (a fence converts them to
+    mean sea level by subtracting the geoid height, and Volume4D rounds them outward)."""
+    (x0, y0, z0), (x1, y1, z1) = mn, mx
+    footprint = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]  # SW, SE, NE, NW: counter-clockwise from above
+    corners = np.array([(x, y, z) for z in (z0, z1) for x, y in footprint], dtype=np.float64)
+    geodetic = frame.to_geodetic(corners)
+    floor, ceiling = geodetic[:4], geodetic[4:]
+    return floor[:, :2].copy(), float(floor[:, 2].min()), float(ceiling[:, 2].max())
