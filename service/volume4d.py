@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from airspace.geodesy import EnuFrame
+from airspace.leases import wgs84_footprint
 
 _RFC3339_UTC = re.compile(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z")
 _EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
@@ -123,9 +124,8 @@ def lease_volume4d(
     """The Volume4D that contains the lease cuboid ``[lease_min, lease_max]`` (ENU metres of
     ``frame``) over ``[time_start, time_end]`` (unix seconds).
 
-    The outline is the footprint's corners at the lease floor, counter-clockwise from the south-west.
-    Altitudes are the extreme ellipsoidal heights of the floor and ceiling corners (the tangent
-    plane's "up" is not the ellipsoid's away from the origin), rounded outward to millimetres; times
+    The outline and altitudes are ``airspace.leases.wgs84_footprint`` (the protocol's one rule),
+    altitudes rounded outward to millimetres; times
     are rounded outward to milliseconds. The cuboid's vertical edges follow the origin's normal, so
     its ceiling is shifted horizontally from the outline by about height·distance/R (3 cm for a
     100 m tall lease 2 km out); that shift is not added to the outline.
@@ -143,21 +143,17 @@ def lease_volume4d(
     if not time_end > time_start:
         raise ValueError(f"time_end ({time_end}) must be after time_start ({time_start})")
 
-    (x0, y0, z0), (x1, y1, z1) = lo, hi
-    footprint = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]  # SW, SE, NE, NW: counter-clockwise from above
-    corners = np.array([(x, y, z) for z in (z0, z1) for x, y in footprint])  # (8, 3): floor, then ceiling
-    geodetic = frame.to_geodetic(corners)
-    floor, ceiling = geodetic[:4], geodetic[4:]
+    outline, lower, upper = wgs84_footprint(lo, hi, frame)
 
     # Outward rounding in exact arithmetic: in floats, h·1000 or t·1000 can round up onto a whole
     # mm or ms just above the true value, and flooring that would round inward.
     return Volume4D(
         volume=Volume3D(
             outline_polygon=Polygon(
-                vertices=[LatLngPoint(lat=float(lat), lng=float(lng)) for lat, lng, _ in floor]
+                vertices=[LatLngPoint(lat=float(lat), lng=float(lng)) for lat, lng in outline]
             ),
-            altitude_lower=Altitude(value=math.floor(Fraction(float(floor[:, 2].min())) * 1000) / 1000),
-            altitude_upper=Altitude(value=math.ceil(Fraction(float(ceiling[:, 2].max())) * 1000) / 1000),
+            altitude_lower=Altitude(value=math.floor(Fraction(lower) * 1000) / 1000),
+            altitude_upper=Altitude(value=math.ceil(Fraction(upper) * 1000) / 1000),
         ),
         time_start=Time(value=_rfc3339_ms(math.floor(Fraction(time_start) * 1000))),
         time_end=Time(value=_rfc3339_ms(math.ceil(Fraction(time_end) * 1000))),
