@@ -43,6 +43,22 @@ def bench_decision(
     run_decision_benchmark(model, ticks, seed)
 
 
+@bench.command("service")
+def bench_service(
+    uavs: str = typer.Option("100,1000", help="comma-separated fleet sizes"),
+    seconds: float = typer.Option(20.0, help="steady 10 Hz phase per size"),
+    flood_seconds: float = typer.Option(5.0, help="flat-out telemetry phase per size"),
+    procs: int = typer.Option(1, help="client processes (load generator)"),
+    tick_ms: float = typer.Option(100.0, help="server tick period"),
+    redis_url: str | None = typer.Option(None, help="benchmark the Redis store instead of memory"),
+) -> None:
+    """N WebSocket UAV clients on loopback: ingest rate, tick p50/p99, lease delivery p50/p99."""
+    from loadgen.service_bench import run_service_benchmark
+
+    sizes = [int(x) for x in uavs.split(",") if x.strip()]
+    run_service_benchmark(sizes, seconds, flood_seconds, procs, tick_ms, redis_url)
+
+
 from policy_export.cli import register as register_training  # noqa: E402  (torch loads lazily)
 
 register_training(app, bench)  # train, export, experiments; bench train
@@ -55,7 +71,7 @@ app.add_typer(
 
 from service.cli import register as register_service  # noqa: E402  (FastAPI loads lazily)
 
-register_service(app, bench)  # serve, openapi; bench service
+register_service(app)  # serve, openapi
 
 from clients.cli import register as register_clients  # noqa: E402
 from clients.mavlink.cli import register as register_mavlink  # noqa: E402

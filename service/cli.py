@@ -1,4 +1,4 @@
-"""``pharos serve`` and ``pharos openapi`` (and ``pharos bench service``)."""
+"""``pharos serve`` and ``pharos openapi``."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def ensure_admin_token(settings: Settings) -> Settings:
     return settings.model_copy(update={"admin_token": token})
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:
     @app.command("serve")
     def serve(
         map: Annotated[
@@ -104,21 +104,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             ws=settings.ws,
             timeout_graceful_shutdown=5,
         )
-
-    @bench.command("service")
-    def bench_service(
-        uavs: Annotated[str, Opt(help="comma-separated fleet sizes")] = "100,1000",
-        seconds: Annotated[float, Opt(help="steady 10 Hz phase per size")] = 20.0,
-        flood_seconds: Annotated[float, Opt(help="flat-out telemetry phase per size")] = 5.0,
-        procs: Annotated[int, Opt(help="client processes (load generator)")] = 1,
-        tick_ms: Annotated[float, Opt(help="server tick period")] = 100.0,
-        redis_url: Annotated[str | None, Opt(help="benchmark the Redis store instead of memory")] = None,
-    ) -> None:
-        """N WebSocket UAV clients on loopback: ingest rate, tick p50/p99, lease delivery p50/p99."""
-        from .bench import run_service_benchmark
-
-        sizes = [int(x) for x in uavs.split(",") if x.strip()]
-        run_service_benchmark(sizes, seconds, flood_seconds, procs, tick_ms, redis_url)
 
     @app.command("openapi")
     def openapi(out: Annotated[Path, Opt("--out")] = Path("openapi/openapi.json")) -> None:

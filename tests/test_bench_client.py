@@ -1,4 +1,4 @@
-"""The benchmark's own WebSocket client (service/bench_client.py): against the ``websockets``
+"""The benchmark's own WebSocket client (loadgen/client.py): against the ``websockets``
 library's server as an independent RFC 6455 implementation, on hand-made frames for the parser's
 corner cases, and against a real ``pharos serve`` as the load generator."""
 
@@ -19,7 +19,7 @@ from service_server import ROOT, Server
 from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed as LibConnectionClosed
 
-from service import bench_client as bc
+from loadgen import client as bc
 
 pytestmark = pytest.mark.anyio
 
@@ -381,7 +381,7 @@ def test_client_entry_runs_on_uvloop_as_run_one_starts_it(pharos, tmp_path):
     sp, op = tmp_path / "spec.json", tmp_path / "out.json"
     sp.write_text(json.dumps(spec))
     code = (
-        "import asyncio, uvloop; from service import bench_client as bc; "
+        "import asyncio, uvloop; from loadgen import client as bc; "
         f"bc.client_entry({str(sp)!r}, {str(op)!r}); "
         "assert isinstance(asyncio.get_event_loop_policy(), uvloop.EventLoopPolicy)"
     )

@@ -24,10 +24,12 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+#: the airspace the server is started on and the clients' starts and destinations are drawn from
+MAP = ROOT / "maps" / "helsinki-block.json"
 
 
-# The load generator runs in its own process: ``service.bench_client`` (a lean RFC 6455 client;
-# the websockets library's per-message cost made 1,000 UAVs in one process the bottleneck).
+# The load generator runs in its own process: ``loadgen.client`` (a lean RFC 6455 client; the
+# websockets library's per-message cost made 1,000 UAVs in one process the bottleneck).
 
 
 # --- the driver ------------------------------------------------------------------------------
@@ -80,9 +82,8 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
     import httpx
 
     from airspace.osm import load_map
-    from service.settings import DEFAULT_MAP
 
-    world = load_map(DEFAULT_MAP)
+    world = load_map(MAP)
     rng = np.random.default_rng(seed)
     starts = world.cell_centre(world.sample_cells(rng, n, destinations=False))
     dests = world.cell_centre(world.sample_cells(rng, n))
@@ -98,7 +99,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         env["PHAROS_REDIS_PREFIX"] = f"bench-{secrets.token_hex(4)}:"
     with open(log, "wb") as out:
         server = subprocess.Popen(
-            [sys.executable, "-m", "pharos.cli", "serve", "--port", str(port)],
+            [sys.executable, "-m", "pharos.cli", "serve", "--port", str(port), "--map", str(MAP)],
             cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
         )  # fmt: skip
     clients: list[subprocess.Popen] = []
@@ -131,7 +132,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
             sp, op = tmp / f"spec{p}.json", tmp / f"out{p}.json"
             sp.write_text(json.dumps(spec))
             outs.append(op)
-            code = f"from service.bench_client import client_entry; client_entry({str(sp)!r}, {str(op)!r})"
+            code = f"from loadgen.client import client_entry; client_entry({str(sp)!r}, {str(op)!r})"
             clients.append(subprocess.Popen([sys.executable, "-c", code], cwd=ROOT))
         for c in clients:
             c.wait(warmup + seconds + flood_seconds + 120)

@@ -9,8 +9,8 @@ does the minimum RFC 6455 asks of a client (handshake and accept check, masked f
 frames, fragmentation, closing handshake) with callbacks instead of queues and tasks, and stamps
 each message with the time its bytes reached the process, before any parsing.
 
-``client_main``/``client_entry`` are drop-in replacements for ``_client_main``/``client_entry`` in
-``service/bench.py``: the same spec in, the same result out.
+``loadgen.service_bench`` runs ``client_entry`` in each load-generator process: a spec file in
+(server URL, UAVs with their tokens and starts, rate and phase lengths), a result file out.
 """
 
 from __future__ import annotations
@@ -685,8 +685,8 @@ class _Uav:
             )
 
     def check(self, message: str | bytes, now: float) -> None:
-        """A message from the server, ``now`` being when its bytes arrived: the lease checks of
-        ``service.bench._client_main``."""
+        """A message from the server, ``now`` being when its bytes arrived: count it, time it and
+        check that the UAV lies in its lease."""
         f = self.fleet
         text = message.decode() if isinstance(message, bytes) else message
         try:
@@ -714,7 +714,8 @@ class _Uav:
 
 
 async def client_main(spec: dict) -> dict:
-    """The load generator: ``spec`` and the result as ``service.bench._client_main``'s."""
+    """The load generator: warm-up, ``seconds`` at ``rate`` Hz per UAV, ``flood_seconds`` flat out
+    → per-phase counts and lease latencies, lease-check failures and errors."""
     fleet = _Fleet(spec["rate"], asyncio.get_running_loop())
     uavs = [_Uav(fleet, u) for u in spec["uavs"]]
     connecting = [asyncio.create_task(u.run(spec["url"])) for u in uavs]
