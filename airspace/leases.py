@@ -32,6 +32,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from .params import ACTION_NAMES, HOVER
+
 if TYPE_CHECKING:
     from .geodesy import EnuFrame
     from .world import World
@@ -255,3 +257,405 @@ def wgs84_footprint(
     geodetic = frame.to_geodetic(corners)
     floor, ceiling = geodetic[:4], geodetic[4:]
     return floor[:, :2].copy(), float(floor[:, 2].min()), float(ceiling[:, 2].max())
+
+
+# --- the server's side: the lease table ---------------------------------------------------------
+
+
+class LeaseTable:
+    """Every slot's lease and the history the compliance check reads: arrays indexed by slot.
+
+    ``lo``/``hi``: the cell box [lo, hi); ``far``: the cell to be in at the end of the step;
+    ``tick``/``issued``: when it was issued (tick, unix s); ``kind``, ``version`` (unique across
+    the airspace, only ever growing), ``action``. ``hist``/``hist_version``/``hist_n``: the newest
+    ``HISTORY_DEPTH`` distinct versions' boxes in metres, widened by ``TOL``, newest first."""
+
+    _FIELDS = (
+        ("lo", (3,), 0, np.int64),
+        ("hi", (3,), 0, np.int64),
+        ("far", (3,), 0, np.int64),
+        ("tick", (), -1, np.int64),
+        ("issued", (), -np.inf, np.float64),
+        ("kind", (), LeaseKind.NONE, np.int8),
+        ("version", (), 0, np.int64),
+        ("action", (), HOVER, np.int8),
+        ("hist", (HISTORY_DEPTH, 6), 0.0, np.float64),
+        ("hist_version", (HISTORY_DEPTH,), 0, np.int64),
+        ("hist_n", (), 0, np.int64),
+    )
+
+    def __init__(self, world: World, capacity: int):
+        self.world = world
+        self.capacity = 0
+        self.version_seq = 0
+        """The newest version issued anywhere."""
+        self._cache: list[tuple[int, list, list] | None] = []
+        self.grow(capacity)
+
+    def grow(self, capacity: int) -> None:
+        old = self.capacity
+        for name, shape, fill, dtype in self._FIELDS:
+            new = np.full((capacity, *shape), fill, dtype=dtype)
+            if old:
+                new[:old] = getattr(self, name)
+            setattr(self, name, new)
+        self._cache.extend([None] * (capacity - old))
+        self.capacity = capacity
+
+    def clear(self, slot: int) -> None:
+        """A new UAV in ``slot``: no lease, no history."""
+        for name, _, fill, _ in self._FIELDS:
+            getattr(self, name)[slot] = fill
+        self._cache[slot] = None
+
+    def held(self, ids: np.ndarray, tick: int, timing: Timing) -> np.ndarray:
+        """Which of these slots hold a lease still valid when tick ``tick`` decides."""
+        return (self.kind[ids] != LeaseKind.NONE) & timing.held(self.tick[ids], tick)
+
+    def metres(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return box_metres(self.world.p_min, self.world.cell, lo, hi)
+
+    def issue(
+        self,
+        ids: np.ndarray,
+        tick: int,
+        now: float,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        far: np.ndarray,
+        kind: np.ndarray,
+        action: np.ndarray,
+    ) -> np.ndarray:
+        """Record this tick's leases of ``ids``. A lease whose box or kind changed gets a new
+        version and enters the history (every kind: a UAV given a normal lease after a
+        contingency one flies into it from where that one held it); returns which changed."""
+        changed = (
+            (self.kind[ids] != kind) | np.any(self.lo[ids] != lo, axis=1) | np.any(self.hi[ids] != hi, axis=1)
+        )
+        bump = ids[changed]
+        self.version[bump] = self.version_seq + 1 + np.arange(len(bump))
+        self.version_seq += len(bump)
+        mn, mx = self.metres(lo[changed], hi[changed])
+        self._push(bump, widened(mn, mx))
+        self.lo[ids], self.hi[ids], self.far[ids] = lo, hi, far
+        self.tick[ids], self.issued[ids] = tick, now
+        self.kind[ids], self.action[ids] = kind, action
+        return changed
+
+    def _push(self, slots: np.ndarray, boxes: np.ndarray) -> None:
+        h, v = self.hist, self.hist_version
+        h[slots, 1:] = h[slots, :-1]
+        v[slots, 1:] = v[slots, :-1]
+        h[slots, 0] = boxes
+        v[slots, 0] = self.version[slots]
+        self.hist_n[slots] = np.minimum(self.hist_n[slots] + 1, HISTORY_DEPTH)
+
+    def restore(self, slot: int, lease: dict) -> None:
+        """Take back a lease (its JSON, as a previous run issued it)."""
+        lo, hi = box_cells(self.world.p_min, self.world.cell, lease["min"], lease["max"])
+        self.lo[slot], self.hi[slot] = lo, hi
+        self.far[slot] = self.world.cell_index(np.asarray(lease["target"], dtype=np.float64))
+        self.kind[slot] = LeaseKind.parse(lease["kind"])
+        self.issued[slot], self.tick[slot] = lease["issued_at"], lease["tick"]
+        self.version[slot] = lease["version"]
+        self.version_seq = max(self.version_seq, int(lease["version"]))
+        self.action[slot] = ACTION_NAMES.index(lease["action"])
+        # the compliance check knows it too: the UAV flies it, or the next one from inside it
+        self.hist[slot, 0] = widened(np.asarray(lease["min"], float), np.asarray(lease["max"], float))
+        self.hist_version[slot, 0] = lease["version"]
+        self.hist_n[slot] = 1
+        self._cache[slot] = None
+
+    def complies(self, slot: int, tick: int, x: float, y: float, z: float, named: int | None) -> bool | None:
+        """The compliance rule for one report at (x, y, z) naming lease version ``named``: inside
+        that lease's box (+ ``TOL``); naming none (None or 0), inside one of the newest
+        ``UNNAMED_DEPTH``. None when there is nothing to check against: no lease yet, or one
+        older than the history (delayed on its way).
+
+        Scalar, on lists built once per slot per tick (``tick``), so the tick itself does no
+        per-UAV Python work and a report costs a few comparisons."""
+        cached = self._cache[slot]
+        if cached is None or cached[0] != tick:
+            k = self.hist_n[slot]
+            cached = self._cache[slot] = (
+                tick,
+                self.hist[slot, :k].tolist(),
+                self.hist_version[slot, :k].tolist(),
+            )
+        boxes, versions = cached[1], cached[2]
+        if named:
+            try:
+                boxes = boxes[versions.index(named) :][:1]
+            except ValueError:
+                return None
+        else:
+            boxes = boxes[:UNNAMED_DEPTH]
+        if not boxes:
+            return None
+        return any(contains_one(b, x, y, z) for b in boxes)
+
+
+# --- reservation and the reserved-cell action mask ----------------------------------------------
+
+
+class Reservations:
+    """Who holds each cell while the tick decides: a scratch grid over (batch) cell keys, holder
+    index per cell (−1: free), written for one decision and cleared after it."""
+
+    NOBODY = -2
+    """Holder of cells no UAV of this decision may enter (e.g. a departed UAV's lease)."""
+
+    def __init__(self, size: int):
+        self.owner = np.full(size, -1, dtype=np.int64)
+        self._written: list[np.ndarray] = []
+
+    def hold(self, keys: np.ndarray, holder) -> None:
+        self.owner[keys] = holder
+        self._written.append(keys)
+
+    def hold_small(self, lo_keys: np.ndarray, hi_keys: np.ndarray, holders: np.ndarray) -> None:
+        """Leases of one or two cells, given by their corner cells' keys (lo and hi − 1)."""
+        self.hold(lo_keys, holders)
+        self.hold(hi_keys, holders)
+
+    def holder(self, keys: np.ndarray) -> np.ndarray:
+        return self.owner[keys]
+
+    def moves_into_others(self, keys: np.ndarray, offsets: np.ndarray, me: np.ndarray) -> np.ndarray:
+        """The reserved-cell action mask's complement: (..., 7) True where the move from cell
+        ``keys`` (...) leads into a cell held by someone other than ``me`` (...). Hover is never
+        reserved against its own UAV (its cell is its own, or it is in conflict)."""
+        holder = self.owner[keys[..., None] + offsets]
+        taken = (holder != -1) & (holder != me[..., None])
+        taken[..., HOVER] = False
+        return taken
+
+    def clear(self) -> None:
+        for keys in self._written:
+            self.owner[keys] = -1
+        self._written.clear()
+
+
+def small_box(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Boxes of one or two cells (their two corner cells are all their cells)."""
+    return np.prod(hi - lo, axis=-1) <= 2
+
+
+# --- stale → contingency -----------------------------------------------------------------------
+
+
+def grow_box(
+    world: World, lo: np.ndarray, hi: np.ndarray, margin_cells: int, free
+) -> tuple[np.ndarray, np.ndarray]:
+    """A contingency volume: the box [lo, hi) grown once on each face (x−, x+, y−, y+, z−, z+ in
+    turn) by up to ``margin_cells`` slabs of cells inside the world that ``free(keys)`` accepts
+    (and claims at once: two stale neighbours never grow into one cell)."""
+    lo, hi = lo.copy(), hi.copy()
+    for axis in range(3):
+        for side in (0, 1):
+            for _ in range(margin_cells):
+                s_lo, s_hi = lo.copy(), hi.copy()
+                if side == 0:
+                    s_lo[axis] -= 1
+                    s_hi[axis] = s_lo[axis] + 1
+                else:
+                    s_lo[axis] = hi[axis]
+                    s_hi[axis] = hi[axis] + 1
+                if s_lo[axis] < 0 or s_hi[axis] > world.shape[axis]:
+                    break
+                if not free(cuboid_keys(world, s_lo, s_hi)):
+                    break
+                if side == 0:
+                    lo[axis] -= 1
+                else:
+                    hi[axis] += 1
+    return lo, hi
+
+
+class Contingencies:
+    """Stale UAVs' contingency volumes: per slot the volume ``[lo, hi)`` (the last lease while the
+    UAV is not stale), the cells of each grown volume, and which have yet to grow.
+
+    A volume grows once, when its UAV goes stale, for at most ``budget`` UAVs per tick (a restart
+    makes every UAV stale at once); the rest hold their last lease until their turn."""
+
+    def __init__(self, world: World, capacity: int, margin_cells: int, budget: int = 100):
+        self.world, self.margin_cells, self.budget = world, margin_cells, budget
+        self.lo = np.zeros((capacity, 3), dtype=np.int64)
+        self.hi = np.zeros((capacity, 3), dtype=np.int64)
+        self.cells: dict[int, np.ndarray] = {}
+        self.todo: set[int] = set()
+
+    def grow(self, capacity: int) -> None:
+        old = len(self.lo)
+        self.lo = np.concatenate([self.lo, np.zeros((capacity - old, 3), dtype=np.int64)])
+        self.hi = np.concatenate([self.hi, np.zeros((capacity - old, 3), dtype=np.int64)])
+
+    def forget(self, slots) -> None:
+        """These UAVs are not stale (or are gone): no volume to keep."""
+        if self.cells or self.todo:
+            for s in slots:
+                self.cells.pop(s, None)
+                self.todo.discard(s)
+
+    def follow(self, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Not stale: a volume would start from these leases."""
+        self.lo[ids], self.hi[ids] = lo, hi
+        self.forget(ids.tolist())
+
+    def restored(self, slot: int, lo: np.ndarray, hi: np.ndarray) -> None:
+        """A lease taken back after a restart: a volume starts there and does not grow again."""
+        self.lo[slot], self.hi[slot] = lo, hi
+        self.cells.pop(slot, None)
+
+    def volume(
+        self,
+        slot: int,
+        holder: int,
+        cell: np.ndarray,
+        just_stale: bool,
+        grows: bool,
+        reservations: Reservations,
+        here: np.ndarray,
+        budget: list[int],
+    ) -> np.ndarray:
+        """Stale UAV ``slot``'s volume, held for ``holder`` in ``reservations``; returns its keys.
+
+        ``just_stale``: its lease was no contingency one yet: the volume starts as that lease (or
+        its cell, if its last position lies outside it). ``grows``: it may grow (one placed at
+        registration that never reported is where it was put). ``here``: the grid of where every
+        UAV is now (holder index, −1: nobody); growth keeps out of others' cells and leases."""
+        world, owner = self.world, reservations.owner
+        if just_stale:
+            lo, hi = self.lo[slot], self.hi[slot]
+            if not (np.all(lo <= cell) and np.all(cell < hi)):
+                self.lo[slot], self.hi[slot] = cell, cell + 1
+            self.cells.pop(slot, None)
+            self.todo.add(slot)
+        ck = self.cells.get(slot)
+        if ck is None:
+            ck = self.cells[slot] = cuboid_keys(world, self.lo[slot], self.hi[slot])
+        reservations.hold(ck, holder)
+        if slot not in self.todo or budget[0] <= 0:
+            return ck
+        self.todo.discard(slot)
+        if not grows:
+            return ck
+        budget[0] -= 1
+
+        def free(slab: np.ndarray) -> bool:
+            held, there = owner[slab], here[slab]
+            if world.blocked[slab].any() or ((held != -1) & (held != holder)).any():
+                return False
+            if ((there >= 0) & (there != holder)).any():
+                return False
+            reservations.hold(slab, holder)  # claimed at once
+            return True
+
+        self.lo[slot], self.hi[slot] = grow_box(world, self.lo[slot], self.hi[slot], self.margin_cells, free)
+        ck = self.cells[slot] = cuboid_keys(world, self.lo[slot], self.hi[slot])
+        reservations.hold(ck, holder)
+        return ck
+
+
+# --- the independent check ---------------------------------------------------------------------
+
+
+@dataclass
+class Cover:
+    """What the cell-by-cell check of a set of leases found."""
+
+    overlaps: int
+    """Cells covered by two leases or more."""
+    bad: bool
+    """Some lease meets a building or leaves the world."""
+    who: np.ndarray
+    """Indices of the leases that share a cell (only computed when there are any)."""
+
+
+def check_cover(world: World, lo: np.ndarray, hi: np.ndarray, keys_of=None, scratch=None) -> Cover:
+    """Independent check of leases [lo, hi) (M, 3): cells covered twice, blocked or outside.
+    ``keys_of(j)`` may supply the cells of lease ``j`` (a cache); ``scratch``: a zeroed int32 grid
+    of ``world.npad`` cells to count in (left zeroed)."""
+    small = small_box(lo, hi)
+    big = np.flatnonzero(~small)
+    parts = []
+    for j in big:
+        ck = keys_of(j) if keys_of is not None else None
+        parts.append(
+            ck if ck is not None and len(ck) == np.prod(hi[j] - lo[j]) else cuboid_keys(world, lo[j], hi[j])
+        )
+    a, b = world.key(lo[small]), world.key(hi[small] - 1)
+    parts += [a, b[b != a]]
+    allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+    ordered = np.sort(allk)
+    overlaps = len(np.unique(ordered[1:][ordered[1:] == ordered[:-1]]))
+    bad = bool(world.blocked[allk].any() or world.outside[allk].any())
+    who = np.zeros(0, dtype=np.int64)
+    if overlaps:  # whose leases they are (the rare path: counted per cell)
+        cover = np.zeros(world.npad, dtype=np.int32) if scratch is None else scratch
+        at = np.flatnonzero(small)
+        whose = [np.full(len(p), j) for p, j in zip(parts[: len(big)], big, strict=True)]
+        whose += [at, at[b != a]]
+        np.add.at(cover, allk, 1)
+        twice = np.flatnonzero(cover[allk] > 1)
+        cover[allk] = 0
+        who = np.unique(np.concatenate(whose)[twice])
+    return Cover(overlaps, bad, who)
+
+
+# --- the lease's text --------------------------------------------------------------------------
+
+
+def grid_number(v: float) -> str:
+    """A grid coordinate as JSON (to the micrometre; -0 as 0)."""
+    return repr(round(float(v), 6) + 0.0)
+
+
+class LeaseWriter:
+    """Lease messages (JSON text) for a tick's leases, from per-axis tables of the grid's
+    coordinates: no float formatting per lease (the fan-out sends ~10^4 a second)."""
+
+    def __init__(self, world: World, action_names: Sequence[str] = ACTION_NAMES):
+        c = world.cell
+        self.edges = [
+            [grid_number(world.p_min[a] + k * c) for k in range(world.shape[a] + 1)] for a in range(3)
+        ]
+        self.mids = [
+            [grid_number(world.p_min[a] + (k + 0.5) * c) for k in range(world.shape[a])] for a in range(3)
+        ]
+        self.kind_action = [
+            [f',"kind":"{k}","action":"{a}","min":[' for a in action_names] for k in KIND_LABELS
+        ]
+
+    def texts(
+        self,
+        tick: int,
+        now: float,
+        valid_until: float,
+        id_json: Sequence[str],
+        versions: Sequence[int],
+        kinds: Sequence[int],
+        actions: Sequence[int],
+        lo: np.ndarray,
+        hi: np.ndarray,
+        far: np.ndarray,
+    ) -> list[str]:
+        """One message per lease: ``{"type": "lease", "uav_id", "tick", "issued_at", "valid_from",
+        "valid_until", "version", "kind", "action", "min", "max", "target"}``."""
+        h0 = '{"type":"lease","uav_id":'
+        h1 = (
+            f',"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},'
+            f'"valid_until":{valid_until:.3f},"version":'
+        )
+        ka = self.kind_action
+        (ex, ey, ez), (mx, my, mz) = self.edges, self.mids
+        corners = np.concatenate([lo, hi, far], axis=1).T.tolist()  # 9 flat lists: no list per lease
+        # one f-string per lease (BUILD_STRING: about half the time of %-formatting 13 fields)
+        return [
+            f'{h0}{u}{h1}{v}{ka[k][a]}{ex[x0]},{ey[y0]},{ez[z0]}],"max":[{ex[x1]},{ey[y1]},'
+            f'{ez[z1]}],"target":[{mx[x2]},{my[y2]},{mz[z2]}]}}'
+            for u, v, k, a, x0, y0, z0, x1, y1, z1, x2, y2, z2 in zip(
+                id_json, versions, kinds, actions, *corners, strict=True
+            )
+        ]
