@@ -112,6 +112,15 @@ def register(app: typer.Typer) -> None:
         out.write_text(openapi_text())
         typer.echo(f"wrote {out}")
 
+    @app.command("asyncapi")
+    def asyncapi(out: Annotated[Path, Opt("--out")] = Path("openapi/asyncapi.yaml")) -> None:
+        """Write the AsyncAPI document of the WebSocket channels (checked for drift by the tests)."""
+        from .asyncapi import asyncapi_text
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(asyncapi_text())
+        typer.echo(f"wrote {out}")
+
 
 def openapi_text() -> str:
     from .app import create_app
