@@ -24,12 +24,13 @@ import numpy as np
 
 from airspace.geodesy import EnuFrame
 from airspace.osm import load_map
+from airspace.policy import load_policy
 from airspace.scenario import load_scenario
 from airspace.world import World
-from policy_export.runtime import load_policy
 
+from . import actions
 from .auth import Tokens
-from .engine import KIND_NAMES, STATES, Engine, EngineError
+from .engine import KIND_NAMES, STATES, Engine
 from .settings import Settings
 from .store import LeaderLost, Store, open_store
 
@@ -190,7 +191,9 @@ class Service:
         self.uav_boxes: dict[int, set[Mailbox]] = {}
         self.operator_boxes: set[Mailbox] = set()
         self.instance = secrets.token_hex(6)
-        self.dirty: set[int] = set()  # slots with telemetry not yet persisted
+        #: telemetry accepted since the last commit that persisted it (``actions.ingest``):
+        #: id → (position, velocity, t, received_at)
+        self.pending_telemetry: dict[str, tuple[list[float], list[float], float, float]] = {}
         #: (tick, time, tick ms, step ms, UAVs, h.f., entropy, conflicts, telemetry so far, fan-out
         #: ms), 10 minutes
         self.history: deque[tuple] = deque(maxlen=int(600_000 / settings.tick_ms))
@@ -225,7 +228,7 @@ class Service:
                 "another Pharos instance is ticking this airspace (it holds the leader key in the store); "
                 "stop it first or give this one another --redis-url / PHAROS_REDIS_PREFIX"
             )
-        await self._restore()
+        await actions.restore(self)
         # latency: what is loaded now (map grids, model, restored state) is never garbage; keep the
         # collector from rescanning it, and collect the young generation less often (each tick
         # allocates ~10^4 short-lived objects; a full pass over 10^5+ live ones costs 10–100 ms)
@@ -261,40 +264,6 @@ class Service:
         while True:
             log.warning("--insecure-no-auth: every request is treated as admin; never run this in production")
             await asyncio.sleep(60)
-
-    async def _restore(self) -> None:
-        state = await self.store.load()
-        self.tokens.load({k: _record(v) for k, v in state.tokens.items()})
-        e = self.engine
-        for uav in (_record(v) for v in state.uavs.values()):
-            slot = e.register(uav["id"])
-            if uav.get("destination") is not None:
-                e.dest[slot] = uav["destination"]
-                e.has_dest[slot] = True
-                e.mission_tick[slot] = uav.get("mission_tick", 0)
-        for uav_id, tel in state.telemetry.items():
-            if uav_id in e.slot_of:
-                tel = _record(tel)
-                slot = e.slot_of[uav_id]
-                e.pos[slot], e.vel[slot] = tel["position"], tel["velocity"]
-                e.tel_t[slot], e.tel_rx[slot] = tel["t"], tel["received_at"]
-                e.flown[slot] = True  # (whether it came from a registration is not stored)
-        for uav_id, text in state.leases.items():
-            if uav_id in e.slot_of:
-                e.restore_lease(e.slot_of[uav_id], text if isinstance(text, str) else json.dumps(text))
-        for key, h in state.pedestrians.items():
-            h = _record(h)
-            e.humans[key] = (*h["position"], *h["velocity"], h["expires_at"])
-        e.tick = state.tick
-        if state.uavs:
-            log.info(
-                "resumed from the %s store: %d UAVs, %d leases, %d tokens, tick %d",
-                self.store.name,
-                len(state.uavs),
-                len(state.leases),
-                len(state.tokens),
-                state.tick,
-            )
 
     # --- the tick ------------------------------------------------------------------------------
 
@@ -399,22 +368,17 @@ class Service:
 
     async def _commit(self, result) -> None:
         e = self.engine
-        telemetry = {}
         # telemetry is persisted every telemetry_persist_ticks ticks (what a restart needs is the
         # registry and the leases; positions come back with the next reports anyway)
+        taken: dict[str, tuple] = {}
         if self.store.persistent and result.tick % self.settings.telemetry_persist_ticks == 0:
-            dirty, self.dirty = self.dirty, set()  # reports from now on go to the next commit
-        else:
-            dirty = set()
-            if not self.store.persistent:
-                self.dirty.clear()
-        for slot in dirty:
-            uav_id = e.ids[slot]
-            if uav_id is not None:
-                telemetry[uav_id] = (
-                    f'{{"position":{_fvec(e.pos[slot])},"velocity":{_fvec(e.vel[slot])},'
-                    f'"t":{float(e.tel_t[slot])!r},"received_at":{float(e.tel_rx[slot])!r}}}'
-                )
+            taken, self.pending_telemetry = self.pending_telemetry, {}  # later reports: the next commit
+        elif not self.store.persistent:
+            self.pending_telemetry.clear()
+        telemetry = {
+            uav_id: f'{{"position":{_fvec(p)},"velocity":{_fvec(v)},"t":{t!r},"received_at":{rx!r}}}'
+            for uav_id, (p, v, t, rx) in taken.items()
+        }
         leases = {u: t for u, t in zip(result.uav_ids, result.texts, strict=True)}
         pedestrians = None
         if e.humans_changed and self.store.persistent:
@@ -426,7 +390,9 @@ class Service:
         try:
             await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
         except Exception:
-            self.dirty |= dirty
+            for uav_id, report in taken.items():  # not persisted: the next commit tries again
+                if uav_id in e.slot_of:
+                    self.pending_telemetry.setdefault(uav_id, report)
             e.humans_changed = e.humans_changed or pedestrians is not None
             raise
 
@@ -569,24 +535,6 @@ class Service:
             "telemetry_rejected": e.telemetry_rejected,
         }
 
-    # --- conversions ---------------------------------------------------------------------------
 
-    def to_enu(self, position: list[float] | None, geodetic: Any, field: str) -> list[float]:
-        if position is not None:
-            return position
-        if self.frame is None:
-            raise EngineError(422, field, "this map has no geodetic origin: give ENU metres as 'position'")
-        alt = getattr(geodetic, "alt", None)
-        point = [geodetic.lat, geodetic.lon, alt if alt is not None else self.world.origin.alt]
-        try:
-            return self.frame.to_enu(point).reshape(3).tolist()
-        except ValueError as e:
-            raise EngineError(422, field, str(e)) from None
-
-
-def _record(v: Any) -> dict:
-    return json.loads(v) if isinstance(v, (str, bytes)) else v
-
-
-def _fvec(v: np.ndarray) -> str:
+def _fvec(v) -> str:
     return f"[{float(v[0])!r},{float(v[1])!r},{float(v[2])!r}]"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import time
 from typing import Annotated
 
@@ -12,6 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSoc
 
 from ..runtime import Mailbox, Service
 from ..schemas import Airspace, MapView, Metrics, MetricsHistory
+from ..store import as_text
 from .deps import Svc, Who, refuse, require_read, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
@@ -79,12 +79,8 @@ async def lease_log(
     entries = await svc.store.lease_log(count)
     # the stored leases are JSON already: joined, not decoded and encoded again (this may be
     # 10^5 leases, and the event loop ticks meanwhile)
-    parts = (f'{{"tick":{int(x["tick"])},"leases":[{",".join(map(_text, x["leases"]))}]}}' for x in entries)
+    parts = (f'{{"tick":{int(x["tick"])},"leases":[{",".join(map(as_text, x["leases"]))}]}}' for x in entries)
     return Response("[" + ",".join(parts) + "]", media_type="application/json")
-
-
-def _text(v) -> str:
-    return v if isinstance(v, str) else v.decode() if isinstance(v, bytes) else json.dumps(v)
 
 
 @router.websocket("/airspace/ws")

@@ -7,7 +7,6 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, WebSocket
 
 from ..auth import INSECURE, Principal
-from ..engine import EngineError
 from ..runtime import Service
 
 
@@ -63,10 +62,6 @@ def require_uav(who: Principal, uav_id: str, read: bool = False) -> None:
     if who.scope == "uav":
         raise HTTPException(403, f"this token belongs to UAV {who.uav_id!r}, not {uav_id!r}")
     raise HTTPException(403, f"a {who.scope} token cannot do this for UAV {uav_id!r}")
-
-
-def engine_error(e: EngineError) -> HTTPException:
-    return HTTPException(e.status, [{"field": e.field, "message": e.message}])
 
 
 Svc = Annotated[Service, Depends(service)]

@@ -6,9 +6,9 @@ import time
 
 from fastapi import APIRouter, HTTPException
 
-from ..engine import EngineError
+from .. import actions
 from ..schemas import Human, PedestrianBatch, PedestriansAccepted
-from .deps import Svc, Who, engine_error, require_read
+from .deps import Svc, Who, require_read
 
 router = APIRouter(prefix="/v1/pedestrians", tags=["pedestrians"])
 
@@ -17,18 +17,8 @@ router = APIRouter(prefix="/v1/pedestrians", tags=["pedestrians"])
 async def post_pedestrians(body: PedestrianBatch, svc: Svc, who: Who):
     if who.scope not in ("feed", "admin"):
         raise HTTPException(403, f"a {who.scope} token cannot post pedestrians (needs feed or admin)")
-    rows = []
-    try:
-        for i, p in enumerate(body.pedestrians):
-            if p.position is not None:
-                x, y = p.position
-            else:
-                x, y, _ = svc.to_enu(None, p.geodetic, f"pedestrians.{i}.geodetic")
-            rows.append((p.id, x, y, p.velocity[0], p.velocity[1]))
-        total = svc.engine.add_pedestrians(who.token_id, rows, body.ttl)
-    except EngineError as e:
-        raise engine_error(e) from None
-    return {"accepted": len(rows), "total": total}
+    accepted, total = actions.add_pedestrians(svc, who.token_id, body)
+    return {"accepted": accepted, "total": total}
 
 
 @router.get("", response_model=list[Human], summary="Live pedestrians (operator)")

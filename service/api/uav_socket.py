@@ -21,6 +21,7 @@ from urllib.parse import parse_qs
 from fastapi import HTTPException
 from pydantic import ValidationError
 
+from .. import actions
 from ..engine import EngineError
 from ..runtime import Mailbox, Service
 from ..schemas import Telemetry
@@ -68,10 +69,10 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
     direct = svc.settings.ws == "websockets-sansio"  # see Mailbox.try_send
     box = Mailbox(who.token_id, send if direct else None)
     svc.uav_boxes.setdefault(slot, set()).add(box)
-    if svc.engine.lease_texts[slot] is not None:
-        box.put(svc.engine.lease_texts[slot])
+    if (lease := svc.engine.lease_text(slot)) is not None:
+        box.put(lease)
     sender = asyncio.create_task(_send_leases(send, box))
-    engine, ids = svc.engine, svc.engine.ids
+    engine = svc.engine
     validate = Telemetry.model_validate_json
     tick, count = -1, 0
     clock = asyncio.get_running_loop().time
@@ -97,21 +98,14 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
                 text = (message.get("bytes") or b"").decode("utf-8", "replace")
 
             try:
-                body = validate(text)
-                position = (
-                    body.position
-                    if body.position is not None
-                    else svc.to_enu(None, body.geodetic, "geodetic")
-                )
-                engine.ingest(uav_id, position, body.velocity, body.t, lease_version=body.lease_version)
-                svc.dirty.add(slot)  # (a fresh set after each commit: never cache it)
+                actions.ingest(svc, uav_id, validate(text))
             except ValidationError as e:
                 errors = [(".".join(map(str, x["loc"])), x["msg"]) for x in e.errors()]
                 await send({"type": "websocket.send", "text": _error(422, errors)})
             except EngineError as e:
                 await send({"type": "websocket.send", "text": _error(e.status, [(e.field, e.message)])})
-            if ids[slot] != uav_id or box.closing is not None:
-                break  # deregistered or its token revoked meanwhile
+            if box.closing is not None:
+                break  # deregistered (that closes its mailboxes) or its token revoked meanwhile
     except OSError:
         pass
     finally:

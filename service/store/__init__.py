@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .base import LeaderLost, Store, StoredState, StoreError
+from .base import LeaderLost, Store, StoredState, StoreError, as_record, as_text
 from .memory import MemoryStore
 
 
@@ -17,4 +17,13 @@ def open_store(
     return MemoryStore(lease_log_max=lease_log_max)
 
 
-__all__ = ["LeaderLost", "MemoryStore", "Store", "StoreError", "StoredState", "open_store"]
+__all__ = [
+    "LeaderLost",
+    "MemoryStore",
+    "Store",
+    "StoreError",
+    "StoredState",
+    "as_record",
+    "as_text",
+    "open_store",
+]

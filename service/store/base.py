@@ -15,10 +15,23 @@ The engine holds the hot state in arrays; a store is where it survives a restart
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 Record = dict[str, Any]
+
+
+def as_record(value: Any) -> Record:
+    """A loaded record as a dict, whichever form the store handed back."""
+    return json.loads(value) if isinstance(value, (str, bytes)) else value
+
+
+def as_text(value: Any) -> str:
+    """A loaded record (e.g. a lease) as its JSON text, whichever form the store handed back."""
+    if isinstance(value, bytes):
+        return value.decode()
+    return value if isinstance(value, str) else json.dumps(value)
 
 
 class StoreError(RuntimeError):

@@ -1,0 +1,207 @@
+"""What the service does on request, each rule written once: the REST routes, the UAV socket and
+restart call these. An action raises ``EngineError`` (status, field, message) for what it refuses;
+the app turns that into the response, the socket into an error message."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from .engine import EngineError
+from .schemas import Destination, Geodetic, Geodetic2, PedestrianBatch, Telemetry, TokenCreate, UavCreate
+from .store import as_record, as_text
+
+if TYPE_CHECKING:
+    from .runtime import Service
+
+log = logging.getLogger("pharos.service")
+
+
+@dataclass(frozen=True)
+class Registered:
+    slot: int
+    token: str
+    """The UAV's own token: shown this once, never stored."""
+    token_id: str
+
+
+async def register(svc: Service, request: UavCreate) -> Registered:
+    """A new UAV and a token bound to it. With ``position`` it holds that cell from now on, with
+    ``destination`` it is on a mission. Nothing of it is kept if the store refuses it."""
+    e = svc.engine
+    dest = here = None
+    if request.destination is not None:
+        dest = _enu(svc, request.destination.position, request.destination.geodetic, "destination")
+        e.check_position(dest, "destination.position")
+    if request.position is not None:
+        here = _enu(svc, request.position.position, request.position.geodetic, "position")
+        e.check_position(here, "position.position")
+    slot = e.register(request.id)
+    if dest is not None:
+        e.set_destination(request.id, dest)
+    if here is not None:
+        _accept(svc, request.id, here, [0.0, 0.0, 0.0], None, None, registration=True)
+    token, rec = svc.tokens.create("uav", request.id, name=f"uav {request.id}")
+    try:
+        await svc.store.put_uav(_registry_record(svc, slot, mission_tick=e.tick))
+        await svc.store.put_token(rec)
+    except Exception:
+        e.deregister(request.id)
+        svc.pending_telemetry.pop(request.id, None)
+        svc.tokens.revoke(rec["id"])
+        raise
+    log.info("registered UAV %s (token %s)", request.id, rec["id"])
+    return Registered(slot, token, rec["id"])
+
+
+async def deregister(svc: Service, uav_id: str) -> None:
+    """Forget a UAV: its sockets close (4410), its tokens are revoked, the store drops it. Its
+    last lease stays reserved until it would have lapsed (the aircraft is still there)."""
+    slot = svc.engine.slot(uav_id)
+    # the engine first (no await in between): no tick can lease it or persist it again
+    svc.engine.deregister(uav_id)
+    svc.pending_telemetry.pop(uav_id, None)
+    svc.close_sockets(slot=slot, code=4410, reason=f"UAV {uav_id} deregistered")
+    svc.uav_boxes.pop(slot, None)
+    tokens = svc.tokens.of_uav(uav_id)
+    for token_id in tokens:
+        svc.tokens.revoke(token_id)
+    await svc.store.delete_uav(uav_id)
+    for token_id in tokens:
+        await svc.store.delete_token(token_id)
+
+
+def ingest(svc: Service, uav_id: str, report: Telemetry) -> None:
+    """One telemetry report, by REST or socket: in ENU metres into the engine (which checks it
+    and counts it), and kept for the store's next commit."""
+    position = report.position
+    if position is None:
+        position = _enu(svc, None, report.geodetic, "geodetic")
+    _accept(svc, uav_id, position, report.velocity, report.t, report.lease_version)
+
+
+def _accept(
+    svc: Service,
+    uav_id: str,
+    position: list[float],
+    velocity: list[float],
+    t: float | None,
+    lease_version: int | None,
+    registration: bool = False,
+) -> None:
+    now = time.time()
+    t = now if t is None else t
+    svc.engine.ingest(
+        uav_id, position, velocity, t, now=now, lease_version=lease_version, registration=registration
+    )
+    svc.pending_telemetry[uav_id] = (position, velocity, t, now)
+
+
+async def set_destination(svc: Service, uav_id: str, destination: Destination) -> int:
+    """Send the UAV to ``destination`` (its mission starts now); returns its slot."""
+    slot = svc.engine.slot(uav_id)
+    svc.engine.set_destination(uav_id, _enu(svc, destination.position, destination.geodetic, "geodetic"))
+    await svc.store.put_uav(_registry_record(svc, slot, mission_tick=svc.engine.tick))
+    return slot
+
+
+async def clear_destination(svc: Service, uav_id: str) -> int:
+    """No destination: the UAV holds where it is; returns its slot."""
+    slot = svc.engine.slot(uav_id)
+    svc.engine.set_destination(uav_id, None)
+    await svc.store.put_uav(_registry_record(svc, slot, mission_tick=0))
+    return slot
+
+
+def _registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any]:
+    """The UAV's entry in the store's registry. ``mission_tick``: the tick its destination was
+    set in (the engine's priority for older missions; unused without a destination)."""
+    view = svc.engine.uav_view(slot, time.time())
+    return {
+        "id": view["id"],
+        "registered_at": round(time.time(), 3),
+        "destination": view["destination"],
+        "mission_tick": int(mission_tick) if view["destination"] is not None else 0,
+    }
+
+
+def add_pedestrians(svc: Service, feed: str, batch: PedestrianBatch) -> tuple[int, int]:
+    """A feed's batch of pedestrians (ENU or WGS84), each kept for ``ttl`` seconds under the
+    feed's own key; returns (accepted, live pedestrians in all)."""
+    rows = []
+    for i, p in enumerate(batch.pedestrians):
+        if p.position is not None:
+            x, y = p.position
+        else:
+            x, y, _ = _enu(svc, None, p.geodetic, f"pedestrians.{i}.geodetic")
+        rows.append((p.id, x, y, p.velocity[0], p.velocity[1]))
+    return len(rows), svc.engine.add_pedestrians(feed, rows, batch.ttl)
+
+
+async def create_token(svc: Service, request: TokenCreate) -> tuple[str, dict[str, Any]]:
+    """A new token (shown this once) and its record, durable in the store."""
+    if request.uav_id is not None:
+        svc.engine.slot(request.uav_id)  # an unknown UAV is refused (404, uav_id)
+    token, rec = svc.tokens.create(request.scope, request.uav_id, request.name)
+    await svc.store.put_token(rec)
+    return token, rec
+
+
+async def revoke_token(svc: Service, token_id: str) -> None:
+    """Revoke a token; the sockets opened with it close (4401)."""
+    if svc.tokens.get(token_id) is None:
+        raise EngineError(404, "token_id", f"unknown token {token_id!r}")
+    await svc.store.delete_token(token_id)  # the store first: a failure leaves it fully in place
+    svc.tokens.revoke(token_id)
+    svc.close_sockets(token_id, code=4401, reason="token revoked")
+
+
+async def restore(svc: Service) -> None:
+    """At start-up, take back what the store kept from a previous run: tokens, UAVs (destination,
+    last telemetry, last lease), pedestrians, and the tick count."""
+    state = await svc.store.load()
+    svc.tokens.load({k: as_record(v) for k, v in state.tokens.items()})
+    e = svc.engine
+    for uav in map(as_record, state.uavs.values()):
+        uav_id = uav["id"]
+        telemetry = state.telemetry.get(uav_id)
+        lease = state.leases.get(uav_id)
+        e.restore_uav(
+            uav_id,
+            destination=uav.get("destination"),
+            mission_tick=uav.get("mission_tick", 0),
+            telemetry=None if telemetry is None else as_record(telemetry),
+            lease_text=None if lease is None else as_text(lease),
+        )
+    for key, h in state.pedestrians.items():
+        h = as_record(h)
+        e.restore_pedestrian(key, h["position"], h["velocity"], h["expires_at"])
+    e.resume_at(state.tick)
+    if state.uavs:
+        log.info(
+            "resumed from the %s store: %d UAVs, %d leases, %d tokens, tick %d",
+            svc.store.name,
+            len(state.uavs),
+            len(state.leases),
+            len(state.tokens),
+            state.tick,
+        )
+
+
+def _enu(
+    svc: Service, position: list[float] | None, geodetic: Geodetic | Geodetic2 | None, field: str
+) -> list[float]:
+    """ENU metres of a point given as ``position`` (metres already) or ``geodetic`` (WGS84, its
+    altitude the map origin's where it has none); ``field`` names the input in errors."""
+    if position is not None:
+        return position
+    if svc.frame is None:
+        raise EngineError(422, field, "this map has no geodetic origin: give ENU metres as 'position'")
+    alt = getattr(geodetic, "alt", None)
+    point = [geodetic.lat, geodetic.lon, alt if alt is not None else svc.world.origin.alt]
+    try:
+        return svc.frame.to_enu(point).reshape(3).tolist()
+    except ValueError as err:
+        raise EngineError(422, field, str(err)) from None
