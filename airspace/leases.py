@@ -281,6 +281,7 @@ class LeaseTable:
         ("action", (), HOVER, np.int8),
         ("hist", (HISTORY_DEPTH, 6), 0.0, np.float64),
         ("hist_version", (HISTORY_DEPTH,), 0, np.int64),
+        ("hist_far", (HISTORY_DEPTH, 3), 0, np.int64),
         ("hist_n", (), 0, np.int64),
     )
 
@@ -336,18 +337,18 @@ class LeaseTable:
         self.version[bump] = self.version_seq + 1 + np.arange(len(bump))
         self.version_seq += len(bump)
         mn, mx = self.metres(lo[changed], hi[changed])
-        self._push(bump, widened(mn, mx))
+        self._push(bump, widened(mn, mx), far[changed])
         self.lo[ids], self.hi[ids], self.far[ids] = lo, hi, far
         self.tick[ids], self.issued[ids] = tick, now
         self.kind[ids], self.action[ids] = kind, action
         return changed
 
-    def _push(self, slots: np.ndarray, boxes: np.ndarray) -> None:
-        h, v = self.hist, self.hist_version
-        h[slots, 1:] = h[slots, :-1]
-        v[slots, 1:] = v[slots, :-1]
-        h[slots, 0] = boxes
-        v[slots, 0] = self.version[slots]
+    def _push(self, slots: np.ndarray, boxes: np.ndarray, far: np.ndarray) -> None:
+        for a in (self.hist, self.hist_version, self.hist_far):
+            a[slots, 1:] = a[slots, :-1]
+        self.hist[slots, 0] = boxes
+        self.hist_version[slots, 0] = self.version[slots]
+        self.hist_far[slots, 0] = far
         self.hist_n[slots] = np.minimum(self.hist_n[slots] + 1, HISTORY_DEPTH)
 
     def restore(self, slot: int, lease: dict) -> None:
@@ -363,8 +364,24 @@ class LeaseTable:
         # the compliance check knows it too: the UAV flies it, or the next one from inside it
         self.hist[slot, 0] = widened(np.asarray(lease["min"], float), np.asarray(lease["max"], float))
         self.hist_version[slot, 0] = lease["version"]
+        self.hist_far[slot, 0] = self.far[slot]
         self.hist_n[slot] = 1
         self._cache[slot] = None
+
+    def named_far(
+        self, ids: np.ndarray, named: np.ndarray, points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where each UAV will be once it has flown the lease its last report named, by the
+        client rule: (found (n,), far cell (n, 3)). Found where the named version is in the
+        history and the report lies inside it (then it reaches that lease's far cell before the
+        lease lapses, and holds there until it adopts a newer lease, which must contain it)."""
+        match = (self.hist_version[ids] == named[:, None]) & (named[:, None] > 0)
+        match &= np.arange(HISTORY_DEPTH) < self.hist_n[ids][:, None]
+        found = match.any(axis=1)
+        j = np.argmax(match, axis=1)
+        box = self.hist[ids, j]
+        found &= np.all((points >= box[:, :3]) & (points <= box[:, 3:]), axis=1)
+        return found, self.hist_far[ids, j]
 
     def complies(self, slot: int, tick: int, x: float, y: float, z: float, named: int | None) -> bool | None:
         """The compliance rule for one report at (x, y, z) naming lease version ``named``: inside

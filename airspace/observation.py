@@ -298,6 +298,7 @@ def observe(
     fleet_size: int,
     params: Params = DEFAULT_PARAMS,
     rho: np.ndarray | None = None,
+    reserved: np.ndarray | None = None,
 ) -> Observation:
     """Build every UAV's observation at once.
 
@@ -308,6 +309,9 @@ def observe(
     fleet_size: K, the training fleet size (id = slot mod K, κ = K − 1).
     rho: (E, N, 3) ρ already found (e.g. by ``repulsion_update`` for the UAVs a policy is run
     for); default: computed here for every UAV.
+    reserved: (E, N, 7) moves into cells reserved for another UAV's valid lease
+    (``airspace.leases.Reservations.moves_into_others``): off the action mask, so the policy sees
+    them and the shield refuses them (the service and training pass the same rule's mask).
     """
     spec_ = get_spec(spec)
     E, N, _ = positions.shape
@@ -332,6 +336,8 @@ def observe(
     else:
         targets = static[..., None] + world.action_offsets  # (E, N, 7) static keys
         mask = _static_mask(world, targets)
+    if reserved is not None:
+        mask = mask & ~reserved
     obs = np.empty((E, N, spec_.size), dtype=np.float32)
     obs[..., 0] = np.arange(N) % fleet_size
     obs[..., 1:4] = norm_pos

@@ -18,13 +18,13 @@ import numpy as np
 
 from airspace import EnvConfig, VectorEnv
 from airspace.entropy import spatial_entropy
+from airspace.fear import HF_SCALE
 from airspace.scenario import Scenario
 
 from .controllers import ControllerSpec
 from .trajectory import HumanState, Step, TrajectoryWriter, UavState
 
 #: the original experiments' fear weight 10·β^f, the unit of the paper's h.f. column (SPEC.md)
-HF_SCALE = 25.0
 CONFLICT_KINDS = ("uav_overlap", "building", "out_of_world", "human")
 REWARD_PARTS = ("total", "collision", "fear", "arrival", "progress")
 

@@ -17,6 +17,7 @@ import numpy as np
 from airspace import EnvConfig, VectorEnv
 from airspace.controllers import Controller
 from airspace.entropy import spatial_entropy
+from airspace.fear import HF_SCALE
 from airspace.scenario import EVAL_SEEDS, paper_scenario
 
 FLEET_SIZES: tuple[int, ...] = (10, 20, 30)
@@ -66,7 +67,7 @@ def run_scenario(
     return {
         "reward_per_step": reward / steps,
         "arrivals": arrivals,
-        "hf": 25.0 * fear / steps / max(H, 1),
+        "hf": HF_SCALE * fear / steps / max(H, 1),
         "spatial_entropy": entropy[:, 0],
         "spatial_entropy_normalised": entropy[:, 1],
         "proposed_conflicts": proposed,

@@ -38,22 +38,34 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from airspace.fear import HF_SCALE
+from airspace.leases import (
+    HISTORY_DEPTH,
+    KIND_LABELS,
+    STATE_LABELS,
+    TOL,
+    Contingencies,
+    LeaseKind,
+    LeaseTable,
+    LeaseWriter,
+    Reservations,
+    Timing,
+    UAVState,
+    check_cover,
+    cuboid_keys,
+    small_box,
+)
 from airspace.observation import Neighbours, observe, repulsion_update
-from airspace.params import ACTION_NAMES, ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS
+from airspace.params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS
+from airspace.policy import Policy
 from airspace.shield import shield
 from airspace.world import World, WorldBatch
-from policy_export.runtime import Policy
 
 log = logging.getLogger("pharos.engine")
 
-KIND_NONE, KIND_NORMAL, KIND_CONTINGENCY, KIND_CONFLICT = 0, 1, 2, 3
-KIND_NAMES = ("none", "normal", "contingency", "conflict")
-STATES = ("pending", "idle", "active", "arrived", "stale", "conflict")
-PENDING, IDLE, ACTIVE, ARRIVED, STALE, CONFLICT = range(6)
-HF_SCALE = 25.0  # the paper's unit of h.f. (evaluation.runner)
+# (old names, for importers not yet moved to airspace.leases)
+KIND_NAMES, STATES, BOX_DEPTH, BOX_TOL = KIND_LABELS, STATE_LABELS, HISTORY_DEPTH, TOL
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
-BOX_DEPTH = 4  # leases kept per UAV for the per-report check (see ``Engine.ingest``)
-BOX_TOL = 1e-6  # metres the per-report check's boxes are widened by (rounding of the lease text)
 
 
 class EngineError(ValueError):
@@ -160,16 +172,15 @@ class Engine:
         self.world = world
         self.batch = WorldBatch.of(world)
         self.policy = policy
-        self.period = tick_ms / 1000.0
+        self.timing = Timing(tick_ms, lease_ticks, stale_ticks, contingency_margin)
+        self.period = self.timing.period
         self.lease_ticks = lease_ticks
         self.stale_ticks = stale_ticks
-        self.margin_cells = int(math.ceil(contingency_margin / world.cell - 1e-9))
         self.max_speed = max_speed
         self.max_uavs = max_uavs
         self.max_pedestrians = max_pedestrians
         self.pedestrian_ttl_max = pedestrian_ttl_max
         self.tick = 0
-        self._version_seq = 0
         #: leases of deregistered UAVs, reserved until they would have lapsed: (lo, hi, tick)
         self._ghosts: list[tuple[np.ndarray, np.ndarray, int]] = []
         self.window = Window(window_ticks, world.npad)
@@ -178,29 +189,20 @@ class Engine:
         self._shape = tuple(int(v) for v in world.shape)
         self._strides = tuple(int(v) for v in world.strides)
         self._blocked = world.blocked.tobytes()  # one byte per padded cell: fast scalar lookups
-        self._owner = np.full(world.npad, -1, dtype=np.int64)  # scratch: holder of reserved cells
+        self.reservations = Reservations(world.npad)  # who holds each cell while the tick decides
         self._occ = np.full(world.npad, -1, dtype=np.int64)  # scratch: who is in each cell now
-        self._cont_keys: dict[int, np.ndarray] = {}  # cells of each contingency volume
-        self._cont_todo: set[int] = set()  # stale UAVs whose volume has yet to grow
-        #: contingency volumes grown per tick at most (the rest hold their last lease meanwhile)
-        self.growth_budget = 100
         self._cover = np.zeros(world.npad, dtype=np.int32)  # scratch: leases per cell
+        self.leases = LeaseTable(world, 64)
+        margin_cells = int(math.ceil(contingency_margin / world.cell - 1e-9))
+        #: (at most ``growth_budget`` volumes grow per tick; the rest hold their last lease meanwhile)
+        self.contingencies = Contingencies(world, 64, margin_cells)
+        self.writer = LeaseWriter(world)
         self._alloc(64)
-        # lease corners and far-cell centres lie on the grid: their JSON text is looked up
-        c = world.cell
-        self._edges = [[_num(world.p_min[a] + k * c) for k in range(world.shape[a] + 1)] for a in range(3)]
-        self._mids = [[_num(world.p_min[a] + (k + 0.5) * c) for k in range(world.shape[a])] for a in range(3)]
-        self._kind_action = [
-            [f',"kind":"{k}","action":"{a}","min":[' for a in ACTION_NAMES] for k in KIND_NAMES
-        ]
         self.ids: list[str | None] = [None] * self.capacity
         self._id_json: list[str] = [""] * self.capacity
         self.slot_of: dict[str, int] = {}
         self._free: list[int] = list(range(self.capacity - 1, -1, -1))
         self.lease_texts: list[str | None] = [None] * self.capacity
-        #: the per-report check's view of ``box_hist`` (below) as lists, built at a UAV's first
-        #: report after each tick: (tick, boxes, versions), so the tick itself does no per-UAV Python work
-        self._box_cache: list[tuple[int, list, list] | None] = [None] * self.capacity
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         #: the κ nearest neighbours found last (by the last tick or by ``prepare``), for ρ
         self._neighbours: Neighbours | None = None
@@ -238,32 +240,16 @@ class Engine:
         grow("dest", (3,), np.nan, np.float64)
         grow("has_dest", (), False, bool)
         grow("mission_tick", (), 0, np.int64)
-        grow("lease_lo", (3,), 0, np.int64)  # cell indices, inclusive
-        grow("lease_hi", (3,), 0, np.int64)  # cell indices, exclusive
-        grow("cont_lo", (3,), 0, np.int64)  # contingency: the volume it grows from
-        grow("cont_hi", (3,), 0, np.int64)
-        grow("cont_org_lo", (3,), 0, np.int64)  # ... and where it started (the margin's base)
-        grow("cont_org_hi", (3,), 0, np.int64)
-        grow("lease_far", (3,), 0, np.int64)  # the cell to be in at the end of the step
-        grow("lease_tick", (), -1, np.int64)
-        grow("lease_issued", (), -np.inf, np.float64)
-        grow("lease_kind", (), KIND_NONE, np.int8)
-        grow("lease_version", (), 0, np.int64)
-        grow("lease_action", (), HOVER, np.int8)
-        grow("state", (), PENDING, np.int8)
+        grow("state", (), UAVState.PENDING, np.int8)
         grow("violations", (), 0, np.int64)
         grow("ack", (), -1, np.int64)  # lease version the last report acknowledged; -1: none given
         grow("flown", (), False, bool)  # has sent telemetry (not only a position at registration)
-        #: the UAV's newest BOX_DEPTH leases (distinct versions, any kind), in metres (x0 y0 z0 x1 y1
-        #: z1), newest first, for the per-report check that it kept to them; box_n are valid
-        grow("box_hist", (BOX_DEPTH, 6), 0.0, np.float64)
-        grow("box_n", (), 0, np.int64)
-        grow("box_version", (BOX_DEPTH,), 0, np.int64)  # the version of each of those leases
         if old:
+            self.leases.grow(capacity)
+            self.contingencies.grow(capacity)
             self.ids.extend([None] * (capacity - old))
             self._id_json.extend([""] * (capacity - old))
             self.lease_texts.extend([None] * (capacity - old))
-            self._box_cache.extend([None] * (capacity - old))
             self._free = list(range(capacity - 1, old - 1, -1)) + self._free
 
     def register(self, uav_id: str) -> int:
@@ -279,27 +265,25 @@ class Engine:
         self.slot_of[uav_id] = slot
         for name, value in (
             ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
-            ("has_dest", False), ("mission_tick", 0), ("lease_kind", KIND_NONE),
-            ("lease_version", 0), ("lease_action", HOVER),
-            ("state", PENDING), ("violations", 0), ("lease_tick", -1), ("box_n", 0), ("ack", -1),
-            ("flown", False),
+            ("has_dest", False), ("mission_tick", 0), ("state", UAVState.PENDING), ("violations", 0),
+            ("ack", -1), ("flown", False),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
+        self.leases.clear(slot)
+        self.contingencies.restored(slot, np.zeros(3, np.int64), np.zeros(3, np.int64))
         self.lease_texts[slot] = None
-        self._box_cache[slot] = None
         return slot
 
     def deregister(self, uav_id: str) -> None:
         slot = self.slot(uav_id)
-        if self.lease_kind[slot] != KIND_NONE:  # the aircraft is still there until its lease lapses
-            ghost = (self.lease_lo[slot].copy(), self.lease_hi[slot].copy(), int(self.lease_tick[slot]))
-            self._ghosts.append(ghost)
+        L = self.leases
+        if L.kind[slot] != LeaseKind.NONE:  # the aircraft is still there until its lease lapses
+            self._ghosts.append((L.lo[slot].copy(), L.hi[slot].copy(), int(L.tick[slot])))
         del self.slot_of[uav_id]
-        self._cont_keys.pop(slot, None)
-        self._cont_todo.discard(slot)
+        self.contingencies.forget([slot])
         self.ids[slot] = None
         self.lease_texts[slot] = None
-        self.lease_kind[slot] = KIND_NONE
+        L.kind[slot] = LeaseKind.NONE
         self.tel_rx[slot] = np.nan
         self._free.append(slot)
 
@@ -361,11 +345,11 @@ class Engine:
             last = self.tel_t[slot]
             if t < last:
                 raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
-            if lease_version is not None and lease_version > int(self.lease_version[slot]):
+            if lease_version is not None and lease_version > int(self.leases.version[slot]):
                 raise EngineError(
                     422, "lease_version",
                     f"lease_version {lease_version} was never issued to {uav_id} (newest: "
-                    f"{int(self.lease_version[slot])})",
+                    f"{int(self.leases.version[slot])})",
                 )  # fmt: skip
         except EngineError:
             self.telemetry_rejected += 1
@@ -377,40 +361,16 @@ class Engine:
         self.ack[slot] = -1 if lease_version is None else lease_version
         self.flown[slot] |= not registration
         self.telemetry_total += 1
-        cached = self._box_cache[slot]
-        if cached is None or cached[0] != self.tick:  # the first report since the last tick
-            k = self.box_n[slot]
-            cached = self._box_cache[slot] = (
-                self.tick, self.box_hist[slot, :k].tolist(), self.box_version[slot, :k].tolist()
-            )  # fmt: skip
-        boxes = cached[1]
-        if lease_version:
-            # it flies that lease, from where the one before left it: inside either is fine. One
-            # older than these was delayed on its way: the tick holds such
-            # a UAV in its current lease, but where it was then cannot be checked here
-            try:
-                j = cached[2].index(lease_version)
-                boxes = boxes[j : j + 2]
-            except ValueError:
-                boxes = []
-        else:  # it may not have received the newest one or two: inside one of the last three
-            boxes = boxes[:3]
-        if boxes:
-            x, y, z = position
-            inside = False
-            for b in boxes:
-                if b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]:
-                    inside = True
-                    break
-            if not inside:
-                self.violations[slot] += 1
-                self.violations_total += 1
-                if self.violations[slot] in (1, 10, 100, 1000):  # a log line per decade, per UAV
-                    log.warning(
-                        "UAV %s reported %s outside its leases (tick %d, metres %s); "
-                        "%d such reports so far", uav_id, list(position), int(self.lease_tick[slot]),
-                        [[round(v, 3) for v in b] for b in boxes], self.violations[slot],
-                    )  # fmt: skip
+        x, y, z = position
+        if self.leases.complies(slot, self.tick, x, y, z, lease_version) is False:
+            self.violations[slot] += 1
+            self.violations_total += 1
+            if self.violations[slot] in (1, 10, 100, 1000):  # a log line per decade, per UAV
+                log.warning(
+                    "UAV %s reported %s outside the lease it flies (version %s; tick %d); %d such "
+                    "reports so far", uav_id, list(position), lease_version or "not named",
+                    int(self.leases.tick[slot]), self.violations[slot],
+                )  # fmt: skip
 
     def set_destination(self, uav_id: str, position: list[float] | None) -> None:
         slot = self.slot(uav_id)
@@ -465,7 +425,7 @@ class Engine:
         now = time.time() if now is None else now
         self.tick += 1
         tick = self.tick
-        world, batch = self.world, self.batch
+        world, batch, L = self.world, self.batch, self.leases
         self._expire_humans(now)
 
         ids = np.flatnonzero(~np.isnan(self.tel_rx[: self.capacity]))
@@ -476,83 +436,79 @@ class Engine:
             return TickResult(tick, now, ids, [], [], (time.perf_counter() - t0) * 1e3, 0)
         tel = self.pos[ids]
         cells = world.cell_index(tel)
-        # the contract: a UAV inside its lease of the last tick is at that lease's far cell when
-        # this tick starts (telemetry lags by up to a report period); plan from there, and use the
-        # telemetry to check it kept to its lease
-        compliant = (
-            (self.lease_kind[ids] == KIND_NORMAL)
-            & (self.lease_tick[ids] == tick - 1)
-            & np.all((cells >= self.lease_lo[ids]) & (cells < self.lease_hi[ids]), axis=1)
-        )
-        # a UAV that has not reported since its lease was issued, or says it has not received it
-        # yet, may be anywhere in that lease: it is issued again unchanged (it carries on to the
-        # far cell and holds there)
+        kind_was = L.kind[ids]
+        last_tick = (kind_was == LeaseKind.NORMAL) & (L.tick[ids] == tick - 1)
         ack = self.ack[ids]
-        silent = (
-            (self.lease_kind[ids] == KIND_NORMAL)
-            & (self.lease_tick[ids] == tick - 1)
-            & ((self.tel_rx[ids] <= self.lease_issued[ids]) | ((ack >= 0) & (ack < self.lease_version[ids])))
-        )
-        compliant |= silent
-        cells[compliant] = self.lease_far[ids[compliant]]
+        # the contract (the client rule): a UAV that reported inside the lease it names flies that
+        # lease's far cell before the lease lapses and holds there until it adopts a newer one
+        # (which it does only from inside it): plan it from there (telemetry lags by up to a
+        # report period, so the report itself may show it anywhere in the lease)
+        named, named_far = L.named_far(ids, ack, tel)
+        # a UAV whose report names an older lease than the one just issued (it does not fly the
+        # new one yet) gets the same lease again unchanged, if it will be inside it: its cells stay
+        # reserved until it has it; so does one that has not reported since the issue without
+        # naming leases (a legacy client: any report after the issue counts as having it)
+        origin = np.where(named[:, None], named_far, cells)
+        silent = last_tick & np.all((origin >= L.lo[ids]) & (origin < L.hi[ids]), axis=1)
+        silent &= np.where(ack >= 0, ack < L.version[ids], self.tel_rx[ids] <= L.issued[ids])
+        legacy = (ack < 0) & last_tick & np.all((cells >= L.lo[ids]) & (cells < L.hi[ids]), axis=1)
+        cells = np.where((named & ~silent)[:, None], named_far, cells)
+        compliant = named | silent | legacy
+        cells[silent | (legacy & ~named)] = L.far[ids[silent | (legacy & ~named)]]
         pos = np.where(compliant[:, None], world.cell_centre(cells), tel)
         keys = world.key(cells)
         fresh = now - self.tel_rx[ids] <= self.stale_ticks * self.period + 1e-9
-        owner = self._owner
+        me = np.arange(n)
+        res = self.reservations
 
-        # cells of every still-valid lease stay reserved for its holder
-        # (counted in ticks, not seconds: a late tick must not free cells a UAV may still be in)
-        held = (self.lease_kind[ids] != KIND_NONE) & (self.lease_tick[ids] >= tick - (self.lease_ticks - 1))
-        hlo, hhi = self.lease_lo[ids], self.lease_hi[ids]
-        small = held & (np.prod(hhi - hlo, axis=1) <= 2)
-        written: list[np.ndarray] = []
         try:
-            at = np.flatnonzero(small)
-            for corner in (world.key(hlo[small]), world.key(hhi[small] - 1)):  # a 1–2 cell lease
-                owner[corner] = at
-                written.append(corner)
+            # cells of every still-valid lease stay reserved for its holder
+            held = L.held(ids, tick, self.timing)
+            hlo, hhi = L.lo[ids], L.hi[ids]
+            small = held & small_box(hlo, hhi)
+            res.hold_small(world.key(hlo[small]), world.key(hhi[small] - 1), me[small])
+            cont_cells = self.contingencies.cells
             for i in np.flatnonzero(held & ~small):
-                ck = self._cont_keys.get(int(ids[i]))
-                if ck is None or self.lease_kind[ids[i]] != KIND_CONTINGENCY:
-                    ck = self._cuboid_keys(hlo[i], hhi[i])
-                owner[ck] = i
-                written.append(ck)
-            self._ghosts = [g for g in self._ghosts if g[2] >= tick - (self.lease_ticks - 1)]
+                ck = cont_cells.get(int(ids[i])) if kind_was[i] == LeaseKind.CONTINGENCY else None
+                res.hold(ck if ck is not None else cuboid_keys(world, hlo[i], hhi[i]), i)
+            self._ghosts = [g for g in self._ghosts if self.timing.held(np.int64(g[2]), tick)]
             for glo, ghi, _ in self._ghosts:
-                ck = self._cuboid_keys(glo, ghi)
-                owner[ck] = n  # nobody's: every UAV keeps out
-                written.append(ck)
+                res.hold(cuboid_keys(world, glo, ghi), Reservations.NOBODY)  # every UAV keeps out
 
             # broken rules: two UAVs in one cell, or a UAV inside another's valid lease
             conflict = np.zeros(n, dtype=bool)
             order = np.argsort(keys, kind="stable")
             dup = np.flatnonzero(keys[order][1:] == keys[order][:-1])
             conflict[order[dup + 1]] = True  # the lower slot keeps the cell
-            inside = owner[keys]
-            conflict |= (inside >= 0) & (inside != np.arange(n))
+            inside = res.holder(keys)
+            conflict |= (inside != -1) & (inside != me)
 
             stale = ~fresh
             stale_at = np.flatnonzero(stale)
             if len(stale_at):
                 occ = self._occ
-                occ[keys] = np.arange(n)  # where every UAV is now (growth keeps out of it)
+                occ[keys] = me  # where every UAV is now (growth keeps out of it)
                 try:
-                    budget = [self.growth_budget]
+                    budget = [self.contingencies.budget]
                     for i in stale_at:
-                        written.append(self._contingency(int(ids[i]), int(i), cells[i], budget))
+                        slot = int(ids[i])
+                        just = kind_was[i] != LeaseKind.CONTINGENCY
+                        if just and kind_was[i] == LeaseKind.NONE:
+                            self.contingencies.restored(slot, cells[i], cells[i])  # no lease: its cell
+                        self.contingencies.volume(
+                            slot, int(i), cells[i], just, bool(self.flown[slot]), res, occ, budget
+                        )
                 finally:
                     occ[keys] = -1
             # the conflicting UAVs' cells are nobody else's to enter either
             for i in np.flatnonzero(conflict & fresh):
-                owner[keys[i]] = i
-                written.append(keys[i : i + 1])
+                res.hold(keys[i : i + 1], i)
 
             vel = self.vel[ids]
             has_dest = self.has_dest[ids]
             dest = np.where(has_dest[:, None], self.dest[ids], pos)
             arrived = has_dest & np.all(world.cell_index(dest) == cells, axis=1)
             hpos, hvel = self._human_arrays()
-            spec = self.policy.spec
             fixed = stale | conflict | silent
             # (one placed at registration holds until it reports: nobody flies its lease before)
             plan = fresh & has_dest & ~arrived & ~conflict & ~silent & self.flown[ids]
@@ -561,20 +517,13 @@ class Engine:
             rho, self._neighbours = repulsion_update(
                 self._neighbours, ids, pos, self.policy.fleet_size - 1, DEFAULT_PARAMS.distance_floor, plan
             )  # fmt: skip
+            # moves into cells reserved for another UAV are off the table, for policy and shield
+            reserved = res.moves_into_others(keys, world.action_offsets, me)
             obs = observe(
-                spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None], self.policy.fleet_size,
-                rho=rho[None],
+                self.policy.spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None],
+                self.policy.fleet_size, rho=rho[None], reserved=reserved[None],
             )  # fmt: skip
-            # moves into cells reserved for another UAV are off the table (for policy and shield)
-            targets = keys[:, None] + world.action_offsets
-            holder = owner[targets]
-            reserved = (holder >= 0) & (holder != np.arange(n)[:, None])
-            reserved[:, HOVER] = False
             mask = obs.action_mask[0]
-            mask &= ~reserved
-            if spec == "pharos-v1":
-                obs.obs[0, :, 30:37] = mask
-
             prefs = np.zeros((n, NUM_ACTIONS), dtype=np.float32)
             prefs[:, HOVER] = 1.0
             chosen = np.flatnonzero(plan)
@@ -586,92 +535,44 @@ class Engine:
                 batch, cells[None], prefs[None], priority[None], hpos[None], hvel[None], observation=obs
             )
         finally:
-            for ck in written:
-                owner[ck] = -1
+            res.clear()
 
         actions = result.actions[0]
-        lo = cells.copy()
-        hi = cells + 1
         step = ACTIONS[actions].astype(np.int64)
-        lo = np.minimum(lo, cells + step)
-        hi = np.maximum(hi, cells + step + 1)
-        kind = np.where(conflict & fresh, KIND_CONFLICT, KIND_NORMAL).astype(np.int8)
-        st = np.where(has_dest, np.where(arrived, ARRIVED, ACTIVE), IDLE).astype(np.int8)
-        st[conflict] = CONFLICT
-        kind[stale] = KIND_CONTINGENCY
-        st[stale] = STALE
-        lo[stale] = self.cont_lo[ids[stale]]
-        hi[stale] = self.cont_hi[ids[stale]]
+        lo = np.minimum(cells, cells + step)
+        hi = np.maximum(cells + 1, cells + step + 1)
+        kind = np.where(conflict & fresh, LeaseKind.CONFLICT, LeaseKind.NORMAL).astype(np.int8)
+        st = np.where(has_dest, np.where(arrived, UAVState.ARRIVED, UAVState.ACTIVE), UAVState.IDLE)
+        st = st.astype(np.int8)
+        st[conflict] = UAVState.CONFLICT
+        kind[stale] = LeaseKind.CONTINGENCY
+        st[stale] = UAVState.STALE
+        lo[stale] = self.contingencies.lo[ids[stale]]
+        hi[stale] = self.contingencies.hi[ids[stale]]
         actions = np.where(stale, HOVER, actions)
         far = cells + ACTIONS[actions].astype(np.int64)
         keep = silent & fresh
-        lo[keep] = self.lease_lo[ids[keep]]
-        hi[keep] = self.lease_hi[ids[keep]]
-        actions[keep] = self.lease_action[ids[keep]]
+        lo[keep] = L.lo[ids[keep]]
+        hi[keep] = L.hi[ids[keep]]
+        actions[keep] = L.action[ids[keep]]
         far[keep] = cells[keep]
 
         overlaps = self._check(lo, hi, ids, kind)
-        newly_arrived = arrived & (self.state[ids] == ACTIVE)
+        newly_arrived = arrived & (self.state[ids] == UAVState.ACTIVE)
         self.arrivals_total += int(newly_arrived.sum())
-
-        # lease records
-        changed = (
-            (self.lease_kind[ids] != kind)
-            | np.any(self.lease_lo[ids] != lo, axis=1)
-            | np.any(self.lease_hi[ids] != hi, axis=1)
-        )
-        bump = ids[changed]  # versions are unique across the airspace and only ever grow
-        self.lease_version[bump] = self._version_seq + 1 + np.arange(len(bump))
-        self._version_seq += len(bump)
-        c = world.cell
-        # every new version, of any kind: a UAV given a normal lease after a contingency (or
-        # conflict) one flies into it from where that one held it
-        bh = self.box_hist
-        bh[bump, 1:] = bh[bump, :-1]
-        self.box_version[bump, 1:] = self.box_version[bump, :-1]
-        bh[bump, 0, :3] = world.p_min + lo[changed] * c - BOX_TOL
-        bh[bump, 0, 3:] = world.p_min + hi[changed] * c + BOX_TOL
-        self.box_n[bump] = np.minimum(self.box_n[bump] + 1, BOX_DEPTH)
-        self.box_version[bump, 0] = self.lease_version[bump]
-        self.lease_far[ids] = far
-        self.lease_tick[ids] = tick
-        self.lease_issued[ids] = now
-        self.lease_lo[ids] = lo
-        self.lease_hi[ids] = hi
-        self.lease_kind[ids] = kind
-        self.lease_action[ids] = actions
+        L.issue(ids, tick, now, lo, hi, far, kind, actions)
         self.state[ids] = st
+        self.contingencies.follow(ids[~stale], lo[~stale], hi[~stale])
         valid_until = now + self.lease_ticks * self.period
-        self.cont_lo[ids[~stale]] = lo[~stale]
-        self.cont_hi[ids[~stale]] = hi[~stale]
-        if self._cont_keys or self._cont_todo:
-            for s_ in ids[~stale].tolist():
-                self._cont_keys.pop(s_, None)
-                self._cont_todo.discard(s_)
-
-        # one f-string per lease (BUILD_STRING: about half the time of %-formatting 13 fields);
-        # grid coordinates come from per-axis text tables, kind + action from a small table
-        h0 = '{"type":"lease","uav_id":'
-        h1 = (
-            f',"tick":{tick},"issued_at":{now:.3f},"valid_from":{now:.3f},'
-            f'"valid_until":{valid_until:.3f},"version":'
-        )
-        id_json, ka = self._id_json, self._kind_action
-        (ex, ey, ez), (mx, my, mz) = self._edges, self._mids  # coordinates of the grid, as text
-        slots, versions = ids.tolist(), self.lease_version[ids].tolist()
-        corners = np.concatenate([lo, hi, far], axis=1).T.tolist()  # 9 flat lists: no list per lease
-        texts = [
-            f'{h0}{id_json[s]}{h1}{v}{ka[k][a]}{ex[x0]},{ey[y0]},{ez[z0]}],"max":[{ex[x1]},{ey[y1]},'
-            f'{ez[z1]}],"target":[{mx[x2]},{my[y2]},{mz[z2]}]}}'
-            for s, v, k, a, x0, y0, z0, x1, y1, z1, x2, y2, z2 in zip(
-                slots, versions, kind.tolist(), actions.tolist(), *corners, strict=True
-            )
-        ]
+        texts = self.writer.texts(
+            tick, now, valid_until, [self._id_json[s] for s in ids.tolist()], L.version[ids].tolist(),
+            kind.tolist(), actions.tolist(), lo, hi, far,
+        )  # fmt: skip
 
         fear = obs.humans.fear_features[0, :, 0]
         self.hf = HF_SCALE * float(fear.sum()) / max(len(hpos), 1)
         self.window.add(keys, self.hf)
-        uav_ids = [self.ids[s] for s in slots]
+        uav_ids = [self.ids[s] for s in ids.tolist()]
         result = TickResult(tick, now, ids, uav_ids, texts, (time.perf_counter() - t0) * 1e3, overlaps)
         if publish:
             self.publish(result)
@@ -687,10 +588,10 @@ class Engine:
         ids = np.flatnonzero(~np.isnan(self.tel_rx[: self.capacity]))
         if len(ids) < 2:
             return 0.0
-        world = self.world
+        world, L = self.world, self.leases
         cells = world.cell_index(self.pos[ids])
-        held = (self.lease_kind[ids] == KIND_NORMAL) & (self.lease_tick[ids] == self.tick)
-        cells[held] = self.lease_far[ids[held]]
+        held = (L.kind[ids] == LeaseKind.NORMAL) & (L.tick[ids] == self.tick)
+        cells[held] = L.far[ids[held]]
         pos = np.where(held[:, None], world.cell_centre(cells), self.pos[ids])
         dest = self.dest[ids]
         wanted = self.has_dest[ids] & self.flown[ids]
@@ -708,110 +609,20 @@ class Engine:
             if ids[s] == uav:
                 texts[s] = text
 
-    def _cuboid_keys(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Keys of the cells [lo, hi) (cell indices)."""
-        if np.all(hi - lo <= 1):
-            return self.world.key(lo)[None]
-        axes = [np.arange(lo[i], hi[i]) for i in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        return self.world.key(grid)
-
-    def _contingency(self, slot: int, i: int, cell: np.ndarray, budget: list[int]) -> np.ndarray:
-        """Stale UAV ``slot``'s contingency volume: its last lease (or, if its last position lies
-        outside that, its cell), grown once by up to ``margin_cells`` on each face into cells that
-        are in the world, free of buildings and held by nobody else. Writes its cells into the
-        reservation grid and returns their keys.
-
-        Growth happens once, when the UAV goes stale, for at most ``budget[0]`` UAVs per tick (a
-        restart makes every UAV stale at once); the rest hold their last lease until their turn.
-        """
-        world, owner, occ = self.world, self._owner, self._occ
-        if self.lease_kind[slot] != KIND_CONTINGENCY:  # just went stale
-            lo, hi = self.cont_lo[slot].copy(), self.cont_hi[slot].copy()
-            if self.lease_kind[slot] == KIND_NONE or not (np.all(lo <= cell) and np.all(cell < hi)):
-                lo, hi = cell.copy(), cell + 1
-            self.cont_lo[slot], self.cont_hi[slot] = lo, hi
-            self.cont_org_lo[slot], self.cont_org_hi[slot] = lo, hi
-            self._cont_keys.pop(slot, None)
-            self._cont_todo.add(slot)
-        ck = self._cont_keys.get(slot)
-        if ck is None:
-            ck = self._cont_keys[slot] = self._cuboid_keys(self.cont_lo[slot], self.cont_hi[slot])
-        owner[ck] = i
-        if slot not in self._cont_todo or budget[0] <= 0:
-            return ck
-        if not self.flown[slot]:  # placed at registration, never reported: it is where it was put
-            self._cont_todo.discard(slot)
-            return ck
-        budget[0] -= 1
-        self._cont_todo.discard(slot)
-        lo, hi = self.cont_lo[slot].copy(), self.cont_hi[slot].copy()
-        for axis in range(3):
-            for side in (0, 1):
-                for _ in range(self.margin_cells):
-                    s_lo, s_hi = lo.copy(), hi.copy()
-                    if side == 0:
-                        s_lo[axis] -= 1
-                        s_hi[axis] = s_lo[axis] + 1
-                    else:
-                        s_lo[axis] = hi[axis]
-                        s_hi[axis] = hi[axis] + 1
-                    if s_lo[axis] < 0 or s_hi[axis] > world.shape[axis]:
-                        break
-                    slab = self._cuboid_keys(s_lo, s_hi)
-                    held, there = owner[slab], occ[slab]
-                    if (
-                        world.blocked[slab].any()
-                        or ((held >= 0) & (held != i)).any()
-                        or ((there >= 0) & (there != i)).any()
-                    ):
-                        break
-                    owner[slab] = i  # reserved at once: two stale neighbours never grow into one cell
-                    if side == 0:
-                        lo[axis] -= 1
-                    else:
-                        hi[axis] += 1
-        self.cont_lo[slot], self.cont_hi[slot] = lo, hi
-        ck = self._cont_keys[slot] = self._cuboid_keys(lo, hi)
-        owner[ck] = i
-        return ck
-
     def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray, kind: np.ndarray) -> int:
         """Independent check of this tick's leases: cells covered twice, or blocked or outside."""
-        cover = self._cover
-        small = np.prod(hi - lo, axis=1) <= 2
-        cached = self._cont_keys
-        big = np.flatnonzero(~small)
-        parts = [
-            ck
-            if (ck := cached.get(int(ids[j]))) is not None and len(ck) == np.prod(hi[j] - lo[j])
-            else self._cuboid_keys(lo[j], hi[j])
-            for j in big
-        ]
-        a, b = self.world.key(lo[small]), self.world.key(hi[small] - 1)
-        parts += [a, b[b != a]]  # a 1–2 cell lease: its two corner cells
-        allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-        ordered = np.sort(allk)
-        overlaps = len(np.unique(ordered[1:][ordered[1:] == ordered[:-1]]))  # cells listed twice
-        bad = self.world.blocked[allk].any() or self.world.outside[allk].any()
-        self.conflicts = overlaps
-        self.conflicts_total += overlaps
-        if overlaps or bad:
-            who: list | np.ndarray = []
-            if overlaps:  # whose leases they are (the rare path: counted per cell)
-                at = np.flatnonzero(small)
-                whose = [np.full(len(p), j) for p, j in zip(parts[: len(big)], big, strict=True)]
-                whose += [at, at[b != a]]
-                np.add.at(cover, allk, 1)
-                twice = np.flatnonzero(cover[allk] > 1)
-                cover[allk] = 0
-                who = np.unique(np.concatenate(whose)[twice])
-            names = [f"{self.ids[ids[j]]} ({KIND_NAMES[kind[j]]})" for j in who[:8]]
+        cells = self.contingencies.cells
+        cover = check_cover(self.world, lo, hi, lambda j: cells.get(int(ids[j])), self._cover)
+        self.conflicts = cover.overlaps
+        self.conflicts_total += cover.overlaps
+        if cover.overlaps or cover.bad:
+            names = [f"{self.ids[ids[j]]} ({KIND_LABELS[kind[j]]})" for j in cover.who[:8]]
+            building = ", a lease meets a building" if cover.bad else ""
             log.error(
                 "tick %d: %d cells covered by two leases%s: %s (a UAV reported in another's cell or lease)",
-                self.tick, overlaps, ", a lease meets a building" if bad else "", ", ".join(names),
+                self.tick, cover.overlaps, building, ", ".join(names),
             )  # fmt: skip
-        return overlaps
+        return cover.overlaps
 
     def restore_uav(
         self,
@@ -850,28 +661,11 @@ class Engine:
     def restore_lease(self, slot: int, text: str) -> None:
         """Take back a lease a previous run issued (from the store)."""
         d = json.loads(text)
-        c, p0 = self.world.cell, self.world.p_min
-        lo = np.rint((np.array(d["min"]) - p0) / c).astype(np.int64)
-        hi = np.rint((np.array(d["max"]) - p0) / c).astype(np.int64)
-        self.lease_lo[slot], self.lease_hi[slot] = lo, hi
-        self.cont_lo[slot], self.cont_hi[slot] = lo, hi
-        self.cont_org_lo[slot], self.cont_org_hi[slot] = lo, hi  # a restart does not grow it again
-        self._cont_keys.pop(slot, None)
-        self.lease_kind[slot] = KIND_NAMES.index(d["kind"])
-        self.lease_issued[slot] = d["issued_at"]
-        self.lease_version[slot] = d["version"]
-        self._version_seq = max(self._version_seq, int(d["version"]))
-        self.lease_action[slot] = ACTION_NAMES.index(d["action"])
-        self.lease_far[slot] = self.world.cell_index(np.array(d["target"]))
-        self.lease_tick[slot] = d["tick"]
-        # the per-report check knows it too: the UAV flies the next lease from where this one is
-        self.box_hist[slot, 0, :3] = np.array(d["min"]) - BOX_TOL
-        self.box_hist[slot, 0, 3:] = np.array(d["max"]) + BOX_TOL
-        self.box_version[slot, 0] = d["version"]
-        self.box_n[slot] = 1
-        self._box_cache[slot] = None
-        if d["kind"] == "contingency":
-            self.state[slot] = STALE
+        L = self.leases
+        L.restore(slot, d)
+        self.contingencies.restored(slot, L.lo[slot], L.hi[slot])  # a restart does not grow it again
+        if d["kind"] == LeaseKind.CONTINGENCY.label:
+            self.state[slot] = UAVState.STALE
         self.lease_texts[slot] = text
 
     # --- humans --------------------------------------------------------------------------------
@@ -907,7 +701,7 @@ class Engine:
         has_tel = not math.isnan(self.tel_rx[slot])
         return {
             "id": self.ids[slot],
-            "state": STATES[self.state[slot]],
+            "state": STATE_LABELS[self.state[slot]],
             "position": self.pos[slot].tolist() if has_tel else None,
             "velocity": self.vel[slot].tolist() if has_tel else None,
             "destination": self.dest[slot].tolist() if self.has_dest[slot] else None,
@@ -918,10 +712,5 @@ class Engine:
 
     def counts_by_state(self) -> dict[str, int]:
         used = [s for s in self.slot_of.values()]
-        counts = np.bincount(self.state[used], minlength=len(STATES)) if used else np.zeros(len(STATES))
-        return {name: int(c) for name, c in zip(STATES, counts, strict=True)}
-
-
-def _num(v: float) -> str:
-    """A grid coordinate as JSON (to the micrometre; -0 as 0)."""
-    return repr(round(float(v), 6) + 0.0)
+        counts = np.bincount(self.state[used], minlength=len(UAVState)) if used else np.zeros(len(UAVState))
+        return {name: int(c) for name, c in zip(STATE_LABELS, counts, strict=True)}

@@ -419,7 +419,7 @@ def test_late_lease_delivery_with_acknowledgements_keeps_every_uav_inside_its_re
             valid[d["uav_id"]].append(d)
         now += 0.1
     assert late > 500 and e.conflicts_total == 0 and e.violations_total == 0
-    assert sum(e.lease_version[e.slot_of[u]] > 0 for u in pos) == n
+    assert sum(e.leases.version[e.slot_of[u]] > 0 for u in pos) == n
 
 
 def test_violations_count_reports_outside_the_newest_leases_unless_they_name_an_older_one():
@@ -446,10 +446,10 @@ def test_violations_count_reports_outside_the_newest_leases_unless_they_name_an_
     assert e.violations_total == 2
 
 
-def test_a_report_may_lie_in_the_lease_it_names_or_the_one_before_however_late_it_comes():
-    """The fleet's case under load: it has lease B, is still on its way out of A, and its report
-    reaches the server after two more leases were issued. Inside A or B is no violation; the
-    same point naming the newest lease is."""
+def test_a_report_must_lie_in_the_lease_it_names_however_late_it_comes():
+    """The compliance rule: a report naming lease B is checked against B alone (a client adopts B
+    only from inside it), however many leases were issued since; the same point naming A, the
+    lease it lies in, is fine."""
     e = engine(tick_ms=100)
     c = np.array([70, 60, 32])
     e.register("a")
@@ -467,9 +467,9 @@ def test_a_report_may_lie_in_the_lease_it_names_or_the_one_before_however_late_i
     a, b = got[0], got[1]
     in_a_only = [a["min"][i] + 0.5 for i in range(3)]  # A's start cell: not in B
     assert not in_lease(b, in_a_only)
-    e.ingest("a", in_a_only, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=b["version"])
+    e.ingest("a", in_a_only, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=a["version"])
     assert e.violations_total == 0
-    e.ingest("a", in_a_only, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=got[3]["version"])
+    e.ingest("a", in_a_only, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=b["version"])
     assert e.violations_total == 1
 
 
@@ -494,10 +494,11 @@ def test_a_uav_placed_at_registration_that_has_not_reported_holds_just_its_cell(
         assert d["kind"] == "contingency" and (size > 1.5) == grows, (u, d)
 
 
-def test_a_uav_flying_out_of_its_contingency_volume_into_a_new_lease_is_no_violation():
+def test_a_uav_back_from_a_contingency_is_planned_from_the_far_cell_of_the_lease_it_names():
     """The fleet's case on a busy machine: its reports stall past ``stale_ticks``, it gets a
-    contingency volume, then reports again and gets a normal lease; on its way into that lease
-    it is still in the contingency volume, and its reports name the new lease."""
+    contingency volume, then reports again, naming the lease it flew before the stall, from that
+    lease's start cell (the report is older than its motion). By the client rule it is at that
+    lease's target by now, so its next lease is planned from there and contains it."""
     e = engine(tick_ms=100, stale_ticks=2, contingency_margin=2.0)
     c = np.array([70, 60, 32])
     e.register("a")
@@ -512,46 +513,43 @@ def test_a_uav_flying_out_of_its_contingency_volume_into_a_new_lease_is_no_viola
         now += DT
         e.step(now)
     cont = e.lease_dict(e.slot_of["a"])
-    assert cont["kind"] == "contingency"
-    # it reports again from its start cell, and is to hold there: a one-cell lease
+    assert cont["kind"] == "contingency" and in_lease(cont, moving["target"])
     e.set_destination("a", None)
     now += DT
-    e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=cont["version"])
+    e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=moving["version"])
     e.step(now)
     hold = e.lease_dict(e.slot_of["a"])
     assert hold["kind"] == "normal" and hold["action"] == "hover"
-    # it had flown on to the moving lease's target: inside the contingency volume, not the new lease
     p = moving["target"]
-    assert not in_lease(hold, p)
-    assert in_lease(cont, p)
+    assert in_lease(hold, p) and hold["target"] == p
     e.ingest("a", p, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=hold["version"])
     assert e.violations_total == 0
-    # outside both is one
-    out = [cont["max"][0] + 1.0, p[1], p[2]]
+    # naming the hold from outside it is one
+    out = [hold["max"][0] + 1.0, p[1], p[2]]
     e.ingest("a", out, [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=hold["version"])
     assert e.violations_total == 1
 
 
-def test_a_restored_lease_is_the_one_before_for_the_per_report_check():
-    """After a restart the UAV flies its next lease from where the restored one left it."""
+def test_a_restored_lease_is_flown_to_its_far_cell_and_planned_from_there():
+    """After a restart the UAV is planned from the far cell of the restored lease it names."""
     e = engine(tick_ms=100)
     c = np.array([70, 60, 32])
     e.register("a")
     e.set_destination("a", centre(c + [8, 0, 0]))
     e.ingest("a", centre(c), [0, 0, 0], 0.0, now=0.0, lease_version=0)
     e.step(0.0)
-    text = e.lease_texts[e.slot_of["a"]]
+    text = e.lease_text(e.slot_of["a"])
     old = json.loads(text)
     again = engine(tick_ms=100)
     slot = again.register("a")
     again.restore_lease(slot, text)
     again.set_destination("a", None)
-    # it reports from the lease's start cell, naming it, and gets a hold there
+    # it reports from the lease's start cell, naming it, and gets a hold at its target
     again.ingest("a", centre(c), [0, 0, 0], 0.1, now=0.1, lease_version=old["version"])
     again.step(0.1)
     hold = again.lease_dict(slot)
     assert hold["version"] > old["version"] and hold["action"] == "hover"
-    p = old["target"]  # still on its way out of the restored lease
-    assert not in_lease(hold, p)
+    p = old["target"]
+    assert in_lease(hold, p)
     again.ingest("a", p, [0, 0, 0], 0.11, now=0.11, lease_version=hold["version"])
     assert again.violations_total == 0
