@@ -10,6 +10,7 @@ import numpy as np
 from .generate import city_world, paper_world
 from .geometry import dot3, exclusive_space
 from .humans import draw_velocities, step_humans
+from .leases import Reservations
 from .observation import Observation, get_spec, global_state, observe
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .reward import TeamReward, collision_penalty, progression, team_reward
@@ -100,6 +101,7 @@ class VectorEnv:
         self._start: dict | None = None  # a scenario's initial state, when reset from one
         self.rng = np.random.default_rng()
         self.t = 0
+        self._reservations: Reservations | None = None
 
     # --- layouts ----------------------------------------------------------------------------
     def _make_world(self, seed: int) -> World:
@@ -223,8 +225,10 @@ class VectorEnv:
 
     @cells.setter
     def cells(self, value: np.ndarray) -> None:
+        """(Placing UAVs: each one's lease is its cell; ``step`` sets the lease it flew.)"""
         self._cells = value
         self._positions = self.world.cell_centre(value)
+        self._lease_lo, self._lease_hi = value, value + 1
 
     @property
     def dest_cells(self) -> np.ndarray:
@@ -235,6 +239,23 @@ class VectorEnv:
     def dest_cells(self, value: np.ndarray) -> None:
         self._dest_cells = value
         self._destinations = self.world.cell_centre(value)
+
+    def _reserved(self) -> np.ndarray:
+        """The service's reserved-cell mask (``airspace.leases``): each UAV's last lease — from
+        the cell it came from to the one it is in, valid until the end of the next step — is
+        reserved for it, so moves into another's are off the table for policy and shield alike."""
+        world, (E, N) = self.world, self.cells.shape[:2]
+        if self._reservations is None or len(self._reservations.owner) != E * world.npad:
+            self._reservations = Reservations(E * world.npad)
+        res = self._reservations
+        me = np.arange(E * N).reshape(E, N)
+        try:
+            res.hold_small(
+                world.keys(self._lease_lo).ravel(), world.keys(self._lease_hi - 1).ravel(), me.ravel()
+            )
+            return res.moves_into_others(world.keys(self.cells), world.action_offsets, me)
+        finally:
+            res.clear()
 
     def _observe(self, positions: np.ndarray | None = None) -> Observation:
         return observe(
@@ -247,6 +268,7 @@ class VectorEnv:
             self.human_vel,
             self.fleet_size,
             self.params,
+            reserved=self._reserved(),
         )
 
     def preferences_from_actions(self, actions: np.ndarray) -> np.ndarray:
@@ -319,7 +341,10 @@ class VectorEnv:
         previous = self.positions
         lease_min, lease_max = exclusive_space(previous, executed_actions, cell)
         move = ACTIONS[executed_actions]
-        self.cells = self.cells + move
+        before = self.cells
+        self.cells = before + move
+        self._lease_lo = np.minimum(before, self.cells)  # the lease just flown, held one more step
+        self._lease_hi = np.maximum(before, self.cells) + 1
         self.velocity = move * (cell / params.dt)
         self.human_pos, self.human_vel = step_humans(
             self.rng, self.human_pos, self.human_vel, world.p_min[:2], world.p_max[:2], params.dt
