@@ -1,12 +1,12 @@
 """``pharos fleet``: N simulated UAVs that fly only inside their leases, all in one event loop.
 
 Each UAV registers at a free cell of the server's map with a destination, opens its socket, and
-on every lease flies the straight line from where it is to the lease's ``target`` (by way of the
-nearest point of the lease if it is not inside it yet), arriving one tick period after the
-lease's ``valid_from``. It reports position and velocity at 10 Hz, holds where it is when a
-lease lapses without a newer one, and gets a new destination when the server says it arrived
-(a hover lease at its destination). The fleet checks itself: every reported position must lie
-in the UAV's newest lease or in the one before while that is still valid.
+flies by the protocol's client rule (``airspace.leases.LeaseFollower``): it takes a newer lease only
+from inside it and only if it can reach the target before the lease lapses, flies straight to the
+target clamped to the box, and holds once the lease has lapsed. It reports position and velocity at
+10 Hz naming the lease it flies, and gets a new destination when the server says it arrived (a
+hover lease at its destination). The fleet checks itself by the protocol's compliance rule: every
+reported position lies in the lease the report names.
 
     report = run_fleet("http://127.0.0.1:8000", 50, admin_token, seconds=30)
     assert not report.violations
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import secrets
 import signal
 import statistics
@@ -28,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from airspace.leases import LeaseFollower, contains
 from airspace.world import GeoOrigin, World
 
 from .sdk import APIError, AsyncPharosClient, Lease, MapView, NotFound, UavSocket
@@ -71,6 +71,8 @@ class Violation:
     uav_id: str
     t: float
     position: Vec3
+    lease_version: int
+    """The lease the report names."""
     lease_tick: int
     lease_min: Vec3
     lease_max: Vec3
@@ -78,8 +80,8 @@ class Violation:
     def __str__(self) -> str:
         p = ", ".join(f"{v:.3f}" for v in self.position)
         return (
-            f"violation: {self.uav_id} reported ({p}) at {self.t:.3f} outside its lease of tick "
-            f"{self.lease_tick} {list(self.lease_min)}–{list(self.lease_max)} (and the one before)"
+            f"violation: {self.uav_id} reported ({p}) at {self.t:.3f} outside the lease it names, version "
+            f"{self.lease_version} of tick {self.lease_tick}: {list(self.lease_min)}–{list(self.lease_max)}"
         )
 
 
@@ -93,15 +95,16 @@ class FleetReport:
     holds: int = 0
     """Leases that lapsed without a newer one (the UAV held where it was)."""
     too_late: int = 0
-    """Leases that came too late to be flown within their validity (not taken: the UAV kept to
-    the one it had and went on naming it, so the server issued the lease again)."""
+    """Newer leases the follower did not take (late: the UAV was not inside yet, or could not
+    reach the target before the lease lapsed): it kept to the one it had and went on naming it,
+    so the server issued the lease again."""
     refused: list[str] = field(default_factory=list)
     """What the server refused: reports (its error messages) and new destinations."""
     violations: list[Violation] = field(default_factory=list)
     lost: dict[str, str] = field(default_factory=dict)
     """UAVs whose session ended early, and why."""
     latency: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
-    """Seconds from each lease's issue to its being flown (the newest 100,000)."""
+    """Seconds from each lease's issue to its receipt (the newest 100,000)."""
 
     def latency_ms(self) -> tuple[float, float, float]:
         """Lease latency p50, p99 and max in milliseconds (zeros before the first lease)."""
@@ -127,58 +130,6 @@ def world_from_map(view: MapView) -> World:
     buildings = np.array([[b.min, b.max] for b in view.buildings], dtype=np.float64).reshape(-1, 2, 3)
     origin = None if view.origin is None else GeoOrigin(view.origin.lat, view.origin.lon, view.origin.alt)
     return World(view.min, view.max, view.cell, buildings, origin, [b.id for b in view.buildings])
-
-
-class Flight:
-    """A piecewise-linear path in time: at ``times[k]`` at ``points[k]``, holding at the first point
-    before and at the last point after."""
-
-    __slots__ = ("points", "times")
-
-    def __init__(self, times: Sequence[float], points: Sequence[Vec3]):
-        self.times, self.points = list(times), list(points)
-
-    @classmethod
-    def hold(cls, at: Vec3, t: float) -> Flight:
-        return cls([t], [at])
-
-    @classmethod
-    def through(cls, points: Sequence[Vec3], start: float, duration: float) -> Flight:
-        """Through ``points`` at constant speed, from ``start`` for ``duration`` seconds."""
-        lengths = [math.dist(a, b) for a, b in zip(points, points[1:], strict=False)]
-        total = sum(lengths)
-        if total == 0.0:
-            return cls.hold(points[-1], start)
-        times, t = [start], start
-        for length in lengths:
-            t += duration * length / total
-            times.append(t)
-        return cls(times, points)
-
-    def at(self, t: float) -> tuple[Vec3, Vec3]:
-        """Position and velocity at time ``t``."""
-        times, points = self.times, self.points
-        if t <= times[0] or len(times) == 1:
-            return points[0], (0.0, 0.0, 0.0)
-        for k in range(1, len(times)):
-            if t < times[k]:
-                t0, t1, a, b = times[k - 1], times[k], points[k - 1], points[k]
-                s, dt = (t - t0) / (t1 - t0), t1 - t0
-                pos = (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s)
-                return pos, ((b[0] - a[0]) / dt, (b[1] - a[1]) / dt, (b[2] - a[2]) / dt)
-        return points[-1], (0.0, 0.0, 0.0)
-
-
-def plan(here: Vec3, lease: Lease, now: float, period: float, max_speed: float) -> Flight:
-    """The flight for a new lease: from ``here`` to the lease's nearest point (``here`` itself if
-    it is inside; on a face shared with the lease before otherwise), then straight to the target,
-    arriving at ``valid_from + period``, or later if that would take more than ``max_speed``.
-
-    Both legs stay in the leases: ``here`` lies in the lease before, and the nearest point of
-    two intersecting boxes' second box to a point of the first lies in both."""
-    points = [here, lease.entry(here), lease.target]
-    duration = max(lease.valid_from + period - now, lease.path_length(here) / max_speed)
-    return Flight.through(points, now, duration)
 
 
 class TickClock:
@@ -223,21 +174,22 @@ class Destinations:
 
 
 class SimUav:
-    """One simulated UAV: its leases, its flight, its reports.
+    """One simulated UAV: a ``LeaseFollower`` and its reports.
 
-    Leases and reports share one task, and every lease already received is flown before the next
-    report goes out; each report names the lease it flies (``lease_version``), so a lease that
-    arrives late only holds the UAV a tick longer, it never sends the server's plan ahead of it.
-    A lease that arrives too late to reach its target while it is valid is not flown at all.
+    Leases and reports share one task, and every lease already received is offered to the
+    follower before the next report goes out; each report names the lease it flies
+    (``lease_version``), so a lease that arrives late only holds the UAV a tick longer, it never
+    sends the server's plan ahead of it. A lease the follower does not take (the UAV is not inside
+    it, or cannot reach its target before it lapses) is not flown nor named: the server issues it
+    again with a fresh validity.
     """
 
-    def __init__(self, fleet: Fleet, uav_id: str, token: str, start: Vec3, destination: Vec3):
+    def __init__(self, fleet: Fleet, uav_id: str, token: str, start: Vec3, destination: Vec3, now: float):
         self.fleet, self.id, self.token = fleet, uav_id, token
         self.destination: Vec3 | None = destination
-        self.flight = Flight.hold(start, time.time())
-        self.lease: Lease | None = None
-        self.before: Lease | None = None
+        self.follower = LeaseFollower(start, now, fleet.config.max_speed, fleet.clock.period)
         self.lapsed = False
+        """The lease flown lapsed without a newer one (counted once in ``holds``)."""
         self.mission: asyncio.Task | None = None  # the new destination being sent
 
     async def run(self, client: AsyncPharosClient) -> None:
@@ -252,8 +204,8 @@ class SimUav:
                         lease = await socket.next_lease(timeout=max(0.0, due - loop.time()))
                     except TimeoutError:
                         if socket.pending:
-                            continue  # queued while the timeout fired: fly it first
-                        await self.report(socket)
+                            continue  # queued while the timeout fired: offer it first
+                        await self.report(socket, time.time())
                         due = max(due + period, loop.time())  # after a stall, carry on, no burst
                         continue
                     except APIError as e:
@@ -261,26 +213,23 @@ class SimUav:
                             raise  # the session is over (deregistered, token revoked, ...)
                         f.report.refused.append(f"{self.id}: {e}")
                         continue
-                    self.on_lease(lease, client)
+                    self.on_lease(lease, client, time.time())
             finally:
                 if self.mission is not None:
                     self.mission.cancel()
 
-    def on_lease(self, lease: Lease, client: AsyncPharosClient) -> None:
-        f, now = self.fleet, time.time()
+    def on_lease(self, lease: Lease, client: AsyncPharosClient | None, now: float) -> None:
+        f, follower = self.fleet, self.follower
         f.report.leases += 1
         f.report.latency.append(now - lease.issued_at)
-        if self.lease is not None:
-            f.clock.observe(self.lease, lease)
-        here, _ = self.flight.at(now)
-        flight = plan(here, lease, now, f.clock.period, f.config.max_speed)
-        if flight.times[-1] > lease.valid_until:
-            # it cannot reach the target while the lease is valid (the server plans the next
-            # lease from there): not taken; reports go on naming the one before, and the server
-            # issues this one again, with a fresh validity, until one is named
-            f.report.too_late += 1
+        if follower.lease is not None:
+            f.clock.observe(follower.lease, lease)
+        follower.period = f.clock.period
+        refused = follower.refused
+        if not follower.offer(lease, now):
+            f.report.too_late += follower.refused - refused  # 0 for a copy of the one it flies
             return
-        self.before, self.lease, self.lapsed, self.flight = self.lease, lease, False, flight
+        self.lapsed = False
         arrived = (
             lease.action == "hover" and self.destination is not None and _same(lease.target, self.destination)
         )
@@ -295,29 +244,26 @@ class SimUav:
         if not task.cancelled() and task.exception() is not None:
             self.fleet.report.refused.append(f"{self.id}: new destination: {task.exception()}")
 
-    async def report(self, socket: UavSocket) -> None:
-        f, now = self.fleet, time.time()
-        lease = self.lease
+    async def report(self, socket: UavSocket, now: float) -> None:
+        f, follower = self.fleet, self.follower
+        lease = follower.lease
         if lease is not None and now > lease.valid_until and not self.lapsed:
-            self.lapsed = True  # no newer lease in time: hold where it was (inside this one)
+            self.lapsed = True  # no newer lease taken in time: the follower holds (inside this one)
             f.report.holds += 1
-            here, _ = self.flight.at(lease.valid_until)
-            self.flight = Flight.hold(here, now)
-        position, velocity = self.flight.at(now)
+        position = follower.position(now)
         self.check(position, now)
         # the lease it flies: the server plans its next move only once it knows the UAV has it
-        version = lease.version if lease is not None else 0
-        await socket.send_telemetry(position, velocity=velocity, t=now, lease_version=version)
+        await socket.send_telemetry(
+            position, velocity=follower.velocity(now), t=now, lease_version=follower.version
+        )
         f.report.reports += 1
 
     def check(self, p: Vec3, now: float) -> None:
-        lease, before = self.lease, self.before
-        if lease is None or lease.contains(p):
+        """The protocol's compliance rule on the report about to go out: inside the lease it names."""
+        lease = self.follower.lease
+        if lease is None or contains(np.asarray(lease.min), np.asarray(lease.max), np.asarray(p)):
             return
-        if before is not None and now <= before.valid_until and before.contains(p):
-            return
-        v = Violation(self.id, now, p, lease.tick, lease.min, lease.max)
-        self.fleet.violation(v)
+        self.fleet.violation(Violation(self.id, now, p, lease.version, lease.tick, lease.min, lease.max))
 
 
 def _same(a: Sequence[float], b: Sequence[float]) -> bool:
@@ -356,7 +302,7 @@ class Fleet:
                 report.uav_ids.append(uav_id)  # before asking: an interrupted request may have done it
                 async with gate:
                     reg = await admin.register_uav(uav_id, position=start, destination=destination)
-                uavs.append(SimUav(self, uav_id, reg.token, start, destination))
+                uavs.append(SimUav(self, uav_id, reg.token, start, destination, time.time()))
 
             tasks: dict[str, asyncio.Task] = {}
             t0 = time.monotonic()

@@ -1,8 +1,9 @@
-"""The simulated fleet and pedestrian feed against a real server: 50 UAVs for 30 s never share
-space and never leave their leases; the feed's batches arrive."""
+"""The simulated fleet and pedestrian feed against a real server: 50 UAVs never share space and
+never leave their leases, however slow the machine; the feed's batches arrive."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import subprocess
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 from service_server import ROOT, Server
 
-from clients.fleet import Fleet, FleetConfig, FleetReport, SimUav, run_fleet
+from clients.fleet import Fleet, FleetConfig, FleetReport, SimUav
 from clients.sdk import Lease, LeaseLogEntry, PharosClient
 
 TICK_MS = 100
@@ -53,33 +54,72 @@ def overlapping_pairs(a: list, b: list, same_tick: bool) -> list[tuple[str, str]
     ]
 
 
-def test_fifty_uavs_fly_thirty_seconds_without_overlaps_or_leaving_their_leases(server):
+class FleetThread(threading.Thread):
+    """A ``Fleet`` flying in its own event loop until ``stop()``; its report readable meanwhile."""
+
+    def __init__(self, config: FleetConfig, echo):
+        super().__init__(daemon=True)
+        self.fleet = Fleet(config, echo)
+        self.result: FleetReport | None = None
+        self.error: BaseException | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._halt: asyncio.Event | None = None
+        self._running = threading.Event()
+
+    def run(self) -> None:
+        async def main() -> FleetReport:
+            self._loop, self._halt = asyncio.get_running_loop(), asyncio.Event()
+            self._running.set()
+            return await self.fleet.fly(self._halt)
+
+        try:
+            self.result = asyncio.run(main())
+        except BaseException as e:  # seen by the test
+            self.error = e
+
+    def stop(self) -> None:
+        if self._running.wait(60):
+            self._loop.call_soon_threadsafe(self._halt.set)
+
+
+def test_fifty_uavs_fly_without_overlaps_or_leaving_their_leases(server):
+    """50 UAVs fly until the lease log holds 300 ticks of them and one has arrived (30 s on an idle
+    machine; a slow one takes longer, its UAVs hold longer, and nothing else changes): no two
+    leases valid together overlap, no report lies outside the lease it names, on either side."""
     admin = PharosClient(server.url, server.admin_token)
     lines: list[str] = []
-    result: list[FleetReport] = []
-    fleet = threading.Thread(
-        target=lambda: result.append(
-            run_fleet(server.url, 50, server.admin_token, seconds=30, seed=7, echo=lines.append)
-        )
-    )
+    fleet = FleetThread(FleetConfig(server.url, 50, server.admin_token, seed=7), lines.append)
     log: dict[int, LeaseLogEntry] = {}
+    deadline = time.monotonic() + 240  # bounds a hang only
     fleet.start()
-    # the log answers at most 100 ticks: page through it meanwhile, in small pages (a page of 100
-    # ticks of 50 UAVs keeps the server's event loop busy for ~300 ms, and its ticks wait)
-    while fleet.is_alive():
-        fleet.join(0.6)
-        log.update((e.tick, e) for e in admin.lease_log(15))
-    log.update((e.tick, e) for e in admin.lease_log(15))
-    assert result, "the fleet did not finish:\n" + "\n".join(lines[-20:])
-    report = result[0]
+    # the log answers at most 100 ticks: page through it meanwhile, each page as long as the time
+    # since the last one asked for (small pages while the machine keeps up: a page of 100 ticks of
+    # 50 UAVs keeps the server's event loop busy for ~300 ms, and its ticks wait)
+    asked = time.monotonic()
+    try:
+        while fleet.is_alive() and time.monotonic() < deadline:
+            fleet.join(0.6)
+            now = time.monotonic()
+            count = min(100, int((now - asked) * 1000 / TICK_MS) + 10)
+            asked = now
+            log.update((e.tick, e) for e in admin.lease_log(count))
+            ticks = sum(any(x.uav_id.startswith("sim-") for x in e.leases) for e in log.values())
+            if ticks >= 300 and fleet.fleet.report.arrivals > 0:
+                break
+    finally:
+        fleet.stop()
+        fleet.join(60)
+    log.update((e.tick, e) for e in admin.lease_log(min(100, int((time.monotonic() - asked) * 10) + 10)))
+    assert fleet.error is None, repr(fleet.error)
+    assert fleet.result is not None, "the fleet did not finish:\n" + "\n".join(lines[-20:])
+    report = fleet.result
 
     assert len(report.uav_ids) == 50
     latency = "lease latency p50/p99/max {:.0f}/{:.0f}/{:.0f} ms".format(*report.latency_ms())
     assert report.violations == [], "\n".join([latency, *map(str, report.violations[:10])])
     assert report.lost == {} and report.refused == []
-    assert report.arrivals > 0, "\n".join(lines[-5:])
-    assert report.leases > 50 * 25 * 10 * 0.9, report  # ~ one lease per UAV per tick
-    assert sum("violations" in line for line in lines) >= 25, "a status line every second"
+    assert report.arrivals > 0, "no arrival in 240 s:\n" + "\n".join(lines[-5:])
+    assert sum("violations" in line for line in lines) >= 2, "status lines while it flies, and at the end"
     m = admin.metrics()
     warned = [ln for ln in server.log().splitlines() if "outside its leases" in ln or "conflict" in ln]
     assert m.conflicts_total == 0 and m.violations_total == 0, "\n".join([str(m), *warned[:10]])
@@ -88,9 +128,8 @@ def test_fifty_uavs_fly_thirty_seconds_without_overlaps_or_leaving_their_leases(
     flown = [e for _, e in sorted(log.items()) if any(x.uav_id in report.uav_ids for x in e.leases)]
     ticks = [e.tick for e in flown]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "the pages missed ticks"
-    assert len(ticks) >= 25 * 1000 / TICK_MS
-    leases = sum(len(e.leases) for e in flown)
-    assert leases >= 0.9 * 50 * len(ticks)
+    assert len(ticks) >= 300
+    assert {x.uav_id for e in flown for x in e.leases} >= set(report.uav_ids), "a UAV without a lease"
     for e in flown:
         assert not overlapping_pairs(e.leases, e.leases, same_tick=True), f"tick {e.tick}"
     # a lease is valid for two ticks: those of consecutive ticks hold together and are disjoint too
@@ -101,57 +140,85 @@ def test_fifty_uavs_fly_thirty_seconds_without_overlaps_or_leaving_their_leases(
     assert admin.list_uavs() == [], "the fleet deregisters its UAVs"
 
 
-def test_a_lease_too_late_to_fly_is_not_taken():
-    """A lease that reaches the UAV too late to get to its target while it is valid is not
+def test_the_fleet_flies_by_the_client_rule():
+    """A lease the UAV is not inside, or cannot reach the target of before it lapses, is not
     flown: the UAV holds in the lease it has and goes on naming it (the server issues the late
-    one again with a fresh validity, and that copy is flown)."""
+    one again with a fresh validity, and that copy is flown); where it is always lies in the lease
+    it names. Simulated time: nothing here depends on how fast the machine is."""
     fleet = Fleet(FleetConfig("http://127.0.0.1:9", 1, "-"), None)
-    now = time.time()
-    start = (0.5, 0.5, 10.5)
-    uav = SimUav(fleet, "u", "-", start, (9.5, 0.5, 10.5))
+    t0 = 1_000.0
+    uav = SimUav(fleet, "u", "-", (0.5, 0.5, 10.5), (9.5, 0.5, 10.5), t0)
 
     def lease(version, valid_from, lo, hi, target):
         return Lease(uav_id="u", tick=version, version=version, kind="normal", action="+x",
                      issued_at=valid_from, valid_from=valid_from, valid_until=valid_from + 0.2,
                      min=lo, max=hi, target=target)  # fmt: skip
 
-    first = lease(1, now - 0.05, (0, 0, 10), (2, 1, 11), (1.5, 0.5, 10.5))
-    uav.on_lease(first, client=None)
-    assert uav.lease is first and fleet.report.too_late == 0
-    late = lease(2, now - 0.19, (1, 0, 10), (3, 1, 11), (2.5, 0.5, 10.5))  # 10 ms of it left
-    uav.on_lease(late, client=None)
-    assert uav.lease is first and fleet.report.too_late == 1  # kept to the first one
-    again = late.model_copy(update={"tick": 3, "valid_from": now, "valid_until": now + 0.2})
-    uav.on_lease(again, client=None)
-    assert uav.lease is again and uav.before is first and fleet.report.too_late == 1
+    first = lease(1, t0 - 0.05, (0, 0, 10), (2, 1, 11), (1.5, 0.5, 10.5))
+    uav.on_lease(first, None, t0)
+    assert uav.follower.lease is first and fleet.report.too_late == 0
+    t1 = t0 + 0.1  # it is at the first one's target
+    late = lease(2, t1 - 0.19, (1, 0, 10), (3, 1, 11), (2.5, 0.5, 10.5))  # 10 ms of it left: too late
+    uav.on_lease(late, None, t1)
+    assert uav.follower.lease is first and uav.follower.version == 1 and fleet.report.too_late == 1
+    away = lease(3, t1, (5, 0, 10), (7, 1, 11), (6.5, 0.5, 10.5))  # not where the UAV is
+    uav.on_lease(away, None, t1)
+    assert uav.follower.lease is first and fleet.report.too_late == 2
+    again = late.model_copy(update={"tick": 4, "valid_from": t1, "valid_until": t1 + 0.2})
+    uav.on_lease(again, None, t1)
+    uav.on_lease(again, None, t1 + 0.01)  # a copy of the one it flies: nothing changes
+    assert uav.follower.lease is again and uav.follower.version == 2 and fleet.report.too_late == 2
+    for t in np.linspace(t1, t1 + 1.0, 101):  # through the lease and past its end: it holds in it
+        p = uav.follower.position(t)
+        assert again.contains(p), (t, p)
+        uav.check(p, t)
+    assert fleet.report.violations == []
+    np.testing.assert_allclose(uav.follower.position(t1 + 1.0), again.target)
+    uav.check((5.0, 0.5, 10.5), t1)  # the self-check is the protocol's compliance rule
+    assert [v.lease_version for v in fleet.report.violations] == [2]
 
 
-def test_pedestrian_feed_posts_batches_that_the_server_keeps(server):
+def wait_until(check, timeout: float, what: str, proc: subprocess.Popen | None = None, period: float = 0.2):
+    """Poll ``check`` until it is true; ``timeout`` bounds a hang only (passing never needs speed)."""
+    deadline = time.monotonic() + timeout
+    while not (value := check()):
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"the process ended while waiting for {what}:\n{proc.communicate()[0]}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no {what} in {timeout} s")
+        time.sleep(period)
+    return value
+
+
+def test_pedestrian_feed_posts_batches_that_the_server_keeps(server, tmp_path):
     admin = PharosClient(server.url, server.admin_token)
     tokens_before = {t.id for t in admin.list_tokens()}
-    cmd = [sys.executable, "-c", CLI, "pedestrians", "--count", "30", "--rate", "5", "--seconds", "3",
+    cmd = [sys.executable, "-c", CLI, "pedestrians", "--count", "30", "--rate", "5",
            "--server", server.url, "--token", server.admin_token, "--seed", "3"]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out_path = tmp_path / "pedestrians.out"
+    with out_path.open("w") as out_file:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out_file, stderr=subprocess.STDOUT, text=True)
     try:
         seen, humans = [], []
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and proc.poll() is None:
-            seen = admin.list_pedestrians()
+
+        def all_there() -> bool:
+            seen[:] = admin.list_pedestrians()
             humans.append(admin.metrics().humans)
-            if len(seen) == 30 and len(humans) >= 3:
-                break
-            time.sleep(0.3)
-        out = proc.communicate(timeout=20)[0]
+            return len(seen) == 30 and humans[-1] == 30
+
+        wait_until(all_there, 120, "30 pedestrians on the server", proc)
+        wait_until(lambda: "batches" in out_path.read_text(), 120, "a status line", proc)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(120)
     finally:
         proc.kill()
+    out = out_path.read_text()
     assert proc.returncode == 0, out
-    assert len(seen) == 30 and humans[-1] == 30, (len(seen), humans, out)
     box = admin.map()
     for h in seen:
         assert box.min[0] <= h.position[0] < box.max[0] and box.min[1] <= h.position[1] < box.max[1]
         assert 0 <= np.hypot(*h.velocity) < 10
     assert len({h.id for h in seen}) == 30
-    assert "batches" in out
     # the feed token it made for itself is revoked at the end
     assert {t.id for t in admin.list_tokens()} == tokens_before
 
@@ -161,41 +228,42 @@ def test_fleet_command_stops_cleanly_on_sigint(server):
     proc = fleet_process(server, "--uavs", "3", "--seed", "5")
     try:
         flying = lambda: [u for u in admin.list_uavs() if u.lease is not None and u.id.startswith("sim-")]  # noqa: E731
-        deadline = time.monotonic() + 20
-        while len(flying()) < 3 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert len(flying()) == 3
-        time.sleep(1.2)  # a status line
+        wait_until(lambda: len(flying()) == 3, 120, "3 UAVs with leases", proc)
         proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=20)[0]
+        out = proc.communicate(timeout=120)[0]
     finally:
         proc.kill()
     assert proc.returncode == 0, out
-    assert "3 UAVs" in out and "0 violations" in out, out
+    assert "3 UAVs" in out and "0 violations" in out, out  # the status line it ends with
     assert admin.list_uavs() == [], "deregistered on the way out"
 
 
 def test_a_fleet_that_stalls_past_stale_ticks_gets_contingency_volumes_and_flies_on_inside_them(server):
-    """A busy client machine: the fleet's process is stopped for 0.5 s (five ticks, past
-    ``stale_ticks``) twice. Its UAVs go stale and get contingency volumes; when it resumes they
-    fly from there into their next leases, and neither side counts a report outside a lease."""
+    """A busy client machine: the fleet's process is stopped (SIGSTOP) until the server has made
+    its UAVs stale (past ``stale_ticks``), twice. Its UAVs get contingency volumes; when it
+    resumes they fly from there into their next leases, and neither side counts a report outside
+    a lease."""
     admin = PharosClient(server.url, server.admin_token)
     before = admin.metrics()
-    proc = fleet_process(server, "--uavs", "20", "--seed", "11", "--seconds", "9")
+    proc = fleet_process(server, "--uavs", "20", "--seed", "11")
     stale = []
+
+    def count(state: str) -> int:
+        return admin.metrics().by_state[state]
+
     try:
-        deadline = time.monotonic() + 20
-        while admin.metrics().by_state["active"] < 10 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
+        wait_until(lambda: count("active") >= 10, 120, "10 active UAVs", proc)
         for _ in range(2):
-            time.sleep(1.5)
             proc.send_signal(signal.SIGSTOP)
             try:
-                time.sleep(0.5)
-                stale.append(admin.metrics().by_state["stale"])
+                stale.append(wait_until(lambda: (k := count("stale")) >= 10 and k, 120, "10 stale UAVs"))
             finally:
                 proc.send_signal(signal.SIGCONT)
-        out = proc.communicate(timeout=30)[0]
+            # on again: every UAV reports, and some fly on
+            wait_until(lambda: count("stale") == 0, 120, "the UAVs reporting again", proc)
+            wait_until(lambda: count("active") >= 1, 120, "an active UAV", proc)
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=120)[0]
     finally:
         proc.kill()
     after = admin.metrics()
