@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from airspace.geodesy import EnuFrame
+from airspace.leases import KIND_LABELS, STATE_LABELS, LeaseKind
 from airspace.osm import load_map
 from airspace.policy import load_policy
 from airspace.scenario import load_scenario
@@ -30,7 +31,7 @@ from airspace.world import World
 
 from . import actions
 from .auth import Tokens
-from .engine import KIND_NAMES, STATES, Engine
+from .engine import Engine
 from .settings import Settings
 from .store import LeaderLost, Store, open_store
 
@@ -445,8 +446,8 @@ class Service:
         ids = list(e.slot_of)
         slots = np.fromiter(e.slot_of.values(), dtype=np.int64, count=len(ids))
         m = self._uav_matrix(slots, now)
-        state = [STATES[x] for x in e.state[slots].tolist()]
-        kind = [KIND_NAMES[x] for x in e.lease_kind[slots].tolist()]
+        state = [STATE_LABELS[x] for x in e.state[slots].tolist()]
+        kind = [KIND_LABELS[x] for x in e.leases.kind[slots].tolist()]
         if diff:
             key = np.nan_to_num(np.delete(m, ROW_AGE, axis=1), nan=1e300).tolist()
             cur = {u: (st, k, *row) for u, st, k, row in zip(ids, state, kind, key, strict=True)}
@@ -489,17 +490,17 @@ class Service:
 
     def _uav_matrix(self, slots: np.ndarray, now: float) -> np.ndarray:
         """(n, len(UAV_FIELDS)) numbers of the given slots, NaN where unknown."""
-        e = self.engine
-        c, p0 = self.world.cell, self.world.p_min
-        leased = (e.lease_kind[slots] != 0)[:, None]
+        e, leases = self.engine, self.engine.leases
+        leased = (leases.kind[slots] != LeaseKind.NONE)[:, None]
+        lo, hi = leases.metres(leases.lo[slots], leases.hi[slots])
         has_tel = ~np.isnan(e.tel_rx[slots])[:, None]
         return np.concatenate(
             [
                 np.where(has_tel, np.round(e.pos[slots], 2), np.nan),
                 np.where(has_tel, np.round(e.vel[slots], 2), np.nan),
-                np.where(leased, p0 + e.lease_lo[slots] * c, np.nan),
-                np.where(leased, p0 + e.lease_hi[slots] * c, np.nan),
-                e.lease_version[slots, None].astype(np.float64),
+                np.where(leased, lo, np.nan),
+                np.where(leased, hi, np.nan),
+                leases.version[slots, None].astype(np.float64),
                 np.where(e.has_dest[slots, None], np.round(e.dest[slots], 2), np.nan),
                 np.round(now - e.tel_rx[slots, None], 2),
                 e.violations[slots, None].astype(np.float64),
