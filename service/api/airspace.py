@@ -7,19 +7,23 @@ import contextlib
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
 from ..runtime import Mailbox, Service
 from ..schemas import Airspace, MapView, Metrics, MetricsHistory
 from ..store import as_text
-from .deps import Svc, Who, refuse, require_read, ws_principal
+from .deps import Svc, principal, refuse, require_operator, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
 
 
-@router.get("/airspace", response_model=Airspace, summary="Snapshot: UAVs, leases, humans, metrics")
-async def airspace(svc: Svc, who: Who):
-    require_read(who)
+@router.get(
+    "/airspace",
+    response_model=Airspace,
+    summary="Snapshot: UAVs, leases, humans, metrics",
+    dependencies=[Depends(require_operator)],
+)
+async def airspace(svc: Svc):
     e, now = svc.engine, time.time()
     return {
         "tick": e.tick,
@@ -35,9 +39,14 @@ async def airspace(svc: Svc, who: Who):
     }
 
 
-@router.get("/airspace/map", response_model=MapView, summary="The static map (any token)")
-async def airspace_map(svc: Svc, who: Who):
-    del who  # static and public knowledge, but only for callers the service knows
+# static and public knowledge, but only for callers the service knows
+@router.get(
+    "/airspace/map",
+    response_model=MapView,
+    summary="The static map (any token)",
+    dependencies=[Depends(principal)],
+)
+async def airspace_map(svc: Svc):
     w = svc.world
     origin = None if w.origin is None else {"lat": w.origin.lat, "lon": w.origin.lon, "alt": w.origin.alt}
     return {
@@ -53,29 +62,34 @@ async def airspace_map(svc: Svc, who: Who):
 
 
 @router.get(
-    "/metrics", response_model=Metrics, summary="Live metrics: h.f., spatial entropy, conflicts, tick"
+    "/metrics",
+    response_model=Metrics,
+    summary="Live metrics: h.f., spatial entropy, conflicts, tick",
+    dependencies=[Depends(require_operator)],
 )
-async def live_metrics(svc: Svc, who: Who):
-    require_read(who)
+async def live_metrics(svc: Svc):
     return svc.metrics()
 
 
-@router.get("/metrics/history", response_model=MetricsHistory, summary="Per-tick metrics, last 10 minutes")
-async def metrics_history(svc: Svc, who: Who):
-    require_read(who)
+@router.get(
+    "/metrics/history",
+    response_model=MetricsHistory,
+    summary="Per-tick metrics, last 10 minutes",
+    dependencies=[Depends(require_operator)],
+)
+async def metrics_history(svc: Svc):
     names = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "spatial_entropy", "conflicts",
              "telemetry_total", "fanout_ms", "prepare_ms")  # fmt: skip
     cols = list(zip(*svc.history, strict=True)) or [()] * len(names)
     return dict(zip(names, map(list, cols), strict=True))
 
 
-@router.get("/leases/log", summary="The newest entries of the append-only lease log (audit)")
-async def lease_log(
-    svc: Svc,
-    who: Who,
-    count: Annotated[int, Query(ge=1, le=1000)] = 10,
-):
-    require_read(who)
+@router.get(
+    "/leases/log",
+    summary="The newest entries of the append-only lease log (audit)",
+    dependencies=[Depends(require_operator)],
+)
+async def lease_log(svc: Svc, count: Annotated[int, Query(ge=1, le=1000)] = 10):
     entries = await svc.store.lease_log(count)
     # the stored leases are JSON already: joined, not decoded and encoded again (this may be
     # 10^5 leases, and the event loop ticks meanwhile)
@@ -89,8 +103,7 @@ async def operator_socket(ws: WebSocket):
     ``diff`` per tick with the UAV rows that changed (``uav_fields`` names the columns)."""
     svc: Service = ws.app.state.service
     try:
-        who = ws_principal(ws)
-        require_read(who)
+        who = require_operator(ws_principal(ws))
     except HTTPException as e:
         await refuse(ws, 4000 + e.status_code, str(e.detail))
         return

@@ -15,12 +15,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel
 from starlette.staticfiles import StaticFiles
 
-from .deps import Svc, Who, require_read
+from .deps import Svc, require_operator
 
 ASSETS = Path(__file__).resolve().parent.parent / "dashboard"
 # revalidate on every load (ETag / Last-Modified make that a 304): file names carry no version, and
@@ -81,9 +81,13 @@ def replay_names(paths: list[Path]) -> dict[str, Path]:
     return names
 
 
-@router.get("/v1/replays", response_model=list[Replay], summary="Trajectory files the dashboard can replay")
-async def replays(svc: Svc, who: Who, request: Request):
-    require_read(who)
+@router.get(
+    "/v1/replays",
+    response_model=list[Replay],
+    summary="Trajectory files the dashboard can replay",
+    dependencies=[Depends(require_operator)],
+)
+async def replays(svc: Svc, request: Request):
     out = []
     for name, path in replay_names(svc.settings.replay).items():
         size = path.stat().st_size if path.is_file() else None
@@ -97,9 +101,9 @@ async def replays(svc: Svc, who: Who, request: Request):
     summary="One trajectory file (pharos.trajectory/1, JSON Lines)",
     response_class=FileResponse,
     responses={200: {"content": {"application/x-ndjson": {}}}},
+    dependencies=[Depends(require_operator)],
 )
-async def replay(name: str, svc: Svc, who: Who):
-    require_read(who)
+async def replay(name: str, svc: Svc):
     path = replay_names(svc.settings.replay).get(name)
     if path is None:
         raise HTTPException(

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket
 
 from ..auth import INSECURE, Principal
 from ..runtime import Service
+from ..schemas import UavId
 
 
 def service(request: Request) -> Service:
@@ -45,27 +47,47 @@ def ws_principal(ws: WebSocket) -> Principal:
     return authenticate(svc, ws.headers.get("authorization"), ws.query_params.get("access_token"))
 
 
-def require_read(who: Principal) -> None:
-    if not who.can_read():
-        raise HTTPException(403, f"a {who.scope} token cannot read the airspace (needs operator or admin)")
-
-
-def require_admin(who: Principal) -> None:
-    if who.scope != "admin":
-        raise HTTPException(403, f"a {who.scope} token cannot do this (needs admin)")
-
-
-def require_uav(who: Principal, uav_id: str, read: bool = False) -> None:
-    """Own UAV (or admin); ``read`` also lets operators in."""
-    if who.is_uav(uav_id) or (read and who.can_read()):
-        return
-    if who.scope == "uav":
-        raise HTTPException(403, f"this token belongs to UAV {who.uav_id!r}, not {uav_id!r}")
-    raise HTTPException(403, f"a {who.scope} token cannot do this for UAV {uav_id!r}")
-
-
 Svc = Annotated[Service, Depends(service)]
 Who = Annotated[Principal, Depends(principal)]
+"""Any known token."""
+
+
+def require_scope(*scopes: str, to: str = "do this") -> Callable[[Principal], Principal]:
+    """A dependency that lets in tokens of one of ``scopes`` (403 for others) and gives the caller;
+    ``to`` says what the others cannot do."""
+    needs = " or ".join(scopes)
+
+    def scoped(who: Who) -> Principal:
+        if who.scope not in scopes:
+            raise HTTPException(403, f"a {who.scope} token cannot {to} (needs {needs})")
+        return who
+
+    return scoped
+
+
+require_admin = require_scope("admin")
+require_operator = require_scope("operator", "admin", to="read the airspace")
+require_feed = require_scope("feed", "admin", to="post pedestrians")
+
+
+def uav_access(uav_id: UavId, who: Who) -> Principal:
+    """A dependency for ``/v1/uavs/{uav_id}/...``: that UAV's own token, or admin."""
+    if not who.is_uav(uav_id):
+        raise _not_its(who, uav_id)
+    return who
+
+
+def uav_read_access(uav_id: UavId, who: Who) -> Principal:
+    """A dependency for reading ``/v1/uavs/{uav_id}/...``: its own token, operator or admin."""
+    if not (who.is_uav(uav_id) or who.can_read()):
+        raise _not_its(who, uav_id)
+    return who
+
+
+def _not_its(who: Principal, uav_id: str) -> HTTPException:
+    if who.scope == "uav":
+        return HTTPException(403, f"this token belongs to UAV {who.uav_id!r}, not {uav_id!r}")
+    return HTTPException(403, f"a {who.scope} token cannot do this for UAV {uav_id!r}")
 
 
 async def refuse(ws: WebSocket, code: int, reason: str) -> None:

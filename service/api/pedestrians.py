@@ -3,27 +3,33 @@
 from __future__ import annotations
 
 import time
+from typing import Annotated
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, Depends
 
 from .. import actions
+from ..auth import Principal
 from ..schemas import Human, PedestrianBatch, PedestriansAccepted
-from .deps import Svc, Who, require_read
+from .deps import Svc, require_feed, require_operator
 
 router = APIRouter(prefix="/v1/pedestrians", tags=["pedestrians"])
 
 
 @router.post("", response_model=PedestriansAccepted, summary="Post a batch of pedestrians (feed token)")
-async def post_pedestrians(body: PedestrianBatch, svc: Svc, who: Who):
-    if who.scope not in ("feed", "admin"):
-        raise HTTPException(403, f"a {who.scope} token cannot post pedestrians (needs feed or admin)")
-    accepted, total = actions.add_pedestrians(svc, who.token_id, body)
+async def post_pedestrians(
+    body: PedestrianBatch, svc: Svc, feed: Annotated[Principal, Depends(require_feed)]
+):
+    accepted, total = actions.add_pedestrians(svc, feed.token_id, body)
     return {"accepted": accepted, "total": total}
 
 
-@router.get("", response_model=list[Human], summary="Live pedestrians (operator)")
-async def list_pedestrians(svc: Svc, who: Who):
-    require_read(who)
+@router.get(
+    "",
+    response_model=list[Human],
+    summary="Live pedestrians (operator)",
+    dependencies=[Depends(require_operator)],
+)
+async def list_pedestrians(svc: Svc):
     now = time.time()
     return [
         {"id": k, "position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 
 from .. import actions
 from ..schemas import TokenCreate, TokenCreated, TokenView
-from .deps import Svc, Who, require_admin
+from .deps import Svc, require_admin
 
-router = APIRouter(prefix="/v1/tokens", tags=["tokens"])
+router = APIRouter(prefix="/v1/tokens", tags=["tokens"], dependencies=[Depends(require_admin)])
 
 
 def _view(rec: dict) -> dict:
@@ -16,19 +16,16 @@ def _view(rec: dict) -> dict:
 
 
 @router.post("", status_code=201, response_model=TokenCreated, summary="Create a token (shown once)")
-async def create_token(body: TokenCreate, svc: Svc, who: Who):
-    require_admin(who)
+async def create_token(body: TokenCreate, svc: Svc):
     token, rec = await actions.create_token(svc, body)
     return {**_view(rec), "token": token}
 
 
 @router.get("", response_model=list[TokenView], summary="Every token (without secrets)")
-async def list_tokens(svc: Svc, who: Who):
-    require_admin(who)
+async def list_tokens(svc: Svc):
     return [_view(r) for r in svc.tokens.records()]
 
 
 @router.delete("/{token_id}", status_code=204, summary="Revoke a token")
-async def revoke_token(token_id: str, svc: Svc, who: Who):
-    require_admin(who)
+async def revoke_token(token_id: str, svc: Svc):
     await actions.revoke_token(svc, token_id)

@@ -25,7 +25,7 @@ from .. import actions
 from ..engine import EngineError
 from ..runtime import Mailbox, Service
 from ..schemas import Telemetry
-from .deps import authenticate, require_uav
+from .deps import authenticate, uav_access
 
 PATH = re.compile(r"/v1/uavs/([A-Za-z0-9._:-]{1,64})/ws")
 #: messages per socket per tick handled without yielding (a UAV at 10 Hz sends one)
@@ -59,8 +59,8 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
     query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
     await send({"type": "websocket.accept"})  # accept first: clients then read our close code
     try:
-        who = authenticate(svc, headers.get("authorization"), (query.get("access_token") or [None])[0])
-        require_uav(who, uav_id)
+        token = (query.get("access_token") or [None])[0]
+        who = uav_access(uav_id, authenticate(svc, headers.get("authorization"), token))
         slot = svc.engine.slot(uav_id)
     except HTTPException as e:
         return await _close(send, 4000 + e.status_code, str(e.detail))

@@ -4,69 +4,99 @@ from __future__ import annotations
 
 import time
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, Depends, HTTPException
 
 from .. import actions
+from ..runtime import Service
 from ..schemas import Destination, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
 from ..volume4d import Volume4D, lease_volume4d
-from .deps import Svc, Who, require_admin, require_read, require_uav
+from .deps import Svc, require_admin, require_operator, uav_access, uav_read_access
 
 router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
 
 
-@router.post("", status_code=201, response_model=UavCreated, summary="Register a UAV (admin)")
-async def register(body: UavCreate, svc: Svc, who: Who):
-    require_admin(who)
-    done = await actions.register(svc, body)
-    return {
-        "uav": svc.engine.uav_view(done.slot, time.time()),
-        "token": done.token,
-        "token_id": done.token_id,
-    }
+@router.post(
+    "",
+    status_code=201,
+    response_model=UavCreated,
+    summary="Register a UAV (admin)",
+    dependencies=[Depends(require_admin)],
+)
+async def register(body: UavCreate, svc: Svc):
+    new = await actions.register(svc, body)
+    return {"uav": svc.engine.uav_view(new.slot, time.time()), "token": new.token, "token_id": new.token_id}
 
 
-@router.get("", response_model=list[UavView], summary="Every registered UAV (operator)")
-async def list_uavs(svc: Svc, who: Who):
-    require_read(who)
+@router.get(
+    "",
+    response_model=list[UavView],
+    summary="Every registered UAV (operator)",
+    dependencies=[Depends(require_operator)],
+)
+async def list_uavs(svc: Svc):
     now = time.time()
     return [svc.engine.uav_view(s, now) for s in svc.engine.slot_of.values()]
 
 
-@router.get("/{uav_id}", response_model=UavView, summary="One UAV (its own token, or operator)")
-async def get_uav(uav_id: UavId, svc: Svc, who: Who):
-    require_uav(who, uav_id, read=True)
+@router.get(
+    "/{uav_id}",
+    response_model=UavView,
+    summary="One UAV (its own token, or operator)",
+    dependencies=[Depends(uav_read_access)],
+)
+async def get_uav(uav_id: UavId, svc: Svc):
     return svc.engine.uav_view(svc.engine.slot(uav_id), time.time())
 
 
-@router.delete("/{uav_id}", status_code=204, summary="Deregister a UAV and revoke its tokens (admin)")
-async def deregister(uav_id: UavId, svc: Svc, who: Who):
-    require_admin(who)
+@router.delete(
+    "/{uav_id}",
+    status_code=204,
+    summary="Deregister a UAV and revoke its tokens (admin)",
+    dependencies=[Depends(require_admin)],
+)
+async def deregister(uav_id: UavId, svc: Svc):
     await actions.deregister(svc, uav_id)
 
 
-@router.post("/{uav_id}/telemetry", status_code=204, summary="Report position and velocity (own token)")
-async def telemetry(uav_id: UavId, body: Telemetry, svc: Svc, who: Who):
-    require_uav(who, uav_id)
+@router.post(
+    "/{uav_id}/telemetry",
+    status_code=204,
+    summary="Report position and velocity (own token)",
+    dependencies=[Depends(uav_access)],
+)
+async def telemetry(uav_id: UavId, body: Telemetry, svc: Svc):
     actions.ingest(svc, uav_id, body)
 
 
-@router.put("/{uav_id}/destination", response_model=UavView, summary="Set the UAV's destination")
-async def set_destination(uav_id: UavId, body: Destination, svc: Svc, who: Who):
-    require_uav(who, uav_id)
+@router.put(
+    "/{uav_id}/destination",
+    response_model=UavView,
+    summary="Set the UAV's destination",
+    dependencies=[Depends(uav_access)],
+)
+async def set_destination(uav_id: UavId, body: Destination, svc: Svc):
     slot = await actions.set_destination(svc, uav_id, body)
     return svc.engine.uav_view(slot, time.time())
 
 
-@router.delete("/{uav_id}/destination", response_model=UavView, summary="Clear the destination (hold)")
-async def clear_destination(uav_id: UavId, svc: Svc, who: Who):
-    require_uav(who, uav_id)
+@router.delete(
+    "/{uav_id}/destination",
+    response_model=UavView,
+    summary="Clear the destination (hold)",
+    dependencies=[Depends(uav_access)],
+)
+async def clear_destination(uav_id: UavId, svc: Svc):
     slot = await actions.clear_destination(svc, uav_id)
     return svc.engine.uav_view(slot, time.time())
 
 
-@router.get("/{uav_id}/lease", response_model=Lease, summary="The UAV's current lease")
-async def get_lease(uav_id: UavId, svc: Svc, who: Who):
-    require_uav(who, uav_id, read=True)
+@router.get(
+    "/{uav_id}/lease",
+    response_model=Lease,
+    summary="The UAV's current lease",
+    dependencies=[Depends(uav_read_access)],
+)
+async def get_lease(uav_id: UavId, svc: Svc):
     return _lease(svc, uav_id)
 
 
@@ -74,16 +104,16 @@ async def get_lease(uav_id: UavId, svc: Svc, who: Who):
     "/{uav_id}/lease/volume4d",
     response_model=Volume4D,
     summary="The current lease as an ASTM F3548 Volume4D (maps with a geodetic origin)",
+    dependencies=[Depends(uav_read_access)],
 )
-async def get_lease_volume4d(uav_id: UavId, svc: Svc, who: Who):
-    require_uav(who, uav_id, read=True)
+async def get_lease_volume4d(uav_id: UavId, svc: Svc):
     lease = _lease(svc, uav_id)
     if svc.frame is None:
         raise HTTPException(409, "this map has no geodetic origin, so leases have no WGS84 form")
     return lease_volume4d(lease["min"], lease["max"], svc.frame, lease["valid_from"], lease["valid_until"])
 
 
-def _lease(svc, uav_id: str) -> dict:
+def _lease(svc: Service, uav_id: str) -> dict:
     lease = svc.engine.lease_dict(svc.engine.slot(uav_id))
     if lease is None:
         raise HTTPException(404, f"UAV {uav_id!r} has no lease yet (it has not reported telemetry)")
