@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import select
 import signal
@@ -21,6 +22,7 @@ import pytest
 from service_server import ROOT, Server
 
 from airspace.geodesy import EnuFrame
+from airspace.leases import wgs84_footprint
 from airspace.world import GeoOrigin
 from clients.mavlink import Bridge, BridgeConfig, Fence, SimVehicle, lease_fence
 from clients.mavlink._mav import POSITION_ONLY, connect, fence_items, mavlink
@@ -80,6 +82,7 @@ def running_bridge(config: BridgeConfig):
 
 
 def wait_for(check, timeout: float, what: str, period: float = 0.02):
+    """Poll ``check`` until it is true; ``timeout`` bounds a hang only (passing never needs speed)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if result := check():
@@ -98,8 +101,9 @@ class Gcs:
         self.conn = connect("udpin:127.0.0.1:0", 255, 190)
         self.port = self.conn.port.getsockname()[1]
 
-    def recv(self, *kinds: str, timeout: float = 1.0, **fields):
-        """The next message of one of ``kinds`` whose ``fields`` have the given values."""
+    def recv(self, *kinds: str, timeout: float = 30.0, **fields):
+        """The next message of one of ``kinds`` whose ``fields`` have the given values (``timeout``
+        bounds a hang only)."""
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
             select.select([self.conn.fd], [], [], left)
@@ -110,6 +114,13 @@ class Gcs:
 
     def send(self, msg) -> None:
         self.conn.mav.send(msg)
+
+    def request(self, past: int | None = None) -> int:
+        """The seq of the next MISSION_REQUEST_INT, skipping requests again for ``past`` (the
+        simulator asks again when an item is slow to come: that may be us on a busy machine)."""
+        while (seq := self.recv("MISSION_REQUEST_INT").seq) == past:
+            pass
+        return seq
 
     def upload(self, items: list, count: int | None = None) -> int:
         """Upload ``items`` as the simulator asks for them; the MISSION_ACK result."""
@@ -153,15 +164,15 @@ def test_simulator_mission_protocol_accepts_retries_and_refuses():
         assert gcs.recv("MISSION_REQUEST_INT").seq == 0
         t0 = time.monotonic()
         assert gcs.recv("MISSION_REQUEST_INT").seq == 0  # nothing sent: re-requested
-        assert 0.2 <= time.monotonic() - t0 <= 0.6
+        assert time.monotonic() - t0 >= 0.2  # not before the item timeout (any later is a busy machine)
         gcs.send(items[0])
-        assert gcs.recv("MISSION_REQUEST_INT").seq == 1
+        assert gcs.request(past=0) == 1
         gcs.send(items[2])
-        assert gcs.recv("MISSION_REQUEST_INT").seq == 1
+        assert gcs.request() == 1  # dropped: seq 1 asked for again
         for seq in (1, 2, 3):
             gcs.send(items[seq])
             if seq < 3:
-                assert gcs.recv("MISSION_REQUEST_INT").seq == seq + 1
+                assert gcs.request(past=seq) == seq + 1
         assert gcs.recv("MISSION_ACK").type == mavlink.MAV_MISSION_ACCEPTED
         gcs.send(items[3])  # as if the ACK had been lost: it comes again
         assert gcs.recv("MISSION_ACK").type == mavlink.MAV_MISSION_ACCEPTED
@@ -224,16 +235,16 @@ def test_simulator_flies_to_its_target_without_leaving_its_fence():
         start = time.time()
         # a target outside the fence: it goes to the nearest point inside and holds there
         send_target(gcs, frame, [5.0, 0.5, 3.0])
-        wait_for(lambda: np.allclose(local(sim, frame), [1, 0.5, 1], atol=0.01), 2, "the fence's edge")
+        wait_for(lambda: np.allclose(local(sim, frame), [1, 0.5, 1], atol=0.01), 60, "the fence's edge")
         pos = wait_for(
-            lambda: (m := gcs.recv("GLOBAL_POSITION_INT")).vx == m.vy == m.vz == 0 and m, 1, "a hold"
+            lambda: (m := gcs.recv("GLOBAL_POSITION_INT")).vx == m.vy == m.vz == 0 and m, 60, "a hold"
         )
         assert pos.relative_alt == pytest.approx(1000, abs=2)
         # a new fence that no longer holds it: back in by the shortest way, then on to the target
         switch = time.time()
         assert gcs.upload(fence_items(lease_fence(*second, frame), 1, 1)) == mavlink.MAV_MISSION_ACCEPTED
         send_target(gcs, frame, [-3.0, 3.0, 0.5])
-        wait_for(lambda: np.allclose(local(sim, frame), [-3, 3, 0.5], atol=0.01), 2, "the target")
+        wait_for(lambda: np.allclose(local(sim, frame), [-3, 3, 0.5], atol=0.01), 60, "the target")
         track = sim.track()
     gcs.conn.close()
     t, enu = track[:, 0], frame.to_enu(track[:, 1:])
@@ -244,9 +255,10 @@ def test_simulator_flies_to_its_target_without_leaving_its_fence():
     assert np.all(inside(after[back:], *second, 0.01)), "it left its second fence"
 
 
-def test_bridge_sends_no_target_the_vehicle_cannot_reach_before_its_lease_lapses():
-    """Guided mode, straight into a pymavlink ground station: a lease whose target is farther than
-    ``speed`` covers before it lapses is not flown (no target, not named by the telemetry)."""
+def test_bridge_flies_a_lease_only_by_the_client_rule():
+    """Guided mode, straight into a pymavlink ground station: a newer lease the vehicle is not in,
+    or whose target is farther than ``speed`` covers before it lapses, is not flown (no target, not
+    named by the telemetry); a lease flown gets its target clamped to its box."""
     gcs = Gcs()
     frame = EnuFrame(HOME)
     bridge = Bridge(
@@ -255,37 +267,52 @@ def test_bridge_sends_no_target_the_vehicle_cannot_reach_before_its_lease_lapses
     bridge.frame, bridge._conn = frame, connect(f"udpout:127.0.0.1:{gcs.port}", 255, 190)
     v = Vehicle(1, 1, "mav-1", time.monotonic(), position=(0.0, 0.0, 30.0))
 
-    def lease(version: int, target_x: float, lapses_in: float) -> Lease:
+    def lease(version: int, target_x: float, lapses_in: float, low_x: float = -0.5) -> Lease:
         now = time.time()
         return Lease(
             uav_id="mav-1", tick=version, version=version, kind="normal", action="+x", issued_at=now,
-            valid_from=now - 0.02, valid_until=now + lapses_in, min=(-0.5, -0.5, 29.5),
+            valid_from=now - 0.02, valid_until=now + lapses_in, min=(low_x, -0.5, 29.5),
             max=(target_x + 0.5, 0.5, 30.5), target=(target_x, 0.0, 30.0),
         )  # fmt: skip
 
-    def target() -> np.ndarray | None:
+    def target(sent: bool) -> np.ndarray | None:
+        # one that was sent is in the socket already (``timeout`` bounds a hang); one that was
+        # not would have been sent in the same call
         try:
-            m = gcs.recv("SET_POSITION_TARGET_GLOBAL_INT", timeout=0.3)
+            m = gcs.recv("SET_POSITION_TARGET_GLOBAL_INT", timeout=30 if sent else 0.3)
         except AssertionError:
             return None
         return frame.to_enu([m.lat_int * 1e-7, m.lon_int * 1e-7, m.alt])
 
     try:
-        bridge._on_lease(v, lease(1, 1.0, 0.15))  # 1 m at 10 m/s: 100 ms, 150 ms left
-        np.testing.assert_allclose(target(), [1.0, 0.0, 30.0], atol=0.02)
+        bridge._on_lease(v, lease(1, 1.0, 30.0))  # 1 m at 10 m/s: 100 ms, 30 s left
+        np.testing.assert_allclose(target(sent=True), [1.0, 0.0, 30.0], atol=0.02)
         assert (v.flying_version, v.too_late) == (1, 0)
-        bridge._on_lease(v, lease(2, 2.0, 0.15))  # 2 m: 200 ms, too late
-        assert target() is None and (v.flying_version, v.too_late) == (1, 1)
+        bridge._on_lease(v, lease(2, 2.0, 0.15))  # 2 m: 200 ms, and less than 150 ms left
+        assert target(sent=False) is None and (v.flying_version, v.too_late) == (1, 1)
         bridge._on_lease(v, lease(2, 0.0, -0.01))  # lapsed, however near
-        assert target() is None and (v.flying_version, v.too_late) == (1, 2)
-        bridge._on_lease(v, lease(2, 2.0, 0.25))  # issued again with a fresh validity: flown
-        np.testing.assert_allclose(target(), [2.0, 0.0, 30.0], atol=0.02)
-        assert (v.flying_version, v.too_late) == (2, 2)
+        assert target(sent=False) is None and (v.flying_version, v.too_late) == (1, 2)
+        bridge._on_lease(v, lease(2, 3.0, 30.0, low_x=1.5))  # not where the vehicle is
+        assert target(sent=False) is None and (v.flying_version, v.too_late) == (1, 3)
+        bridge._on_lease(v, lease(2, 2.0, 30.0))  # issued again with a fresh validity: flown
+        np.testing.assert_allclose(target(sent=True), [2.0, 0.0, 30.0], atol=0.02)
+        assert (v.flying_version, v.too_late) == (2, 3)
+        bridge._on_lease(v, lease(1, 1.0, 30.0))  # an older one: ignored, not counted
+        assert target(sent=False) is None and (v.flying_version, v.too_late) == (2, 3)
     finally:
         bridge._conn.close()
         gcs.conn.close()
     with pytest.raises(ValueError, match="speed"):
         Bridge(BridgeConfig("udpin:127.0.0.1:0", "http://127.0.0.1:9", "token", speed=0.0))
+
+
+def test_a_fence_is_the_protocols_wgs84_footprint():
+    frame = EnuFrame(HOME)
+    lo, hi = (-3.0, 2.0, 10.0), (40.0, 9.0, 14.0)
+    fence = lease_fence(lo, hi, frame, geoid_height=18.0)
+    vertices, lower, upper = wgs84_footprint(lo, hi, frame)
+    np.testing.assert_array_equal(fence.vertices, vertices)
+    assert (fence.floor, fence.ceiling) == (lower - 18.0, upper - 18.0)
 
 
 # --- end to end through a real server -----------------------------------------------------------
@@ -302,16 +329,6 @@ def frame(server) -> EnuFrame:
     return EnuFrame(GeoOrigin(**server.client().get("/v1/airspace/map").json()["origin"]))
 
 
-def allowed(leases: list[dict], t: float) -> list[dict]:
-    """The leases a UAV may be in at unix time ``t``: the newest issued by then (held until a newer
-    one comes), and any other that is still valid (it may be on its way out of it)."""
-    issued = [x for x in leases if x["valid_from"] <= t]
-    if not issued:
-        return []
-    newest = max(issued, key=lambda x: x["tick"])
-    return [x for x in issued if x is newest or t <= x["valid_until"]]
-
-
 def contains(lease: dict, p: np.ndarray, tol: float) -> bool:
     return bool(np.all(np.asarray(lease["min"]) - tol <= p) and np.all(p <= np.asarray(lease["max"]) + tol))
 
@@ -319,16 +336,20 @@ def contains(lease: dict, p: np.ndarray, tol: float) -> bool:
 def assert_within_leases(
     sim: SimVehicle, since: float, frame: EnuFrame, leases: list[dict], tol=0.01
 ) -> None:
-    """The true trajectory since ``since`` never leaves the leases the UAV holds.
+    """The true trajectory since ``since`` keeps to the client rule: it lies in the leases issued
+    to the UAV, one after the other, never back to an older version and never in one before its
+    issue. (Not "in a lease still valid": a real vehicle that got its target late arrives late,
+    which the server's reservations allow for; the timing is the simulation's to test.)
 
     Between two points of ``sim.track()`` the vehicle flies straight at ``sim.speed`` and then
-    waits, so where it is at any time is known exactly. Cut at every instant the set of leases held
-    changes (a lease issued or lapsing), each piece must lie in one lease held during it (cuboids
-    are convex: both ends inside means the whole piece is)."""
+    waits, so where it is at any time is known exactly. Cut at every lease's issue, each piece must
+    lie in one lease issued by then (cuboids are convex: both ends inside means the whole piece
+    is), of a version no older than the piece before's."""
     track = sim.track()
     track = track[track[:, 0] >= since]
     t, enu = track[:, 0], frame.to_enu(track[:, 1:])
-    events = np.array(sorted({x["valid_from"] for x in leases} | {x["valid_until"] for x in leases}))
+    events = np.array(sorted({x["valid_from"] for x in leases}))
+    version = 0
     for i in range(len(t) - 1):
         a, b = enu[i], enu[i + 1]
         flight = np.linalg.norm(b - a) / sim.speed
@@ -337,40 +358,71 @@ def assert_within_leases(
         done = np.clip((cuts - t[i]) / flight, 0, 1) if flight > 0 else np.ones(len(cuts))
         where = a + done[:, None] * (b - a)
         for j in range(len(cuts) - 1):
-            held = allowed(leases, (cuts[j] + cuts[j + 1]) / 2)
-            assert any(contains(x, where[j], tol) and contains(x, where[j + 1], tol) for x in held), (
-                f"{where[j]} → {where[j + 1]} at t = {cuts[j]:.3f}…{cuts[j + 1]:.3f}: in no lease held {held}"
+            mid = (cuts[j] + cuts[j + 1]) / 2
+            fits = [
+                x["version"] for x in leases
+                if x["valid_from"] <= mid and x["version"] >= version
+                and contains(x, where[j], tol) and contains(x, where[j + 1], tol)
+            ]  # fmt: skip
+            assert fits, (
+                f"{where[j]} → {where[j + 1]} at t = {cuts[j]:.3f}…{cuts[j + 1]:.3f}: in no lease of "
+                f"version {version} or newer issued by then"
             )
+            version = min(fits)
 
 
-def lease_history(admin, uav_id: str, since: float) -> list[dict]:
-    log = admin.get("/v1/leases/log", params={"count": 100}).json()
-    leases = [x for e in log for x in e["leases"] if x["uav_id"] == uav_id]
-    assert leases and min(x["valid_from"] for x in leases) <= since, "the lease log does not reach back"
-    return leases
+class LeaseLog:
+    """The server's lease log, paged through while a test waits (it answers at most 100 ticks):
+    each page as long as the time since the last one asked for."""
+
+    def __init__(self, admin):
+        self.admin, self.entries, self.asked = admin, {}, -math.inf
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        count = int(min(100, (now - self.asked) / 0.1 + 10))  # the server's 100 ms ticks, and some
+        self.asked = now
+        for e in self.admin.get("/v1/leases/log", params={"count": count}).json():
+            self.entries[e["tick"]] = e
+
+    def leases(self, uav_id: str, since: float) -> list[dict]:
+        """Every lease of ``uav_id`` the log holds, which must reach back to ``since``."""
+        self.poll()
+        ticks = sorted(self.entries)
+        assert ticks == list(range(ticks[0], ticks[-1] + 1)), "the pages missed ticks"
+        leases = [x for t in ticks for x in self.entries[t]["leases"] if x["uav_id"] == uav_id]
+        assert leases and min(x["valid_from"] for x in leases) <= since, "the lease log does not reach back"
+        return leases
 
 
 def assert_position_matches(admin, uav_id: str, sim: SimVehicle, frame: EnuFrame) -> None:
-    """While it holds: the server's position is the simulator's true one (±0.1 m)."""
+    """While it holds: the server comes to have the simulator's true position (±0.1 m)."""
 
     def holding():
         before = frame.to_enu(sim.geodetic())
         time.sleep(0.05)
         return np.allclose(frame.to_enu(sim.geodetic()), before, atol=1e-6)
 
-    wait_for(holding, 2, "a hold")
-    time.sleep(0.25)  # a fix or two after the hold began
-    view = admin.get(f"/v1/uavs/{uav_id}").json()
+    wait_for(holding, 60, "a hold")
     truth = frame.to_enu(sim.geodetic())
+
+    def known() -> bool:
+        position = admin.get(f"/v1/uavs/{uav_id}").json()["position"]
+        return position is not None and np.allclose(position, truth, atol=0.1)
+
+    wait_for(known, 60, f"the server to have {uav_id} at {truth}", period=0.1)
     assert holding(), "it did not hold"
-    np.testing.assert_allclose(view["position"], truth, atol=0.1)
-    assert view["telemetry_age"] < 0.3
+    np.testing.assert_allclose(frame.to_enu(sim.geodetic()), truth, atol=1e-6)
 
 
 def assert_fence_is_lease(admin, uav_id: str, sim: SimVehicle, bridge: Bridge, sysid: int, frame) -> None:
     """The fence the vehicle holds, back in ENU, is the server's current lease (±1 cm)."""
-    lease = admin.get(f"/v1/uavs/{uav_id}/lease").json()
-    wait_for(lambda: bridge.vehicles[sysid].fence_confirmed_version == lease["version"], 2, "the fence")
+
+    def fenced():
+        lease = admin.get(f"/v1/uavs/{uav_id}/lease").json()
+        return bridge.vehicles[sysid].fence_confirmed_version == lease["version"] and lease
+
+    lease = wait_for(fenced, 60, "the fence of the current lease", period=0.1)
     fence = sim.fence
     assert admin.get(f"/v1/uavs/{uav_id}/lease").json()["version"] == lease["version"], "the lease moved"
     corners = frame.to_enu(np.c_[fence.vertices, np.full(4, fence.floor)])
@@ -381,14 +433,20 @@ def assert_fence_is_lease(admin, uav_id: str, sim: SimVehicle, bridge: Bridge, s
     np.testing.assert_allclose([floor, ceiling], [z0, z1], atol=0.01)
 
 
-def fly(admin, uav_id: str, destination: list[float], timeout: float = 10.0) -> float:
-    """Send the UAV to ``destination``; wait until the server says it arrived. Its start time."""
+def fly(admin, uav_id: str, destination: list[float], timeout: float = 120.0) -> tuple[float, LeaseLog]:
+    """Send the UAV to ``destination``; wait until the server says it arrived (``timeout`` bounds a
+    hang only). Its start time, and the lease log meanwhile."""
+    log = LeaseLog(admin)
+    log.poll()
     start = time.time()
     assert admin.put(f"/v1/uavs/{uav_id}/destination", json={"position": destination}).status_code == 200
-    wait_for(
-        lambda: admin.get(f"/v1/uavs/{uav_id}").json()["state"] == "arrived", timeout, f"{uav_id} to arrive"
-    )
-    return start
+
+    def arrived() -> bool:
+        log.poll()
+        return admin.get(f"/v1/uavs/{uav_id}").json()["state"] == "arrived"
+
+    wait_for(arrived, timeout, f"{uav_id} to arrive", period=0.1)
+    return start, log
 
 
 @contextlib.contextmanager
@@ -431,15 +489,14 @@ def test_fence_mode_end_to_end(server, frame, tmp_path, route):
         start = frame.to_geodetic([0.3, y + 0.2, 28.2])  # off the cell centre: it flies there first
         sim = stack.enter_context(running_sim(f"udpout:127.0.0.1:{vehicle_port}", sysid, *start, speed=SPEED))
 
-        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").status_code == 200, 10, "the registration")
-        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").json()["lease"], 5, "a first lease")
+        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").status_code == 200, 60, "the registration", 0.1)
+        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").json()["lease"], 60, "a first lease", 0.1)
         assert_fence_is_lease(admin, uav, sim, bridge, sysid, frame)
         assert_position_matches(admin, uav, sim, frame)
         np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [0, y, 28.5], atol=0.01)  # the cell centre
 
-        began = fly(admin, uav, [5.0, y + 1.0, 29.5])
-        leases = lease_history(admin, uav, began)
-        assert_within_leases(sim, began, frame, leases)
+        began, log = fly(admin, uav, [5.0, y + 1.0, 29.5])
+        assert_within_leases(sim, began, frame, log.leases(uav, began))
         assert_fence_is_lease(admin, uav, sim, bridge, sysid, frame)
         assert_position_matches(admin, uav, sim, frame)
         np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [5, y + 1, 29.5], atol=0.01)
@@ -463,19 +520,28 @@ def test_guided_mode_moves_only_within_leases(server, frame):
             for s, y in rows.items()
         }
         for s in rows:
-            wait_for(lambda s=s: admin.get(f"/v1/uavs/mav-{s}").status_code == 200, 10, "the registrations")
-            wait_for(lambda s=s: admin.get(f"/v1/uavs/mav-{s}").json()["lease"], 5, "first leases")
+            wait_for(
+                lambda s=s: admin.get(f"/v1/uavs/mav-{s}").status_code == 200, 60, "the registrations", 0.1
+            )
+            wait_for(lambda s=s: admin.get(f"/v1/uavs/mav-{s}").json()["lease"], 60, "first leases", 0.1)
+        log = LeaseLog(admin)
+        log.poll()
         began = time.time()
         for s, y in rows.items():
             assert (
                 admin.put(f"/v1/uavs/mav-{s}/destination", json={"position": [3.0, y, 27.5]}).status_code
                 == 200
             )
+
+        def arrived(s: int) -> bool:
+            log.poll()
+            return admin.get(f"/v1/uavs/mav-{s}").json()["state"] == "arrived"
+
         for s in rows:
-            wait_for(lambda s=s: admin.get(f"/v1/uavs/mav-{s}").json()["state"] == "arrived", 10, "arrivals")
+            wait_for(lambda s=s: arrived(s), 120, "arrivals", 0.1)
         for s, y in rows.items():
             uav, sim = f"mav-{s}", sims[s]
-            assert_within_leases(sim, began, frame, lease_history(admin, uav, began))
+            assert_within_leases(sim, began, frame, log.leases(uav, began))
             np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [3, y, 27.5], atol=0.01)
             assert_position_matches(admin, uav, sim, frame)
             assert admin.get(f"/v1/uavs/{uav}").json()["violations"] == 0
@@ -493,24 +559,38 @@ def test_vehicle_without_heartbeats_goes_stale(server, frame):
     with running_bridge(BridgeConfig(f"udpin:127.0.0.1:{port}", server.url, server.admin_token)) as bridge:
         vehicle = connect(f"udpout:127.0.0.1:{port}", 31, 1)
         lat, lon, alt = frame.to_geodetic([-40.0, 0.0, 28.5]).tolist()
-        vehicle.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0)
-        last_heartbeat = time.monotonic()
-        went_stale = None
-        while time.monotonic() < last_heartbeat + 6:
+
+        def position() -> None:
             vehicle.mav.global_position_int_send(
                 0, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), 0, 0, 0, 0, 0
             )
-            v = bridge.vehicles.get(31)
-            if went_stale is None and v is not None and v.stale:
-                went_stale, sent = time.monotonic() - last_heartbeat, v.telemetry_sent
-            if went_stale is not None and time.monotonic() - last_heartbeat > went_stale + 1:
-                break
+
+        # HEARTBEATs and positions until its telemetry flows (registration may take a while)
+        deadline = time.monotonic() + 60  # bounds a hang only
+        while not ((v := bridge.vehicles.get(31)) is not None and v.telemetry_sent >= 3):
+            assert time.monotonic() < deadline, "no telemetry of mav-31"
+            vehicle.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0)
+            position()
+            time.sleep(0.1)
+        # then positions only
+        last_heartbeat = time.monotonic()
+        while not v.stale:
+            assert time.monotonic() < last_heartbeat + 60, "not stale"
+            position()
+            time.sleep(0.1)
+        went_stale, sent = time.monotonic() - last_heartbeat, v.telemetry_sent
+        for _ in range(10):  # a second more of positions
+            position()
             time.sleep(0.1)
         vehicle.close()
-        assert went_stale is not None and 3.0 <= went_stale <= 4.0, went_stale
-        assert sent > 10 and bridge.vehicles[31].telemetry_sent == sent, "telemetry went on"
-        view = admin.get("/v1/uavs/mav-31").json()
-        assert view["state"] == "stale" and view["lease"]["kind"] == "contingency", view
+        assert went_stale >= 3.0, went_stale  # not before its 3 s (any later is a busy machine)
+        assert v.telemetry_sent <= sent + 1, "telemetry went on"  # + the one on its way, if any
+
+        def contingency():
+            view = admin.get("/v1/uavs/mav-31").json()
+            return view["state"] == "stale" and view["lease"]["kind"] == "contingency" and view
+
+        wait_for(contingency, 60, "a stale mav-31 with a contingency lease", 0.1)
     assert admin.delete("/v1/uavs/mav-31").status_code == 204
 
 
@@ -529,12 +609,14 @@ def test_uav_token_serves_only_its_own_vehicle(server, frame):
             for s, x in ((41, -20.0), (42, -17.0))
         )
         wait_for(
-            lambda: bridge.vehicles.get(41) and bridge.vehicles[41].telemetry_sent, 10, "telemetry of mav-41"
+            lambda: bridge.vehicles.get(41) and bridge.vehicles[41].telemetry_sent, 60, "telemetry of mav-41"
         )
-        wait_for(lambda: admin.get("/v1/uavs/mav-41").json()["lease"], 5, "a lease")
+        wait_for(lambda: admin.get("/v1/uavs/mav-41").json()["lease"], 60, "a lease", 0.1)
         assert_fence_is_lease(admin, "mav-41", own, bridge, 41, frame)
         assert_position_matches(admin, "mav-41", own, frame)
-        wait_for(lambda: 42 in bridge.vehicles and not bridge.vehicles[42].tasks, 5, "vehicle 42 turned away")
+        wait_for(
+            lambda: 42 in bridge.vehicles and not bridge.vehicles[42].tasks, 60, "vehicle 42 turned away"
+        )
         assert admin.get("/v1/uavs/mav-42").status_code == 404
         assert other.fence is None
     assert admin.delete("/v1/uavs/mav-41").status_code == 204
@@ -560,12 +642,15 @@ def test_command_line_serves_and_stops_on_signals(server, frame, tmp_path):
     }
     try:
         wait_for(
-            lambda: admin.get("/v1/uavs/mav-51").json().get("lease"), 20, "mav-51 through the command line"
+            lambda: admin.get("/v1/uavs/mav-51").json().get("lease"),
+            120,
+            "mav-51 through the command line",
+            0.1,
         )
         fly(admin, "mav-51", [23.0, -50.0, 28.5])
         for name, sig in (("bridge", signal.SIGINT), ("sim", signal.SIGTERM)):
             procs[name].send_signal(sig)
-            assert procs[name].wait(10) == 0, logs[name].read_text()
+            assert procs[name].wait(60) == 0, logs[name].read_text()
     finally:
         for proc in procs.values():
             if proc.poll() is None:

@@ -21,14 +21,16 @@ about 18 m in Helsinki; 0 for ``pharos sim-vehicle``, which reports ellipsoidal 
 Fences, targets and telemetry go through the same conversion, so the round trip is exact.
 
 Leases. ``fence``: when a lease's ``version`` changes its cuboid is uploaded as one inclusion
-polygon (the four ENU corners, in WGS84) with the floor and ceiling in the same items (see
-``_mav``); the fence counts once MISSION_ACK accepted arrives (``fence_confirmed_version``),
+polygon with a floor and ceiling in the same items (see ``_mav``): the protocol's WGS84 footprint
+of the box (``airspace.leases.wgs84_footprint``, which contains it); the fence counts once MISSION_ACK accepted arrives (``fence_confirmed_version``),
 and only then does the vehicle get the lease's target (SET_POSITION_TARGET_GLOBAL_INT), so it is
 never sent outside the fence it holds. ``guided``: the target of every lease, once per tick.
-Either way a lease whose target the vehicle cannot reach at ``speed`` before the lease lapses
-(one that came late, or whose fence took long to upload) is not flown: its target is not sent and
-the telemetry goes on naming the lease before, so the server issues it again with a fresh
-validity; the vehicle holds at the target it has, inside the lease before.
+Either way a newer lease is flown only by the protocol's client rule (``airspace.leases.may_adopt``):
+the vehicle lies in it and can reach its target at ``speed`` before it lapses. One that fails (it
+came late, its fence took long to upload, or the vehicle is not there yet) is not flown: no fence
+(unless it failed only after the upload), no target, and the telemetry goes on naming the lease
+before, so the server issues it again with a fresh validity; the vehicle holds at the target it
+has, inside the lease before. Targets are the lease's, clamped to its box (``clamp``).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from airspace.geodesy import EnuFrame
+from airspace.leases import clamp, may_adopt, wgs84_footprint
 from airspace.world import GeoOrigin
 from clients.sdk import AsyncPharosClient, Conflict, Forbidden, Lease, PharosError, ValidationFailed
 
@@ -116,7 +119,8 @@ class Vehicle:
     registered_at: float = -math.inf
     telemetry_sent: int = 0
     too_late: int = 0
-    """Leases not flown: the vehicle could not have reached their target while they were valid."""
+    """Newer leases not flown: the vehicle was not inside, or could not have reached the target
+    while they were valid (``airspace.leases.may_adopt``)."""
     fresh: asyncio.Event = field(default_factory=asyncio.Event)
     have_fix: asyncio.Event = field(default_factory=asyncio.Event)
     mission_inbox: asyncio.Queue = field(default_factory=asyncio.Queue)
@@ -126,15 +130,11 @@ class Vehicle:
 
 
 def lease_fence(lo, hi, frame: EnuFrame, geoid_height: float = 0.0) -> Fence:
-    """The geofence of the ENU cuboid ``[lo, hi]``: its four corners counter-clockwise (seen from
-    above) in WGS84, floor and ceiling above mean sea level (taken at the footprint's centre; the
-    tangent plane's curvature changes them by under a millimetre across a lease)."""
-    (x0, y0, z0), (x1, y1, z1) = lo, hi
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    geo = frame.to_geodetic(
-        [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0], [cx, cy, z0], [cx, cy, z1]]
-    )
-    return Fence(geo[:4, :2], float(geo[4, 2] - geoid_height), float(geo[5, 2] - geoid_height))
+    """The geofence of the ENU cuboid ``[lo, hi]``: the protocol's WGS84 footprint
+    (``airspace.leases.wgs84_footprint``: four corners counter-clockwise seen from above, the
+    lowest floor and highest ceiling corner), its heights above mean sea level."""
+    vertices, lower, upper = wgs84_footprint(lo, hi, frame)
+    return Fence(vertices, lower - geoid_height, upper - geoid_height)
 
 
 class Bridge:
@@ -340,18 +340,38 @@ class Bridge:
 
     def _on_lease(self, v: Vehicle, lease: Lease) -> None:
         v.lease = lease
-        if self.config.mode == "guided":
+        if self.config.mode == "guided" or lease.version == v.fence_confirmed_version:
             self._send_target(v, lease)
-        elif lease.version == v.fence_confirmed_version:
-            self._send_target(v, lease)
+        elif not self._may_fly(v, lease, time.time()):
+            self._not_flown(v, lease)  # no fence either
         elif not v.uploading and time.monotonic() - v.upload_failed_at >= UPLOAD_BACKOFF:
             v.uploading = True
             _spawn(v, self._push_fences(v), f"fence {v.uav_id}")
 
+    def _may_fly(self, v: Vehicle, lease: Lease, now: float) -> bool:
+        """The client rule: the lease it flies, or a newer one it lies in and can reach the target
+        of at ``speed`` before it lapses."""
+        if lease.version <= v.flying_version:
+            return lease.version == v.flying_version
+        return v.position is not None and may_adopt(v.position, lease, now, self.config.speed)
+
+    def _not_flown(self, v: Vehicle, lease: Lease) -> None:
+        """Count a newer lease the client rule refused (an older one is simply ignored)."""
+        if lease.version <= v.flying_version:
+            return
+        v.too_late += 1
+        log.debug("%s: lease %d (version %d) not flown: the vehicle at %s is outside it or cannot reach "
+                  "%s before it lapses in %.0f ms", v.uav_id, lease.tick, lease.version, v.position,
+                  lease.target, (lease.valid_until - time.time()) * 1e3)  # fmt: skip
+
     async def _push_fences(self, v: Vehicle) -> None:
         """Upload the newest lease's fence until the vehicle holds the current one."""
         try:
-            while v.lease is not None and v.lease.version != v.fence_confirmed_version:
+            while (
+                v.lease is not None
+                and v.lease.version != v.fence_confirmed_version
+                and self._may_fly(v, v.lease, time.time())
+            ):
                 lease = v.lease
                 fence = lease_fence(lease.min, lease.max, self.frame, self.config.geoid_height)
                 began = time.monotonic()
@@ -401,16 +421,13 @@ class Bridge:
                 self._conn.mav.send(last)
 
     def _send_target(self, v: Vehicle, lease: Lease) -> None:
-        now = time.time()
-        metres = lease.path_length(v.position) if v.position is not None else 0.0
-        if now + metres / self.config.speed > lease.valid_until:
-            v.too_late += 1
-            log.debug("%s: lease %d (version %d) not flown: its target is %.1f m away and it lapses in "
-                      "%.0f ms", v.uav_id, lease.tick, lease.version, metres,
-                      (lease.valid_until - now) * 1e3)  # fmt: skip
+        """Fly ``lease`` if the client rule allows: its target (clamped to its box, where it lies
+        already) to the vehicle, and its version into the telemetry."""
+        if not self._may_fly(v, lease, time.time()):
+            self._not_flown(v, lease)
             return
-        v.flying_version = max(v.flying_version, lease.version)
-        lat, lon, h = self.frame.to_geodetic(lease.target).tolist()
+        v.flying_version = lease.version
+        lat, lon, h = self.frame.to_geodetic(clamp(lease.target, lease.min, lease.max)).tolist()
         self._conn.mav.set_position_target_global_int_send(
             int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF, v.sysid, v.compid,
             mavlink.MAV_FRAME_GLOBAL_INT, POSITION_ONLY, deg_e7(lat), deg_e7(lon),
