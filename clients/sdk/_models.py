@@ -12,6 +12,11 @@ from pydantic import BaseModel, ConfigDict, Field
 Vec3 = tuple[float, float, float]
 Vec2 = tuple[float, float]
 
+TOL = 1e-6
+"""Metres of slack in ``Lease.contains``: the protocol's one tolerance, ``airspace.leases.TOL``.
+A copy, not an import, so that the SDK stands alone (it imports nothing of the core);
+``tests/test_leases.py`` asserts that the two are equal."""
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="ignore", frozen=True)
@@ -38,7 +43,7 @@ class Lease(_Model):
     target: Vec3
     """Centre of the far cell: where to be at the end of the step."""
 
-    def contains(self, point: Sequence[float], tol: float = 1e-6) -> bool:
+    def contains(self, point: Sequence[float], tol: float = TOL) -> bool:
         """Whether an ENU point lies in the cuboid (faces included, ``tol`` metres of slack)."""
         return all(self.min[i] - tol <= point[i] <= self.max[i] + tol for i in range(3))
 
