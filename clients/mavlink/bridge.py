@@ -18,13 +18,15 @@ Altitudes. GLOBAL_POSITION_INT.alt is above mean sea level, the server wants ell
 h = alt + ``geoid_height`` (the geoid's height above the ellipsoid where the fleet flies, e.g.
 about 18 m in Helsinki; 0 for ``pharos sim-vehicle``, which reports ellipsoidal heights as
 ``alt``). relative_alt is not used: it is relative to a home the server does not know.
-Fences, targets and telemetry go through the same conversion, so the round trip is exact.
+Targets and telemetry go through the same conversion, so the round trip is exact.
 
 Leases. ``fence``: when a lease's ``version`` changes its cuboid is uploaded as one inclusion
 polygon with a floor and ceiling in the same items (see ``_mav``): the protocol's WGS84 footprint
-of the box (``airspace.leases.wgs84_footprint``, which contains it); the fence counts once MISSION_ACK accepted arrives (``fence_confirmed_version``),
-and only then does the vehicle get the lease's target (SET_POSITION_TARGET_GLOBAL_INT), so it is
-never sent outside the fence it holds. ``guided``: the target of every lease, once per tick.
+of the box (``airspace.leases.wgs84_footprint``, which contains it). The fence counts once
+MISSION_ACK accepted arrives (``fence_confirmed_version``), and only then does the vehicle get
+the lease's target (SET_POSITION_TARGET_GLOBAL_INT), so it is never sent outside the fence it
+holds. ``guided``: the target of every lease, once per tick.
+
 Either way a newer lease is flown only by the protocol's client rule (``airspace.leases.may_adopt``):
 the vehicle lies in it and can reach its target at ``speed`` before it lapses. One that fails (it
 came late, its fence took long to upload, or the vehicle is not there yet) is not flown: no fence
