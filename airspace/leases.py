@@ -329,10 +329,11 @@ class LeaseTable:
     ) -> np.ndarray:
         """Record this tick's leases of ``ids``. A lease whose box or kind changed gets a new
         version and enters the history (every kind: a UAV given a normal lease after a
-        contingency one flies into it from where that one held it); returns which changed."""
-        changed = (
-            (self.kind[ids] != kind) | np.any(self.lo[ids] != lo, axis=1) | np.any(self.hi[ids] != hi, axis=1)
-        )
+        contingency one flies into it from where that one held it); returns which changed
+        (box, kind or far cell)."""
+        changed = (self.kind[ids] != kind) | np.any(self.lo[ids] != lo, axis=1)
+        changed |= np.any(self.hi[ids] != hi, axis=1)
+        changed |= np.any(self.far[ids] != far, axis=1)  # (+x then −x: one box, another target)
         bump = ids[changed]
         self.version[bump] = self.version_seq + 1 + np.arange(len(bump))
         self.version_seq += len(bump)
