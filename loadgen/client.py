@@ -27,8 +27,13 @@ import struct
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import cast
 from urllib.parse import urlsplit
+
+import numpy as np
+
+from airspace.leases import LeaseFollower, contains_one, widened
 
 #: RFC 6455 §1.3: appended to the client's key before hashing, for ``Sec-WebSocket-Accept``
 GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
@@ -507,18 +512,11 @@ async def connect(url: str, headers: dict[str, str] | None = None, on_message: M
 
 FLOOD_BURST = 20  # frames one UAV writes per turn when flat out (as the old generator: then yield)
 MAX_ERRORS = 20
-TOL = 1e-6  # metres: a position on a lease's face is inside it
 SLOTS = 100  # the ticker's send phases per period (1 ms apart at 10 Hz)
+MAX_SPEED = 18.0
+"""m/s the simulated UAVs fly at most (the server refuses reports over 20 m/s by default)."""
 
 _scan = json.JSONDecoder().scan_once  # json.loads without its whitespace-skipping wrapper
-
-
-def _within(p: list[float], lo: list[float], hi: list[float]) -> bool:
-    return (
-        lo[0] - TOL <= p[0] <= hi[0] + TOL
-        and lo[1] - TOL <= p[1] <= hi[1] + TOL
-        and lo[2] - TOL <= p[2] <= hi[2] + TOL
-    )
 
 
 class _Fleet:
@@ -535,6 +533,9 @@ class _Fleet:
         self.period = 1.0 / rate
         self.latencies: list[float] = []
         self.outside = 0
+        """Reports outside the lease they name (the protocol's compliance rule)."""
+        self.refused = 0
+        """Newer leases not flown by the client rule (the UAV not in them yet, or too late)."""
         self.missed = 0
         self.received = 0
         self.sent = 0
@@ -581,8 +582,9 @@ class _Fleet:
         # clock counts whole milliseconds), and waiting again for it would spin
         due = max(self.next_slot, int((self.loop.time() - self.base) / self.period * SLOTS))
         while self.next_slot <= due:
+            now = time.time()
             for uav in self.slots[self.next_slot % SLOTS]:
-                uav.report()
+                uav.report(now)
             self.next_slot += 1
         self.ticker = self.loop.call_at(self.base + self.next_slot * self.period / SLOTS, self._tick)
 
@@ -593,19 +595,21 @@ class _Fleet:
 
 
 class _Uav:
-    """One simulated UAV: reports its position at ``rate`` Hz (no coroutine of its own), flies to
-    the target of each lease it receives and checks it was inside it."""
+    """One simulated UAV: reports its position at ``rate`` Hz (no coroutine of its own), and flies
+    its leases by the protocol's client rule (``LeaseFollower``), so every report lies in the lease
+    it names; that is checked too (``contains_one``, the core's compliance test)."""
 
-    __slots__ = ("fleet", "id", "token", "pos", "prev", "ws", "payload", "flooding")
+    __slots__ = ("box", "fleet", "flooding", "follower", "id", "payload", "tick", "token", "ws")
 
-    def __init__(self, fleet: _Fleet, spec: dict) -> None:
+    def __init__(self, fleet: _Fleet, spec: dict, period: float) -> None:
         self.fleet = fleet
         self.id: str = spec["id"]
         self.token: str = spec["token"]
-        self.pos: list[float] = list(spec["start"])
-        self.prev: dict | None = None
+        self.follower = LeaseFollower(spec["start"], time.time(), MAX_SPEED, period)
+        self.box: tuple[float, ...] | None = None  # the lease flown, widened by TOL, for ``contains_one``
+        self.tick: int | None = None  # of the newest lease received
         self.ws: WebSocket | None = None
-        self.payload: bytes | None = None  # the report of ``pos``, encoded once per position
+        self.payload: bytes | None = None  # the newest report, encoded
         self.flooding = False
 
     async def run(self, url: str) -> None:
@@ -633,15 +637,20 @@ class _Uav:
         else:
             f.schedule(self)
 
-    def report(self) -> None:
+    def report(self, now: float | None = None) -> None:
         """One telemetry message, unless the socket is closed or its buffer full (a server that
-        is not reading: skip the report rather than queue it)."""
+        is not reading: skip the report rather than queue it): where the UAV is at ``now``, or,
+        flat out (no ``now``), the last report again while it flies the same lease (inside it, so
+        it still complies; encoding every one would cost the flood most of its rate)."""
         ws = self.ws
         if ws is None or ws.paused or ws.closed.done():
             return
         payload = self.payload
-        if payload is None:  # where it is, and the lease it flies (the server waits for it)
-            p, v = self.pos, self.prev["version"] if self.prev is not None else 0
+        if payload is None or now is not None:  # where it is, and the lease it flies
+            f = self.follower
+            p, v = f.position(time.time() if now is None else now), f.version
+            if self.box is not None and not contains_one(self.box, *p):
+                self.fleet.outside += 1
             payload = self.payload = f'{{"position":[{p[0]},{p[1]},{p[2]}],"lease_version":{v}}}'.encode()
         ws.send_text(payload)
         self.fleet.sent += 1
@@ -685,8 +694,8 @@ class _Uav:
             )
 
     def check(self, message: str | bytes, now: float) -> None:
-        """A message from the server, ``now`` being when its bytes arrived: count it, time it and
-        check that the UAV lies in its lease."""
+        """A message from the server, ``now`` being when its bytes arrived: count it, time it, and
+        offer a lease to the follower (from then on the reports name it, if it took it)."""
         f = self.fleet
         text = message.decode() if isinstance(message, bytes) else message
         try:
@@ -698,27 +707,26 @@ class _Uav:
             return
         f.received += 1
         f.latencies.append(now - d["issued_at"])
-        # where it is must lie in this lease or in the one before (valid a while longer); after a
-        # skipped lease (a slow socket gets only the newest) it may lie in the skipped one, which
-        # the server still reserves: counted apart, as missed
-        prev, pos = self.prev, self.pos
-        if prev is not None and d["tick"] > prev["tick"] + 1:
-            f.missed += d["tick"] - prev["tick"] - 1
-        elif not (
-            _within(pos, d["min"], d["max"]) or (prev is not None and _within(pos, prev["min"], prev["max"]))
-        ):
-            f.outside += 1
-        self.prev = d
-        self.pos = d["target"]  # reach the far cell by the end of the step
-        self.payload = None
+        if self.tick is not None and d["tick"] > self.tick + 1:
+            f.missed += d["tick"] - self.tick - 1  # a slow socket gets only the newest lease
+        self.tick = d["tick"]
+        refused = self.follower.refused
+        if self.follower.offer(SimpleNamespace(**d), time.time()):
+            self.box = tuple(widened(np.asarray(d["min"]), np.asarray(d["max"])).tolist())
+            self.payload = None
+        f.refused += self.follower.refused - refused
 
 
 async def client_main(spec: dict) -> dict:
     """The load generator: warm-up, ``seconds`` at ``rate`` Hz per UAV, ``flood_seconds`` flat out
-    → per-phase counts and lease latencies, lease-check failures and errors."""
+    → per-phase counts and lease latencies, reports outside the lease they name, leases the client
+    rule refused, ticks skipped, and errors. The warm-up starts once every socket is open;
+    ``tick_ms`` (default 100) is the server's tick."""
     fleet = _Fleet(spec["rate"], asyncio.get_running_loop())
-    uavs = [_Uav(fleet, u) for u in spec["uavs"]]
-    connecting = [asyncio.create_task(u.run(spec["url"])) for u in uavs]
+    period = spec.get("tick_ms", 100.0) / 1000  # the server's tick: a lease is flown in one
+    uavs = [_Uav(fleet, u, period) for u in spec["uavs"]]
+    # every socket open (or refused) before the warm-up starts, however long that takes
+    await asyncio.gather(*(u.run(spec["url"]) for u in uavs), return_exceptions=True)
     await asyncio.sleep(spec["warmup"])
     fleet.latencies.clear()
     t0, sent0, recv0 = time.time(), fleet.sent, fleet.received
@@ -741,12 +749,12 @@ async def client_main(spec: dict) -> dict:
     fleet.phase = "stop"
     for u in uavs:
         u.stop()
-    await asyncio.gather(*connecting, return_exceptions=True)
     await asyncio.gather(*(u.ws.wait_closed() for u in uavs if u.ws is not None))
     return {
         "steady": steady,
         "flood": {"sent": fs1 - fs0, "t": [f0, f1]},
         "outside": fleet.outside,
+        "refused": fleet.refused,
         "missed": fleet.missed,
         "errors": fleet.errors,
     }
