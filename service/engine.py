@@ -1,30 +1,23 @@
-"""The tick engine: the live airspace state and the 10 Hz decision loop.
+"""The tick engine: the live airspace's slot registry and the 10 Hz decision over the lease protocol.
 
 Every tick: the UAVs with telemetry → ``airspace.observe`` for all of them → one batched
 onnxruntime call for those on a mission → ``airspace.shield`` → one lease per UAV. The hot state
 lives in arrays indexed by slot; the store is where it survives a restart.
 
-Lease rules (beyond SPEC.md's single step, because real telemetry lags):
+The rules of a lease are not here: they are ``airspace.leases`` (the lease table, reservation,
+contingency growth, the reserved-cell mask, the one compliance rule, the lease text), written out
+for integrators in ``docs/protocol.md``. This module applies them each tick:
 
-* A lease is valid for ``lease_ticks`` tick periods (default 2), and while it is valid its cells
-  stay reserved for its holder: no other UAV's new lease may target them. So every two leases
-  that are valid at the same moment are disjoint, provided each UAV stays inside its own lease.
-* A UAV without telemetry for ``stale_ticks`` ticks is *stale*: its lease becomes a contingency
-  volume — its last lease, grown once on each face by up to ``contingency_margin`` metres into
-  cells that nothing else holds — which everyone else avoids until it reports again.
-  (One registered at a position that has not reported yet holds just its cell, and is not
-  planned to move until it reports: it is known to be where it was put.)
-* A UAV reported in another UAV's cell or inside another's valid lease broke the rules: it gets
-  a hold lease of kind ``conflict``, is counted and logged; the overlap is never hidden.
-* A UAV that reported inside its last lease is planned from that lease's far cell (it gets
-  there by the end of the step). One that has not reported since the lease was issued, or whose
-  report acknowledges an older lease (``lease_version``: the newest it has received, so it may
-  not have started the move yet), gets the same lease again, so its cells stay reserved until it
-  has the lease; without ``lease_version`` a report after the issue counts as having it.
-* A report is a *violation* if it lies outside the lease it names and the one before that, of
-  whatever kind (it flies the named one from where the one before left it) or, naming none,
-  outside the UAV's three newest leases (it may not have received the newest one or two). One
-  naming a lease older than the four newest was delayed on its way and is not checked.
+* Cells of every still-valid lease are reserved for its holder (``LeaseTable.held``); moves into
+  them are masked for policy and shield (``Reservations.moves_into_others`` → ``observe``).
+* A UAV whose report lies inside the lease it names is planned from that lease's far cell (by
+  the client rule it is there before the lease lapses). One whose report names an older lease
+  than the one just issued gets that lease again unchanged while it will be inside it, so its
+  cells stay reserved until it flies it. Without ``lease_version`` (a legacy client) any report
+  after the issue counts as having the lease.
+* Stale (no telemetry for ``stale_ticks``): a contingency volume (``Contingencies``). Reported in
+  another's cell or valid lease: a ``conflict`` hold, counted and logged, never hidden.
+* A report outside the lease it names (``LeaseTable.complies``) is a *violation*, counted per UAV.
 """
 
 from __future__ import annotations
@@ -40,10 +33,8 @@ import numpy as np
 
 from airspace.fear import HF_SCALE
 from airspace.leases import (
-    HISTORY_DEPTH,
     KIND_LABELS,
     STATE_LABELS,
-    TOL,
     Contingencies,
     LeaseKind,
     LeaseTable,
@@ -63,8 +54,6 @@ from airspace.world import World, WorldBatch
 
 log = logging.getLogger("pharos.engine")
 
-# (old names, for importers not yet moved to airspace.leases)
-KIND_NAMES, STATES, BOX_DEPTH, BOX_TOL = KIND_LABELS, STATE_LABELS, HISTORY_DEPTH, TOL
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
 
 
