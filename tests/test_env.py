@@ -157,3 +157,41 @@ def test_reset_from_a_scenario_starts_every_env_there():
         assert r.executed.total().sum() == 0
     with pytest.raises(ValueError, match="UAVs"):
         VectorEnv(EnvConfig(num_envs=1, num_uavs=5)).reset(scenario=scenario)
+
+
+def _reserved_reference(env: VectorEnv) -> np.ndarray:
+    """Slow reference of the service's rule: a move whose target lies in another UAV's last
+    lease (from the cell it came from to the one it is in) is reserved."""
+    E, N = env.num_envs, env.num_uavs
+    out = np.zeros((E, N, 7), dtype=bool)
+    for e in range(E):
+        for i in range(N):
+            for a in range(1, 7):
+                t = env.cells[e, i] + ACTIONS[a]
+                for j in range(N):
+                    lo, hi = env._lease_lo[e, j], env._lease_hi[e, j]
+                    if j != i and np.all(t >= lo) and np.all(t < hi):
+                        out[e, i, a] = True
+    return out
+
+
+def test_training_masks_moves_into_cells_reserved_by_the_last_leases_as_the_service_does():
+    """Train = serve: VectorEnv holds each UAV's last lease one more step, as the service holds a
+    lease for its validity, and masks moves into another's; the mask is what the observation shows
+    (its columns are written by airspace.observation alone) and what the shield obeys."""
+    env = VectorEnv(EnvConfig(num_envs=4, num_uavs=12, size=(12, 12, 6), num_buildings=2))
+    env.reset(seed=3)
+    rng = np.random.default_rng(3)
+    seen = 0
+    reserved = _reserved_reference(env)
+    for _ in range(40):
+        r = env.step(rng.integers(0, 7, size=(4, 12)))  # random wishes: many into reserved cells
+        executed = np.take_along_axis(reserved, r.actions[..., None], -1)[..., 0]
+        assert not executed.any(), "the shield let a UAV into another's last lease"
+        if r.truncated.any():
+            break
+        reserved = _reserved_reference(env)
+        seen += int(reserved.sum())
+        assert not (r.action_mask & reserved).any()
+        np.testing.assert_array_equal(r.obs[..., 30:37], r.action_mask)
+    assert seen > 0
