@@ -41,6 +41,8 @@ from clients.sdk import (
 )
 
 TICK_MS = 50
+WAIT = 60.0
+"""Seconds that bound a wait for something that must happen (a hang), never how fast it does."""
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +51,7 @@ def server(tmp_path_factory):
         yield s
 
 
-def until(check: Callable[[], object], timeout: float = 5.0):
+def until(check: Callable[[], object], timeout: float = WAIT):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if value := check():
@@ -207,6 +209,14 @@ def test_errors_are_exceptions_of_the_matching_class(server):
         admin.deregister_uav(u)
 
 
+async def leases_until_raised(socket) -> None:
+    """Read leases until the socket raises (``WAIT`` bounds a hang only)."""
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        await socket.next_lease(timeout=WAIT)
+    raise AssertionError(f"nothing raised in {WAIT} s")
+
+
 def test_async_client_and_the_uav_socket_session(server):
     async def main() -> None:
         async with AsyncPharosClient(server.url, server.admin_token) as admin:
@@ -218,7 +228,7 @@ def test_async_client_and_the_uav_socket_session(server):
                 await s.send_telemetry((10.0, 10.0, 30.5))
                 here, ticks = (10.0, 10.0, 30.5), []
                 for _ in range(6):  # fly to each lease's target, over the socket both ways
-                    lease = await s.next_lease(timeout=5)
+                    lease = await s.next_lease(timeout=WAIT)
                     assert lease.contains(here), (here, lease)
                     ticks.append(lease.tick)
                     here = lease.target
@@ -228,15 +238,13 @@ def test_async_client_and_the_uav_socket_session(server):
                 # a bad report comes back as its exception; the session goes on
                 await s.send_telemetry(here, velocity=(90.0, 0.0, 0.0))  # over the server's max speed
                 with pytest.raises(ValidationFailed) as e:
-                    for _ in range(10):
-                        await s.next_lease(timeout=5)
+                    await leases_until_raised(s)  # (leases of ticks before may come first)
                 assert e.value.fields == ["velocity"] and s.failure is None
-                assert isinstance(await s.next_lease(timeout=5), Lease)
+                assert isinstance(await s.next_lease(timeout=WAIT), Lease)
                 # deregistered while connected: the socket ends with Gone, without reconnecting
                 await admin.deregister_uav("as-1")
                 with pytest.raises(Gone):
-                    for _ in range(10):
-                        await s.next_lease(timeout=5)
+                    await leases_until_raised(s)
                 with pytest.raises(Gone):
                     await s.send_telemetry(here)
                 assert s.reconnections == 0
@@ -246,10 +254,12 @@ def test_async_client_and_the_uav_socket_session(server):
             await admin.send_telemetry("as-3", (14.0, 14.0, 30.5))
             assert (await admin.set_destination("as-3", (20.0, 14.0, 30.5))).destination == (20.0, 14.0, 30.5)
             assert (await admin.clear_destination("as-3")).destination is None
-            for _ in range(100):
+            deadline = time.monotonic() + WAIT
+            while True:
                 with contextlib.suppress(NotFound):
                     assert (await admin.lease("as-3")).uav_id == "as-3"
                     break
+                assert time.monotonic() < deadline, "no lease for as-3"
                 await asyncio.sleep(TICK_MS / 1000)
             assert (await admin.lease_volume4d("as-3")).time_end.value.endswith("Z")
             feed = await admin.create_token("feed")
@@ -277,12 +287,12 @@ def test_async_client_and_the_uav_socket_session(server):
             assert n >= 2
             await admin.deregister_uav("as-2")
 
-    asyncio.run(asyncio.wait_for(main(), 30))
+    asyncio.run(asyncio.wait_for(main(), 5 * WAIT))
 
 
 def test_the_lease_stream_and_socket_reconnect_after_a_server_restart(tmp_path, redis_url):  # noqa: F811
     settings = {"tick_ms": TICK_MS, "redis_url": redis_url, "redis_prefix": f"sdk{time.monotonic_ns()}:"}
-    s1 = Server(tmp_path, **settings).start()
+    s1 = Server(tmp_path, **settings).start(timeout=WAIT)
     admin = PharosClient(s1.url, s1.admin_token)
     reg = admin.register_uav("rs-1", position=(0.0, 20.0, 30.5))
     stop = threading.Event()
@@ -323,11 +333,11 @@ def test_the_lease_stream_and_socket_reconnect_after_a_server_restart(tmp_path, 
         down = time.time()
         # the crashed instance still holds the leader key until its TTL runs out
         leader = redis.Redis.from_url(redis_url)
-        until(lambda: leader.exists(settings["redis_prefix"] + "leader") == 0, timeout=10)
+        until(lambda: leader.exists(settings["redis_prefix"] + "leader") == 0)
         leader.close()
-        s2.start()
+        s2.start(timeout=WAIT)
         up = time.time()
-        until(lambda: sum(x.issued_at > up for x in got) >= 3, timeout=10)
+        until(lambda: sum(x.issued_at > up for x in got) >= 3)
         until(lambda: sum(t > up for t in sent) >= 3)
     finally:
         stop.set()
@@ -349,7 +359,8 @@ def test_the_lease_stream_and_socket_reconnect_after_a_server_restart(tmp_path, 
 
 class Scripted(ThreadingHTTPServer):
     """An HTTP server on 127.0.0.1 that answers each (method, path) from a script of
-    (status, body, delay) replies, the last one repeated, and records every request."""
+    (status, body, delay) replies, the last one repeated, and records every request. A delayed
+    reply waits for ``delay`` seconds or until ``release`` is set (at the end of the test)."""
 
     daemon_threads = True
 
@@ -359,6 +370,7 @@ class Scripted(ThreadingHTTPServer):
         self.script: dict[tuple[str, str], list[tuple[int, str, float]]] = {}
         self.requests: list[tuple[str, str, bytes]] = []
         self.lock = threading.Lock()
+        self.release = threading.Event()
         threading.Thread(target=self.serve_forever, daemon=True).start()
 
     def reply(self, method: str, path: str, *replies: tuple[int, object] | tuple[int, object, float]) -> None:
@@ -382,7 +394,7 @@ class _Handler(BaseHTTPRequestHandler):
             srv.requests.append((self.command, path, body))
             replies = srv.script.get((self.command, path), [(404, '{"error": "not scripted"}', 0.0)])
             status, text, delay = replies.pop(0) if len(replies) > 1 else replies[0]
-        time.sleep(delay)
+        srv.release.wait(delay)
         data = text.encode()
         self.send_response(status)
         self.send_header("content-type", "application/json")
@@ -400,6 +412,7 @@ class _Handler(BaseHTTPRequestHandler):
 def scripted():
     srv = Scripted()
     yield srv
+    srv.release.set()
     srv.shutdown()
     srv.server_close()
 
@@ -440,19 +453,21 @@ def test_client_errors_are_never_retried(scripted):
 
 
 def test_requests_that_may_have_arrived_are_resent_only_when_that_is_safe(scripted):
-    c = PharosClient(scripted.url, "t", timeout=0.3, retries=3, backoff=0.01)
+    # a reply that is to time out comes only after the test (WAIT); any other must come within
+    # the client's timeout, which is long enough for a loopback reply on a busy machine
+    c = PharosClient(scripted.url, "t", timeout=3.0, retries=3, backoff=0.01)
     # registering twice would fail (or mint a second token): a 503 or a timeout is final
     scripted.reply("POST", "/v1/uavs", (503, ERROR))
     with pytest.raises(ServerError):
         c.register_uav("u1")
     assert scripted.count("POST", "/v1/uavs") == 1
-    scripted.reply("POST", "/v1/tokens", (201, {}, 1.0))
+    scripted.reply("POST", "/v1/tokens", (201, {}, WAIT))
     with pytest.raises(TransportError) as e:
         c.create_token("feed")
     assert e.value.attempts == 1 and "may have reached" in str(e.value)
     assert scripted.count("POST", "/v1/tokens") == 1
     # a read timeout on a GET is retried
-    scripted.reply("GET", "/healthz", (200, OK, 1.0), (200, OK))
+    scripted.reply("GET", "/healthz", (200, OK, WAIT), (200, OK))
     assert c.healthz().status == "ok" and scripted.count("GET", "/healthz") == 2
     # telemetry carries its t, so a resend is the same report
     scripted.reply("POST", "/v1/uavs/u1/telemetry", (502, ERROR), (204, ""))
