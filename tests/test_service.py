@@ -17,6 +17,8 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 TICK_MS = 50
+WAIT = 60.0
+"""Seconds that bound a wait for something that must happen (a hang), never how fast it does."""
 
 
 @pytest.fixture(scope="module")
@@ -41,15 +43,26 @@ def inside(p: list[float], lease: dict) -> bool:
     return all(lease["min"][i] - 1e-9 <= p[i] <= lease["max"][i] + 1e-9 for i in range(3))
 
 
+def wait_until(check, what: str, period: float = TICK_MS / 4000):
+    """Poll ``check`` until it is true (``WAIT`` bounds a hang only)."""
+    deadline = time.monotonic() + WAIT
+    while not (value := check()):
+        assert time.monotonic() < deadline, f"no {what} in {WAIT} s"
+        time.sleep(period)
+    return value
+
+
 def wait_ticks(admin: httpx.Client, n: int) -> int:
     start = admin.get("/v1/metrics").json()["tick"]
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        tick = admin.get("/v1/metrics").json()["tick"]
-        if tick >= start + n:
-            return tick
-        time.sleep(TICK_MS / 4000)
-    raise AssertionError(f"the server did not tick {n} times in 10 s")
+    return wait_until(lambda: (t := admin.get("/v1/metrics").json()["tick"]) >= start + n and t, f"{n} ticks")
+
+
+def ws_until(ws, check, what: str) -> dict:
+    """Messages from ``ws`` until ``check(message)`` is true; that message (``WAIT`` bounds a hang)."""
+    deadline = time.monotonic() + WAIT
+    while not check(msg := json.loads(ws.recv(timeout=WAIT))):
+        assert time.monotonic() < deadline, f"no {what} in {WAIT} s"
+    return msg
 
 
 def test_collision_course_gets_disjoint_leases_every_tick(server):
@@ -62,8 +75,20 @@ def test_collision_course_gets_disjoint_leases_every_tick(server):
     seen = {u: 0 for u in pos}
     held: dict[str, dict | None] = {u: None for u in pos}
     arrived = set()
-    deadline = time.monotonic() + 20
+    log: dict[int, dict] = {}
+    asked = time.monotonic() - WAIT
+
+    def page() -> None:  # the log answers at most 1,000 ticks: page through it while they fly
+        nonlocal asked
+        now = time.monotonic()
+        count = int(min(1000, (now - asked) * 1000 / TICK_MS + 10))
+        asked = now
+        log.update((e["tick"], e) for e in admin.get("/v1/leases/log", params={"count": count}).json())
+
+    page()
+    deadline = time.monotonic() + 2 * WAIT  # bounds a hang only
     while len(arrived) < 2 and time.monotonic() < deadline:
+        page()
         for u, c in clients.items():
             lease = c.get(f"/v1/uavs/{u}/lease").json()
             if lease["tick"] > seen[u]:  # fly to the far cell of each new lease, report there
@@ -77,11 +102,11 @@ def test_collision_course_gets_disjoint_leases_every_tick(server):
         time.sleep(TICK_MS / 5000)
     assert arrived == {"a", "b"}, f"not both arrived: {pos}"
     last = wait_ticks(admin, 1)
-    assert last - first < 1000, "the flight took too long for the lease log check"
-    log = admin.get("/v1/leases/log", params={"count": last - first + 1}).json()
+    page()
+    log = [e for t, e in sorted(log.items()) if first <= t <= last]
     ticks = [e["tick"] for e in log]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a tick is missing from the lease log"
-    assert ticks[0] <= first
+    assert ticks[0] == first and ticks[-1] == last
     for entry in log:
         by_uav = {x["uav_id"]: x for x in entry["leases"]}
         assert set(by_uav) == {"a", "b"}, f"tick {entry['tick']} did not lease both"
@@ -105,14 +130,14 @@ def test_stale_uav_gets_a_contingency_lease(server):
     wait_ticks(admin, 1)
     normal = c.get("/v1/uavs/quiet/lease").json()
     assert normal["kind"] == "normal"
-    wait_ticks(admin, 4 + 3)  # stale after 4 ticks; the volume grows a cell per tick
+    tick = wait_ticks(admin, 4 + 3)  # stale after 4 ticks; the volume grows a cell per tick
     lease = c.get("/v1/uavs/quiet/lease").json()
     view = admin.get("/v1/uavs/quiet").json()
     assert view["state"] == "stale" and lease["kind"] == "contingency"
     assert all(lease["min"][i] < normal["min"][i] and lease["max"][i] > normal["max"][i] for i in range(3))
-    assert lease["valid_until"] > time.time() - 1
+    assert lease["tick"] >= tick  # issued again every tick, not left to lapse
     # it reports again: back to normal
-    kind, deadline = None, time.monotonic() + 10
+    kind, deadline = None, time.monotonic() + WAIT
     while kind != "normal" and time.monotonic() < deadline:
         assert c.post("/v1/uavs/quiet/telemetry", json={"position": [20.0, 20.0, 30.0]}).status_code == 204
         time.sleep(TICK_MS / 1000)
@@ -213,7 +238,7 @@ def test_sockets_uav_stream_and_operator_stream(server):
         ticks = []
         pos = [25.0, 30.0, 30.0]
         for _ in range(6):
-            msg = json.loads(ws.recv(timeout=5))
+            msg = json.loads(ws.recv(timeout=WAIT))
             assert msg["type"] == "lease" and msg["uav_id"] == "ws1"
             assert inside(pos, msg)
             ticks.append(msg["tick"])
@@ -221,58 +246,58 @@ def test_sockets_uav_stream_and_operator_stream(server):
             ws.send(json.dumps({"position": pos}))
         assert ticks == sorted(ticks) and len(set(ticks)) == len(ticks)
         ws.send('{"position": [NaN, 0, 0]}')
-        for _ in range(5):  # an error comes back, between leases; the socket stays open
-            msg = json.loads(ws.recv(timeout=5))
-            if msg["type"] == "error":
-                break
+        # an error comes back, between leases (of ticks before, too, on a busy machine); the socket
+        # stays open
+        msg = ws_until(ws, lambda m: m["type"] == "error", "error")
         assert msg["status"] == 422 and msg["detail"][0]["field"] == "position.0"
-        assert json.loads(ws.recv(timeout=5))["type"] == "lease"
+        assert json.loads(ws.recv(timeout=WAIT))["type"] == "lease"
     with connect(f"{url}/v1/airspace/ws?access_token={server.admin_token}") as op:
-        snap = json.loads(op.recv(timeout=5))
+        snap = json.loads(op.recv(timeout=WAIT))
         assert snap["type"] == "snapshot" and "ws1" in snap["uavs"]["id"]
         row = snap["uavs"]["rows"][snap["uavs"]["id"].index("ws1")]
         assert len(row) == len(snap["uav_fields"])
-        diff = json.loads(op.recv(timeout=5))
+        diff = json.loads(op.recv(timeout=WAIT))
         assert diff["type"] == "diff" and diff["tick"] == snap["tick"] + 1
         assert set(snap["metrics"]) >= {"human_fear", "spatial_entropy", "conflicts", "tick_ms"}
         # the view an operator builds from snapshot + diffs keeps up, also when a UAV leaves while
-        # another operator connects
+        # another operator connects (the frames of ticks before come first on a busy machine)
         view = set(snap["uavs"]["id"]) | set(diff["uavs"]["id"])
+
+        def follow(d: dict) -> set[str]:
+            nonlocal view
+            assert d["type"] == "diff", d["type"]
+            view = (view | set(d["uavs"]["id"])) - set(d["removed"])
+            return view
+
         register(admin, "brief", None)
         admin.post("/v1/uavs/brief/telemetry", json={"position": [0.0, 30.0, 30.0]})
-        for _ in range(2):
-            d = json.loads(op.recv(timeout=5))
-            view = (view | set(d["uavs"]["id"])) - set(d["removed"])
-        assert "brief" in view
+        ws_until(op, lambda d: "brief" in follow(d), "diff with brief")
         admin.delete("/v1/uavs/brief")
         with connect(f"{url}/v1/airspace/ws?access_token={server.admin_token}") as op2:
-            assert "brief" not in json.loads(op2.recv(timeout=5))["uavs"]["id"]
-        for _ in range(3):
-            d = json.loads(op.recv(timeout=5))
-            view = (view | set(d["uavs"]["id"])) - set(d["removed"])
-        assert view == {u["id"] for u in admin.get("/v1/uavs").json()}
+            assert "brief" not in json.loads(op2.recv(timeout=WAIT))["uavs"]["id"]
+        truth = {u["id"] for u in admin.get("/v1/uavs").json()}
+        ws_until(op, lambda d: follow(d) == truth, f"diffs that make the view {truth}")
     for headers, code in (({"Authorization": "Bearer nope"}, 4401), ({}, 4401)):
         with (
             connect(f"{url}/v1/uavs/ws1/ws", additional_headers=headers) as ws,
             pytest.raises(ConnectionClosed),
         ):
-            ws.recv(timeout=5)
+            ws.recv(timeout=WAIT)
         assert ws.close_code == code
     # revoking a token closes the sockets opened with it
     token3 = register(admin, "ws3")
     with connect(f"{url}/v1/uavs/ws3/ws", additional_headers={"Authorization": f"Bearer {token3}"}) as ws:
         ws.send(json.dumps({"position": [35.0, 30.0, 30.0]}))
-        assert json.loads(ws.recv(timeout=5))["type"] == "lease"
+        assert json.loads(ws.recv(timeout=WAIT))["type"] == "lease"
         token_id = next(t["id"] for t in admin.get("/v1/tokens").json() if t["uav_id"] == "ws3")
         assert admin.delete(f"/v1/tokens/{token_id}").status_code == 204
         with pytest.raises(ConnectionClosed):
-            for _ in range(10):
-                ws.recv(timeout=5)
+            ws_until(ws, lambda m: False, "close")
     assert ws.close_code == 4401
     other = register(admin, "ws2")
     with connect(f"{url}/v1/uavs/ws1/ws", additional_headers={"Authorization": f"Bearer {other}"}) as ws:
         with pytest.raises(ConnectionClosed):
-            ws.recv(timeout=5)
+            ws.recv(timeout=WAIT)
     assert ws.close_code == 4403
     for u in ("ws1", "ws2", "ws3"):
         admin.delete(f"/v1/uavs/{u}")
@@ -290,11 +315,8 @@ def test_pedestrians_volume4d_prometheus_and_no_token_in_logs(server):
         == 204
     )
     feed = admin.post("/v1/tokens", json={"scope": "feed", "name": "cams"}).json()["token"]
-    r = server.client(feed).post(
-        "/v1/pedestrians",
-        json={"pedestrians": [{"id": "p1", "position": [0.0, 2.0], "velocity": [0.5, 0]}], "ttl": 2.0},
-    )
-    posted = time.time()
+    p1 = {"pedestrians": [{"id": "p1", "position": [0.0, 2.0], "velocity": [0.5, 0]}]}
+    r = server.client(feed).post("/v1/pedestrians", json=p1 | {"ttl": WAIT})  # lives through the checks
     assert r.status_code == 200 and r.json()["accepted"] == 1
     wait_ticks(admin, 2)
     view = admin.get("/v1/uavs/geo").json()
@@ -304,10 +326,11 @@ def test_pedestrians_volume4d_prometheus_and_no_token_in_logs(server):
     v4 = c.get("/v1/uavs/geo/lease/volume4d").json()
     assert len(v4["volume"]["outline_polygon"]["vertices"]) == 4
     assert v4["volume"]["altitude_lower"]["reference"] == "W84" and v4["time_start"]["value"].endswith("Z")
-    deadline = time.monotonic() + 10
-    while admin.get("/v1/pedestrians").json() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert admin.get("/v1/pedestrians").json() == []  # expired after its TTL
+    # reported again with a short TTL: gone once it passed, not before
+    r = server.client(feed).post("/v1/pedestrians", json=p1 | {"ttl": 2.0})
+    posted = time.time()
+    assert r.status_code == 200 and r.json()["total"] == 1
+    wait_until(lambda: admin.get("/v1/pedestrians").json() == [], "expiry", period=0.1)
     assert time.time() >= posted + 2.0
     prom = httpx.get(server.url + "/metrics").text
     assert "pharos_ticks_total" in prom and 'pharos_uavs{state="idle"}' in prom
@@ -327,7 +350,7 @@ def test_openapi_document_is_current():
 def test_schemathesis_finds_no_server_errors(server, tmp_path):
     cmd = [
         sys.executable, "-m", "schemathesis.cli", "run", f"{server.url}/openapi.json",
-        "--checks", "not_a_server_error", "--max-examples", "15", "--request-timeout", "5",
+        "--checks", "not_a_server_error", "--max-examples", "15", "--request-timeout", "60",
         "-H", f"Authorization: Bearer {server.admin_token}", "--no-color",
     ]  # fmt: skip
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
@@ -346,7 +369,7 @@ def test_restart_against_redis_loses_nothing(tmp_path, redis_url):  # noqa: F811
         # a second instance on the same Redis must not tick the same airspace
         s2 = Server(tmp_path, **settings)
         with pytest.raises(RuntimeError, match="another Pharos instance"):
-            s2.start(timeout=20)
+            s2.start(timeout=2 * WAIT)
         before_uavs = {v["id"]: v for v in admin.get("/v1/uavs").json()}
         before_tokens = admin.get("/v1/tokens").json()
         last_tick = admin.get("/v1/metrics").json()["tick"]
@@ -363,7 +386,7 @@ def test_restart_against_redis_loses_nothing(tmp_path, redis_url):  # noqa: F811
             # the lease it holds now (contingency until it reports) contains the last one
             assert all(lease["min"][i] <= old["lease"]["min"][i] for i in range(3))
             assert all(lease["max"][i] >= old["lease"]["max"][i] for i in range(3))
-        assert admin.get("/v1/metrics").json()["tick"] > last_tick
+        wait_until(lambda: admin.get("/v1/metrics").json()["tick"] > last_tick, "tick after the restart")
         r = s3.client(tokens["r1"]).post("/v1/uavs/r1/telemetry", json={"position": [-5.0, -5.0, 30.0]})
         assert r.status_code == 204
 
@@ -375,12 +398,12 @@ def test_a_model_whose_card_does_not_match_is_refused(tmp_path):
     card["actions"] = list(reversed(card["actions"]))
     (tmp_path / "odd.card.json").write_text(json.dumps(card))
     with pytest.raises(RuntimeError, match="action order"):
-        Server(tmp_path, model=model).start(timeout=30)
+        Server(tmp_path, model=model).start(timeout=2 * WAIT)
     card["actions"] = list(reversed(card["actions"]))
     card["observation"]["name"] = "pharos-v9"
     (tmp_path / "odd.card.json").write_text(json.dumps(card))
     with pytest.raises(RuntimeError, match="pharos-v9"):
-        Server(tmp_path, model=model).start(timeout=30)
+        Server(tmp_path, model=model).start(timeout=2 * WAIT)
 
 
 def test_insecure_mode_warns_and_needs_no_token(tmp_path):
