@@ -49,7 +49,7 @@ async def register(svc: Service, request: UavCreate) -> Registered:
         await svc.store.put_token(rec)
     except Exception:
         e.deregister(request.id)
-        svc.pending_telemetry.pop(request.id, None)
+        svc.ticker.pending_telemetry.pop(request.id, None)
         svc.tokens.revoke(rec["id"])
         raise
     log.info("registered UAV %s (token %s)", request.id, rec["id"])
@@ -62,9 +62,8 @@ async def deregister(svc: Service, uav_id: str) -> None:
     slot = svc.engine.slot(uav_id)
     # the engine first (no await in between): no tick can lease it or persist it again
     svc.engine.deregister(uav_id)
-    svc.pending_telemetry.pop(uav_id, None)
-    svc.close_sockets(slot=slot, code=4410, reason=f"UAV {uav_id} deregistered")
-    svc.uav_boxes.pop(slot, None)
+    svc.ticker.pending_telemetry.pop(uav_id, None)
+    svc.sockets.close_uav(slot, code=4410, reason=f"UAV {uav_id} deregistered")
     tokens = svc.tokens.of_uav(uav_id)
     for token_id in tokens:
         svc.tokens.revoke(token_id)
@@ -96,7 +95,7 @@ def _accept(
     svc.engine.ingest(
         uav_id, position, velocity, t, now=now, lease_version=lease_version, registration=registration
     )
-    svc.pending_telemetry[uav_id] = (position, velocity, t, now)
+    svc.ticker.pending_telemetry[uav_id] = (position, velocity, t, now)
 
 
 async def set_destination(svc: Service, uav_id: str, destination: Destination) -> int:
@@ -155,7 +154,7 @@ async def revoke_token(svc: Service, token_id: str) -> None:
         raise EngineError(404, "token_id", f"unknown token {token_id!r}")
     await svc.store.delete_token(token_id)  # the store first: a failure leaves it fully in place
     svc.tokens.revoke(token_id)
-    svc.close_sockets(token_id, code=4401, reason="token revoked")
+    svc.sockets.close_token(token_id, code=4401, reason="token revoked")
 
 
 async def restore(svc: Service) -> None:

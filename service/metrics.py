@@ -1,4 +1,4 @@
-"""Prometheus exposition of the engine's counters (read at scrape time, nothing on the hot path)."""
+"""Prometheus exposition of the service's counters (read at scrape time, nothing on the hot path)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ class ServiceCollector(Collector):
     def collect(self):
         svc = self.service
         e = svc.engine
-        m = svc.metrics()
+        m = svc.ticker.metrics()
+        uav_sockets, operator_sockets = svc.sockets.count()
 
         def counter(name: str, doc: str, value: float):
             c = CounterMetricFamily(name, doc)
@@ -27,8 +28,8 @@ class ServiceCollector(Collector):
             return g
 
         yield counter("pharos_ticks", "Ticks run", e.tick)
-        yield counter("pharos_ticks_overrun", "Ticks that took longer than their period", e.ticks_overrun)
-        yield counter("pharos_ticks_late", "Ticks that started more than a period late", e.ticks_late)
+        yield counter("pharos_ticks_overrun", "Ticks that took longer than their period", m["ticks_overrun"])
+        yield counter("pharos_ticks_late", "Ticks that started more than a period late", m["ticks_late"])
         yield counter("pharos_telemetry", "Telemetry reports accepted", e.telemetry_total)
         yield counter("pharos_telemetry_rejected", "Telemetry reports refused", e.telemetry_rejected)
         yield counter(
@@ -47,8 +48,8 @@ class ServiceCollector(Collector):
         yield gauge("pharos_spatial_entropy", "Spatial entropy over the window (raw)", m["spatial_entropy"])
         yield gauge("pharos_tick_ms", "Duration of the last tick (ms)", m["tick_ms"])
         yield gauge("pharos_tick_ms_p99", "p99 tick duration over the window (ms)", m["tick_ms_p99"])
-        yield gauge("pharos_operator_streams", "Connected operator sockets", len(svc.operator_boxes))
-        yield gauge("pharos_uav_streams", "Connected UAV sockets", sum(map(len, svc.uav_boxes.values())))
+        yield gauge("pharos_operator_streams", "Connected operator sockets", operator_sockets)
+        yield gauge("pharos_uav_streams", "Connected UAV sockets", uav_sockets)
 
 
 def registry_for(service) -> CollectorRegistry:

@@ -148,12 +148,12 @@ def test_the_frames_the_service_sends_fit_the_document():
     result = e.step()
     frames = [(text, "LeaseFrame") for text in result.texts]
     frames += [
-        (svc.operator_frame(diff=False), "SnapshotFrame"),
-        (svc.operator_frame(diff=True), "DiffFrame"),
+        (svc.operators.frame(diff=False), "SnapshotFrame"),
+        (svc.operators.frame(diff=True), "DiffFrame"),
     ]
     e.deregister("u2")
     e.step()
-    frames.append((svc.operator_frame(diff=True), "DiffFrame"))
+    frames.append((svc.operators.frame(diff=True), "DiffFrame"))
     frames.append((_error(409, [("t", "t = 1 is older than the last accepted report (2)")]), "ErrorFrame"))
     for text, schema in frames:
         frame = json.loads(text)

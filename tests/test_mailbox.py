@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 
-from service.runtime import Mailbox
+from service.sockets import Mailbox
 
 
 class Socket:
@@ -79,7 +79,7 @@ def test_raw_frames_parse_as_websocket_text_frames():
     from websockets.frames import TEXT, Frame
     from websockets.streams import StreamReader
 
-    from service.runtime import RawFrames
+    from service.sockets import RawFrames
 
     proto = _Proto()
     raw = RawFrames.of(proto.send)
@@ -111,28 +111,28 @@ def test_raw_frames_parse_as_websocket_text_frames():
 
 
 def test_socket_handlers_give_way_to_a_due_tick_and_never_wait_for_one_that_will_not_come():
-    """``Service.tick_passed``: once a tick is due, a socket handler waits until it has run
+    """``Ticker.passed``: once a tick is due, a socket handler waits until it has run
     (the tick opens the gate with the next due time); when the tick loop ends, nobody waits."""
     from service.runtime import Service
     from service.settings import Settings
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
-        svc = Service(Settings())
-        assert svc.tick_due == float("inf")  # not ticking yet: nobody waits
-        svc.tick_due = loop.time() - 0.01
-        first, second = asyncio.create_task(svc.tick_passed()), asyncio.create_task(svc.tick_passed())
+        ticker = Service(Settings()).ticker
+        assert ticker.tick_due == float("inf")  # not ticking yet: nobody waits
+        ticker.tick_due = loop.time() - 0.01
+        first, second = asyncio.create_task(ticker.passed()), asyncio.create_task(ticker.passed())
         await asyncio.sleep(0.05)
         assert not first.done() and not second.done()
-        svc._open_gate(loop.time() + 0.1)  # what the tick loop does after each tick
+        ticker.open_gate(loop.time() + 0.1)  # what the tick loop does after each tick
         await asyncio.sleep(0)
-        assert first.done() and second.done() and svc.tick_due > loop.time()
-        svc.tick_due = loop.time() - 0.01
-        stuck = asyncio.create_task(svc.tick_passed())
+        assert first.done() and second.done() and ticker.tick_due > loop.time()
+        ticker.tick_due = loop.time() - 0.01
+        stuck = asyncio.create_task(ticker.passed())
         await asyncio.sleep(0)
-        svc._stopping = True
-        await svc._tick_loop()  # ends at once (stopping): the gate stays open for good
+        ticker.stopping = True
+        await ticker.run()  # ends at once (stopping): the gate stays open for good
         await asyncio.sleep(0)
-        assert stuck.done() and svc.tick_due == float("inf")
+        assert stuck.done() and ticker.tick_due == float("inf")
 
     asyncio.run(main())

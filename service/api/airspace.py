@@ -9,9 +9,11 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
-from ..runtime import Mailbox, Service
+from ..runtime import Service
 from ..schemas import Airspace, MapView, Metrics, MetricsHistory
+from ..sockets import Mailbox
 from ..store import as_text
+from ..ticker import HISTORY_FIELDS
 from .deps import Svc, principal, refuse, require_operator, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
@@ -35,7 +37,7 @@ async def airspace(svc: Svc):
             {"id": k, "position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
             for k, h in e.humans.items()
         ],
-        "metrics": svc.metrics(),
+        "metrics": svc.ticker.metrics(),
     }
 
 
@@ -68,7 +70,7 @@ async def airspace_map(svc: Svc):
     dependencies=[Depends(require_operator)],
 )
 async def live_metrics(svc: Svc):
-    return svc.metrics()
+    return svc.ticker.metrics()
 
 
 @router.get(
@@ -78,10 +80,8 @@ async def live_metrics(svc: Svc):
     dependencies=[Depends(require_operator)],
 )
 async def metrics_history(svc: Svc):
-    names = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "spatial_entropy", "conflicts",
-             "telemetry_total", "fanout_ms", "prepare_ms")  # fmt: skip
-    cols = list(zip(*svc.history, strict=True)) or [()] * len(names)
-    return dict(zip(names, map(list, cols), strict=True))
+    cols = list(zip(*svc.ticker.history, strict=True)) or [()] * len(HISTORY_FIELDS)
+    return dict(zip(HISTORY_FIELDS, map(list, cols), strict=True))
 
 
 @router.get(
@@ -109,8 +109,8 @@ async def operator_socket(ws: WebSocket):
         return
     await ws.accept()
     box = Mailbox(who.token_id)
-    svc.operator_boxes.add(box)
-    box.put(svc.operator_frame(diff=False))
+    svc.sockets.operators.add(box)
+    box.put(svc.operators.frame(diff=False))
     box.tick = svc.engine.tick
 
     async def drain() -> None:  # the client says nothing; notice when it leaves
@@ -135,5 +135,5 @@ async def operator_socket(ws: WebSocket):
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        svc.operator_boxes.discard(box)
+        svc.sockets.operators.discard(box)
         reader.cancel()

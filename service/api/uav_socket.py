@@ -23,8 +23,9 @@ from pydantic import ValidationError
 
 from .. import actions
 from ..engine import EngineError
-from ..runtime import Mailbox, Service
+from ..runtime import Service
 from ..schemas import Telemetry
+from ..sockets import Mailbox
 from .deps import authenticate, uav_access
 
 PATH = re.compile(r"/v1/uavs/([A-Za-z0-9._:-]{1,64})/ws")
@@ -68,11 +69,11 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
         return await _close(send, 4404, e.message)
     direct = svc.settings.ws == "websockets-sansio"  # see Mailbox.try_send
     box = Mailbox(who.token_id, send if direct else None)
-    svc.uav_boxes.setdefault(slot, set()).add(box)
+    svc.sockets.add_uav(slot, box)
     if (lease := svc.engine.lease_text(slot)) is not None:
         box.put(lease)
     sender = asyncio.create_task(_send_leases(send, box))
-    engine = svc.engine
+    engine, ticker = svc.engine, svc.ticker
     validate = Telemetry.model_validate_json
     tick, count = -1, 0
     clock = asyncio.get_running_loop().time
@@ -83,8 +84,8 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
             # flood on 1,000 sockets would otherwise run for a long time before the tick's turn.
             # Giving way before receive(): the server reads more from a socket only once its
             # queue is empty, so a socket waiting here does not make the loop parse new frames
-            if clock() >= svc.tick_due:
-                await svc.tick_passed()
+            if clock() >= ticker.tick_due:
+                await ticker.passed()
             message = await receive()
             if engine.tick != tick:
                 tick, count = engine.tick, 0
@@ -115,11 +116,7 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await sender
-        boxes = svc.uav_boxes.get(slot)
-        if boxes is not None:
-            boxes.discard(box)
-            if not boxes:
-                svc.uav_boxes.pop(slot, None)
+        svc.sockets.remove_uav(slot, box)
 
 
 async def _send_leases(send, box: Mailbox) -> None:

@@ -1,0 +1,127 @@
+"""The operator stream's frames: a full ``snapshot`` of the airspace, then one ``diff`` per tick
+with the UAV rows that changed (docs/protocol.md and openapi/asyncapi.yaml describe them)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from airspace.leases import KIND_LABELS, STATE_LABELS, LeaseKind
+
+from .engine import Engine
+from .sockets import Mailbox
+
+UAV_FIELDS = (
+    "x y z vx vy vz min_x min_y min_z max_x max_y max_z version dest_x dest_y dest_z telemetry_age violations"
+).split()
+ROW_AGE = UAV_FIELDS.index("telemetry_age")
+HUMAN_FIELDS = ["id", "x", "y", "vx", "vy"]
+
+
+class OperatorStream:
+    """Builds the frames; ``publish`` gives each operator socket its frame for a tick."""
+
+    def __init__(self, engine: Engine, metrics: Callable[[], dict[str, Any]]) -> None:
+        self.engine = engine
+        self.metrics = metrics
+        #: each UAV's row in the last diff (its key: state, kind and the row without its age)
+        self._prev: dict[str, tuple] = {}
+
+    def publish(self, tick: int, boxes: set[Mailbox]) -> None:
+        """Tick ``tick``'s frame to every operator socket: the diff to those that had the tick
+        before, a snapshot to those that fell behind (or just connected)."""
+        if not boxes:
+            self._prev.clear()
+            return
+        diff = self.frame(diff=True)
+        snapshot = None
+        for box in boxes:
+            if box.tick == tick - 1:
+                box.put(diff)
+            else:
+                if snapshot is None:
+                    snapshot = self.frame(diff=False)
+                box.put(snapshot)
+            box.tick = tick
+
+    def frame(self, diff: bool) -> str:
+        """This tick's message: a full ``snapshot``, or a ``diff`` with the UAVs whose row changed
+        since the previous diff (telemetry age alone does not count) and the ids removed since.
+        Only ``publish`` builds diffs.
+
+        ``uavs`` is columnar: ``id``, ``state``, ``kind`` lists and ``rows`` of ``UAV_FIELDS``
+        numbers (null where unknown: no telemetry, no lease, no destination)."""
+        e = self.engine
+        now = time.time()
+        ids = list(e.slot_of)
+        slots = np.fromiter(e.slot_of.values(), dtype=np.int64, count=len(ids))
+        m, state, kind = self._uav_columns(slots, now)
+        if diff:
+            key = np.nan_to_num(np.delete(m, ROW_AGE, axis=1), nan=1e300).tolist()
+            cur = {u: (st, k, *row) for u, st, k, row in zip(ids, state, kind, key, strict=True)}
+            prev = self._prev
+            pick = [i for i, u in enumerate(ids) if prev.get(u) != cur[u]]
+            removed = [u for u in prev if u not in cur]
+            self._prev = cur
+        else:
+            pick, removed = list(range(len(ids))), []
+        rows = json.dumps(m[pick].tolist(), separators=(",", ":")).replace("NaN", "null")
+        humans = json.dumps(
+            [
+                [k, round(h[0], 2), round(h[1], 2), round(h[2], 2), round(h[3], 2)]
+                for k, h in e.humans.items()
+            ],
+            separators=(",", ":"),
+        )
+        head: dict[str, Any] = {
+            "type": "diff" if diff else "snapshot",
+            "tick": e.tick,
+            "time": round(now, 3),
+            "removed": removed,
+            "metrics": self.metrics(),
+        }
+        if not diff:
+            head["uav_fields"] = UAV_FIELDS
+            head["human_fields"] = HUMAN_FIELDS
+        uavs = json.dumps(
+            {
+                "id": [ids[i] for i in pick],
+                "state": [state[i] for i in pick],
+                "kind": [kind[i] for i in pick],
+            },
+            separators=(",", ":"),
+        )
+        return (
+            json.dumps(head, separators=(",", ":"))[:-1]
+            + f',"uavs":{uavs[:-1]},"rows":{rows}}},"humans":{humans}}}'
+        )
+
+    def _uav_columns(self, slots: np.ndarray, now: float) -> tuple[np.ndarray, list[str], list[str]]:
+        """The given slots' (n, len(UAV_FIELDS)) numbers (NaN where unknown), states and lease kinds.
+
+        The one place the web layer reads the engine's per-slot arrays: a view of every UAV each
+        tick has to be array code, not ``uav_view`` (a dict and a lease parsed per UAV)."""
+        e, leases = self.engine, self.engine.leases
+        leased = (leases.kind[slots] != LeaseKind.NONE)[:, None]
+        lo, hi = leases.metres(leases.lo[slots], leases.hi[slots])
+        has_tel = ~np.isnan(e.tel_rx[slots])[:, None]
+        m = np.concatenate(
+            [
+                np.where(has_tel, np.round(e.pos[slots], 2), np.nan),
+                np.where(has_tel, np.round(e.vel[slots], 2), np.nan),
+                np.where(leased, lo, np.nan),
+                np.where(leased, hi, np.nan),
+                leases.version[slots, None].astype(np.float64),
+                np.where(e.has_dest[slots, None], np.round(e.dest[slots], 2), np.nan),
+                np.round(now - e.tel_rx[slots, None], 2),
+                e.violations[slots, None].astype(np.float64),
+            ],
+            axis=1,
+        )
+        state = [STATE_LABELS[x] for x in e.state[slots].tolist()]
+        kind = [KIND_LABELS[x] for x in leases.kind[slots].tolist()]
+        return m, state, kind

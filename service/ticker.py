@@ -1,0 +1,239 @@
+"""The tick loop: every period ``engine.step`` (observe → policy → shield → leases), then
+``store.commit_tick`` (leases are durable before anyone sees them), then the fan-out; and the
+timing of each tick, kept for the metrics and their 10-minute history."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .engine import Engine, TickResult
+from .settings import Settings
+from .store import Store
+
+log = logging.getLogger("pharos.service")
+
+#: the columns of ``Ticker.history`` (and of ``GET /v1/metrics/history``)
+HISTORY_FIELDS = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "spatial_entropy", "conflicts",
+                  "telemetry_total", "fanout_ms", "prepare_ms")  # fmt: skip
+
+
+class Ticker:
+    """Runs the ticks while this instance holds the leader key. ``fan_out(result)`` delivers a
+    tick's leases once the store has them."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        engine: Engine,
+        store: Store,
+        instance: str,
+        fan_out: Callable[[TickResult], None],
+    ) -> None:
+        self.settings, self.engine, self.store, self.instance = settings, engine, store, instance
+        self.fan_out = fan_out
+        self.period = settings.tick_ms / 1000.0
+        #: telemetry accepted since the last commit that persisted it (``actions.ingest``):
+        #: id → (position, velocity, t, received_at)
+        self.pending_telemetry: dict[str, tuple[list[float], list[float], float, float]] = {}
+        #: one row of ``HISTORY_FIELDS`` per tick, 10 minutes
+        self.history: deque[tuple] = deque(maxlen=int(600_000 / settings.tick_ms))
+        #: tick durations over the engine's metrics window, for the percentiles
+        self.tick_ms: deque[float] = deque(maxlen=engine.window.size)
+        self.last_tick_ms = 0.0
+        self.last_fanout_ms = 0.0
+        self.last_prepare_ms = 0.0
+        self.last_tick_at = 0.0
+        self.ticks_overrun = 0
+        self.ticks_late = 0
+        #: the last tick ran (False after a failed tick, or once another instance took the lead)
+        self.healthy = True
+        self.stopping = False
+        #: the loop time the next tick is due: once it has come, socket handlers wait for the tick
+        #: (``passed``) instead of taking their turn before it
+        self.tick_due = math.inf
+        self._gate: asyncio.Future | None = None
+
+    @property
+    def leader_ttl_ms(self) -> int:
+        return int(max(3000, 20 * self.settings.tick_ms))
+
+    # --- the gate ------------------------------------------------------------------------------
+
+    async def passed(self) -> None:
+        """Wait until the tick that is due has run (see ``tick_due``). Under a telemetry flood
+        every socket has messages ready, and each turn of the event loop serves them all before a
+        due timer's callback: at 1,000 sockets the flood phase of ``pharos bench service`` started
+        ticks 120–750 ms late. Handlers that find the tick due step aside here instead."""
+        if self._gate is None:
+            self._gate = asyncio.get_running_loop().create_future()
+        await self._gate
+
+    def open_gate(self, next_due: float) -> None:
+        self.tick_due = next_due
+        if self._gate is not None:
+            self._gate.set_result(None)
+            self._gate = None
+
+    # --- the loop ------------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        try:
+            await self._ticks()
+        finally:  # no handler may wait for a tick that will not come
+            self.open_gate(math.inf)
+
+    async def _ticks(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.period
+        e = self.engine
+        due = loop.time()
+        renew_every = max(1, int(round(1.0 / period)))
+        while not self.stopping:
+            start = loop.time()
+            t0 = time.perf_counter()
+            late = start - due
+            if late > period:
+                self.ticks_late += 1
+                log.warning("tick %d started %.1f ms late (the event loop was busy)", e.tick + 1, late * 1e3)
+            result, ready_at = None, None
+            try:
+                if e.tick % renew_every == 0 and not await self.store.acquire_leadership(
+                    self.instance, self.leader_ttl_ms
+                ):
+                    log.error("lost the leader key to another instance: this one stops ticking")
+                    self.healthy = False
+                    return
+                result = e.step(publish=False)
+                await self._commit(result)
+                e.publish(result)  # durable now: readers and sockets may see it
+                ready_at = time.perf_counter()
+                self.fan_out(result)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a failing tick is logged and retried next period, never silent
+                log.exception("tick %d failed", e.tick)
+                self.healthy = False
+            else:
+                self.healthy = True
+            # the tick: decide, persist, make current; the fan-out (writing each UAV's frame) is
+            # timed apart, and so is preparing the next tick; together they must fit in the period
+            done = time.perf_counter()
+            prepare_ms = 0.0
+            if result is not None:
+                try:
+                    prepare_ms = e.prepare()
+                except Exception:  # only a head start lost: the next tick searches itself
+                    log.exception("preparing tick %d failed", e.tick + 1)
+            took = time.perf_counter() - t0
+            self._record(result, t0, ready_at, done, prepare_ms)
+            if took > period:
+                self.ticks_overrun += 1
+                log.warning("tick %d took %.1f ms + %.1f ms fan-out + %.1f ms preparing the next, "
+                            "more than its %.0f ms period", e.tick, self.last_tick_ms, self.last_fanout_ms,
+                            prepare_ms, period * 1e3)  # fmt: skip
+            # the next tick starts one period after this one started, never sooner, even after a
+            # late tick: a lease issued now stays reserved for the lease_ticks periods it is valid
+            due = max(due + period, start + period)
+            self.open_gate(due)
+            await asyncio.sleep(due - loop.time())
+
+    def _record(
+        self, result: TickResult | None, t0: float, ready_at: float | None, done: float, prepare_ms: float
+    ) -> None:
+        """Keep a tick's timing: the last values, the window for percentiles, the history row."""
+        e = self.engine
+        ms = ((ready_at or done) - t0) * 1e3
+        fanout_ms = (done - ready_at) * 1e3 if ready_at is not None else 0.0
+        self.last_tick_ms, self.last_fanout_ms, self.last_prepare_ms = ms, fanout_ms, prepare_ms
+        self.last_tick_at = time.time()
+        self.tick_ms.append(ms)
+        self.history.append(
+            (
+                e.tick,
+                round(self.last_tick_at, 3),
+                round(ms, 3),
+                round(result.compute_ms, 3) if result is not None else 0.0,
+                len(e.slot_of),
+                round(e.hf, 6),
+                round(e.window.entropy()[0], 4),
+                e.conflicts,
+                e.telemetry_total,
+                round(fanout_ms, 3),
+                round(prepare_ms, 3),
+            )
+        )
+
+    async def _commit(self, result: TickResult) -> None:
+        e = self.engine
+        # telemetry is persisted every telemetry_persist_ticks ticks (what a restart needs is the
+        # registry and the leases; positions come back with the next reports anyway)
+        taken: dict[str, tuple] = {}
+        if self.store.persistent and result.tick % self.settings.telemetry_persist_ticks == 0:
+            taken, self.pending_telemetry = self.pending_telemetry, {}  # later reports: the next commit
+        elif not self.store.persistent:
+            self.pending_telemetry.clear()
+        telemetry = {
+            uav_id: f'{{"position":{_fvec(p)},"velocity":{_fvec(v)},"t":{t!r},"received_at":{rx!r}}}'
+            for uav_id, (p, v, t, rx) in taken.items()
+        }
+        leases = {u: t for u, t in zip(result.uav_ids, result.texts, strict=True)}
+        pedestrians = None
+        # (the engine's changed-flag is read and reset here: the one write of engine state left
+        # in the web layer, until the engine hands the change over itself)
+        if e.humans_changed and self.store.persistent:
+            pedestrians = {
+                k: {"position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
+                for k, h in e.humans.items()
+            }
+            e.humans_changed = False
+        try:
+            await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
+        except Exception:
+            for uav_id, report in taken.items():  # not persisted: the next commit tries again
+                if uav_id in e.slot_of:
+                    self.pending_telemetry.setdefault(uav_id, report)
+            e.humans_changed = e.humans_changed or pedestrians is not None
+            raise
+
+    # --- metrics -------------------------------------------------------------------------------
+
+    def metrics(self) -> dict[str, Any]:
+        """The live metrics (``GET /v1/metrics``, operator frames, Prometheus)."""
+        e = self.engine
+        hist = np.array(self.tick_ms) if self.tick_ms else np.zeros(1)
+        raw, norm = e.window.entropy()
+        return {
+            "tick": e.tick,
+            "uavs": len(e.slot_of),
+            "by_state": e.counts_by_state(),
+            "humans": len(e.humans),
+            "human_fear": round(e.hf, 6),
+            "human_fear_avg": round(e.window.mean_fear(), 6),
+            "spatial_entropy": round(raw, 4),
+            "spatial_entropy_normalised": round(norm, 4),
+            "window_ticks": len(e.window.keys),
+            "conflicts": e.conflicts,
+            "conflicts_total": e.conflicts_total,
+            "violations_total": e.violations_total,
+            "tick_ms": round(self.last_tick_ms, 3),
+            "tick_ms_p50": round(float(np.percentile(hist, 50)), 3),
+            "tick_ms_p99": round(float(np.percentile(hist, 99)), 3),
+            "fanout_ms": round(self.last_fanout_ms, 3),
+            "prepare_ms": round(self.last_prepare_ms, 3),
+            "ticks_overrun": self.ticks_overrun,
+            "ticks_late": self.ticks_late,
+            "telemetry_total": e.telemetry_total,
+            "telemetry_rejected": e.telemetry_rejected,
+        }
+
+
+def _fvec(v: list[float]) -> str:
+    return f"[{float(v[0])!r},{float(v[1])!r},{float(v[2])!r}]"
