@@ -4,31 +4,71 @@ bridge come up, fly without a conflict, and all stop cleanly."""
 from __future__ import annotations
 
 import os
+import queue
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 from service_server import ROOT, free_port
+
+WAIT = 300.0
+"""Seconds that bound the wait for everything to be up (a hang), never how fast it comes up."""
+
+
+def everything_up(line: str) -> bool:
+    return (
+        re.search(r"UAVs 7 \(", line) is not None  # 6 simulated + the MAVLink vehicle
+        and "humans 6" in line
+        and re.search(r"mav-1 (active|arrived|idle)", line) is not None
+    )
 
 
 def test_demo_runs_everything_and_stops_cleanly(tmp_path):
     port = free_port()
-    out = subprocess.run(
-        [sys.executable, "-m", "pharos.cli", "demo", "--port", str(port), "--uavs", "6", "--pedestrians", "6",
-         "--seconds", "14"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pharos.cli", "demo", "--port", str(port), "--uavs", "6",
+         "--pedestrians", "6"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )  # fmt: skip
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    assert f"dashboard http://127.0.0.1:{port}/" in out.stdout
-    status = [line for line in out.stdout.splitlines() if line.startswith("tick ")]
-    assert len(status) >= 5, out.stdout
-    last = status[-1]
-    assert re.search(r"UAVs 7 \(", last), last  # 6 simulated + the MAVLink vehicle
-    assert "humans 6" in last and "conflicts 0" in last
-    assert re.search(r"mav-1 (active|arrived|idle)", last), last
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.put(line.rstrip("\n"))
+        lines.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    out: list[str] = []
+    try:
+        # its status lines until one shows every part up (however long that takes here), then Ctrl-C
+        deadline = time.monotonic() + WAIT
+        while not (out and everything_up(out[-1])):
+            left = deadline - time.monotonic()
+            assert left > 0, "not everything up in time:\n" + "\n".join(out[-20:])
+            try:
+                line = lines.get(timeout=left)
+            except queue.Empty:
+                continue
+            assert line is not None, "the demo ended:\n" + "\n".join(out[-40:])
+            out.append(line)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(WAIT) == 0, "\n".join(out[-40:])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    while (line := lines.get(timeout=WAIT)) is not None:
+        out.append(line)
+    text = "\n".join(out)
+    assert f"dashboard http://127.0.0.1:{port}/" in text
+    status = [line for line in out if line.startswith("tick ")]
+    assert status and all("conflicts 0" in line for line in status), text
     logs = tmp_path / ".pharos" / "demo-logs"
     for name in ("server", "fleet", "pedestrians", "bridge", "sim-vehicle"):
-        text = (logs / f"{name}.log").read_text(errors="replace")
-        assert "Traceback" not in text, f"{name}:\n{text[-3000:]}"
-    assert "Pharos demo: stopping" in out.stdout
+        log = (logs / f"{name}.log").read_text(errors="replace")
+        assert "Traceback" not in log, f"{name}:\n{log[-3000:]}"
+    assert "Pharos demo: stopping" in text
