@@ -7,13 +7,16 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
+from airspace import leases
+
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 UavId = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9._:-]{1,64}$")]
 Scope = Literal["uav", "feed", "operator", "admin"]
-LeaseKind = Literal["normal", "contingency", "conflict"]
-UavState = Literal["pending", "idle", "active", "arrived", "stale", "conflict"]
+# the labels of airspace.leases' enums (a lease on the wire always has a kind: never "none")
+LeaseKind = Literal[tuple(k.label for k in leases.LeaseKind if k is not leases.LeaseKind.NONE)]
+UavState = Literal[tuple(s.label for s in leases.UAVState)]
 
 
 class _In(BaseModel):
