@@ -327,7 +327,7 @@ class LeaseTable:
         kind: np.ndarray,
         action: np.ndarray,
     ) -> np.ndarray:
-        """Record this tick's leases of ``ids``. A lease whose box or kind changed gets a new
+        """Record this tick's leases of ``ids``. A lease whose box, kind or far cell changed gets a new
         version and enters the history (every kind: a UAV given a normal lease after a
         contingency one flies into it from where that one held it); returns which changed
         (box, kind or far cell)."""

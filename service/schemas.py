@@ -121,7 +121,7 @@ class Lease(BaseModel):
     uav_id: str
     tick: int
     version: int
-    """Changes exactly when the cuboid (or its kind) changes."""
+    """Changes exactly when the cuboid, its kind or its target changes."""
     kind: LeaseKind
     action: str
     issued_at: float

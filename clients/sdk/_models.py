@@ -30,7 +30,7 @@ class Lease(_Model):
     uav_id: str
     tick: int
     version: int
-    """Changes exactly when the cuboid or the kind changes."""
+    """Changes exactly when the cuboid, the kind or the target changes."""
     kind: str
     """``normal``, ``contingency`` (the UAV went silent) or ``conflict`` (it broke the rules)."""
     action: str
