@@ -29,7 +29,7 @@ class Registered:
 
 async def register(svc: Service, request: UavCreate) -> Registered:
     """A new UAV and a token bound to it. With ``position`` it holds that cell from now on, with
-    ``destination`` it is on a mission. Nothing of it is kept if the store refuses it."""
+    ``destination`` it is on a mission. If the store refuses it, engine and tokens forget it again."""
     e = svc.engine
     dest = here = None
     if request.destination is not None:

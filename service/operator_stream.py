@@ -19,7 +19,7 @@ UAV_FIELDS = (
     "x y z vx vy vz min_x min_y min_z max_x max_y max_z version dest_x dest_y dest_z telemetry_age violations"
 ).split()
 ROW_AGE = UAV_FIELDS.index("telemetry_age")
-HUMAN_FIELDS = ["id", "x", "y", "vx", "vy"]
+HUMAN_FIELDS = ("id", "x", "y", "vx", "vy")
 
 
 class OperatorStream:
