@@ -57,6 +57,12 @@ log = logging.getLogger("pharos.engine")
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
 
 
+UAV_COLUMNS = (
+    "x y z vx vy vz min_x min_y min_z max_x max_y max_z version dest_x dest_y dest_z telemetry_age violations"
+).split()
+"""The columns of ``Engine.uav_columns`` (the operator stream's ``uav_fields``)."""
+
+
 class EngineError(ValueError):
     """A request the live state refuses; ``status`` is the HTTP status, ``field`` the input."""
 
@@ -196,7 +202,8 @@ class Engine:
         #: the κ nearest neighbours found last (by the last tick or by ``prepare``), for ρ
         self._neighbours: Neighbours | None = None
         self.last_prepare_ms = 0.0
-        self.humans_changed = False
+        #: counts changes of ``humans`` (the store persists them when it moved on)
+        self.humans_version = 0
         # counters read by /metrics and /v1/metrics
         self.telemetry_total = 0
         self.telemetry_rejected = 0
@@ -205,10 +212,6 @@ class Engine:
         self.violations_total = 0
         self.hf = 0.0
         self.arrivals_total = 0
-        self.last_tick_ms = 0.0
-        self.tick_ms_history: deque[float] = deque(maxlen=window_ticks)
-        self.ticks_overrun = 0
-        self.ticks_late = 0
 
     # --- slots -------------------------------------------------------------------------------
 
@@ -400,7 +403,7 @@ class Engine:
         expires = now + ttl
         for key, (_, x, y, vx, vy) in zip(keys, batch, strict=True):
             self.humans[key] = (x, y, vx, vy, expires)
-        self.humans_changed = True
+        self.humans_version += 1
         return len(self.humans)
 
     # --- the tick ------------------------------------------------------------------------------
@@ -641,7 +644,7 @@ class Engine:
         self, key: str, position: list[float], velocity: list[float], expires_at: float
     ) -> None:
         self.humans[key] = (*position, *velocity, expires_at)
-        self.humans_changed = True
+        self.humans_version += 1
 
     def resume_at(self, tick: int) -> None:
         """Carry on counting ticks from a previous run's last one (lease ticks stay increasing)."""
@@ -664,7 +667,7 @@ class Engine:
         for k in gone:
             del self.humans[k]
         if gone:
-            self.humans_changed = True
+            self.humans_version += 1
 
     def _human_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.humans:
@@ -697,6 +700,38 @@ class Engine:
             "telemetry_age": round(now - self.tel_rx[slot], 3) if has_tel else None,
             "lease": self.lease_dict(slot),
             "violations": int(self.violations[slot]),
+        }
+
+    def uav_columns(self, slots: np.ndarray, now: float) -> tuple[np.ndarray, list[str], list[str]]:
+        """The given slots' (n, len(UAV_COLUMNS)) numbers (NaN where unknown), state and lease
+        kind labels: a view of every UAV each tick in array code (``uav_view`` builds a dict and
+        parses a lease per UAV)."""
+        L = self.leases
+        leased = (L.kind[slots] != LeaseKind.NONE)[:, None]
+        lo, hi = L.metres(L.lo[slots], L.hi[slots])
+        has_tel = ~np.isnan(self.tel_rx[slots])[:, None]
+        m = np.concatenate(
+            [
+                np.where(has_tel, np.round(self.pos[slots], 2), np.nan),
+                np.where(has_tel, np.round(self.vel[slots], 2), np.nan),
+                np.where(leased, lo, np.nan),
+                np.where(leased, hi, np.nan),
+                L.version[slots, None].astype(np.float64),
+                np.where(self.has_dest[slots, None], np.round(self.dest[slots], 2), np.nan),
+                np.round(now - self.tel_rx[slots, None], 2),
+                self.violations[slots, None].astype(np.float64),
+            ],
+            axis=1,
+        )
+        state = [STATE_LABELS[x] for x in self.state[slots].tolist()]
+        kind = [KIND_LABELS[x] for x in L.kind[slots].tolist()]
+        return m, state, kind
+
+    def pedestrian_records(self) -> dict[str, dict]:
+        """The live pedestrians as the store keeps them."""
+        return {
+            k: {"position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
+            for k, h in self.humans.items()
         }
 
     def counts_by_state(self) -> dict[str, int]:

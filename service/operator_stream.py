@@ -10,14 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from airspace.leases import KIND_LABELS, STATE_LABELS, LeaseKind
-
-from .engine import Engine
+from .engine import UAV_COLUMNS, Engine
 from .sockets import Mailbox
 
-UAV_FIELDS = (
-    "x y z vx vy vz min_x min_y min_z max_x max_y max_z version dest_x dest_y dest_z telemetry_age violations"
-).split()
+UAV_FIELDS = UAV_COLUMNS
 ROW_AGE = UAV_FIELDS.index("telemetry_age")
 HUMAN_FIELDS = ("id", "x", "y", "vx", "vy")
 
@@ -59,7 +55,7 @@ class OperatorStream:
         now = time.time()
         ids = list(e.slot_of)
         slots = np.fromiter(e.slot_of.values(), dtype=np.int64, count=len(ids))
-        m, state, kind = self._uav_columns(slots, now)
+        m, state, kind = self.engine.uav_columns(slots, now)
         if diff:
             key = np.nan_to_num(np.delete(m, ROW_AGE, axis=1), nan=1e300).tolist()
             cur = {u: (st, k, *row) for u, st, k, row in zip(ids, state, kind, key, strict=True)}
@@ -99,29 +95,3 @@ class OperatorStream:
             json.dumps(head, separators=(",", ":"))[:-1]
             + f',"uavs":{uavs[:-1]},"rows":{rows}}},"humans":{humans}}}'
         )
-
-    def _uav_columns(self, slots: np.ndarray, now: float) -> tuple[np.ndarray, list[str], list[str]]:
-        """The given slots' (n, len(UAV_FIELDS)) numbers (NaN where unknown), states and lease kinds.
-
-        The one place the web layer reads the engine's per-slot arrays: a view of every UAV each
-        tick has to be array code, not ``uav_view`` (a dict and a lease parsed per UAV)."""
-        e, leases = self.engine, self.engine.leases
-        leased = (leases.kind[slots] != LeaseKind.NONE)[:, None]
-        lo, hi = leases.metres(leases.lo[slots], leases.hi[slots])
-        has_tel = ~np.isnan(e.tel_rx[slots])[:, None]
-        m = np.concatenate(
-            [
-                np.where(has_tel, np.round(e.pos[slots], 2), np.nan),
-                np.where(has_tel, np.round(e.vel[slots], 2), np.nan),
-                np.where(leased, lo, np.nan),
-                np.where(leased, hi, np.nan),
-                leases.version[slots, None].astype(np.float64),
-                np.where(e.has_dest[slots, None], np.round(e.dest[slots], 2), np.nan),
-                np.round(now - e.tel_rx[slots, None], 2),
-                e.violations[slots, None].astype(np.float64),
-            ],
-            axis=1,
-        )
-        state = [STATE_LABELS[x] for x in e.state[slots].tolist()]
-        kind = [KIND_LABELS[x] for x in leases.kind[slots].tolist()]
-        return m, state, kind

@@ -39,6 +39,7 @@ class Ticker:
     ) -> None:
         self.settings, self.engine, self.store, self.instance = settings, engine, store, instance
         self.fan_out = fan_out
+        self._humans_saved = -1  # the engine's humans_version the store has
         self.period = settings.tick_ms / 1000.0
         #: telemetry accepted since the last commit that persisted it (``actions.ingest``):
         #: id → (position, velocity, t, received_at)
@@ -185,23 +186,17 @@ class Ticker:
             for uav_id, (p, v, t, rx) in taken.items()
         }
         leases = {u: t for u, t in zip(result.uav_ids, result.texts, strict=True)}
-        pedestrians = None
-        # (the engine's changed-flag is read and reset here: the one write of engine state left
-        # in the web layer, until the engine hands the change over itself)
-        if e.humans_changed and self.store.persistent:
-            pedestrians = {
-                k: {"position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
-                for k, h in e.humans.items()
-            }
-            e.humans_changed = False
+        pedestrians, humans = None, e.humans_version
+        if humans != self._humans_saved and self.store.persistent:
+            pedestrians = e.pedestrian_records()
         try:
             await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
         except Exception:
             for uav_id, report in taken.items():  # not persisted: the next commit tries again
                 if uav_id in e.slot_of:
                     self.pending_telemetry.setdefault(uav_id, report)
-            e.humans_changed = e.humans_changed or pedestrians is not None
             raise
+        self._humans_saved = humans
 
     # --- metrics -------------------------------------------------------------------------------
 
