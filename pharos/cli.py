@@ -59,6 +59,38 @@ def bench_service(
     run_service_benchmark(sizes, seconds, flood_seconds, procs, tick_ms, redis_url)
 
 
+sim = typer.Typer(
+    help="Deterministic simulations in simulated time that print numbers.", no_args_is_help=True
+)
+app.add_typer(sim, name="sim")
+
+
+@sim.command("protocol")
+def sim_protocol(
+    uavs: int = typer.Option(1000, help="N: UAVs, one protocol client each"),
+    ticks: int = typer.Option(600, help="ticks to simulate"),
+    seed: int = typer.Option(1, help="drives placement, destinations, the link and the stalls"),
+    loss: float = typer.Option(0.05, help="probability that a message is lost, each way"),
+    max_delay_ticks: float = typer.Option(3.0, help="longest delay of a message, in tick periods"),
+    duplicate: float = typer.Option(0.02, help="probability that a message comes twice"),
+    stall_rate: float = typer.Option(0.003, help="per client and tick: probability that it stalls"),
+    max_stall_ticks: float = typer.Option(10.0, help="longest stall, in tick periods"),
+    rogues: int = typer.Option(0, help="clients that break the client rule (flagged by the server)"),
+    map: str = typer.Option("maps/helsinki-block.json", help="pharos.map/1 file"),
+    model: str = typer.Option("models/pharos-mappo.onnx", help="ONNX policy with its model card"),
+) -> None:
+    """The lease protocol under a bad network: the real engine and N clients, no wall clock."""
+    from service.netsim import Link, SimConfig, main
+
+    link = Link(max_delay_ticks=max_delay_ticks, loss=loss, duplicate=duplicate)
+    config = SimConfig(
+        uavs=uavs, ticks=ticks, seed=seed, up=link, down=link, stall_rate=stall_rate,
+        max_stall_ticks=max_stall_ticks, rogues=rogues,
+    )  # fmt: skip
+    if main(config, map, model, typer.echo).failures():
+        raise typer.Exit(1)
+
+
 from policy_export.cli import register as register_training  # noqa: E402  (torch loads lazily)
 
 register_training(app, bench)  # train, export, experiments; bench train

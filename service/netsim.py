@@ -1,0 +1,643 @@
+"""The lease protocol under a bad network, in simulated time only: the real ``Engine``, one
+``LeaseFollower`` client per UAV, a link that delays, reorders, loses and duplicates messages both
+ways, and clients that stall. Deterministic for a seed: no sockets, no sleeps, no wall clock.
+
+>>> sim = ProtocolSim(world, policy, SimConfig(uavs=50, ticks=200, seed=1))
+>>> summary = sim.run()  # summary.overlaps, summary.server_violations, summary.arrivals, ...
+"""
+
+from __future__ import annotations
+
+import gc
+import heapq
+import json
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from airspace.leases import LeaseFollower, box_cells, contains
+from airspace.world import World
+from service.engine import Engine, EngineError
+
+RING = 8
+"""Ticks of messages kept for delivery: a message is delivered within ``max_delay_ticks`` (≤ 3)
+plus one period of its sending tick."""
+
+
+class Event(IntEnum):
+    """What happens between two ticks; at one instant, in this order."""
+
+    REPORT = 0
+    """A client sends its telemetry."""
+    TELEMETRY = 1
+    """The server receives a report."""
+    LEASE = 2
+    """A client receives a lease message."""
+    WAKE = 3
+    """A stalled client resumes and reads the messages that queued up."""
+
+
+class Offer(IntEnum):
+    """What a client did with a lease message."""
+
+    ADOPTED = 0
+    REFUSED = 1
+    """Newer, but the client was outside it or could not reach its target in time."""
+    SAME = 2
+    """The version it flies already: a duplicate, or the same lease issued again."""
+    OLDER = 3
+    """Older than the one it flies: reordered on the way."""
+
+
+@dataclass(frozen=True)
+class Link:
+    """One direction of the network; times in tick periods."""
+
+    max_delay_ticks: float = 3.0
+    """No message takes longer."""
+    latency_ticks: float = 0.5
+    """Each client's fixed latency, drawn uniform in [0, this)."""
+    jitter_ticks: float = 0.4
+    """Mean of each message's exponential extra delay (past one period it overtakes the next)."""
+    loss: float = 0.05
+    duplicate: float = 0.02
+    """Probability that a message that gets through comes twice (the copy with its own delay)."""
+
+    def draw(self, rng: np.random.Generator, latency: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One message from each of ``len(latency)`` senders → the copies that arrive: (sender
+        index, delay in ticks), both (C,)."""
+        m = len(latency)
+        through = rng.random(m) >= self.loss
+        twice = through & (rng.random(m) < self.duplicate)
+        who = np.concatenate([np.flatnonzero(through), np.flatnonzero(twice)])
+        extra = rng.exponential(self.jitter_ticks, len(who))
+        return who, np.minimum(latency[who] + extra, self.max_delay_ticks)
+
+
+@dataclass(frozen=True)
+class Script:
+    """Chosen events on top of the random ones (for tests of one corner case)."""
+
+    leases: Mapping[tuple[int, int], Sequence[float]] = field(default_factory=dict)
+    """(client, tick) → delays (ticks) of the copies of that tick's lease to the client:
+    ``()`` loses it, two values duplicate it."""
+    reports: Mapping[tuple[int, int], Sequence[float]] = field(default_factory=dict)
+    """(client, tick) → delays of the copies of the client's report sent after that tick."""
+    stalls: Sequence[tuple[int, float, float]] = ()
+    """(client, start in ticks, length in ticks): stalls besides the random ones."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    uavs: int = 50
+    """N: UAVs, one client each."""
+    ticks: int = 200
+    seed: int = 0
+    """Drives everything: placement, destinations, link, stalls."""
+    up: Link = field(default_factory=Link)
+    """Client → server (telemetry)."""
+    down: Link = field(default_factory=Link)
+    """Server → client (leases)."""
+    stall_rate: float = 0.003
+    """Per client and tick: probability that a stall starts."""
+    max_stall_ticks: float = 10.0
+    """A stall lasts uniform in (0, this) ticks."""
+    rogues: int = 0
+    """Clients 0 .. rogues−1 break the client rule (``Rogue``); the checks are of the others."""
+    max_speed: float = 18.0
+    """m/s the clients fly at most (below the server's 20 m/s limit on reports)."""
+    tick_ms: float = 100.0
+    start: float = 1000.0
+    """Simulated time of tick 0, seconds."""
+    script: Script = field(default_factory=Script)
+    trace: frozenset[int] = frozenset()
+    """Clients whose every lease issued and offered is recorded in ``ProtocolSim.trace``."""
+
+
+class Rogue:
+    """A client that breaks the rule: flies every lease it gets (newer or older), whether it can
+    reach the target in time or not, inside it or not, straight to its target, unclamped. Same
+    interface as ``LeaseFollower``."""
+
+    __slots__ = ("_arrive", "_from", "_start", "lease", "max_speed", "refused")
+
+    def __init__(self, start: Sequence[float], now: float, max_speed: float):
+        self.lease, self.max_speed, self.refused = None, max_speed, 0
+        self._from, self._start, self._arrive = tuple(start), now, now
+
+    @property
+    def version(self) -> int:
+        return self.lease.version if self.lease is not None else 0
+
+    def offer(self, lease, now: float) -> bool:
+        if lease.version == self.version:
+            return False
+        here = self.position(now)
+        self.lease, self._from, self._start = lease, here, now
+        self._arrive = now + math.dist(here, lease.target) / self.max_speed
+        return True
+
+    def position(self, now: float) -> tuple[float, float, float]:
+        if self.lease is None or now >= self._arrive:
+            return tuple(self.lease.target) if self.lease is not None else self._from
+        s = (now - self._start) / (self._arrive - self._start)
+        a, b = self._from, self.lease.target
+        return (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s)
+
+    def velocity(self, now: float) -> tuple[float, float, float]:
+        if self.lease is None or now >= self._arrive:
+            return (0.0, 0.0, 0.0)
+        a, b, span = self._from, self.lease.target, self._arrive - self._start
+        return ((b[0] - a[0]) / span, (b[1] - a[1]) / span, (b[2] - a[2]) / span)
+
+
+class SimLease:
+    """A lease message as its client reads it (``airspace.leases.LeaseLike``), with its cells."""
+
+    __slots__ = (
+        "keys",
+        "kind",
+        "lo",
+        "hi",
+        "max",
+        "min",
+        "target",
+        "tick",
+        "valid_from",
+        "valid_until",
+        "version",
+    )
+
+    def __init__(self, d: dict, tick: int, lo: list[int], hi: list[int], keys: list[int]):
+        self.version, self.kind, self.tick = d["version"], d["kind"], tick
+        self.valid_from, self.valid_until = d["valid_from"], d["valid_until"]
+        self.min, self.max, self.target = d["min"], d["max"], d["target"]
+        self.lo, self.hi, self.keys = lo, hi, keys
+
+
+def box_keys(world: World, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every cell of each box ``[lo, hi)`` (M, 3): (keys, index of its box), both (Σ cells,)."""
+    size = np.maximum(hi - lo, 0)
+    count = np.prod(size, axis=1)
+    owner = np.repeat(np.arange(len(lo)), count)
+    local = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+    sy, sz = size[owner, 1], size[owner, 2]
+    offset = np.stack([local // (sy * sz), (local // sz) % sy, local % sz], axis=1)
+    return world.key(lo[owner] + offset), owner
+
+
+def cells_covered_twice(keys: np.ndarray) -> int:
+    """Cells listed more than once (the leases they come from overlap)."""
+    _, n = np.unique(keys, return_counts=True)
+    return int(np.count_nonzero(n > 1))
+
+
+@dataclass
+class Summary:
+    uavs: int
+    ticks: int
+    seed: int
+    rogues: int = 0
+    wall_s: float = 0.0
+    """Wall-clock seconds of the run (the only wall-clock number; no check reads it)."""
+    leases: int = 0
+    """Lease messages issued."""
+    contingency_leases: int = 0
+    conflict_leases: int = 0
+    bad_leases: int = 0
+    """Issued leases that meet a building or leave the world."""
+    offers: Counter = field(default_factory=Counter)
+    """Offer → count, compliant clients."""
+    stalls: int = 0
+    link: Counter = field(default_factory=Counter)
+    """'lease sent/arrived/lost/duplicated', 'report sent/...'."""
+    overlaps_tick: int = 0
+    """Cells in two flown, valid leases at a tick (vectorised count)."""
+    overlaps_adoption: int = 0
+    """Cells in two flown, valid leases when a client adopted one (incremental count)."""
+    intrusions: int = 0
+    """A client without a valid lease (holding where its last one left it) in a cell of another's
+    flown valid lease, or of another holding client: when it starts holding or the other adopts."""
+    intrusions_tick: int = 0
+    """The same, counted from scratch at every tick (vectorised)."""
+    reports_outside: int = 0
+    """Reports outside the lease their client flies (client side), compliant clients."""
+    rogue_reports_outside: int = 0
+    server_violations: int = 0
+    compliant_violations: int = 0
+    rogue_violations: int = 0
+    conflicts_total: int = 0
+    refused_reports: Counter = field(default_factory=Counter)
+    """(compliant?, field) → reports the server refused (409 't': older than one it has)."""
+    arrivals: int = 0
+    """The engine's ``arrivals_total``."""
+    client_arrivals: int = 0
+    latency: list[float] = field(default_factory=list)
+    """Ticks from a lease's issue to its adoption, compliant clients."""
+
+    @property
+    def overlaps(self) -> int:
+        return self.overlaps_tick + self.overlaps_adoption
+
+    def failures(self) -> list[str]:
+        """The safety checks that failed (empty: the protocol held). A rogue may make the engine
+        hand out conflict leases, so its conflict count is a failure only without rogues."""
+        checks = {
+            "overlapping flown leases": self.overlaps,
+            "clients holding in another's lease": self.intrusions + self.intrusions_tick,
+            "reports outside the flown lease": self.reports_outside,
+            "server violations of compliant clients": self.compliant_violations,
+            "leases into buildings or out of the world": self.bad_leases,
+            "engine conflicts": self.conflicts_total if not self.rogues else 0,
+            "compliant reports the server refused, except as older": sum(
+                n for (ok, f), n in self.refused_reports.items() if ok and f != "t"
+            ),
+        }
+        return [f"{what}: {n}" for what, n in checks.items() if n]
+
+    def lines(self) -> list[str]:
+        lat = np.percentile(self.latency, [50, 99]) if self.latency else (math.nan, math.nan)
+        o, lk = self.offers, self.link
+        refused = ", ".join(
+            f"{'' if c else 'rogue '}{f}: {n}" for (c, f), n in sorted(self.refused_reports.items())
+        )
+        return [
+            f"{self.uavs} UAVs × {self.ticks} ticks, seed {self.seed}: {self.wall_s:.1f} s wall, "
+            f"{self.ticks / max(self.wall_s, 1e-9):.1f} ticks/s",
+            f"leases {self.leases} (contingency {self.contingency_leases}, conflict {self.conflict_leases}), "
+            f"into buildings or out of the world {self.bad_leases}",
+            f"link: leases {lk['lease arrived']} arrived / {lk['lease lost']} lost / "
+            f"{lk['lease duplicated']} duplicated; reports {lk['report arrived']} / {lk['report lost']} / "
+            f"{lk['report duplicated']}; stalls {self.stalls}",
+            f"adoptions {o[Offer.ADOPTED]}, refusals {o[Offer.REFUSED]}, same version {o[Offer.SAME]}, "
+            f"older {o[Offer.OLDER]}; lease latency p50 {lat[0]:.2f} / p99 {lat[1]:.2f} ticks",
+            f"overlaps {self.overlaps} (at ticks {self.overlaps_tick}, at adoptions "
+            f"{self.overlaps_adoption}), intrusions {self.intrusions} (at ticks {self.intrusions_tick}), "
+            f"engine conflicts {self.conflicts_total}",
+            f"reports outside {self.reports_outside} (rogue {self.rogue_reports_outside}), server "
+            f"violations {self.server_violations} (compliant {self.compliant_violations}, rogue "
+            f"{self.rogue_violations})",
+            f"reports refused by the server: {refused or 'none'}",
+            f"arrivals {self.arrivals} (client side {self.client_arrivals})",
+        ]
+
+
+class ProtocolSim:
+    """The engine and its clients over the simulated link, one tick period at a time."""
+
+    def __init__(self, world: World, policy, config: SimConfig):
+        self.world, self.config = world, config
+        c = config
+        self.period = c.tick_ms / 1000.0
+        # every tick instant is the float its lease text rounds to (valid_until is one of them)
+        self.times = [round(c.start + k * self.period, 3) for k in range(c.ticks + RING)]
+        self._times = np.array(self.times)
+        seeds = np.random.SeedSequence(c.seed).spawn(4)
+        place, self.rng_dest, self.rng_link, self.rng_stall = (np.random.default_rng(s) for s in seeds)
+        n = c.uavs
+        self.engine = Engine(world, policy, tick_ms=c.tick_ms)
+        self.ids = [f"u{i}" for i in range(n)]
+        self.index = {u: i for i, u in enumerate(self.ids)}
+        start = world.cell_centre(world.sample_cells(place, n, destinations=False)).tolist()
+        t0 = self.times[0]
+        self.clients: list = [
+            Rogue(start[i], t0, c.max_speed)
+            if i < c.rogues
+            else LeaseFollower(start[i], t0, c.max_speed, self.period)
+            for i in range(n)
+        ]
+        self.compliant = [i >= c.rogues for i in range(n)]
+        self.dest = world.cell_centre(world.sample_cells(self.rng_dest, n)).tolist()
+        for i, uav in enumerate(self.ids):
+            self.engine.register(uav)
+            self.engine.ingest(uav, start[i], [0.0, 0.0, 0.0], t0, now=t0, registration=True)
+            self.engine.set_destination(uav, self.dest[i])
+        self.phase = place.random(n)  # each client reports on its own phase of the period
+        self.lat_up = place.uniform(0, c.up.latency_ticks, n)
+        self.lat_down = place.uniform(0, c.down.latency_ticks, n)
+        self.stall_from, self.stall_until = [-math.inf] * n, [-math.inf] * n
+        self.inbox: list[list[SimLease]] = [[] for _ in range(n)]
+        self._buckets: dict[int, list[tuple[np.ndarray, ...]]] = {}
+        self._leases: list[list[SimLease]] = [[] for _ in range(RING)]
+        self._sent: list[list] = [[None] * n for _ in range(RING)]
+        self._reports: list[tuple] = []  # this period's (position, lease min, max, compliant)
+        # the independent picture of the sky: flown valid leases' cells, and clients holding
+        self._cover = [0] * world.npad
+        self._flying: list[SimLease | None] = [None] * n
+        self._parked: Counter[int] = Counter()  # cell key → clients holding there
+        self._park: list[int | None] = [None] * n
+        self._lapses: list[tuple[float, int, int]] = []  # heap: (valid_until, client, version) flown
+        self._p_min = tuple(float(v) for v in world.p_min)
+        self._strides = tuple(int(v) for v in world.strides)
+        for i in range(c.rogues, n):
+            self._park_at(i, start[i])
+        self.trace: list[tuple] = []
+        self.incidents: list[tuple] = []
+        """(time, what, client, cell, the other clients there): the first failures of a check."""
+        self.now = self.times[0]
+        self.summary = Summary(n, c.ticks, c.seed, c.rogues)
+        self._offers = [0] * len(Offer)  # by Offer (a list: hashing an IntEnum is slow)
+
+    # --- the loop -----------------------------------------------------------------------------
+
+    def run(self, progress: Callable[[int, Summary], None] | None = None, every: int = 50) -> Summary:
+        wall = time.perf_counter()
+        s, e = self.summary, self.engine
+        # millions of short-lived objects and no reference cycles: the collector would only walk
+        # the ring of messages in flight, again and again
+        gc.collect()
+        gc.disable()
+        try:
+            for k in range(self.config.ticks):
+                self._tick(k)
+                self._between(k)
+                if progress is not None and (k + 1) % every == 0:
+                    s.wall_s = time.perf_counter() - wall
+                    s.offers = Counter(dict(zip(Offer, self._offers, strict=True)))
+                    progress(k + 1, s)
+        finally:
+            gc.enable()
+        s.wall_s = time.perf_counter() - wall
+        s.offers = Counter(dict(zip(Offer, self._offers, strict=True)))
+        s.server_violations, s.conflicts_total = e.violations_total, e.conflicts_total
+        s.arrivals = e.arrivals_total
+        per_uav = [e.uav_view(e.slot(u), self.times[self.config.ticks])["violations"] for u in self.ids]
+        s.compliant_violations = sum(v for v, ok in zip(per_uav, self.compliant, strict=True) if ok)
+        s.rogue_violations = s.server_violations - s.compliant_violations
+        return s
+
+    def violations(self, i: int) -> int:
+        """The server's violation count for client ``i``'s UAV."""
+        return self.engine.uav_view(self.engine.slot(self.ids[i]), self.times[0])["violations"]
+
+    def _tick(self, k: int) -> None:
+        t = self.now = self.times[k]
+        self._lapse(t)
+        self._check_sky()
+        result = self.engine.step(now=t)
+        leases = self._read(k, result.texts)
+        who = np.array([self.index[u] for u in result.uav_ids], dtype=np.int64)
+        j, delay = self._copies("lease", self.lat_down[who], who, self.config.script.leases, k)
+        self._schedule(t + delay * self.period, Event.LEASE, who[j], k * len(self.ids) * 4 + j)
+        self._leases[k % RING] = leases
+        n = len(self.ids)
+        at = t + self.phase * self.period
+        self._sent[k % RING] = [None] * n
+        everyone = np.arange(n)
+        self._schedule(at, Event.REPORT, everyone, k * n + everyone)
+        j, delay = self._copies("report", self.lat_up, everyone, self.config.script.reports, k)
+        self._schedule(at[j] + delay * self.period, Event.TELEMETRY, j, k * n + j)
+        self._stalls(k, t)
+
+    def _copies(self, kind: str, latency: np.ndarray, who: np.ndarray, script: Mapping, k: int):
+        """The copies that arrive of one ``kind`` ("lease", "report") of message to/from each of
+        ``who``: (index into who, delay in ticks)."""
+        link = self.config.down if kind == "lease" else self.config.up
+        j, delay = link.draw(self.rng_link, latency)
+        self.summary.link[f"{kind} lost"] += len(who) - len(np.unique(j))
+        self.summary.link[f"{kind} duplicated"] += len(j) - len(np.unique(j))
+        chosen = (
+            [(x, script[(c, k)]) for x, c in enumerate(who.tolist()) if (c, k) in script] if script else []
+        )
+        if chosen:
+            keep = ~np.isin(j, [x for x, _ in chosen])
+            j = np.concatenate([j[keep], [x for x, ds in chosen for _ in ds]]).astype(np.int64)
+            delay = np.concatenate([delay[keep], [d for _, ds in chosen for d in ds]])
+        self.summary.link[f"{kind} arrived"] += len(j)
+        return j, delay
+
+    def _schedule(self, at: np.ndarray, kind: Event, who: np.ndarray, ref: np.ndarray) -> None:
+        bucket = np.searchsorted(self._times, at, side="right") - 1
+        for b in np.unique(bucket).tolist():
+            m = bucket == b
+            self._buckets.setdefault(b, []).append((at[m], np.full(int(m.sum()), int(kind)), who[m], ref[m]))
+
+    def _stalls(self, k: int, t: float) -> None:
+        c, n = self.config, len(self.ids)
+        u = self.rng_stall.random((3, n))
+        free = np.array(self.stall_until) <= t
+        start = np.flatnonzero(free & (u[0] < c.stall_rate)).tolist()
+        begin = (t + u[1] * self.period).tolist()
+        length = (u[2] * c.max_stall_ticks * self.period).tolist()
+        chosen = [(i, s, d) for i, s, d in c.script.stalls if k <= s < k + 1]
+        stalls = [(i, begin[i], length[i]) for i in start] + [
+            (i, self.times[0] + s * self.period, d * self.period) for i, s, d in chosen
+        ]
+        for i, s, d in stalls:
+            self.stall_from[i], self.stall_until[i] = s, s + d
+            self._schedule(np.array([s + d]), Event.WAKE, np.array([i]), np.array([0]))
+            self.summary.stalls += 1
+            if i in c.trace:
+                self.trace.append((s, "stall", i, 0, "", s + d))
+
+    def _between(self, k: int) -> None:
+        parts = self._buckets.pop(k, [])
+        if not parts:
+            return
+        at, kind, who, ref = (np.concatenate(x) for x in zip(*parts, strict=True))
+        order = np.lexsort((kind, at))
+        n, stride, eng, clients = len(self.ids), len(self.ids) * 4, self.engine, self.clients
+        sf, su, ids, sent, leases = self.stall_from, self.stall_until, self.ids, self._sent, self._leases
+        report, telemetry, lease_msg = int(Event.REPORT), int(Event.TELEMETRY), int(Event.LEASE)
+        same = 0
+        events = zip(*(x[order].tolist() for x in (at, kind, who, ref)), strict=True)
+        for t, e, i, r in events:
+            if e == report:
+                if not sf[i] <= t < su[i]:
+                    self._report(i, t, r // n)
+            elif e == telemetry:
+                msg = sent[(r // n) % RING][i]
+                if msg is not None:
+                    try:
+                        eng.ingest(ids[i], msg[0], msg[1], msg[2], now=t, lease_version=msg[3])
+                    except EngineError as err:
+                        self.summary.refused_reports[(self.compliant[i], err.field)] += 1
+            elif e == lease_msg:
+                lease = leases[(r // stride) % RING][r % stride]
+                if sf[i] <= t < su[i]:
+                    self.inbox[i].append(lease)
+                elif lease.version == clients[i].version and i not in self.config.trace:
+                    same += self.compliant[i]
+                else:
+                    self._offer(i, lease, t)
+            else:
+                queued, self.inbox[i] = self.inbox[i], []
+                for lease in queued:
+                    self._offer(i, lease, t)
+        self._offers[Offer.SAME] += same
+        self._check_reports()
+
+    # --- the clients ----------------------------------------------------------------------------
+
+    def _report(self, i: int, t: float, k: int) -> None:
+        f = self.clients[i]
+        p = f.position(t)
+        self._sent[k % RING][i] = (p, f.velocity(t), t, f.version)
+        if f.lease is not None:
+            self._reports.append((*p, *f.lease.min, *f.lease.max, self.compliant[i]))
+        d = self.dest[i]
+        if abs(p[0] - d[0]) + abs(p[1] - d[1]) + abs(p[2] - d[2]) < 1e-6:  # there: the next one
+            self.summary.client_arrivals += 1
+            self.dest[i] = self.world.cell_centre(self.world.sample_cells(self.rng_dest, 1)[0]).tolist()
+            self.engine.set_destination(self.ids[i], self.dest[i])
+
+    def _offer(self, i: int, lease: SimLease, t: float) -> None:
+        f = self.clients[i]
+        if lease.version == f.version:
+            outcome = Offer.SAME
+        elif f.offer(lease, t):
+            outcome = Offer.ADOPTED
+            if self.compliant[i]:
+                self.summary.latency.append((t - lease.valid_from) / self.period)
+                self._fly(i, lease, t)
+        else:
+            outcome = Offer.OLDER if lease.version < f.version else Offer.REFUSED
+        if self.compliant[i]:
+            self._offers[outcome] += 1
+        if i in self.config.trace:
+            self.trace.append((t, "offer", i, lease.version, lease.kind, outcome))
+
+    def _check_reports(self) -> None:
+        if not self._reports:
+            return
+        rows = np.array(self._reports, dtype=np.float64)
+        out, ok = ~contains(rows[:, 3:6], rows[:, 6:9], rows[:, 0:3]), rows[:, 9] > 0
+        self.summary.reports_outside += int(np.count_nonzero(out & ok))
+        self.summary.rogue_reports_outside += int(np.count_nonzero(out & ~ok))
+        self._reports = []
+
+    # --- the independent checks -----------------------------------------------------------------
+
+    def _read(self, k: int, texts: list[str]) -> list[SimLease]:
+        """The tick's lease messages as the clients read them; counts those into buildings or out."""
+        if not texts:
+            return []
+        docs = json.loads("[" + ",".join(texts) + "]")
+        w, s = self.world, self.summary
+        lo, hi = box_cells(w.p_min, w.cell, [d["min"] for d in docs], [d["max"] for d in docs])
+        keys, owner = box_keys(w, lo, hi)
+        bad = w.blocked[keys] | w.outside[keys]
+        off = np.any(lo < 0, axis=1) | np.any(hi > w.shape, axis=1) | np.any(hi <= lo, axis=1)
+        s.bad_leases += len(np.union1d(owner[bad], np.flatnonzero(off)))
+        ends = np.cumsum(np.prod(np.maximum(hi - lo, 0), axis=1)).tolist()
+        flat, los, his = keys.tolist(), lo.tolist(), hi.tolist()
+        leases = [
+            SimLease(d, k, los[j], his[j], flat[(ends[j - 1] if j else 0) : ends[j]])
+            for j, d in enumerate(docs)
+        ]
+        s.leases += len(leases)
+        trace = self.config.trace
+        for d, lease in zip(docs, leases, strict=True):
+            i = self.index[d["uav_id"]]
+            if lease.kind != "normal" and self.compliant[i]:
+                s.contingency_leases += lease.kind == "contingency"
+                s.conflict_leases += lease.kind == "conflict"
+            if i in trace:
+                self.trace.append((self.times[k], "issue", i, lease.version, lease.kind, lease.valid_until))
+        return leases
+
+    def _key(self, p: Sequence[float]) -> int:
+        """The key of the cell that holds point ``p`` (``World.cell_index`` then ``World.key``)."""
+        w, (lx, ly, lz), c = self.world, self._p_min, self.world.cell
+        s0, s1, s2 = self._strides
+        return (
+            (math.floor((p[0] - lx) / c) + w.pad) * s0
+            + (math.floor((p[1] - ly) / c) + w.pad) * s1
+            + (math.floor((p[2] - lz) / c) + w.pad) * s2
+        )
+
+    def _park_at(self, i: int, p: Sequence[float]) -> None:
+        """Client ``i`` holds at ``p`` with no valid lease: nobody else's lease may contain it."""
+        key = self._key(p)
+        if self._cover[key] > 0 or self._parked[key] > 0:
+            self.summary.intrusions += 1
+            self._incident("holds in another's cell", i, key)
+        self._parked[key] += 1
+        self._park[i] = key
+
+    def _fly(self, i: int, lease: SimLease, t: float) -> None:
+        """Client ``i`` adopted ``lease`` at ``t``: no other flown valid lease, nor a client
+        holding, may share a cell with it."""
+        cover, old = self._cover, self._flying[i]
+        if old is not None:
+            for key in old.keys:
+                cover[key] -= 1
+        if self._park[i] is not None:
+            self._parked[self._park[i]] -= 1
+            self._park[i] = None
+        if lease.valid_until <= t:  # adopted at its last instant: it holds at once
+            self._flying[i] = None
+            self._park_at(i, self.clients[i].position(t))
+            return
+        for key in lease.keys:
+            cover[key] += 1
+            if cover[key] > 1:
+                self.summary.overlaps_adoption += 1
+                self._incident("adopted a lease that overlaps another's", i, key, t)
+            if self._parked[key] > 0:
+                self.summary.intrusions += 1
+                self._incident("adopted a lease around a holding client", i, key, t)
+        self._flying[i] = lease
+        heapq.heappush(self._lapses, (lease.valid_until, i, lease.version))
+
+    def _incident(self, what: str, i: int, key: int, t: float | None = None) -> None:
+        """Remember the first few failures, with who is involved (for a report or a test)."""
+        if len(self.incidents) < 20:
+            who = [j for j, lease in enumerate(self._flying) if lease is not None and key in lease.keys]
+            who += [j for j, k in enumerate(self._park) if k == key]
+            cell = self.world.key_to_index(np.array(key)).tolist()
+            self.incidents.append((self.now if t is None else t, what, i, cell, sorted(set(who) - {i})))
+
+    def _lapse(self, t: float) -> None:
+        """Leases that lapse at ``t``: their clients hold where those left them."""
+        lapses = self._lapses
+        while lapses and lapses[0][0] <= t:
+            _, i, version = heapq.heappop(lapses)
+            lease = self._flying[i]
+            if lease is not None and lease.version == version:
+                for key in lease.keys:
+                    self._cover[key] -= 1
+                self._flying[i] = None
+                self._park_at(i, self.clients[i].position(t))
+
+    def _check_sky(self) -> None:
+        """At a tick, from scratch and vectorised: cells in two flown valid leases, and holding
+        clients in a cell of another's (or of another holding client)."""
+        leases = [lease for lease in self._flying if lease is not None]
+        lo = np.array([x.lo for x in leases], dtype=np.int64).reshape(-1, 3)
+        hi = np.array([x.hi for x in leases], dtype=np.int64).reshape(-1, 3)
+        keys, _ = box_keys(self.world, lo, hi)
+        self.summary.overlaps_tick += cells_covered_twice(keys)
+        held = np.array([key for key in self._park if key is not None], dtype=np.int64)
+        twice = len(held) - len(np.unique(held))
+        self.summary.intrusions_tick += int(np.count_nonzero(np.isin(held, keys))) + twice
+
+
+def main(
+    config: SimConfig, map_path, model_path, echo: Callable[[str], None] = print, every: int = 50
+) -> Summary:
+    """``pharos sim protocol``: run, print progress and the summary; returns it."""
+    from airspace.osm import load_map
+    from airspace.policy import load_policy
+
+    sim = ProtocolSim(load_map(map_path), load_policy(model_path), config)
+
+    def progress(k: int, s: Summary) -> None:
+        echo(
+            f"tick {k}/{config.ticks}: {k / max(s.wall_s, 1e-9):.1f} ticks/s, "
+            f"adoptions {s.offers[Offer.ADOPTED]}, "
+            f"overlaps {s.overlaps}, reports outside {s.reports_outside}, "
+            f"server violations {sim.engine.violations_total}, arrivals {sim.engine.arrivals_total}"
+        )
+
+    summary = sim.run(progress, every)
+    for line in summary.lines():
+        echo(line)
+    failed = summary.failures()
+    echo("protocol held: every check is 0" if not failed else "PROTOCOL FAILED: " + "; ".join(failed))
+    return summary
