@@ -17,16 +17,14 @@ from airspace.params import ACTION_NAMES
 
 from .api.uav_socket import BURST, _error
 from .app import VERSION
-from .runtime import UAV_FIELDS
+from .operator_stream import HUMAN_FIELDS, UAV_FIELDS
 from .schemas import ErrorItem, Lease, Metrics, Telemetry, UavId
 from .settings import Settings
 
 # Literals of the handlers, mirrored here because the code has no named constant for them.
-#: each frame's ``type``: the lease text (engine.py, ``Engine.step``), the error frame
-#: (api/uav_socket.py, ``_error``), the operator frames (runtime.py, ``Service.operator_frame``)
+#: each frame's ``type``: the lease text (airspace/leases.py, ``LeaseWriter``), the error frame
+#: (api/uav_socket.py, ``_error``), the operator frames (operator_stream.py, ``OperatorStream.frame``)
 LEASE, ERROR, SNAPSHOT, DIFF = "lease", "error", "snapshot", "diff"
-#: the columns of the operator frames' ``humans`` rows (runtime.py, ``Service.operator_frame``)
-HUMAN_FIELDS = ("id", "x", "y", "vx", "vy")
 #: the statuses of the UAV socket's error frames: 422 for a message that is no ``Telemetry``
 #: (api/uav_socket.py), the rest from the ``EngineError`` of ``Engine.ingest`` (engine.py)
 ERROR_STATUSES = {

@@ -22,10 +22,7 @@ from airspace.world import World
 from . import actions
 from .auth import Tokens
 from .engine import Engine, TickResult
-from .operator_stream import (
-    UAV_FIELDS,  # noqa: F401  (service/asyncapi.py reads it here)
-    OperatorStream,
-)
+from .operator_stream import OperatorStream
 from .settings import Settings
 from .sockets import Sockets
 from .store import LeaderLost, Store, open_store
