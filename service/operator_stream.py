@@ -28,15 +28,17 @@ class OperatorStream:
         self._prev: dict[str, tuple] = {}
 
     def publish(self, tick: int, boxes: set[Mailbox]) -> None:
-        """Tick ``tick``'s frame to every operator socket: the diff to those that had the tick
-        before, a snapshot to those that fell behind (or just connected)."""
+        """Tick ``tick``'s frame to every operator socket: the diff to those that were given the
+        tick before and have sent it, a snapshot to the others (just connected, or so slow that
+        the frame before still waits in the mailbox: a diff would overwrite it, and the socket
+        would miss a tick's changes for good)."""
         if not boxes:
             self._prev.clear()
             return
         diff = self.frame(diff=True)
         snapshot = None
         for box in boxes:
-            if box.tick == tick - 1:
+            if box.tick == tick - 1 and box.latest is None:
                 box.put(diff)
             else:
                 if snapshot is None:

@@ -4,6 +4,7 @@ never out of order and never more than the newest one queued."""
 from __future__ import annotations
 
 import asyncio
+import json
 
 from service.sockets import Mailbox
 
@@ -136,3 +137,23 @@ def test_socket_handlers_give_way_to_a_due_tick_and_never_wait_for_one_that_will
         assert stuck.done() and ticker.tick_due == float("inf")
 
     asyncio.run(main())
+
+
+def test_an_operator_socket_whose_last_frame_was_not_sent_gets_a_snapshot_not_a_diff():
+    """A diff must never overwrite an unsent frame: the socket would miss that tick's changes."""
+    from airspace.osm import load_map
+    from airspace.policy import load_policy
+    from service.engine import Engine
+    from service.operator_stream import OperatorStream
+    from service.settings import DEFAULT_MAP, DEFAULT_MODEL
+    from service.sockets import Mailbox
+
+    engine = Engine(load_map(DEFAULT_MAP), load_policy(DEFAULT_MODEL))
+    stream = OperatorStream(engine, lambda: {})
+    fast, slow = Mailbox(), Mailbox()
+    stream.publish(1, {fast, slow})
+    assert json.loads(fast.latest)["type"] == "snapshot" == json.loads(slow.latest)["type"]
+    fast.latest = None  # its sender sent the frame; the slow one's is still waiting
+    stream.publish(2, {fast, slow})
+    assert json.loads(fast.latest)["type"] == "diff"
+    assert json.loads(slow.latest)["type"] == "snapshot"
