@@ -225,6 +225,9 @@ class Summary:
     flown valid lease, or of another holding client: when it starts holding or the other adopts."""
     intrusions_tick: int = 0
     """The same, counted from scratch at every tick (vectorised)."""
+    strays: int = 0
+    """At a tick, a client holding outside its leases of that tick and of the one before: the
+    tick kept the others out of neither, so it could hand the cell the client is in to anyone."""
     reports_outside: int = 0
     """Reports outside the lease their client flies (client side), compliant clients."""
     rogue_reports_outside: int = 0
@@ -244,21 +247,24 @@ class Summary:
     def overlaps(self) -> int:
         return self.overlaps_tick + self.overlaps_adoption
 
-    def failures(self) -> list[str]:
-        """The safety checks that failed (empty: the protocol held). A rogue may make the engine
-        hand out conflict leases, so its conflict count is a failure only without rogues."""
-        checks = {
-            "overlapping flown leases": self.overlaps,
-            "clients holding in another's lease": self.intrusions + self.intrusions_tick,
-            "reports outside the flown lease": self.reports_outside,
-            "server violations of compliant clients": self.compliant_violations,
+    def checks(self) -> dict[str, int]:
+        """Each safety check's count of failures; 0 everywhere: the protocol held. A rogue may make
+        the engine hand out conflict leases, so conflicts count only without rogues."""
+        return {
+            "overlaps": self.overlaps,
+            "intrusions": self.intrusions + self.intrusions_tick,
+            "strays": self.strays,
+            "reports outside": self.reports_outside,
+            "server violations": self.compliant_violations,
             "leases into buildings or out of the world": self.bad_leases,
             "engine conflicts": self.conflicts_total if not self.rogues else 0,
-            "compliant reports the server refused, except as older": sum(
+            "reports refused, except as older": sum(
                 n for (ok, f), n in self.refused_reports.items() if ok and f != "t"
             ),
         }
-        return [f"{what}: {n}" for what, n in checks.items() if n]
+
+    def failures(self) -> list[str]:
+        return [f"{what}: {n}" for what, n in self.checks().items() if n]
 
     def lines(self) -> list[str]:
         lat = np.percentile(self.latency, [50, 99]) if self.latency else (math.nan, math.nan)
@@ -278,7 +284,7 @@ class Summary:
             f"older {o[Offer.OLDER]}; lease latency p50 {lat[0]:.2f} / p99 {lat[1]:.2f} ticks",
             f"overlaps {self.overlaps} (at ticks {self.overlaps_tick}, at adoptions "
             f"{self.overlaps_adoption}), intrusions {self.intrusions} (at ticks {self.intrusions_tick}), "
-            f"engine conflicts {self.conflicts_total}",
+            f"strays {self.strays}, engine conflicts {self.conflicts_total}",
             f"reports outside {self.reports_outside} (rogue {self.rogue_reports_outside}), server "
             f"violations {self.server_violations} (compliant {self.compliant_violations}, rogue "
             f"{self.rogue_violations})",
@@ -331,6 +337,8 @@ class ProtocolSim:
         self._flying: list[SimLease | None] = [None] * n
         self._parked: Counter[int] = Counter()  # cell key → clients holding there
         self._park: list[int | None] = [None] * n
+        self._held_at: list[Sequence[float] | None] = [None] * n  # where each holding client is
+        self._issued: list[SimLease | None] = [None] * n  # the newest lease the server issued to each
         self._lapses: list[tuple[float, int, int]] = []  # heap: (valid_until, client, version) flown
         self._p_min = tuple(float(v) for v in world.p_min)
         self._strides = tuple(int(v) for v in world.strides)
@@ -380,7 +388,9 @@ class ProtocolSim:
         self._lapse(t)
         self._check_sky()
         result = self.engine.step(now=t)
+        before = list(self._issued)
         leases = self._read(k, result.texts)
+        self._check_strays(before)
         who = np.array([self.index[u] for u in result.uav_ids], dtype=np.int64)
         j, delay = self._copies("lease", self.lat_down[who], who, self.config.script.leases, k)
         self._schedule(t + delay * self.period, Event.LEASE, who[j], k * len(self.ids) * 4 + j)
@@ -444,7 +454,7 @@ class ProtocolSim:
         n, stride, eng, clients = len(self.ids), len(self.ids) * 4, self.engine, self.clients
         sf, su, ids, sent, leases = self.stall_from, self.stall_until, self.ids, self._sent, self._leases
         report, telemetry, lease_msg = int(Event.REPORT), int(Event.TELEMETRY), int(Event.LEASE)
-        same = 0
+        same, trace = 0, self.config.trace
         events = zip(*(x[order].tolist() for x in (at, kind, who, ref)), strict=True)
         for t, e, i, r in events:
             if e == report:
@@ -453,15 +463,19 @@ class ProtocolSim:
             elif e == telemetry:
                 msg = sent[(r // n) % RING][i]
                 if msg is not None:
+                    outcome = "accepted"
                     try:
                         eng.ingest(ids[i], msg[0], msg[1], msg[2], now=t, lease_version=msg[3])
                     except EngineError as err:
                         self.summary.refused_reports[(self.compliant[i], err.field)] += 1
+                        outcome = err.field
+                    if i in trace:
+                        self.trace.append((t, "telemetry", i, msg[3], outcome, msg[2]))
             elif e == lease_msg:
                 lease = leases[(r // stride) % RING][r % stride]
                 if sf[i] <= t < su[i]:
                     self.inbox[i].append(lease)
-                elif lease.version == clients[i].version and i not in self.config.trace:
+                elif lease.version == clients[i].version and i not in trace:
                     same += self.compliant[i]
                 else:
                     self._offer(i, lease, t)
@@ -478,6 +492,8 @@ class ProtocolSim:
         f = self.clients[i]
         p = f.position(t)
         self._sent[k % RING][i] = (p, f.velocity(t), t, f.version)
+        if i in self.config.trace:
+            self.trace.append((t, "report", i, f.version, "", p))
         if f.lease is not None:
             self._reports.append((*p, *f.lease.min, *f.lease.max, self.compliant[i]))
         d = self.dest[i]
@@ -534,6 +550,7 @@ class ProtocolSim:
         trace = self.config.trace
         for d, lease in zip(docs, leases, strict=True):
             i = self.index[d["uav_id"]]
+            self._issued[i] = lease
             if lease.kind != "normal" and self.compliant[i]:
                 s.contingency_leases += lease.kind == "contingency"
                 s.conflict_leases += lease.kind == "conflict"
@@ -558,7 +575,7 @@ class ProtocolSim:
             self.summary.intrusions += 1
             self._incident("holds in another's cell", i, key)
         self._parked[key] += 1
-        self._park[i] = key
+        self._park[i], self._held_at[i] = key, p
 
     def _fly(self, i: int, lease: SimLease, t: float) -> None:
         """Client ``i`` adopted ``lease`` at ``t``: no other flown valid lease, nor a client
@@ -569,7 +586,7 @@ class ProtocolSim:
                 cover[key] -= 1
         if self._park[i] is not None:
             self._parked[self._park[i]] -= 1
-            self._park[i] = None
+            self._park[i] = self._held_at[i] = None
         if lease.valid_until <= t:  # adopted at its last instant: it holds at once
             self._flying[i] = None
             self._park_at(i, self.clients[i].position(t))
@@ -616,6 +633,25 @@ class ProtocolSim:
         held = np.array([key for key in self._park if key is not None], dtype=np.int64)
         twice = len(held) - len(np.unique(held))
         self.summary.intrusions_tick += int(np.count_nonzero(np.isin(held, keys))) + twice
+
+    def _check_strays(self, before: list[SimLease | None]) -> None:
+        """At a tick, the others were kept out of the cells of each UAV's lease of the tick before
+        and of the cell it is planned from (in its new lease): a client holding (no valid lease)
+        outside both was in cells the tick could hand to anyone."""
+        issued, park = self._issued, self._park
+        holding = [i for i, key in enumerate(park) if key is not None and before[i] is not None]
+        if not holding:
+            return
+        p = np.array([self._held_at[i] for i in holding])
+        old, new = [before[i] for i in holding], [issued[i] for i in holding]
+        inside_old = contains(np.array([x.min for x in old]), np.array([x.max for x in old]), p)
+        inside_new = contains(np.array([x.min for x in new]), np.array([x.max for x in new]), p)
+        out = np.flatnonzero(~inside_old & ~inside_new)
+        self.summary.strays += len(out)
+        for j in out[: max(0, 20 - len(self.incidents))].tolist():
+            self._incident(
+                "holds outside its leases of this tick and the one before", holding[j], park[holding[j]]
+            )
 
 
 def main(
