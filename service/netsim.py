@@ -25,8 +25,8 @@ from airspace.world import World
 from service.engine import Engine, EngineError
 
 RING = 8
-"""Ticks of messages kept for delivery: a message is delivered within ``max_delay_ticks`` (≤ 3)
-plus one period of its sending tick."""
+"""Ticks of messages kept for delivery: a message arrives within its delay (at most
+``RING - 2`` ticks) plus one period of its sending tick."""
 
 
 class Event(IntEnum):
@@ -94,6 +94,8 @@ class Script:
 
 @dataclass(frozen=True)
 class SimConfig:
+    """One simulation: the fleet, the network, the clients."""
+
     uavs: int = 50
     """N: UAVs, one client each."""
     ticks: int = 200
@@ -116,7 +118,10 @@ class SimConfig:
     """Simulated time of tick 0, seconds."""
     script: Script = field(default_factory=Script)
     trace: frozenset[int] = frozenset()
-    """Clients whose every lease issued and offered is recorded in ``ProtocolSim.trace``."""
+    """Clients whose every event goes into ``ProtocolSim.trace`` as (time, what, client, lease
+    version, kind, detail): "issue" (detail: valid_until), "offer" (an ``Offer``), "report"
+    (position), "telemetry" (detail: the report's t; kind: "accepted" or the refused field),
+    "stall" (detail: its end)."""
 
 
 class Rogue:
@@ -167,14 +172,13 @@ class SimLease:
         "max",
         "min",
         "target",
-        "tick",
         "valid_from",
         "valid_until",
         "version",
     )
 
-    def __init__(self, d: dict, tick: int, lo: list[int], hi: list[int], keys: list[int]):
-        self.version, self.kind, self.tick = d["version"], d["kind"], tick
+    def __init__(self, d: dict, lo: list[int], hi: list[int], keys: list[int]):
+        self.version, self.kind = d["version"], d["kind"]
         self.valid_from, self.valid_until = d["valid_from"], d["valid_until"]
         self.min, self.max, self.target = d["min"], d["max"], d["target"]
         self.lo, self.hi, self.keys = lo, hi, keys
@@ -299,6 +303,12 @@ class ProtocolSim:
     def __init__(self, world: World, policy, config: SimConfig):
         self.world, self.config = world, config
         c = config
+        longest = max(
+            [c.up.max_delay_ticks, c.down.max_delay_ticks]
+            + [d for ds in (*c.script.leases.values(), *c.script.reports.values()) for d in ds]
+        )
+        if longest > RING - 2:
+            raise ValueError(f"a delay of {longest} ticks: at most {RING - 2} are simulated")
         self.period = c.tick_ms / 1000.0
         # every tick instant is the float its lease text rounds to (valid_until is one of them)
         self.times = [round(c.start + k * self.period, 3) for k in range(c.ticks + RING)]
@@ -393,7 +403,7 @@ class ProtocolSim:
         self._check_strays(before)
         who = np.array([self.index[u] for u in result.uav_ids], dtype=np.int64)
         j, delay = self._copies("lease", self.lat_down[who], who, self.config.script.leases, k)
-        self._schedule(t + delay * self.period, Event.LEASE, who[j], k * len(self.ids) * 4 + j)
+        self._schedule(t + delay * self.period, Event.LEASE, who[j], k * len(self.ids) + j)
         self._leases[k % RING] = leases
         n = len(self.ids)
         at = t + self.phase * self.period
@@ -451,7 +461,7 @@ class ProtocolSim:
             return
         at, kind, who, ref = (np.concatenate(x) for x in zip(*parts, strict=True))
         order = np.lexsort((kind, at))
-        n, stride, eng, clients = len(self.ids), len(self.ids) * 4, self.engine, self.clients
+        n, eng, clients = len(self.ids), self.engine, self.clients
         sf, su, ids, sent, leases = self.stall_from, self.stall_until, self.ids, self._sent, self._leases
         report, telemetry, lease_msg = int(Event.REPORT), int(Event.TELEMETRY), int(Event.LEASE)
         same, trace = 0, self.config.trace
@@ -472,7 +482,7 @@ class ProtocolSim:
                     if i in trace:
                         self.trace.append((t, "telemetry", i, msg[3], outcome, msg[2]))
             elif e == lease_msg:
-                lease = leases[(r // stride) % RING][r % stride]
+                lease = leases[(r // n) % RING][r % n]
                 if sf[i] <= t < su[i]:
                     self.inbox[i].append(lease)
                 elif lease.version == clients[i].version and i not in trace:
@@ -543,8 +553,7 @@ class ProtocolSim:
         ends = np.cumsum(np.prod(np.maximum(hi - lo, 0), axis=1)).tolist()
         flat, los, his = keys.tolist(), lo.tolist(), hi.tolist()
         leases = [
-            SimLease(d, k, los[j], his[j], flat[(ends[j - 1] if j else 0) : ends[j]])
-            for j, d in enumerate(docs)
+            SimLease(d, los[j], his[j], flat[(ends[j - 1] if j else 0) : ends[j]]) for j, d in enumerate(docs)
         ]
         s.leases += len(leases)
         trace = self.config.trace
@@ -667,7 +676,7 @@ def main(
         echo(
             f"tick {k}/{config.ticks}: {k / max(s.wall_s, 1e-9):.1f} ticks/s, "
             f"adoptions {s.offers[Offer.ADOPTED]}, "
-            f"overlaps {s.overlaps}, reports outside {s.reports_outside}, "
+            f"overlaps {s.overlaps}, strays {s.strays}, reports outside {s.reports_outside}, "
             f"server violations {sim.engine.violations_total}, arrivals {sim.engine.arrivals_total}"
         )
 

@@ -5,6 +5,7 @@ clients that stall. Every check counts from the clients' side, independently of 
 from __future__ import annotations
 
 from collections import Counter
+from functools import cache
 
 import numpy as np
 import pytest
@@ -47,6 +48,7 @@ def scripted(script: Script, ticks: int, held: bool = True) -> ProtocolSim:
     return sim
 
 
+@cache
 def moving_tick(after: int) -> int:
     """The first tick past ``after`` at which client 0 is issued a new version (it moves on)."""
     sim = scripted(Script(), after + 20)
@@ -172,13 +174,6 @@ def test_a_client_stalled_for_10_ticks_goes_stale_and_recovers_without_a_violati
     assert len({v for v, o in later if o == Offer.ADOPTED}) >= 5  # flying again
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine: a stale UAV's next contingency lease targets its last *reported* cell (the "
-    "first one targeted the far cell of the lease it flies), so a client that adopts it flies back; "
-    "then a report naming the older normal lease ends the contingency and the new lease is planned "
-    "from that report's cell: the server reserves a cell the UAV has left, not the one it holds in",
-)
 def test_a_client_that_flies_a_contingency_lease_stays_inside_its_reservation():
     """Client 0's reports of ticks k..k+3 are lost but one (k+2, sent holding at the far cell F of
     its lease L) comes 2 ticks late; it stalls at k+4.3 for 5 ticks. At k+3 the server makes it
