@@ -37,6 +37,8 @@ CLI = [
 ]
 SPEED = 19.0  # m/s: a 1 m cell per 100 ms tick with margin, under the server's 20 m/s limit
 FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+WAIT = 60.0
+"""Seconds that bound a wait for something that must happen (a hang), never how fast it does."""
 
 
 def udp_port() -> int:
@@ -54,7 +56,7 @@ def running_sim(*args, **kwargs):
         yield sim
     finally:
         sim.stop()
-        thread.join(5)
+        thread.join(WAIT)
         assert not thread.is_alive(), "the simulator did not stop"
 
 
@@ -71,12 +73,12 @@ def running_bridge(config: BridgeConfig):
 
     thread = threading.Thread(target=main, daemon=True)
     thread.start()
-    assert bridge.ready.wait(15), f"the bridge did not start: {errors}"
+    assert bridge.ready.wait(WAIT), f"the bridge did not start: {errors}"
     try:
         yield bridge
     finally:
         bridge.stop()
-        thread.join(10)
+        thread.join(WAIT)
         assert not thread.is_alive(), "the bridge did not stop"
         assert not errors, errors
 
@@ -235,16 +237,16 @@ def test_simulator_flies_to_its_target_without_leaving_its_fence():
         start = time.time()
         # a target outside the fence: it goes to the nearest point inside and holds there
         send_target(gcs, frame, [5.0, 0.5, 3.0])
-        wait_for(lambda: np.allclose(local(sim, frame), [1, 0.5, 1], atol=0.01), 60, "the fence's edge")
+        wait_for(lambda: np.allclose(local(sim, frame), [1, 0.5, 1], atol=0.01), WAIT, "the fence's edge")
         pos = wait_for(
-            lambda: (m := gcs.recv("GLOBAL_POSITION_INT")).vx == m.vy == m.vz == 0 and m, 60, "a hold"
+            lambda: (m := gcs.recv("GLOBAL_POSITION_INT")).vx == m.vy == m.vz == 0 and m, WAIT, "a hold"
         )
         assert pos.relative_alt == pytest.approx(1000, abs=2)
         # a new fence that no longer holds it: back in by the shortest way, then on to the target
         switch = time.time()
         assert gcs.upload(fence_items(lease_fence(*second, frame), 1, 1)) == mavlink.MAV_MISSION_ACCEPTED
         send_target(gcs, frame, [-3.0, 3.0, 0.5])
-        wait_for(lambda: np.allclose(local(sim, frame), [-3, 3, 0.5], atol=0.01), 60, "the target")
+        wait_for(lambda: np.allclose(local(sim, frame), [-3, 3, 0.5], atol=0.01), WAIT, "the target")
         track = sim.track()
     gcs.conn.close()
     t, enu = track[:, 0], frame.to_enu(track[:, 1:])
@@ -279,7 +281,7 @@ def test_bridge_flies_a_lease_only_by_the_client_rule():
         # one that was sent is in the socket already (``timeout`` bounds a hang); one that was
         # not would have been sent in the same call
         try:
-            m = gcs.recv("SET_POSITION_TARGET_GLOBAL_INT", timeout=30 if sent else 0.3)
+            m = gcs.recv("SET_POSITION_TARGET_GLOBAL_INT", timeout=WAIT if sent else 0.3)
         except AssertionError:
             return None
         return frame.to_enu([m.lat_int * 1e-7, m.lon_int * 1e-7, m.alt])
@@ -403,14 +405,14 @@ def assert_position_matches(admin, uav_id: str, sim: SimVehicle, frame: EnuFrame
         time.sleep(0.05)
         return np.allclose(frame.to_enu(sim.geodetic()), before, atol=1e-6)
 
-    wait_for(holding, 60, "a hold")
+    wait_for(holding, WAIT, "a hold")
     truth = frame.to_enu(sim.geodetic())
 
     def known() -> bool:
         position = admin.get(f"/v1/uavs/{uav_id}").json()["position"]
         return position is not None and np.allclose(position, truth, atol=0.1)
 
-    wait_for(known, 60, f"the server to have {uav_id} at {truth}", period=0.1)
+    wait_for(known, WAIT, f"the server to have {uav_id} at {truth}", period=0.1)
     assert holding(), "it did not hold"
     np.testing.assert_allclose(frame.to_enu(sim.geodetic()), truth, atol=1e-6)
 
@@ -418,13 +420,15 @@ def assert_position_matches(admin, uav_id: str, sim: SimVehicle, frame: EnuFrame
 def assert_fence_is_lease(admin, uav_id: str, sim: SimVehicle, bridge: Bridge, sysid: int, frame) -> None:
     """The fence the vehicle holds, back in ENU, is the server's current lease (±1 cm)."""
 
-    def fenced():
+    def fenced():  # the lease (it may still change once after an arrival: hover) and its fence
         lease = admin.get(f"/v1/uavs/{uav_id}/lease").json()
-        return bridge.vehicles[sysid].fence_confirmed_version == lease["version"] and lease
+        if bridge.vehicles[sysid].fence_confirmed_version != lease["version"]:
+            return None
+        fence = sim.fence
+        moved = admin.get(f"/v1/uavs/{uav_id}/lease").json()["version"] != lease["version"]
+        return None if moved else (lease, fence)
 
-    lease = wait_for(fenced, 60, "the fence of the current lease", period=0.1)
-    fence = sim.fence
-    assert admin.get(f"/v1/uavs/{uav_id}/lease").json()["version"] == lease["version"], "the lease moved"
+    lease, fence = wait_for(fenced, WAIT, "the fence of the current lease", period=0.1)
     corners = frame.to_enu(np.c_[fence.vertices, np.full(4, fence.floor)])
     lat, lon = fence.vertices.mean(axis=0)
     floor, ceiling = frame.to_enu([[lat, lon, fence.floor], [lat, lon, fence.ceiling]])[:, 2]
@@ -433,7 +437,7 @@ def assert_fence_is_lease(admin, uav_id: str, sim: SimVehicle, bridge: Bridge, s
     np.testing.assert_allclose([floor, ceiling], [z0, z1], atol=0.01)
 
 
-def fly(admin, uav_id: str, destination: list[float], timeout: float = 120.0) -> tuple[float, LeaseLog]:
+def fly(admin, uav_id: str, destination: list[float], timeout: float = 2 * WAIT) -> tuple[float, LeaseLog]:
     """Send the UAV to ``destination``; wait until the server says it arrived (``timeout`` bounds a
     hang only). Its start time, and the lease log meanwhile."""
     log = LeaseLog(admin)
@@ -489,8 +493,8 @@ def test_fence_mode_end_to_end(server, frame, tmp_path, route):
         start = frame.to_geodetic([0.3, y + 0.2, 28.2])  # off the cell centre: it flies there first
         sim = stack.enter_context(running_sim(f"udpout:127.0.0.1:{vehicle_port}", sysid, *start, speed=SPEED))
 
-        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").status_code == 200, 60, "the registration", 0.1)
-        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").json()["lease"], 60, "a first lease", 0.1)
+        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").status_code == 200, WAIT, "the registration", 0.1)
+        wait_for(lambda: admin.get(f"/v1/uavs/{uav}").json()["lease"], WAIT, "a first lease", 0.1)
         assert_fence_is_lease(admin, uav, sim, bridge, sysid, frame)
         assert_position_matches(admin, uav, sim, frame)
         np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [0, y, 28.5], atol=0.01)  # the cell centre
@@ -521,9 +525,9 @@ def test_guided_mode_moves_only_within_leases(server, frame):
         }
         for s in rows:
             wait_for(
-                lambda s=s: admin.get(f"/v1/uavs/mav-{s}").status_code == 200, 60, "the registrations", 0.1
+                lambda s=s: admin.get(f"/v1/uavs/mav-{s}").status_code == 200, WAIT, "the registrations", 0.1
             )
-            wait_for(lambda s=s: admin.get(f"/v1/uavs/mav-{s}").json()["lease"], 60, "first leases", 0.1)
+            wait_for(lambda s=s: admin.get(f"/v1/uavs/mav-{s}").json()["lease"], WAIT, "first leases", 0.1)
         log = LeaseLog(admin)
         log.poll()
         began = time.time()
@@ -538,7 +542,7 @@ def test_guided_mode_moves_only_within_leases(server, frame):
             return admin.get(f"/v1/uavs/mav-{s}").json()["state"] == "arrived"
 
         for s in rows:
-            wait_for(lambda s=s: arrived(s), 120, "arrivals", 0.1)
+            wait_for(lambda s=s: arrived(s), 2 * WAIT, "arrivals", 0.1)
         for s, y in rows.items():
             uav, sim = f"mav-{s}", sims[s]
             assert_within_leases(sim, began, frame, log.leases(uav, began))
@@ -566,16 +570,16 @@ def test_vehicle_without_heartbeats_goes_stale(server, frame):
             )
 
         # HEARTBEATs and positions until its telemetry flows (registration may take a while)
-        deadline = time.monotonic() + 60  # bounds a hang only
+        deadline = time.monotonic() + WAIT  # bounds a hang only
         while not ((v := bridge.vehicles.get(31)) is not None and v.telemetry_sent >= 3):
             assert time.monotonic() < deadline, "no telemetry of mav-31"
+            last_heartbeat = time.monotonic()  # before it is sent: the bridge counts from its arrival
             vehicle.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0)
             position()
             time.sleep(0.1)
         # then positions only
-        last_heartbeat = time.monotonic()
         while not v.stale:
-            assert time.monotonic() < last_heartbeat + 60, "not stale"
+            assert time.monotonic() < last_heartbeat + WAIT, "not stale"
             position()
             time.sleep(0.1)
         went_stale, sent = time.monotonic() - last_heartbeat, v.telemetry_sent
@@ -590,7 +594,7 @@ def test_vehicle_without_heartbeats_goes_stale(server, frame):
             view = admin.get("/v1/uavs/mav-31").json()
             return view["state"] == "stale" and view["lease"]["kind"] == "contingency" and view
 
-        wait_for(contingency, 60, "a stale mav-31 with a contingency lease", 0.1)
+        wait_for(contingency, WAIT, "a stale mav-31 with a contingency lease", 0.1)
     assert admin.delete("/v1/uavs/mav-31").status_code == 204
 
 
@@ -608,14 +612,13 @@ def test_uav_token_serves_only_its_own_vehicle(server, frame):
             )
             for s, x in ((41, -20.0), (42, -17.0))
         )
-        wait_for(
-            lambda: bridge.vehicles.get(41) and bridge.vehicles[41].telemetry_sent, 60, "telemetry of mav-41"
-        )
-        wait_for(lambda: admin.get("/v1/uavs/mav-41").json()["lease"], 60, "a lease", 0.1)
+        sent = lambda: bridge.vehicles.get(41) and bridge.vehicles[41].telemetry_sent  # noqa: E731
+        wait_for(sent, WAIT, "telemetry of mav-41")
+        wait_for(lambda: admin.get("/v1/uavs/mav-41").json()["lease"], WAIT, "a lease", 0.1)
         assert_fence_is_lease(admin, "mav-41", own, bridge, 41, frame)
         assert_position_matches(admin, "mav-41", own, frame)
         wait_for(
-            lambda: 42 in bridge.vehicles and not bridge.vehicles[42].tasks, 60, "vehicle 42 turned away"
+            lambda: 42 in bridge.vehicles and not bridge.vehicles[42].tasks, WAIT, "vehicle 42 turned away"
         )
         assert admin.get("/v1/uavs/mav-42").status_code == 404
         assert other.fence is None
@@ -643,14 +646,14 @@ def test_command_line_serves_and_stops_on_signals(server, frame, tmp_path):
     try:
         wait_for(
             lambda: admin.get("/v1/uavs/mav-51").json().get("lease"),
-            120,
+            2 * WAIT,
             "mav-51 through the command line",
             0.1,
         )
         fly(admin, "mav-51", [23.0, -50.0, 28.5])
         for name, sig in (("bridge", signal.SIGINT), ("sim", signal.SIGTERM)):
             procs[name].send_signal(sig)
-            assert procs[name].wait(60) == 0, logs[name].read_text()
+            assert procs[name].wait(WAIT) == 0, logs[name].read_text()
     finally:
         for proc in procs.values():
             if proc.poll() is None:
