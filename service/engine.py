@@ -475,7 +475,11 @@ class Engine:
             inside = res.holder(keys)
             conflict |= (inside != -1) & (inside != me)
 
-            stale = ~fresh
+            # a contingency lasts until a report names it (or a newer lease): one naming an older
+            # lease may be older than the contingency, and by then the UAV may fly the contingency
+            # to its target; without lease_version (a legacy client) any fresh report ends it
+            recovering = fresh & (kind_was == LeaseKind.CONTINGENCY) & (ack >= 0) & (ack < L.version[ids])
+            stale = ~fresh | recovering
             stale_at = np.flatnonzero(stale)
             if len(stale_at):
                 occ = self._occ
@@ -503,7 +507,7 @@ class Engine:
             hpos, hvel = self._human_arrays()
             fixed = stale | conflict | silent
             # (one placed at registration holds until it reports: nobody flies its lease before)
-            plan = fresh & has_dest & ~arrived & ~conflict & ~silent & self.flown[ids]
+            plan = fresh & has_dest & ~arrived & ~conflict & ~silent & ~recovering & self.flown[ids]
             # only the policy reads ρ; the neighbours found before (by ``prepare``) are reused
             # wherever they still hold
             rho, self._neighbours = repulsion_update(
@@ -543,6 +547,8 @@ class Engine:
         hi[stale] = self.contingencies.hi[ids[stale]]
         actions = np.where(stale, HOVER, actions)
         far = cells + ACTIONS[actions].astype(np.int64)
+        going_on = stale & (kind_was == LeaseKind.CONTINGENCY)  # keeps the target it was given
+        far[going_on] = L.far[ids[going_on]]
         keep = silent & fresh
         lo[keep] = L.lo[ids[keep]]
         hi[keep] = L.hi[ids[keep]]

@@ -494,11 +494,12 @@ def test_a_uav_placed_at_registration_that_has_not_reported_holds_just_its_cell(
         assert d["kind"] == "contingency" and (size > 1.5) == grows, (u, d)
 
 
-def test_a_uav_back_from_a_contingency_is_planned_from_the_far_cell_of_the_lease_it_names():
+def test_a_contingency_lasts_until_a_report_names_it_and_keeps_its_target():
     """The fleet's case on a busy machine: its reports stall past ``stale_ticks``, it gets a
-    contingency volume, then reports again, naming the lease it flew before the stall, from that
-    lease's start cell (the report is older than its motion). By the client rule it is at that
-    lease's target by now, so its next lease is planned from there and contains it."""
+    contingency volume, then reports again naming the lease it flew before the stall, from that
+    lease's start cell (a report older than its motion, or older than the contingency). It may be
+    anywhere in the volume by now, so the contingency is issued again, with the target it was given,
+    until a report names it; then the UAV is planned from that target (there it holds)."""
     e = engine(tick_ms=100, stale_ticks=2, contingency_margin=2.0)
     c = np.array([70, 60, 32])
     e.register("a")
@@ -509,20 +510,29 @@ def test_a_uav_back_from_a_contingency_is_planned_from_the_far_cell_of_the_lease
     moving = e.lease_dict(e.slot_of["a"])
     assert moving["kind"] == "normal" and moving["target"] != centre(c)
     e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=moving["version"])
+    targets = []
     for _ in range(4):  # no reports: stale
         now += DT
         e.step(now)
+        targets.append(e.lease_dict(e.slot_of["a"])["target"])
     cont = e.lease_dict(e.slot_of["a"])
     assert cont["kind"] == "contingency" and in_lease(cont, moving["target"])
+    assert targets[-1] == targets[-2]  # grown or not, one target
     e.set_destination("a", None)
     now += DT
     e.ingest("a", centre(c), [0, 0, 0], now, now=now, lease_version=moving["version"])
     e.step(now)
+    again = e.lease_dict(e.slot_of["a"])
+    assert again["kind"] == "contingency" and again["version"] == cont["version"]
+    assert e.uav_view(e.slot_of["a"], now)["state"] == "stale"
+    # it takes the contingency (it is inside) and names it, on its way to the target
+    p = [(centre(c)[i] + cont["target"][i]) / 2 for i in range(3)]
+    now += DT
+    e.ingest("a", p, [0, 0, 0], now, now=now, lease_version=cont["version"])
+    e.step(now)
     hold = e.lease_dict(e.slot_of["a"])
-    assert hold["kind"] == "normal" and hold["action"] == "hover"
-    p = moving["target"]
-    assert in_lease(hold, p) and hold["target"] == p
-    e.ingest("a", p, [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=hold["version"])
+    assert hold["kind"] == "normal" and hold["action"] == "hover" and hold["target"] == cont["target"]
+    e.ingest("a", hold["target"], [0, 0, 0], now + 0.01, now=now + 0.01, lease_version=hold["version"])
     assert e.violations_total == 0
     # naming the hold from outside it is one
     out = [hold["max"][0] + 1.0, p[1], p[2]]
