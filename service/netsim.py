@@ -54,6 +54,9 @@ class Offer(IntEnum):
     """Older than the one it flies: reordered on the way."""
 
 
+_ADOPTED, _REFUSED, _SAME, _OLDER = (int(o) for o in Offer)  # the hot path's plain ints
+
+
 @dataclass(frozen=True)
 class Link:
     """One direction of the network; times in tick periods."""
@@ -129,10 +132,10 @@ class Rogue:
     reach the target in time or not, inside it or not, straight to its target, unclamped. Same
     interface as ``LeaseFollower``."""
 
-    __slots__ = ("_arrive", "_from", "_start", "lease", "max_speed", "refused")
+    __slots__ = ("_arrive", "_from", "_start", "lease", "max_speed")
 
     def __init__(self, start: Sequence[float], now: float, max_speed: float):
-        self.lease, self.max_speed, self.refused = None, max_speed, 0
+        self.lease, self.max_speed = None, max_speed
         self._from, self._start, self._arrive = tuple(start), now, now
 
     @property
@@ -341,14 +344,15 @@ class ProtocolSim:
         self._buckets: dict[int, list[tuple[np.ndarray, ...]]] = {}
         self._leases: list[list[SimLease]] = [[] for _ in range(RING)]
         self._sent: list[list] = [[None] * n for _ in range(RING)]
-        self._reports: list[tuple] = []  # this period's (position, lease min, max, compliant)
+        self._reports: list[float] = []  # this period's reports, flat: position, lease min, max, compliant
         # the independent picture of the sky: flown valid leases' cells, and clients holding
         self._cover = [0] * world.npad
         self._flying: list[SimLease | None] = [None] * n
-        self._parked: Counter[int] = Counter()  # cell key → clients holding there
+        self._flying_box = np.zeros((n, 6), dtype=np.int64)  # lo, hi of each (where _flying is set)
+        self._parked = [0] * world.npad  # clients holding in each cell
         self._park: list[int | None] = [None] * n
-        self._held_at: list[Sequence[float] | None] = [None] * n  # where each holding client is
-        self._issued: list[SimLease | None] = [None] * n  # the newest lease the server issued to each
+        self._held_at = np.full((n, 3), np.nan)  # where each holding client is (NaN: it flies)
+        self._issued = np.full((n, 6), np.nan)  # the newest lease issued to each: min, max
         self._lapses: list[tuple[float, int, int]] = []  # heap: (valid_until, client, version) flown
         self._p_min = tuple(float(v) for v in world.p_min)
         self._strides = tuple(int(v) for v in world.strides)
@@ -398,10 +402,10 @@ class ProtocolSim:
         self._lapse(t)
         self._check_sky()
         result = self.engine.step(now=t)
-        before = list(self._issued)
-        leases = self._read(k, result.texts)
-        self._check_strays(before)
         who = np.array([self.index[u] for u in result.uav_ids], dtype=np.int64)
+        before = self._issued.copy()
+        leases = self._read(k, result.texts, who)
+        self._check_strays(before)
         j, delay = self._copies("lease", self.lat_down[who], who, self.config.script.leases, k)
         self._schedule(t + delay * self.period, Event.LEASE, who[j], k * len(self.ids) + j)
         self._leases[k % RING] = leases
@@ -461,8 +465,8 @@ class ProtocolSim:
             return
         at, kind, who, ref = (np.concatenate(x) for x in zip(*parts, strict=True))
         order = np.lexsort((kind, at))
-        n, eng, clients = len(self.ids), self.engine, self.clients
-        sf, su, ids, sent, leases = self.stall_from, self.stall_until, self.ids, self._sent, self._leases
+        n, ingest, clients = len(self.ids), self.engine.ingest, self.clients
+        sf, su, sent, leases = self.stall_from, self.stall_until, self._sent, self._leases
         report, telemetry, lease_msg = int(Event.REPORT), int(Event.TELEMETRY), int(Event.LEASE)
         same, trace = 0, self.config.trace
         events = zip(*(x[order].tolist() for x in (at, kind, who, ref)), strict=True)
@@ -471,16 +475,16 @@ class ProtocolSim:
                 if not sf[i] <= t < su[i]:
                     self._report(i, t, r // n)
             elif e == telemetry:
-                msg = sent[(r // n) % RING][i]
+                msg = sent[(r // n) % RING][i]  # (uav, position, velocity, t, lease version)
                 if msg is not None:
                     outcome = "accepted"
                     try:
-                        eng.ingest(ids[i], msg[0], msg[1], msg[2], now=t, lease_version=msg[3])
+                        ingest(msg[0], msg[1], msg[2], msg[3], t, msg[4])
                     except EngineError as err:
                         self.summary.refused_reports[(self.compliant[i], err.field)] += 1
                         outcome = err.field
                     if i in trace:
-                        self.trace.append((t, "telemetry", i, msg[3], outcome, msg[2]))
+                        self.trace.append((t, "telemetry", i, msg[4], outcome, msg[3]))
             elif e == lease_msg:
                 lease = leases[(r // n) % RING][r % n]
                 if sf[i] <= t < su[i]:
@@ -493,19 +497,19 @@ class ProtocolSim:
                 queued, self.inbox[i] = self.inbox[i], []
                 for lease in queued:
                     self._offer(i, lease, t)
-        self._offers[Offer.SAME] += same
+        self._offers[_SAME] += same
         self._check_reports()
 
     # --- the clients ----------------------------------------------------------------------------
 
     def _report(self, i: int, t: float, k: int) -> None:
         f = self.clients[i]
-        p = f.position(t)
-        self._sent[k % RING][i] = (p, f.velocity(t), t, f.version)
+        p, lease, version = f.position(t), f.lease, f.version
+        self._sent[k % RING][i] = (self.ids[i], p, f.velocity(t), t, version)
         if i in self.config.trace:
-            self.trace.append((t, "report", i, f.version, "", p))
-        if f.lease is not None:
-            self._reports.append((*p, *f.lease.min, *f.lease.max, self.compliant[i]))
+            self.trace.append((t, "report", i, version, "", p))
+        if lease is not None:
+            self._reports.extend((*p, *lease.min, *lease.max, self.compliant[i]))
         d = self.dest[i]
         if abs(p[0] - d[0]) + abs(p[1] - d[1]) + abs(p[2] - d[2]) < 1e-6:  # there: the next one
             self.summary.client_arrivals += 1
@@ -514,24 +518,25 @@ class ProtocolSim:
 
     def _offer(self, i: int, lease: SimLease, t: float) -> None:
         f = self.clients[i]
-        if lease.version == f.version:
-            outcome = Offer.SAME
+        flown = f.version
+        if lease.version == flown:
+            outcome = _SAME
         elif f.offer(lease, t):
-            outcome = Offer.ADOPTED
+            outcome = _ADOPTED
             if self.compliant[i]:
                 self.summary.latency.append((t - lease.valid_from) / self.period)
                 self._fly(i, lease, t)
         else:
-            outcome = Offer.OLDER if lease.version < f.version else Offer.REFUSED
+            outcome = _OLDER if lease.version < flown else _REFUSED
         if self.compliant[i]:
             self._offers[outcome] += 1
         if i in self.config.trace:
-            self.trace.append((t, "offer", i, lease.version, lease.kind, outcome))
+            self.trace.append((t, "offer", i, lease.version, lease.kind, Offer(outcome)))
 
     def _check_reports(self) -> None:
         if not self._reports:
             return
-        rows = np.array(self._reports, dtype=np.float64)
+        rows = np.array(self._reports, dtype=np.float64).reshape(-1, 10)
         out, ok = ~contains(rows[:, 3:6], rows[:, 6:9], rows[:, 0:3]), rows[:, 9] > 0
         self.summary.reports_outside += int(np.count_nonzero(out & ok))
         self.summary.rogue_reports_outside += int(np.count_nonzero(out & ~ok))
@@ -539,13 +544,16 @@ class ProtocolSim:
 
     # --- the independent checks -----------------------------------------------------------------
 
-    def _read(self, k: int, texts: list[str]) -> list[SimLease]:
-        """The tick's lease messages as the clients read them; counts those into buildings or out."""
+    def _read(self, k: int, texts: list[str], who: np.ndarray) -> list[SimLease]:
+        """The tick's lease messages (to clients ``who``) as the clients read them; counts those
+        into buildings or out of the world."""
         if not texts:
             return []
         docs = json.loads("[" + ",".join(texts) + "]")
         w, s = self.world, self.summary
-        lo, hi = box_cells(w.p_min, w.cell, [d["min"] for d in docs], [d["max"] for d in docs])
+        mn, mx = np.array([d["min"] for d in docs]), np.array([d["max"] for d in docs])
+        self._issued[who] = np.concatenate([mn, mx], axis=1)
+        lo, hi = box_cells(w.p_min, w.cell, mn, mx)
         keys, owner = box_keys(w, lo, hi)
         bad = w.blocked[keys] | w.outside[keys]
         off = np.any(lo < 0, axis=1) | np.any(hi > w.shape, axis=1) | np.any(hi <= lo, axis=1)
@@ -556,11 +564,9 @@ class ProtocolSim:
             SimLease(d, los[j], his[j], flat[(ends[j - 1] if j else 0) : ends[j]]) for j, d in enumerate(docs)
         ]
         s.leases += len(leases)
-        trace = self.config.trace
-        for d, lease in zip(docs, leases, strict=True):
-            i = self.index[d["uav_id"]]
-            self._issued[i] = lease
-            if lease.kind != "normal" and self.compliant[i]:
+        trace, compliant = self.config.trace, self.compliant
+        for i, lease in zip(who.tolist(), leases, strict=True):
+            if lease.kind != "normal" and compliant[i]:
                 s.contingency_leases += lease.kind == "contingency"
                 s.conflict_leases += lease.kind == "conflict"
             if i in trace:
@@ -584,7 +590,8 @@ class ProtocolSim:
             self.summary.intrusions += 1
             self._incident("holds in another's cell", i, key)
         self._parked[key] += 1
-        self._park[i], self._held_at[i] = key, p
+        self._park[i] = key
+        self._held_at[i] = p
 
     def _fly(self, i: int, lease: SimLease, t: float) -> None:
         """Client ``i`` adopted ``lease`` at ``t``: no other flown valid lease, nor a client
@@ -595,7 +602,8 @@ class ProtocolSim:
                 cover[key] -= 1
         if self._park[i] is not None:
             self._parked[self._park[i]] -= 1
-            self._park[i] = self._held_at[i] = None
+            self._park[i] = None
+            self._held_at[i] = np.nan
         if lease.valid_until <= t:  # adopted at its last instant: it holds at once
             self._flying[i] = None
             self._park_at(i, self.clients[i].position(t))
@@ -609,6 +617,7 @@ class ProtocolSim:
                 self.summary.intrusions += 1
                 self._incident("adopted a lease around a holding client", i, key, t)
         self._flying[i] = lease
+        self._flying_box[i] = (*lease.lo, *lease.hi)
         heapq.heappush(self._lapses, (lease.valid_until, i, lease.version))
 
     def _incident(self, what: str, i: int, key: int, t: float | None = None) -> None:
@@ -634,33 +643,26 @@ class ProtocolSim:
     def _check_sky(self) -> None:
         """At a tick, from scratch and vectorised: cells in two flown valid leases, and holding
         clients in a cell of another's (or of another holding client)."""
-        leases = [lease for lease in self._flying if lease is not None]
-        lo = np.array([x.lo for x in leases], dtype=np.int64).reshape(-1, 3)
-        hi = np.array([x.hi for x in leases], dtype=np.int64).reshape(-1, 3)
-        keys, _ = box_keys(self.world, lo, hi)
+        flying = np.array([lease is not None for lease in self._flying])
+        box = self._flying_box[flying]
+        keys, _ = box_keys(self.world, box[:, :3], box[:, 3:])
         self.summary.overlaps_tick += cells_covered_twice(keys)
-        held = np.array([key for key in self._park if key is not None], dtype=np.int64)
+        at = self._held_at[~np.isnan(self._held_at[:, 0])]
+        held = self.world.key(self.world.cell_index(at))
         twice = len(held) - len(np.unique(held))
         self.summary.intrusions_tick += int(np.count_nonzero(np.isin(held, keys))) + twice
 
-    def _check_strays(self, before: list[SimLease | None]) -> None:
+    def _check_strays(self, before: np.ndarray) -> None:
         """At a tick, the others were kept out of the cells of each UAV's lease of the tick before
-        and of the cell it is planned from (in its new lease): a client holding (no valid lease)
-        outside both was in cells the tick could hand to anyone."""
-        issued, park = self._issued, self._park
-        holding = [i for i, key in enumerate(park) if key is not None and before[i] is not None]
-        if not holding:
-            return
-        p = np.array([self._held_at[i] for i in holding])
-        old, new = [before[i] for i in holding], [issued[i] for i in holding]
-        inside_old = contains(np.array([x.min for x in old]), np.array([x.max for x in old]), p)
-        inside_new = contains(np.array([x.min for x in new]), np.array([x.max for x in new]), p)
-        out = np.flatnonzero(~inside_old & ~inside_new)
+        (``before``: min, max) and of the cell it is planned from (in its new lease): a client
+        holding (no valid lease) outside both was in cells the tick could hand to anyone."""
+        p, new = self._held_at, self._issued
+        holding = np.flatnonzero(~np.isnan(p[:, 0]) & ~np.isnan(before[:, 0]))
+        p, old, new = p[holding], before[holding], new[holding]
+        out = holding[~contains(old[:, :3], old[:, 3:], p) & ~contains(new[:, :3], new[:, 3:], p)]
         self.summary.strays += len(out)
-        for j in out[: max(0, 20 - len(self.incidents))].tolist():
-            self._incident(
-                "holds outside its leases of this tick and the one before", holding[j], park[holding[j]]
-            )
+        for i in out[: max(0, 20 - len(self.incidents))].tolist():
+            self._incident("holds outside its leases of this tick and the one before", i, self._park[i])
 
 
 def main(

@@ -24,27 +24,18 @@ CLEAN = Link(latency_ticks=0.0, jitter_ticks=0.0, loss=0.0, duplicate=0.0)
 QUICK = Link(latency_ticks=0.3, jitter_ticks=0.0, loss=0.0, duplicate=0.0)
 
 
-def failed(s: Summary) -> dict[str, int]:
-    """The checks that failed, but for the engine bug that
-    ``test_a_client_that_flies_a_contingency_lease_stays_inside_its_reservation`` pins down
-    (clients holding outside the cells the server keeps for them: ``strays``)."""
-    return {what: n for what, n in s.checks().items() if n and what != "strays"}
-
-
 def simulate(**kw) -> tuple[ProtocolSim, Summary]:
     sim = ProtocolSim(WORLD, POLICY, SimConfig(**kw))
     return sim, sim.run()
 
 
-def scripted(script: Script, ticks: int, held: bool = True) -> ProtocolSim:
-    """Three UAVs on a clean link, client 0 traced, plus the scripted events; ``held``: assert
-    that the protocol held."""
+def scripted(script: Script, ticks: int) -> ProtocolSim:
+    """Three UAVs on a clean link, client 0 traced, plus the scripted events; the protocol held."""
     sim, summary = simulate(
         uavs=3, ticks=ticks, seed=3, up=QUICK, down=CLEAN, stall_rate=0.0, script=script, trace=frozenset({0})
     )
-    if held:
-        assert summary.failures() == [], (summary.lines(), sim.incidents)
-        assert sim.violations(0) == 0
+    assert summary.failures() == [], (summary.lines(), sim.incidents)
+    assert sim.violations(0) == 0
     return sim
 
 
@@ -100,7 +91,7 @@ def test_box_keys_and_the_double_cover_count_match_scalar_loops(boxes):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_protocol_holds_under_a_bad_network(seed):
     sim, s = simulate(uavs=50, ticks=200, seed=seed)
-    assert failed(s) == {}, (s.lines(), sim.incidents)
+    assert s.failures() == [], (s.lines(), sim.incidents)
     assert s.server_violations == 0 and s.conflicts_total == 0
     # the run met what it is about: late, duplicated and reordered leases, stalls, stale UAVs
     assert s.offers[Offer.REFUSED] > 0 and s.offers[Offer.SAME] > 0 and s.offers[Offer.OLDER] > 0
@@ -111,7 +102,7 @@ def test_the_protocol_holds_under_a_bad_network(seed):
 
 def test_the_protocol_holds_for_1000_uavs_over_600_ticks():
     sim, s = simulate(uavs=1000, ticks=600, seed=1)
-    assert failed(s) == {}, (s.lines(), sim.incidents)
+    assert s.failures() == [], (s.lines(), sim.incidents)
     assert s.server_violations == 0 and s.conflicts_total == 0
     assert s.arrivals >= 500, s.lines()  # 1,854–1,933 on seeds 1–2
 
@@ -128,7 +119,7 @@ def test_the_protocol_holds_for_1000_uavs_over_600_ticks():
 def test_the_protocol_holds_on_any_link(seed, loss, delay, jitter, duplicate, stall_rate):
     link = Link(max_delay_ticks=delay, jitter_ticks=jitter, loss=loss, duplicate=duplicate)
     sim, s = simulate(uavs=12, ticks=40, seed=seed, up=link, down=link, stall_rate=stall_rate)
-    assert failed(s) == {}, (s.lines(), sim.incidents)
+    assert s.failures() == [], (s.lines(), sim.incidents)
 
 
 # --- one corner case at a time ---------------------------------------------------------------------
@@ -176,18 +167,17 @@ def test_a_client_stalled_for_10_ticks_goes_stale_and_recovers_without_a_violati
 
 def test_a_client_that_flies_a_contingency_lease_stays_inside_its_reservation():
     """Client 0's reports of ticks k..k+3 are lost but one (k+2, sent holding at the far cell F of
-    its lease L) comes 2 ticks late; it stalls at k+4.3 for 5 ticks. At k+3 the server makes it
-    stale: contingency C1, target F. At k+4 C2: the same volume, target the cell c of its last
-    report (from before F), which it adopts and flies to. At k+5 the late report (naming L, at F)
-    ends the contingency: lease L' from F, re-issued while the client is silent; the client holds
-    at c, outside L', so at k+6 and k+7 no lease keeps the others out of c."""
+    its lease L) comes 2 ticks late; it stalls at k+4.3 for 5 ticks. Stale at k+3, it gets a
+    contingency volume with target F, issued again at k+4 (the engine once gave that one the cell
+    of its last report as target, so the client flew back there); at k+5 the late report names L,
+    older than the contingency, which the client may be flying by then: whatever the engine
+    issues, the client holds inside a lease that keeps the others out."""
     k = moving_tick(8)
     script = Script(
         reports={(0, k): (), (0, k + 1): (), (0, k + 2): (2.0,), (0, k + 3): ()}, stalls=[(0, k + 4.3, 5.0)]
     )
-    sim = scripted(script, k + 14, held=False)
-    assert sim.summary.strays == 0, sim.incidents
-    assert sim.summary.failures() == [], sim.summary.lines()
+    sim = scripted(script, k + 14)
+    assert {kind for v, kind in issues(sim).values()} >= {"contingency", "normal"}
 
 
 # --- a client that breaks the rule is caught ----------------------------------------------------------
@@ -202,7 +192,7 @@ def test_a_rogue_client_is_caught_by_the_servers_violation_count(seed):
     assert sim.violations(0) > 0 and s.rogue_reports_outside > 0
     assert s.rogue_violations == s.server_violations == sim.violations(0)
     assert all(sim.violations(i) == 0 for i in range(1, 50))
-    assert failed(s) == {}, (s.lines(), sim.incidents)
+    assert s.failures() == [], (s.lines(), sim.incidents)
 
 
 def test_the_cli_prints_the_summary():
