@@ -158,7 +158,8 @@ def widened(mn: np.ndarray, mx: np.ndarray) -> np.ndarray:
 
 def clamp(point: Sequence[float], mn: Sequence[float], mx: Sequence[float]) -> tuple[float, float, float]:
     """The point of the box [mn, mx] nearest to ``point`` (``point`` itself when inside)."""
-    return tuple(min(max(float(point[i]), float(mn[i])), float(mx[i])) for i in range(3))  # type: ignore[return-value]
+    x, y, z = point
+    return min(max(x, mn[0]), mx[0]), min(max(y, mn[1]), mx[1]), min(max(z, mn[2]), mx[2])
 
 
 class LeaseLike(Protocol):
@@ -350,6 +351,9 @@ class LeaseTable:
         self.hist[slots, 0] = boxes
         self.hist_version[slots, 0] = self.version[slots]
         self.hist_far[slots, 0] = far
+        cache = self._cache
+        for s in slots.tolist():
+            cache[s] = None
         self.hist_n[slots] = np.minimum(self.hist_n[slots] + 1, HISTORY_DEPTH)
 
     def restore(self, slot: int, lease: dict) -> None:
@@ -384,30 +388,30 @@ class LeaseTable:
         found &= np.all((points >= box[:, :3]) & (points <= box[:, 3:]), axis=1)
         return found, self.hist_far[ids, j]
 
-    def complies(self, slot: int, tick: int, x: float, y: float, z: float, named: int | None) -> bool | None:
+    def complies(self, slot: int, x: float, y: float, z: float, named: int | None) -> bool | None:
         """The compliance rule for one report at (x, y, z) naming lease version ``named``: inside
         that lease's box (+ ``TOL``); naming none (None or 0), inside one of the newest
         ``UNNAMED_DEPTH``. None when there is nothing to check against: no lease yet, or one
         older than the history (delayed on its way).
 
-        Scalar, on lists built once per slot per tick (``tick``), so the tick itself does no
-        per-UAV Python work and a report costs a few comparisons."""
+        Scalar, on lists built at a slot's first report after its history changed, so the tick
+        itself does no per-UAV Python work and a report costs a few comparisons."""
         cached = self._cache[slot]
-        if cached is None or cached[0] != tick:
+        if cached is None:
             k = self.hist_n[slot]
             cached = self._cache[slot] = (
-                tick,
+                0,
                 self.hist[slot, :k].tolist(),
                 self.hist_version[slot, :k].tolist(),
             )
         boxes, versions = cached[1], cached[2]
         if named:
             try:
-                boxes = boxes[versions.index(named) :][:1]
+                b = boxes[versions.index(named)]
             except ValueError:
                 return None
-        else:
-            boxes = boxes[:UNNAMED_DEPTH]
+            return b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]
+        boxes = boxes[:UNNAMED_DEPTH]
         if not boxes:
             return None
         return any(contains_one(b, x, y, z) for b in boxes)

@@ -354,7 +354,7 @@ class Engine:
         self.flown[slot] |= not registration
         self.telemetry_total += 1
         x, y, z = position
-        if self.leases.complies(slot, self.tick, x, y, z, lease_version) is False:
+        if self.leases.complies(slot, x, y, z, lease_version) is False:
             self.violations[slot] += 1
             self.violations_total += 1
             if self.violations[slot] in (1, 10, 100, 1000):  # a log line per decade, per UAV
