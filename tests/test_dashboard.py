@@ -296,6 +296,8 @@ def test_a_refused_token_says_so(tab):
 def test_live_fleet(tab, server, fleet):
     t0 = time.monotonic()
     token = operator_token(server)
+    admin = server.client()
+    before_tick, before = admin.get("/v1/metrics").json()["tick"], time.time()
     tab.login(token)
     n = FLEET + len(ROGUES)
     tab.wait(f"document.getElementById('scene').dataset.visibleUavs == {n}")
@@ -318,7 +320,6 @@ def test_live_fleet(tab, server, fleet):
 
     # the stats panel says what GET /v1/airspace says (to within a tick's change), the rogues'
     # conflict included
-    admin = server.client()
     compared: list = []
 
     def panel_agrees() -> bool:
@@ -368,10 +369,12 @@ def test_live_fleet(tab, server, fleet):
     shot = snap(page, "selected")
     if os.environ.get("PHAROS_UPDATE_SCREENSHOT") == "1":
         shutil.copyfile(shot, ROOT / "docs" / "figures" / "dashboard.png")
-    # the plot has a point per tick since the server started: the history it was seeded with, then
-    # the stream's (without the seed it would have only the ticks since the page connected)
-    points, tick = page.evaluate("[window.pharos.plot.t.length, window.pharos.fleet.tick]")
-    assert points >= 0.9 * tick - 5, (points, tick)
+    # the plot has a point per tick since the server started: the history it was seeded with (every
+    # tick before the page connected), then one per stream frame (a slow page gets fewer: a frame
+    # may stand for several ticks); without the seed it would have none from before the login
+    times = page.evaluate("Array.from(window.pharos.plot.t)")
+    seeded = sum(t < before for t in times)
+    assert seeded >= 0.9 * before_tick - 5, (seeded, before_tick)
     print(f"live view: {time.monotonic() - t0:.1f} s")
 
 

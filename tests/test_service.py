@@ -257,18 +257,24 @@ def test_sockets_uav_stream_and_operator_stream(server):
         row = snap["uavs"]["rows"][snap["uavs"]["id"].index("ws1")]
         assert len(row) == len(snap["uav_fields"])
         diff = json.loads(op.recv(timeout=WAIT))
-        assert diff["type"] == "diff" and diff["tick"] == snap["tick"] + 1
+        # the next tick's diff (or, to a reader too slow for the tick before, a snapshot of a later one)
+        assert (diff["type"], diff["tick"]) == ("diff", snap["tick"] + 1) or (
+            diff["type"] == "snapshot" and diff["tick"] > snap["tick"]
+        )
         assert set(snap["metrics"]) >= {"human_fear", "spatial_entropy", "conflicts", "tick_ms"}
         # the view an operator builds from snapshot + diffs keeps up, also when a UAV leaves while
         # another operator connects (the frames of ticks before come first on a busy machine)
-        view = set(snap["uavs"]["id"]) | set(diff["uavs"]["id"])
+        view = set(snap["uavs"]["id"])
 
         def follow(d: dict) -> set[str]:
             nonlocal view
-            assert d["type"] == "diff", d["type"]
-            view = (view | set(d["uavs"]["id"])) - set(d["removed"])
+            if d["type"] == "snapshot":  # the reader fell behind: the whole view again
+                view = set(d["uavs"]["id"])
+            else:
+                view = (view | set(d["uavs"]["id"])) - set(d["removed"])
             return view
 
+        follow(diff)
         register(admin, "brief", None)
         admin.post("/v1/uavs/brief/telemetry", json={"position": [0.0, 30.0, 30.0]})
         ws_until(op, lambda d: "brief" in follow(d), "diff with brief")
