@@ -128,6 +128,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
                 "seconds": seconds,
                 "flood_seconds": flood_seconds,
                 "warmup": warmup,
+                "tick_ms": tick_ms,
             }
             sp, op = tmp / f"spec{p}.json", tmp / f"out{p}.json"
             sp.write_text(json.dumps(spec))
@@ -198,6 +199,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "conflicts_steady": int(h["conflicts"][steady].sum()),
         "log_overlaps": _check_log(entries),
         "outside": sum(r["outside"] for r in results),
+        "refused": sum(r["refused"] for r in results),
         "missed": sum(r["missed"] for r in results),
         "violations": final["violations_total"],
         "rejected": final["telemetry_rejected"],
@@ -224,7 +226,7 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
     table = Table(title=f"pharos bench service ({rows[0]['store']} store, tick {tick_ms:g} ms)")
     for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "decide p50/p99 ms", "tick p50/p99 ms",
                 "fan-out p50/p99 ms", "prepare p50/p99 ms", "lease p50/p99 ms", "leases/s", "overlaps",
-                "outside lease", "skipped"):  # fmt: skip
+                "outside lease", "not adopted", "skipped"):  # fmt: skip
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
@@ -234,7 +236,7 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
             f"{r['prepare_p50']:.1f} / {r['prepare_p99']:.1f}",
             f"{r['lease_p50']:.1f} / {r['lease_p99']:.1f}",
             f"{r['leases_per_s']:,.0f}", f"{r['conflicts']}+{r['log_overlaps']}", str(r["outside"]),
-            str(r["missed"]),
+            str(r["refused"]), str(r["missed"]),
         )  # fmt: skip
     console.print(table)
     return rows

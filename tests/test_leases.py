@@ -75,6 +75,9 @@ def test_contains_matches_a_scalar_reference():
 
 
 def test_the_sdk_uses_the_protocols_one_tolerance():
+    from clients.sdk._models import TOL as SDK_TOL  # (the SDK imports nothing of the core)
+
+    assert SDK_TOL == TOL
     lease = Lease(uav_id="a", tick=1, version=1, kind="normal", action="hover", issued_at=0, valid_from=0,
                   valid_until=1, min=(0, 0, 0), max=(1, 1, 1), target=(0.5, 0.5, 0.5))  # fmt: skip
     assert lease.contains((1 + TOL * 0.9, 0.5, 0.5)) and not lease.contains((1 + TOL * 1.1, 0.5, 0.5))
