@@ -268,8 +268,9 @@ class LeaseTable:
 
     ``lo``/``hi``: the cell box [lo, hi); ``far``: the cell to be in at the end of the step;
     ``tick``/``issued``: when it was issued (tick, unix s); ``kind``, ``version`` (unique across
-    the airspace, only ever growing), ``action``. ``hist``/``hist_version``/``hist_n``: the newest
-    ``HISTORY_DEPTH`` distinct versions' boxes in metres, widened by ``TOL``, newest first."""
+    the airspace, only ever growing), ``action``. ``hist``/``hist_version``/``hist_far``: the
+    newest ``HISTORY_DEPTH`` distinct versions' boxes in metres (widened by ``TOL``) and far cells,
+    a ring per slot (``hist_head``: where the next goes; version 0: empty)."""
 
     _FIELDS = (
         ("lo", (3,), 0, np.int64),
@@ -283,7 +284,7 @@ class LeaseTable:
         ("hist", (HISTORY_DEPTH, 6), 0.0, np.float64),
         ("hist_version", (HISTORY_DEPTH,), 0, np.int64),
         ("hist_far", (HISTORY_DEPTH, 3), 0, np.int64),
-        ("hist_n", (), 0, np.int64),
+        ("hist_head", (), 0, np.int64),
     )
 
     def __init__(self, world: World, capacity: int):
@@ -291,7 +292,6 @@ class LeaseTable:
         self.capacity = 0
         self.version_seq = 0
         """The newest version issued anywhere."""
-        self._cache: list[tuple[int, list, list] | None] = []
         self.grow(capacity)
 
     def grow(self, capacity: int) -> None:
@@ -301,14 +301,12 @@ class LeaseTable:
             if old:
                 new[:old] = getattr(self, name)
             setattr(self, name, new)
-        self._cache.extend([None] * (capacity - old))
         self.capacity = capacity
 
     def clear(self, slot: int) -> None:
         """A new UAV in ``slot``: no lease, no history."""
         for name, _, fill, _ in self._FIELDS:
             getattr(self, name)[slot] = fill
-        self._cache[slot] = None
 
     def held(self, ids: np.ndarray, tick: int, timing: Timing) -> np.ndarray:
         """Which of these slots hold a lease still valid when tick ``tick`` decides."""
@@ -346,15 +344,11 @@ class LeaseTable:
         return changed
 
     def _push(self, slots: np.ndarray, boxes: np.ndarray, far: np.ndarray) -> None:
-        for a in (self.hist, self.hist_version, self.hist_far):
-            a[slots, 1:] = a[slots, :-1]
-        self.hist[slots, 0] = boxes
-        self.hist_version[slots, 0] = self.version[slots]
-        self.hist_far[slots, 0] = far
-        cache = self._cache
-        for s in slots.tolist():
-            cache[s] = None
-        self.hist_n[slots] = np.minimum(self.hist_n[slots] + 1, HISTORY_DEPTH)
+        head = self.hist_head[slots]  # (a ring, not a shift: one scatter per array)
+        self.hist[slots, head] = boxes
+        self.hist_version[slots, head] = self.version[slots]
+        self.hist_far[slots, head] = far
+        self.hist_head[slots] = (head + 1) % HISTORY_DEPTH
 
     def restore(self, slot: int, lease: dict) -> None:
         """Take back a lease (its JSON, as a previous run issued it)."""
@@ -367,11 +361,11 @@ class LeaseTable:
         self.version_seq = max(self.version_seq, int(lease["version"]))
         self.action[slot] = ACTION_NAMES.index(lease["action"])
         # the compliance check knows it too: the UAV flies it, or the next one from inside it
+        self.hist_version[slot] = 0
         self.hist[slot, 0] = widened(np.asarray(lease["min"], float), np.asarray(lease["max"], float))
         self.hist_version[slot, 0] = lease["version"]
         self.hist_far[slot, 0] = self.far[slot]
-        self.hist_n[slot] = 1
-        self._cache[slot] = None
+        self.hist_head[slot] = 1
 
     def named_far(
         self, ids: np.ndarray, named: np.ndarray, points: np.ndarray
@@ -381,7 +375,6 @@ class LeaseTable:
         history and the report lies inside it (then it reaches that lease's far cell before the
         lease lapses, and holds there until it adopts a newer lease, which must contain it)."""
         match = (self.hist_version[ids] == named[:, None]) & (named[:, None] > 0)
-        match &= np.arange(HISTORY_DEPTH) < self.hist_n[ids][:, None]
         found = match.any(axis=1)
         j = np.argmax(match, axis=1)
         box = self.hist[ids, j]
@@ -394,24 +387,17 @@ class LeaseTable:
         ``UNNAMED_DEPTH``. None when there is nothing to check against: no lease yet, or one
         older than the history (delayed on its way).
 
-        Scalar, on lists built at a slot's first report after its history changed, so the tick
-        itself does no per-UAV Python work and a report costs a few comparisons."""
-        cached = self._cache[slot]
-        if cached is None:
-            k = self.hist_n[slot]
-            cached = self._cache[slot] = (
-                0,
-                self.hist[slot, :k].tolist(),
-                self.hist_version[slot, :k].tolist(),
-            )
-        boxes, versions = cached[1], cached[2]
-        if named:
-            try:
-                b = boxes[versions.index(named)]
-            except ValueError:
-                return None
+        Scalar, at report time (the tick does no per-UAV Python work for it): a report naming the
+        newest lease (the common case) reads one row of the history."""
+        if named and named == self.version[slot]:
+            b = self.hist[slot, (self.hist_head[slot] - 1) % HISTORY_DEPTH].tolist()
             return b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]
-        boxes = boxes[:UNNAMED_DEPTH]
+        v, b = self.hist_version[slot].tolist(), self.hist[slot].tolist()
+        order = sorted((j for j in range(HISTORY_DEPTH) if v[j]), key=v.__getitem__, reverse=True)
+        if named:
+            boxes = [b[j] for j in order if v[j] == named]
+        else:
+            boxes = [b[j] for j in order[:UNNAMED_DEPTH]]
         if not boxes:
             return None
         return any(contains_one(b, x, y, z) for b in boxes)
