@@ -460,9 +460,14 @@ class Engine:
             small = held & small_box(hlo, hhi)
             res.hold_small(world.key(hlo[small]), world.key(hhi[small] - 1), me[small])
             cont_cells = self.contingencies.cells
-            for i in np.flatnonzero(held & ~small):
-                ck = cont_cells.get(int(ids[i])) if kind_was[i] == LeaseKind.CONTINGENCY else None
-                res.hold(ck if ck is not None else cuboid_keys(world, hlo[i], hhi[i]), i)
+            big = np.flatnonzero(held & ~small)
+            if len(big):  # (contingency volumes' cells are cached: one write for all)
+                is_cont = (kind_was[big] == LeaseKind.CONTINGENCY).tolist()
+                parts = [
+                    ck if c and (ck := cont_cells.get(s)) is not None else cuboid_keys(world, hlo[i], hhi[i])
+                    for i, s, c in zip(big.tolist(), ids[big].tolist(), is_cont, strict=True)
+                ]
+                res.hold(np.concatenate(parts), np.repeat(big, [len(p) for p in parts]))
             self._ghosts = [g for g in self._ghosts if self.timing.held(np.int64(g[2]), tick)]
             for glo, ghi, _ in self._ghosts:
                 res.hold(cuboid_keys(world, glo, ghi), Reservations.NOBODY)  # every UAV keeps out
@@ -485,15 +490,16 @@ class Engine:
                 occ = self._occ
                 occ[keys] = me  # where every UAV is now (growth keeps out of it)
                 try:
-                    budget = [self.contingencies.budget]
-                    for i in stale_at:
-                        slot = int(ids[i])
-                        just = kind_was[i] != LeaseKind.CONTINGENCY
-                        if just and kind_was[i] == LeaseKind.NONE:
-                            self.contingencies.restored(slot, cells[i], cells[i])  # no lease: its cell
-                        self.contingencies.volume(
-                            slot, int(i), cells[i], just, bool(self.flown[slot]), res, occ, budget
-                        )
+                    cont = self.contingencies
+                    budget = [cont.budget]
+                    kinds = kind_was[stale_at].tolist()
+                    for i, slot, k in zip(stale_at.tolist(), ids[stale_at].tolist(), kinds, strict=True):
+                        if k == LeaseKind.CONTINGENCY and slot not in cont.todo and slot in cont.cells:
+                            continue  # grown already, and held above as the lease it holds
+                        if k == LeaseKind.NONE:
+                            cont.restored(slot, cells[i], cells[i])  # no lease: its cell
+                        just = k != LeaseKind.CONTINGENCY
+                        cont.volume(slot, i, cells[i], just, bool(self.flown[slot]), res, occ, budget)
                 finally:
                     occ[keys] = -1
             # the conflicting UAVs' cells are nobody else's to enter either
