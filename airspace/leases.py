@@ -381,6 +381,15 @@ class LeaseTable:
         found &= np.all((points >= box[:, :3]) & (points <= box[:, 3:]), axis=1)
         return found, self.hist_far[ids, j]
 
+    def never_issued(self, slot: int, version: int) -> bool:
+        """Whether ``version`` cannot be a lease of this slot's UAV: not in its history, yet newer
+        than the oldest there (an older one may be a lease of its that the history has dropped,
+        named by a delayed report) or newer than its newest."""
+        if version <= 0 or version == self.version[slot]:
+            return False
+        kept = [v for v in self.hist_version[slot].tolist() if v]
+        return version not in kept and (not kept or version > min(kept))
+
     def complies(self, slot: int, x: float, y: float, z: float, named: int | None) -> bool | None:
         """The compliance rule for one report at (x, y, z) naming lease version ``named``: inside
         that lease's box (+ ``TOL``); naming none (None or 0), inside one of the newest

@@ -189,7 +189,7 @@ class Engine:
         self._cover = np.zeros(world.npad, dtype=np.int32)  # scratch: leases per cell
         self.leases = LeaseTable(world, 64)
         margin_cells = int(math.ceil(contingency_margin / world.cell - 1e-9))
-        #: (at most ``growth_budget`` volumes grow per tick; the rest hold their last lease meanwhile)
+        #: (at most ``contingencies.budget`` volumes grow per tick; the rest hold their last lease meanwhile)
         self.contingencies = Contingencies(world, 64, margin_cells)
         self.writer = LeaseWriter(world)
         self._alloc(64)
@@ -201,7 +201,6 @@ class Engine:
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         #: the κ nearest neighbours found last (by the last tick or by ``prepare``), for ρ
         self._neighbours: Neighbours | None = None
-        self.last_prepare_ms = 0.0
         #: counts changes of ``humans`` (the store persists them when it moved on)
         self.humans_version = 0
         # counters read by /metrics and /v1/metrics
@@ -315,7 +314,7 @@ class Engine:
     ) -> None:
         """Accept one telemetry report (already converted to ENU); raises EngineError.
 
-        ``lease_version``: the newest lease the UAV has received (see the module docstring).
+        ``lease_version``: the lease the UAV flies (see the module docstring).
         ``registration``: the position given when it was registered (its launch pad), not a
         report of its own: until it reports, a stale UAV's contingency volume does not grow."""
         now = time.time() if now is None else now
@@ -337,7 +336,10 @@ class Engine:
             last = self.tel_t[slot]
             if t < last:
                 raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
-            if lease_version is not None and lease_version > int(self.leases.version[slot]):
+            if lease_version is not None and (
+                lease_version > int(self.leases.version[slot])
+                or self.leases.never_issued(slot, lease_version)
+            ):
                 raise EngineError(
                     422, "lease_version",
                     f"lease_version {lease_version} was never issued to {uav_id} (newest: "
@@ -603,8 +605,7 @@ class Engine:
         _, self._neighbours = repulsion_update(
             self._neighbours, ids, pos, self.policy.fleet_size - 1, DEFAULT_PARAMS.distance_floor, wanted
         )  # fmt: skip
-        self.last_prepare_ms = (time.perf_counter() - t0) * 1e3
-        return self.last_prepare_ms
+        return (time.perf_counter() - t0) * 1e3
 
     def publish(self, result: TickResult) -> None:
         """Make a tick's leases the current ones (what GET .../lease and new sockets see)."""

@@ -563,3 +563,33 @@ def test_a_restored_lease_is_flown_to_its_far_cell_and_planned_from_there():
     assert in_lease(hold, p)
     again.ingest("a", p, [0, 0, 0], 0.11, now=0.11, lease_version=hold["version"])
     assert again.violations_total == 0
+
+
+def test_a_report_naming_a_lease_never_issued_to_its_uav_is_refused():
+    """Versions are unique across the airspace: another UAV's version, named by this one, was
+    never issued to it (a 422, nothing stored), while a version older than its history is a
+    delayed report of its own (accepted, not checked)."""
+    e = engine(tick_ms=100)
+    c = np.array([70, 60, 32])
+    for u, cell in (("a", c), ("b", c + [0, 4, 0])):
+        e.register(u)
+        e.set_destination(u, centre(cell + [8, 0, 0]))
+        e.ingest(u, centre(cell), [0, 0, 0], 0.0, now=0.0, lease_version=0)
+    now, seen = 0.0, {"a": [], "b": []}
+    for _ in range(8):
+        e.step(now)
+        now += 0.1
+        for u in seen:
+            d = e.lease_dict(e.slot_of[u])
+            seen[u].append(d["version"])
+            e.ingest(u, d["target"], [0, 0, 0], now, now=now, lease_version=d["version"])
+    b_recent = seen["b"][-2]
+    assert b_recent not in seen["a"] and b_recent > min(seen["a"][-4:])
+    before = e.telemetry_rejected
+    with pytest.raises(EngineError) as err:
+        e.ingest("a", e.lease_dict(e.slot_of["a"])["target"], [0, 0, 0], now + 0.01, now=now + 0.01,
+                 lease_version=b_recent)  # fmt: skip
+    assert err.value.status == 422 and err.value.field == "lease_version"
+    assert e.telemetry_rejected == before + 1
+    e.ingest("a", centre(c), [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=seen["a"][0])
+    assert e.violations_total == 0
