@@ -15,7 +15,8 @@ from .geometry import dot3
 from .params import ACTIONS, DEFAULT_PARAMS, Params
 
 HF_SCALE = 25.0
-"""The paper's unit of h.f.: h.f. = HF_SCALE · Σ_u P_u^f / |H| per step (its Table 2 values)."""
+"""The paper's unit of h.f. (the original experiments' fear weight 10·β^f, SPEC.md):
+h.f. = HF_SCALE · Σ_u P_u^f / |H| per step (its Table 2 values)."""
 
 #: Above this many UAV × human products per env, pairs come from a k-d tree instead.
 DENSE_PAIR_LIMIT = 16_384

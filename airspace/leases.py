@@ -8,8 +8,9 @@ A *lease* is a cuboid of cells ``[lo, hi)`` that only its UAV may occupy from it
   cells are reserved for its holder: no other UAV's new lease may contain them. So any two leases
   valid at the same moment are disjoint, provided every UAV stays inside its own.
 * **Stale → contingency.** A UAV silent for ``stale_ticks`` ticks gets a *contingency* volume: its
-  last lease grown once by up to ``contingency_margin`` metres per face into free cells, which
-  everyone else avoids until it reports again.
+  last lease grown once by up to ``contingency_margin`` metres per face into free cells, with the
+  target it had, which everyone else avoids until a report names it (a report naming an older
+  lease may predate it; a legacy report without ``lease_version`` ends it at once).
 * **Reserved-cell action mask.** A move whose target cell is reserved for another UAV is off the
   table, for the policy (it is in the observation) and for the shield alike.
 * **Compliance.** A report complies when it lies inside the lease it names (the box widened by
@@ -76,7 +77,8 @@ class UAVState(IntEnum):
     ACTIVE = 2
     ARRIVED = 3
     STALE = 4
-    """Silent for ``stale_ticks``: holds a contingency volume."""
+    """Silent for ``stale_ticks`` (or reporting, naming a lease older than its contingency):
+    holds a contingency volume."""
     CONFLICT = 5
 
     @property

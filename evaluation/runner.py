@@ -24,7 +24,6 @@ from airspace.scenario import Scenario
 from .controllers import ControllerSpec
 from .trajectory import HumanState, Step, TrajectoryWriter, UavState
 
-#: the original experiments' fear weight 10·β^f, the unit of the paper's h.f. column (SPEC.md)
 CONFLICT_KINDS = ("uav_overlap", "building", "out_of_world", "human")
 REWARD_PARTS = ("total", "collision", "fear", "arrival", "progress")
 

@@ -1,14 +1,13 @@
 """``pharos bench service``: a real server process and N WebSocket UAV clients on loopback.
 
-Each client sends 10 Hz telemetry and flies to the far cell of every lease it receives (so the
-fleet really moves through the Helsinki block). Printed: telemetry messages/s ingested (steady
-10 Hz, and flat out); server side, from its per-tick history, p50/p99 of the decision
-(observe → policy → shield → lease records), the tick (that, plus the store commit and making the
-leases current) and the fan-out after it (writing each lease frame to its socket); lease
-delivery latency p50/p99 (tick start → client receipt, both on this machine's clock, so it
-includes all three), and lease overlaps (the server's own check, plus this benchmark's check of
-the lease log).
-"""
+Each client sends 10 Hz telemetry and flies its leases by the client rule
+(``airspace.leases.LeaseFollower``), so the fleet really moves through the Helsinki block.
+Printed: telemetry messages/s ingested (steady 10 Hz, and flat out); server side, from its
+per-tick history, p50/p99 of the decision (observe → policy → shield → lease records), the tick
+(that, plus the store commit and making the leases current) and the fan-out after it (writing each
+lease frame to its socket); lease delivery latency p50/p99 (tick start → client receipt, both on
+this machine's clock, so it includes all three), and lease overlaps (the server's own check, plus
+this benchmark's check of the lease log). """
 
 from __future__ import annotations
 
