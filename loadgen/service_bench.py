@@ -7,7 +7,7 @@ per-tick history, p50/p99 of the decision (observe → policy → shield → lea
 (that, plus the store commit and making the leases current) and the fan-out after it (writing each
 lease frame to its socket); lease delivery latency p50/p99 (tick start → client receipt, both on
 this machine's clock, so it includes all three), and lease overlaps (the server's own check, plus
-this benchmark's check of the lease log). """
+this benchmark's check of the lease log)."""
 
 from __future__ import annotations
 
