@@ -10,7 +10,7 @@ import numpy as np
 from .generate import city_world, paper_world
 from .geometry import dot3, exclusive_space
 from .humans import draw_velocities, step_humans
-from .leases import Reservations
+from .leases import reserved_moves
 from .observation import Observation, get_spec, global_state, observe
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .reward import TeamReward, collision_penalty, progression, team_reward
@@ -101,7 +101,6 @@ class VectorEnv:
         self._start: dict | None = None  # a scenario's initial state, when reset from one
         self.rng = np.random.default_rng()
         self.t = 0
-        self._reservations: Reservations | None = None
 
     # --- layouts ----------------------------------------------------------------------------
     def _make_world(self, seed: int) -> World:
@@ -245,17 +244,14 @@ class VectorEnv:
         the cell it came from to the one it is in, valid until the end of the next step — is
         reserved for it, so moves into another's are off the table for policy and shield alike."""
         world, (E, N) = self.world, self.cells.shape[:2]
-        if self._reservations is None or len(self._reservations.owner) != E * world.npad:
-            self._reservations = Reservations(E * world.npad)
-        res = self._reservations
-        me = np.arange(E * N).reshape(E, N)
-        try:
-            res.hold_small(
-                world.keys(self._lease_lo).ravel(), world.keys(self._lease_hi - 1).ravel(), me.ravel()
-            )
-            return res.moves_into_others(world.keys(self.cells), world.action_offsets, me)
-        finally:
-            res.clear()
+        taken = reserved_moves(
+            E * world.npad,
+            world.keys(self._lease_lo).ravel(),
+            world.keys(self._lease_hi - 1).ravel(),
+            world.keys(self.cells).ravel(),
+            world.action_offsets,
+        )
+        return taken.reshape(E, N, -1)
 
     def _observe(self, positions: np.ndarray | None = None) -> Observation:
         return observe(

@@ -455,6 +455,29 @@ class Reservations:
         self._written.clear()
 
 
+def reserved_moves(
+    size: int, lo_keys: np.ndarray, hi_keys: np.ndarray, keys: np.ndarray, offsets: np.ndarray
+) -> np.ndarray:
+    """The reserved-cell mask's complement for leases of one or two cells that may overlap (an
+    unshielded environment): (M, 7) True where the move of UAV m from its cell ``keys[m]`` leads
+    into a cell of another UAV's lease. ``lo_keys``/``hi_keys`` (M,): each UAV's lease corners
+    (lo and hi − 1) as keys of a grid of ``size`` cells. Counts holders per cell, so a cell two
+    leases share is reserved against both (``Reservations`` keeps one holder per cell)."""
+    m = np.arange(len(keys))
+    two = hi_keys != lo_keys
+    cells = np.concatenate([lo_keys, hi_keys[two]])
+    holders = np.concatenate([m, m[two]])
+    count = np.zeros(size, dtype=np.int32)
+    total = np.zeros(size, dtype=np.int64)
+    np.add.at(count, cells, 1)
+    np.add.at(total, cells, holders)
+    target = keys[:, None] + offsets
+    c, t = count[target], total[target]
+    taken = (c > 1) | ((c == 1) & (t != m[:, None]))
+    taken[:, HOVER] = False
+    return taken
+
+
 def small_box(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Boxes of one or two cells (their two corner cells are all their cells)."""
     return np.prod(hi - lo, axis=-1) <= 2

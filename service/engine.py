@@ -484,8 +484,9 @@ class Engine:
 
             # a contingency lasts until a report names it (or a newer lease): one naming an older
             # lease may be older than the contingency, and by then the UAV may fly the contingency
-            # to its target; without lease_version (a legacy client) any fresh report ends it
-            recovering = fresh & (kind_was == LeaseKind.CONTINGENCY) & (ack >= 0) & (ack < L.version[ids])
+            # to its target; without lease_version (a legacy client), or naming none (0: it flies
+            # no lease, so it is where it reports), any fresh report ends it
+            recovering = fresh & (kind_was == LeaseKind.CONTINGENCY) & (ack >= 1) & (ack < L.version[ids])
             stale = ~fresh | recovering
             stale_at = np.flatnonzero(stale)
             if len(stale_at):

@@ -584,8 +584,31 @@ def test_building_features(scene, apf_radius):
 # --- whole observation (float32) -------------------------------------------------------------
 
 
-def check_observation(spec, scene_like, fleet_size, params, got_obs, got_mask=None, got_state=None):
-    """Compare observe()'s output for every env and UAV with the reference."""
+def ref_reserved(env) -> list:
+    """Slow reference of the service's reserved-cell rule in training, per env and UAV: the moves
+    whose target cell lies in another UAV's last lease [lo, hi) (held one more step)."""
+    E, N = env.num_envs, env.num_uavs
+    cells, lo, hi = env.cells.tolist(), env._lease_lo.tolist(), env._lease_hi.tolist()
+    out = []
+    for e in range(E):
+        rows = []
+        for i in range(N):
+            row = [False] * 7
+            for a in range(1, 7):
+                t = [cells[e][i][k] + int(ACTIONS[a][k]) for k in range(3)]
+                row[a] = any(
+                    j != i and all(lo[e][j][k] <= t[k] < hi[e][j][k] for k in range(3)) for j in range(N)
+                )
+            rows.append(row)
+        out.append(rows)
+    return out
+
+
+def check_observation(
+    spec, scene_like, fleet_size, params, got_obs, got_mask=None, got_state=None, reserved=None
+):
+    """Compare observe()'s output for every env and UAV with the reference; ``reserved`` (per env
+    and UAV, 7 flags, e.g. ``ref_reserved``): moves off the mask besides the static ones."""
     rp = ref_params(params)
     all_obs = []
     for e, env in enumerate(scene_like["envs"]):
@@ -607,6 +630,11 @@ def check_observation(spec, scene_like, fleet_size, params, got_obs, got_mask=No
         ]
         for i, want in enumerate(obs_e):
             assert len(want) == got_obs.shape[-1]
+            mask = ref.static_mask(rw, env["positions"][i])
+            if reserved is not None:
+                mask = [float(m and not r) for m, r in zip(mask, reserved[e][i], strict=True)]
+                if spec == "pharos-v1":
+                    want = list(want[:30]) + mask
             scale = max(
                 fear_scale(ref.add(env["positions"][i], ref.scale(m, rw.cell)), env["humans"], rp)
                 for m in ref.ACTIONS
@@ -614,7 +642,7 @@ def check_observation(spec, scene_like, fleet_size, params, got_obs, got_mask=No
             atol = 1e-5 * (1 + scale) + 1e-12 * repulsion_scale(env["positions"], i, rp)
             np.testing.assert_allclose(got_obs[e, i], want, rtol=1e-5, atol=atol, err_msg=f"env {e} uav {i}")
             if got_mask is not None:
-                assert got_mask[e, i].astype(float).tolist() == ref.static_mask(rw, env["positions"][i])
+                assert got_mask[e, i].astype(float).tolist() == mask
         if got_state is not None:  # [p_min, p_max, o_1, …, o_N], of exactly these observations
             want = ref.global_state(rw, got_obs[e].tolist())
             assert got_state[e].dtype == np.float32 and got_state[e].tolist() == np.float32(want).tolist()
@@ -880,7 +908,7 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
     rp = ref_params(params)
     K = k or n
     obs, state, mask = env.reset(seed=seed)
-    check_observation(spec, env_scene(env), K, params, obs, mask, state)
+    check_observation(spec, env_scene(env), K, params, obs, mask, state, ref_reserved(env))
     rng = np.random.default_rng(seed)
     for _ in range(3):
         before = env_scene(env)
@@ -893,7 +921,7 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
             acts = rng.integers(0, 7, (2, n))
             proposed = acts.tolist()
             res = env.step(acts)
-        after = env_scene(env)
+        after, reserved = env_scene(env), ref_reserved(env)
         cell = before["cell"]
         assert not res.truncated.any()
         for e in range(2):
@@ -977,7 +1005,7 @@ def test_env_step(seed, n, h, b, use_shield, spec, k, size, as_preferences):
             assert pr.building[e] == sum(lease_meets_building(lz, rw) for lz in prop_leases)
             assert pr.out_of_world[e] == sum(lease_outside(lz, rw) for lz in prop_leases)
             assert pr.human[e] == sum(ref.human_hits(p, predicted, rp) > 0 for p in p_prop)
-        check_observation(spec, after, K, params, res.obs, res.action_mask, res.state)
+        check_observation(spec, after, K, params, res.obs, res.action_mask, res.state, reserved)
 
 
 # --- spatial entropy (Eq. 10) -------------------------------------------------------------------

@@ -84,7 +84,10 @@ def test_every_rest_method_against_a_live_server(server):
     assert reg.uav.state == "pending"
     uav = admin.with_token(reg.token)
     uav.send_telemetry("sdk-1", (0.0, 0.0, 30.5), velocity=(0.0, 0.0, 0.0))
-    lease = until(no_lease_yet(lambda: uav.lease("sdk-1")))
+    # (a UAV placed at registration goes stale if its first report comes 3 ticks later, as it may
+    # on a busy machine: its first lease is then a contingency one; the report ends it)
+    got = no_lease_yet(lambda: uav.lease("sdk-1"))
+    lease = until(lambda: (x := got()) is not None and x.kind == "normal" and x)
     assert lease.uav_id == "sdk-1" and lease.kind == "normal" and lease.contains(lease.target)
     assert lease.valid_from < lease.valid_until and math.isclose(
         lease.valid_until - lease.valid_from, 2 * TICK_MS / 1000, abs_tol=2e-3
