@@ -158,6 +158,11 @@ def widened(mn: np.ndarray, mx: np.ndarray) -> np.ndarray:
     return np.concatenate([mn - TOL, mx + TOL], axis=-1)
 
 
+def widened_one(mn: Sequence[float], mx: Sequence[float]) -> tuple[float, ...]:
+    """``widened`` for one box, as plain floats (a client's hot path: no arrays)."""
+    return (mn[0] - TOL, mn[1] - TOL, mn[2] - TOL, mx[0] + TOL, mx[1] + TOL, mx[2] + TOL)
+
+
 def clamp(point: Sequence[float], mn: Sequence[float], mx: Sequence[float]) -> tuple[float, float, float]:
     """The point of the box [mn, mx] nearest to ``point`` (``point`` itself when inside)."""
     x, y, z = point
@@ -175,11 +180,26 @@ class LeaseLike(Protocol):
     target: Sequence[float]
 
 
+class LeaseMessage:
+    """A lease message as a client reads it: the fields of its JSON text (``LeaseLike``) that
+    the client rule needs, from the parsed dict; one allocation, no validation (the SDK's
+    ``Lease`` is the validated one)."""
+
+    __slots__ = ("kind", "max", "min", "target", "tick", "valid_from", "valid_until", "version")
+
+    def __init__(self, d: dict) -> None:
+        self.version, self.kind, self.tick = d["version"], d["kind"], d["tick"]
+        self.valid_from, self.valid_until = d["valid_from"], d["valid_until"]
+        self.min, self.max, self.target = d["min"], d["max"], d["target"]
+
+
 def may_adopt(position: Sequence[float], lease: LeaseLike, now: float, max_speed: float) -> bool:
     """The client rule's test for a newer lease: the UAV is inside it, and can reach its target
     at ``max_speed`` before it lapses (straight, inside the box: it is convex)."""
-    mn, mx = lease.min, lease.max
-    if not all(mn[i] - TOL <= position[i] <= mx[i] + TOL for i in range(3)):
+    (x, y, z), mn, mx = position, lease.min, lease.max
+    if not (mn[0] - TOL <= x <= mx[0] + TOL and mn[1] - TOL <= y <= mx[1] + TOL):
+        return False
+    if not mn[2] - TOL <= z <= mx[2] + TOL:
         return False
     return now + math.dist(position, lease.target) / max_speed <= lease.valid_until
 
@@ -194,19 +214,20 @@ class LeaseFollower:
     the box; after ``valid_until`` it holds where it was then.
     """
 
-    __slots__ = ("_arrive", "_from", "_start", "lease", "max_speed", "period", "refused")
+    __slots__ = ("_arrive", "_end", "_from", "_start", "holds_from", "lease", "max_speed", "period",
+                 "refused", "version")  # fmt: skip
 
     def __init__(self, start: Sequence[float], now: float, max_speed: float, period: float = 0.1):
         self.lease: LeaseLike | None = None
+        self.version = 0
+        """The version flown (0: none yet): what the reports name."""
         self.max_speed, self.period = max_speed, period
-        self._from = tuple(float(v) for v in start)
-        self._start = self._arrive = now
+        self._from = self._end = tuple(float(v) for v in start)
+        self._start = self._arrive = self.holds_from = now
+        """From ``holds_from`` on (arrival, or the lease lapsing) the UAV holds where it is then,
+        until it adopts a newer lease."""
         self.refused = 0
         """Newer leases not adopted (outside, or too late to reach)."""
-
-    @property
-    def version(self) -> int:
-        return self.lease.version if self.lease is not None else 0
 
     def offer(self, lease: LeaseLike, now: float) -> bool:
         """Take a lease message; True when it is now the one flown."""
@@ -218,25 +239,30 @@ class LeaseFollower:
             return False
         # (valid_from + period <= valid_until, and may_adopt checked the speed: it arrives in time)
         duration = max(lease.valid_from + self.period - now, math.dist(here, lease.target) / self.max_speed)
-        self.lease, self._from, self._start, self._arrive = lease, here, now, now + max(duration, 0.0)
+        self.lease, self.version, self._from, self._start = lease, lease.version, here, now
+        self._arrive = now + max(duration, 0.0)
+        self.holds_from = min(self._arrive, lease.valid_until)
+        self._end = self._along(self.holds_from)
         return True
 
-    def position(self, now: float) -> tuple[float, float, float]:
-        lease = self.lease
-        if lease is None:
-            return self._from
-        t = min(now, lease.valid_until)
-        a, b = self._from, lease.target
+    def _along(self, t: float) -> tuple[float, float, float]:
+        """Where the straight flight of the lease flown puts the UAV at ``t``, clamped to the box."""
+        lease, a = self.lease, self._from
+        b, mn, mx = lease.target, lease.min, lease.max
         span = self._arrive - self._start
         s = 1.0 if span <= 0 or t >= self._arrive else max(0.0, (t - self._start) / span)
-        p = (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s)
-        return clamp(p, lease.min, lease.max)
+        x, y, z = a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s
+        return min(max(x, mn[0]), mx[0]), min(max(y, mn[1]), mx[1]), min(max(z, mn[2]), mx[2])
+
+    def position(self, now: float) -> tuple[float, float, float]:
+        if now >= self.holds_from or self.lease is None:  # arrived, lapsed, or no lease yet: it holds
+            return self._end
+        return self._along(now)
 
     def velocity(self, now: float) -> tuple[float, float, float]:
-        lease = self.lease
-        if lease is None or now >= self._arrive or now >= lease.valid_until or self._arrive <= self._start:
+        if now >= self.holds_from or self.lease is None or self._arrive <= self._start:
             return (0.0, 0.0, 0.0)
-        a, b, span = self._from, lease.target, self._arrive - self._start
+        a, b, span = self._from, self.lease.target, self._arrive - self._start
         return ((b[0] - a[0]) / span, (b[1] - a[1]) / span, (b[2] - a[2]) / span)
 
 
@@ -272,7 +298,9 @@ class LeaseTable:
     ``tick``/``issued``: when it was issued (tick, unix s); ``kind``, ``version`` (unique across
     the airspace, only ever growing), ``action``. ``hist``/``hist_version``/``hist_far``: the
     newest ``HISTORY_DEPTH`` distinct versions' boxes in metres (widened by ``TOL``) and far cells,
-    a ring per slot (``hist_head``: where the next goes; version 0: empty)."""
+    a ring per slot (``hist_head``: where the next goes; version 0: empty), for the tick.
+    ``recent``: the same versions and boxes per slot as plain Python, newest first, for the
+    per-report checks (``complies``, ``never_issued``: no array access on the hot path)."""
 
     _FIELDS = (
         ("lo", (3,), 0, np.int64),
@@ -292,6 +320,7 @@ class LeaseTable:
     def __init__(self, world: World, capacity: int):
         self.world = world
         self.capacity = 0
+        self.recent: list[list[tuple[int, list[float]]]] = []
         self.version_seq = 0
         """The newest version issued anywhere."""
         self.grow(capacity)
@@ -303,12 +332,14 @@ class LeaseTable:
             if old:
                 new[:old] = getattr(self, name)
             setattr(self, name, new)
+        self.recent += [[] for _ in range(capacity - old)]
         self.capacity = capacity
 
     def clear(self, slot: int) -> None:
         """A new UAV in ``slot``: no lease, no history."""
         for name, _, fill, _ in self._FIELDS:
             getattr(self, name)[slot] = fill
+        self.recent[slot] = []
 
     def held(self, ids: np.ndarray, tick: int, timing: Timing) -> np.ndarray:
         """Which of these slots hold a lease still valid when tick ``tick`` decides."""
@@ -351,6 +382,11 @@ class LeaseTable:
         self.hist_version[slots, head] = self.version[slots]
         self.hist_far[slots, head] = far
         self.hist_head[slots] = (head + 1) % HISTORY_DEPTH
+        recent, versions = self.recent, self.version[slots].tolist()
+        for slot, version, box in zip(slots.tolist(), versions, boxes.tolist(), strict=True):
+            r = recent[slot]
+            r.insert(0, (version, box))
+            del r[HISTORY_DEPTH:]
 
     def restore(self, slot: int, lease: dict) -> None:
         """Take back a lease (its JSON, as a previous run issued it)."""
@@ -364,10 +400,12 @@ class LeaseTable:
         self.action[slot] = ACTION_NAMES.index(lease["action"])
         # the compliance check knows it too: the UAV flies it, or the next one from inside it
         self.hist_version[slot] = 0
-        self.hist[slot, 0] = widened(np.asarray(lease["min"], float), np.asarray(lease["max"], float))
+        box = widened(np.asarray(lease["min"], float), np.asarray(lease["max"], float))
+        self.hist[slot, 0] = box
         self.hist_version[slot, 0] = lease["version"]
         self.hist_far[slot, 0] = self.far[slot]
         self.hist_head[slot] = 1
+        self.recent[slot] = [(int(lease["version"]), box.tolist())]
 
     def named_far(
         self, ids: np.ndarray, named: np.ndarray, points: np.ndarray
@@ -383,14 +421,23 @@ class LeaseTable:
         found &= np.all((points >= box[:, :3]) & (points <= box[:, 3:]), axis=1)
         return found, self.hist_far[ids, j]
 
+    def newest(self, slot: int) -> int:
+        """The newest version issued to this slot's UAV (0: none)."""
+        r = self.recent[slot]
+        return r[0][0] if r else 0
+
     def never_issued(self, slot: int, version: int) -> bool:
         """Whether ``version`` cannot be a lease of this slot's UAV: not in its history, yet newer
         than the oldest there (an older one may be a lease of its that the history has dropped,
         named by a delayed report) or newer than its newest."""
-        if version <= 0 or version == self.version[slot]:
+        if version <= 0:
             return False
-        kept = [v for v in self.hist_version[slot].tolist() if v]
-        return version not in kept and (not kept or version > min(kept))
+        r = self.recent[slot]
+        if not r:
+            return True
+        if version == r[0][0]:
+            return False
+        return version > r[-1][0] and all(v != version for v, _ in r)
 
     def complies(self, slot: int, x: float, y: float, z: float, named: int | None) -> bool | None:
         """The compliance rule for one report at (x, y, z) naming lease version ``named``: inside
@@ -398,20 +445,16 @@ class LeaseTable:
         ``UNNAMED_DEPTH``. None when there is nothing to check against: no lease yet, or one
         older than the history (delayed on its way).
 
-        Scalar, at report time (the tick does no per-UAV Python work for it): a report naming the
-        newest lease (the common case) reads one row of the history."""
-        if named and named == self.version[slot]:
-            b = self.hist[slot, (self.hist_head[slot] - 1) % HISTORY_DEPTH].tolist()
-            return b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]
-        v, b = self.hist_version[slot].tolist(), self.hist[slot].tolist()
-        order = sorted((j for j in range(HISTORY_DEPTH) if v[j]), key=v.__getitem__, reverse=True)
+        Scalar, at report time (the tick does no per-UAV Python work for it), on ``recent``."""
+        r = self.recent[slot]
         if named:
-            boxes = [b[j] for j in order if v[j] == named]
-        else:
-            boxes = [b[j] for j in order[:UNNAMED_DEPTH]]
-        if not boxes:
+            for v, b in r:
+                if v == named:
+                    return b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]
             return None
-        return any(contains_one(b, x, y, z) for b in boxes)
+        if not r:
+            return None
+        return any(contains_one(b, x, y, z) for _, b in r[:UNNAMED_DEPTH])
 
 
 # --- reservation and the reserved-cell action mask ----------------------------------------------

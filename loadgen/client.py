@@ -27,13 +27,10 @@ import struct
 import time
 from collections.abc import Callable
 from pathlib import Path
-from types import SimpleNamespace
 from typing import cast
 from urllib.parse import urlsplit
 
-import numpy as np
-
-from airspace.leases import LeaseFollower, contains_one, widened
+from airspace.leases import LeaseFollower, LeaseMessage, contains_one, widened_one
 
 #: RFC 6455 §1.3: appended to the client's key before hashing, for ``Sec-WebSocket-Accept``
 GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
@@ -599,7 +596,7 @@ class _Uav:
     its leases by the protocol's client rule (``LeaseFollower``), so every report lies in the lease
     it names; that is checked too (``contains_one``, the core's compliance test)."""
 
-    __slots__ = ("box", "fleet", "flooding", "follower", "id", "payload", "tick", "token", "ws")
+    __slots__ = ("box", "encoded", "fleet", "flooding", "follower", "id", "payload", "tick", "token", "ws")
 
     def __init__(self, fleet: _Fleet, spec: dict, period: float) -> None:
         self.fleet = fleet
@@ -610,6 +607,7 @@ class _Uav:
         self.tick: int | None = None  # of the newest lease received
         self.ws: WebSocket | None = None
         self.payload: bytes | None = None  # the newest report, encoded
+        self.encoded = 0.0  # when the payload's position was taken
         self.flooding = False
 
     async def run(self, url: str) -> None:
@@ -645,13 +643,15 @@ class _Uav:
         ws = self.ws
         if ws is None or ws.paused or ws.closed.done():
             return
-        payload = self.payload
-        if payload is None or now is not None:  # where it is, and the lease it flies
-            f = self.follower
-            p, v = f.position(time.time() if now is None else now), f.version
+        payload, f = self.payload, self.follower
+        # where it is, and the lease it flies; a UAV holding since the last one: that one again
+        if payload is None or (now is not None and self.encoded < f.holds_from):
+            t = time.time() if now is None else now
+            p, v = f.position(t), f.version
             if self.box is not None and not contains_one(self.box, *p):
                 self.fleet.outside += 1
             payload = self.payload = f'{{"position":[{p[0]},{p[1]},{p[2]}],"lease_version":{v}}}'.encode()
+            self.encoded = t
         ws.send_text(payload)
         self.fleet.sent += 1
 
@@ -710,11 +710,14 @@ class _Uav:
         if self.tick is not None and d["tick"] > self.tick + 1:
             f.missed += d["tick"] - self.tick - 1  # a slow socket gets only the newest lease
         self.tick = d["tick"]
-        refused = self.follower.refused
-        if self.follower.offer(SimpleNamespace(**d), time.time()):
-            self.box = tuple(widened(np.asarray(d["min"]), np.asarray(d["max"])).tolist())
+        follower = self.follower
+        if d["version"] <= follower.version:
+            return  # the lease it flies, issued again (or a duplicate): nothing to do
+        if follower.offer(LeaseMessage(d), now):  # (adopted when its bytes came)
+            self.box = widened_one(d["min"], d["max"])
             self.payload = None
-        f.refused += self.follower.refused - refused
+        else:
+            f.refused += 1
 
 
 async def client_main(spec: dict) -> dict:

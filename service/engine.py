@@ -336,14 +336,11 @@ class Engine:
             last = self.tel_t[slot]
             if t < last:
                 raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
-            if lease_version is not None and (
-                lease_version > int(self.leases.version[slot])
-                or self.leases.never_issued(slot, lease_version)
-            ):
+            if lease_version is not None and self.leases.never_issued(slot, lease_version):
                 raise EngineError(
                     422, "lease_version",
                     f"lease_version {lease_version} was never issued to {uav_id} (newest: "
-                    f"{int(self.leases.version[slot])})",
+                    f"{self.leases.newest(slot)})",
                 )  # fmt: skip
         except EngineError:
             self.telemetry_rejected += 1

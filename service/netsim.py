@@ -20,7 +20,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from airspace.leases import LeaseFollower, box_cells, contains
+from airspace.leases import LeaseFollower, LeaseMessage, box_cells, contains
 from airspace.world import World
 from service.engine import Engine, EngineError
 
@@ -164,26 +164,13 @@ class Rogue:
         return ((b[0] - a[0]) / span, (b[1] - a[1]) / span, (b[2] - a[2]) / span)
 
 
-class SimLease:
-    """A lease message as its client reads it (``airspace.leases.LeaseLike``), with its cells."""
+class SimLease(LeaseMessage):
+    """A lease message as its client reads it, with its cells (for the independent checks)."""
 
-    __slots__ = (
-        "keys",
-        "kind",
-        "lo",
-        "hi",
-        "max",
-        "min",
-        "target",
-        "valid_from",
-        "valid_until",
-        "version",
-    )
+    __slots__ = ("hi", "keys", "lo")
 
     def __init__(self, d: dict, lo: list[int], hi: list[int], keys: list[int]):
-        self.version, self.kind = d["version"], d["kind"]
-        self.valid_from, self.valid_until = d["valid_from"], d["valid_until"]
-        self.min, self.max, self.target = d["min"], d["max"], d["target"]
+        super().__init__(d)
         self.lo, self.hi, self.keys = lo, hi, keys
 
 

@@ -14,9 +14,12 @@ from hypothesis import strategies as st
 
 from airspace.geodesy import enu_frame
 from airspace.leases import (
+    HISTORY_DEPTH,
     TOL,
+    UNNAMED_DEPTH,
     LeaseFollower,
     LeaseKind,
+    LeaseTable,
     LeaseWriter,
     Reservations,
     UAVState,
@@ -72,6 +75,52 @@ def test_contains_matches_a_scalar_reference():
     for j in range(2000):
         ref = all(mn[j, a] - TOL <= pts[j, a] <= mx[j, a] + TOL for a in range(3))
         assert fast[j] == ref == contains_one(boxes[j], *pts[j])
+
+
+def test_the_compliance_rule_matches_a_scalar_reference_over_random_histories():
+    """``LeaseTable.complies`` / ``never_issued`` against every lease ever issued, kept in full:
+    a report naming a version is checked against that box while it is among the newest
+    ``HISTORY_DEPTH``; naming none, against any of the newest ``UNNAMED_DEPTH``; a version is
+    refused as never issued only when it provably was not (inside the kept span, or newer)."""
+    rng = np.random.default_rng(5)
+    n, table = 6, LeaseTable(WORLD, 4)
+    table.grow(n)  # (grows past its first capacity: the per-slot history grows with it)
+    issued: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(n)]  # (version, lo, hi) all
+    ids = np.arange(n)
+    for tick in range(1, 120):
+        if rng.random() < 0.05:  # a slot reused by a new UAV: no lease, no history
+            s = int(rng.integers(n))
+            table.clear(s)
+            issued[s] = []
+        lo, hi = random_boxes(rng, n, size=2)
+        keep = rng.random(n) < 0.4  # these keep last tick's box (no new version)
+        lo[keep], hi[keep] = table.lo[keep], table.hi[keep]
+        kind = np.where(table.kind[ids] == LeaseKind.NONE, LeaseKind.NORMAL, table.kind[ids])
+        changed = table.issue(ids, tick, float(tick), lo, hi, lo, kind.astype(np.int8), np.zeros(n, np.int8))
+        for s in np.flatnonzero(changed).tolist():
+            mn, mx = box_metres(WORLD.p_min, WORLD.cell, lo[s], hi[s])
+            issued[s].append((int(table.version[s]), mn, mx))
+        for _ in range(30):
+            s = int(rng.integers(n))
+            mine = [v for v, _, _ in issued[s]]
+            others = [v for j in range(n) if j != s for v, _, _ in issued[j]]
+            named = int(rng.choice([0, *mine[-6:], *others[-4:], table.version_seq + 1]))
+            p = WORLD.p_min + rng.uniform(0, 1, 3) * (np.array(WORLD.shape) * WORLD.cell)
+            if mine and rng.random() < 0.5:  # near or inside one of its own boxes
+                _, mn, mx = issued[s][int(rng.integers(max(0, len(mine) - 5), len(mine)))]
+                p = rng.uniform(mn - 0.2, mx + 0.2)
+            kept = issued[s][-HISTORY_DEPTH:]
+            inside = [bool(np.all((p >= mn - TOL) & (p <= mx + TOL))) for _, mn, mx in kept]
+            if named:
+                ref = next((inside[j] for j, (v, _, _) in enumerate(kept) if v == named), None)
+            else:
+                ref = any(inside[-UNNAMED_DEPTH:]) if kept else None
+            assert table.complies(s, *p.tolist(), named) == ref, (tick, s, named)
+            refused = table.never_issued(s, named)
+            assert not (refused and named in mine)  # sound: never refuses a lease it was issued
+            if named and named not in mine and (not kept or named > kept[0][0]):
+                assert refused, (tick, s, named)  # and complete inside the span it keeps
+            assert table.newest(s) == (mine[-1] if mine else 0)
 
 
 def test_the_sdk_uses_the_protocols_one_tolerance():
