@@ -288,7 +288,8 @@ class Engine:
 
     def check_position(self, p: tuple[float, float, float] | list[float], field: str) -> tuple[int, int, int]:
         """The cell of an ENU position, refusing positions outside the world or in a building."""
-        x, y, z = (float(v) for v in p)
+        x, y, z = p
+        x, y, z = float(x), float(y), float(z)
         lo, hi, c, shape = self._lo_t, self._hi_t, self.world.cell, self._shape
         # the same arithmetic as World.cell_index, so the tick sees the very same cell
         cell = (math.floor((x - lo[0]) / c), math.floor((y - lo[1]) / c), math.floor((z - lo[2]) / c))

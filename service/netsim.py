@@ -165,13 +165,10 @@ class Rogue:
 
 
 class SimLease(LeaseMessage):
-    """A lease message as its client reads it, with its cells (for the independent checks)."""
+    """A lease message as its client reads it, with its cells (for the independent checks):
+    ``lo``, ``hi`` and ``keys``, set by ``ProtocolSim._read``."""
 
     __slots__ = ("hi", "keys", "lo")
-
-    def __init__(self, d: dict, lo: list[int], hi: list[int], keys: list[int]):
-        super().__init__(d)
-        self.lo, self.hi, self.keys = lo, hi, keys
 
 
 def box_keys(world: World, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -547,9 +544,10 @@ class ProtocolSim:
         s.bad_leases += len(np.union1d(owner[bad], np.flatnonzero(off)))
         ends = np.cumsum(np.prod(np.maximum(hi - lo, 0), axis=1)).tolist()
         flat, los, his = keys.tolist(), lo.tolist(), hi.tolist()
-        leases = [
-            SimLease(d, los[j], his[j], flat[(ends[j - 1] if j else 0) : ends[j]]) for j, d in enumerate(docs)
-        ]
+        leases = [SimLease(d) for d in docs]
+        start = 0
+        for lease, lo_, hi_, end in zip(leases, los, his, ends, strict=True):
+            lease.lo, lease.hi, lease.keys, start = lo_, hi_, flat[start:end], end
         s.leases += len(leases)
         trace, compliant = self.config.trace, self.compliant
         for i, lease in zip(who.tolist(), leases, strict=True):
