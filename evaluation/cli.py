@@ -76,6 +76,28 @@ def paper(
     typer.echo(table)
 
 
+@evaluate_app.command("compare")
+def compare(
+    models: Annotated[str, typer.Option(help="comma-separated ONNX models; the first is the baseline")],
+    out: Annotated[Path, typer.Option(help="DIR for compare.md and compare.json")],
+    scenarios: Annotated[int, typer.Option(help="held-out scenarios per fleet size")] = 40,
+    fleets: Annotated[str, typer.Option(help="fleet sizes")] = "10,20,30",
+    steps: Annotated[int, typer.Option(help="steps per episode")] = 200,
+) -> None:
+    """Models side by side on the same held-out scenarios of the paper's setting: each metric's
+    paired difference from the first model with its 95% CI, and whether it is worse."""
+    from .compare import run_compare
+
+    names = [m for m in models.split(",") if m]
+    if len(names) < 2:
+        raise typer.BadParameter("give at least two models", param_hint="--models")
+    for m in names:
+        if not Path(m).is_file():
+            raise typer.BadParameter(f"{m}: no such file", param_hint="--models")
+    fleet_sizes = [int(n) for n in fleets.split(",")]
+    typer.echo(run_compare(out, names, fleet_sizes, scenarios, steps, echo=typer.echo))
+
+
 @evaluate_app.command("scale")
 def scale(
     out: Annotated[Path, typer.Option(help="DIR for scenario.json, CONTROLLER/metrics.json, scale.md")],

@@ -222,3 +222,54 @@ def test_cli_scale_run_writes_the_metrics(tmp_path):
     assert (m["uavs"], m["humans"], m["steps"], m["executed"]["total"]) == (6, 4, 3, 0)
     _, steps = read_trajectory(tmp_path / "pharos" / "trajectory.jsonl")
     assert len(steps) == 3 and "| arrivals |" in (tmp_path / "scale.md").read_text()
+
+
+def test_compare_calls_worse_only_what_its_interval_puts_on_the_worse_side():
+    from evaluation.compare import verdicts
+
+    rng = np.random.default_rng(0)
+    base = {"hf": rng.uniform(0.2, 0.4, 200), "arrivals": rng.uniform(60, 90, 200)}
+    noise = {k: rng.normal(0, 0.01 * v.mean(), 200) for k, v in base.items()}
+    cases = {  # other model: (h.f., arrivals) → expected verdicts (lower h.f. is better)
+        "same": (base["hf"] + noise["hf"], base["arrivals"] + noise["arrivals"], "no difference"),
+        "worse": (base["hf"] + 0.05, base["arrivals"] - 5, "worse"),
+        "better": (base["hf"] - 0.05, base["arrivals"] + 5, "better"),
+    }
+    zeros = [0.0] * 200
+
+    def values(hf, arrivals):
+        return {"10": {"hf": list(hf), "arrivals": list(arrivals), "spatial_entropy": zeros, "reward": zeros,
+                       "proposed": zeros, "executed": zeros}}  # fmt: skip
+
+    result = {
+        "models": ["base", *cases],
+        "fleets": [10],
+        "values": {"base": values(base["hf"], base["arrivals"])},
+    }
+    result["values"].update({name: values(hf, arr) for name, (hf, arr, _) in cases.items()})
+    got = {(v["model"], v["metric"]): v["verdict"] for v in verdicts(result)}
+    for name, (*_, expected) in cases.items():
+        assert got[(name, "h.f.")] == got[(name, "arrivals")] == expected, (name, got)
+        assert got[(name, "executed conflicts")] == "no difference"
+
+
+def test_cli_compare_runs_two_models_on_the_same_scenarios(tmp_path):
+    import shutil
+
+    from airspace.policy import card_path
+    from service.settings import DEFAULT_MODEL
+
+    copy = tmp_path / "copy.onnx"  # the same model under another name: an A/A comparison
+    shutil.copy(DEFAULT_MODEL, copy)
+    shutil.copy(card_path(DEFAULT_MODEL), card_path(copy))
+    args = ["compare", "--models", f"{DEFAULT_MODEL},{copy}", "--scenarios", "2", "--fleets", "10",
+            "--steps", "20", "--out", str(tmp_path)]  # fmt: skip
+    r = CliRunner().invoke(evaluate_app, args)
+    assert r.exit_code == 0, r.output
+    result = json.loads((tmp_path / "compare.json").read_text())
+    a, b = result["values"].values()
+    assert a == b  # the same policy on the same scenarios: the same numbers (deterministic)
+    assert result["seeds"] == [900_001, 900_002]
+    assert "worse" not in (tmp_path / "compare.md").read_text()
+    r = CliRunner().invoke(evaluate_app, ["compare", "--models", str(DEFAULT_MODEL), "--out", str(tmp_path)])
+    assert r.exit_code != 0 and "at least two models" in r.output
