@@ -5,6 +5,11 @@ than Table 2's five, and per metric the paired difference with its 95% confidenc
 The five scenarios of Table 2 give means whose run-to-run spread (a few arrivals, a few tenths of
 spatial entropy) is as large as the differences between two trained models, so "no worse than
 the table" is decided here, on ``--scenarios`` worlds per fleet size and paired by scenario.
+
+The verdicts are taken at a familywise 95%: with 18 comparisons (6 metrics × 3 fleet sizes) of
+two models that do not differ at all, about one 95% interval would exclude 0 by chance, so each
+verdict uses the Bonferroni-widened interval (z ≈ 2.99 instead of 1.96 for 18); the table shows
+both.
 """
 
 from __future__ import annotations
@@ -52,11 +57,19 @@ def held_out_seeds(count: int) -> list[int]:
     return [EVAL_SEEDS[0] + k for k in range(count)]
 
 
-def mean_ci(x: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its 95% confidence interval (normal approximation)."""
+def mean_ci(x: np.ndarray, z: float = 1.96) -> tuple[float, float]:
+    """Mean and the half-width of its confidence interval, ``z`` standard errors (normal
+    approximation; 1.96: 95%)."""
     if len(x) < 2:
         return float(np.mean(x)), math.nan
-    return float(np.mean(x)), 1.96 * float(np.std(x, ddof=1)) / math.sqrt(len(x))
+    return float(np.mean(x)), z * float(np.std(x, ddof=1)) / math.sqrt(len(x))
+
+
+def familywise_z(comparisons: int, level: float = 0.95) -> float:
+    """The two-sided z of Bonferroni-corrected intervals: all ``comparisons`` hold at ``level``."""
+    from scipy.stats import norm
+
+    return float(norm.ppf(1 - (1 - level) / (2 * max(comparisons, 1))))
 
 
 def compare(
@@ -87,20 +100,24 @@ def compare(
 
 def verdicts(result: dict[str, Any]) -> list[dict[str, Any]]:
     """Per other model, fleet size and metric: both means, the paired difference (other − first)
-    with its 95% CI, and whether the other is *worse*: the whole interval on the worse side."""
+    with its 95% CI, and whether the other is *worse*: the whole familywise interval (``ci_fw``,
+    Bonferroni over this model's comparisons) on the worse side."""
     base, *others = result["models"]
+    z = familywise_z(len(result["fleets"]) * len(METRICS))
     out = []
     for other in others:
         for n in map(str, result["fleets"]):
             for key, label, higher_better in METRICS:
                 a = np.array(result["values"][base][n][key])
                 b = np.array(result["values"][other][n][key])
-                d, hw = mean_ci(b - a)
+                d, ci = mean_ci(b - a)
+                _, hw = mean_ci(b - a, z)
                 worse = (d + hw < 0) if higher_better else (d - hw > 0)
                 better = (d - hw > 0) if higher_better else (d + hw < 0)
                 verdict = "worse" if worse else "better" if better else "no difference"
                 out.append({"model": other, "uavs": int(n), "metric": label, "base": float(a.mean()),
-                            "other": float(b.mean()), "diff": d, "ci": hw, "verdict": verdict})  # fmt: skip
+                            "other": float(b.mean()), "diff": d, "ci": ci, "ci_fw": hw,
+                            "verdict": verdict})  # fmt: skip
     return out
 
 
@@ -109,15 +126,17 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"Paired by scenario: {len(result['seeds'])} held-out scenarios per fleet size "
         f"(`paper_scenario(n, seed)`, seeds {result['seeds'][0]}–{result['seeds'][-1]}), "
-        f"{result['steps']} steps, shield on; difference = other − {base}, ± its 95% CI.",
+        f"{result['steps']} steps, shield on; difference = other − {base}, ± its 95% CI and ± the "
+        f"familywise 95% interval (Bonferroni over the {len(result['fleets']) * len(METRICS)} comparisons "
+        "of a model) that the verdict reads.",
         "",
-        f"| model | UAVs | metric | {base} | model | difference | verdict |",
-        "|---|---|---|---|---|---|---|",
+        f"| model | UAVs | metric | {base} | model | difference ± 95% | ± familywise | verdict |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for v in verdicts(result):
         lines.append(
             f"| {Path(v['model']).name} | {v['uavs']} | {v['metric']} | {v['base']:.4g} | {v['other']:.4g} "
-            f"| {v['diff']:+.4g} ± {v['ci']:.3g} | {v['verdict']} |"
+            f"| {v['diff']:+.4g} ± {v['ci']:.3g} | ± {v['ci_fw']:.3g} | {v['verdict']} |"
         )
     return "\n".join(lines)
 
