@@ -11,6 +11,7 @@ this benchmark's check of the lease log)."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import secrets
@@ -58,22 +59,65 @@ def _wait_ready(url: str, proc: subprocess.Popen, log: Path, timeout: float = 60
     raise RuntimeError("the server did not become ready")
 
 
-def _check_log(entries: list[dict]) -> int:
+def _check_log(entries: list[dict], world) -> int:
     """Cells covered by two leases of one tick, counted over the given log entries (slow but
     independent of the engine: every lease's cells enumerated, then counted)."""
+    from airspace.leases import box_cells
+
     bad = 0
     for e in entries:
         seen: dict[tuple, str] = {}
         for lease in e["leases"]:
-            lo = np.rint(np.array(lease["min"]) * 2).astype(int)  # half-metre grid: exact for 1 m cells
-            hi = np.rint(np.array(lease["max"]) * 2).astype(int)
-            for x in range(lo[0], hi[0], 2):
-                for y in range(lo[1], hi[1], 2):
-                    for z in range(lo[2], hi[2], 2):
-                        if (x, y, z) in seen:
-                            bad += 1
-                        seen[(x, y, z)] = lease["uav_id"]
+            lo, hi = box_cells(world.p_min, world.cell, np.array(lease["min"]), np.array(lease["max"]))
+            for cell in itertools.product(*map(range, lo.tolist(), hi.tolist())):
+                if cell in seen:
+                    bad += 1
+                seen[cell] = lease["uav_id"]
     return bad
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux ``/proc``; NaN elsewhere or once it
+    is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+class _CpuSampler:
+    """The CPU time of the server and of the load generator, sampled twice a second in a thread,
+    so the steady phase's share of a core can be read off afterwards (``share``). On a 2-core
+    machine the two compete for the cores: a heavier load generator shows up as server latency."""
+
+    def __init__(self, server: int, clients: list[int], every: float = 0.5) -> None:
+        import threading
+
+        self.pids, self.every = {"server": [server], "load generator": clients}, every
+        self.samples: list[tuple[float, dict[str, float]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.samples.append(
+                (time.time(), {k: sum(_cpu_seconds(p) for p in ps) for k, ps in self.pids.items()})
+            )
+            self._stop.wait(self.every)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def share(self, who: str, t0: float, t1: float) -> float:
+        """Mean cores used by ``who`` between ``t0`` and ``t1`` (the samples just inside)."""
+        inside = [(t, c[who]) for t, c in self.samples if t0 <= t <= t1 and c[who] == c[who]]
+        if len(inside) < 2:
+            return float("nan")
+        (a, ca), (b, cb) = inside[0], inside[-1]
+        return (cb - ca) / (b - a)
 
 
 def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: float, redis_url: str | None,
@@ -134,8 +178,10 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
             outs.append(op)
             code = f"from loadgen.client import client_entry; client_entry({str(sp)!r}, {str(op)!r})"
             clients.append(subprocess.Popen([sys.executable, "-c", code], cwd=ROOT))
+        sampler = _CpuSampler(server.pid, [c.pid for c in clients])
         for c in clients:
             c.wait(warmup + seconds + flood_seconds + 120)
+        sampler.stop()
         results = [json.loads(o.read_text()) for o in outs]
         hist = admin.get("/v1/metrics/history").json()
         final = admin.get("/v1/metrics").json()
@@ -196,7 +242,7 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "lease_p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "conflicts": final["conflicts_total"],
         "conflicts_steady": int(h["conflicts"][steady].sum()),
-        "log_overlaps": _check_log(entries),
+        "log_overlaps": _check_log(entries, world),
         "outside": sum(r["outside"] for r in results),
         "refused": sum(r["refused"] for r in results),
         "missed": sum(r["missed"] for r in results),
@@ -205,6 +251,8 @@ def run_one(n: int, seconds: float, flood_seconds: float, procs: int, tick_ms: f
         "overruns": final["ticks_overrun"],
         "late": final["ticks_late"],
         "errors": sum((r["errors"] for r in results), []),
+        "server_cpu": sampler.share("server", s0, s1),
+        "loadgen_cpu": sampler.share("load generator", s0, s1),
         "store": "redis" if redis_url else "memory",
     }
 
@@ -225,7 +273,7 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
     table = Table(title=f"pharos bench service ({rows[0]['store']} store, tick {tick_ms:g} ms)")
     for col in ("UAVs", "telemetry/s (10 Hz)", "ingest/s flat out", "decide p50/p99 ms", "tick p50/p99 ms",
                 "fan-out p50/p99 ms", "prepare p50/p99 ms", "lease p50/p99 ms", "leases/s", "overlaps",
-                "outside lease", "not adopted", "skipped"):  # fmt: skip
+                "outside lease", "not adopted", "skipped", "CPU server / load gen"):  # fmt: skip
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
@@ -235,7 +283,7 @@ def run_service_benchmark(sizes: list[int], seconds: float, flood_seconds: float
             f"{r['prepare_p50']:.1f} / {r['prepare_p99']:.1f}",
             f"{r['lease_p50']:.1f} / {r['lease_p99']:.1f}",
             f"{r['leases_per_s']:,.0f}", f"{r['conflicts']}+{r['log_overlaps']}", str(r["outside"]),
-            str(r["refused"]), str(r["missed"]),
+            str(r["refused"]), str(r["missed"]), f"{r['server_cpu']:.0%} / {r['loadgen_cpu']:.0%}",
         )  # fmt: skip
     console.print(table)
     return rows
