@@ -51,6 +51,10 @@ UNNAMED_DEPTH = 3
 """A report naming no lease may lie in any of the UAV's newest this many (it may not have
 received the newest one or two)."""
 
+SIM_MAX_SPEED = 18.0
+"""m/s our own simulated clients fly at most (fleet, load generator, protocol simulation): below
+the server's default 20 m/s limit on reported speeds, so a report never exceeds it."""
+
 
 class LeaseKind(IntEnum):
     NONE = 0

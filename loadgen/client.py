@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import cast
 from urllib.parse import urlsplit
 
-from airspace.leases import LeaseFollower, LeaseMessage, contains_one, widened_one
+from airspace.leases import SIM_MAX_SPEED, LeaseFollower, LeaseMessage, contains_one, widened_one
 
 #: RFC 6455 §1.3: appended to the client's key before hashing, for ``Sec-WebSocket-Accept``
 GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
@@ -510,8 +510,6 @@ async def connect(url: str, headers: dict[str, str] | None = None, on_message: M
 FLOOD_BURST = 20  # frames one UAV writes per turn when flat out (as the old generator: then yield)
 MAX_ERRORS = 20
 SLOTS = 100  # the ticker's send phases per period (1 ms apart at 10 Hz)
-MAX_SPEED = 18.0
-"""m/s the simulated UAVs fly at most (the server refuses reports over 20 m/s by default)."""
 
 _scan = json.JSONDecoder().scan_once  # json.loads without its whitespace-skipping wrapper
 
@@ -602,7 +600,7 @@ class _Uav:
         self.fleet = fleet
         self.id: str = spec["id"]
         self.token: str = spec["token"]
-        self.follower = LeaseFollower(spec["start"], time.time(), MAX_SPEED, period)
+        self.follower = LeaseFollower(spec["start"], time.time(), SIM_MAX_SPEED, period)
         self.box: tuple[float, ...] | None = None  # the lease flown, widened by TOL, for ``contains_one``
         self.tick: int | None = None  # of the newest lease received
         self.ws: WebSocket | None = None

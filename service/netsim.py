@@ -20,7 +20,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from airspace.leases import LeaseFollower, LeaseMessage, box_cells, contains
+from airspace.leases import SIM_MAX_SPEED, LeaseFollower, LeaseMessage, box_cells, contains
 from airspace.world import World
 from service.engine import Engine, EngineError
 
@@ -114,8 +114,8 @@ class SimConfig:
     """A stall lasts uniform in (0, this) ticks."""
     rogues: int = 0
     """Clients 0 .. rogues−1 break the client rule (``Rogue``); the checks are of the others."""
-    max_speed: float = 18.0
-    """m/s the clients fly at most (below the server's 20 m/s limit on reports)."""
+    max_speed: float = SIM_MAX_SPEED
+    """m/s the clients fly at most."""
     tick_ms: float = 100.0
     start: float = 1000.0
     """Simulated time of tick 0, seconds."""
