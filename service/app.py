@@ -13,7 +13,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import __doc__ as _doc
-from .api import airspace, dashboard, pedestrians, tokens, uavs
+from .api import airspace, dashboard, docs, pedestrians, tokens, uavs
 from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .metrics import registry_for
@@ -131,6 +131,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         summary="Airspace coordination for UAV fleets: exclusive-space leases every tick",
         description=_doc,
         lifespan=lifespan,
+        docs_url=None,  # served from the app's own files, below: /docs works offline
+        redoc_url=None,
         responses={
             401: {"model": Error},
             403: {"model": Error},
@@ -141,6 +143,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     for r in (uavs.router, pedestrians.router, airspace.router, tokens.router, dashboard.router):
         app.include_router(r)
+    docs.install(app)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
