@@ -18,6 +18,8 @@ for integrators in ``docs/protocol.md``. This module applies them each tick:
 * Stale (no telemetry for ``stale_ticks``): a contingency volume (``Contingencies``). Reported in
   another's cell or valid lease: a ``conflict`` hold, counted and logged, never hidden.
 * A report outside the lease it names (``LeaseTable.complies``) is a *violation*, counted per UAV.
+* Silent for longer than the service's ``release_after`` (``release_silent``): released, its space
+  freed; it stays registered and starts again with its next report.
 """
 
 from __future__ import annotations
@@ -277,6 +279,30 @@ class Engine:
         L.kind[slot] = LeaseKind.NONE
         self.tel_rx[slot] = np.nan
         self._free.append(slot)
+
+    def release_silent(self, now: float, after: float) -> list[str]:
+        """Free the space of every UAV that has sent nothing for more than ``after`` seconds (one
+        that never reported: since the position it was registered with). Its lease ends, its
+        cells stay reserved until that lease would have lapsed (the aircraft may still be there,
+        as for a deregistered one), and it waits as ``pending``, registered and with its token,
+        until its next report starts it again like a new one. Returns the ids released."""
+        slots = np.flatnonzero(now - self.tel_rx[: self.capacity] > after)  # (NaN: holds nothing)
+        if not len(slots):
+            return []
+        L = self.leases
+        for slot in slots.tolist():
+            if L.kind[slot] != LeaseKind.NONE:
+                self._ghosts.append((L.lo[slot].copy(), L.hi[slot].copy(), int(L.tick[slot])))
+        # (its lease versions are kept: the next lease it gets is newer than any it had)
+        L.kind[slots] = LeaseKind.NONE
+        self.contingencies.forget(slots.tolist())
+        self.tel_rx[slots] = np.nan
+        self.state[slots] = UAVState.PENDING
+        self.flown[slots] = False
+        self.ack[slots] = -1
+        for slot in slots.tolist():
+            self.lease_texts[slot] = None
+        return [self.ids[s] for s in slots.tolist()]
 
     def slot(self, uav_id: str) -> int:
         slot = self.slot_of.get(uav_id)

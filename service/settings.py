@@ -39,6 +39,12 @@ class Settings(BaseSettings):
     tick_ms: float = Field(100.0, gt=0, le=10_000, description="tick period; SPEC's Δt is one tick")
     lease_ticks: int = Field(2, ge=1, le=100, description="a lease is valid for this many tick periods")
     stale_ticks: int = Field(3, ge=1, le=1000, description="ticks without telemetry before a UAV is stale")
+    release_after: float = Field(
+        120.0,
+        ge=0,
+        description="seconds without telemetry (or, never having reported, since registration) after "
+        "which a UAV's space is freed: it stays registered and starts again with its next report; 0 = never",
+    )
     contingency_margin: float = Field(
         2.0, ge=0, le=50, description="metres a stale UAV's contingency volume grows around its last lease"
     )

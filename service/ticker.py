@@ -112,6 +112,8 @@ class Ticker:
                     log.error("lost the leader key to another instance: this one stops ticking")
                     self.healthy = False
                     return
+                if self.settings.release_after:
+                    self._release(time.time())
                 result = e.step(publish=False)
                 await self._commit(result)
                 e.publish(result)  # durable now: readers and sockets may see it
@@ -145,6 +147,19 @@ class Ticker:
             due = max(due + period, start + period)
             self.open_gate(due)
             await asyncio.sleep(due - loop.time())
+
+    def _release(self, now: float) -> None:
+        """Free the space of UAVs silent for longer than ``release_after`` (one log line a tick)."""
+        released = self.engine.release_silent(now, self.settings.release_after)
+        if released:
+            names = ", ".join(released[:10]) + (
+                f" and {len(released) - 10} more" if len(released) > 10 else ""
+            )
+            log.warning(
+                "released %d UAV(s) silent for more than %g s, their space is free (each stays registered "
+                "and starts again with its next report): %s",
+                len(released), self.settings.release_after, names,
+            )  # fmt: skip
 
     def _record(
         self, result: TickResult | None, t0: float, ready_at: float | None, done: float, prepare_ms: float
