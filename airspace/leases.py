@@ -534,31 +534,36 @@ def small_box(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def grow_box(
-    world: World, lo: np.ndarray, hi: np.ndarray, margin_cells: int, free
+    world: World, lo: np.ndarray, hi: np.ndarray, margin_cells: int, free_cells
 ) -> tuple[np.ndarray, np.ndarray]:
     """A contingency volume: the box [lo, hi) grown once on each face (x−, x+, y−, y+, z−, z+ in
-    turn) by up to ``margin_cells`` slabs of cells inside the world that ``free(keys)`` accepts
-    (and claims at once: two stale neighbours never grow into one cell)."""
-    lo, hi = lo.copy(), hi.copy()
+    turn) by up to ``margin_cells`` slabs of cells inside the world, each slab taken only if
+    ``free_cells(keys)`` (a bool per key) accepts all its cells.
+
+    ``free_cells`` is asked once, for every cell of the box grown by the full margin (clipped to
+    the world); the slabs are then tested on that small grid (the caller holds the volume it
+    gets, so two stale neighbours never grow into one cell)."""
+    shape = np.asarray(world.shape)
+    r_lo, r_hi = np.maximum(lo - margin_cells, 0), np.minimum(hi + margin_cells, shape)
+    axes = [np.arange(r_lo[i], r_hi[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    ok = np.asarray(free_cells(world.key(grid)), dtype=bool).reshape(tuple((r_hi - r_lo).tolist()))
+    g_lo, g_hi = (lo - r_lo).tolist(), (hi - r_lo).tolist()  # in the grid's coordinates
     for axis in range(3):
         for side in (0, 1):
             for _ in range(margin_cells):
-                s_lo, s_hi = lo.copy(), hi.copy()
-                if side == 0:
-                    s_lo[axis] -= 1
-                    s_hi[axis] = s_lo[axis] + 1
-                else:
-                    s_lo[axis] = hi[axis]
-                    s_hi[axis] = hi[axis] + 1
-                if s_lo[axis] < 0 or s_hi[axis] > world.shape[axis]:
+                edge = g_lo[axis] - 1 if side == 0 else g_hi[axis]
+                if edge < 0 or edge >= ok.shape[axis]:  # the world's edge (or the margin's)
                     break
-                if not free(cuboid_keys(world, s_lo, s_hi)):
+                slab = [slice(g_lo[a], g_hi[a]) for a in range(3)]
+                slab[axis] = slice(edge, edge + 1)
+                if not ok[tuple(slab)].all():
                     break
                 if side == 0:
-                    lo[axis] -= 1
+                    g_lo[axis] -= 1
                 else:
-                    hi[axis] += 1
-    return lo, hi
+                    g_hi[axis] += 1
+    return r_lo + np.array(g_lo), r_lo + np.array(g_hi)
 
 
 class Contingencies:
@@ -632,16 +637,14 @@ class Contingencies:
             return ck
         budget[0] -= 1
 
-        def free(slab: np.ndarray) -> bool:
-            held, there = owner[slab], here[slab]
-            if world.blocked[slab].any() or ((held != -1) & (held != holder)).any():
-                return False
-            if ((there >= 0) & (there != holder)).any():
-                return False
-            reservations.hold(slab, holder)  # claimed at once
-            return True
+        def free_cells(keys: np.ndarray) -> np.ndarray:  # no building, nobody else's lease or UAV
+            held, there = owner[keys], here[keys]
+            mine = ((held == -1) | (held == holder)) & ((there < 0) | (there == holder))
+            return mine & ~world.blocked[keys]
 
-        self.lo[slot], self.hi[slot] = grow_box(world, self.lo[slot], self.hi[slot], self.margin_cells, free)
+        self.lo[slot], self.hi[slot] = grow_box(
+            world, self.lo[slot], self.hi[slot], self.margin_cells, free_cells
+        )
         ck = self.cells[slot] = cuboid_keys(world, self.lo[slot], self.hi[slot])
         reservations.hold(ck, holder)
         return ck

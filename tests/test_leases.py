@@ -172,26 +172,53 @@ def test_the_cover_check_matches_a_pairwise_cell_count():
         assert cover.bad == blocked
 
 
-def test_a_grown_box_keeps_its_start_adds_only_free_cells_and_stays_within_the_margin():
+def ref_grow_box(world, lo, hi, margin, free):
+    """The scalar reference of ``grow_box``: slab by slab, each slab's cells enumerated."""
+    lo, hi = [int(v) for v in lo], [int(v) for v in hi]
+    for axis in range(3):
+        for side in (0, 1):
+            for _ in range(margin):
+                edge = lo[axis] - 1 if side == 0 else hi[axis]
+                if not 0 <= edge < world.shape[axis]:
+                    break
+                ranges = [range(lo[a], hi[a]) for a in range(3)]
+                ranges[axis] = range(edge, edge + 1)
+                if not all(free(c) for c in itertools.product(*ranges)):
+                    break
+                if side == 0:
+                    lo[axis] -= 1
+                else:
+                    hi[axis] += 1
+    return lo, hi
+
+
+def test_a_grown_box_matches_the_slab_by_slab_reference():
     rng = np.random.default_rng(4)
-    for _ in range(30):
-        lo, hi = random_boxes(rng, 1, size=2)
-        lo, hi = lo[0], hi[0]
-        taken = set(map(int, rng.choice(WORLD.npad, 2000, replace=False)))
-        claimed: set[int] = set()
+    for trial in range(200):
+        (lo,), (hi,) = random_boxes(rng, 1, size=3)
+        if trial % 4 == 0:  # at the world's edge
+            lo[trial % 3], hi[trial % 3] = 0, int(rng.integers(1, 3))
+        margin = int(rng.integers(0, 4))
+        density = rng.choice([0.0, 0.05, 0.2, 0.5])
+        region = [range(max(lo[a] - margin, 0), min(hi[a] + margin, WORLD.shape[a])) for a in range(3)]
+        taken = {c for c in itertools.product(*region) if rng.random() < density}
 
-        def free(keys, taken=taken, claimed=claimed):
-            ok = not (WORLD.blocked[keys].any() or any(int(k) in taken for k in keys))
-            if ok:
-                claimed.update(int(k) for k in keys)
-            return ok
+        def free(c, taken=taken):
+            return c not in taken and not WORLD.blocked[WORLD.key(np.array(c))]
 
-        glo, ghi = grow_box(WORLD, lo, hi, 2, free)
-        assert np.all(glo <= lo) and np.all(ghi >= hi) and np.all(lo - glo <= 2) and np.all(ghi - hi <= 2)
-        assert np.all(glo >= 0) and np.all(ghi <= WORLD.shape)
-        start = set(cuboid_keys(WORLD, lo, hi).tolist())
-        added = set(cuboid_keys(WORLD, glo, ghi).tolist()) - start
-        assert added <= claimed and not (added & taken)
+        asked = []
+
+        def free_cells(keys, taken=taken, asked=asked):
+            asked.append(len(keys))
+            cells = WORLD.key_to_index(keys).tolist()
+            return np.array([free(tuple(c)) for c in cells], dtype=bool)
+
+        glo, ghi = grow_box(WORLD, lo, hi, margin, free_cells)
+        rlo, rhi = ref_grow_box(WORLD, lo, hi, margin, free)
+        assert glo.tolist() == rlo and ghi.tolist() == rhi, (trial, lo, hi, margin)
+        assert len(asked) == 1  # one question for the whole region
+        assert np.all(glo <= lo) and np.all(ghi >= hi) and np.all(lo - glo <= margin)
+        assert np.all(ghi - hi <= margin) and np.all(glo >= 0) and np.all(ghi <= WORLD.shape)
 
 
 def test_lease_texts_carry_the_tables_boxes():
