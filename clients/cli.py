@@ -12,17 +12,26 @@ Opt = typer.Option
 ADMIN_TOKEN_FILE = Path(".pharos/admin-token")
 
 
+TOKEN_HELP = (
+    "default: $PHAROS_TOKEN, $PHAROS_ADMIN_TOKEN, then .pharos/admin-token; given here, it shows in ps"
+)
+
+
 def resolve_token(given: str | None) -> str:
-    """``--token``, else ``PHAROS_ADMIN_TOKEN``, else the file ``pharos serve`` writes
-    (``.pharos/admin-token`` under the working directory)."""
+    """The token a client command uses, the same way for each: ``--token``, else
+    ``PHAROS_TOKEN``, else ``PHAROS_ADMIN_TOKEN``, else the file ``pharos serve`` writes
+    (``.pharos/admin-token`` under the working directory). Environment and file are for secrets:
+    any local user can read another's command line."""
     if given:
         return given
-    if os.environ.get("PHAROS_ADMIN_TOKEN"):
-        return os.environ["PHAROS_ADMIN_TOKEN"]
+    for name in ("PHAROS_TOKEN", "PHAROS_ADMIN_TOKEN"):
+        if os.environ.get(name, "").strip():
+            return os.environ[name].strip()
     if ADMIN_TOKEN_FILE.is_file():
         return ADMIN_TOKEN_FILE.read_text().strip()
     raise typer.BadParameter(
-        f"no token: pass --token, set PHAROS_ADMIN_TOKEN, or run where {ADMIN_TOKEN_FILE} exists",
+        f"no token: set PHAROS_TOKEN (or PHAROS_ADMIN_TOKEN), run where {ADMIN_TOKEN_FILE} exists, or pass "
+        "--token",
         param_hint="--token",
     )
 
@@ -32,6 +41,18 @@ def _fail(e: Exception) -> typer.Exit:
     return typer.Exit(1)
 
 
+def _vec3(text: str | None, option: str) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(
+            f"give X,Y,Z in metres (east, north, up), got {text!r}", param_hint=option
+        ) from None
+    return x, y, z
+
+
 def register(app: typer.Typer) -> None:
     @app.command("fleet")
     def fleet(
@@ -39,7 +60,7 @@ def register(app: typer.Typer) -> None:
         server: Annotated[str, Opt("--server", help="the Pharos server")] = "http://127.0.0.1:8000",
         token: Annotated[
             str | None,
-            Opt("--token", help="admin token (default: $PHAROS_ADMIN_TOKEN or .pharos/admin-token)"),
+            Opt("--token", help=f"admin token ({TOKEN_HELP})", show_default=False),
         ] = None,
         seconds: Annotated[
             float | None, Opt("--seconds", min=0, help="stop after this long (default: never)")
@@ -62,13 +83,43 @@ def register(app: typer.Typer) -> None:
         if report.violations or report.lost:
             raise typer.Exit(1)
 
+    @app.command("uav")
+    def uav(
+        uav_id: Annotated[str, typer.Argument(help="a registered UAV's id", show_default=False)],
+        server: Annotated[str, Opt("--server", help="the Pharos server")] = "http://127.0.0.1:8000",
+        token: Annotated[
+            str | None,
+            Opt("--token", help=f"the UAV's own token, or admin ({TOKEN_HELP})", show_default=False),
+        ] = None,
+        position: Annotated[
+            str | None,
+            Opt("--position", help="X,Y,Z: where it starts (ENU m) [default: where it was registered]"),
+        ] = None,
+        destination: Annotated[
+            str | None, Opt("--destination", help="X,Y,Z: send it there first [default: the one it has]")
+        ] = None,
+        seconds: Annotated[
+            float | None, Opt("--seconds", min=0, help="stop after this long (default: Ctrl-C)")
+        ] = None,
+    ) -> None:
+        """Fly one registered UAV: report its position at 10 Hz by the client rule, print its leases."""
+        from .sdk import PharosError
+        from .uav import run_uav
+
+        try:
+            start, goal = _vec3(position, "--position"), _vec3(destination, "--destination")
+            run_uav(server, uav_id, resolve_token(token), position=start, destination=goal, seconds=seconds,
+                    echo=typer.echo)  # fmt: skip
+        except (PharosError, ValueError) as e:
+            raise _fail(e) from None
+
     @app.command("pedestrians")
     def pedestrians(
         count: Annotated[int, Opt("--count", min=1, help="pedestrians walking")] = 100,
         server: Annotated[str, Opt("--server", help="the Pharos server")] = "http://127.0.0.1:8000",
         token: Annotated[
             str | None,
-            Opt("--token", help="feed or admin token (default: $PHAROS_ADMIN_TOKEN or .pharos/admin-token)"),
+            Opt("--token", help=f"feed or admin token ({TOKEN_HELP})", show_default=False),
         ] = None,
         rate: Annotated[float, Opt("--rate", min=0.01, help="batches per second")] = 2.0,
         ttl: Annotated[

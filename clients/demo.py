@@ -49,12 +49,19 @@ class Demo:
     def url(self) -> str:
         return f"http://{self.config.host}:{self.config.port}"
 
-    def spawn(self, name: str, *args: str) -> subprocess.Popen:
+    def spawn(self, name: str, *args: str, token: str | None = None) -> subprocess.Popen:
+        """Start ``pharos <args>``; a ``token`` goes in its environment (``PHAROS_TOKEN``), never
+        on its command line, which any local user can read."""
         self.config.logs.mkdir(parents=True, exist_ok=True)
         log = open(self.config.logs / f"{name}.log", "wb")
+        env = dict(os.environ)
+        env.pop("PHAROS_TOKEN", None)
+        if token is not None:
+            env["PHAROS_TOKEN"] = token
         proc = subprocess.Popen(
             [sys.executable, "-m", "pharos.cli", *args],
             cwd=os.getcwd(),
+            env=env,
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # Ctrl-C reaches the demo only; it stops the others in order
@@ -133,16 +140,16 @@ def run_demo(config: DemoConfig, out=sys.stdout) -> int:
         _wait_ready(demo)
         token = config.token_file.read_text().strip()
         admin = PharosClient(demo.url, token)
-        demo.spawn("fleet", "fleet", "--uavs", str(config.uavs), "--server", demo.url, "--token", token)
+        demo.spawn("fleet", "fleet", "--uavs", str(config.uavs), "--server", demo.url, token=token)
         demo.spawn("pedestrians", "pedestrians", "--count", str(config.pedestrians), "--server", demo.url,
-                   "--token", token)  # fmt: skip
+                   token=token)  # fmt: skip
         mav_id = None
         if config.mavlink:
             port = _free_udp_port()
             origin = admin.map().origin
             speed = "12"  # m/s: the simulated vehicle flies it, the bridge plans with it
             demo.spawn("bridge", "bridge", "--mavlink", f"udpin:127.0.0.1:{port}", "--server", demo.url,
-                       "--token", token, "--mode", "fence", "--speed", speed)  # fmt: skip
+                       "--mode", "fence", "--speed", speed, token=token)  # fmt: skip
             # above the rooftops (buildings end below 25 m here), a little off the origin
             demo.spawn("sim-vehicle", "sim-vehicle", "--mavlink", f"udpout:127.0.0.1:{port}", "--sysid", "1",
                        "--lat", f"{origin.lat:.7f}", "--lon", f"{origin.lon + 0.0001:.7f}",

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from .settings import DEFAULT_MAP, DEFAULT_MODEL, Settings
+from .settings import ROOT, Settings
 
 log = logging.getLogger("pharos.service")
 Opt = typer.Option
@@ -43,32 +43,43 @@ def ensure_admin_token(settings: Settings) -> Settings:
     return settings.model_copy(update={"admin_token": token})
 
 
+def _opt(name: str, help: str | None = None):
+    """The ``pharos serve`` option of setting ``name``: its help (the setting's description unless
+    given), the default the settings have, and the environment variable that sets it too."""
+    field = Settings.model_fields[name]
+    default = field.default_factory() if field.default_factory is not None else field.default
+    if isinstance(default, Path) and default.is_relative_to(ROOT):
+        default = default.relative_to(ROOT)
+    shown = {None: "none", False: "off"}.get(default, default) if not isinstance(default, list) else "none"
+    env = f"PHAROS_{name.upper()}"
+    return Opt(
+        f"--{name.replace('_', '-')}",
+        help=f"{help or field.description} (env {env})",
+        show_default=str(shown),
+    )
+
+
 def register(app: typer.Typer) -> None:
     @app.command("serve")
     def serve(
-        map: Annotated[
-            Path | None, Opt("--map", help=f"pharos.map/1 file [default: {DEFAULT_MAP.name}]")
-        ] = None,
-        model: Annotated[
-            Path | None, Opt("--model", help=f"ONNX policy + card [default: {DEFAULT_MODEL.name}]")
-        ] = None,
-        redis_url: Annotated[
-            str | None, Opt("--redis-url", help="redis://host:port/db (default: in-process)")
-        ] = None,
-        host: Annotated[str | None, Opt("--host", help="bind address [default: 127.0.0.1]")] = None,
-        port: Annotated[int | None, Opt("--port", help="[default: 8000]")] = None,
-        tick_ms: Annotated[float | None, Opt("--tick-ms", help="tick period in ms [default: 100]")] = None,
+        map: Annotated[Path | None, _opt("map")] = None,
+        model: Annotated[Path | None, _opt("model")] = None,
+        redis_url: Annotated[str | None, _opt("redis_url")] = None,
+        host: Annotated[str | None, _opt("host", "bind address")] = None,
+        port: Annotated[int | None, _opt("port", "TCP port")] = None,
+        tick_ms: Annotated[float | None, _opt("tick_ms", "tick period in ms")] = None,
+        release_after: Annotated[float | None, _opt("release_after")] = None,
         admin_token_file: Annotated[
-            Path | None, Opt("--admin-token-file", help="[default: .pharos/admin-token]")
+            Path | None, _opt("admin_token_file", "the admin token's file (read, or written when missing)")
         ] = None,
         insecure_no_auth: Annotated[
-            bool | None, Opt("--insecure-no-auth", help="DEVELOPMENT ONLY: no tokens, every request is admin")
+            bool | None, _opt("insecure_no_auth", "DEVELOPMENT ONLY: no tokens, every request is admin")
         ] = None,
         replay: Annotated[
             list[Path] | None,
-            Opt("--replay", help="pharos.trajectory/1 file the dashboard may replay (repeatable)"),
+            _opt("replay", "pharos.trajectory/1 file the dashboard may replay (repeatable)"),
         ] = None,
-        log_level: Annotated[str | None, Opt("--log-level")] = None,
+        log_level: Annotated[str | None, _opt("log_level", "debug, info, warning, error")] = None,
     ) -> None:
         """Run the airspace coordination server (REST + WebSocket, one lease per UAV per tick)."""
         import uvicorn
@@ -83,6 +94,7 @@ def register(app: typer.Typer) -> None:
                 host=host,
                 port=port,
                 tick_ms=tick_ms,
+                release_after=release_after,
                 admin_token_file=admin_token_file,
                 insecure_no_auth=insecure_no_auth,
                 log_level=log_level,

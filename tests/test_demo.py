@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 from service_server import ROOT, free_port
 
@@ -55,6 +56,13 @@ def test_demo_runs_everything_and_stops_cleanly(tmp_path):
                 continue
             assert line is not None, "the demo ended:\n" + "\n".join(out[-40:])
             out.append(line)
+        # the admin token reaches the children by environment, never by command line (ps shows those)
+        token = (tmp_path / ".pharos" / "admin-token").read_text().strip()
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        assert len(children) == 5
+        for pid in children:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            assert token not in cmdline and "--token" not in cmdline, cmdline
         proc.send_signal(signal.SIGINT)
         assert proc.wait(WAIT) == 0, "\n".join(out[-40:])
     finally:

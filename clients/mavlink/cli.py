@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from ..cli import TOKEN_HELP, resolve_token
+
 Opt = typer.Option
 
 
@@ -59,9 +61,9 @@ def register(app: typer.Typer) -> None:
         mavlink: Annotated[str, Opt("--mavlink", help="pymavlink connection, e.g. udpin:0.0.0.0:14550")],
         server: Annotated[str, Opt("--server", help="Pharos base URL, e.g. http://127.0.0.1:8000")],
         token: Annotated[
-            str,
-            Opt(envvar="PHAROS_TOKEN", help="admin (registers vehicles), or one UAV's own"),
-        ],
+            str | None,
+            Opt(help=f"admin (registers vehicles), or one UAV's own ({TOKEN_HELP})", show_default=False),
+        ] = None,
         mode: Annotated[
             Mode, Opt(help="fence: geofence uploads + targets; guided: targets only")
         ] = Mode.fence,
@@ -85,8 +87,8 @@ def register(app: typer.Typer) -> None:
 
         _logging(log_level)
         config = BridgeConfig(
-            mavlink, server, token, mode=mode.value, uav_prefix=uav_prefix, origin=_origin(origin),
-            geoid_height=geoid_height, stale_after=stale_after, speed=speed,
+            mavlink, server, resolve_token(token), mode=mode.value, uav_prefix=uav_prefix,
+            origin=_origin(origin), geoid_height=geoid_height, stale_after=stale_after, speed=speed,
         )  # fmt: skip
         try:
             asyncio.run(serve(config))
