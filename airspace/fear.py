@@ -18,6 +18,12 @@ HF_SCALE = 25.0
 """The paper's unit of h.f. (the original experiments' fear weight 10·β^f, SPEC.md):
 h.f. = HF_SCALE · Σ_u P_u^f / |H| per step (its Table 2 values)."""
 
+
+def human_fear(fear_sum, humans: int):
+    """h.f., the paper's human-fear metric: ``HF_SCALE`` · Σ_u P_u^f / |H| for a step's (or the
+    mean step's) fear summed over UAVs and humans (``fear_sum``: a number or an array of them)."""
+    return HF_SCALE * fear_sum / max(humans, 1)
+
 #: Above this many UAV × human products per env, pairs come from a k-d tree instead.
 DENSE_PAIR_LIMIT = 16_384
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from airspace import EnvConfig, VectorEnv
 from airspace.entropy import spatial_entropy
-from airspace.fear import HF_SCALE
+from airspace.fear import human_fear
 from airspace.scenario import Scenario
 
 from .controllers import ControllerSpec
@@ -144,7 +144,7 @@ def run(
         "buildings": len(scenario.buildings),
         "steps": T,
         "seed": scenario.seed if seed is None else seed,
-        "hf": HF_SCALE * float(fear.mean()) / max(H, 1),
+        "hf": human_fear(float(fear.mean()), H),
         "spatial_entropy": raw,
         "spatial_entropy_normalised": normalised,
         "reward_per_step": {k: float(v.mean()) for k, v in parts.items()},

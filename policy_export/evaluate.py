@@ -17,7 +17,7 @@ import numpy as np
 from airspace import EnvConfig, VectorEnv
 from airspace.controllers import Controller
 from airspace.entropy import spatial_entropy
-from airspace.fear import HF_SCALE
+from airspace.fear import human_fear
 from airspace.scenario import EVAL_SEEDS, paper_scenario
 
 FLEET_SIZES: tuple[int, ...] = (10, 20, 30)
@@ -67,7 +67,7 @@ def run_scenario(
     return {
         "reward_per_step": reward / steps,
         "arrivals": arrivals,
-        "hf": HF_SCALE * fear / steps / max(H, 1),
+        "hf": human_fear(fear / steps, H),
         "spatial_entropy": entropy[:, 0],
         "spatial_entropy_normalised": entropy[:, 1],
         "proposed_conflicts": proposed,
