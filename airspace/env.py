@@ -10,7 +10,7 @@ import numpy as np
 from .generate import city_world, paper_world
 from .geometry import dot3, exclusive_space
 from .humans import draw_velocities, step_humans
-from .leases import reserved_moves
+from .leases import move_box, reserved_moves
 from .observation import Observation, get_spec, global_state, observe
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .reward import TeamReward, collision_penalty, progression, team_reward
@@ -339,8 +339,7 @@ class VectorEnv:
         move = ACTIONS[executed_actions]
         before = self.cells
         self.cells = before + move
-        self._lease_lo = np.minimum(before, self.cells)  # the lease just flown, held one more step
-        self._lease_hi = np.maximum(before, self.cells) + 1
+        self._lease_lo, self._lease_hi = move_box(before, self.cells)  # flown; held one more step
         self.velocity = move * (cell / params.dt)
         self.human_pos, self.human_vel = step_humans(
             self.rng, self.human_pos, self.human_vel, world.p_min[:2], world.p_max[:2], params.dt

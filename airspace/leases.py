@@ -133,6 +133,12 @@ def box_cells(p_min: np.ndarray, cell: float, mn, mx) -> tuple[np.ndarray, np.nd
     return lo, hi
 
 
+def move_box(start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lease of a step from cell ``start`` to cell ``end`` (..., 3): the cell box [lo, hi)
+    that holds both (one cell for a hover, two for a move)."""
+    return np.minimum(start, end), np.maximum(start, end) + 1
+
+
 def cuboid_keys(world: World, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Keys of the cells of one box ``[lo, hi)`` (cell indices)."""
     if np.all(hi - lo <= 1):
