@@ -2,30 +2,54 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
+RUN    := $(VENV)/.installed-run
 STAMP  := $(VENV)/.installed
+APT    ?= apt-get
+CHROMIUM ?= /usr/bin/chromium
 
 .PHONY: serve demo test lint bench clean apidocs-vendor
 
+## What the server, the demo's clients and the MAVLink bridge import (no torch, no casadi).
+$(RUN): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[service,clients]'
+	touch $(RUN)
+
+## Everything: training, evaluation, maps, and the test tools.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	touch $(STAMP) $(RUN)
 
 ## The main job: the airspace server on the shipped map and model, in-process store.
-serve: $(STAMP)
+serve: $(RUN)
 	$(BIN)/pharos serve
 
 ## The whole system: server, simulated fleet, pedestrian feed, a MAVLink vehicle via the bridge.
-demo: $(STAMP)
+demo: $(RUN)
 	$(BIN)/pharos demo
 
 ## The browser tests drive the system Chromium (Playwright's own download cannot work offline).
-/usr/bin/chromium:
-	apt-get install -y chromium || (apt-get update && apt-get install -y chromium)
+## Skipped when it is there; else Debian's package with the least change: no recommended extras,
+## and nothing already installed is upgraded (unless CHROMIUM_UPGRADES=yes): the plan is shown first.
+$(CHROMIUM):
+	@echo "make: the browser tests drive $(CHROMIUM), which is missing: installing Debian's 'chromium'"
+	@echo "      ($(APT) install --no-install-recommends; it stops if that would upgrade an installed package)"
+	$(APT) update -qq
+	@plan=$$($(APT) install -s --no-install-recommends chromium | grep '^Inst ') || true; \
+	echo "$$plan" | sed -E 's/^Inst ([^ ]+) \[([^]]+)\].*/  upgrade \1 (installed: \2)/; s/^Inst ([^ ]+) .*/  install \1/'; \
+	if echo "$$plan" | grep -q '^Inst [^ ]* \['; then \
+	  if [ "$(CHROMIUM_UPGRADES)" != yes ]; then \
+	    echo "make: stopped: chromium needs the upgrades above. Allow them with 'make test CHROMIUM_UPGRADES=yes'"; \
+	    echo "      or install a Chromium at $(CHROMIUM) yourself."; exit 1; \
+	  fi; \
+	fi
+	$(APT) install -y -q --no-install-recommends chromium
 
 ## Lint, then the whole test suite.
-test: $(STAMP) /usr/bin/chromium
+test: $(STAMP) $(CHROMIUM)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -n 2 -q
 
@@ -33,7 +57,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-bench: $(STAMP)
+bench: $(RUN)
 	$(BIN)/pharos bench core
 
 ## Refetch the API docs pages' committed scripts (service/apidocs/): Swagger UI and ReDoc from npm.
