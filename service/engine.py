@@ -499,12 +499,13 @@ class Engine:
                 res.hold(cuboid_keys(world, glo, ghi), Reservations.NOBODY)  # every UAV keeps out
 
             # broken rules: two UAVs in one cell, or a UAV inside another's valid lease
-            conflict = np.zeros(n, dtype=bool)
-            order = np.argsort(keys, kind="stable")
-            dup = np.flatnonzero(keys[order][1:] == keys[order][:-1])
-            conflict[order[dup + 1]] = True  # the lower slot keeps the cell
             inside = res.holder(keys)
-            conflict |= (inside != -1) & (inside != me)
+            conflict = (inside != -1) & (inside != me)  # in a cell another's valid lease holds
+            # two in one cell: one keeps it, the cell's holder if that is one of them (the one
+            # that broke no rule), else the first in slot order; the others are in conflict
+            order = np.lexsort((conflict, keys))
+            dup = np.flatnonzero(keys[order][1:] == keys[order][:-1])
+            conflict[order[dup + 1]] = True
 
             # a contingency lasts until a report names it (or a newer lease): one naming an older
             # lease may be older than the contingency, and by then the UAV may fly the contingency

@@ -222,6 +222,27 @@ def test_uav_in_anothers_cell_is_a_reported_conflict():
     assert res.overlaps == 1 and e.conflicts == 1
 
 
+def test_of_two_uavs_in_one_cell_the_one_whose_lease_holds_it_keeps_it():
+    """docs/protocol.md: when two UAVs report the same cell, one keeps it and the other gets the
+    conflict lease; the one keeping it is the one whose valid lease reserves the cell, whichever
+    slot is lower (the intruder is the one that broke the rules)."""
+    for intruder_first in (True, False):
+        e = engine()
+        names = ("intruder", "holder") if intruder_first else ("holder", "intruder")
+        for u in names:  # the first registered takes the lower slot
+            e.register(u)
+        cell = np.array([70, 60, 32])
+        e.ingest("holder", centre(cell), [0, 0, 0], 0.0, now=0.0)
+        e.ingest("intruder", centre(cell + [6, 0, 0]), [0, 0, 0], 0.0, now=0.0)
+        e.step(0.0)  # both hold: a lease of one cell each
+        e.ingest("holder", centre(cell), [0, 0, 0], 0.05, now=0.05)
+        e.ingest("intruder", (WORLD.cell_centre(cell) + 0.2).tolist(), [0, 0, 0], 0.05, now=0.05)
+        e.step(DT)
+        kinds = {u: e.lease_dict(e.slot_of[u])["kind"] for u in names}
+        assert kinds == {"holder": "normal", "intruder": "conflict"}, (intruder_first, kinds)
+        assert e.conflicts == 1
+
+
 def test_telemetry_refusals_change_nothing():
     e = engine(max_speed=20)
     e.register("a")
