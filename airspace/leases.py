@@ -110,6 +110,14 @@ class Timing:
     def period(self) -> float:
         return self.tick_ms / 1000.0
 
+    def valid_until(self, issued: float) -> float:
+        """When a lease issued at ``issued`` (unix s) lapses."""
+        return issued + self.lease_ticks * self.period
+
+    def fresh(self, received: np.ndarray, now: float) -> np.ndarray:
+        """Whether UAVs whose last report arrived at ``received`` are not yet stale at ``now``."""
+        return now - received <= self.stale_ticks * self.period + 1e-9
+
     def held(self, lease_tick: np.ndarray, tick: int) -> np.ndarray:
         """Whether leases issued at ``lease_tick`` are still valid when tick ``tick`` decides
         (counted in ticks, not seconds: a late tick must not free cells a UAV may still be in)."""

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from airspace.fear import HF_SCALE
+from airspace.fear import human_fear
 from airspace.leases import (
     KIND_LABELS,
     STATE_LABELS,
@@ -46,6 +46,7 @@ from airspace.leases import (
     UAVState,
     check_cover,
     cuboid_keys,
+    move_box,
     small_box,
 )
 from airspace.observation import Neighbours, observe, repulsion_update
@@ -156,10 +157,10 @@ class Engine:
         world: World,
         policy: Policy,
         *,
-        tick_ms: float = 100.0,
-        lease_ticks: int = 2,
-        stale_ticks: int = 3,
-        contingency_margin: float = 2.0,
+        tick_ms: float = Timing.tick_ms,
+        lease_ticks: int = Timing.lease_ticks,
+        stale_ticks: int = Timing.stale_ticks,
+        contingency_margin: float = Timing.contingency_margin,
         max_speed: float = 20.0,
         max_uavs: int = 10_000,
         max_pedestrians: int = 20_000,
@@ -475,7 +476,7 @@ class Engine:
         cells[silent | (legacy & ~named)] = L.far[ids[silent | (legacy & ~named)]]
         pos = np.where(compliant[:, None], world.cell_centre(cells), tel)
         keys = world.key(cells)
-        fresh = now - self.tel_rx[ids] <= self.stale_ticks * self.period + 1e-9
+        fresh = self.timing.fresh(self.tel_rx[ids], now)
         me = np.arange(n)
         res = self.reservations
 
@@ -569,8 +570,7 @@ class Engine:
 
         actions = result.actions[0]
         step = ACTIONS[actions].astype(np.int64)
-        lo = np.minimum(cells, cells + step)
-        hi = np.maximum(cells + 1, cells + step + 1)
+        lo, hi = move_box(cells, cells + step)
         kind = np.where(conflict & fresh, LeaseKind.CONFLICT, LeaseKind.NORMAL).astype(np.int8)
         st = np.where(has_dest, np.where(arrived, UAVState.ARRIVED, UAVState.ACTIVE), UAVState.IDLE)
         st = st.astype(np.int8)
@@ -595,14 +595,14 @@ class Engine:
         L.issue(ids, tick, now, lo, hi, far, kind, actions)
         self.state[ids] = st
         self.contingencies.follow(ids[~stale], lo[~stale], hi[~stale])
-        valid_until = now + self.lease_ticks * self.period
+        valid_until = self.timing.valid_until(now)
         texts = self.writer.texts(
             tick, now, valid_until, [self._id_json[s] for s in ids.tolist()], L.version[ids].tolist(),
             kind.tolist(), actions.tolist(), lo, hi, far,
         )  # fmt: skip
 
         fear = obs.humans.fear_features[0, :, 0]
-        self.hf = HF_SCALE * float(fear.sum()) / max(len(hpos), 1)
+        self.hf = human_fear(float(fear.sum()), len(hpos))
         self.window.add(keys, self.hf)
         uav_ids = [self.ids[s] for s in ids.tolist()]
         result = TickResult(tick, now, ids, uav_ids, texts, (time.perf_counter() - t0) * 1e3, overlaps)
