@@ -10,11 +10,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import typer  # noqa: E402
 
 from pharos.maps import map_app  # noqa: E402  (osmium itself is imported only to import a map)
+from pharos.scenario import scenario_app  # noqa: E402
 
 app = typer.Typer(help="Pharos: airspace coordination for UAV fleets.", no_args_is_help=True)
 bench = typer.Typer(help="Benchmarks that print numbers.", no_args_is_help=True)
 app.add_typer(bench, name="bench")
 app.add_typer(map_app, name="map", help="Real urban maps: OpenStreetMap import.")
+app.add_typer(scenario_app, name="scenario")
 
 
 @bench.command("core")
@@ -98,7 +100,10 @@ register_training(app, bench)  # train, export, experiments; bench train
 from evaluation.cli import evaluate_app  # noqa: E402  (heavy imports happen inside the commands)
 
 app.add_typer(
-    evaluate_app, name="evaluate", help="Evaluate controllers: one scenario, `paper` (Table 2), `scale`."
+    evaluate_app,
+    name="evaluate",
+    help="Evaluate controllers: one scenario, `paper` (Table 2), `scale`.",
+    no_args_is_help=True,  # (its own options run one scenario: with none, its help, not an error)
 )
 
 from service.cli import register as register_service  # noqa: E402  (FastAPI loads lazily)

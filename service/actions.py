@@ -203,4 +203,6 @@ def _enu(
     try:
         return svc.frame.to_enu(point).reshape(3).tolist()
     except ValueError as err:
-        raise EngineError(422, field, str(err)) from None
+        # (the core names an array's entry by its index: here there is one point, the one given)
+        where = f"({geodetic.lat:g}, {geodetic.lon:g})"
+        raise EngineError(422, field, str(err).replace("entry () lies", f"{where} lies")) from None

@@ -148,13 +148,23 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
         detail = []
+        content_type = request.headers.get("content-type", "")
         for err in exc.errors():
             loc = [str(x) for x in err.get("loc", ())]
             if loc and loc[0] in ("body", "query", "path", "header"):
                 loc = loc[1:] if loc[0] == "body" else loc
             if err.get("type") == "json_invalid":
                 loc = []  # the position in the text is in the message's context, not a field
-            detail.append({"field": ".".join(loc) or "body", "message": err.get("msg", "invalid")})
+            message = err.get("msg", "invalid")
+            if err.get("type") == "value_error":
+                message = message.removeprefix("Value error, ")  # our validators' own words
+            if not loc and err.get("type") == "model_attributes_type" and "json" not in content_type:
+                # without a JSON content-type the body is not parsed: say so, not "not a dictionary"
+                message = (
+                    "the body must be a JSON object sent with 'content-type: application/json' (this one's "
+                    f"content-type: {content_type or 'none'})"
+                )
+            detail.append({"field": ".".join(loc) or "body", "message": message})
         return JSONResponse({"error": "invalid request", "detail": detail}, status_code=422)
 
     @app.exception_handler(EngineError)

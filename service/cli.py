@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import socket
 from pathlib import Path
 from typing import Annotated
 
@@ -41,6 +42,17 @@ def ensure_admin_token(settings: Settings) -> Settings:
         where = f"wrote a new admin token to {path} (mode 0600)"
     typer.echo(f"pharos: {where}; use it as 'Authorization: Bearer <token>'", err=True)
     return settings.model_copy(update={"admin_token": token})
+
+
+def _port_taken(host: str, port: int) -> bool:
+    """Whether something listens on ``host:port`` already (bound as uvicorn binds: SO_REUSEADDR)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
 
 
 def _opt(name: str, help: str | None = None):
@@ -104,6 +116,10 @@ def register(app: typer.Typer) -> None:
         logging.basicConfig(
             level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
         )
+        if settings.port and _port_taken(settings.host, settings.port):
+            typer.echo(f"pharos serve: port {settings.port} on {settings.host} is taken (another server?); "
+                       "try --port", err=True)  # fmt: skip
+            raise typer.Exit(2)
         typer.echo(
             f"pharos: serving on http://{settings.host}:{settings.port}  (API docs at /docs)", err=True
         )

@@ -63,6 +63,16 @@ class Destination(_In):
     position: Vec3 | None = None
     geodetic: Geodetic | None = None
 
+    @model_validator(mode="before")
+    @classmethod
+    def _an_object(cls, data):
+        if isinstance(data, list):  # the commonest slip: the coordinates without their wrapper
+            raise ValueError(
+                'give an object, {"position": [x, y, z]} in ENU metres or {"geodetic": {"lat": …, "lon": …, '
+                '"alt": …}}, not a bare list'
+            )
+        return data
+
     @model_validator(mode="after")
     def _one_position(self) -> Destination:
         if (self.position is None) == (self.geodetic is None):

@@ -54,7 +54,12 @@ class APIError(PharosError):
         self.status = status
         self.error = error
         self.detail = list(detail or [])
-        super().__init__(f"{status}: {error}" + "".join(f"; {d.field}: {d.message}" for d in self.detail))
+        # (the server's error is often the one field's message: name the field, once)
+        parts = [f"{d.field}: {d.message}" for d in self.detail]
+        if len(self.detail) == 1 and self.detail[0].message == error:
+            super().__init__(f"{status}: {parts[0]}")
+        else:
+            super().__init__(f"{status}: {error}" + "".join(f"; {p}" for p in parts))
 
     @property
     def fields(self) -> list[str]:

@@ -30,11 +30,12 @@ def authenticate(svc: Service, header: str | None, query_token: str | None = Non
         return INSECURE
     token = bearer(header) or query_token
     if token is None:
-        raise HTTPException(401, "missing bearer token (Authorization: Bearer <token>)",
+        raise HTTPException(401, _at("authorization", "missing bearer token (Authorization: Bearer <token>)"),
                             headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
     principal = svc.tokens.authenticate(token)
     if principal is None:
-        raise HTTPException(401, "unknown or revoked token", headers={"WWW-Authenticate": "Bearer"})
+        raise HTTPException(401, _at("authorization", "unknown or revoked token"),
+                            headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
     return principal
 
 
@@ -59,7 +60,7 @@ def require_scope(*scopes: str, to: str = "do this") -> Callable[[Principal], Pr
 
     def scoped(who: Who) -> Principal:
         if who.scope not in scopes:
-            raise HTTPException(403, f"a {who.scope} token cannot {to} (needs {needs})")
+            raise HTTPException(403, _at("authorization", f"a {who.scope} token cannot {to} (needs {needs})"))
         return who
 
     return scoped
@@ -86,8 +87,13 @@ def uav_read_access(uav_id: UavId, who: Who) -> Principal:
 
 def _not_its(who: Principal, uav_id: str) -> HTTPException:
     if who.scope == "uav":
-        return HTTPException(403, f"this token belongs to UAV {who.uav_id!r}, not {uav_id!r}")
-    return HTTPException(403, f"a {who.scope} token cannot do this for UAV {uav_id!r}")
+        return HTTPException(403, _at("uav_id", f"this token belongs to UAV {who.uav_id!r}, not {uav_id!r}"))
+    return HTTPException(403, _at("authorization", f"a {who.scope} token cannot do this for UAV {uav_id!r}"))
+
+
+def _at(field: str, message: str) -> list[dict[str, str]]:
+    """An HTTPException detail that names the input at fault (the app's error body)."""
+    return [{"field": field, "message": message}]
 
 
 async def refuse(ws: WebSocket, code: int, reason: str) -> None:
