@@ -9,6 +9,7 @@ bridge. It prints the dashboard and API addresses and a live one-line status; Ct
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import socket
@@ -114,6 +115,35 @@ def _wait_ready(demo: Demo, timeout: float = 60.0) -> None:
     raise RuntimeError(f"the server was not ready after {timeout:g} s")
 
 
+class Patrol:
+    """The MAVLink vehicle's missions: from its first fix to a point ``leg`` metres west and back,
+    again and again (a new destination each time it arrives, like the simulated fleet), so the
+    bridge has leases to fly for as long as the demo runs."""
+
+    def __init__(self, leg: float = 20.0):
+        self.leg = leg
+        self.home: tuple[float, float, float] | None = None
+        self.legs = 0
+        self.going: tuple[float, float, float] | None = None
+
+    def next(self, state: str, position) -> tuple[float, float, float] | None:
+        """The destination to send now, given the vehicle's state and position; None: none.
+        (Arrived means there: a state read just after sending a leg may still be the last one's.)"""
+        if position is None:
+            return None
+        if self.home is None:
+            self.home = tuple(float(v) for v in position)
+        if self.going is not None and (state != "arrived" or math.dist(position, self.going) > 2.0):
+            return None
+        x, y, z = self.home
+        return (x - self.leg, y, z) if self.legs % 2 == 0 else (x, y, z)
+
+    def sent(self, leg: tuple[float, float, float]) -> None:
+        """The server took ``leg`` as the vehicle's destination."""
+        self.going = leg
+        self.legs += 1
+
+
 def status_line(m, mav: str) -> str:
     states = ", ".join(f"{k} {v}" for k, v in m.by_state.items() if v)
     return (
@@ -161,7 +191,7 @@ def run_demo(config: DemoConfig, out=sys.stdout) -> int:
               + (", 1 MAVLink vehicle (mav-1) through the bridge" if mav_id else "")
               + f"; logs in {config.logs}/; Ctrl-C stops everything", file=out)  # fmt: skip
         started = time.monotonic()
-        mav_routed = False
+        patrol = Patrol()
         interactive = out.isatty()
         while not stop["now"]:
             if config.seconds is not None and time.monotonic() - started >= config.seconds:
@@ -174,10 +204,10 @@ def run_demo(config: DemoConfig, out=sys.stdout) -> int:
                     try:
                         v = admin.get_uav(mav_id)
                         mav = f" · {mav_id} {v.state}"
-                        if not mav_routed:  # give the MAVLink vehicle somewhere to go
-                            pos = v.position or [0.0, 0.0, 30.5]
-                            admin.set_destination(mav_id, (pos[0] - 20.0, pos[1], pos[2]))
-                            mav_routed = True
+                        leg = patrol.next(v.state, v.position)
+                        if leg is not None:
+                            admin.set_destination(mav_id, leg)
+                            patrol.sent(leg)
                     except PharosError:
                         mav = f" · {mav_id} not seen yet"
                 line = status_line(m, mav)

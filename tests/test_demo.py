@@ -15,6 +15,8 @@ from pathlib import Path
 
 from service_server import ROOT, free_port
 
+from clients.demo import Patrol
+
 WAIT = 300.0
 """Seconds that bound the wait for everything to be up (a hang), never how fast it comes up."""
 
@@ -25,6 +27,27 @@ def everything_up(line: str) -> bool:
         and "humans 6" in line
         and re.search(r"mav-1 (active|arrived|idle)", line) is not None
     )
+
+
+def patrolled(lines: list[str]) -> bool:
+    """The MAVLink vehicle arrived once and flies again: it got its next destination."""
+    states = [m.group(1) for line in lines if (m := re.search(r"mav-1 (\w+)", line))]
+    return "arrived" in states and "active" in states[states.index("arrived") :]
+
+
+def test_the_mavlink_vehicle_patrols():
+    """It gets a new destination each time it arrives (there), west and back, never idling."""
+    patrol = Patrol(leg=20.0)
+    assert patrol.next("pending", None) is None
+    first = patrol.next("idle", [5.5, 0.0, 30.5])
+    assert first == (-14.5, 0.0, 30.5)
+    patrol.sent(first)
+    assert patrol.next("arrived", [5.5, 0.0, 30.5]) is None  # (the state before the new leg)
+    assert patrol.next("active", [-3.0, 0.0, 30.5]) is None
+    back = patrol.next("arrived", [-14.5, 0.0, 30.5])
+    assert back == (5.5, 0.0, 30.5)
+    patrol.sent(back)
+    assert patrol.next("arrived", [5.5, 0.0, 30.5]) == first
 
 
 def test_demo_runs_everything_and_stops_cleanly(tmp_path):
@@ -47,7 +70,7 @@ def test_demo_runs_everything_and_stops_cleanly(tmp_path):
     try:
         # its status lines until one shows every part up (however long that takes here), then Ctrl-C
         deadline = time.monotonic() + WAIT
-        while not (out and everything_up(out[-1])):
+        while not (out and everything_up(out[-1]) and patrolled(out)):
             left = deadline - time.monotonic()
             assert left > 0, "not everything up in time:\n" + "\n".join(out[-20:])
             try:
