@@ -24,6 +24,7 @@ def human_fear(fear_sum, humans: int):
     mean step's) fear summed over UAVs and humans (``fear_sum``: a number or an array of them)."""
     return HF_SCALE * fear_sum / max(humans, 1)
 
+
 #: Above this many UAV × human products per env, pairs come from a k-d tree instead.
 DENSE_PAIR_LIMIT = 16_384
 

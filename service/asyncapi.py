@@ -22,7 +22,7 @@ from .schemas import ErrorItem, Lease, Metrics, Telemetry, UavId
 from .settings import Settings
 
 # Literals of the handlers, mirrored here because the code has no named constant for them.
-#: each frame's ``type``: the lease text (airspace/leases.py, ``LeaseWriter``), the error frame
+#: each frame's ``type``: the lease text (``airspace.leases.LeaseWriter``), the error frame
 #: (api/uav_socket.py, ``_error``), the operator frames (operator_stream.py, ``OperatorStream.frame``)
 LEASE, ERROR, SNAPSHOT, DIFF = "lease", "error", "snapshot", "diff"
 #: the statuses of the UAV socket's error frames: 422 for a message that is no ``Telemetry``

@@ -1,0 +1,57 @@
+"""The independent cell-by-cell check of a set of leases."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .boxes import cuboid_keys
+from .reservations import small_box
+
+if TYPE_CHECKING:
+    from ..world import World
+
+
+@dataclass
+class Cover:
+    """What the cell-by-cell check of a set of leases found."""
+
+    overlaps: int
+    """Cells covered by two leases or more."""
+    bad: bool
+    """Some lease meets a building or leaves the world."""
+    who: np.ndarray
+    """Indices of the leases that share a cell (only computed when there are any)."""
+
+
+def check_cover(world: World, lo: np.ndarray, hi: np.ndarray, keys_of=None, scratch=None) -> Cover:
+    """Independent check of leases [lo, hi) (M, 3): cells covered twice, blocked or outside.
+    ``keys_of(j)`` may supply the cells of lease ``j`` (a cache); ``scratch``: a zeroed int32 grid
+    of ``world.npad`` cells to count in (left zeroed)."""
+    small = small_box(lo, hi)
+    big = np.flatnonzero(~small)
+    parts = []
+    for j in big:
+        ck = keys_of(j) if keys_of is not None else None
+        parts.append(
+            ck if ck is not None and len(ck) == np.prod(hi[j] - lo[j]) else cuboid_keys(world, lo[j], hi[j])
+        )
+    a, b = world.key(lo[small]), world.key(hi[small] - 1)
+    parts += [a, b[b != a]]
+    allk = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+    ordered = np.sort(allk)
+    overlaps = len(np.unique(ordered[1:][ordered[1:] == ordered[:-1]]))
+    bad = bool(world.blocked[allk].any() or world.outside[allk].any())
+    who = np.zeros(0, dtype=np.int64)
+    if overlaps:  # whose leases they are (the rare path: counted per cell)
+        cover = np.zeros(world.npad, dtype=np.int32) if scratch is None else scratch
+        at = np.flatnonzero(small)
+        whose = [np.full(len(p), j) for p, j in zip(parts[: len(big)], big, strict=True)]
+        whose += [at, at[b != a]]
+        np.add.at(cover, allk, 1)
+        twice = np.flatnonzero(cover[allk] > 1)
+        cover[allk] = 0
+        who = np.unique(np.concatenate(whose)[twice])
+    return Cover(overlaps, bad, who)
