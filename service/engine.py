@@ -74,6 +74,43 @@ class EngineError(ValueError):
         self.status, self.field, self.message = status, field, message
 
 
+class Persisting:
+    """A condition checked every tick that may last (two leases over one cell, late ticks): it is
+    logged when it starts, summarised every ``every`` seconds while it lasts, and once when it
+    ends, i.e. has not been seen for ``quiet`` seconds (so one that comes and goes is one episode).
+    The metrics count every tick regardless; this only keeps the log readable.
+
+        overlap = Persisting()
+        if overlap.seen(now, tick, bad) == "start": log.error(...)
+    """
+
+    def __init__(self, every: float = 10.0, quiet: float = 1.0):
+        self.every, self.quiet = every, quiet
+        self.active = False
+        self.first_tick = self.last_tick = 0
+        self.ticks = 0
+        """Ticks it was seen in, this episode."""
+        self._logged = self._seen = 0.0
+
+    def seen(self, now: float, tick: int, present: bool) -> str | None:
+        """This tick's check: ``"start"``, ``"still"`` (a summary is due), ``"end"``, or None
+        (nothing to log)."""
+        if present:
+            self._seen, self.last_tick = now, tick
+            if not self.active:
+                self.active, self.first_tick, self.ticks, self._logged = True, tick, 1, now
+                return "start"
+            self.ticks += 1
+            if now - self._logged >= self.every:
+                self._logged = now
+                return "still"
+            return None
+        if self.active and now - self._seen >= self.quiet:
+            self.active = False
+            return "end"
+        return None
+
+
 @dataclass
 class TickResult:
     tick: int
@@ -214,6 +251,8 @@ class Engine:
         self.violations_total = 0
         self.hf = 0.0
         self.arrivals_total = 0
+        #: leases over one cell: logged when they start, every 10 s while they last, and at the end
+        self.overlapping = Persisting()
 
     # --- slots -------------------------------------------------------------------------------
 
@@ -452,6 +491,8 @@ class Engine:
         if n == 0:
             self.conflicts = 0
             self.hf = 0.0
+            if self.overlapping.seen(now, tick, False) == "end":
+                self._overlaps_ended()
             return TickResult(tick, now, ids, [], [], (time.perf_counter() - t0) * 1e3, 0)
         tel = self.pos[ids]
         cells = world.cell_index(tel)
@@ -589,7 +630,7 @@ class Engine:
         actions[keep] = L.action[ids[keep]]
         far[keep] = cells[keep]
 
-        overlaps = self._check(lo, hi, ids, kind)
+        overlaps = self._check(lo, hi, ids, kind, now)
         newly_arrived = arrived & (self.state[ids] == UAVState.ACTIVE)
         self.arrivals_total += int(newly_arrived.sum())
         L.issue(ids, tick, now, lo, hi, far, kind, actions)
@@ -640,20 +681,32 @@ class Engine:
             if ids[s] == uav:
                 texts[s] = text
 
-    def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray, kind: np.ndarray) -> int:
+    def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray, kind: np.ndarray, now: float) -> int:
         """Independent check of this tick's leases: cells covered twice, or blocked or outside."""
         cells = self.contingencies.cells
         cover = check_cover(self.world, lo, hi, lambda j: cells.get(int(ids[j])), self._cover)
         self.conflicts = cover.overlaps
         self.conflicts_total += cover.overlaps
-        if cover.overlaps or cover.bad:
+        logged = self.overlapping.seen(now, self.tick, bool(cover.overlaps or cover.bad))
+        if logged in ("start", "still"):
             names = [f"{self.ids[ids[j]]} ({KIND_LABELS[kind[j]]})" for j in cover.who[:8]]
             building = ", a lease meets a building" if cover.bad else ""
+            again = "" if logged == "start" else f"still (in {self.overlapping.ticks} ticks since tick " \
+                f"{self.overlapping.first_tick}): "  # fmt: skip
             log.error(
-                "tick %d: %d cells covered by two leases%s: %s (a UAV reported in another's cell or lease)",
-                self.tick, cover.overlaps, building, ", ".join(names),
+                "tick %d: %s%d cells covered by two leases%s: %s (a UAV reported in another's cell or lease)",
+                self.tick, again, cover.overlaps, building, ", ".join(names),
             )  # fmt: skip
+        elif logged == "end":
+            self._overlaps_ended()
         return cover.overlaps
+
+    def _overlaps_ended(self) -> None:
+        o = self.overlapping
+        log.warning(
+            "tick %d: no cell covered twice since tick %d (overlaps in %d ticks from tick %d)",
+            self.tick, o.last_tick, o.ticks, o.first_tick,
+        )  # fmt: skip
 
     def restore_uav(
         self,

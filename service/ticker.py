@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import Engine, TickResult
+from .engine import Engine, Persisting, TickResult
 from .settings import Settings
 from .store import Store
 
@@ -54,6 +54,9 @@ class Ticker:
         self.last_tick_at = 0.0
         self.ticks_overrun = 0
         self.ticks_late = 0
+        # each counted every tick; logged when they start, every 10 s while they last, and at the end
+        self.late, self.overrun = Persisting(), Persisting()
+        self._worst_late = 0.0
         #: the last tick ran (False after a failed tick, or once another instance took the lead)
         self.healthy = True
         self.stopping = False
@@ -103,7 +106,7 @@ class Ticker:
             late = start - due
             if late > period:
                 self.ticks_late += 1
-                log.warning("tick %d started %.1f ms late (the event loop was busy)", e.tick + 1, late * 1e3)
+            self._log_late(late, period)
             result, ready_at = None, None
             try:
                 if e.tick % renew_every == 0 and not await self.store.acquire_leadership(
@@ -139,14 +142,42 @@ class Ticker:
             self._record(result, t0, ready_at, done, prepare_ms)
             if took > period:
                 self.ticks_overrun += 1
-                log.warning("tick %d took %.1f ms + %.1f ms fan-out + %.1f ms preparing the next, "
-                            "more than its %.0f ms period", e.tick, self.last_tick_ms, self.last_fanout_ms,
-                            prepare_ms, period * 1e3)  # fmt: skip
+            self._log_overrun(took, period, prepare_ms)
             # the next tick starts one period after this one started, never sooner, even after a
             # late tick: a lease issued now stays reserved for the lease_ticks periods it is valid
             due = max(due + period, start + period)
             self.open_gate(due)
             await asyncio.sleep(due - loop.time())
+
+    def _log_late(self, late: float, period: float) -> None:
+        """Late ticks: the first of an episode, a summary every 10 s, its end (all counted)."""
+        p, tick = self.late, self.engine.tick + 1
+        if late > period:
+            self._worst_late = max(late, self._worst_late) if p.active else late
+        match p.seen(time.time(), tick, late > period):
+            case "start":
+                log.warning("tick %d started %.1f ms late (the event loop was busy)", tick, late * 1e3)
+            case "still":
+                log.warning("%d ticks started late since tick %d, the worst by %.1f ms (the loop is busy)",
+                            p.ticks, p.first_tick, self._worst_late * 1e3)  # fmt: skip
+            case "end":
+                log.info("ticks on time again since tick %d (%d late from tick %d, the worst by %.1f ms)",
+                         p.last_tick + 1, p.ticks, p.first_tick, self._worst_late * 1e3)  # fmt: skip
+
+    def _log_overrun(self, took: float, period: float, prepare_ms: float) -> None:
+        """Ticks longer than their period, logged as late ones are."""
+        p, tick = self.overrun, self.engine.tick
+        match p.seen(time.time(), tick, took > period):
+            case "start":
+                log.warning("tick %d took %.1f ms + %.1f ms fan-out + %.1f ms preparing the next, "
+                            "more than its %.0f ms period", tick, self.last_tick_ms, self.last_fanout_ms,
+                            prepare_ms, period * 1e3)  # fmt: skip
+            case "still":
+                log.warning("%d ticks took longer than their %.0f ms period since tick %d (last %.1f ms)",
+                            p.ticks, period * 1e3, p.first_tick, took * 1e3)  # fmt: skip
+            case "end":
+                log.info("ticks fit their period again since tick %d (%d overran from tick %d)",
+                         p.last_tick + 1, p.ticks, p.first_tick)  # fmt: skip
 
     def _release(self, now: float) -> None:
         """Free the space of UAVs silent for longer than ``release_after`` (one log line a tick)."""
