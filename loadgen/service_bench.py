@@ -28,8 +28,9 @@ ROOT = Path(__file__).resolve().parent.parent
 MAP = ROOT / "maps" / "helsinki-block.json"
 
 
-# The load generator runs in its own process: ``loadgen.client`` (a lean RFC 6455 client; the
-# websockets library's per-message cost made 1,000 UAVs in one process the bottleneck).
+# The load generator runs in its own process: ``loadgen.client``, on ``loadgen.websocket`` (a lean
+# RFC 6455 client; the websockets library's per-message cost made 1,000 UAVs in one process the
+# bottleneck).
 
 
 # --- the driver ------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
-"""The benchmark's own WebSocket client (loadgen/client.py): against the ``websockets``
-library's server as an independent RFC 6455 implementation, on hand-made frames for the parser's
-corner cases, and against a real ``pharos serve`` as the load generator."""
+"""The benchmark's own WebSocket client (loadgen/websocket.py): against the ``websockets`` library's
+server as an independent RFC 6455 implementation, on hand-made frames for the parser's corner
+cases; and the load generator on it (loadgen/client.py) against a real ``pharos serve``."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed as LibConnectionClosed
 
 from loadgen import client as bc
+from loadgen import websocket as wsc
 
 pytestmark = pytest.mark.anyio
 
@@ -49,18 +50,18 @@ def test_python_mask_matches_the_c_speedup():
     rng = random.Random(0)
     for n in [0, 1, 2, 3, 4, 5, 7, 8, 125, 126, 1000, 65537]:
         data, key = rng.randbytes(n), rng.randbytes(4)
-        assert bc.mask_python(data, key) == c_mask(data, key)
-        assert bc.mask_python(bc.mask_python(data, key), key) == data
-    assert bc.apply_mask is c_mask  # the fast one is the one in use
+        assert wsc.mask_python(data, key) == c_mask(data, key)
+        assert wsc.mask_python(wsc.mask_python(data, key), key) == data
+    assert wsc.apply_mask is c_mask  # the fast one is the one in use
 
 
 def test_masking_keys_are_fresh_per_frame():
-    keys = {bc.encode_frame(bc.OP_TEXT, b"x")[2:6] for _ in range(3000)}  # crosses a pool refill
+    keys = {wsc.encode_frame(wsc.OP_TEXT, b"x")[2:6] for _ in range(3000)}  # crosses a pool refill
     assert len(keys) > 2990
 
 
 def test_accept_key_is_rfc_6455s_example():
-    assert bc.accept_key("dGhlIHNhbXBsZSBub25jZQ==") == "s3pPLMBiTxaQ9kYGzzhZRbK+xOo="
+    assert wsc.accept_key("dGhlIHNhbXBsZSBub25jZQ==") == "s3pPLMBiTxaQ9kYGzzhZRbK+xOo="
 
 
 class FakeTransport(asyncio.Transport):
@@ -101,14 +102,14 @@ def server_frame(op: int, payload: bytes, fin: bool = True, masked: bool = False
     return head + payload
 
 
-def opened_socket() -> tuple[bc.WebSocket, FakeTransport]:
+def opened_socket() -> tuple[wsc.WebSocket, FakeTransport]:
     """A client after a valid 101, on a fake transport."""
-    ws = bc.WebSocket("example:80", "/", None)
+    ws = wsc.WebSocket("example:80", "/", None)
     t = FakeTransport()
     ws.connection_made(t)
     ws.data_received(
         b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-        + f"Sec-WebSocket-Accept: {bc.accept_key(ws.key)}\r\n\r\n".encode()
+        + f"Sec-WebSocket-Accept: {wsc.accept_key(ws.key)}\r\n\r\n".encode()
     )
     assert ws.opened.done() and ws.opened.exception() is None
     t.out.clear()
@@ -127,7 +128,7 @@ def unmask_client_frames(data: bytes) -> list[tuple[int, bytes]]:
         elif n == 127:
             n, h = int.from_bytes(data[i + 2 : i + 10], "big"), 10
         key = data[i + h : i + h + 4]
-        out.append((b0, bc.mask_python(data[i + h + 4 : i + h + 4 + n], key)))
+        out.append((b0, wsc.mask_python(data[i + h + 4 : i + h + 4 + n], key)))
         i += h + 4 + n
     return out
 
@@ -138,13 +139,13 @@ async def test_parser_reassembles_fragments_across_any_chunking():
     messages of one chunk share that chunk's receipt time."""
     big, huge = "b" * 300, "h" * 70_000
     stream = (
-        server_frame(bc.OP_TEXT, b"frag", fin=False)
-        + server_frame(bc.OP_PING, b"p1")
-        + server_frame(bc.OP_CONT, "mént".encode(), fin=False)
-        + server_frame(bc.OP_CONT, b"ed", fin=True)
-        + server_frame(bc.OP_TEXT, big.encode())
-        + server_frame(bc.OP_BINARY, b"\x00\xff")
-        + server_frame(bc.OP_TEXT, huge.encode())
+        server_frame(wsc.OP_TEXT, b"frag", fin=False)
+        + server_frame(wsc.OP_PING, b"p1")
+        + server_frame(wsc.OP_CONT, "mént".encode(), fin=False)
+        + server_frame(wsc.OP_CONT, b"ed", fin=True)
+        + server_frame(wsc.OP_TEXT, big.encode())
+        + server_frame(wsc.OP_BINARY, b"\x00\xff")
+        + server_frame(wsc.OP_TEXT, huge.encode())
     )
     for size in [1, 2, 3, 7, 126, 4096, len(stream)]:
         ws, t = opened_socket()
@@ -153,7 +154,7 @@ async def test_parser_reassembles_fragments_across_any_chunking():
         for i in range(0, len(stream), size):
             ws.data_received(stream[i : i + size])
         assert [m for m, _ in got] == ["fragménted", big, b"\x00\xff", huge], size
-        assert unmask_client_frames(bytes(t.out)) == [(0x80 | bc.OP_PONG, b"p1")]
+        assert unmask_client_frames(bytes(t.out)) == [(0x80 | wsc.OP_PONG, b"p1")]
         assert ws.error is None
     assert len({now for _, now in got}) == 1  # one chunk: one receipt time
 
@@ -161,16 +162,16 @@ async def test_parser_reassembles_fragments_across_any_chunking():
 @pytest.mark.parametrize(
     ("frame", "code"),
     [
-        (server_frame(bc.OP_TEXT, b"x", masked=True), 1002),  # servers must not mask
-        (server_frame(bc.OP_CONT, b"x"), 1002),  # nothing to continue
-        (server_frame(bc.OP_PING, b"x", fin=False), 1002),  # fragmented control frame
+        (server_frame(wsc.OP_TEXT, b"x", masked=True), 1002),  # servers must not mask
+        (server_frame(wsc.OP_CONT, b"x"), 1002),  # nothing to continue
+        (server_frame(wsc.OP_PING, b"x", fin=False), 1002),  # fragmented control frame
         (server_frame(0x3, b"x"), 1002),  # reserved opcode
         (bytes([0xC1, 0x01]) + b"x", 1002),  # RSV1 without an extension
-        (server_frame(bc.OP_TEXT, b"\xff\xfe"), 1007),  # not UTF-8
-        (server_frame(bc.OP_TEXT, b"a", fin=False) + server_frame(bc.OP_TEXT, b"b"), 1002),
-        (server_frame(bc.OP_CLOSE, (1005).to_bytes(2, "big")), 1002),  # a code for reports only
-        (server_frame(bc.OP_CLOSE, b"\x03"), 1002),  # a 1-byte close body
-        (bytes([0x81, 127]) + (bc.MAX_MESSAGE + 1).to_bytes(8, "big"), 1009),  # refused before it comes
+        (server_frame(wsc.OP_TEXT, b"\xff\xfe"), 1007),  # not UTF-8
+        (server_frame(wsc.OP_TEXT, b"a", fin=False) + server_frame(wsc.OP_TEXT, b"b"), 1002),
+        (server_frame(wsc.OP_CLOSE, (1005).to_bytes(2, "big")), 1002),  # a code for reports only
+        (server_frame(wsc.OP_CLOSE, b"\x03"), 1002),  # a 1-byte close body
+        (bytes([0x81, 127]) + (wsc.MAX_MESSAGE + 1).to_bytes(8, "big"), 1009),  # refused before it comes
     ],
 )
 async def test_protocol_errors_close_with_the_right_code(frame, code):
@@ -178,7 +179,7 @@ async def test_protocol_errors_close_with_the_right_code(frame, code):
     ws.data_received(frame)
     assert ws.error and ws.error.startswith("protocol error")
     (b0, payload), *_ = unmask_client_frames(bytes(t.out))
-    assert b0 == 0x80 | bc.OP_CLOSE and int.from_bytes(payload[:2], "big") == code
+    assert b0 == 0x80 | wsc.OP_CLOSE and int.from_bytes(payload[:2], "big") == code
     assert t.closing
 
 
@@ -191,11 +192,11 @@ async def test_bad_upgrade_responses_are_refused():
         (b"HTTP/1.1 101 OK\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {a}\r\n\r\n", "Upgrade"),
         (b"HTTP/1.1 500 Internal Server Error\r\nContent-Length: 4\r\n\r\noops", "'HTTP/1.1 500"),
     ]:  # fmt: skip
-        ws = bc.WebSocket("example:80", "/", None)
+        ws = wsc.WebSocket("example:80", "/", None)
         t = FakeTransport()
         ws.connection_made(t)
-        ws.data_received(response.replace(b"{a}", bc.accept_key(ws.key).encode()))
-        with pytest.raises(bc.HandshakeError, match=words):
+        ws.data_received(response.replace(b"{a}", wsc.accept_key(ws.key).encode()))
+        with pytest.raises(wsc.HandshakeError, match=words):
             ws.opened.result()
         assert t.closing
 
@@ -244,13 +245,13 @@ async def lib_server():
 
 async def test_handshake_and_masked_frames_both_ways(lib_server):
     url, seen = lib_server
-    ws = await bc.connect(url + "/echo", {"Authorization": "Bearer secret"})
+    ws = await wsc.connect(url + "/echo", {"Authorization": "Bearer secret"})
     for n in [0, 1, 125, 126, 65535, 65536, 200_000]:  # 7-, 16- and 64-bit lengths, each way
         text = "".join(random.choice("aé€😀") for _ in range(n // 4)) if n else ""
         ws.send_text(text)
         assert await asyncio.wait_for(ws.recv(), WAIT) == text
     blob = os.urandom(1000)
-    ws.send_frame(bc.OP_BINARY, blob)
+    ws.send_frame(wsc.OP_BINARY, blob)
     assert await asyncio.wait_for(ws.recv(), WAIT) == blob
     headers = {k.lower(): v for k, v in seen["headers"].items()}
     assert headers["authorization"] == "Bearer secret"
@@ -267,7 +268,7 @@ async def test_handshake_and_masked_frames_both_ways(lib_server):
 
 async def test_fragmented_message_and_ping(lib_server):
     url, _ = lib_server
-    ws = await bc.connect(url)
+    ws = await wsc.connect(url)
     ws.send_text("fragment")
     assert await asyncio.wait_for(ws.recv(), WAIT) == "one two three"
     ws.send_text("ping")  # the server answers only after our pong
@@ -278,9 +279,9 @@ async def test_fragmented_message_and_ping(lib_server):
 
 async def test_server_close_code_is_reported_and_echoed(lib_server):
     url, seen = lib_server
-    ws = await bc.connect(url)
+    ws = await wsc.connect(url)
     ws.send_text("close")
-    with pytest.raises(bc.ConnectionClosed) as e:
+    with pytest.raises(wsc.ConnectionClosed) as e:
         await asyncio.wait_for(ws.recv(), WAIT)
     assert (e.value.code, e.value.reason) == (4001, "bye now")
     assert (ws.close_code, ws.close_reason) == (4001, "bye now")
@@ -295,7 +296,7 @@ async def test_flood_stops_at_a_full_buffer_and_resumes(lib_server):
     url, seen = lib_server
     fleet = bc._Fleet(10.0, asyncio.get_running_loop())
     uav = bc._Uav(fleet, {"id": "u", "token": "t", "start": [1.0, 2.0, 3.0]}, 0.1)
-    ws = await bc.connect(url)
+    ws = await wsc.connect(url)
     uav.ws, ws.on_writable = ws, uav._writable
     uav.payload = b'{"position":[1.0,2.0,3.0]}' + b" " * 16_000  # fill the socket buffers sooner
     ws.send_text("stall")
@@ -321,8 +322,8 @@ async def test_flood_stops_at_a_full_buffer_and_resumes(lib_server):
 
 async def test_refused_upgrade_gives_the_status_line(lib_server):
     url, _ = lib_server
-    with pytest.raises(bc.HandshakeError, match="HTTP/1.1 403 Forbidden") as e:
-        await bc.connect(url + "/forbidden")
+    with pytest.raises(wsc.HandshakeError, match="HTTP/1.1 403 Forbidden") as e:
+        await wsc.connect(url + "/forbidden")
     assert e.value.status == 403
 
 
@@ -373,8 +374,8 @@ async def test_load_generator_against_pharos(pharos):
 async def test_wrong_token_is_close_code_4401(pharos):
     (uav,) = fleet(pharos, 1, "wrong")
     url = f"{pharos.url.replace('http', 'ws')}/v1/uavs/{uav['id']}/ws"
-    ws = await bc.connect(url, {"Authorization": "Bearer not-a-token"})
-    with pytest.raises(bc.ConnectionClosed) as e:
+    ws = await wsc.connect(url, {"Authorization": "Bearer not-a-token"})
+    with pytest.raises(wsc.ConnectionClosed) as e:
         await asyncio.wait_for(ws.recv(), WAIT)
     assert e.value.code == 4401
     spec = {"url": pharos.url.replace("http", "ws"), "uavs": [uav | {"token": "not-a-token"}], "rate": 10.0,
