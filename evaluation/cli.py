@@ -80,12 +80,13 @@ def paper(
 def compare(
     models: Annotated[str, typer.Option(help="comma-separated ONNX models; the first is the baseline")],
     out: Annotated[Path, typer.Option(help="DIR for compare.md and compare.json")],
-    scenarios: Annotated[int, typer.Option(help="held-out scenarios per fleet size")] = 40,
+    scenarios: Annotated[int, typer.Option(help="held-out scenarios per fleet size", min=2)] = 40,
     fleets: Annotated[str, typer.Option(help="fleet sizes")] = "10,20,30",
     steps: Annotated[int, typer.Option(help="steps per episode")] = 200,
 ) -> None:
     """Models side by side on the same held-out scenarios of the paper's setting: each metric's
-    paired difference from the first model with its 95% CI, and whether it is worse."""
+    paired difference from the first model with its 95% CI, and whether it is worse or better at a
+    familywise 95% (Bonferroni over one model's comparisons; not across several models)."""
     from .compare import run_compare
 
     names = [m for m in models.split(",") if m]

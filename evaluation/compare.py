@@ -1,15 +1,18 @@
-"""``pharos evaluate compare``: is one model no worse than another? Both on the same held-out
-scenarios of the paper's setting (shield on, as in ``pharos evaluate paper``), many more of them
-than Table 2's five, and per metric the paired difference with its 95% confidence interval.
+"""``pharos evaluate compare``: do two models differ, and by at most how much? Both on the same
+held-out scenarios of the paper's setting (shield on, as in ``pharos evaluate paper``), many more
+of them than Table 2's five, and per metric the paired difference with its confidence intervals.
 
 The five scenarios of Table 2 give means whose run-to-run spread (a few arrivals, a few tenths of
 spatial entropy) is as large as the differences between two trained models, so "no worse than
 the table" is decided here, on ``--scenarios`` worlds per fleet size and paired by scenario.
 
-The verdicts are taken at a familywise 95%: with 18 comparisons (6 metrics × 3 fleet sizes) of
-two models that do not differ at all, about one 95% interval would exclude 0 by chance, so each
-verdict uses the Bonferroni-widened interval (z ≈ 2.99 instead of 1.96 for 18); the table shows
-both.
+The verdicts are taken at a familywise 95% per compared model: with 18 comparisons (6 metrics ×
+3 fleet sizes) of two models that do not differ at all, about one 95% interval would exclude 0 by
+chance, so each verdict reads the Bonferroni-widened interval (Student's t, 1 − 0.05/36 two-sided:
+3.07 standard errors at 100 scenarios instead of 1.98); the table shows both. "not significant"
+means that interval contains 0, not that the models are equal: its far end bounds how much worse
+the other model can be. (Executed conflicts are 0 under the shield; counting them makes the
+correction a little conservative.)
 """
 
 from __future__ import annotations
@@ -57,19 +60,16 @@ def held_out_seeds(count: int) -> list[int]:
     return [EVAL_SEEDS[0] + k for k in range(count)]
 
 
-def mean_ci(x: np.ndarray, z: float = 1.96) -> tuple[float, float]:
-    """Mean and the half-width of its confidence interval, ``z`` standard errors (normal
-    approximation; 1.96: 95%)."""
-    if len(x) < 2:
-        return float(np.mean(x)), math.nan
-    return float(np.mean(x)), z * float(np.std(x, ddof=1)) / math.sqrt(len(x))
+def mean_ci(x: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """Mean and the half-width of its two-sided ``level`` confidence interval (Student's t with
+    n − 1 degrees of freedom)."""
+    from scipy.stats import t
 
-
-def familywise_z(comparisons: int, level: float = 0.95) -> float:
-    """The two-sided z of Bonferroni-corrected intervals: all ``comparisons`` hold at ``level``."""
-    from scipy.stats import norm
-
-    return float(norm.ppf(1 - (1 - level) / (2 * max(comparisons, 1))))
+    n = len(x)
+    if n < 2:
+        raise ValueError("a confidence interval needs at least two scenarios")
+    q = float(t.ppf(1 - (1 - level) / 2, n - 1))
+    return float(np.mean(x)), q * float(np.std(x, ddof=1)) / math.sqrt(n)
 
 
 def compare(
@@ -103,7 +103,7 @@ def verdicts(result: dict[str, Any]) -> list[dict[str, Any]]:
     with its 95% CI, and whether the other is *worse*: the whole familywise interval (``ci_fw``,
     Bonferroni over this model's comparisons) on the worse side."""
     base, *others = result["models"]
-    z = familywise_z(len(result["fleets"]) * len(METRICS))
+    familywise = 1 - 0.05 / (len(result["fleets"]) * len(METRICS))
     out = []
     for other in others:
         for n in map(str, result["fleets"]):
@@ -111,10 +111,10 @@ def verdicts(result: dict[str, Any]) -> list[dict[str, Any]]:
                 a = np.array(result["values"][base][n][key])
                 b = np.array(result["values"][other][n][key])
                 d, ci = mean_ci(b - a)
-                _, hw = mean_ci(b - a, z)
+                _, hw = mean_ci(b - a, familywise)
                 worse = (d + hw < 0) if higher_better else (d - hw > 0)
                 better = (d - hw > 0) if higher_better else (d + hw < 0)
-                verdict = "worse" if worse else "better" if better else "no difference"
+                verdict = "worse" if worse else "better" if better else "not significant"
                 out.append({"model": other, "uavs": int(n), "metric": label, "base": float(a.mean()),
                             "other": float(b.mean()), "diff": d, "ci": ci, "ci_fw": hw,
                             "verdict": verdict})  # fmt: skip
@@ -130,7 +130,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"familywise 95% interval (Bonferroni over the {len(result['fleets']) * len(METRICS)} comparisons "
         "of a model) that the verdict reads.",
         "",
-        f"| model | UAVs | metric | {base} | model | difference ± 95% | ± familywise | verdict |",
+        f"| model | UAVs | metric | {base} | that model | difference ± 95% | ± familywise | verdict |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for v in verdicts(result):
@@ -146,6 +146,8 @@ def run_compare(out: str | os.PathLike[str], models: Sequence[str], fleets: Sequ
     """``compare`` → out/{compare.json, compare.md}; returns the Markdown."""
     if len(models) < 2:
         raise ValueError("compare needs at least two models")
+    if scenarios < 2:
+        raise ValueError("compare needs at least two scenarios (a confidence interval)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     result = compare(models, fleets, scenarios, steps, echo)

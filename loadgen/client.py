@@ -13,13 +13,13 @@ import random
 import time
 from pathlib import Path
 
-from airspace.leases import SIM_MAX_SPEED, LeaseFollower, LeaseMessage, contains_one, widened_one
+from airspace.leases import SIM_MAX_SPEED, LeaseFollower, LeaseMessage, Timing, contains_one, widened_one
 
 from .websocket import HandshakeError, WebSocket, connect
 
 # --- the load generator ----------------------------------------------------------------------
 
-FLOOD_BURST = 20  # frames one UAV writes per turn when flat out (as the old generator: then yield)
+FLOOD_BURST = 20  # frames one UAV writes per turn when flat out, then it yields
 MAX_ERRORS = 20
 SLOTS = 100  # the ticker's send phases per period (1 ms apart at 10 Hz)
 
@@ -234,9 +234,9 @@ async def client_main(spec: dict) -> dict:
     """The load generator: warm-up, ``seconds`` at ``rate`` Hz per UAV, ``flood_seconds`` flat out
     → per-phase counts and lease latencies, reports outside the lease they name, leases the client
     rule refused, ticks skipped, and errors. The warm-up starts once every socket is open;
-    ``tick_ms`` (default 100) is the server's tick."""
+    ``tick_ms`` (default ``Timing.tick_ms``) is the server's tick."""
     fleet = _Fleet(spec["rate"], asyncio.get_running_loop())
-    period = spec.get("tick_ms", 100.0) / 1000  # the server's tick: a lease is flown in one
+    period = spec.get("tick_ms", Timing.tick_ms) / 1000  # the server's tick: a lease is flown in one
     uavs = [_Uav(fleet, u, period) for u in spec["uavs"]]
     # every socket open (or refused) before the warm-up starts, however long that takes
     await asyncio.gather(*(u.run(spec["url"]) for u in uavs), return_exceptions=True)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import secrets
 import subprocess
@@ -114,7 +115,7 @@ class _CpuSampler:
 
     def share(self, who: str, t0: float, t1: float) -> float:
         """Mean cores used by ``who`` between ``t0`` and ``t1`` (the samples just inside)."""
-        inside = [(t, c[who]) for t, c in self.samples if t0 <= t <= t1 and c[who] == c[who]]
+        inside = [(t, c[who]) for t, c in self.samples if t0 <= t <= t1 and not math.isnan(c[who])]
         if len(inside) < 2:
             return float("nan")
         (a, ca), (b, cb) = inside[0], inside[-1]

@@ -231,7 +231,7 @@ def test_compare_calls_worse_only_what_its_interval_puts_on_the_worse_side():
     base = {"hf": rng.uniform(0.2, 0.4, 200), "arrivals": rng.uniform(60, 90, 200)}
     noise = {k: rng.normal(0, 0.01 * v.mean(), 200) for k, v in base.items()}
     cases = {  # other model: (h.f., arrivals) → expected verdicts (lower h.f. is better)
-        "same": (base["hf"] + noise["hf"], base["arrivals"] + noise["arrivals"], "no difference"),
+        "same": (base["hf"] + noise["hf"], base["arrivals"] + noise["arrivals"], "not significant"),
         "worse": (base["hf"] + 0.05, base["arrivals"] - 5, "worse"),
         "better": (base["hf"] - 0.05, base["arrivals"] + 5, "better"),
     }
@@ -250,7 +250,7 @@ def test_compare_calls_worse_only_what_its_interval_puts_on_the_worse_side():
     got = {(v["model"], v["metric"]): v["verdict"] for v in verdicts(result)}
     for name, (*_, expected) in cases.items():
         assert got[(name, "h.f.")] == got[(name, "arrivals")] == expected, (name, got)
-        assert got[(name, "executed conflicts")] == "no difference"
+        assert got[(name, "executed conflicts")] == "not significant"
 
 
 def test_cli_compare_runs_two_models_on_the_same_scenarios(tmp_path):

@@ -1,4 +1,4 @@
-"""The lease protocol module (airspace/leases.py): each fast function against a slow scalar
+"""The lease protocol package (airspace/leases/): each fast function against a slow scalar
 reference on random inputs, and properties of the whole protocol under arbitrary ticks, reports,
 silences and destinations (hypothesis)."""
 
@@ -92,6 +92,15 @@ def test_the_compliance_rule_matches_a_scalar_reference_over_random_histories():
             s = int(rng.integers(n))
             table.clear(s)
             issued[s] = []
+        if rng.random() < 0.05:  # a restart: one lease taken back, its history that lease alone
+            s, version = int(rng.integers(n)), table.version_seq + 1
+            (lo,), (hi,) = random_boxes(rng, 1, size=2)
+            mn, mx = box_metres(WORLD.p_min, WORLD.cell, lo, hi)
+            target = WORLD.cell_centre(lo).tolist()
+            lease = {"min": mn.tolist(), "max": mx.tolist(), "target": target, "kind": "normal", "tick": tick,
+                     "issued_at": float(tick), "version": version, "action": "hover"}  # fmt: skip
+            table.restore(s, lease)
+            issued[s] = [(version, mn, mx)]
         lo, hi = random_boxes(rng, n, size=2)
         keep = rng.random(n) < 0.4  # these keep last tick's box (no new version)
         lo[keep], hi[keep] = table.lo[keep], table.hi[keep]

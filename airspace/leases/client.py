@@ -6,7 +6,7 @@ import math
 from collections.abc import Sequence
 from typing import Protocol
 
-from .protocol import TOL
+from .boxes import clamp, contains_one, widened_one
 
 
 class LeaseLike(Protocol):
@@ -36,10 +36,7 @@ class LeaseMessage:
 def may_adopt(position: Sequence[float], lease: LeaseLike, now: float, max_speed: float) -> bool:
     """The client rule's test for a newer lease: the UAV is inside it, and can reach its target
     at ``max_speed`` before it lapses (straight, inside the box: it is convex)."""
-    (x, y, z), mn, mx = position, lease.min, lease.max
-    if not (mn[0] - TOL <= x <= mx[0] + TOL and mn[1] - TOL <= y <= mx[1] + TOL):
-        return False
-    if not mn[2] - TOL <= z <= mx[2] + TOL:
+    if not contains_one(widened_one(lease.min, lease.max), *position):
         return False
     return now + math.dist(position, lease.target) / max_speed <= lease.valid_until
 
@@ -88,11 +85,10 @@ class LeaseFollower:
     def _along(self, t: float) -> tuple[float, float, float]:
         """Where the straight flight of the lease flown puts the UAV at ``t``, clamped to the box."""
         lease, a = self.lease, self._from
-        b, mn, mx = lease.target, lease.min, lease.max
-        span = self._arrive - self._start
+        b, span = lease.target, self._arrive - self._start
         s = 1.0 if span <= 0 or t >= self._arrive else max(0.0, (t - self._start) / span)
-        x, y, z = a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s
-        return min(max(x, mn[0]), mx[0]), min(max(y, mn[1]), mx[1]), min(max(z, mn[2]), mx[2])
+        p = (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s)
+        return clamp(p, lease.min, lease.max)
 
     def position(self, now: float) -> tuple[float, float, float]:
         if now >= self.holds_from or self.lease is None:  # arrived, lapsed, or no lease yet: it holds

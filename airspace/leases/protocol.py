@@ -84,7 +84,7 @@ class Timing:
 
     def fresh(self, received: np.ndarray, now: float) -> np.ndarray:
         """Whether UAVs whose last report arrived at ``received`` are not yet stale at ``now``."""
-        return now - received <= self.stale_ticks * self.period + 1e-9
+        return now - received <= self.stale_ticks * self.period + 1e-9  # (seconds: float slack)
 
     def held(self, lease_tick: np.ndarray, tick: int) -> np.ndarray:
         """Whether leases issued at ``lease_tick`` are still valid when tick ``tick`` decides

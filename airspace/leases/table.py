@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..params import ACTION_NAMES, HOVER
-from .boxes import box_cells, box_metres, contains_one, widened
+from .boxes import box_cells, box_metres, contains, contains_one, widened
 from .protocol import HISTORY_DEPTH, UNNAMED_DEPTH, LeaseKind, Timing
 
 if TYPE_CHECKING:
@@ -141,7 +141,7 @@ class LeaseTable:
         found = match.any(axis=1)
         j = np.argmax(match, axis=1)
         box = self.hist[ids, j]
-        found &= np.all((points >= box[:, :3]) & (points <= box[:, 3:]), axis=1)
+        found &= contains(box[:, :3], box[:, 3:], points, tol=0.0)  # (the history's boxes are widened)
         return found, self.hist_far[ids, j]
 
     def newest(self, slot: int) -> int:
@@ -173,7 +173,7 @@ class LeaseTable:
         if named:
             for v, b in r:
                 if v == named:
-                    return b[0] <= x <= b[3] and b[1] <= y <= b[4] and b[2] <= z <= b[5]
+                    return contains_one(b, x, y, z)
             return None
         if not r:
             return None

@@ -11,8 +11,9 @@ from airspace.leases import LeaseMessage
 
 class Rogue:
     """A client that breaks the rule: flies every lease it gets (newer or older), whether it can
-    reach the target in time or not, inside it or not, straight to its target, unclamped. Same
-    interface as ``LeaseFollower``."""
+    reach the target in time or not, inside it or not, straight to its target, unclamped. It offers
+    what the simulation reads of a ``LeaseFollower``: ``version``, ``lease``, ``offer``, ``position``,
+    ``velocity``."""
 
     __slots__ = ("_arrive", "_from", "_start", "lease", "max_speed")
 
