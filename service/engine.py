@@ -209,8 +209,6 @@ class Engine:
         self.policy = policy
         self.timing = Timing(tick_ms, lease_ticks, stale_ticks, contingency_margin)
         self.period = self.timing.period
-        self.lease_ticks = lease_ticks
-        self.stale_ticks = stale_ticks
         self.max_speed = max_speed
         self.max_uavs = max_uavs
         self.max_pedestrians = max_pedestrians
