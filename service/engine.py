@@ -415,7 +415,8 @@ class Engine:
         self.tel_t[slot] = t
         self.tel_rx[slot] = now
         self.ack[slot] = -1 if lease_version is None else lease_version
-        self.flown[slot] |= not registration
+        if not registration:  # (not `|=`: a numpy in-place or on one element costs ~1 µs)
+            self.flown[slot] = True
         self.telemetry_total += 1
         x, y, z = position
         if self.leases.complies(slot, x, y, z, lease_version) is False:
