@@ -11,13 +11,16 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
+
+from airspace.world import World
 
 from . import __doc__ as _doc
 from .api import airspace, dashboard, docs, pedestrians, tokens, uavs
 from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .metrics import registry_for
-from .runtime import Service
+from .runtime import Service, load_world
 from .schemas import Error
 from .settings import Settings
 
@@ -137,6 +140,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
             401: {"model": Error},
             403: {"model": Error},
             404: {"model": Error},
+            413: {"model": Error, "description": "The body is larger than max_body_bytes (refused unread)"},
             422: {"model": Error},
         },
     )
@@ -153,6 +157,9 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
             loc = [str(x) for x in err.get("loc", ())]
             if loc and loc[0] in ("body", "query", "path", "header"):
                 loc = loc[1:] if loc[0] == "body" else loc
+            body = exc.body if isinstance(exc.body, dict) else {}
+            if len(loc) > 1 and loc[0] not in body and loc[0] in {str(v) for v in body.values()}:
+                loc = loc[1:]  # a tagged union's tag (the token's scope), not a field of the body
             if err.get("type") == "json_invalid":
                 loc = []  # the position in the text is in the message's context, not a field
             message = err.get("msg", "invalid")
@@ -176,17 +183,30 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
+        status, headers = exc.status_code, getattr(exc, "headers", None)
+        if status == 400 and exc.detail == "There was an error parsing the body":
+            # (a body that is not UTF-8 text): bad input like any other, for the field it was
+            status, exc.detail = 422, [{"field": "body", "message": "the body is not JSON text (UTF-8)"}]
+        if status == 405:  # every method of the path, not only those of the route that matched first
+            headers = {**(headers or {}), "Allow": ", ".join(_allowed(app, request.scope))}
         if isinstance(exc.detail, list):
             body = {"error": exc.detail[0]["message"] if exc.detail else "error", "detail": exc.detail}
         else:
             body = {"error": str(exc.detail), "detail": []}
-        return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+        return JSONResponse(body, status_code=status, headers=headers)
 
     @app.get("/healthz", tags=["health"], summary="The process is alive")
     async def healthz():
         return {"status": "ok"}
 
-    @app.get("/readyz", tags=["health"], summary="Map and model loaded, store reachable, ticking")
+    @app.get(
+        "/readyz",
+        tags=["health"],
+        summary="Map and model loaded, store reachable, ticking",
+        responses={
+            503: {"model": Error, "description": "Starting, the store failed, or another instance leads"}
+        },
+    )
     async def readyz(request: Request):
         svc: Service | None = getattr(request.app.state, "service", None)
         if svc is None or not svc.ready:
@@ -198,4 +218,41 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         return PlainTextResponse(generate_latest(request.app.state.registry), media_type=CONTENT_TYPE_LATEST)
 
     app.add_middleware(UavSockets, fastapi_app=app)  # outermost: the busiest path skips the rest
+    openapi = app.openapi
+
+    def served_openapi() -> dict:
+        if app.openapi_schema is None:
+            svc = getattr(app.state, "service", None)
+            describe_world(openapi(), svc.world if svc is not None else load_world(settings.map))
+        return app.openapi_schema
+
+    app.openapi = served_openapi
     return app
+
+
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def _allowed(app: FastAPI, scope) -> list[str]:
+    """The methods some route answers at the request's path (what a 405's ``Allow`` lists)."""
+    routes = app.router.routes
+    return [m for m in METHODS if any(r.matches({**scope, "method": m})[0] == Match.FULL for r in routes)]
+
+
+def describe_world(doc: dict, world: World) -> None:
+    """Say in the document where the served world is: a JSON Schema cannot state the rules a
+    position must also meet (inside the world box, not in a building's cell), so the position
+    fields' descriptions do."""
+    lo, hi = (", ".join(f"{v:g}" for v in p) for p in (world.p_min, world.p_max))
+    where = (
+        f"ENU metres inside this airspace's world box [{lo}] to [{hi}) (x east, y north, z up; cells of "
+        f"{world.cell:g} m), and not in a cell of one of its {len(world.buildings)} buildings "
+        "(GET /v1/airspace/map): any other position is refused with 422 naming the field."
+    )
+    schemas = doc["components"]["schemas"]
+    for name, field in (("Telemetry", "position"), ("Destination", "position")):
+        schemas[name]["properties"][field]["description"] = where
+    lo2, hi2 = (", ".join(f"{v:g}" for v in p[:2]) for p in (world.p_min, world.p_max))
+    schemas["Pedestrian"]["properties"]["position"]["description"] = (
+        f"ENU metres (x east, y north) on the world's footprint [{lo2}] to [{hi2}): else 422."
+    )

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator, model_validator
 
 from airspace import leases
 
@@ -108,17 +108,41 @@ class UavCreate(_In):
     lease is given into it before its first telemetry."""
 
 
-class TokenCreate(_In):
-    scope: Scope
-    uav_id: UavId | None = None
-    """Required for (and only for) scope ``uav``."""
+class UavTokenCreate(_In):
+    """A token bound to one UAV: its telemetry, destination and lease."""
+
+    scope: Literal["uav"]
+    uav_id: UavId
     name: Annotated[str, StringConstraints(max_length=100)] = ""
 
-    @model_validator(mode="after")
-    def _uav_binding(self) -> TokenCreate:
-        if (self.scope == "uav") != (self.uav_id is not None):
-            raise ValueError("a uav token names its uav_id; other scopes must not")
-        return self
+
+class ScopeTokenCreate(_In):
+    """A token of a scope that names no UAV."""
+
+    scope: Literal["feed", "operator", "admin"]
+    uav_id: None = None
+    """(Only ``uav`` tokens name a UAV.)"""
+    name: Annotated[str, StringConstraints(max_length=100)] = ""
+
+    @field_validator("uav_id", mode="before")
+    @classmethod
+    def _no_uav(cls, value):
+        if value is not None:
+            raise ValueError("only a uav token names a uav_id (give scope 'uav', or no uav_id)")
+        return value
+
+
+def _plain_one_of(schema: dict) -> None:
+    # (the document keeps the oneOf: its discriminator maps three scopes to one schema, which
+    # OpenAPI allows but schemathesis reads as one schema per scope)
+    schema.pop("discriminator", None)
+
+
+# a union the document states: a uav token names its uav_id, the other scopes none (validated by
+# scope, so an error names the fields of that scope's model)
+TokenCreate = Annotated[
+    UavTokenCreate | ScopeTokenCreate, Field(discriminator="scope", json_schema_extra=_plain_one_of)
+]
 
 
 # --- responses ------------------------------------------------------------------------------

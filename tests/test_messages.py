@@ -121,3 +121,21 @@ def test_a_scenario_without_python(tmp_path):
     )
     assert ev.exit_code == 0, ev.output
     assert (tmp_path / "ev" / "metrics.json").is_file()
+
+
+def test_a_wrong_method_lists_every_method_of_the_path(server):
+    with server.client() as admin:
+        for path, allowed in (("/v1/uavs", "GET, POST"), ("/v1/uavs/anyone", "GET, DELETE"),
+                              ("/v1/uavs/anyone/destination", "PUT, DELETE")):  # fmt: skip
+            r = admin.patch(path, json={})
+            assert (r.status_code, r.headers["allow"]) == (405, allowed)
+
+
+def test_a_token_request_names_the_field_not_the_union(server):
+    with server.client() as admin:
+        assert refusal(admin.post("/v1/tokens", json={"scope": "uav"})) == (
+            422,
+            [("uav_id", "Field required")],
+        )
+        status, detail = refusal(admin.post("/v1/tokens", json={"scope": "feed", "uav_id": "u1"}))
+    assert status == 422 and detail[0][0] == "uav_id" and "only a uav token" in detail[0][1]

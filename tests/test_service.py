@@ -4,8 +4,6 @@ for the restart test), driven over HTTP and WebSocket."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import httpx
@@ -351,16 +349,6 @@ def test_openapi_document_is_current():
 
     path = ROOT / "openapi" / "openapi.json"
     assert path.read_text() == openapi_text(), "openapi/openapi.json drifted: run `pharos openapi`"
-
-
-def test_schemathesis_finds_no_server_errors(server, tmp_path):
-    cmd = [
-        sys.executable, "-m", "schemathesis.cli", "run", f"{server.url}/openapi.json",
-        "--checks", "not_a_server_error", "--max-examples", "15", "--request-timeout", "60",
-        "-H", f"Authorization: Bearer {server.admin_token}", "--no-color",
-    ]  # fmt: skip
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
 
 
 def test_restart_against_redis_loses_nothing(tmp_path, redis_url):  # noqa: F811

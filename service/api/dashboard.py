@@ -86,6 +86,13 @@ def replay_names(paths: list[Path]) -> dict[str, Path]:
     response_model=list[Replay],
     summary="Trajectory files the dashboard can replay",
     dependencies=[Depends(require_operator)],
+    responses={
+        200: {
+            "links": {
+                "GetReplay": {"operationId": "replay", "parameters": {"name": "$response.body#/0/name"}}
+            }
+        }
+    },
 )
 async def replays(svc: Svc, request: Request):
     out = []
@@ -98,6 +105,7 @@ async def replays(svc: Svc, request: Request):
 @router.get(
     "/v1/replays/{name:path}",
     name="replay",
+    operation_id="replay",
     summary="One trajectory file (pharos.trajectory/1, JSON Lines)",
     response_class=FileResponse,
     responses={200: {"content": {"application/x-ndjson": {}}}},

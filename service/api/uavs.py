@@ -8,11 +8,24 @@ from fastapi import APIRouter, Depends, HTTPException
 
 from .. import actions
 from ..runtime import Service
-from ..schemas import Destination, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
+from ..schemas import Destination, Error, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
 from ..volume4d import Volume4D, lease_volume4d
 from .deps import Svc, require_admin, require_operator, uav_access, uav_read_access
 
 router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
+
+
+# what a client does next with the UAV it registered (OpenAPI links: also how a fuzzer reaches
+# the per-UAV operations with real ids)
+_NEXT = {
+    "GetUav": "get_uav",
+    "SendTelemetry": "telemetry",
+    "SetDestination": "set_destination",
+    "ClearDestination": "clear_destination",
+    "GetLease": "get_lease",
+    "GetLeaseVolume4D": "get_lease_volume4d",
+    "Deregister": "deregister",
+}
 
 
 @router.post(
@@ -21,6 +34,15 @@ router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
     response_model=UavCreated,
     summary="Register a UAV (admin)",
     dependencies=[Depends(require_admin)],
+    responses={
+        201: {
+            "links": {
+                name: {"operationId": op, "parameters": {"uav_id": "$response.body#/uav/id"}}
+                for name, op in _NEXT.items()
+            }
+        },
+        409: {"model": Error, "description": "The id is taken, or the airspace has max_uavs UAVs"},
+    },
 )
 async def register(body: UavCreate, svc: Svc):
     new = await actions.register(svc, body)
@@ -43,6 +65,7 @@ async def list_uavs(svc: Svc):
     response_model=UavView,
     summary="One UAV (its own token, or operator)",
     dependencies=[Depends(uav_read_access)],
+    operation_id="get_uav",
 )
 async def get_uav(uav_id: UavId, svc: Svc):
     return svc.engine.uav_view(svc.engine.slot(uav_id), time.time())
@@ -53,6 +76,7 @@ async def get_uav(uav_id: UavId, svc: Svc):
     status_code=204,
     summary="Deregister a UAV and revoke its tokens (admin)",
     dependencies=[Depends(require_admin)],
+    operation_id="deregister",
 )
 async def deregister(uav_id: UavId, svc: Svc):
     await actions.deregister(svc, uav_id)
@@ -63,6 +87,8 @@ async def deregister(uav_id: UavId, svc: Svc):
     status_code=204,
     summary="Report position and velocity (own token)",
     dependencies=[Depends(uav_access)],
+    operation_id="telemetry",
+    responses={409: {"model": Error, "description": "Older (t) than the last report accepted"}},
 )
 async def telemetry(uav_id: UavId, body: Telemetry, svc: Svc):
     actions.ingest(svc, uav_id, body)
@@ -73,6 +99,7 @@ async def telemetry(uav_id: UavId, body: Telemetry, svc: Svc):
     response_model=UavView,
     summary="Set the UAV's destination",
     dependencies=[Depends(uav_access)],
+    operation_id="set_destination",
 )
 async def set_destination(uav_id: UavId, body: Destination, svc: Svc):
     slot = await actions.set_destination(svc, uav_id, body)
@@ -84,6 +111,7 @@ async def set_destination(uav_id: UavId, body: Destination, svc: Svc):
     response_model=UavView,
     summary="Clear the destination (hold)",
     dependencies=[Depends(uav_access)],
+    operation_id="clear_destination",
 )
 async def clear_destination(uav_id: UavId, svc: Svc):
     slot = await actions.clear_destination(svc, uav_id)
@@ -95,6 +123,7 @@ async def clear_destination(uav_id: UavId, svc: Svc):
     response_model=Lease,
     summary="The UAV's current lease",
     dependencies=[Depends(uav_read_access)],
+    operation_id="get_lease",
 )
 async def get_lease(uav_id: UavId, svc: Svc):
     return _lease(svc, uav_id)
@@ -105,6 +134,8 @@ async def get_lease(uav_id: UavId, svc: Svc):
     response_model=Volume4D,
     summary="The current lease as an ASTM F3548 Volume4D (maps with a geodetic origin)",
     dependencies=[Depends(uav_read_access)],
+    operation_id="get_lease_volume4d",
+    responses={409: {"model": Error, "description": "This map has no geodetic origin"}},
 )
 async def get_lease_volume4d(uav_id: UavId, svc: Svc):
     lease = _lease(svc, uav_id)
@@ -116,5 +147,6 @@ async def get_lease_volume4d(uav_id: UavId, svc: Svc):
 def _lease(svc: Service, uav_id: str) -> dict:
     lease = svc.engine.lease_dict(svc.engine.slot(uav_id))
     if lease is None:
-        raise HTTPException(404, f"UAV {uav_id!r} has no lease yet (it has not reported telemetry)")
+        message = f"UAV {uav_id!r} has no lease yet (one comes with the tick after its first report)"
+        raise HTTPException(404, [{"field": "uav_id", "message": message}])
     return lease
