@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from airspace.leases import LeaseFollower, contains
+from airspace.leases import SIM_MAX_SPEED, LeaseFollower, contains
 from airspace.world import GeoOrigin, World
 
 from .sdk import APIError, AsyncPharosClient, Lease, MapView, NotFound, UavSocket
@@ -59,7 +59,7 @@ class FleetConfig:
     radius: float = 40.0
     """New destinations are drawn within this many metres (at least ``min_trip`` away)."""
     min_trip: float = 5.0
-    max_speed: float = 18.0
+    max_speed: float = SIM_MAX_SPEED
     """m/s: a UAV that got its lease late arrives late rather than fly faster than this (the
     server refuses reports faster than its max_speed, 20 m/s by default)."""
     status_every: float = 1.0

@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from airspace.leases import LeaseFollower
+from airspace.leases import SIM_MAX_SPEED, LeaseFollower
 
 from .fleet import TickClock
 from .sdk import APIError, AsyncPharosClient, Lease
@@ -58,7 +58,7 @@ async def fly_uav(
     destination: Vec3 | None = None,
     seconds: float | None = None,
     rate: float = 10.0,
-    max_speed: float = 18.0,
+    max_speed: float = SIM_MAX_SPEED,
     stop: asyncio.Event | None = None,
     echo: Callable[[str], None] = print,
 ) -> UavRun:
