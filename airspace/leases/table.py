@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from array import array
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..params import ACTION_NAMES, HOVER
-from .boxes import box_cells, box_metres, contains, contains_one, widened
+from .boxes import box_cells, box_metres, contains, widened
 from .protocol import HISTORY_DEPTH, UNNAMED_DEPTH, LeaseKind, Timing
 
 if TYPE_CHECKING:
@@ -21,9 +22,12 @@ class LeaseTable:
     ``tick``/``issued``: when it was issued (tick, unix s); ``kind``, ``version`` (unique across
     the airspace, only ever growing), ``action``. ``hist``/``hist_version``/``hist_far``: the
     newest ``HISTORY_DEPTH`` distinct versions' boxes in metres (widened by ``TOL``) and far cells,
-    a ring per slot (``hist_head``: where the next goes; version 0: empty), for the tick.
-    ``recent``: the same versions and boxes per slot as plain Python, newest first, for the
-    per-report checks (``complies``, ``never_issued``: no array access on the hot path)."""
+    newest first (version 0: empty), shifted on by whole-array operations in the tick.
+
+    ``hist`` and ``hist_version`` are numpy views of ``array.array`` buffers (``_box``, ``_ver``):
+    the per-report checks (``complies``, ``never_issued``) read the same memory element by
+    element through the buffers, where a numpy scalar or row access costs a microsecond or more
+    and a Python copy of the history would cost the tick a loop over every new version."""
 
     _FIELDS = (
         ("lo", (3,), 0, np.int64),
@@ -34,16 +38,15 @@ class LeaseTable:
         ("kind", (), LeaseKind.NONE, np.int8),
         ("version", (), 0, np.int64),
         ("action", (), HOVER, np.int8),
-        ("hist", (HISTORY_DEPTH, 6), 0.0, np.float64),
-        ("hist_version", (HISTORY_DEPTH,), 0, np.int64),
         ("hist_far", (HISTORY_DEPTH, 3), 0, np.int64),
-        ("hist_head", (), 0, np.int64),
     )
 
     def __init__(self, world: World, capacity: int):
         self.world = world
         self.capacity = 0
-        self.recent: list[list[tuple[int, list[float]]]] = []
+        self._box, self._ver = array("d"), array("q")
+        self.hist = np.zeros((0, HISTORY_DEPTH, 6))
+        self.hist_version = np.zeros((0, HISTORY_DEPTH), dtype=np.int64)
         self.version_seq = 0
         """The newest version issued anywhere."""
         self.grow(capacity)
@@ -55,14 +58,20 @@ class LeaseTable:
             if old:
                 new[:old] = getattr(self, name)
             setattr(self, name, new)
-        self.recent += [[] for _ in range(capacity - old)]
+        # a buffer with numpy views on it cannot grow in place: new buffers, the old rows copied
+        box = array("d", bytes(8 * capacity * HISTORY_DEPTH * 6))  # zeros
+        ver = array("q", bytes(8 * capacity * HISTORY_DEPTH))
+        hist = np.frombuffer(box, dtype=np.float64).reshape(capacity, HISTORY_DEPTH, 6)
+        hist_version = np.frombuffer(ver, dtype=np.int64).reshape(capacity, HISTORY_DEPTH)
+        hist[:old], hist_version[:old] = self.hist, self.hist_version
+        self._box, self._ver, self.hist, self.hist_version = box, ver, hist, hist_version
         self.capacity = capacity
 
     def clear(self, slot: int) -> None:
         """A new UAV in ``slot``: no lease, no history."""
         for name, _, fill, _ in self._FIELDS:
             getattr(self, name)[slot] = fill
-        self.recent[slot] = []
+        self.hist[slot], self.hist_version[slot] = 0.0, 0
 
     def held(self, ids: np.ndarray, tick: int, timing: Timing) -> np.ndarray:
         """Which of these slots hold a lease still valid when tick ``tick`` decides."""
@@ -100,16 +109,9 @@ class LeaseTable:
         return changed
 
     def _push(self, slots: np.ndarray, boxes: np.ndarray, far: np.ndarray) -> None:
-        head = self.hist_head[slots]  # (a ring, not a shift: one scatter per array)
-        self.hist[slots, head] = boxes
-        self.hist_version[slots, head] = self.version[slots]
-        self.hist_far[slots, head] = far
-        self.hist_head[slots] = (head + 1) % HISTORY_DEPTH
-        recent, versions = self.recent, self.version[slots].tolist()
-        for slot, version, box in zip(slots.tolist(), versions, boxes.tolist(), strict=True):
-            r = recent[slot]
-            r.insert(0, (version, box))
-            del r[HISTORY_DEPTH:]
+        for h, new in ((self.hist, boxes), (self.hist_version, self.version[slots]), (self.hist_far, far)):
+            h[slots, 1:] = h[slots, :-1]  # newest first (the right side is a copy: fancy indexing)
+            h[slots, 0] = new
 
     def restore(self, slot: int, lease: dict) -> None:
         """Take back a lease (its JSON, as a previous run issued it)."""
@@ -127,8 +129,6 @@ class LeaseTable:
         self.hist[slot, 0] = box
         self.hist_version[slot, 0] = lease["version"]
         self.hist_far[slot, 0] = self.far[slot]
-        self.hist_head[slot] = 1
-        self.recent[slot] = [(int(lease["version"]), box.tolist())]
 
     def named_far(
         self, ids: np.ndarray, named: np.ndarray, points: np.ndarray
@@ -146,8 +146,7 @@ class LeaseTable:
 
     def newest(self, slot: int) -> int:
         """The newest version issued to this slot's UAV (0: none)."""
-        r = self.recent[slot]
-        return r[0][0] if r else 0
+        return self._ver[slot * HISTORY_DEPTH]
 
     def never_issued(self, slot: int, version: int) -> bool:
         """Whether ``version`` cannot be a lease of this slot's UAV: not in its history, yet newer
@@ -155,12 +154,18 @@ class LeaseTable:
         named by a delayed report) or newer than its newest."""
         if version <= 0:
             return False
-        r = self.recent[slot]
-        if not r:
-            return True
-        if version == r[0][0]:
+        ver, base = self._ver, slot * HISTORY_DEPTH
+        if version == ver[base]:
             return False
-        return version > r[-1][0] and all(v != version for v, _ in r)
+        oldest = 0
+        for k in range(base, base + HISTORY_DEPTH):  # newest first; 0: empty from here on
+            v = ver[k]
+            if not v:
+                break
+            if v == version:
+                return False
+            oldest = v
+        return not oldest or version > oldest
 
     def complies(self, slot: int, x: float, y: float, z: float, named: int | None) -> bool | None:
         """The compliance rule for one report at (x, y, z) naming lease version ``named``: inside
@@ -168,13 +173,20 @@ class LeaseTable:
         ``UNNAMED_DEPTH``. None when there is nothing to check against: no lease yet, or one
         older than the history (delayed on its way).
 
-        Scalar, at report time (the tick does no per-UAV Python work for it), on ``recent``."""
-        r = self.recent[slot]
-        if named:
-            for v, b in r:
-                if v == named:
-                    return contains_one(b, x, y, z)
-            return None
-        if not r:
-            return None
-        return any(contains_one(b, x, y, z) for _, b in r[:UNNAMED_DEPTH])
+        Scalar, at report time (the tick does no per-UAV Python work for it): a few elements of
+        the history's buffers."""
+        ver, box, base = self._ver, self._box, slot * HISTORY_DEPTH
+        found = None
+        for k in range(base, base + (HISTORY_DEPTH if named else UNNAMED_DEPTH)):
+            v = ver[k]
+            if not v:
+                break
+            if named and v != named:
+                continue
+            o = 6 * k  # (contains_one on the buffer, without slicing it)
+            if box[o] <= x <= box[o + 3] and box[o + 1] <= y <= box[o + 4] and box[o + 2] <= z <= box[o + 5]:
+                return True
+            found = False
+            if named:
+                break
+        return found
