@@ -95,7 +95,8 @@ def _accept(
     svc.engine.ingest(
         uav_id, position, velocity, t, now=now, lease_version=lease_version, registration=registration
     )
-    svc.ticker.pending_telemetry[uav_id] = (position, velocity, t, now)
+    if svc.store.persistent:  # (the memory store keeps no telemetry: nothing to free in the tick)
+        svc.ticker.pending_telemetry[uav_id] = (position, velocity, t, now)
 
 
 async def set_destination(svc: Service, uav_id: str, destination: Destination) -> int:
