@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import re
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, HTTPException, Request
@@ -19,6 +18,7 @@ from . import __doc__ as _doc
 from .api import airspace, dashboard, docs, pedestrians, tokens, uavs
 from .api.uav_socket import UavSockets
 from .engine import EngineError
+from .logs import install_redaction
 from .metrics import registry_for
 from .runtime import Service, load_world
 from .schemas import Error
@@ -26,29 +26,6 @@ from .settings import Settings
 
 log = logging.getLogger("pharos.service")
 VERSION = "1"
-
-
-class RedactTokens(logging.Filter):
-    """Keep tokens out of logs (e.g. uvicorn's access log of ``?access_token=`` socket URLs)."""
-
-    pattern = re.compile(r"((?i:access(?:_|%5F)token=|Bearer\s+))[^\s&\"']+|pharos_[A-Za-z0-9_-]{20,}")
-
-    def _clean(self, text: str) -> str:
-        return self.pattern.sub(lambda m: (m.group(1) or "") + "[redacted]", text)
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        if record.args:
-            record.args = tuple(self._clean(a) if isinstance(a, str) else a for a in record.args)
-        if isinstance(record.msg, str):
-            record.msg = self._clean(record.msg)
-        return True
-
-
-def install_redaction() -> None:
-    for name in ("uvicorn.access", "uvicorn.error", "pharos", "fastapi"):
-        logger = logging.getLogger(name)
-        if not any(isinstance(f, RedactTokens) for f in logger.filters):
-            logger.addFilter(RedactTokens())
 
 
 class BodyLimit:
