@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import statistics
 import time
 from collections.abc import AsyncIterator
@@ -12,7 +13,7 @@ import pytest
 import redis.asyncio as aioredis
 from redis_server import free_port, redis_url  # noqa: F401  (redis_url is the session fixture)
 
-from service.store import MemoryStore, Store, StoredState, StoreError
+from service.store import Commit, Fence, LeaderLost, MemoryStore, Store, StoredState, StoreError, StoreWiped
 from service.store.redis import SCHEMA, RedisStore
 
 pytestmark = pytest.mark.anyio
@@ -296,3 +297,107 @@ async def test_redis_commit_refused_by_redis_is_a_store_error(
     finally:
         await store.close()
         await raw.aclose()
+
+
+# --- fencing, a wiped store, the log's pages -------------------------------------------------
+
+
+async def test_redis_commit_is_fenced_by_the_epoch(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
+    """An instance paused past its TTL wakes up after another took the lead: its commit is
+    refused atomically (LeaderLost) and writes nothing, even once the new holder let go (the
+    epoch, not only the key, fences it). A lapsed key nobody took is taken back by its commit."""
+    a = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    b = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    await a.open()
+    await b.open()
+    try:
+        epoch_a = await a.acquire_leadership("A", 100)
+        assert epoch_a >= 1
+        fence_a = Fence("A", epoch_a, 100)
+        a.write(Commit.of_tick(1, {}, {"u": lease("u", 1)}, None), fence_a)
+        await anyio.sleep(0.25)  # lapsed, nobody took it: A's next commit takes it back
+        a.write(Commit.of_tick(2, {}, {"u": lease("u", 2)}, None), fence_a)
+        assert not await b.acquire_leadership("B", 10_000)
+        a.write(Commit.of_tick(3, {}, {"u": lease("u", 3)}, None), Fence("A", epoch_a, 100))
+        await anyio.sleep(0.25)
+        epoch_b = await b.acquire_leadership("B", 10_000)
+        assert epoch_b == epoch_a + 1
+        b.write(Commit.of_tick(4, {}, {"u": lease("u", 4)}, None), Fence("B", epoch_b, 10_000))
+        with pytest.raises(LeaderLost, match="tick 5 refused"):
+            a.write(Commit.of_tick(5, {}, {"u": lease("u", 5), "v": lease("v", 5)}, None), fence_a)
+        await b.release_leadership("B")
+        with pytest.raises(LeaderLost):  # the key is free, but A's epoch is not the newest
+            a.write(Commit.of_tick(6, {}, {"v": lease("v", 6)}, None), fence_a)
+        state = await b.load()
+        assert state.tick == 4 and state.leases == {"u": lease("u", 4)}
+        assert [e["tick"] for e in await b.lease_log()] == [1, 2, 3, 4]
+    finally:
+        await a.close()
+        await b.close()
+
+
+async def test_redis_wiped_store_is_rewritten_with_the_registry(
+    redis_url: str,  # noqa: F811
+    prefix: str,
+    anyio_backend: str,
+) -> None:
+    """A Redis that restarted empty (here: its keys deleted, its scripts flushed) refuses a
+    tick's commit with StoreWiped and writes nothing; the same commit with the registry writes
+    everything again, schema and leader key included."""
+    raw = aioredis.from_url(redis_url)
+    store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    await store.open()
+    try:
+        epoch = await store.acquire_leadership("A", 10_000)
+        fence = Fence("A", epoch, 10_000)
+        store.write(Commit.of_tick(1, {}, {"a": lease("a", 1)}, None), fence)
+        keys = await raw.keys(f"{prefix}*")
+        await raw.delete(*keys)
+        await raw.script_flush()
+        commit = Commit.of_tick(2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
+        with pytest.raises(StoreWiped):
+            store.write(commit, fence)
+        assert await raw.keys(f"{prefix}*") == []
+        commit.registry = ({"a": json.dumps(uav("a"))}, {"t1": json.dumps({"id": "t1", "scope": "admin"})})
+        store.write(commit, fence)
+        state = await store.load()
+        assert state.uavs == {"a": uav("a")} and state.tokens == {"t1": {"id": "t1", "scope": "admin"}}
+        assert state.leases == {"a": lease("a", 2)} and state.telemetry == {"a": telemetry(2.0)}
+        assert state.tick == 2
+        assert await raw.get(f"{prefix}schema") == SCHEMA.encode()
+        assert await raw.get(f"{prefix}leader") == b"A"
+    finally:
+        await store.close()
+        await raw.aclose()
+
+
+def test_commit_merge_keeps_the_newest_and_every_log_entry() -> None:
+    first = Commit.of_tick(1, {"a": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, {"p": {}})
+    first.merge(Commit.of_tick(2, {}, {"a": lease("a", 2)}, None))
+    first.merge(Commit(tick=2))  # a heartbeat: no tick of its own
+    assert first.tick == 2 and [t for t, _ in first.log] == [1, 2]
+    assert json.loads(first.leases["a"]) == lease("a", 2) and json.loads(first.leases["b"]) == lease("b", 1)
+    assert first.pedestrians == '{"p":{}}' and json.loads(first.telemetry["a"]) == telemetry(1.0)
+
+
+@pytest.mark.parametrize("max_bytes", [1, 700, 1 << 20])
+async def test_lease_log_pages_walk_the_whole_log_in_order(store: Store, max_bytes: int) -> None:
+    """Following ``next_before`` from the newest page gives every entry the log holds, oldest
+    first once reversed, each page within its count and (past its first entry) its byte budget."""
+    for tick in range(1, 12):
+        await store.commit_tick(tick, {}, {f"u{i}": lease(f"u{i}", tick) for i in range(tick % 3 + 1)}, None)
+    kept = [e["tick"] for e in await store.lease_log(100)]
+    assert kept == list(range(12 - LOG_MAX, 12))
+    pages, before = [], None
+    while True:
+        page = store.lease_log_page(2, before, max_bytes=max_bytes)
+        assert 1 <= len(page.entries) <= 2
+        assert len(page.entries) == 1 or sum(len(t) for _, t in page.entries[1:]) < max_bytes
+        pages.append(page)
+        if page.next_before is None:
+            break
+        before = page.next_before
+    walked = [tick for page in reversed(pages) for tick, _ in page.entries]
+    assert walked == kept
+    newest = store.lease_log_page(1)
+    assert newest.entries[0][0] == 11 and json.loads(newest.entries[0][1])[0]["tick"] == 11

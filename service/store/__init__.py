@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
-from .base import LeaderLost, Store, StoredState, StoreError, as_record, as_text
+from .base import (
+    Commit,
+    Fence,
+    LeaderLost,
+    LogPage,
+    Store,
+    StoredState,
+    StoreError,
+    StoreWiped,
+    as_record,
+    as_text,
+)
 from .memory import MemoryStore
 
 
@@ -18,6 +29,10 @@ def open_store(
 
 
 __all__ = [
+    "Commit",
+    "Fence",
+    "LogPage",
+    "StoreWiped",
     "LeaderLost",
     "MemoryStore",
     "Store",

@@ -27,6 +27,14 @@ def as_record(value: Any) -> Record:
     return json.loads(value) if isinstance(value, (str, bytes)) else value
 
 
+_encoder = json.JSONEncoder(separators=(",", ":"))
+
+
+def to_json(value: Any) -> str:
+    """A record as compact JSON; a ``str`` is taken as JSON the engine already encoded."""
+    return value if isinstance(value, str) else _encoder.encode(value)
+
+
 def as_text(value: Any) -> str:
     """A loaded record (e.g. a lease) as its JSON text, whichever form the store handed back."""
     if isinstance(value, bytes):
@@ -42,6 +50,76 @@ class LeaderLost(StoreError):
     """Another instance holds (or took) the right to tick this airspace."""
 
 
+class StoreWiped(StoreError):
+    """The store came back empty (e.g. a Redis restarted without persistence): the writer must
+    write everything again (``Commit.registry``), not only the tick's changes."""
+
+
+@dataclass(frozen=True)
+class Fence:
+    """Who may write: ``instance`` holding the leader key under ``epoch`` (the fencing token its
+    acquisition got; each new holder gets a higher one). A commit under a stale epoch is refused
+    atomically in the store, so an instance that was paused past its TTL cannot overwrite what
+    its successor wrote. Each commit also renews the key for ``ttl_ms``."""
+
+    instance: str
+    epoch: int
+    ttl_ms: int
+
+
+@dataclass
+class Commit:
+    """One or more ticks' writes, merged (the writer sends whatever queued up as one
+    transaction): the newest telemetry and lease per UAV, the pedestrians (None = unchanged),
+    the newest tick, and one lease-log entry per tick, in order, as JSON text of its leases list.
+    ``registry`` (UAVs and tokens, id → JSON) is set only when rewriting a wiped store."""
+
+    tick: int = 0
+    telemetry: dict[str, str] = field(default_factory=dict)
+    leases: dict[str, str] = field(default_factory=dict)
+    pedestrians: str | None = None
+    log: list[tuple[int, str]] = field(default_factory=list)
+    registry: tuple[dict[str, str], dict[str, str]] | None = None
+
+    @classmethod
+    def of_tick(
+        cls,
+        tick: int,
+        telemetry: dict[str, Record | str],
+        leases: dict[str, Record | str],
+        pedestrians: dict[str, Record] | None,
+    ) -> Commit:
+        """One tick's commit from records (or their JSON text)."""
+        texts = {k: to_json(v) for k, v in leases.items()}
+        return cls(
+            tick=tick,
+            telemetry={k: to_json(v) for k, v in telemetry.items()},
+            leases=texts,
+            pedestrians=None if pedestrians is None else to_json(pedestrians),
+            log=[(tick, "[" + ",".join(texts.values()) + "]")],
+        )
+
+    def merge(self, later: Commit) -> None:
+        """Fold a later commit into this one (later values win; log entries append)."""
+        self.tick = max(self.tick, later.tick)
+        self.telemetry.update(later.telemetry)
+        self.leases.update(later.leases)
+        if later.pedestrians is not None:
+            self.pedestrians = later.pedestrians
+        self.log.extend(later.log)
+        if later.registry is not None:
+            self.registry = later.registry
+
+
+@dataclass(frozen=True)
+class LogPage:
+    """A page of the lease log, newest last: ``entries`` (tick, JSON text of its leases list) and
+    the cursor of the next (older) page, None when this one reaches the oldest entry."""
+
+    entries: list[tuple[int, str]]
+    next_before: str | None
+
+
 @dataclass
 class StoredState:
     uavs: dict[str, Record] = field(default_factory=dict)
@@ -53,9 +131,9 @@ class StoredState:
 
 
 class Store(Protocol):
-    """Async interface of a state store. Writes of the registry and tokens are durable when the
-    call returns; ``commit_tick`` makes a tick's telemetry, leases and log entry durable before
-    the leases are delivered."""
+    """Interface of a state store. Writes of the registry and tokens are durable when the call
+    returns; ``write`` makes ticks' telemetry, leases and log entries durable (the service's
+    ``Committer`` calls it; ``commit_tick`` is one tick's, unfenced)."""
 
     name: str
     persistent: bool
@@ -87,10 +165,22 @@ class Store(Protocol):
         each UAV's previous one and appended to the log as one entry), and the live pedestrians
         (None = unchanged)."""
 
+    def write(self, commit: Commit, fence: Fence | None) -> None:
+        """Make ``commit`` durable, atomically, if ``fence`` still holds the lead (None: no
+        check). Blocking (the Redis store's runs in the service's writer thread); raises
+        ``LeaderLost`` if fenced off, ``StoreWiped`` if the store lost everything, else
+        ``StoreError``."""
+
+    def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
+        """Up to ``count`` log entries older than the cursor ``before`` (None: the newest), and at
+        most about ``max_bytes`` of lease text (always at least one entry). Safe to call from a
+        thread other than the event loop's."""
+
     async def lease_log(self, count: int = 100) -> list[Record]:
         """The newest ``count`` log entries, oldest first: ``{"tick", "leases": [...]}``."""
 
-    async def acquire_leadership(self, instance: str, ttl_ms: int) -> bool:
-        """Take or renew the right to tick; False if another live instance holds it."""
+    async def acquire_leadership(self, instance: str, ttl_ms: int) -> int:
+        """Take or renew the right to tick: the fencing epoch it holds it under, or 0 if another
+        live instance holds it."""
 
     async def release_leadership(self, instance: str) -> None: ...

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import bisect
 import copy
+import json
 from collections import deque
 
-from .base import Record, StoredState
+from .base import Commit, Fence, LogPage, Record, StoredState, as_record
 
 
 class MemoryStore:
@@ -13,11 +15,12 @@ class MemoryStore:
     #: nothing outlives the process, so the service need not hand it telemetry or pedestrians
     persistent = False
 
-    def __init__(self, lease_log_max: int = 100_000, lease_log_leases: int = 300_000) -> None:
+    def __init__(self, lease_log_max: int = 100_000, lease_log_bytes: int = 75 << 20) -> None:
         self._state = StoredState()
-        self._log: deque[Record] = deque(maxlen=lease_log_max)
-        self._log_leases = 0
-        self._log_cap = lease_log_leases  # ~75 MB of lease text, whatever the fleet size
+        #: (tick, JSON text of the tick's leases list)
+        self._log: deque[tuple[int, str]] = deque(maxlen=lease_log_max)
+        self._log_bytes = 0
+        self._log_cap = lease_log_bytes  # whatever the fleet size
 
     async def open(self) -> None:
         return None
@@ -26,7 +29,10 @@ class MemoryStore:
         return None
 
     async def load(self) -> StoredState:
-        return copy.deepcopy(self._state)
+        state = copy.deepcopy(self._state)
+        state.telemetry = {k: as_record(v) for k, v in state.telemetry.items()}
+        state.leases = {k: as_record(v) for k, v in state.leases.items()}
+        return state
 
     async def put_uav(self, uav: Record) -> None:
         self._state.uavs[uav["id"]] = copy.deepcopy(uav)
@@ -49,24 +55,48 @@ class MemoryStore:
         leases: dict[str, Record],
         pedestrians: dict[str, Record] | None,
     ) -> None:
-        # records are built fresh each tick by the engine and never mutated afterwards
-        self._state.telemetry.update(telemetry)
-        self._state.leases.update(leases)
-        if pedestrians is not None:
-            self._state.pedestrians = pedestrians
-        self._state.tick = tick
-        if len(self._log) == self._log.maxlen:
-            self._log_leases -= len(self._log[0]["leases"])
-        self._log.append({"tick": tick, "leases": list(leases.values())})
-        self._log_leases += len(leases)
-        while self._log_leases > self._log_cap and len(self._log) > 1:
-            self._log_leases -= len(self._log.popleft()["leases"])
+        self.write(Commit.of_tick(tick, telemetry, leases, pedestrians), None)
+
+    def write(self, commit: Commit, fence: Fence | None) -> None:
+        # (one process, one ticker: no fence to check; called on the event loop's thread)
+        # texts are built fresh each tick by the engine and never mutated afterwards
+        state = self._state
+        state.telemetry.update(commit.telemetry)
+        state.leases.update(commit.leases)
+        if commit.pedestrians is not None:
+            state.pedestrians = as_record(commit.pedestrians)
+        if commit.registry is not None:
+            uavs, tokens = commit.registry
+            state.uavs.update((k, as_record(v)) for k, v in uavs.items())
+            state.tokens.update((k, as_record(v)) for k, v in tokens.items())
+        state.tick = max(state.tick, commit.tick)
+        for tick, text in commit.log:
+            if len(self._log) == self._log.maxlen:
+                self._log_bytes -= len(self._log[0][1])
+            self._log.append((tick, text))
+            self._log_bytes += len(text)
+            while self._log_bytes > self._log_cap and len(self._log) > 1:
+                self._log_bytes -= len(self._log.popleft()[1])
+
+    def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
+        """(Call it on the event loop's thread: the tick appends to the same deque.)"""
+        end = len(self._log)
+        if before is not None:  # the cursor: the tick of the oldest entry of the page before
+            end = bisect.bisect_left(self._log, int(before), key=lambda entry: entry[0])
+        taken, size, start = 0, 0, end
+        while start > 0 and taken < count and (taken == 0 or size < max_bytes):
+            start -= 1
+            taken += 1
+            size += len(self._log[start][1])
+        entries = [self._log[i] for i in range(start, end)]
+        return LogPage(entries, str(entries[0][0]) if entries and start > 0 else None)
 
     async def lease_log(self, count: int = 100) -> list[Record]:
-        return list(self._log)[-count:] if count > 0 else []
+        tail = list(self._log)[-count:] if count > 0 else []
+        return [{"tick": tick, "leases": json.loads(text)} for tick, text in tail]
 
-    async def acquire_leadership(self, instance: str, ttl_ms: int) -> bool:
-        return True  # one process, one ticker
+    async def acquire_leadership(self, instance: str, ttl_ms: int) -> int:
+        return 1  # one process, one ticker
 
     async def release_leadership(self, instance: str) -> None:
         return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -11,20 +12,23 @@ from urllib.parse import urlsplit, urlunsplit
 import redis
 import redis.asyncio as aioredis
 from hiredis import pack_command
-from redis.exceptions import RedisError, ResponseError
+from redis.exceptions import NoScriptError, RedisError, ResponseError
 
-from .base import Record, StoredState, StoreError
+from .base import Commit, Fence, LeaderLost, LogPage, Record, StoredState, StoreError, StoreWiped, to_json
 
 SCHEMA = "pharos.store/1"
 
-# Atomic on the server, so two instances cannot both believe they hold the lead.
+# Atomic on the server, so two instances cannot both believe they hold the lead. KEYS: leader,
+# epoch; ARGV: instance, ttl ms. Returns the fencing epoch held (a new holder increments it), or 0.
 _ACQUIRE = """
 local holder = redis.call('GET', KEYS[1])
 if holder == ARGV[1] then
   redis.call('PEXPIRE', KEYS[1], ARGV[2])
-  return 1
+  local epoch = redis.call('GET', KEYS[2])
+  if epoch then return tonumber(epoch) end
+  return redis.call('INCR', KEYS[2])
 elseif redis.call('SET', KEYS[1], ARGV[1], 'NX', 'PX', ARGV[2]) then
-  return 1
+  return redis.call('INCR', KEYS[2])
 end
 return 0
 """
@@ -36,21 +40,53 @@ end
 return 0
 """
 
-
-_encoder = json.JSONEncoder(separators=(",", ":"))
-
-
-def _flat(mapping: dict[bytes, bytes]) -> list[bytes]:
-    return [x for pair in mapping.items() for x in pair]
+# One commit, atomic, fenced. KEYS: leader, epoch, schema, telemetry, leases, pedestrians, tick,
+# lease-log, uavs, tokens. ARGV: instance ('' = no fence), epoch, ttl ms, log max length, tick,
+# pedestrians JSON ('' = unchanged), schema ('' unless rewriting a wiped store), then counts of
+# telemetry pairs, lease pairs, log entries, UAV pairs, token pairs, and those values in turn.
+# Returns 1 written, -1 fenced off (another instance took the lead: nothing written), -2 the store
+# lost everything (nothing written; the caller rewrites it with the registry).
+_COMMIT = """
+local n = 13
+if redis.call('EXISTS', KEYS[3]) == 0 and ARGV[7] == '' then return -2 end
+if ARGV[1] ~= '' then
+  local epoch = redis.call('GET', KEYS[2])
+  if epoch and epoch ~= ARGV[2] then return -1 end
+  local holder = redis.call('GET', KEYS[1])
+  if holder and holder ~= ARGV[1] then return -1 end
+  if not epoch and ARGV[7] == '' then return -2 end
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[3])
+  redis.call('SET', KEYS[2], ARGV[2])
+end
+if ARGV[7] ~= '' then redis.call('SET', KEYS[3], ARGV[7]) end
+local function hset(key, pairs)
+  local first, last = n, n + 2 * pairs - 1
+  while first <= last do
+    local upto = math.min(first + 999, last)
+    redis.call('HSET', key, unpack(ARGV, first, upto))
+    first = upto + 1
+  end
+  n = n + 2 * pairs
+end
+hset(KEYS[4], tonumber(ARGV[8]))
+hset(KEYS[5], tonumber(ARGV[9]))
+local entries = tonumber(ARGV[10])
+for i = 0, entries - 1 do
+  redis.call('XADD', KEYS[8], 'MAXLEN', ARGV[4], '*', 'tick', ARGV[n + 2 * i], 'leases', ARGV[n + 2 * i + 1])
+end
+n = n + 2 * entries
+hset(KEYS[9], tonumber(ARGV[11]))
+hset(KEYS[10], tonumber(ARGV[12]))
+if ARGV[6] ~= '' then redis.call('SET', KEYS[6], ARGV[6]) end
+redis.call('SET', KEYS[7], ARGV[5])
+return 1
+"""
+_COMMIT_SHA = hashlib.sha1(_COMMIT.encode()).hexdigest()
 
 
 def _dumps(value: Any) -> bytes:
-    """A record as JSON bytes; a ``str`` is taken as JSON the engine already encoded (leases,
-    telemetry: built once per tick for the sockets too). Bytes, not str: redis-py passes bytes
-    through untouched, which matters at thousands of fields a tick."""
-    if isinstance(value, str):
-        return value.encode()
-    return _encoder.encode(value).encode()
+    """A record as JSON bytes (redis-py passes bytes through untouched)."""
+    return to_json(value).encode()
 
 
 def _safe_url(url: str) -> str:
@@ -69,7 +105,8 @@ def _decode_hash(raw: dict[bytes, bytes]) -> dict[str, Record]:
 
 class RedisStore:
     """Keys live under ``prefix``: hashes ``uavs``, ``tokens``, ``telemetry``, ``leases`` (id → JSON),
-    strings ``pedestrians`` (JSON), ``tick``, ``leader``, ``schema``, and the stream ``lease-log``.
+    strings ``pedestrians`` (JSON), ``tick``, ``leader`` (holder, with a TTL), ``leader-epoch``
+    (the fencing token), ``schema``, and the stream ``lease-log``.
 
         store = RedisStore("redis://127.0.0.1:6379/0")
         await store.open()
@@ -85,6 +122,9 @@ class RedisStore:
         self._safe_url = _safe_url(url)
         self._lease_log_max = lease_log_max
         self._commit_timeout = commit_timeout
+        #: a request's own store calls (registration, destination, tokens) give up after this: a
+        #: frozen Redis answers 503 instead of holding the request (and its socket) forever
+        self._request_timeout = max(2.0, commit_timeout)
         self._redis: aioredis.Redis | None = None
         self._sync: redis.Redis | None = None  # the tick's commit (see ``commit_tick``)
         self._uavs = f"{prefix}uavs"
@@ -96,6 +136,12 @@ class RedisStore:
         self._log = f"{prefix}lease-log"
         self._leader = f"{prefix}leader"
         self._schema = f"{prefix}schema"
+        self._epoch = f"{prefix}leader-epoch"
+        self._commit_keys = [
+            k.encode()
+            for k in (self._leader, self._epoch, self._schema, self._telemetry, self._leases,
+                      self._pedestrians, self._tick, self._log, self._uavs, self._tokens)
+        ]  # fmt: skip
 
     @contextmanager
     def _errors(self, doing: str) -> Iterator[None]:
@@ -114,7 +160,12 @@ class RedisStore:
         if self._redis is not None:
             return
         try:
-            client = aioredis.from_url(self._url, decode_responses=False, socket_connect_timeout=5)
+            client = aioredis.from_url(
+                self._url,
+                decode_responses=False,
+                socket_connect_timeout=2,
+                socket_timeout=self._request_timeout,
+            )
         except ValueError as exc:
             raise StoreError(f"invalid Redis URL {self._safe_url}: {exc}") from None
         try:
@@ -133,7 +184,8 @@ class RedisStore:
             raise
         self._redis = client
         self._sync = redis.Redis.from_url(
-            self._url, decode_responses=False, socket_connect_timeout=5, socket_timeout=self._commit_timeout
+            self._url, decode_responses=False, socket_connect_timeout=self._commit_timeout,
+            socket_timeout=self._commit_timeout
         )  # fmt: skip
         self._acquire = client.register_script(_ACQUIRE)
         self._release = client.register_script(_RELEASE)
@@ -192,56 +244,95 @@ class RedisStore:
         leases: dict[str, Record],
         pedestrians: dict[str, Record] | None,
     ) -> None:
-        """One MULTI/EXEC, sent and awaited *blocking* (at most ``commit_timeout`` seconds; past
-        that the tick fails, is logged and the next one commits again). The tick's leases go out
-        only once they are stored, and awaiting the reply on the event loop let it first serve a
-        round of every socket's telemetry: in ``pharos bench service`` at 1,000 UAVs the tick
-        took 15.7/33.2 ms p50/p99 that way against 9.6/17.5 ms blocking (the commit itself
-        is about 3 ms)."""
-        # each lease is encoded once; the log entry is the same JSON texts joined into a list
-        lease_json = {uav_id.encode(): _dumps(lease) for uav_id, lease in leases.items()}
-        commands: list[tuple] = [(b"MULTI",)]
-        if telemetry:
-            encoded = {k.encode(): _dumps(v) for k, v in telemetry.items()}
-            commands.append((b"HSET", self._telemetry.encode(), *_flat(encoded)))
-        if lease_json:
-            commands.append((b"HSET", self._leases.encode(), *_flat(lease_json)))
-        if pedestrians is not None:
-            commands.append((b"SET", self._pedestrians.encode(), _dumps(pedestrians)))
-        commands.append((b"SET", self._tick.encode(), b"%d" % tick))
-        # exact trimming: once full, each entry pushes one out (cheap); the log matches MemoryStore's
-        log_entry = b"[" + b",".join(lease_json.values()) + b"]"
-        commands.append((b"XADD", self._log.encode(), b"MAXLEN", b"%d" % self._lease_log_max, b"*",
-                         b"tick", b"%d" % tick, b"leases", log_entry))  # fmt: skip
-        commands.append((b"EXEC",))
-        self._client  # noqa: B018  (raises unless open)
-        with self._errors(f"committing tick {tick}"):
-            self._transaction(commands)
+        """One tick's commit, unfenced, sent blocking (at most ``commit_timeout`` seconds)."""
+        self.write(Commit.of_tick(tick, telemetry, leases, pedestrians), None)
 
-    def _transaction(self, commands: list[tuple]) -> None:
-        """Send MULTI … EXEC packed by hiredis in one write and read every reply (redis-py's
-        pipeline spent 1.6 ms a tick encoding 2,000 arguments one by one, already bytes)."""
+    def write(self, commit: Commit, fence: Fence | None) -> None:
+        """The commit as one Lua script (``_COMMIT``): the fence is checked and the leader key
+        renewed in the same atomic step as the writes, so a deposed instance writes nothing.
+        Packed by hiredis and sent in one write on a blocking connection (at most
+        ``commit_timeout`` seconds); the service calls it from its writer thread, off the event
+        loop. Redis restarted since the script was loaded: EVAL instead of EVALSHA, once."""
+        if self._sync is None:
+            raise StoreError(f"Redis store at {self._safe_url} is not open (call `await store.open()`)")
+        uavs, tokens = commit.registry or ({}, {})
+        args: list[bytes] = [
+            fence.instance.encode() if fence else b"",
+            b"%d" % (fence.epoch if fence else 0),
+            b"%d" % (fence.ttl_ms if fence else 0),
+            b"%d" % self._lease_log_max,
+            b"%d" % commit.tick,
+            commit.pedestrians.encode() if commit.pedestrians is not None else b"",
+            SCHEMA.encode() if commit.registry is not None else b"",
+            b"%d" % len(commit.telemetry),
+            b"%d" % len(commit.leases),
+            b"%d" % len(commit.log),
+            b"%d" % len(uavs),
+            b"%d" % len(tokens),
+        ]
+        for mapping in (commit.telemetry, commit.leases):
+            args += [x.encode() for pair in mapping.items() for x in pair]
+        for tick, text in commit.log:
+            args += [b"%d" % tick, text.encode()]
+        for mapping in (uavs, tokens):
+            args += [x.encode() for pair in mapping.items() for x in pair]
+        keys = self._commit_keys
+        with self._errors(f"committing tick {commit.tick}"):
+            try:
+                reply = self._call((b"EVALSHA", _COMMIT_SHA.encode(), b"%d" % len(keys), *keys, *args))
+            except NoScriptError:
+                reply = self._call((b"EVAL", _COMMIT.encode(), b"%d" % len(keys), *keys, *args))
+        if reply == -1:
+            raise LeaderLost(
+                f"Redis at {self._safe_url}: tick {commit.tick} refused, another instance took the lead "
+                f"(this one held epoch {fence.epoch if fence else '?'})"
+            )
+        if reply == -2:
+            raise StoreWiped(f"Redis at {self._safe_url} holds no Pharos state any more (restarted empty?)")
+
+    def _call(self, command: tuple) -> object:
+        """Send one command packed by hiredis in one write and read its reply (redis-py's own
+        packing spent 1.6 ms a tick on 2,000 arguments that are bytes already)."""
         pool = self._sync.connection_pool
         conn = pool.get_connection()
         try:
-            conn.send_packed_command([b"".join([pack_command(c) for c in commands])])
-            failed = None
-            for _ in commands[:-1]:  # +OK, then +QUEUED each: all read, so the connection stays in step
-                try:
-                    conn.read_response()
-                except ResponseError as exc:
-                    failed = failed or exc
-            replies = conn.read_response()  # EXEC: one reply per command, or EXECABORT
-            if failed is not None:
-                raise failed
-            for reply in replies:
-                if isinstance(reply, ResponseError):
-                    raise reply
+            conn.send_packed_command([pack_command(command)])
+            reply = conn.read_response()
+        except ResponseError:
+            raise  # a whole reply was read: the connection is still in step
         except BaseException:
             conn.disconnect()  # whatever is still unread must not reach the next command
             raise
         finally:
             pool.release(conn)
+        return reply
+
+    def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
+        """Read on the blocking connection in chunks (each entry may be ~250 B × the fleet), so
+        a page stops near ``max_bytes``; the cursor is the stream id of the page's oldest entry."""
+        if self._sync is None:
+            raise StoreError(f"Redis store at {self._safe_url} is not open (call `await store.open()`)")
+        newest_first: list[tuple[int, str]] = []
+        size, top, oldest = 0, "+" if before is None else f"({before}", None
+        with self._errors("reading the lease log"):
+            while len(newest_first) < count and (not newest_first or size < max_bytes):
+                chunk = self._sync.xrevrange(
+                    self._log, max=top, min="-", count=min(50, count - len(newest_first))
+                )
+                if not chunk:
+                    oldest = None  # nothing older than this page
+                    break
+                for stream_id, fields in chunk:
+                    text = fields[b"leases"].decode()
+                    newest_first.append((int(fields[b"tick"]), text))
+                    size += len(text)
+                    oldest = stream_id.decode()
+                    if size >= max_bytes:
+                        break
+                top = f"({oldest}"
+            if oldest is not None and not self._sync.xrevrange(self._log, max=top, min="-", count=1):
+                oldest = None
+        return LogPage(newest_first[::-1], oldest)
 
     async def lease_log(self, count: int = 100) -> list[Record]:
         if count <= 0:
@@ -253,10 +344,12 @@ class RedisStore:
             for _, fields in reversed(entries)
         ]
 
-    async def acquire_leadership(self, instance: str, ttl_ms: int) -> bool:
+    async def acquire_leadership(self, instance: str, ttl_ms: int) -> int:
         client = self._client  # the scripts exist once open
         with self._errors("acquiring leadership"):
-            return bool(await self._acquire(keys=[self._leader], args=[instance, ttl_ms], client=client))
+            return int(
+                await self._acquire(keys=[self._leader, self._epoch], args=[instance, ttl_ms], client=client)
+            )
 
     async def release_leadership(self, instance: str) -> None:
         client = self._client
