@@ -137,7 +137,7 @@ async def test_commit_tick_timing_1000_leases(store: Store) -> None:
     fixes = {uav_id: telemetry(0.5) for uav_id in ids}
     for with_telemetry in (False, True):
         durations = []
-        for tick in range(1, 41):
+        for tick in range(1 + 40 * with_telemetry, 41 + 40 * with_telemetry):  # (ticks only increase)
             leases = {uav_id: lease(uav_id, tick) for uav_id in ids}
             started = time.perf_counter()
             await store.commit_tick(tick, fixes if with_telemetry else {}, leases, None)
@@ -149,7 +149,7 @@ async def test_commit_tick_timing_1000_leases(store: Store) -> None:
         )
     state = await store.load()
     assert len(state.leases) == len(state.telemetry) == 1000
-    assert state.leases[ids[-1]] == lease(ids[-1], 40)
+    assert state.leases[ids[-1]] == lease(ids[-1], 80)
 
 
 async def test_second_redis_store_sees_everything(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
@@ -401,3 +401,25 @@ async def test_lease_log_pages_walk_the_whole_log_in_order(store: Store, max_byt
     assert walked == kept
     newest = store.lease_log_page(1)
     assert newest.entries[0][0] == 11 and json.loads(newest.entries[0][1])[0]["tick"] == 11
+
+
+async def test_redis_commit_sent_again_is_idempotent(redis_url: str, prefix: str, anyio_backend: str) -> None:  # noqa: F811
+    """A commit whose first try timed out on the client but ran in Redis is sent again, merged
+    with what queued meanwhile: each tick's log entry is there once, and an overtaken commit
+    never puts older leases back."""
+    store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
+    await store.open()
+    try:
+        first = Commit.of_tick(1, {}, {"a": lease("a", 1)}, None)
+        first.merge(Commit.of_tick(2, {}, {"a": lease("a", 2)}, None))
+        store.write(first, None)
+        again = Commit.of_tick(1, {}, {"a": lease("a", 1)}, None)
+        again.merge(Commit.of_tick(2, {}, {"a": lease("a", 2)}, None))
+        again.merge(Commit.of_tick(3, {}, {"a": lease("a", 3)}, None))
+        store.write(again, None)
+        store.write(Commit.of_tick(2, {}, {"a": lease("a", 2)}, None), None)  # overtaken
+        assert [e["tick"] for e in await store.lease_log()] == [1, 2, 3]
+        state = await store.load()
+        assert state.tick == 3 and state.leases == {"a": lease("a", 3)}
+    finally:
+        await store.close()

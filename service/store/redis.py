@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterator
+from itertools import chain
 from contextlib import contextmanager
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
@@ -44,7 +45,9 @@ return 0
 # lease-log, uavs, tokens. ARGV: instance ('' = no fence), epoch, ttl ms, log max length, tick,
 # pedestrians JSON ('' = unchanged), schema ('' unless rewriting a wiped store), then counts of
 # telemetry pairs, lease pairs, log entries, UAV pairs, token pairs, and those values in turn.
-# Returns 1 written, -1 fenced off (another instance took the lead: nothing written), -2 the store
+# A commit whose tick the store has already (sent again after a timeout that hid its success, or
+# overtaken by a later one) writes nothing, and log entries of ticks stored already are skipped:
+# re-sending is idempotent. Returns 1 written, -1 fenced off (another instance took the lead: nothing written), -2 the store
 # lost everything (nothing written; the caller rewrites it with the registry).
 _COMMIT = """
 local n = 13
@@ -59,6 +62,9 @@ if ARGV[1] ~= '' then
   redis.call('SET', KEYS[2], ARGV[2])
 end
 if ARGV[7] ~= '' then redis.call('SET', KEYS[3], ARGV[7]) end
+-- a commit sent again (its first try timed out here but ran) or overtaken: written already
+local stored = tonumber(redis.call('GET', KEYS[7]) or '0')
+if tonumber(ARGV[5]) <= stored and ARGV[7] == '' then return 1 end
 local function hset(key, pairs)
   local first, last = n, n + 2 * pairs - 1
   while first <= last do
@@ -72,7 +78,9 @@ hset(KEYS[4], tonumber(ARGV[8]))
 hset(KEYS[5], tonumber(ARGV[9]))
 local entries = tonumber(ARGV[10])
 for i = 0, entries - 1 do
-  redis.call('XADD', KEYS[8], 'MAXLEN', ARGV[4], '*', 'tick', ARGV[n + 2 * i], 'leases', ARGV[n + 2 * i + 1])
+  if tonumber(ARGV[n + 2 * i]) > stored then
+    redis.call('XADD', KEYS[8], 'MAXLEN', ARGV[4], '*', 'tick', ARGV[n + 2 * i], 'leases', ARGV[n + 2 * i + 1])
+  end
 end
 n = n + 2 * entries
 hset(KEYS[9], tonumber(ARGV[11]))
@@ -256,7 +264,7 @@ class RedisStore:
         if self._sync is None:
             raise StoreError(f"Redis store at {self._safe_url} is not open (call `await store.open()`)")
         uavs, tokens = commit.registry or ({}, {})
-        args: list[bytes] = [
+        args: list[bytes | str] = [
             fence.instance.encode() if fence else b"",
             b"%d" % (fence.epoch if fence else 0),
             b"%d" % (fence.ttl_ms if fence else 0),
@@ -270,12 +278,13 @@ class RedisStore:
             b"%d" % len(uavs),
             b"%d" % len(tokens),
         ]
+        # (str as they are: hiredis encodes them in C, no Python loop over thousands of texts)
         for mapping in (commit.telemetry, commit.leases):
-            args += [x.encode() for pair in mapping.items() for x in pair]
+            args += chain.from_iterable(mapping.items())
         for tick, text in commit.log:
-            args += [b"%d" % tick, text.encode()]
+            args += [b"%d" % tick, text]
         for mapping in (uavs, tokens):
-            args += [x.encode() for pair in mapping.items() for x in pair]
+            args += chain.from_iterable(mapping.items())
         keys = self._commit_keys
         with self._errors(f"committing tick {commit.tick}"):
             try:
