@@ -45,7 +45,7 @@ async def register(svc: Service, request: UavCreate) -> Registered:
         _accept(svc, request.id, here, [0.0, 0.0, 0.0], None, None, registration=True)
     token, rec = svc.tokens.create("uav", request.id, name=f"uav {request.id}")
     try:
-        await svc.store.put_uav(_registry_record(svc, slot, mission_tick=e.tick))
+        await svc.store.put_uav(registry_record(svc, slot, mission_tick=e.tick))
         await svc.store.put_token(rec)
     except Exception:
         e.deregister(request.id)
@@ -101,21 +101,31 @@ def _accept(
 
 async def set_destination(svc: Service, uav_id: str, destination: Destination) -> int:
     """Send the UAV to ``destination`` (its mission starts now); returns its slot."""
-    slot = svc.engine.slot(uav_id)
-    svc.engine.set_destination(uav_id, _enu(svc, destination.position, destination.geodetic, "geodetic"))
-    await svc.store.put_uav(_registry_record(svc, slot, mission_tick=svc.engine.tick))
-    return slot
+    point = _enu(svc, destination.position, destination.geodetic, "geodetic")
+    return await _destination(svc, uav_id, point)
 
 
 async def clear_destination(svc: Service, uav_id: str) -> int:
     """No destination: the UAV holds where it is; returns its slot."""
-    slot = svc.engine.slot(uav_id)
-    svc.engine.set_destination(uav_id, None)
-    await svc.store.put_uav(_registry_record(svc, slot, mission_tick=0))
+    return await _destination(svc, uav_id, None)
+
+
+async def _destination(svc: Service, uav_id: str, point: list[float] | None) -> int:
+    """Set (or clear) the destination in the engine and the store; if the store refuses it, the
+    engine has the one before again (the client is told nothing changed, and may retry)."""
+    e = svc.engine
+    slot = e.slot(uav_id)
+    before = e.dest[slot].copy(), bool(e.has_dest[slot]), int(e.mission_tick[slot])
+    e.set_destination(uav_id, point)
+    try:
+        await svc.store.put_uav(registry_record(svc, slot, mission_tick=e.tick if point is not None else 0))
+    except Exception:
+        e.dest[slot], e.has_dest[slot], e.mission_tick[slot] = before
+        raise
     return slot
 
 
-def _registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any]:
+def registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any]:
     """The UAV's entry in the store's registry. ``mission_tick``: the tick its destination was
     set in (the engine's priority for older missions; unused without a destination)."""
     view = svc.engine.uav_view(slot, time.time())

@@ -23,6 +23,7 @@ from .metrics import registry_for
 from .runtime import Service, load_world
 from .schemas import Error
 from .settings import Settings
+from .store import StoreError
 
 log = logging.getLogger("pharos.service")
 VERSION = "1"
@@ -158,6 +159,16 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
             status_code=exc.status,
         )
 
+    @app.exception_handler(StoreError)
+    async def store_error(request: Request, exc: StoreError):
+        # what was asked is not durable, so not done: the client may send it again as it is
+        message = f"store unreachable, nothing was changed; retry: {exc}"
+        return JSONResponse(
+            {"error": message, "detail": [{"field": "store", "message": str(exc)}]},
+            status_code=503,
+            headers={"Retry-After": "1"},
+        )
+
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
         status, headers = exc.status_code, getattr(exc, "headers", None)
@@ -181,13 +192,19 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         tags=["health"],
         summary="Map and model loaded, store reachable, ticking",
         responses={
-            503: {"model": Error, "description": "Starting, the store failed, or another instance leads"}
+            503: {
+                "model": Error,
+                "description": "Starting, degraded (the store is unreachable: the error says since when and "
+                "whether leases still flow), the last tick failed, or another instance leads",
+            }
         },
     )
     async def readyz(request: Request):
         svc: Service | None = getattr(request.app.state, "service", None)
-        if svc is None or not svc.ready:
-            raise HTTPException(503, "not ready: starting, the store failed, or another instance leads")
+        if svc is None:
+            raise HTTPException(503, "not ready: starting")
+        if not svc.ready:
+            raise HTTPException(503, svc.not_ready())
         return {"status": "ready", "tick": svc.engine.tick, "store": svc.store.name}
 
     @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=PlainTextResponse)

@@ -717,7 +717,13 @@ class Engine:
         lease_text: str | None = None,
     ) -> int:
         """Take back a UAV a previous run knew (from the store): its registration, destination,
-        last telemetry (``position``, ``velocity``, ``t``, ``received_at``) and last lease."""
+        last telemetry (``position``, ``velocity``, ``t``, ``received_at``) and last lease.
+
+        With a lease, the UAV is where the lease takes it, not where its stored telemetry (up to
+        telemetry_persist_ticks old) put it: by the client rule a UAV that kept to its leases
+        is inside the last one by now (it adopted it and flew it, or still holds at the far cell
+        of the one before, which the last one contains), and holds there once it lapses. Its
+        contingency volume is that lease and points at its far cell."""
         slot = self.register(uav_id)
         if destination is not None:
             self.dest[slot] = destination
@@ -729,6 +735,11 @@ class Engine:
             self.flown[slot] = True  # (whether it came from a registration is not stored)
         if lease_text is not None:
             self.restore_lease(slot, lease_text)
+            self.pos[slot] = self.world.cell_centre(self.leases.far[slot])
+            self.vel[slot] = 0.0
+            if telemetry is None:  # leased before its telemetry was first stored
+                self.tel_t[slot] = self.tel_rx[slot] = float(self.leases.issued[slot])
+                self.flown[slot] = True
         return slot
 
     def restore_pedestrian(

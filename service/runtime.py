@@ -21,11 +21,12 @@ from airspace.world import World
 
 from . import actions
 from .auth import Tokens
+from .committer import Committer
 from .engine import Engine, TickResult
 from .operator_stream import OperatorStream
 from .settings import Settings
 from .sockets import Sockets
-from .store import LeaderLost, Store, open_store
+from .store import Fence, LeaderLost, Store, open_store
 from .ticker import Ticker
 
 log = logging.getLogger("pharos.service")
@@ -64,15 +65,48 @@ class Service:
         self.tokens = Tokens(settings.admin_token)
         self.instance = secrets.token_hex(6)
         self.sockets = Sockets()
-        self.ticker = Ticker(settings, self.engine, self.store, self.instance, self._fan_out)
+        self.ttl_ms = Ticker.leader_ttl_ms(settings)
+        # (the fence gets its epoch in ``start``, when the leader key is taken)
+        self.committer = Committer(
+            self.store, Fence(self.instance, 0, self.ttl_ms), Ticker.issue_window_s(settings), self._registry
+        )
+        self.ticker = Ticker(settings, self.engine, self.committer, self._fan_out, self._deposed)
         self.operators = OperatorStream(self.engine, self.ticker.metrics)
         self._tasks: list[asyncio.Task] = []
         self._started = False
 
     @property
     def ready(self) -> bool:
-        """Started, and its last tick ran (as this airspace's leader)."""
-        return self._started and self.ticker.healthy
+        """Started, its last tick ran (as this airspace's leader), and the store answers."""
+        return self._started and self.ticker.healthy and self.committer.healthy
+
+    def not_ready(self) -> str:
+        """Why ``ready`` is False, in words (``/readyz``)."""
+        c = self.committer
+        if not self._started:
+            return "not ready: starting"
+        if c.lost is not None:
+            return f"not ready: another instance leads this airspace ({c.lost})"
+        if c.failing_since is not None:
+            since = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(c.failing_since))
+            flowing = "leases flow from memory" if c.may_issue() else "no leases: UAVs hold their last"
+            return f"degraded: store unreachable since {since} ({c.error}); {flowing}"
+        return "not ready: the last tick failed (see the log)"
+
+    def _registry(self) -> tuple[dict[str, str], dict[str, str]]:
+        """Every UAV's and token's record, as JSON, to write a wiped store again (the writer
+        thread asks; this runs on the event loop)."""
+        e = self.engine
+        uavs = {
+            uav_id: json.dumps(actions.registry_record(self, slot, int(e.mission_tick[slot])))
+            for uav_id, slot in e.slot_of.items()
+        }
+        return uavs, {r["id"]: json.dumps(r) for r in self.tokens.records()}
+
+    def _deposed(self) -> None:
+        """Another instance took the lead: its UAVs' sockets close, so they reconnect to it."""
+        for slot in list(self.engine.slot_of.values()):
+            self.sockets.close_uav(slot, code=1012, reason="this instance no longer leads the airspace")
 
     def _fan_out(self, result: TickResult) -> None:
         """A tick's leases, durable now: each to its UAV's sockets, then the operators' frames."""
@@ -83,7 +117,7 @@ class Service:
 
     async def start(self) -> None:
         await self.store.open()
-        ttl = self.ticker.leader_ttl_ms
+        ttl = self.ttl_ms
         # a predecessor that died without letting go holds the key until it lapses: wait that out
         deadline = time.monotonic() + 1.5 * ttl / 1000
         while not (got := await self.store.acquire_leadership(self.instance, ttl)):
@@ -97,6 +131,7 @@ class Service:
                 "another Pharos instance is ticking this airspace (it holds the leader key in the store); "
                 "stop it first or give this one another --redis-url / PHAROS_REDIS_PREFIX"
             )
+        self.committer.fence = Fence(self.instance, got, ttl)
         await actions.restore(self)
         # latency: what is loaded now (map grids, model, restored state) is never garbage; keep the
         # collector from rescanning it, and collect the young generation less often (each tick
@@ -104,6 +139,7 @@ class Service:
         gc.collect()
         gc.freeze()
         gc.set_threshold(*self.settings.gc_threshold)
+        self.committer.start()
         self._tasks.append(asyncio.create_task(self.ticker.run(), name="pharos-tick"))
         if self.settings.insecure_no_auth:
             self._tasks.append(asyncio.create_task(self._insecure_warning(), name="pharos-insecure"))
@@ -122,8 +158,9 @@ class Service:
         for task in self._tasks:
             if task.done() and not task.cancelled() and task.exception() is not None:
                 log.error("%s ended with %r", task.get_name(), task.exception())
+        self.committer.stop()  # what is still queued goes first, if the store answers
         with contextlib.suppress(Exception):
-            await self.store.release_leadership(self.instance)
+            await asyncio.wait_for(self.store.release_leadership(self.instance), 2)
         await self.store.close()
 
     async def _insecure_warning(self) -> None:

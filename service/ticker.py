@@ -1,10 +1,14 @@
-"""The tick loop: every period ``engine.step`` (observe → policy → shield → leases), then
-``store.commit_tick`` (leases are durable before anyone sees them), then the fan-out; and the
-timing of each tick, kept for the metrics and their 10-minute history."""
+"""The tick loop: every period ``engine.step`` (observe → policy → shield → leases), then the
+commit (``Committer``: while the store answers, leases are durable before anyone sees them; while
+it does not, they go out from memory for as long as no other instance could take over, then UAVs
+hold their last ones), then the fan-out; and the timing of each tick, kept for the metrics and
+their 10-minute history."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import logging
 import math
 import time
@@ -14,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from .committer import SUMMARY_EVERY_S, Committer
 from .engine import Engine, Persisting, TickResult
 from .settings import Settings
-from .store import Store
+from .store import Commit
 
 log = logging.getLogger("pharos.service")
 
@@ -27,18 +32,20 @@ HISTORY_FIELDS = ("tick", "time", "tick_ms", "step_ms", "uavs", "human_fear", "s
 
 class Ticker:
     """Runs the ticks while this instance holds the leader key. ``fan_out(result)`` delivers a
-    tick's leases once the store has them."""
+    tick's leases (once the store has them, while it answers); ``deposed()`` is called once if
+    another instance took the lead."""
 
     def __init__(
         self,
         settings: Settings,
         engine: Engine,
-        store: Store,
-        instance: str,
+        committer: Committer,
         fan_out: Callable[[TickResult], None],
+        deposed: Callable[[], None] = lambda: None,
     ) -> None:
-        self.settings, self.engine, self.store, self.instance = settings, engine, store, instance
-        self.fan_out = fan_out
+        self.settings, self.engine, self.committer = settings, engine, committer
+        self.fan_out, self.deposed = fan_out, deposed
+        self.persistent = committer.store.persistent
         self._humans_saved = -1  # the engine's humans_version the store has
         self.period = settings.tick_ms / 1000.0
         #: telemetry accepted since the last commit that persisted it (``actions.ingest``):
@@ -57,17 +64,30 @@ class Ticker:
         # each counted every tick; logged when they start, every 10 s while they last, and at the end
         self.late, self.overrun = Persisting(), Persisting()
         self._worst_late = 0.0
+        self.failed = Persisting()
         #: the last tick ran (False after a failed tick, or once another instance took the lead)
         self.healthy = True
+        #: no leases go out: the store has been away too long (``Committer.may_issue``)
+        self.holding = Persisting(every=SUMMARY_EVERY_S)
+        self.ticks_held = 0
+        #: how long a tick waits for its commit while the store answers (then its leases go out
+        #: anyway, from memory: durable a moment later, or queued if the store has gone)
+        self.commit_wait = min(0.5 * self.period, settings.redis_commit_timeout)
         self.stopping = False
         #: the loop time the next tick is due: once it has come, socket handlers wait for the tick
         #: (``passed``) instead of taking their turn before it
         self.tick_due = math.inf
         self._gate: asyncio.Future | None = None
 
-    @property
-    def leader_ttl_ms(self) -> int:
-        return int(max(3000, 20 * self.settings.tick_ms))
+    @staticmethod
+    def leader_ttl_ms(settings: Settings) -> int:
+        return int(max(3000, 20 * settings.tick_ms))
+
+    @staticmethod
+    def issue_window_s(settings: Settings) -> float:
+        """How long after its last successful commit an instance may still issue leases: until
+        the leader key could lapse, less a lease's validity (each lease issued lapses first)."""
+        return Ticker.leader_ttl_ms(settings) / 1000 - (settings.lease_ticks + 1) * settings.tick_ms / 1000
 
     # --- the gate ------------------------------------------------------------------------------
 
@@ -97,9 +117,8 @@ class Ticker:
     async def _ticks(self) -> None:
         loop = asyncio.get_running_loop()
         period = self.period
-        e = self.engine
+        e, c = self.engine, self.committer
         due = loop.time()
-        renew_every = max(1, int(round(1.0 / period)))
         while not self.stopping:
             start = loop.time()
             t0 = time.perf_counter()
@@ -107,31 +126,37 @@ class Ticker:
             if late > period:
                 self.ticks_late += 1
             self._log_late(late, period)
+            if c.lost is not None:  # (the committer logged it)
+                self.healthy = False
+                self.deposed()
+                return
             result, ready_at = None, None
             try:
-                if e.tick % renew_every == 0 and not await self.store.acquire_leadership(
-                    self.instance, self.leader_ttl_ms
-                ):
-                    log.error("lost the leader key to another instance: this one stops ticking")
-                    self.healthy = False
-                    return
-                if self.settings.release_after:
-                    self._release(time.time())
-                result = e.step(publish=False)
-                await self._commit(result)
-                e.publish(result)  # durable now: readers and sockets may see it
-                ready_at = time.perf_counter()
-                self.fan_out(result)
+                if self._hold(c.may_issue()):
+                    c.submit(Commit(tick=e.tick))  # the writer keeps trying (it also renews the key)
+                else:
+                    if self.settings.release_after:
+                        self._release(time.time())
+                    result = e.step(publish=False)
+                    done = c.submit(self._commit_of(result))
+                    if c.healthy:
+                        with contextlib.suppress(Exception):  # (the committer logs what failed)
+                            await asyncio.wait_for(asyncio.shield(done), self.commit_wait)
+                    if c.lost is None:  # never a lease from an instance another has deposed
+                        e.publish(result)  # durable (or the store is away): readers and sockets may see it
+                        ready_at = time.perf_counter()
+                        self.fan_out(result)
             except asyncio.CancelledError:
                 raise
-            except Exception:  # a failing tick is logged and retried next period, never silent
-                log.exception("tick %d failed", e.tick)
+            except Exception as exc:  # a failing tick is logged and retried next period, never silent
+                self._log_failed(exc)
                 self.healthy = False
             else:
                 self.healthy = True
+                self._log_failed(None)
             # the tick: decide, persist, make current; the fan-out (writing each UAV's frame) is
             # timed apart, and so is preparing the next tick; together they must fit in the period
-            done = time.perf_counter()
+            done_at = time.perf_counter()
             prepare_ms = 0.0
             if result is not None:
                 try:
@@ -139,7 +164,7 @@ class Ticker:
                 except Exception:  # only a head start lost: the next tick searches itself
                     log.exception("preparing tick %d failed", e.tick + 1)
             took = time.perf_counter() - t0
-            self._record(result, t0, ready_at, done, prepare_ms)
+            self._record(result, t0, ready_at, done_at, prepare_ms)
             if took > period:
                 self.ticks_overrun += 1
             self._log_overrun(took, period, prepare_ms)
@@ -148,6 +173,36 @@ class Ticker:
             due = max(due + period, start + period)
             self.open_gate(due)
             await asyncio.sleep(due - loop.time())
+
+    def _hold(self, may_issue: bool) -> bool:
+        """Whether this tick issues nothing (the store has been away for the whole issue window):
+        logged when it starts, every 10 s while it lasts, and when leases flow again."""
+        p, tick = self.holding, self.engine.tick
+        if not may_issue:
+            self.ticks_held += 1
+        match p.seen(time.time(), tick, not may_issue):
+            case "start":
+                log.error("no leases after tick %d: the store has been unreachable for the %.1f s an "
+                          "instance may issue from memory; UAVs hold their last leases until it returns",
+                          tick, self.committer.issue_window_s)  # fmt: skip
+            case "still":
+                log.error("still no leases since tick %d (%d ticks held): the store is unreachable",
+                          p.first_tick, p.ticks)  # fmt: skip
+            case "end":
+                log.warning("leases again from tick %d (held %d ticks)", tick + 1, p.ticks)
+        return not may_issue
+
+    def _log_failed(self, exc: Exception | None) -> None:
+        """A failing tick: its traceback once, then a line every 10 s while ticks keep failing."""
+        p, tick = self.failed, self.engine.tick
+        match p.seen(time.time(), tick, exc is not None):
+            case "start":
+                log.error("tick %d failed", tick, exc_info=exc)
+            case "still":
+                log.error("%d ticks failed since tick %d, the last: %r", p.ticks, p.first_tick, exc)
+            case "end":
+                log.warning("ticks run again since tick %d (%d failed from tick %d)",
+                            tick, p.ticks, p.first_tick)  # fmt: skip
 
     def _log_late(self, late: float, period: float) -> None:
         """Late ticks: the first of an episode, a summary every 10 s, its end (all counted)."""
@@ -218,31 +273,29 @@ class Ticker:
             )
         )
 
-    async def _commit(self, result: TickResult) -> None:
+    def _commit_of(self, result: TickResult) -> Commit:
+        """The tick's writes: every lease issued, its log entry, the pedestrians if they changed,
+        and (every telemetry_persist_ticks ticks) the telemetry accepted since the last such
+        commit (what a restart needs is the registry and the leases; positions come back with
+        the next reports anyway). The in-process store gets only leases and the log."""
         e = self.engine
-        # telemetry is persisted every telemetry_persist_ticks ticks (what a restart needs is the
-        # registry and the leases; positions come back with the next reports anyway)
-        taken: dict[str, tuple] = {}
-        if self.store.persistent and result.tick % self.settings.telemetry_persist_ticks == 0:
+        commit = Commit(
+            tick=result.tick,
+            leases=dict(zip(result.uav_ids, result.texts, strict=True)),
+            log=[(result.tick, "[" + ",".join(result.texts) + "]")],
+        )
+        if not self.persistent:
+            return commit
+        if result.tick % self.settings.telemetry_persist_ticks == 0:
             taken, self.pending_telemetry = self.pending_telemetry, {}  # later reports: the next commit
-        elif not self.store.persistent:
-            self.pending_telemetry.clear()
-        telemetry = {
-            uav_id: f'{{"position":{_fvec(p)},"velocity":{_fvec(v)},"t":{t!r},"received_at":{rx!r}}}'
-            for uav_id, (p, v, t, rx) in taken.items()
-        }
-        leases = {u: t for u, t in zip(result.uav_ids, result.texts, strict=True)}
-        pedestrians, humans = None, e.humans_version
-        if humans != self._humans_saved and self.store.persistent:
-            pedestrians = e.pedestrian_records()
-        try:
-            await self.store.commit_tick(result.tick, telemetry, leases, pedestrians)
-        except Exception:
-            for uav_id, report in taken.items():  # not persisted: the next commit tries again
-                if uav_id in e.slot_of:
-                    self.pending_telemetry.setdefault(uav_id, report)
-            raise
-        self._humans_saved = humans
+            commit.telemetry = {
+                uav_id: f'{{"position":{_fvec(p)},"velocity":{_fvec(v)},"t":{t!r},"received_at":{rx!r}}}'
+                for uav_id, (p, v, t, rx) in taken.items()
+            }
+        if e.humans_version != self._humans_saved:
+            commit.pedestrians = json.dumps(e.pedestrian_records(), separators=(",", ":"))
+            self._humans_saved = e.humans_version
+        return commit
 
     # --- metrics -------------------------------------------------------------------------------
 

@@ -60,7 +60,11 @@ def test_ticker_late_and_long_ticks_are_summarised(pattern, caplog):
     from service.store.memory import MemoryStore
     from service.ticker import Ticker
 
-    t = Ticker(Settings(insecure_no_auth=True), Engine(WORLD, POLICY), MemoryStore(), "test", lambda r: None)
+    from service.committer import Committer
+    from service.store import Fence
+
+    committer = Committer(MemoryStore(), Fence("test", 1, 3000), 2.7, lambda: ({}, {}))
+    t = Ticker(Settings(insecure_no_auth=True), Engine(WORLD, POLICY), committer, lambda r: None)
     log = t._log_late if pattern == "late" else (lambda x, period: t._log_overrun(x, period, 0.0))
     with caplog.at_level(logging.INFO, logger="pharos.service"):
         for k in range(200):

@@ -374,7 +374,10 @@ def test_restart_against_redis_loses_nothing(tmp_path, redis_url):  # noqa: F811
         assert sorted(admin.get("/v1/tokens").json(), key=str) == sorted(before_tokens, key=str)
         for u, v in after.items():
             old = before_uavs[u]
-            assert v["destination"] == old["destination"] and v["position"] == old["position"]
+            assert v["destination"] == old["destination"]
+            # where it is now, by the client rule: where its last lease takes it (the telemetry in
+            # the store may be a second older)
+            assert v["position"] == after_lease_target(s3, tokens[u], u) == old["lease"]["target"]
             lease = s3.client(tokens[u]).get(f"/v1/uavs/{u}/lease").json()  # its token still works
             assert lease["tick"] >= old["lease"]["tick"] and lease["version"] >= old["lease"]["version"]
             # the lease it holds now (contingency until it reports) contains the last one
@@ -383,6 +386,10 @@ def test_restart_against_redis_loses_nothing(tmp_path, redis_url):  # noqa: F811
         wait_until(lambda: admin.get("/v1/metrics").json()["tick"] > last_tick, "tick after the restart")
         r = s3.client(tokens["r1"]).post("/v1/uavs/r1/telemetry", json={"position": [-5.0, -5.0, 30.0]})
         assert r.status_code == 204
+
+
+def after_lease_target(server, token: str, uav_id: str) -> list[float]:
+    return server.client(token).get(f"/v1/uavs/{uav_id}/lease").json()["target"]
 
 
 def test_a_model_whose_card_does_not_match_is_refused(tmp_path):

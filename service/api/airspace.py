@@ -10,9 +10,8 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Query, Response, WebSocket, WebSocketDisconnect
 
 from ..runtime import Service
-from ..schemas import Airspace, MapView, Metrics, MetricsHistory
+from ..schemas import Airspace, Error, MapView, Metrics, MetricsHistory
 from ..sockets import Mailbox
-from ..store import as_text
 from ..ticker import HISTORY_FIELDS
 from .deps import Svc, principal, refuse, require_operator, ws_principal
 
@@ -84,17 +83,47 @@ async def metrics_history(svc: Svc):
     return dict(zip(HISTORY_FIELDS, map(list, cols), strict=True))
 
 
+#: lease text a page of the log holds at most (past its first entry): ~16,000 leases
+LOG_PAGE_BYTES = 4 << 20
+
+
 @router.get(
     "/leases/log",
-    summary="The newest entries of the append-only lease log (audit)",
+    summary="Entries of the append-only lease log (audit), newest page first",
     dependencies=[Depends(require_operator)],
+    responses={
+        200: {
+            "description": "Up to ``count`` entries, oldest first, and at most about 4 MiB of leases; "
+            "a ``Link: <…>; rel=\"next\"`` header names the page of older entries, if any"
+        },
+        503: {"model": Error, "description": "The store is unreachable (retry)"},
+    },
 )
-async def lease_log(svc: Svc, count: Annotated[int, Query(ge=1, le=1000)] = 10):
-    entries = await svc.store.lease_log(count)
-    # the stored leases are JSON already: joined, not decoded and encoded again (this may be
-    # 10^5 leases, and the event loop ticks meanwhile)
-    parts = (f'{{"tick":{int(x["tick"])},"leases":[{",".join(map(as_text, x["leases"]))}]}}' for x in entries)
-    return Response("[" + ",".join(parts) + "]", media_type="application/json")
+async def lease_log(
+    svc: Svc,
+    count: Annotated[int, Query(ge=1, le=1000, description="entries in the page, at most")] = 10,
+    before: Annotated[
+        str | None,
+        Query(max_length=64, pattern=r"^[0-9-]+$", description="the cursor of a previous page's next link"),
+    ] = None,
+):
+    """Read and joined off the event loop (the Redis store's pages on its blocking connection, in
+    a thread): a page may hold 10^4 leases, and the ticks run meanwhile. The stored leases are
+    JSON already: joined, never decoded and encoded again."""
+    store = svc.store
+    if store.persistent:  # (the in-process store's log is the tick's own deque: read it here)
+        page = await asyncio.to_thread(store.lease_log_page, count, before, LOG_PAGE_BYTES)
+    else:
+        page = store.lease_log_page(count, before, LOG_PAGE_BYTES)
+    body = await asyncio.to_thread(_join_page, page.entries)
+    headers = {}
+    if page.next_before is not None:
+        headers["Link"] = f'</v1/leases/log?count={count}&before={page.next_before}>; rel="next"'
+    return Response(body, media_type="application/json", headers=headers)
+
+
+def _join_page(entries: list[tuple[int, str]]) -> bytes:
+    return ("[" + ",".join(f'{{"tick":{tick},"leases":{text}}}' for tick, text in entries) + "]").encode()
 
 
 @router.websocket("/airspace/ws")

@@ -1,0 +1,208 @@
+"""The tick's writes to the store, off the tick's critical path.
+
+The tick hands each tick's ``Commit`` to ``Committer.submit`` and, while the store answers,
+waits (briefly) for it to be durable before the leases go out. A store that fails or hangs
+does not hold the tick: what queued up is kept, merged, and written by the writer thread as soon
+as the store answers again (the lease log stays continuous). Every successful commit also renews
+the leader key (``Fence``), so ``may_issue`` can tell how long this instance may still issue
+leases from memory: no other instance can take over before the key lapses, and a lease issued
+now must lapse before then too. A wiped store (Redis restarted empty) is rewritten with the
+registry. Another instance's newer epoch (``LeaderLost``) stops the writer for good.
+
+The in-process store writes inline (it cannot fail, and its data is the loop's own).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future as ThreadFuture
+
+from .store import Commit, Fence, LeaderLost, Store, StoreWiped
+
+log = logging.getLogger("pharos.service")
+
+#: how often an outage is summarised in the log while it lasts
+SUMMARY_EVERY_S = 10.0
+
+
+class Committer:
+    """``submit`` queues a commit and returns a future that is done once it is durable (or with
+    the error of the attempt that failed; the commit itself stays queued for the next one)."""
+
+    def __init__(
+        self,
+        store: Store,
+        fence: Fence,
+        issue_window_s: float,
+        registry: Callable[[], tuple[dict[str, str], dict[str, str]]],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        """``issue_window_s``: how long after the last successful commit leases may still be
+        issued (the leader key's TTL less a lease's validity). ``registry``: the UAV and token
+        records (id → JSON), built on the event loop, to rewrite a wiped store."""
+        self.store, self.fence, self.issue_window_s = store, fence, issue_window_s
+        self._registry, self._clock = registry, clock
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._cond = threading.Condition()
+        self._queued: Commit | None = None
+        self._waiters: list[asyncio.Future] = []
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        #: monotonic time the last successful commit was sent (the key was renewed no earlier)
+        self.renewed_at = clock()
+        #: set once another instance took the lead: nothing more is written, ever
+        self.lost: LeaderLost | None = None
+        #: the current outage: wall time it started, its first error, and attempts since
+        self.failing_since: float | None = None
+        self.error: str | None = None
+        self.failures = 0
+        self.queued_ticks = 0
+        self._last_summary = 0.0
+        self.commits_total = 0
+        self.outages_total = 0
+
+    # --- the event loop's side ------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self.renewed_at = self._clock()
+        if self.store.persistent:
+            self._thread = threading.Thread(target=self._run, name="pharos-store-writer", daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the writer; what is still queued is written first if the store answers in time."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def healthy(self) -> bool:
+        """The last commit went through (or none failed yet)."""
+        return self.failing_since is None and self.lost is None
+
+    def may_issue(self) -> bool:
+        """Whether a lease issued now lapses before another instance could take over."""
+        return self.lost is None and self._clock() - self.renewed_at < self.issue_window_s
+
+    def submit(self, commit: Commit) -> asyncio.Future:
+        assert self._loop is not None, "Committer.start() first"
+        done = self._loop.create_future()
+        if self._thread is None:  # the in-process store: written now, on the loop
+            self.store.write(commit, self.fence)
+            self.renewed_at = self._clock()
+            self.commits_total += 1
+            done.set_result(None)
+            return done
+        with self._cond:
+            if self._queued is None:
+                self._queued = commit
+            else:
+                self._queued.merge(commit)
+            self.queued_ticks += len(commit.log)
+            self._waiters.append(done)
+            self._cond.notify()
+        return done
+
+    # --- the writer thread ----------------------------------------------------------------------
+
+    def _run(self) -> None:
+        backoff = 0.0
+        while True:
+            with self._cond:
+                while self._queued is None and not self._stopping:
+                    self._cond.wait()
+                if self._queued is None or (self._stopping and backoff):
+                    return  # stopping: nothing queued, or the store is away
+                commit, self._queued = self._queued, None
+                waiters, self._waiters = self._waiters, []
+                ticks, self.queued_ticks = self.queued_ticks, 0
+            sent = self._clock()
+            try:
+                self.store.write(commit, self.fence)
+            except StoreWiped:
+                commit.registry = self._registry_from_loop()
+                self._requeue(commit, waiters, ticks)
+                log.warning("the store is empty (restarted without its data?): writing the whole state again")
+                continue
+            except LeaderLost as exc:
+                self.lost = exc
+                self._resolve(waiters, exc)
+                log.error("%s: this instance stops issuing leases", exc)
+                return
+            except Exception as exc:  # (StoreError, or anything the client raised)
+                self._failed(exc)
+                self._requeue(commit, waiters, ticks, error=exc)
+                backoff = min(1.0, max(0.05, backoff * 2))
+                with self._cond:
+                    self._cond.wait_for(lambda: self._stopping, timeout=backoff)
+                continue
+            backoff = 0.0
+            self.renewed_at = sent
+            self.commits_total += 1
+            self._recovered(len(commit.log))
+            self._resolve(waiters, None)
+
+    def _requeue(self, commit: Commit, waiters: list, ticks: int, error: Exception | None = None) -> None:
+        """Put a commit that did not go through back in front of what queued meanwhile."""
+        with self._cond:
+            if self._queued is not None:
+                commit.merge(self._queued)
+            self._queued = commit
+            self.queued_ticks += ticks
+            if error is None:
+                self._waiters = waiters + self._waiters
+        if error is not None:
+            self._resolve(waiters, error)
+
+    def _resolve(self, waiters: list[asyncio.Future], error: Exception | None) -> None:
+        def settle() -> None:
+            for w in waiters:
+                if not w.done():
+                    w.set_exception(error) if error is not None else w.set_result(None)
+
+        if waiters and self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(settle)
+
+    def _registry_from_loop(self) -> tuple[dict[str, str], dict[str, str]]:
+        async def build() -> tuple[dict[str, str], dict[str, str]]:
+            return self._registry()
+
+        fut: ThreadFuture = asyncio.run_coroutine_threadsafe(build(), self._loop)
+        return fut.result(timeout=10)
+
+    # --- the log: an outage is one line when it starts, a summary every 10 s, one at its end ----
+
+    def _failed(self, exc: Exception) -> None:
+        now = time.time()
+        self.failures += 1
+        if self.failing_since is None:
+            self.failing_since, self.error, self._last_summary = now, str(exc), now
+            self.outages_total += 1
+            log.error(
+                "store unreachable: %s; leases go on from memory for up to %.1f s (until the leader "
+                "key could lapse), then UAVs hold their last ones; every tick is kept and written when "
+                "it returns",
+                exc, self.issue_window_s,
+            )  # fmt: skip
+        elif now - self._last_summary >= SUMMARY_EVERY_S:
+            self._last_summary = now
+            log.error(
+                "store unreachable for %.0f s (%d attempts; %d ticks queued): %s",
+                now - self.failing_since, self.failures, self.queued_ticks, exc,
+            )  # fmt: skip
+
+    def _recovered(self, ticks: int) -> None:
+        if self.failing_since is None:
+            return
+        log.warning(
+            "store reachable again after %.1f s: wrote the %d queued tick(s) (%d attempts failed)",
+            time.time() - self.failing_since, ticks, self.failures,
+        )  # fmt: skip
+        self.failing_since, self.error, self.failures = None, None, 0
