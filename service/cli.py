@@ -97,6 +97,8 @@ def register(app: typer.Typer) -> None:
         import uvicorn
 
         from .app import create_app
+        from .connections import protocols
+        from .logs import install_redaction
 
         settings = ensure_admin_token(
             settings_from(
@@ -116,6 +118,7 @@ def register(app: typer.Typer) -> None:
         logging.basicConfig(
             level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
         )
+        install_redaction(settings.admin_token)  # the admin token's literal value, whatever its shape
         if settings.port and _port_taken(settings.host, settings.port):
             typer.echo(f"pharos serve: port {settings.port} on {settings.host} is taken (another server?); "
                        "try --port", err=True)  # fmt: skip
@@ -123,13 +126,18 @@ def register(app: typer.Typer) -> None:
         typer.echo(
             f"pharos: serving on http://{settings.host}:{settings.port}  (API docs at /docs)", err=True
         )
+        http, ws = protocols(settings)
         uvicorn.run(
             create_app(settings),
             host=settings.host,
             port=settings.port,
             log_level=settings.log_level,
+            http=http,
+            ws=ws or "none",
             ws_max_size=settings.max_body_bytes,
-            ws=settings.ws,
+            ws_ping_interval=settings.ws_ping_interval,
+            ws_ping_timeout=settings.ws_ping_interval,
+            timeout_keep_alive=settings.idle_timeout,
             timeout_graceful_shutdown=5,
         )
 

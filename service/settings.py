@@ -69,3 +69,26 @@ class Settings(BaseSettings):
         (50_000, 50, 1000), description="gc.set_threshold for the service process (latency over memory)"
     )
     ws: str = Field("websockets-sansio", description="uvicorn's WebSocket implementation")
+    request_timeout: float = Field(
+        10.0,
+        gt=0,
+        le=600,
+        description="seconds a connection has to send a whole request (from connecting, or from the first "
+        "byte of the next request on a keep-alive connection); then it is closed",
+    )
+    idle_timeout: float = Field(
+        5.0, gt=0, le=3600, description="seconds an HTTP keep-alive connection may wait for its next request"
+    )
+    ws_ping_interval: float = Field(
+        20.0,
+        gt=0,
+        le=3600,
+        description="seconds between the server's pings on a WebSocket; a peer that leaves one unanswered "
+        "this long is closed (1011)",
+    )
+    max_connections_per_ip: int = Field(
+        4096,
+        ge=0,
+        description="connections open at once from one remote address; more are refused with 429 "
+        "(0 = no cap)",
+    )
