@@ -7,8 +7,10 @@ info:
     ms, a lease valid for 2 tick periods, a UAV stale after 3 tick periods without telemetry (its lease
     becomes a contingency volume grown by up to 2 m), reports faster than 20 m/s refused. A report must
     lie inside the lease it names, widened by 1e-06 m (naming none: inside one of the UAV''s 3 newest);
-    one naming a lease older than the UAV''s 4 newest is not checked. What a client must do: docs/protocol.md.
-    The REST API is openapi/openapi.json.'
+    one naming a lease older than the UAV''s 4 newest is not checked. Connections: a handshake must arrive
+    whole within 10 s; the server pings every 20 s and closes a socket that leaves a ping unanswered as
+    long (1011); past 4096 connections from one address the handshake is refused with HTTP 429. What a
+    client must do: docs/protocol.md. The REST API is openapi/openapi.json.'
 defaultContentType: application/json
 servers:
   pharos:
@@ -78,13 +80,16 @@ channels:
   operator:
     address: /v1/airspace/ws
     title: Operator stream
-    description: 'A snapshot first, then one diff per tick. The client sends nothing (what it sends is
-      read and ignored). Token: scope operator or admin.'
+    description: 'A snapshot first, then one diff per tick, each naming the frame it applies to. The client
+      sends nothing but an occasional resync request (anything else is read and ignored). Token: scope
+      operator or admin.'
     messages:
       snapshot:
         $ref: '#/components/messages/snapshot'
       diff:
         $ref: '#/components/messages/diff'
+      resync:
+        $ref: '#/components/messages/resync'
     bindings:
       ws:
         method: GET
@@ -143,6 +148,13 @@ operations:
     messages:
     - $ref: '#/channels/operator/messages/snapshot'
     - $ref: '#/channels/operator/messages/diff'
+  receiveResync:
+    action: receive
+    channel:
+      $ref: '#/channels/operator'
+    summary: The server takes an operator's resync request.
+    messages:
+    - $ref: '#/channels/operator/messages/resync'
 components:
   schemas:
     ErrorItem:
@@ -492,7 +504,8 @@ components:
           - number
     SnapshotFrame:
       type: object
-      description: 'The whole airspace: the first frame, and the frame after any tick this socket missed.'
+      description: 'The whole airspace: the first frame, the frame after one this socket could not take
+        in time, and the answer to a resync request.'
       required:
       - type
       - tick
@@ -552,11 +565,12 @@ components:
           $ref: '#/components/schemas/HumanRows'
     DiffFrame:
       type: object
-      description: 'One tick''s changes against the frame of the tick before: the UAVs whose row, state
-        or kind changed (telemetry age alone does not count) and the ids removed since.'
+      description: 'One tick''s changes against the frame of tick `after`: the UAVs whose row, state or
+        kind changed (telemetry age alone does not count) and the ids removed since.'
       required:
       - type
       - tick
+      - after
       - time
       - removed
       - metrics
@@ -568,6 +582,11 @@ components:
         tick:
           type: integer
           description: The tick this frame shows.
+        after:
+          type: integer
+          description: 'The tick of the frame this diff applies to: the previous frame on this socket
+            (a tick that failed has no frame, so it may be less than `tick` - 1). Any other value is a
+            gap: ask for a resync.'
         time:
           type: number
           description: Server unix time of the frame (s).
@@ -575,13 +594,21 @@ components:
           type: array
           items:
             type: string
-          description: UAVs deregistered since the previous frame.
+          description: UAVs deregistered since the frame of tick `after`.
         metrics:
           $ref: '#/components/schemas/Metrics'
         uavs:
           $ref: '#/components/schemas/UavColumns'
         humans:
           $ref: '#/components/schemas/HumanRows'
+    ResyncRequest:
+      type: object
+      description: 'Ask for a snapshot: the next tick''s frame to this socket is one.'
+      required:
+      - type
+      properties:
+        type:
+          const: resync
   messages:
     telemetry:
       name: telemetry
@@ -664,12 +691,25 @@ components:
     diff:
       name: diff
       title: Airspace diff
-      summary: What changed in one tick; apply it to the state of the previous frame.
-      description: 'Each frame names its `tick`. A diff whose tick is not the previous frame''s tick +
-        1 followed a frame this client never saw: reconnect for a snapshot.'
+      summary: What changed in one tick; apply it to the state of the frame it names.
+      description: 'A diff applies to the frame of tick `after`, which the server makes the previous frame
+        on this socket (never a diff over a frame the socket did not send). A client whose previous frame
+        has another tick lost one: it ignores diffs, sends a resync request and waits for the snapshot.
+        See docs/protocol.md.'
       contentType: application/json
       payload:
         $ref: '#/components/schemas/DiffFrame'
+    resync:
+      name: resync
+      title: Resync request
+      summary: The operator asks for a snapshot.
+      contentType: application/json
+      payload:
+        $ref: '#/components/schemas/ResyncRequest'
+      examples:
+      - name: after a gap
+        payload:
+          type: resync
   securitySchemes:
     bearer:
       type: http

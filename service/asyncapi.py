@@ -23,8 +23,9 @@ from .settings import Settings
 
 # Literals of the handlers, mirrored here because the code has no named constant for them.
 #: each frame's ``type``: the lease text (``airspace.leases.LeaseWriter``), the error frame
-#: (api/uav_socket.py, ``_error``), the operator frames (operator_stream.py, ``OperatorStream.frame``)
-LEASE, ERROR, SNAPSHOT, DIFF = "lease", "error", "snapshot", "diff"
+#: (api/uav_socket.py, ``_error``), the operator frames (operator_stream.py, ``OperatorStream``)
+#: and the operator's resync request (api/airspace.py, ``_is_resync``)
+LEASE, ERROR, SNAPSHOT, DIFF, RESYNC = "lease", "error", "snapshot", "diff", "resync"
 #: the statuses of the UAV socket's error frames: 422 for a message that is no ``Telemetry``
 #: (api/uav_socket.py), the rest from the ``EngineError`` of ``Engine.ingest`` (engine.py)
 ERROR_STATUSES = {
@@ -142,6 +143,7 @@ def _schemas() -> dict[str, Any]:
         properties = {
             "type": {"const": kind},
             "tick": {"type": "integer", "description": "The tick this frame shows."},
+            **({"after": extra.pop("after")} if "after" in extra else {}),
             "time": {"type": "number", "description": "Server unix time of the frame (s)."},
             "removed": {"type": "array", "items": {"type": "string"}, **extra.pop("removed")},
             "metrics": _ref(SCHEMAS + "Metrics"),
@@ -194,7 +196,8 @@ def _schemas() -> dict[str, Any]:
         "HumanRows": humans,
         "SnapshotFrame": operator_frame(
             SNAPSHOT,
-            "The whole airspace: the first frame, and the frame after any tick this socket missed.",
+            "The whole airspace: the first frame, the frame after one this socket could not take "
+            "in time, and the answer to a resync request.",
             {
                 "removed": {"description": "Always empty in a snapshot."},
                 "uav_fields": {"const": list(UAV_FIELDS)},
@@ -203,10 +206,24 @@ def _schemas() -> dict[str, Any]:
         ),
         "DiffFrame": operator_frame(
             DIFF,
-            "One tick's changes against the frame of the tick before: the UAVs whose row, state "
-            "or kind changed (telemetry age alone does not count) and the ids removed since.",
-            {"removed": {"description": "UAVs deregistered since the previous frame."}},
+            "One tick's changes against the frame of tick `after`: the UAVs whose row, state or "
+            "kind changed (telemetry age alone does not count) and the ids removed since.",
+            {
+                "removed": {"description": "UAVs deregistered since the frame of tick `after`."},
+                "after": {
+                    "type": "integer",
+                    "description": "The tick of the frame this diff applies to: the previous "
+                    "frame on this socket (a tick that failed has no frame, so it may be less "
+                    "than `tick` - 1). Any other value is a gap: ask for a resync.",
+                },
+            },
         ),
+        "ResyncRequest": {
+            "type": "object",
+            "description": "Ask for a snapshot: the next tick's frame to this socket is one.",
+            "required": ["type"],
+            "properties": {"type": {"const": RESYNC}},
+        },
     }
     return schemas
 
@@ -268,11 +285,21 @@ def _messages() -> dict[str, Any]:
         "diff": {
             "name": "diff",
             "title": "Airspace diff",
-            "summary": "What changed in one tick; apply it to the state of the previous frame.",
-            "description": "Each frame names its `tick`. A diff whose tick is not the previous "
-            "frame's tick + 1 followed a frame this client never saw: reconnect for a snapshot.",
+            "summary": "What changed in one tick; apply it to the state of the frame it names.",
+            "description": "A diff applies to the frame of tick `after`, which the server makes "
+            "the previous frame on this socket (never a diff over a frame the socket did not "
+            "send). A client whose previous frame has another tick lost one: it ignores diffs, "
+            f"sends a resync request and waits for the snapshot. See {PROTOCOL}.",
             "contentType": "application/json",
             "payload": _ref(SCHEMAS + "DiffFrame"),
+        },
+        "resync": {
+            "name": "resync",
+            "title": "Resync request",
+            "summary": "The operator asks for a snapshot.",
+            "contentType": "application/json",
+            "payload": _ref(SCHEMAS + "ResyncRequest"),
+            "examples": [{"name": "after a gap", "payload": {"type": RESYNC}}],
         },
     }
 
@@ -300,6 +327,10 @@ def asyncapi_document() -> dict[str, Any]:
         f"{_default('max_speed'):g} m/s refused. A report must lie inside the lease it names, "
         f"widened by {TOL:g} m (naming none: inside one of the UAV's {UNNAMED_DEPTH} newest); one "
         f"naming a lease older than the UAV's {HISTORY_DEPTH} newest is not checked. "
+        f"Connections: a handshake must arrive whole within {_default('request_timeout'):g} s; the "
+        f"server pings every {_default('ws_ping_interval'):g} s and closes a socket that leaves a ping "
+        f"unanswered as long (1011); past {_default('max_connections_per_ip')} connections from one "
+        "address the handshake is refused with HTTP 429. "
         f"What a client must do: {PROTOCOL}. The REST API is openapi/openapi.json."
     )
     uav_channel = {
@@ -321,11 +352,13 @@ def asyncapi_document() -> dict[str, Any]:
     operator_channel = {
         "address": "/v1/airspace/ws",
         "title": "Operator stream",
-        "description": "A snapshot first, then one diff per tick. The client sends nothing (what "
-        "it sends is read and ignored). Token: scope operator or admin.",
+        "description": "A snapshot first, then one diff per tick, each naming the frame it "
+        "applies to. The client sends nothing but an occasional resync request (anything else is "
+        "read and ignored). Token: scope operator or admin.",
         "messages": {
             "snapshot": _ref("#/components/messages/snapshot"),
             "diff": _ref("#/components/messages/diff"),
+            "resync": _ref("#/components/messages/resync"),
         },
         "bindings": _bindings(),
         "x-close-codes": _close_codes(OPERATOR_CLOSE_CODES),
@@ -372,6 +405,12 @@ def asyncapi_document() -> dict[str, Any]:
                     _ref("#/channels/operator/messages/snapshot"),
                     _ref("#/channels/operator/messages/diff"),
                 ],
+            },
+            "receiveResync": {
+                "action": "receive",
+                "channel": _ref("#/channels/operator"),
+                "summary": "The server takes an operator's resync request.",
+                "messages": [_ref("#/channels/operator/messages/resync")],
             },
         },
         "components": {

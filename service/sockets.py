@@ -73,6 +73,7 @@ class Mailbox:
     def __init__(self, token_id: str = "", send=None) -> None:
         self.event = asyncio.Event()
         self.latest: str | None = None
+        #: the operator stream's: the tick of the frame last put here (-1: due a snapshot)
         self.tick = -1
         self.token_id = token_id
         self.closing: tuple[int, str] | None = None

@@ -133,6 +133,7 @@ def test_the_frames_the_service_sends_fit_the_document():
     from service.runtime import Service
     from service.schemas import LeaseKind, UavState
     from service.settings import Settings
+    from service.sockets import Mailbox
 
     assert tuple(get_args(UavState)) == STATE_LABELS  # the REST schema's states are the stream's
     assert set(get_args(LeaseKind)) == set(KIND_LABELS) - {"none"}
@@ -147,16 +148,22 @@ def test_the_frames_the_service_sends_fit_the_document():
     schemas = DOC["components"]["schemas"]
     result = e.step()
     frames = [(text, "LeaseFrame") for text in result.texts]
-    frames += [
-        (svc.operators.frame(diff=False), "SnapshotFrame"),
-        (svc.operators.frame(diff=True), "DiffFrame"),
-    ]
+    box = Mailbox()
+
+    def published(schema: str) -> tuple[str, str]:
+        """The operator frame of the engine's tick, as publish gives it to a socket that keeps up."""
+        box.latest = None  # the socket's sender took the frame before
+        svc.operators.publish(e.tick, {box})
+        return box.latest, schema
+
+    frames += [published("SnapshotFrame"), published("DiffFrame")]
     e.deregister("u2")
     e.step()
-    frames.append((svc.operators.frame(diff=True), "DiffFrame"))
+    frames.append(published("DiffFrame"))
     frames.append((_error(409, [("t", "t = 1 is older than the last accepted report (2)")]), "ErrorFrame"))
     for text, schema in frames:
         frame = json.loads(text)
         errors = [err.message for err in validator(schemas[schema]).iter_errors(frame)]
         assert not errors, (schema, frame, errors)
     assert json.loads(frames[-2][0])["removed"] == ["u2"]
+    assert json.loads(frames[-2][0])["after"] == json.loads(frames[-3][0])["tick"]

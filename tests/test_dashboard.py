@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shutil
 import threading
 import time
@@ -376,6 +377,45 @@ def test_live_fleet(tab, server, fleet):
     seeded = sum(t < before for t in times)
     assert seeded >= 0.9 * before_tick - 5, (seeded, before_tick)
     print(f"live view: {time.monotonic() - t0:.1f} s")
+
+
+def test_a_diff_lost_on_the_way_makes_the_page_ask_for_a_snapshot(tab, server, fleet):
+    """A proxy between page and server drops one diff: the page applies no diff over the gap,
+    sends one resync request, and the server's snapshot brings the view back."""
+    sent: list[str] = []
+    frames: list[dict] = []  # what reached the page
+
+    def proxy(page_side) -> None:
+        server_side = page_side.connect_to_server()
+
+        def down(message) -> None:
+            f = json.loads(message)
+            if f["type"] == "diff" and len(frames) >= 3 and not any(x.get("dropped") for x in frames):
+                frames.append(f | {"dropped": True})  # lost on the way
+                return
+            frames.append(f)
+            page_side.send(message)
+
+        def up(message) -> None:
+            sent.append(message)
+            server_side.send(message)
+
+        server_side.on_message(down)
+        page_side.on_message(up)
+
+    tab.page.route_web_socket(re.compile(r".*/v1/airspace/ws.*"), proxy)
+    tab.login(operator_token(server))
+    deadline = time.monotonic() + WAIT
+    while not (gap := [i for i, f in enumerate(frames) if f.get("dropped")]) or not any(
+        f["type"] == "snapshot" for f in frames[gap[0] :]
+    ):
+        assert time.monotonic() < deadline, f"{WAIT:g} s without a snapshot after the gap; sent {sent}"
+        tab.page.wait_for_timeout(50)  # the proxy's handlers run meanwhile
+    again = next(f for f in frames[gap[0] :] if f["type"] == "snapshot")
+    tab.wait(f"window.pharos.fleet.tick > {again['tick']}")  # diffs apply again after it
+    assert [json.loads(m) for m in sent] == [{"type": "resync"}]  # once, however many diffs came
+    n = FLEET + len(ROGUES)
+    tab.wait(f"document.getElementById('scene').dataset.visibleUavs == {n}")
 
 
 def test_replay_from_the_server_a_file_and_a_drop(tab, server):

@@ -155,5 +155,5 @@ def test_an_operator_socket_whose_last_frame_was_not_sent_gets_a_snapshot_not_a_
     assert json.loads(fast.latest)["type"] == "snapshot" == json.loads(slow.latest)["type"]
     fast.latest = None  # its sender sent the frame; the slow one's is still waiting
     stream.publish(2, {fast, slow})
-    assert json.loads(fast.latest)["type"] == "diff"
+    assert (json.loads(fast.latest)["type"], json.loads(fast.latest)["after"]) == ("diff", 1)
     assert json.loads(slow.latest)["type"] == "snapshot"

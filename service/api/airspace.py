@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import time
 from typing import Annotated
 
@@ -16,6 +17,8 @@ from ..ticker import HISTORY_FIELDS
 from .deps import Svc, principal, refuse, require_operator, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
+#: seconds an operator socket waits for its first tick before it gets the airspace as it is
+FIRST_FRAME_S = 1.0
 
 
 @router.get(
@@ -128,8 +131,9 @@ def _join_page(entries: list[tuple[int, str]]) -> bytes:
 
 @router.websocket("/airspace/ws")
 async def operator_socket(ws: WebSocket):
-    """Operator stream: a ``snapshot`` first (and whenever this socket fell behind), then one
-    ``diff`` per tick with the UAV rows that changed (``uav_fields`` names the columns)."""
+    """Operator stream: a ``snapshot`` first (and whenever this socket fell behind or asked with
+    ``{"type": "resync"}``), then one ``diff`` per tick with the UAV rows that changed since the
+    frame its ``after`` names (``uav_fields`` names the columns)."""
     svc: Service = ws.app.state.service
     try:
         who = require_operator(ws_principal(ws))
@@ -138,16 +142,17 @@ async def operator_socket(ws: WebSocket):
         return
     await ws.accept()
     box = Mailbox(who.token_id)
-    svc.sockets.operators.add(box)
-    box.put(svc.operators.frame(diff=False))
-    box.tick = svc.engine.tick
+    svc.sockets.operators.add(box)  # the next tick's publish gives it its snapshot
+    # no tick soon (this instance does not tick, or its ticks fail): the airspace as it is
+    early = asyncio.get_running_loop().call_later(FIRST_FRAME_S, svc.operators.snapshot_now, box)
 
-    async def drain() -> None:  # the client says nothing; notice when it leaves
+    async def read() -> None:  # a resync request, or the client leaving
         with contextlib.suppress(WebSocketDisconnect, RuntimeError):
-            while True:
-                await ws.receive_text()
+            while (message := await ws.receive())["type"] != "websocket.disconnect":
+                if _is_resync(message.get("text")):
+                    box.tick = -1  # the next publish sends it a snapshot
 
-    reader = asyncio.create_task(drain())
+    reader = asyncio.create_task(read())
     try:
         while not reader.done():
             getter = asyncio.create_task(box.get())
@@ -156,6 +161,7 @@ async def operator_socket(ws: WebSocket):
                 getter.cancel()
                 break
             text = getter.result()
+            early.cancel()
             if text is None:  # its token was revoked
                 code, reason = box.closing or (1000, "")
                 await ws.close(code=code, reason=reason)
@@ -164,5 +170,15 @@ async def operator_socket(ws: WebSocket):
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
+        early.cancel()
         svc.sockets.operators.discard(box)
         reader.cancel()
+
+
+def _is_resync(text: str | None) -> bool:
+    """Whether an operator's message is ``{"type": "resync"}`` (anything else is ignored)."""
+    try:
+        message = json.loads(text or "")
+    except ValueError:
+        return False
+    return isinstance(message, dict) and message.get("type") == "resync"

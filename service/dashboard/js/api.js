@@ -59,7 +59,8 @@ export const getJson = async (path) => (await get(path)).json();
 
 /**
  * The operator stream, reconnecting after drops: `onFrame(message)` for every snapshot/diff,
- * `onStatus(kind, text)` with kind "live", "waiting" or "refused" (a 44xx close: no retry).
+ * `onStatus(kind, text)` with kind "live", "waiting" or "refused" (a 44xx close: no retry);
+ * `resync()` after a gap asks for a snapshot.
  */
 export class OperatorSocket {
   constructor(onFrame, onStatus) {
@@ -69,6 +70,14 @@ export class OperatorSocket {
     this.retry = 500;
     this.closed = false;
     this.timer = 0;
+    this.resyncing = false; // asked for a snapshot, none came yet
+  }
+
+  /** Ask for a snapshot (a diff did not follow the last frame), once until it comes. */
+  resync() {
+    if (this.resyncing || !this.ws || this.ws.readyState !== WebSocket.OPEN) return;
+    this.resyncing = true;
+    this.ws.send(JSON.stringify({ type: "resync" }));
   }
 
   open() {
@@ -79,9 +88,12 @@ export class OperatorSocket {
     if (t) url.searchParams.set("access_token", t);
     const ws = new WebSocket(url);
     this.ws = ws;
+    this.resyncing = false; // a new socket starts with a snapshot
     ws.onmessage = (event) => {
       this.retry = 500;
-      this.onFrame(JSON.parse(event.data));
+      const msg = JSON.parse(event.data);
+      if (msg.type === "snapshot") this.resyncing = false;
+      this.onFrame(msg);
     };
     ws.onopen = () => this.onStatus("live", "live");
     ws.onclose = (event) => {

@@ -1,5 +1,5 @@
 // The live airspace as the operator stream describes it: a snapshot, then per-tick diffs of the
-// UAVs whose row changed. Kept columnar (one Float64Array of rows, slots swap-removed) so a tick of
+// UAVs whose row changed since the frame each names. Kept columnar (one Float64Array of rows, slots swap-removed) so a tick of
 // 1,000 UAVs is a few typed-array writes, and turned into the scene's `view` (see scene.js).
 
 export const STATES = ["pending", "idle", "active", "arrived", "stale", "conflict"];
@@ -29,13 +29,14 @@ export class Fleet {
     this.receivedAt = 0;
   }
 
-  /** Apply one stream message; false for a diff that came without a snapshot before it. */
+  /** Apply one stream message; false for a diff that does not follow the last frame applied
+   * (its `after` is another tick: a frame was missed, or none came yet), which is left unapplied. */
   apply(msg) {
     if (msg.type === "snapshot") {
       this.col = Object.fromEntries(msg.uav_fields.map((f, i) => [f, i]));
       this.width = msg.uav_fields.length;
       this.reset();
-    } else if (this.col === null) {
+    } else if (this.col === null || msg.after !== this.tick) {
       return false;
     }
     for (const id of msg.removed) this.remove(id);

@@ -74,7 +74,10 @@ async function connect() {
 // --- the live stream --------------------------------------------------------------------------
 
 function onFrame(msg) {
-  if (!fleet.apply(msg)) return;
+  if (!fleet.apply(msg)) {
+    socket?.resync(); // a frame was missed: the view waits for a snapshot
+    return;
+  }
   const m = msg.metrics;
   plot.push(m.tick, msg.time, m);
   plotDirty = true;
