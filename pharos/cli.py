@@ -7,6 +7,8 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # benchmarks and the tick run on one core
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from pathlib import Path  # noqa: E402
+
 import typer  # noqa: E402
 
 from pharos.maps import map_app  # noqa: E402  (osmium itself is imported only to import a map)
@@ -91,6 +93,36 @@ def sim_protocol(
     )  # fmt: skip
     if main(config, map, model, typer.echo).failures():
         raise typer.Exit(1)
+
+
+@app.command("chaos")
+def chaos(
+    uavs: int = typer.Option(200, help="UAVs flying while the faults are injected"),
+    fault_seconds: float = typer.Option(
+        10.0, help="how long Redis is away (killed, frozen) or read flat out"
+    ),
+    restarts: int = typer.Option(3, help="server kill -9 + restart, in a row"),
+    faults: str = typer.Option(
+        "redis-kill,redis-freeze,server-restart,heavy-reads,operator-sockets,idle-connections",
+        help="comma-separated, run in this order",
+    ),
+    tick_ms: float = typer.Option(100.0, help="server tick period"),
+    seed: int = typer.Option(0, help="starts and destinations"),
+    json_out: Path | None = typer.Option(  # noqa: B008
+        None, "--json", help="also write the rows (with the log lines) here"
+    ),
+) -> None:
+    """Faults injected into a running airspace (its own redis-server and `pharos serve` on
+    loopback, a fleet in this process): leases delivered during each, p99 delivery, overlaps,
+    violations, UAVs lost, recovery time, the worst tick gap and the server's log lines."""
+    from loadgen.chaos import run_chaos
+
+    wanted = [f.strip() for f in faults.split(",") if f.strip()]
+    try:
+        run_chaos(uavs, fault_seconds, restarts, wanted, tick_ms, seed, json_out)
+    except (ValueError, RuntimeError) as e:
+        typer.echo(f"pharos chaos: {e}", err=True)
+        raise typer.Exit(2) from None
 
 
 from policy_export.cli import register as register_training  # noqa: E402  (torch loads lazily)

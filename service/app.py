@@ -85,7 +85,7 @@ async def _too_large(send, limit: int) -> None:
 
 def create_app(settings: Settings | None = None, service: Service | None = None) -> FastAPI:
     settings = settings or Settings()
-    install_redaction()
+    install_redaction(settings.admin_token)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -98,7 +98,6 @@ def register(app: typer.Typer) -> None:
 
         from .app import create_app
         from .connections import protocols
-        from .logs import install_redaction
 
         settings = ensure_admin_token(
             settings_from(
@@ -118,7 +117,6 @@ def register(app: typer.Typer) -> None:
         logging.basicConfig(
             level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
         )
-        install_redaction(settings.admin_token)  # the admin token's literal value, whatever its shape
         if settings.port and _port_taken(settings.host, settings.port):
             typer.echo(f"pharos serve: port {settings.port} on {settings.host} is taken (another server?); "
                        "try --port", err=True)  # fmt: skip

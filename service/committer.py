@@ -94,6 +94,7 @@ class Committer:
     def submit(self, commit: Commit) -> asyncio.Future:
         assert self._loop is not None, "Committer.start() first"
         done = self._loop.create_future()
+        done.add_done_callback(_retrieved)  # (a tick may not wait for it: no "never retrieved")
         if self._thread is None:  # the in-process store: written now, on the loop
             self.store.write(commit, self.fence)
             self.renewed_at = self._clock()
@@ -206,3 +207,8 @@ class Committer:
             time.time() - self.failing_since, ticks, self.failures,
         )  # fmt: skip
         self.failing_since, self.error, self.failures = None, None, 0
+
+
+def _retrieved(future: asyncio.Future) -> None:
+    if not future.cancelled():
+        future.exception()

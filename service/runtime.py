@@ -10,6 +10,7 @@ import gc
 import json
 import logging
 import secrets
+import socket
 import time
 from pathlib import Path
 
@@ -63,7 +64,12 @@ class Service:
             settings.redis_url, settings.redis_prefix, settings.lease_log_max, settings.redis_commit_timeout
         )
         self.tokens = Tokens(settings.admin_token)
-        self.instance = secrets.token_hex(6)
+        # (its name in the leader key: a restart on the same host and port is the same instance)
+        self.instance = settings.instance_id or (
+            f"{socket.gethostname()}:{settings.port}"
+            if settings.port
+            else f"{socket.gethostname()}:{secrets.token_hex(4)}"
+        )
         self.sockets = Sockets()
         self.ttl_ms = Ticker.leader_ttl_ms(settings)
         # (the fence gets its epoch in ``start``, when the leader key is taken)

@@ -27,6 +27,13 @@ class Settings(BaseSettings):
     redis_commit_timeout: float = Field(
         1.0, gt=0, le=30, description="seconds a tick's commit to Redis may block the service (then it fails)"
     )
+    instance_id: str | None = Field(
+        None,
+        max_length=200,
+        description="this instance's name in the store's leader key; unset = host name and port. A "
+        "restarted instance takes its own key over at once (a new fencing epoch: a predecessor still "
+        "alive is fenced off); another instance waits until the key lapses",
+    )
     lease_log_max: int = Field(
         1200,
         ge=1,

@@ -7,6 +7,7 @@ their 10-minute history."""
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import json
 import logging
@@ -68,11 +69,13 @@ class Ticker:
         #: the last tick ran (False after a failed tick, or once another instance took the lead)
         self.healthy = True
         #: no leases go out: the store has been away too long (``Committer.may_issue``)
-        self.holding = Persisting(every=SUMMARY_EVERY_S)
+        self.holding = Persisting(every=SUMMARY_EVERY_S, quiet=0.0)  # (its end: the first tick that issues)
         self.ticks_held = 0
         #: how long a tick waits for its commit while the store answers (then its leases go out
         #: anyway, from memory: durable a moment later, or queued if the store has gone)
         self.commit_wait = min(0.5 * self.period, settings.redis_commit_timeout)
+        self._last_commit: asyncio.Future | concurrent.futures.Future = concurrent.futures.Future()
+        self._last_commit.set_result(None)
         self.stopping = False
         #: the loop time the next tick is due: once it has come, socket handlers wait for the tick
         #: (``passed``) instead of taking their turn before it
@@ -139,9 +142,11 @@ class Ticker:
                         self._release(time.time())
                     result = e.step(publish=False)
                     done = c.submit(self._commit_of(result))
-                    if c.healthy:
+                    # while the store answers, and the last tick's commit made it: wait for this one
+                    if c.healthy and self._last_commit.done():
                         with contextlib.suppress(Exception):  # (the committer logs what failed)
                             await asyncio.wait_for(asyncio.shield(done), self.commit_wait)
+                    self._last_commit = done
                     if c.lost is None:  # never a lease from an instance another has deposed
                         e.publish(result)  # durable (or the store is away): readers and sockets may see it
                         ready_at = time.perf_counter()

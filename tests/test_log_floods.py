@@ -56,12 +56,11 @@ def test_two_uavs_in_one_cell_log_a_few_lines_not_one_per_tick(caplog):
 
 @pytest.mark.parametrize("pattern", ["late", "overrun"])
 def test_ticker_late_and_long_ticks_are_summarised(pattern, caplog):
+    from service.committer import Committer
     from service.settings import Settings
+    from service.store import Fence
     from service.store.memory import MemoryStore
     from service.ticker import Ticker
-
-    from service.committer import Committer
-    from service.store import Fence
 
     committer = Committer(MemoryStore(), Fence("test", 1, 3000), 2.7, lambda: ({}, {}))
     t = Ticker(Settings(insecure_no_auth=True), Engine(WORLD, POLICY), committer, lambda r: None)

@@ -97,7 +97,7 @@ LOG_PAGE_BYTES = 4 << 20
     responses={
         200: {
             "description": "Up to ``count`` entries, oldest first, and at most about 4 MiB of leases; "
-            "a ``Link: <…>; rel=\"next\"`` header names the page of older entries, if any"
+            'a ``Link: <…>; rel="next"`` header names the page of older entries, if any'
         },
         503: {"model": Error, "description": "The store is unreachable (retry)"},
     },

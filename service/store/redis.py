@@ -5,8 +5,8 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterator
-from itertools import chain
 from contextlib import contextmanager
+from itertools import chain
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
@@ -20,15 +20,13 @@ from .base import Commit, Fence, LeaderLost, LogPage, Record, StoredState, Store
 SCHEMA = "pharos.store/1"
 
 # Atomic on the server, so two instances cannot both believe they hold the lead. KEYS: leader,
-# epoch; ARGV: instance, ttl ms. Returns the fencing epoch held (a new holder increments it), or 0.
+# epoch; ARGV: instance, ttl ms. Taken when free or held under this instance's own name (its
+# previous run, killed: no wait for the key to lapse); each taking gets a new fencing epoch, so a
+# previous run still alive under the same name is fenced off. Returns the epoch, or 0.
 _ACQUIRE = """
 local holder = redis.call('GET', KEYS[1])
-if holder == ARGV[1] then
-  redis.call('PEXPIRE', KEYS[1], ARGV[2])
-  local epoch = redis.call('GET', KEYS[2])
-  if epoch then return tonumber(epoch) end
-  return redis.call('INCR', KEYS[2])
-elseif redis.call('SET', KEYS[1], ARGV[1], 'NX', 'PX', ARGV[2]) then
+if holder == ARGV[1] or redis.call('SET', KEYS[1], ARGV[1], 'NX', 'PX', ARGV[2]) then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
   return redis.call('INCR', KEYS[2])
 end
 return 0
@@ -47,8 +45,9 @@ return 0
 # telemetry pairs, lease pairs, log entries, UAV pairs, token pairs, and those values in turn.
 # A commit whose tick the store has already (sent again after a timeout that hid its success, or
 # overtaken by a later one) writes nothing, and log entries of ticks stored already are skipped:
-# re-sending is idempotent. Returns 1 written, -1 fenced off (another instance took the lead: nothing written), -2 the store
-# lost everything (nothing written; the caller rewrites it with the registry).
+# re-sending is idempotent. Returns 1 written, -1 fenced off (another instance took the lead:
+# nothing written), -2 the store lost everything (nothing written; the caller rewrites it with the
+# registry).
 _COMMIT = """
 local n = 13
 if redis.call('EXISTS', KEYS[3]) == 0 and ARGV[7] == '' then return -2 end
@@ -79,7 +78,8 @@ hset(KEYS[5], tonumber(ARGV[9]))
 local entries = tonumber(ARGV[10])
 for i = 0, entries - 1 do
   if tonumber(ARGV[n + 2 * i]) > stored then
-    redis.call('XADD', KEYS[8], 'MAXLEN', ARGV[4], '*', 'tick', ARGV[n + 2 * i], 'leases', ARGV[n + 2 * i + 1])
+    redis.call('XADD', KEYS[8], 'MAXLEN', ARGV[4], '*',
+               'tick', ARGV[n + 2 * i], 'leases', ARGV[n + 2 * i + 1])
   end
 end
 n = n + 2 * entries
