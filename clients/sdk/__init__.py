@@ -18,6 +18,7 @@ from ._exceptions import (
     ServerError,
     TransportError,
     ValidationFailed,
+    server_unavailable,
 )
 from ._models import (
     Airspace,
@@ -78,4 +79,5 @@ __all__ = [
     "UavSocket",
     "ValidationFailed",
     "Volume4D",
+    "server_unavailable",
 ]

@@ -3,8 +3,10 @@
 Every REST resource is described once, as a ``_Call`` (method, path, body, how to parse the
 answer, whether it is safe to send twice); the clients only differ in how they wait.
 
-Retries (``retries`` extra attempts, exponential backoff ``backoff · 2^k`` with jitter) happen
-only on transient failures:
+Retries (exponential backoff ``backoff · 2^k`` with jitter, at most ``MAX_DELAY`` apart, at least
+the ``Retry-After`` a 503 asks for, until ``give_up`` seconds have passed or ``retries`` extra
+attempts were made) happen only on transient failures, so that a client rides out a restart or
+an outage of the server's store:
 
 * the connection could not be made (refused, connect timeout, pool timeout): the request never
   left, so any request is retried;
@@ -71,9 +73,10 @@ T = TypeVar("T")
 Place = Sequence[float] | GeoPoint
 """Where something is: ENU metres ``(x, y, z)`` of the map, or a WGS84 ``GeoPoint``."""
 
-RETRY_STATUSES = frozenset({502, 503, 504})
-MAX_DELAY = 10.0  # seconds, the longest single backoff (Retry-After included)
-SOCKET_MAX_DELAY = 2.0  # a UAV should be back on its socket quickly once the server is
+RETRY_STATUSES = frozenset({502, 503, 504})  # (server_unavailable names the same)
+MAX_DELAY = 2.0  # seconds, the longest backoff: a client is back within it once the server is
+MAX_RETRY_AFTER = 10.0  # seconds, the longest Retry-After honoured
+GIVE_UP = 60.0  # seconds without an answer after which a request (or a socket) fails
 USER_AGENT = "pharos-sdk/0.1"
 
 
@@ -259,38 +262,89 @@ _NOT_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
 
 
 class _Retry:
-    def __init__(self, retries: int, backoff: float):
-        if retries < 0 or backoff < 0:
-            raise ValueError("retries and backoff must not be negative")
-        self.retries, self.backoff = retries, backoff
+    """The retry policy: jittered exponential backoff, up to ``retries`` extra attempts (None: no
+    count) and for at most ``give_up`` seconds from the first attempt (None: no time limit).
+    ``clock`` and ``rng`` are injectable so that tests can run it on a fake clock."""
 
-    def delay(self, attempt: int, cap: float = MAX_DELAY) -> float:
-        """Backoff before retry ``attempt`` (0-based): ``backoff · 2^attempt``, jittered to its
-        upper half so that many clients do not come back in step."""
-        base = min(self.backoff * 2.0**attempt, cap)
-        return random.uniform(base / 2, base)
+    def __init__(
+        self,
+        retries: int | None,
+        backoff: float,
+        give_up: float | None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        rng: random.Random | None = None,
+    ):
+        if (retries is not None and retries < 0) or backoff < 0 or (give_up is not None and give_up < 0):
+            raise ValueError("retries, backoff and give_up must not be negative")
+        self.retries, self.backoff, self.give_up = retries, backoff, give_up
+        self.clock, self._rng = clock, rng or random.Random()
 
-    def after_error(self, call: _Call, attempt: int, exc: httpx.TransportError) -> float:
+    def delay(self, attempt: int) -> float:
+        """Backoff before retry ``attempt`` (0-based): ``backoff · 2^attempt`` up to ``MAX_DELAY``,
+        jittered to its upper half so that many clients do not come back in step."""
+        base = min(self.backoff * 2.0 ** min(attempt, 64), MAX_DELAY)
+        return self._rng.uniform(base / 2, base)
+
+    def counting(self, retries: int | None) -> _Retry:
+        """The same policy with another count (a socket's ``reconnects``)."""
+        return _Retry(retries, self.backoff, self.give_up, clock=self.clock, rng=self._rng)
+
+    def tries(self) -> _Tries:
+        """The bookkeeping of one request (or one socket's run of failed connects), from now."""
+        return _Tries(self, self.clock())
+
+
+class _Tries:
+    """One request's attempts under a ``_Retry``: how many failed, and since when."""
+
+    __slots__ = ("attempt", "policy", "started")
+
+    def __init__(self, policy: _Retry, started: float):
+        self.policy, self.started, self.attempt = policy, started, 0
+
+    def next_wait(self, at_least: float = 0.0) -> float | None:
+        """Seconds to wait before the next attempt, counting this failed one; None: give up.
+        Never past the give-up time: the last attempt is made at it."""
+        p, failed = self.policy, self.attempt
+        self.attempt += 1
+        if p.retries is not None and failed >= p.retries:
+            return None
+        wait = max(p.delay(failed), at_least)
+        if p.give_up is not None:
+            left = self.started + p.give_up - p.clock()
+            if left <= 0:
+                return None
+            wait = min(wait, left)
+        return wait
+
+    def elapsed(self) -> float:
+        return self.policy.clock() - self.started
+
+    def after_error(self, call: _Call, exc: httpx.TransportError) -> float:
         """Seconds to wait before trying again, or raise ``TransportError``."""
-        sent = not isinstance(exc, _NOT_SENT)
-        if attempt >= self.retries or (sent and not call.resend):
-            why = "" if not sent or call.resend else " (not resent: it may have reached the server)"
+        again = call.resend or isinstance(exc, _NOT_SENT)
+        wait = self.next_wait() if again else None
+        if wait is None:
+            self.attempt += not again  # (next_wait counted it otherwise)
+            why = "" if again else " (not resent: it may have reached the server)"
             raise TransportError(
-                f"{call.method} {call.path}: {type(exc).__name__}: {exc}{why}", attempts=attempt + 1
+                f"{call.method} {call.path}: no answer after {self.attempt} attempts in "
+                f"{self.elapsed():.1f} s: {type(exc).__name__}: {exc}{why}",
+                attempts=self.attempt,
             ) from exc
-        return self.delay(attempt)
+        return wait
 
-    def after_status(self, call: _Call, attempt: int, response: httpx.Response) -> float | None:
-        """Seconds to wait before trying again, or None: this response is the answer."""
+    def after_status(self, call: _Call, response: httpx.Response) -> float | None:
+        """Seconds to wait before trying again (at least the ``Retry-After`` the server asked
+        for), or None: this response is the answer."""
         status = response.status_code
-        if status not in RETRY_STATUSES or status in call.answers:
+        if status not in RETRY_STATUSES or status in call.answers or not call.resend:
             return None
-        if attempt >= self.retries or not call.resend:
-            return None
-        delay = self.delay(attempt)
+        asked = 0.0
         with contextlib.suppress(ValueError):
-            delay = max(delay, min(float(response.headers.get("retry-after", "")), MAX_DELAY))
-        return delay
+            asked = min(max(float(response.headers.get("retry-after", "")), 0.0), MAX_RETRY_AFTER)
+        return self.next_wait(at_least=asked)
 
 
 def _result(call: _Call, attempt: int, response: httpx.Response) -> Any:
@@ -306,12 +360,24 @@ def _result(call: _Call, attempt: int, response: httpx.Response) -> Any:
 
 
 class _Base:
-    def __init__(self, base_url: str, token: str | None, timeout: float, retries: int, backoff: float):
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None,
+        timeout: float,
+        retries: int | None,
+        backoff: float,
+        give_up: float | None,
+    ):
         self.base_url = base_url.rstrip("/")
         self.token = token
         self.timeout = timeout
-        self._retry = _Retry(retries, backoff)
-        self.retries, self.backoff = retries, backoff
+        self._retry = _Retry(retries, backoff, give_up)
+        self.retries, self.backoff, self.give_up = retries, backoff, give_up
+
+    def _settings(self) -> dict[str, Any]:
+        return {"timeout": self.timeout, "retries": self.retries, "backoff": self.backoff,
+                "give_up": self.give_up}  # fmt: skip
 
     def _headers(self, token: str | None = None) -> dict[str, str]:
         token = token if token is not None else self.token
@@ -335,8 +401,10 @@ class PharosClient(_Base):
         lease = client.lease("u1")
 
     ``token`` is the bearer token (admin, operator, feed, or a UAV's own); ``timeout`` seconds per
-    request; ``retries`` extra attempts on transient failures with ``backoff · 2^k`` s between
-    them (see the module docstring for exactly which). Close it (or use ``with``) when done.
+    request. Transient failures are retried with ``backoff · 2^k`` s between attempts (see the
+    module docstring for exactly which) until ``give_up`` seconds have passed (None: forever) or
+    ``retries`` extra attempts were made (None: no count), then raised (``TransportError``, or
+    the last ``ServerError``). Close it (or use ``with``) when done.
     """
 
     def __init__(
@@ -345,11 +413,12 @@ class PharosClient(_Base):
         token: str | None = None,
         *,
         timeout: float = 5.0,
-        retries: int = 3,
+        retries: int | None = None,
         backoff: float = 0.2,
+        give_up: float | None = GIVE_UP,
         transport: httpx.BaseTransport | None = None,
     ):
-        super().__init__(base_url, token, timeout, retries, backoff)
+        super().__init__(base_url, token, timeout, retries, backoff, give_up)
         self._transport = transport
         self._http = httpx.Client(
             base_url=self.base_url, headers=self._headers(), timeout=timeout, transport=transport
@@ -357,10 +426,7 @@ class PharosClient(_Base):
 
     def with_token(self, token: str | None) -> PharosClient:
         """A new client for the same server and settings, with another token."""
-        return PharosClient(
-            self.base_url, token, timeout=self.timeout, retries=self.retries, backoff=self.backoff,
-            transport=self._transport,
-        )  # fmt: skip
+        return PharosClient(self.base_url, token, **self._settings(), transport=self._transport)
 
     def close(self) -> None:
         self._http.close()
@@ -372,18 +438,17 @@ class PharosClient(_Base):
         self.close()
 
     def _send(self, call: _Call) -> Any:
-        attempt = 0
+        tries = self._retry.tries()
         while True:
             try:
                 response = self._http.request(call.method, call.path, json=call.json, params=call.params)
             except httpx.TransportError as exc:
-                wait = self._retry.after_error(call, attempt, exc)
+                wait = tries.after_error(call, exc)
             else:
-                wait = self._retry.after_status(call, attempt, response)
+                wait = tries.after_status(call, response)
                 if wait is None:
-                    return _result(call, attempt, response)
+                    return _result(call, tries.attempt, response)
             time.sleep(wait)
-            attempt += 1
 
     # UAVs
     def register_uav(
@@ -435,19 +500,20 @@ class PharosClient(_Base):
         return self._send(_Calls.lease_volume4d(uav_id))
 
     def leases(
-        self, uav_id: str, *, token: str | None = None, reconnects: int | None = 10
+        self, uav_id: str, *, token: str | None = None, reconnects: int | None = None
     ) -> Iterator[Lease]:
         """The UAV's leases in the order the server issues them (one per tick), over its socket.
 
             for lease in client.leases("u1"):
                 fly_to(lease.target)
 
-        On a lost connection it reconnects with backoff, giving up with ``TransportError`` after
-        ``reconnects`` failed attempts in a row (None: never). Auth refusals are not retried:
-        close code 4401 raises AuthError, 4403 Forbidden, 4404 NotFound, 4410 Gone.
+        On a lost connection it reconnects with backoff, giving up with ``TransportError`` once it
+        has had no lease for ``give_up`` seconds, or after ``reconnects`` failed attempts in a row
+        (None: no count). Auth refusals are not retried: close code 4401 raises AuthError, 4403
+        Forbidden, 4404 NotFound, 4410 Gone.
         """
         url, headers = self._ws_url(uav_id), self._headers(token)
-        failures, last = 0, None
+        policy, tries, last = self._retry.counting(reconnects), None, None
         while True:
             try:
                 ws = ws_connect_sync(
@@ -463,15 +529,16 @@ class PharosClient(_Base):
                         while True:
                             lease = _message(ws.recv())
                             if isinstance(lease, Lease) and lease != last:
-                                failures, last = 0, lease
+                                tries, last = None, lease
                                 yield lease
                     except ConnectionClosed as exc:
                         _raise_if_refused(exc)
                         cause = exc
-            failures += 1
-            if reconnects is not None and failures > reconnects:
-                raise TransportError(f"lease socket of {uav_id}: {cause}", attempts=failures) from cause
-            time.sleep(self._retry.delay(failures - 1, SOCKET_MAX_DELAY))
+            tries = tries or policy.tries()
+            wait = tries.next_wait()
+            if wait is None:
+                raise _socket_lost(f"lease socket of {uav_id}", tries, cause) from cause
+            time.sleep(wait)
 
     # pedestrians
     def post_pedestrians(
@@ -544,11 +611,12 @@ class AsyncPharosClient(_Base):
         token: str | None = None,
         *,
         timeout: float = 5.0,
-        retries: int = 3,
+        retries: int | None = None,
         backoff: float = 0.2,
+        give_up: float | None = GIVE_UP,
         transport: httpx.AsyncBaseTransport | None = None,
     ):
-        super().__init__(base_url, token, timeout, retries, backoff)
+        super().__init__(base_url, token, timeout, retries, backoff, give_up)
         self._transport = transport
         self._http = httpx.AsyncClient(
             base_url=self.base_url, headers=self._headers(), timeout=timeout, transport=transport
@@ -556,10 +624,7 @@ class AsyncPharosClient(_Base):
 
     def with_token(self, token: str | None) -> AsyncPharosClient:
         """A new client for the same server and settings, with another token."""
-        return AsyncPharosClient(
-            self.base_url, token, timeout=self.timeout, retries=self.retries, backoff=self.backoff,
-            transport=self._transport,
-        )  # fmt: skip
+        return AsyncPharosClient(self.base_url, token, **self._settings(), transport=self._transport)
 
     async def aclose(self) -> None:
         await self._http.aclose()
@@ -571,20 +636,19 @@ class AsyncPharosClient(_Base):
         await self.aclose()
 
     async def _send(self, call: _Call) -> Any:
-        attempt = 0
+        tries = self._retry.tries()
         while True:
             try:
                 response = await self._http.request(
                     call.method, call.path, json=call.json, params=call.params
                 )
             except httpx.TransportError as exc:
-                wait = self._retry.after_error(call, attempt, exc)
+                wait = tries.after_error(call, exc)
             else:
-                wait = self._retry.after_status(call, attempt, response)
+                wait = tries.after_status(call, response)
                 if wait is None:
-                    return _result(call, attempt, response)
+                    return _result(call, tries.attempt, response)
             await asyncio.sleep(wait)
-            attempt += 1
 
     # UAVs (see PharosClient for each method's documentation)
     async def register_uav(
@@ -624,17 +688,19 @@ class AsyncPharosClient(_Base):
     async def lease_volume4d(self, uav_id: str) -> Volume4D:
         return await self._send(_Calls.lease_volume4d(uav_id))
 
-    def uav_socket(self, uav_id: str, *, token: str | None = None, reconnects: int | None = 10) -> UavSocket:
+    def uav_socket(
+        self, uav_id: str, *, token: str | None = None, reconnects: int | None = None
+    ) -> UavSocket:
         """A UAV's socket: send telemetry, receive leases; reconnects on its own (see UavSocket).
 
         ``token`` defaults to this client's (a UAV's own token, or admin)."""
         return UavSocket(
-            self._ws_url(uav_id), self._headers(token), open_timeout=self.timeout, retry=self._retry,
-            reconnects=reconnects,
+            self._ws_url(uav_id), self._headers(token), open_timeout=self.timeout,
+            retry=self._retry.counting(reconnects),
         )  # fmt: skip
 
     async def leases(
-        self, uav_id: str, *, token: str | None = None, reconnects: int | None = 10
+        self, uav_id: str, *, token: str | None = None, reconnects: int | None = None
     ) -> AsyncIterator[Lease]:
         """The UAV's leases in order, reconnecting like ``PharosClient.leases``.
 
@@ -704,6 +770,14 @@ def _refusal(exc: BaseException) -> APIError | None:
     return None
 
 
+def _socket_lost(what: str, tries: _Tries, cause: BaseException) -> TransportError:
+    return TransportError(
+        f"{what}: no connection after {tries.attempt} attempts in {tries.elapsed():.1f} s: "
+        f"{type(cause).__name__}: {cause}",
+        attempts=tries.attempt,
+    )
+
+
 def _raise_if_refused(exc: BaseException) -> None:
     if (refused := _refusal(exc)) is not None:
         raise refused from exc
@@ -734,9 +808,11 @@ class UavSocket:
     on the newest, and ``pending`` tells how many are queued behind the one in hand). Past
     ``backlog`` unread leases the oldest are dropped and counted in ``skipped``. When the
     connection drops it reconnects with backoff, and the lease the server repeats on a new
-    connection is not returned twice; after ``reconnects`` failed attempts in a row (None: never
-    give up) the session fails with ``TransportError``. Close codes 4401/4403/4404/4410 end it
-    with AuthError, Forbidden, NotFound or Gone, raised by the next ``next_lease`` or
+    connection is not returned twice (``reconnections`` counts the new connections: a client
+    that keeps any estimate of the server's timing starts it afresh). Once it has had no
+    connection for the client's ``give_up`` seconds, or after ``reconnects`` failed attempts in
+    a row, the session fails with ``TransportError``. Close codes 4401/4403/4404/4410 end it with
+    AuthError, Forbidden, NotFound or Gone, raised by the next ``next_lease`` or
     ``send_telemetry``.
     """
 
@@ -747,11 +823,10 @@ class UavSocket:
         *,
         open_timeout: float,
         retry: _Retry,
-        reconnects: int | None,
         backlog: int = 16,
     ):
         self._url, self._headers = url, headers
-        self._open_timeout, self._retry, self._reconnects = open_timeout, retry, reconnects
+        self._open_timeout, self._retry = open_timeout, retry
         self._ws: ClientConnection | None = None
         self._open = asyncio.Event()  # set while connected
         self._wake = asyncio.Event()  # set on a new lease, a refused report, or the end
@@ -860,7 +935,7 @@ class UavSocket:
             self._finish(error)
 
     async def _serve(self) -> None:
-        failures = 0
+        tries: _Tries | None = None  # since the connection was lost
         connected_before = False
         while True:
             try:
@@ -882,7 +957,7 @@ class UavSocket:
                     while True:
                         msg = _message(await ws.recv())
                         if isinstance(msg, Lease):
-                            failures = 0
+                            tries = None
                             if msg != self._latest:  # (a new connection starts with the current one)
                                 self._latest = msg
                                 self._queue.append(msg)
@@ -899,11 +974,14 @@ class UavSocket:
                         return
                 finally:
                     self._open.clear()
-            failures += 1
-            if self._reconnects is not None and failures > self._reconnects:
-                self._finish(TransportError(f"{self._url}: {cause}", attempts=failures))
+            tries = tries or self._retry.tries()
+            wait = tries.next_wait()
+            if wait is None:
+                error = _socket_lost(self._url, tries, cause)
+                error.__cause__ = cause
+                self._finish(error)
                 return
-            await asyncio.sleep(self._retry.delay(failures - 1, SOCKET_MAX_DELAY))
+            await asyncio.sleep(wait)
 
     def _stop_on(self, exc: BaseException) -> bool:
         refused = _refusal(exc)

@@ -99,6 +99,16 @@ class ServerError(APIError):
     """5xx: the server (or a proxy in front of it) failed."""
 
 
+def server_unavailable(e: BaseException) -> bool:
+    """Whether ``e`` says that the server is away, not that it refused: no answer
+    (``TransportError``), or 502/503/504 (a restart, a store outage) after the retries.
+
+        except PharosError as e:
+            if not server_unavailable(e): raise
+    """
+    return isinstance(e, TransportError) or (isinstance(e, ServerError) and e.status in (502, 503, 504))
+
+
 _BY_STATUS: dict[int, type[APIError]] = {
     401: AuthError,
     403: Forbidden,
