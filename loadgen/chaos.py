@@ -297,14 +297,19 @@ class Chaos:
             self.redis.stop()
         return self.rows
 
-    async def _metrics(self) -> dict:
+    async def _get(self, path: str):
+        """GET ``path`` as JSON, tried again for 10 s (a pooled connection the server has just
+        closed as idle, a restart in progress)."""
         for _ in range(50):
             with contextlib.suppress(Exception):
-                r = await self.client.get("/v1/metrics", timeout=2)
+                r = await self.client.get(path, timeout=5)
                 if r.status_code == 200:
                     return r.json()
             await asyncio.sleep(0.2)
-        raise RuntimeError("no metrics from the server for 10 s")
+        raise RuntimeError(f"no answer to GET {path} for 10 s")
+
+    async def _metrics(self) -> dict:
+        return await self._get("/v1/metrics")
 
     async def _measured(self, name: str, fault, duration: float) -> Row:
         """Run ``fault`` (a coroutine that returns the fault's end, wall time), settle, measure."""
@@ -330,7 +335,7 @@ class Chaos:
         violations = m1["violations_total"] - (m0["violations_total"] if m1["tick"] >= m0["tick"] else 0)
         row.violations = max(0, violations) + (f.outside - outside0)
         row.lost = sum(1 for u in f.uavs if u.last_lease < stop - 1.0)
-        registered = len((await self.client.get("/v1/uavs")).json())
+        registered = len(await self._get("/v1/uavs"))
         row.lost += max(0, self.n - registered)
         # recovery: the fault's end → the moment every UAV has a lease issued after it
         firsts = {}
@@ -339,7 +344,7 @@ class Chaos:
                 firsts[r.uav] = r.at
         if len(firsts) == self.n:
             row.recovery_s = max(firsts.values()) - end
-        hist = (await self.client.get("/v1/metrics/history")).json()
+        hist = await self._get("/v1/metrics/history")
         times = np.array([t for t in hist["time"] if start <= t <= stop])
         if len(times) > 1:
             row.worst_gap_ms = float(np.diff(times).max() * 1e3)
