@@ -47,8 +47,10 @@ class LeaseFollower:
     ``offer(lease, now)`` for every lease message (duplicates and older versions are ignored);
     ``position(now)`` is where the UAV is, always inside the lease it flies; ``version`` is what
     its reports name. Motion: straight to the target at ``max_speed`` at most, arriving no earlier
-    than ``period`` after the lease's ``valid_from`` (one step per tick), every point clamped to
-    the box; after ``valid_until`` it holds where it was then.
+    than ``period`` after the lease's ``valid_from`` (one step per tick) yet never after its
+    ``valid_until`` (a period estimated too long, e.g. across an outage, must not leave the UAV
+    short of the target, outside the next lease), every point clamped to the box; after
+    ``valid_until`` it holds where it was then.
     """
 
     __slots__ = ("_arrive", "_end", "_from", "_start", "holds_from", "lease", "max_speed", "period",
@@ -74,8 +76,9 @@ class LeaseFollower:
         if not may_adopt(here, lease, now, self.max_speed):
             self.refused += 1
             return False
-        # (valid_from + period <= valid_until, and may_adopt checked the speed: it arrives in time)
-        duration = max(lease.valid_from + self.period - now, math.dist(here, lease.target) / self.max_speed)
+        # (may_adopt checked the speed: it arrives in time)
+        step_ends = min(lease.valid_from + self.period, lease.valid_until)
+        duration = max(step_ends - now, math.dist(here, lease.target) / self.max_speed)
         self.lease, self.version, self._from, self._start = lease, lease.version, here, now
         self._arrive = now + max(duration, 0.0)
         self.holds_from = min(self._arrive, lease.valid_until)
