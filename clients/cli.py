@@ -12,6 +12,11 @@ Opt = typer.Option
 ADMIN_TOKEN_FILE = Path(".pharos/admin-token")
 
 
+GiveUp = Annotated[
+    float,
+    Opt("--give-up", min=0, help="seconds the server may stay unreachable before the command exits with 1"),
+]
+
 TOKEN_HELP = (
     "default: $PHAROS_TOKEN, $PHAROS_ADMIN_TOKEN, then .pharos/admin-token; given here, it shows in ps"
 )
@@ -70,6 +75,7 @@ def register(app: typer.Typer) -> None:
         radius: Annotated[
             float, Opt("--radius", min=1, help="new destinations within this many metres")
         ] = 40.0,
+        give_up: GiveUp = 60.0,
     ) -> None:
         """Fly N simulated UAVs that keep to their leases (10 Hz telemetry over their sockets)."""
         from .fleet import run_fleet
@@ -77,7 +83,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             report = run_fleet(server, uavs, resolve_token(token), seconds=seconds, seed=seed, keep=keep,
-                               radius=radius, echo=typer.echo)  # fmt: skip
+                               radius=radius, give_up=give_up, echo=typer.echo)  # fmt: skip
         except PharosError as e:
             raise _fail(e) from None
         if report.violations or report.lost:
@@ -101,6 +107,7 @@ def register(app: typer.Typer) -> None:
         seconds: Annotated[
             float | None, Opt("--seconds", min=0, help="stop after this long (default: Ctrl-C)")
         ] = None,
+        give_up: GiveUp = 60.0,
     ) -> None:
         """Fly one registered UAV: report its position at 10 Hz by the client rule, print its leases."""
         from .sdk import PharosError
@@ -109,7 +116,7 @@ def register(app: typer.Typer) -> None:
         try:
             start, goal = _vec3(position, "--position"), _vec3(destination, "--destination")
             run_uav(server, uav_id, resolve_token(token), position=start, destination=goal, seconds=seconds,
-                    echo=typer.echo)  # fmt: skip
+                    give_up=give_up, echo=typer.echo)  # fmt: skip
         except (PharosError, ValueError) as e:
             raise _fail(e) from None
 
@@ -129,6 +136,7 @@ def register(app: typer.Typer) -> None:
             float | None, Opt("--seconds", min=0, help="stop after this long (default: never)")
         ] = None,
         seed: Annotated[int | None, Opt("--seed")] = None,
+        give_up: GiveUp = 60.0,
     ) -> None:
         """Post a simulated pedestrian feed: M people walking the map by the simulation's motion model."""
         from .pedestrians import run_pedestrians
@@ -136,7 +144,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             run_pedestrians(server, count, resolve_token(token), rate=rate, ttl=ttl, seconds=seconds,
-                            seed=seed, echo=typer.echo)  # fmt: skip
+                            seed=seed, give_up=give_up, echo=typer.echo)  # fmt: skip
         except PharosError as e:
             raise _fail(e) from None
 

@@ -169,7 +169,7 @@ def run_demo(config: DemoConfig, out=sys.stdout) -> int:
                    "--admin-token-file", str(config.token_file))  # fmt: skip
         _wait_ready(demo)
         token = config.token_file.read_text().strip()
-        admin = PharosClient(demo.url, token)
+        admin = PharosClient(demo.url, token, give_up=1.0)  # the status loop asks again each second
         demo.spawn("fleet", "fleet", "--uavs", str(config.uavs), "--server", demo.url, token=token)
         demo.spawn("pedestrians", "pedestrians", "--count", str(config.pedestrians), "--server", demo.url,
                    token=token)  # fmt: skip

@@ -8,6 +8,12 @@ target clamped to the box, and holds once the lease has lapsed. It reports posit
 hover lease at its destination). The fleet checks itself by the protocol's compliance rule: every
 reported position lies in the lease the report names.
 
+It rides out an outage of the server: its requests and sockets retry, each UAV sends its
+destination again once its socket is back (the intent may have been lost with the server), a UAV
+the server no longer knows (a store wiped by the restart) is registered again where it is, and
+the tick clock is learnt afresh. A server away for longer than ``give_up`` seconds ends the run
+with ``TransportError``.
+
     report = run_fleet("http://127.0.0.1:8000", 50, admin_token, seconds=30)
     assert not report.violations
 """
@@ -16,9 +22,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import secrets
 import signal
-import statistics
 import threading
 import time
 from collections import deque
@@ -30,7 +36,21 @@ import numpy as np
 from airspace.leases import SIM_MAX_SPEED, LeaseFollower, contains
 from airspace.world import GeoOrigin, World
 
-from .sdk import APIError, AsyncPharosClient, Lease, MapView, NotFound, UavSocket
+from .sdk import (
+    APIError,
+    AsyncPharosClient,
+    AuthError,
+    Conflict,
+    Gone,
+    Lease,
+    MapView,
+    NotFound,
+    PharosError,
+    Registration,
+    TransportError,
+    UavSocket,
+    server_unavailable,
+)
 
 Vec3 = tuple[float, float, float]
 DEFAULT_PERIOD = 0.1  # seconds: the server's default tick, until leases show the real one
@@ -64,6 +84,8 @@ class FleetConfig:
     server refuses reports faster than its max_speed, 20 m/s by default)."""
     status_every: float = 1.0
     """Seconds between status lines."""
+    give_up: float = 60.0
+    """Seconds the server may stay unreachable before the fleet stops with ``TransportError``."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +125,10 @@ class FleetReport:
     violations: list[Violation] = field(default_factory=list)
     lost: dict[str, str] = field(default_factory=dict)
     """UAVs whose session ended early, and why."""
+    reconnections: int = 0
+    """Times a UAV's socket connected again after losing the server."""
+    registered_again: int = 0
+    """UAVs registered again because the server no longer knew them (its store was wiped)."""
     latency: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     """Seconds from each lease's issue to its receipt (the newest 100,000)."""
 
@@ -122,6 +148,8 @@ class FleetReport:
             + (f" · {self.too_late} too late to fly" if self.too_late else "")
             + (f" · {len(self.refused)} refused" if self.refused else "")
             + (f" · {len(self.lost)} lost" if self.lost else "")
+            + (f" · {self.reconnections} reconnections" if self.reconnections else "")
+            + (f" · {self.registered_again} registered again" if self.registered_again else "")
         )
 
 
@@ -133,10 +161,14 @@ def world_from_map(view: MapView) -> World:
 
 
 class TickClock:
-    """The server's tick period, from the gaps between consecutive leases (the median of the
-    last few: ticks are never closer than a period, but a late one stretches a gap)."""
+    """The server's tick period, from the gaps between consecutive leases: the shortest of the
+    last few, because ticks are never closer than a period while a late one (a busy server, a
+    store that hung) stretches a gap, and a period taken too long makes the UAV dawdle out of
+    step with its leases, which it then refuses as too late. ``reset()`` after a reconnect: the
+    server may have come back with another period."""
 
     def __init__(self, default: float = DEFAULT_PERIOD, window: int = 32):
+        self.default = default
         self.gaps: deque[float] = deque(maxlen=window)
         self.period = default
 
@@ -146,7 +178,11 @@ class TickClock:
             gap = (lease.valid_from - before.valid_from) / ticks
             if 0.0 < gap < 10.0:
                 self.gaps.append(gap)
-                self.period = statistics.median(self.gaps)
+                self.period = min(self.gaps)
+
+    def reset(self) -> None:
+        self.gaps.clear()
+        self.period = self.default
 
 
 class Destinations:
@@ -182,6 +218,10 @@ class SimUav:
     sends the server's plan ahead of it. A lease the follower does not take (the UAV is not inside
     it, or cannot reach its target before it lapses) is not flown nor named: the server issues it
     again with a fresh validity.
+
+    After its socket reconnects it sends its destination again (the server that answered the
+    last one may have died before keeping it); when the server no longer knows it (4401/4404
+    after a store was wiped) it registers again where it is, with a fresh follower.
     """
 
     def __init__(self, fleet: Fleet, uav_id: str, token: str, start: Vec3, destination: Vec3, now: float):
@@ -190,33 +230,81 @@ class SimUav:
         self.follower = LeaseFollower(start, now, fleet.config.max_speed, fleet.clock.period)
         self.lapsed = False
         """The lease flown lapsed without a newer one (counted once in ``holds``)."""
-        self.mission: asyncio.Task | None = None  # the new destination being sent
+        self.mission: asyncio.Task | None = None  # the destination being sent
 
     async def run(self, client: AsyncPharosClient) -> None:
+        try:
+            while True:
+                try:
+                    return await self.session(client)
+                except Gone:
+                    raise  # deregistered on purpose: not ours to undo
+                except (AuthError, NotFound):
+                    if not await self.register_again(client):
+                        raise
+        finally:
+            if self.mission is not None:
+                self.mission.cancel()
+
+    async def register_again(self, client: AsyncPharosClient) -> bool:
+        """Register again where it is if the server does not know it (any more); False if it does
+        (then its token was revoked: the refusal stands)."""
+        f = self.fleet
+        try:
+            await client.get_uav(self.id)
+            return False
+        except NotFound:
+            pass
+        now = time.time()
+        here = self.follower.position(now)
+        reg = await f.register(client, self.id, here, self.destination)
+        self.token = reg.token
+        self.follower = LeaseFollower(here, now, f.config.max_speed, f.clock.period)
+        self.lapsed = False
+        f.report.registered_again += 1
+        return True
+
+    async def session(self, client: AsyncPharosClient) -> None:
+        """One socket session: reports at ``rate`` Hz, leases offered as they come."""
         f = self.fleet
         loop = asyncio.get_running_loop()
         period = 1.0 / f.config.rate
         due = loop.time() + f.rng.random() * period  # each UAV reports on its own phase
         async with client.uav_socket(self.id, token=self.token) as socket:
-            try:
-                while True:
-                    try:
-                        lease = await socket.next_lease(timeout=max(0.0, due - loop.time()))
-                    except TimeoutError:
-                        if socket.pending:
-                            continue  # queued while the timeout fired: offer it first
-                        await self.report(socket, time.time())
-                        due = max(due + period, loop.time())  # after a stall, carry on, no burst
-                        continue
-                    except APIError as e:
-                        if socket.failure is not None:
-                            raise  # the session is over (deregistered, token revoked, ...)
-                        f.report.refused.append(f"{self.id}: {e}")
-                        continue
-                    self.on_lease(lease, client, time.time())
-            finally:
-                if self.mission is not None:
-                    self.mission.cancel()
+            reconnections = 0
+            while True:
+                if socket.reconnections != reconnections:
+                    reconnections = socket.reconnections
+                    self.reconnected(client)
+                try:
+                    lease = await socket.next_lease(timeout=max(0.0, due - loop.time()))
+                except TimeoutError:
+                    if socket.pending:
+                        continue  # queued while the timeout fired: offer it first
+                    await self.report(socket, time.time())
+                    due = max(due + period, loop.time())  # after a stall, carry on, no burst
+                    continue
+                except APIError as e:
+                    if socket.failure is not None:
+                        raise  # the session is over (deregistered, token revoked, ...)
+                    f.report.refused.append(f"{self.id}: {e}")
+                    continue
+                self.on_lease(lease, client, time.time())
+
+    def reconnected(self, client: AsyncPharosClient) -> None:
+        """Back on the socket after an outage: the server's tick clock is learnt afresh, and the
+        destination is sent again (unless one is on its way)."""
+        f = self.fleet
+        f.report.reconnections += 1
+        f.clock.reset()
+        self.follower.period = f.clock.period
+        if self.destination is not None and (self.mission is None or self.mission.done()):
+            self.send_destination(client)
+
+    def send_destination(self, client: AsyncPharosClient) -> None:
+        sent = self.destination
+        self.mission = asyncio.create_task(client.set_destination(self.id, sent))
+        self.mission.add_done_callback(lambda task: self._mission_sent(task, sent))
 
     def on_lease(self, lease: Lease, client: AsyncPharosClient | None, now: float) -> None:
         f, follower = self.fleet, self.follower
@@ -237,12 +325,19 @@ class SimUav:
             f.report.arrivals += 1
             f.destinations.release(self.destination)
             self.destination = f.destinations.draw(lease.target, f.config.radius, f.config.min_trip)
-            self.mission = asyncio.create_task(client.set_destination(self.id, self.destination))
-            self.mission.add_done_callback(self._mission_sent)
+            self.send_destination(client)
 
-    def _mission_sent(self, task: asyncio.Task) -> None:
-        if not task.cancelled() and task.exception() is not None:
-            self.fleet.report.refused.append(f"{self.id}: new destination: {task.exception()}")
+    def _mission_sent(self, task: asyncio.Task, sent: Vec3) -> None:
+        if task.cancelled():
+            return
+        e = task.exception()
+        if e is None:
+            if not _same(task.result().destination or (math.nan,) * 3, sent):
+                self.fleet.report.refused.append(f"{self.id}: destination {sent}: the server has another")
+        elif server_unavailable(e):
+            self.fleet.server_gone(e)
+        elif not isinstance(e, NotFound) or isinstance(e, Gone):  # (unknown: registered again with it)
+            self.fleet.report.refused.append(f"{self.id}: destination {sent}: {e}")
 
     async def report(self, socket: UavSocket, now: float) -> None:
         f, follower = self.fleet, self.follower
@@ -278,6 +373,45 @@ class Fleet:
         self.clock = TickClock()
         self.report = FleetReport([], 0.0)
         self.destinations: Destinations | None = None
+        self.uavs: dict[str, SimUav] = {}
+        """The UAVs flying, by id."""
+        self.gone: PharosError | None = None
+        """Why the fleet stopped early: the server unreachable for ``give_up`` seconds."""
+        self._stop: asyncio.Event | None = None
+
+    def server_gone(self, e: PharosError) -> None:
+        """The server stayed away past the give-up time: the fleet stops."""
+        if self.gone is None:
+            self.gone = e
+            if self._stop is not None:
+                self._stop.set()
+
+    async def register(
+        self, admin: AsyncPharosClient, uav_id: str, position: Vec3, destination: Vec3 | None
+    ) -> Registration:
+        """Register a UAV, riding out an outage: a registration is never resent by the SDK once it
+        may have arrived, so it is resent here, and a 409 for this run's own id after such an
+        attempt means that attempt registered it (its token lost with the answer): deregister
+        and register again."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.config.give_up
+        unanswered = False
+        while True:
+            try:
+                return await admin.register_uav(uav_id, position=position, destination=destination)
+            except Conflict:
+                if not unanswered:
+                    raise
+                try:
+                    await admin.get_uav(uav_id)
+                except NotFound:
+                    raise  # not ours: the airspace is full
+                await admin.deregister_uav(uav_id)
+            except PharosError as e:
+                if not server_unavailable(e) or loop.time() >= deadline:
+                    raise
+                unanswered = True
+                await asyncio.sleep(min(1.0, max(0.0, deadline - loop.time())))
 
     def violation(self, v: Violation) -> None:
         self.report.violations.append(v)
@@ -285,8 +419,25 @@ class Fleet:
             self.echo(str(v))
 
     async def fly(self, stop: asyncio.Event) -> FleetReport:
+        """Fly until ``stop``; ``TransportError`` when the server stayed away past ``give_up``."""
+        self._stop = stop
+        try:
+            report = await self._fly(stop)
+        except PharosError as e:
+            if not server_unavailable(e):
+                raise
+            self.server_gone(e)
+        if self.gone is not None:
+            left = "" if self.config.keep else f"; {len(self.report.uav_ids)} UAVs left registered"
+            raise TransportError(
+                f"no answer from {self.config.server} for {self.config.give_up:g} s, giving up{left} "
+                f"({self.gone})"
+            ) from self.gone
+        return report
+
+    async def _fly(self, stop: asyncio.Event) -> FleetReport:
         c, report = self.config, self.report
-        async with AsyncPharosClient(c.server, c.token) as admin:
+        async with AsyncPharosClient(c.server, c.token, give_up=c.give_up) as admin:
             view, others = await admin.map(), await admin.list_uavs()
             # grids of the whole map: built off the event loop, which may be flying other things
             world = await asyncio.to_thread(world_from_map, view)
@@ -301,8 +452,9 @@ class Fleet:
                 uav_id = f"{c.prefix}-{run}-{k:03d}"
                 report.uav_ids.append(uav_id)  # before asking: an interrupted request may have done it
                 async with gate:
-                    reg = await admin.register_uav(uav_id, position=start, destination=destination)
-                uavs.append(SimUav(self, uav_id, reg.token, start, destination, time.time()))
+                    reg = await self.register(admin, uav_id, start, destination)
+                uavs.append(uav := SimUav(self, uav_id, reg.token, start, destination, time.time()))
+                self.uavs[uav_id] = uav
 
             tasks: dict[str, asyncio.Task] = {}
             t0 = time.monotonic()
@@ -319,12 +471,16 @@ class Fleet:
                     tasks[uav.id] = task = asyncio.create_task(uav.run(admin), name=f"uav {uav.id}")
                     task.add_done_callback(lambda t, u=uav.id: self._ended(u, t))
                 await self._monitor(stop, t0)
+            except PharosError as e:
+                if server_unavailable(e):
+                    self.server_gone(e)  # (and no deregistration: nobody would answer it)
+                raise
             finally:
                 for task in tasks.values():
                     task.cancel()
                 await asyncio.gather(*tasks.values(), return_exceptions=True)
                 report.seconds = time.monotonic() - t0
-                if not c.keep:
+                if not c.keep and self.gone is None:
                     await asyncio.gather(*(self._deregister(admin, u) for u in report.uav_ids))
         if self.echo is not None:
             self.echo(report.status(report.seconds, report.leases / max(report.seconds, 1e-9)))
@@ -371,6 +527,9 @@ class Fleet:
     def _ended(self, uav_id: str, task: asyncio.Task) -> None:
         if not task.cancelled() and task.exception() is not None:
             e = task.exception()
+            if server_unavailable(e):
+                self.server_gone(e)
+                return
             self.report.lost[uav_id] = f"{type(e).__name__}: {e}"
             if self.echo is not None:
                 self.echo(f"lost: {uav_id}: {type(e).__name__}: {e}")

@@ -21,7 +21,15 @@ import numpy as np
 from airspace.humans import TURN_PROBABILITY, draw_velocities, step_humans
 from airspace.params import DEFAULT_PARAMS
 
-from .sdk import AsyncPharosClient, Forbidden, NotFound, TransportError
+from .sdk import (
+    AsyncPharosClient,
+    AuthError,
+    Forbidden,
+    NotFound,
+    PharosError,
+    TransportError,
+    server_unavailable,
+)
 
 MAX_BATCH = 5000  # pedestrians per request: well under the server's 10,000 and its 1 MB body limit
 
@@ -46,6 +54,8 @@ class PedestrianConfig:
     prefix: str = "ped"
     """Pedestrian ids are ``{prefix}-{k}`` (the server keys them by feed as well)."""
     status_every: float = 1.0
+    give_up: float = 60.0
+    """Seconds without a batch getting through before the feed stops with ``TransportError``."""
 
 
 @dataclass
@@ -59,7 +69,7 @@ class PedestrianReport:
     feed_token_id: str | None = None
     """The feed token created for the run (revoked at its end), if one was."""
     errors: list[str] = field(default_factory=list)
-    """Batches that did not get through (the feed carries on)."""
+    """Batches that did not get through (the feed carries on, for ``give_up`` seconds)."""
 
 
 class Crowd:
@@ -92,28 +102,39 @@ async def walk_pedestrians(
     config: PedestrianConfig, *, stop: asyncio.Event | None = None, echo: Callable[[str], None] | None = print
 ) -> PedestrianReport:
     """Run the feed in the running event loop until ``config.seconds`` pass or ``stop`` is set
-    (SIGINT/SIGTERM set it too when this runs in the main thread)."""
+    (SIGINT/SIGTERM set it too when this runs in the main thread); ``TransportError`` once no
+    batch got through for ``give_up`` seconds."""
     stop = stop or asyncio.Event()
-    c, report = config, PedestrianReport()
-    period = 1.0 / c.rate
-    ttl = c.ttl if c.ttl is not None else min(3 * period, 60.0)
-    rng = np.random.default_rng(c.seed if c.seed is not None else secrets.randbits(32))
     loop = asyncio.get_running_loop()
     signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
     for sig in signals:
         loop.add_signal_handler(sig, stop.set)
-    async with AsyncPharosClient(c.server, c.token) as client:
+    try:
+        return await _walk(config, stop, echo or (lambda line: None))
+    except PharosError as e:
+        if not server_unavailable(e):
+            raise
+        raise TransportError(
+            f"no answer from {config.server} for {config.give_up:g} s, giving up ({e})"
+        ) from e
+    finally:
+        for sig in signals:
+            loop.remove_signal_handler(sig)
+
+
+async def _walk(c: PedestrianConfig, stop: asyncio.Event, echo: Callable[[str], None]) -> PedestrianReport:
+    report = PedestrianReport()
+    period = 1.0 / c.rate
+    ttl = c.ttl if c.ttl is not None else min(3 * period, 60.0)
+    rng = np.random.default_rng(c.seed if c.seed is not None else secrets.randbits(32))
+    loop = asyncio.get_running_loop()
+    async with AsyncPharosClient(c.server, c.token, give_up=c.give_up) as client:
         view = await client.map()
         crowd = Crowd(rng, c.count, np.array(view.min[:2]), np.array(view.max[:2]))
-        try:
-            created = await client.create_token("feed", name="pharos pedestrians")
-        except Forbidden:
-            feed = client  # not an admin token: take it for a feed token
-        else:
-            report.feed_token_id = created.id
-            feed = client.with_token(created.token)
+        feed = await _feed(client, report, ttl)
         t0 = last = time.monotonic()
         last_status = t0
+        failing_since: float | None = None  # the first batch of a run that did not get through
         due = loop.time()
         try:
             while not stop.is_set():
@@ -127,11 +148,25 @@ async def walk_pedestrians(
                         report.posted += accepted.accepted
                         report.live = accepted.total
                     report.batches += 1
-                except TransportError as e:
+                    if failing_since is not None:
+                        echo(f"pedestrians: posting again after {time.monotonic() - failing_since:.1f} s")
+                        failing_since = None
+                except AuthError:
+                    if report.feed_token_id is None:
+                        raise
+                    echo("pedestrians: the server does not know the feed token (a wiped store?): a new one")
+                    await feed.aclose()
+                    feed = await _feed(client, report, ttl)
+                except PharosError as e:
+                    if not server_unavailable(e):
+                        raise
                     report.errors.append(str(e))
-                    if echo is not None:
-                        echo(f"pedestrians: batch not posted: {e}")
-                if echo is not None and now - last_status >= c.status_every:
+                    if failing_since is None:
+                        failing_since = now
+                        echo(f"pedestrians: batch not posted: {e}; trying on")
+                    elif time.monotonic() - failing_since >= c.give_up:
+                        raise
+                if now - last_status >= c.status_every:
                     echo(
                         f"pedestrians {now - t0:6.1f} s: {c.count} walking · {report.batches} batches · "
                         f"{report.live} live on the server"
@@ -144,13 +179,24 @@ async def walk_pedestrians(
                     await asyncio.wait_for(stop.wait(), max(0.0, due - loop.time()))
         finally:
             report.seconds = time.monotonic() - t0
-            for sig in signals:
-                loop.remove_signal_handler(sig)
-            if feed is not client:
-                await feed.aclose()
+            await feed.aclose()
+            if report.feed_token_id is not None and failing_since is None:  # (nobody to ask otherwise)
                 with contextlib.suppress(NotFound):
                     await client.revoke_token(report.feed_token_id)
     return report
+
+
+async def _feed(client: AsyncPharosClient, report: PedestrianReport, ttl: float) -> AsyncPharosClient:
+    """The client that posts the batches: with a feed token made for the run if the run's token
+    can make one (an admin's), else with the run's own. A batch is retried for as long as it would
+    live on the server, no longer: the next one is fresher."""
+    try:
+        created = await client.create_token("feed", name="pharos pedestrians")
+    except Forbidden:
+        token = client.token  # not an admin token: take it for a feed token
+    else:
+        report.feed_token_id, token = created.id, created.token
+    return AsyncPharosClient(client.base_url, token, timeout=client.timeout, give_up=ttl)
 
 
 def run_pedestrians(

@@ -1,7 +1,9 @@
 """``pharos uav``: fly one registered UAV from a terminal, as its own client would: its position
 at 10 Hz over its socket by the protocol's client rule (``airspace.leases.LeaseFollower``), a line
 for each lease it flies, and a word when it arrives. It keeps reporting until Ctrl-C, so the UAV
-never goes stale while you look at it.
+never goes stale while you look at it. It rides out an outage of the server (after a reconnect it
+learns the tick clock afresh and sends ``--destination`` again until it has arrived) and exits
+with ``TransportError`` once the server has been away for ``give_up`` seconds.
 
     PHAROS_TOKEN=<the UAV's own token> pharos uav u1            # where it was registered
     PHAROS_TOKEN=... pharos uav u1 --position 0,0,30 --destination 40,20,30
@@ -19,7 +21,7 @@ from dataclasses import dataclass
 from airspace.leases import SIM_MAX_SPEED, LeaseFollower
 
 from .fleet import TickClock
-from .sdk import APIError, AsyncPharosClient, Lease
+from .sdk import APIError, AsyncPharosClient, Lease, TransportError
 
 Vec3 = tuple[float, float, float]
 
@@ -59,6 +61,7 @@ async def fly_uav(
     seconds: float | None = None,
     rate: float = 10.0,
     max_speed: float = SIM_MAX_SPEED,
+    give_up: float = 60.0,
     stop: asyncio.Event | None = None,
     echo: Callable[[str], None] = print,
 ) -> UavRun:
@@ -71,8 +74,10 @@ async def fly_uav(
     for sig in signals:
         loop.add_signal_handler(sig, stop.set)
     try:
-        async with AsyncPharosClient(server, token) as client:
+        async with AsyncPharosClient(server, token, give_up=give_up) as client:
             return await _fly(client, uav_id, position, destination, seconds, rate, max_speed, stop, echo)
+    except TransportError as e:
+        raise TransportError(f"no answer from {server} for {give_up:g} s, giving up ({e})") from e
     finally:
         for sig in signals:
             loop.remove_signal_handler(sig)
@@ -98,8 +103,19 @@ async def _fly(client, uav_id, position, destination, seconds, rate, max_speed, 
     shown: tuple | None = None
     period = 1.0 / rate
     t0 = due = asyncio.get_running_loop().time()
+    resend: asyncio.Task | None = None  # ``destination`` sent again after a reconnect
     async with client.uav_socket(uav_id) as socket:
+        reconnections = 0
         while not stop.is_set():
+            if socket.reconnections != reconnections:  # back after an outage
+                reconnections = socket.reconnections
+                clock.reset()
+                follower.period = clock.period
+                if destination is not None and goal is not None and (resend is None or resend.done()):
+                    resend = asyncio.create_task(client.set_destination(uav_id, destination))
+            if resend is not None and resend.done():
+                resend.result()  # (raises what the server said, or that it stayed away)
+                resend = None
             loop_time = asyncio.get_running_loop().time()
             if seconds is not None and loop_time - t0 >= seconds:
                 break

@@ -50,7 +50,15 @@ from typing import Literal
 from airspace.geodesy import EnuFrame
 from airspace.leases import clamp, may_adopt, wgs84_footprint
 from airspace.world import GeoOrigin
-from clients.sdk import AsyncPharosClient, Conflict, Forbidden, Lease, PharosError, ValidationFailed
+from clients.sdk import (
+    AsyncPharosClient,
+    Conflict,
+    Forbidden,
+    Lease,
+    PharosError,
+    TransportError,
+    ValidationFailed,
+)
 
 from ._mav import POSITION_ONLY, RETRIES, TIMEOUT, Fence, connect, deg_e7, fence_items, mavlink
 
@@ -292,18 +300,22 @@ class Bridge:
     async def _serve(self, v: Vehicle) -> None:
         """Register the vehicle if need be, then carry its telemetry up and its leases down."""
         token = await self._register(v)
-        try:
-            async with self._client.uav_socket(v.uav_id, token=token, reconnects=None) as socket:
-                _spawn(v, self._send_telemetry(v, socket), f"telemetry {v.uav_id}")
-                while True:
-                    try:
-                        lease = await socket.next_lease()
-                    except (ValidationFailed, Conflict) as e:
-                        log.warning("%s: telemetry refused: %s", v.uav_id, e)
-                        continue
-                    self._on_lease(v, lease)
-        except PharosError as e:  # 4401/4403/4404/4410: this token cannot serve this UAV
-            log.error("%s is not served: %s", v.uav_id, e)
+        while True:
+            try:
+                async with self._client.uav_socket(v.uav_id, token=token) as socket:
+                    _spawn(v, self._send_telemetry(v, socket), f"telemetry {v.uav_id}")
+                    while True:
+                        try:
+                            lease = await socket.next_lease()
+                        except (ValidationFailed, Conflict) as e:
+                            log.warning("%s: telemetry refused: %s", v.uav_id, e)
+                            continue
+                        self._on_lease(v, lease)
+            except TransportError as e:  # a gateway outlives any outage: its vehicles are still there
+                log.error("%s: %s; still trying", v.uav_id, e)
+            except PharosError as e:  # 4401/4403/4404/4410: this token cannot serve this UAV
+                log.error("%s is not served: %s", v.uav_id, e)
+                return
 
     async def _register(self, v: Vehicle) -> str | None:
         """Register the vehicle where it is; its own token, or None to use the bridge's."""
