@@ -217,7 +217,7 @@ def same_place(server: Server) -> Server:
     return again
 
 
-def fly_through_a_restart(tmp_path: Path, uavs: int, down_s: float, **settings) -> tuple:
+def fly_through_a_restart(tmp_path: Path, monkeypatch, uavs: int, down_s: float, **settings) -> tuple:
     """Fly ``uavs`` against a server, kill it while it has a destination PUT in hand, start it
     again on the same port after ``down_s`` seconds; returns (fleet, the restart's unix time,
     seconds until every UAV flew a lease of the new server)."""
@@ -230,7 +230,11 @@ def fly_through_a_restart(tmp_path: Path, uavs: int, down_s: float, **settings) 
         fleet.start()
         until(lambda: len(f := fleet.flying()) == uavs and all(u.follower.lease for u in f.values()),
               f"{uavs} UAVs flying")  # fmt: skip
-        until(lambda: put_in_flight(s1, fleet), "a destination PUT in the frozen server's hands")
+        frozen = freeze_at_the_next_destination(monkeypatch, s1)
+        until(
+            lambda: frozen.wait(0.2) and pending_destinations(fleet),
+            "a destination PUT in the server's hands",
+        )
         kill(s1)
         if settings.get("redis_url"):  # the dead instance holds the leader key until its TTL ends
             leader = redis.Redis.from_url(settings["redis_url"])
@@ -255,16 +259,24 @@ def fly_through_a_restart(tmp_path: Path, uavs: int, down_s: float, **settings) 
     return fleet, up, recovered
 
 
-def put_in_flight(server: Server, fleet: FleetThread) -> bool:
-    """Freeze the server for a moment; True (and it stays frozen) if a UAV that arrived just
-    before sent it a new destination that it has not answered."""
-    server.proc.send_signal(signal.SIGSTOP)
-    time.sleep(0.3)
-    if any(u.mission is not None and not u.mission.done() for u in fleet.flying().values()):
-        return True
-    server.proc.send_signal(signal.SIGCONT)
-    time.sleep(0.3)
-    return False
+def freeze_at_the_next_destination(monkeypatch, server: Server) -> threading.Event:
+    """Stop the server (SIGSTOP) as the fleet next sends a UAV a destination: that PUT reaches a
+    server that will never answer it. The event is set once it is stopped."""
+    frozen = threading.Event()
+    send = SimUav.send_destination
+
+    def freeze_then_send(uav: SimUav, client) -> None:
+        if not frozen.is_set():
+            server.proc.send_signal(signal.SIGSTOP)
+            frozen.set()
+        send(uav, client)
+
+    monkeypatch.setattr(SimUav, "send_destination", freeze_then_send)
+    return frozen
+
+
+def pending_destinations(fleet: FleetThread) -> list[str]:
+    return [i for i, u in fleet.flying().items() if u.mission is not None and not u.mission.done()]
 
 
 def flying_fresh(fleet: FleetThread, since: float) -> bool:
@@ -294,10 +306,11 @@ def _same(a, b) -> bool:
 
 def test_the_fleet_flies_on_after_the_server_is_killed_and_restarted_on_the_same_redis(
     tmp_path,
+    monkeypatch,
     redis_url,  # noqa: F811
 ):
     settings = {"redis_url": redis_url, "redis_prefix": f"recovery{time.monotonic_ns()}:"}
-    fleet, up, recovered = fly_through_a_restart(tmp_path, 8, 3.0, **settings)
+    fleet, up, recovered = fly_through_a_restart(tmp_path, monkeypatch, 8, 3.0, **settings)
     report = fleet.result
     assert report is not None and report.lost == {} and report.refused == [], fleet.lines[-10:]
     assert report.reconnections >= 8, "every UAV's socket came back"
@@ -306,8 +319,8 @@ def test_the_fleet_flies_on_after_the_server_is_killed_and_restarted_on_the_same
     print(f"recovered in {recovered:.2f} s after the restart; {report.too_late} leases too late in all")
 
 
-def test_the_fleet_registers_its_uavs_again_when_a_restart_forgot_them(tmp_path):
-    fleet, up, recovered = fly_through_a_restart(tmp_path, 5, 0.5)  # the in-process store
+def test_the_fleet_registers_its_uavs_again_when_a_restart_forgot_them(tmp_path, monkeypatch):
+    fleet, up, recovered = fly_through_a_restart(tmp_path, monkeypatch, 5, 0.5)  # the in-process store
     report = fleet.result
     assert report is not None and report.lost == {} and report.refused == [], fleet.lines[-10:]
     assert report.registered_again == 5
