@@ -399,13 +399,13 @@ class Fleet:
         while True:
             try:
                 return await admin.register_uav(uav_id, position=position, destination=destination)
-            except Conflict:
+            except Conflict as conflict:
                 if not unanswered:
                     raise
                 try:
                     await admin.get_uav(uav_id)
                 except NotFound:
-                    raise  # not ours: the airspace is full
+                    raise conflict from None  # not ours: the airspace is full
                 await admin.deregister_uav(uav_id)
             except PharosError as e:
                 if not server_unavailable(e) or loop.time() >= deadline:

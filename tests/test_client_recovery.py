@@ -27,7 +27,14 @@ from service_server import ROOT, Server, free_port
 
 from airspace.leases import LeaseFollower
 from clients.fleet import Fleet, FleetConfig, FleetReport, SimUav, TickClock
-from clients.sdk import Lease, PharosClient, ServerError, TransportError, server_unavailable
+from clients.sdk import (
+    AsyncPharosClient,
+    Lease,
+    PharosClient,
+    ServerError,
+    TransportError,
+    server_unavailable,
+)
 from clients.sdk._client import MAX_DELAY, MAX_RETRY_AFTER, _Call, _Retry
 
 TICK_MS = 100
@@ -112,6 +119,40 @@ def test_server_unavailable_tells_an_outage_from_a_refusal():
     assert server_unavailable(ServerError(503, "store unreachable since 12:00:01"))
     assert not server_unavailable(ServerError(500, "internal error"))
     assert not server_unavailable(ValueError())
+
+
+def test_the_fleet_registers_a_uav_whose_registration_got_no_answer_again():
+    """A registration is never resent by the SDK once it may have arrived; the fleet resends it,
+    and the 409 it gets for its own id (the unanswered attempt did register it, the token went
+    with the answer) makes it deregister and register again. No network: a scripted transport."""
+    uav = {"id": "sim-1", "state": "pending", "position": None, "velocity": None, "destination": None,
+           "telemetry_age": None, "lease": None, "violations": 0}  # fmt: skip
+    answers = iter([
+        ("POST", httpx.ReadTimeout("timed out")),
+        ("POST", httpx.Response(503, json={"error": "store unreachable since 12:00:00"})),
+        ("POST", httpx.Response(409, json={"error": "sim-1 is already registered"})),
+        ("GET", httpx.Response(200, json=uav)),
+        ("DELETE", httpx.Response(204)),
+        ("POST", httpx.Response(201, json={"uav": uav, "token": "fresh", "token_id": "t2"})),
+    ])  # fmt: skip
+    asked: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        method, answer = next(answers)
+        asked.append(request.method)
+        assert request.method == method, asked
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+    async def main():
+        fleet = Fleet(FleetConfig("http://pharos.test", 1, "-"), None)
+        transport = httpx.MockTransport(handler)
+        async with AsyncPharosClient("http://pharos.test", "-", transport=transport) as admin:
+            return await fleet.register(admin, "sim-1", (0.5, 0.5, 10.5), (5.5, 0.5, 10.5))
+
+    assert asyncio.run(main()).token == "fresh"
+    assert asked == ["POST", "POST", "POST", "GET", "DELETE", "POST"]
 
 
 # --- the tick clock ---------------------------------------------------------------------------------

@@ -525,6 +525,29 @@ def test_connection_refused_is_a_transport_error_after_the_retries():
     asyncio.run(main())
 
 
+def test_requests_and_sockets_give_up_after_the_give_up_time_however_many_attempts_that_is():
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    for attempt in (
+        lambda: PharosClient(url, "t", backoff=0.05, give_up=1.0).metrics(),
+        lambda: next(PharosClient(url, "t", backoff=0.05, give_up=1.0).leases("u1")),
+    ):
+        t0 = time.monotonic()
+        with pytest.raises(TransportError) as e:
+            attempt()
+        assert time.monotonic() - t0 >= 1.0
+        assert e.value.attempts >= 2
+
+    async def main():
+        async with AsyncPharosClient(url, "t", backoff=0.05, give_up=1.0) as a:
+            t0 = time.monotonic()
+            with pytest.raises(TransportError) as e:
+                async with a.uav_socket("u1"):
+                    pass
+            assert time.monotonic() - t0 >= 1.0 and "no connection after" in str(e.value)
+
+    asyncio.run(main())
+
+
 # --- lease geometry -----------------------------------------------------------------------------
 
 
