@@ -34,6 +34,7 @@ import signal
 import socket
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,7 +95,9 @@ class ChaosUav:
                     timeout=5,
                 )
                 backoff = 0.1
-                await self.ws.wait_closed()
+                await self.ws.closed  # (not ``wait_closed``: that one drops the connection after 5 s)
+                ws = self.ws
+                f.closes[f"{ws.close_code} {ws.close_reason or ''} {ws.error or ''}".strip()] += 1
             except (OSError, HandshakeError, TimeoutError):
                 pass
             self.ws = None
@@ -141,6 +144,8 @@ class ChaosFleet:
         self.receipts: list[Receipt] = []
         self.outside = 0
         self.reconnects = 0
+        #: why sockets ended ("code reason error"), counted
+        self.closes: Counter[str] = Counter()
         self.stopping = False
         self._tasks: list[asyncio.Task] = []
 
@@ -314,7 +319,7 @@ class Chaos:
     async def _measured(self, name: str, fault, duration: float) -> Row:
         """Run ``fault`` (a coroutine that returns the fault's end, wall time), settle, measure."""
         m0 = await self._metrics()
-        mark, outside0 = self.server.mark(), self.fleet.outside
+        mark, outside0, reconnects0 = self.server.mark(), self.fleet.outside, self.fleet.reconnects
         start = time.time()
         end = await fault
         await asyncio.sleep(SETTLE_S)
@@ -322,7 +327,11 @@ class Chaos:
         m1 = await self._metrics()
         f = self.fleet
         during = [r for r in f.receipts if start <= r.at <= end]
-        lat = np.array([r.at - r.issued_at for r in during]) * 1e3
+        # latency of each lease's first receipt (a socket that reconnects is sent its lease again)
+        first: dict[tuple[int, int], Receipt] = {}
+        for r in during:
+            first.setdefault((r.uav, r.version), r)
+        lat = np.array([r.at - r.issued_at for r in first.values()]) * 1e3
         row = Row(
             name,
             duration,
@@ -353,6 +362,7 @@ class Chaos:
         row.extra["access_log_lines"] = access
         row.extra["log"] = own[:40]
         row.extra["window"] = (start, end)
+        row.extra["reconnects"] = f.reconnects - reconnects0
         return row
 
     async def _redis_kill(self) -> Row:

@@ -140,7 +140,7 @@ class Committer:
             except Exception as exc:  # (StoreError, or anything the client raised)
                 self._failed(exc)
                 self._requeue(commit, waiters, ticks, error=exc)
-                backoff = min(1.0, max(0.05, backoff * 2))
+                backoff = min(0.5, max(0.05, backoff * 2))
                 with self._cond:
                     self._cond.wait_for(lambda: self._stopping, timeout=backoff)
                 continue

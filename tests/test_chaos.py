@@ -46,6 +46,7 @@ def test_store_outage_leases_flow_for_the_issue_window_then_hold(rows, fault):
     outage is a handful of log lines, not a traceback a tick."""
     row, chaos = rows[fault]
     assert row.leases > 0, row
+    assert row.extra["reconnects"] == 0, row  # the UAV sockets stay open through it
     start, end = row.extra["window"]
     issued = [r.issued_at for r in chaos.fleet.receipts if start + 0.3 <= r.issued_at < end]
     assert issued and max(issued) - start <= ISSUE_WINDOW_S + 0.3, (max(issued) - start, row)
