@@ -428,7 +428,8 @@ class Fleet:
                 raise
             self.server_gone(e)
         if self.gone is not None:
-            left = "" if self.config.keep else f"; {len(self.report.uav_ids)} UAVs left registered"
+            n = len(self.report.uav_ids)
+            left = f"; {n} UAVs left registered" if n and not self.config.keep else ""
             raise TransportError(
                 f"no answer from {self.config.server} for {self.config.give_up:g} s, giving up{left} "
                 f"({self.gone})"
@@ -444,7 +445,6 @@ class Fleet:
             self.destinations = await asyncio.to_thread(Destinations, world, self.rng)
             starts = await asyncio.to_thread(self._free_starts, world, others, c.uavs)
             run = secrets.token_hex(2)
-            uavs: list[SimUav] = []
             gate = asyncio.Semaphore(16)
 
             async def register(k: int, start: Vec3) -> None:
@@ -453,8 +453,7 @@ class Fleet:
                 report.uav_ids.append(uav_id)  # before asking: an interrupted request may have done it
                 async with gate:
                     reg = await self.register(admin, uav_id, start, destination)
-                uavs.append(uav := SimUav(self, uav_id, reg.token, start, destination, time.time()))
-                self.uavs[uav_id] = uav
+                self.uavs[uav_id] = SimUav(self, uav_id, reg.token, start, destination, time.time())
 
             tasks: dict[str, asyncio.Task] = {}
             t0 = time.monotonic()
@@ -467,7 +466,7 @@ class Fleet:
                         task.cancel()
                     await asyncio.gather(*registering, return_exceptions=True)
                     raise
-                for uav in uavs:
+                for uav in self.uavs.values():
                     tasks[uav.id] = task = asyncio.create_task(uav.run(admin), name=f"uav {uav.id}")
                     task.add_done_callback(lambda t, u=uav.id: self._ended(u, t))
                 await self._monitor(stop, t0)
