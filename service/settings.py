@@ -25,7 +25,11 @@ class Settings(BaseSettings):
     redis_url: str | None = Field(None, description="redis://host:port/db; unset = the in-process store")
     redis_prefix: str = Field("pharos:", description="key prefix of everything Pharos keeps in Redis")
     redis_commit_timeout: float = Field(
-        1.0, gt=0, le=30, description="seconds a tick's commit to Redis may block the service (then it fails)"
+        1.0,
+        gt=0,
+        le=30,
+        description="seconds a commit to Redis may take before it counts as failed (it is kept and sent "
+        "again; a tick waits for its commit at most half a period)",
     )
     instance_id: str | None = Field(
         None,

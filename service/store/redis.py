@@ -134,7 +134,7 @@ class RedisStore:
         #: frozen Redis answers 503 instead of holding the request (and its socket) forever
         self._request_timeout = max(2.0, commit_timeout)
         self._redis: aioredis.Redis | None = None
-        self._sync: redis.Redis | None = None  # the tick's commit (see ``commit_tick``)
+        self._sync: redis.Redis | None = None  # commits and log pages, from threads (see ``write``)
         self._uavs = f"{prefix}uavs"
         self._tokens = f"{prefix}tokens"
         self._telemetry = f"{prefix}telemetry"
