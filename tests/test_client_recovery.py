@@ -1,10 +1,12 @@
 """Clients ride out an outage of the server and give up cleanly when it stays away.
 
-The retry policy and the tick clock on a fake clock (deterministic); then real servers on
-loopback, killed with SIGKILL and restarted on the same port: on the same Redis (the fleet's UAVs
-reconnect, send their destinations again and fly fresh leases) and on the in-process store (the
-restart forgets them: the fleet registers them again); and every client command pointed at a
-dead server, or left by a dying one, exits with status 1 and one line saying why."""
+The retry policy, the tick clock and the fleet's registration on a fake clock or a scripted
+transport (deterministic); then real servers on loopback, killed with SIGKILL and restarted on
+the same port: on the same Redis (the fleet's UAVs reconnect, send their destinations again and
+fly fresh leases; ``pharos uav`` sends its destination again) and on the in-process store (the
+restart forgets them: the fleet registers them again, the pedestrian feed makes a new token);
+and every client command pointed at a dead server, or left by a dying one, exits with status 1
+and one line saying why."""
 
 from __future__ import annotations
 
