@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future as ThreadFuture
+from concurrent.futures import Future
 
 from .store import Commit, Fence, LeaderLost, Store, StoreWiped
 
@@ -49,7 +49,7 @@ class Committer:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._cond = threading.Condition()
         self._queued: Commit | None = None
-        self._waiters: list[asyncio.Future] = []
+        self._waiters: list[Future] = []
         self._stopping = False
         self._thread: threading.Thread | None = None
         #: monotonic time the last successful commit was sent (the key was renewed no earlier)
@@ -91,10 +91,12 @@ class Committer:
         """Whether a lease issued now lapses before another instance could take over."""
         return self.lost is None and self._clock() - self.renewed_at < self.issue_window_s
 
-    def submit(self, commit: Commit) -> asyncio.Future:
+    def submit(self, commit: Commit) -> Future:
+        """A ``concurrent.futures.Future``: the tick blocks on it (briefly: awaiting it would let
+        the loop parse a round of every socket's frames first, and the tick's leases wait for
+        that); ``asyncio.wrap_future`` awaits it."""
         assert self._loop is not None, "Committer.start() first"
-        done = self._loop.create_future()
-        done.add_done_callback(_retrieved)  # (a tick may not wait for it: no "never retrieved")
+        done: Future = Future()
         if self._thread is None:  # the in-process store: written now, on the loop
             self.store.write(commit, self.fence)
             self.renewed_at = self._clock()
@@ -150,7 +152,9 @@ class Committer:
             self._recovered(len(commit.log))
             self._resolve(waiters, None)
 
-    def _requeue(self, commit: Commit, waiters: list, ticks: int, error: Exception | None = None) -> None:
+    def _requeue(
+        self, commit: Commit, waiters: list[Future], ticks: int, error: Exception | None = None
+    ) -> None:
         """Put a commit that did not go through back in front of what queued meanwhile."""
         with self._cond:
             if self._queued is not None:
@@ -162,20 +166,17 @@ class Committer:
         if error is not None:
             self._resolve(waiters, error)
 
-    def _resolve(self, waiters: list[asyncio.Future], error: Exception | None) -> None:
-        def settle() -> None:
-            for w in waiters:
-                if not w.done():
-                    w.set_exception(error) if error is not None else w.set_result(None)
-
-        if waiters and self._loop is not None and not self._loop.is_closed():
-            self._loop.call_soon_threadsafe(settle)
+    @staticmethod
+    def _resolve(waiters: list[Future], error: Exception | None) -> None:
+        for w in waiters:
+            if not w.done():
+                w.set_exception(error) if error is not None else w.set_result(None)
 
     def _registry_from_loop(self) -> tuple[dict[str, str], dict[str, str]]:
         async def build() -> tuple[dict[str, str], dict[str, str]]:
             return self._registry()
 
-        fut: ThreadFuture = asyncio.run_coroutine_threadsafe(build(), self._loop)
+        fut: Future = asyncio.run_coroutine_threadsafe(build(), self._loop)
         return fut.result(timeout=10)
 
     # --- the log: an outage is one line when it starts, a summary every 10 s, one at its end ----
@@ -207,8 +208,3 @@ class Committer:
             time.time() - self.failing_since, ticks, self.failures,
         )  # fmt: skip
         self.failing_since, self.error, self.failures = None, None, 0
-
-
-def _retrieved(future: asyncio.Future) -> None:
-    if not future.cancelled():
-        future.exception()

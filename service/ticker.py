@@ -74,7 +74,7 @@ class Ticker:
         #: how long a tick waits for its commit while the store answers (then its leases go out
         #: anyway, from memory: durable a moment later, or queued if the store has gone)
         self.commit_wait = min(0.5 * self.period, settings.redis_commit_timeout)
-        self._last_commit: asyncio.Future | concurrent.futures.Future = concurrent.futures.Future()
+        self._last_commit: concurrent.futures.Future = concurrent.futures.Future()
         self._last_commit.set_result(None)
         self.stopping = False
         #: the loop time the next tick is due: once it has come, socket handlers wait for the tick
@@ -143,9 +143,10 @@ class Ticker:
                     result = e.step(publish=False)
                     done = c.submit(self._commit_of(result))
                     # while the store answers, and the last tick's commit made it: wait for this one
+                    # (blocking the loop: at most commit_wait, once an outage; see Committer.submit)
                     if c.healthy and self._last_commit.done():
                         with contextlib.suppress(Exception):  # (the committer logs what failed)
-                            await asyncio.wait_for(asyncio.shield(done), self.commit_wait)
+                            done.result(timeout=self.commit_wait)
                     self._last_commit = done
                     if c.lost is None:  # never a lease from an instance another has deposed
                         e.publish(result)  # durable (or the store is away): readers and sockets may see it

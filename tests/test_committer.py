@@ -78,20 +78,22 @@ def test_failed_commits_are_kept_merged_and_written_in_order_when_the_store_retu
         c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: ({}, {}), clock=clock)
         c.start()
         try:
-            await c.submit(Commit.of_tick(1, {}, {"u": {"v": 1}}, None))
+            await asyncio.wrap_future(c.submit(Commit.of_tick(1, {}, {"u": {"v": 1}}, None)))
             assert c.healthy and ticks_written(store) == [1]
             store.mode = "fail"
             failed = [c.submit(Commit.of_tick(t, {}, {"u": {"v": t}}, None)) for t in (2, 3, 4)]
             for f in failed:
                 with pytest.raises(StoreError):
-                    await asyncio.wait_for(f, WAIT)
+                    await asyncio.wait_for(asyncio.wrap_future(f), WAIT)
             assert not c.healthy and c.failing_since is not None
             clock.now += 1.0
             assert c.may_issue()  # 1 s since the last success: inside the 2.7 s window
             clock.now += 2.0
             assert not c.may_issue()
             store.mode = "ok"
-            await asyncio.wait_for(c.submit(Commit.of_tick(5, {}, {"u": {"v": 5}}, None)), WAIT)
+            await asyncio.wait_for(
+                asyncio.wrap_future(c.submit(Commit.of_tick(5, {}, {"u": {"v": 5}}, None))), WAIT
+            )
             await until(lambda: c.healthy, "recovery")
             assert ticks_written(store) == [1, 2, 3, 4, 5]  # each tick once, in order
             assert json.loads(store.written[-1].leases["u"]) == {"v": 5}
@@ -120,8 +122,8 @@ def test_a_hung_store_never_blocks_the_event_loop():
             store.mode = "ok"
             store.release.set()
             with pytest.raises(StoreError):
-                await asyncio.wait_for(pending, WAIT)
-            await asyncio.wait_for(later, WAIT)
+                await asyncio.wait_for(asyncio.wrap_future(pending), WAIT)
+            await asyncio.wait_for(asyncio.wrap_future(later), WAIT)
             await until(lambda: ticks_written(store) == [1, 2], "the retry")
         finally:
             store.release.set()
@@ -143,7 +145,9 @@ def test_a_wiped_store_gets_the_registry_from_the_loop():
         c.start()
         try:
             store.mode = "wiped"
-            await asyncio.wait_for(c.submit(Commit.of_tick(1, {}, {"u": {"v": 1}}, None)), WAIT)
+            await asyncio.wait_for(
+                asyncio.wrap_future(c.submit(Commit.of_tick(1, {}, {"u": {"v": 1}}, None))), WAIT
+            )
             assert store.written[0].registry == ({"u": '{"id":"u"}'}, {"t": '{"id":"t"}'})
             assert loop_thread == [threading.main_thread()]
         finally:
@@ -160,7 +164,7 @@ def test_fenced_off_it_writes_nothing_more_and_issues_nothing():
         try:
             store.mode = "lost"
             with pytest.raises(LeaderLost):
-                await asyncio.wait_for(c.submit(Commit.of_tick(1, {}, {}, None)), WAIT)
+                await asyncio.wait_for(asyncio.wrap_future(c.submit(Commit.of_tick(1, {}, {}, None))), WAIT)
             assert c.lost is not None and not c.may_issue() and not c.healthy
         finally:
             c.stop()
