@@ -66,3 +66,44 @@ def test_lease_log_pages_follow_the_link_through_the_log(redis_url):  # noqa: F8
         assert pages == 5 and len(ticks) == 30 and ticks == list(range(ticks[0], ticks[0] + 30))
         bad = client.get("/v1/leases/log", params={"before": "drop table"}, headers=HEADERS)
         assert bad.status_code == 422 and bad.json()["detail"][0]["field"] == "query.before"
+
+
+def test_the_views_built_off_the_loop_equal_the_engine_s_own():
+    """``uavs_json`` (text from a snapshot, in a thread) against ``Engine.uav_view`` (the slow
+    reference, one dict per UAV): UAVs without telemetry, on a mission, with and without a lease,
+    and one whose lease text came back from a store that re-encoded it."""
+    import json
+
+    import numpy as np
+
+    from airspace.osm import load_map
+    from airspace.policy import load_policy
+    from service.engine import Engine
+    from service.settings import DEFAULT_MAP, DEFAULT_MODEL
+    from service.views import UavSnapshot, history_json, uavs_json
+
+    world = load_map(DEFAULT_MAP)
+    e = Engine(world, load_policy(DEFAULT_MODEL))
+    rng = np.random.default_rng(5)
+    cells = world.sample_cells(rng, 6, destinations=False)
+    dests = world.cell_centre(world.sample_cells(rng, 6))
+    for i, cell in enumerate(cells):
+        e.register(f"u{i}")
+        if i % 3:
+            e.ingest(f"u{i}", world.cell_centre(np.asarray(cell)).tolist(), [0.5, 0.0, 0.0], None)
+        if i % 2:
+            e.set_destination(f"u{i}", dests[i].tolist())
+    e.step()
+    slot = e.slot("u1")
+    e.lease_texts[slot] = json.dumps(json.loads(e.lease_texts[slot]))  # spaces: not the engine's text
+    now = 1.8e9
+    reference = [e.uav_view(s, now) for s in e.slot_of.values()]
+    assert json.loads(uavs_json(UavSnapshot.of(e, now))) == reference
+    assert any(v["lease"] is None for v in reference) and any(v["lease"] for v in reference)
+    rows = [(1, 2.5, 3.0), (2, 3.5, 4.0)]
+    assert json.loads(history_json(("tick", "time", "ms"), rows)) == {
+        "tick": [1, 2],
+        "time": [2.5, 3.5],
+        "ms": [3.0, 4.0],
+    }
+    assert json.loads(history_json(("tick", "time"), [])) == {"tick": [], "time": []}

@@ -14,6 +14,7 @@ from ..runtime import Service
 from ..schemas import Airspace, Error, MapView, Metrics, MetricsHistory
 from ..sockets import Mailbox
 from ..ticker import HISTORY_FIELDS
+from ..views import UavSnapshot, airspace_json, history_json
 from .deps import Svc, principal, refuse, require_operator, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"])
@@ -29,18 +30,15 @@ FIRST_FRAME_S = 1.0
 )
 async def airspace(svc: Svc):
     e, now = svc.engine, time.time()
-    return {
+    head = {
         "tick": e.tick,
         "time": now,
         "bounds": {"min": svc.world.p_min.tolist(), "max": svc.world.p_max.tolist()},
         "cell": svc.world.cell,
-        "uavs": [e.uav_view(s, now) for s in e.slot_of.values()],
-        "humans": [
-            {"id": k, "position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
-            for k, h in e.humans.items()
-        ],
-        "metrics": svc.ticker.metrics(),
     }
+    snap, humans, metrics = UavSnapshot.of(e, now), list(e.humans.items()), svc.ticker.metrics()
+    text = await asyncio.to_thread(airspace_json, head, snap, humans, metrics)
+    return Response(text, media_type="application/json")
 
 
 # static and public knowledge, but only for callers the service knows
@@ -82,8 +80,9 @@ async def live_metrics(svc: Svc):
     dependencies=[Depends(require_operator)],
 )
 async def metrics_history(svc: Svc):
-    cols = list(zip(*svc.ticker.history, strict=True)) or [()] * len(HISTORY_FIELDS)
-    return dict(zip(HISTORY_FIELDS, map(list, cols), strict=True))
+    rows = list(svc.ticker.history)  # (rows are tuples: the copy is all the loop does)
+    text = await asyncio.to_thread(history_json, HISTORY_FIELDS, rows)
+    return Response(text, media_type="application/json")
 
 
 #: lease text a page of the log holds at most (past its first entry): ~16,000 leases
@@ -107,7 +106,11 @@ async def lease_log(
     count: Annotated[int, Query(ge=1, le=1000, description="entries in the page, at most")] = 10,
     before: Annotated[
         str | None,
-        Query(max_length=64, pattern=r"^[0-9-]+$", description="the cursor of a previous page's next link"),
+        Query(
+            max_length=64,
+            pattern=r"^[0-9]{1,20}-[0-9]{1,20}$",
+            description="the cursor of a page's next link",
+        ),
     ] = None,
 ):
     """Read and joined off the event loop (the Redis store's pages on its blocking connection, in

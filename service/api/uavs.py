@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends, HTTPException, Response
 
 from .. import actions
 from ..runtime import Service
 from ..schemas import Destination, Error, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
+from ..views import UavSnapshot, uavs_json
 from ..volume4d import Volume4D, lease_volume4d
 from .deps import Svc, require_admin, require_operator, uav_access, uav_read_access
 
@@ -56,8 +58,8 @@ async def register(body: UavCreate, svc: Svc):
     dependencies=[Depends(require_operator)],
 )
 async def list_uavs(svc: Svc):
-    now = time.time()
-    return [svc.engine.uav_view(s, now) for s in svc.engine.slot_of.values()]
+    text = await asyncio.to_thread(uavs_json, UavSnapshot.of(svc.engine, time.time()))
+    return Response(text, media_type="application/json")
 
 
 @router.get(

@@ -172,7 +172,8 @@ class Store(Protocol):
         ``StoreError``."""
 
     def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
-        """Up to ``count`` log entries older than the cursor ``before`` (None: the newest), and at
+        """Up to ``count`` log entries older than the cursor ``before`` (``<n>-<n>``, as a page's
+        ``next_before`` gives it; None: the newest), and at
         most about ``max_bytes`` of lease text (always at least one entry). Safe to call from a
         thread other than the event loop's."""
 

@@ -81,15 +81,15 @@ class MemoryStore:
     def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
         """(Call it on the event loop's thread: the tick appends to the same deque.)"""
         end = len(self._log)
-        if before is not None:  # the cursor: the tick of the oldest entry of the page before
-            end = bisect.bisect_left(self._log, int(before), key=lambda entry: entry[0])
+        if before is not None:  # the cursor "<tick>-0": the oldest entry of the page before
+            end = bisect.bisect_left(self._log, int(before.partition("-")[0]), key=lambda entry: entry[0])
         taken, size, start = 0, 0, end
         while start > 0 and taken < count and (taken == 0 or size < max_bytes):
             start -= 1
             taken += 1
             size += len(self._log[start][1])
         entries = [self._log[i] for i in range(start, end)]
-        return LogPage(entries, str(entries[0][0]) if entries and start > 0 else None)
+        return LogPage(entries, f"{entries[0][0]}-0" if entries and start > 0 else None)
 
     async def lease_log(self, count: int = 100) -> list[Record]:
         tail = list(self._log)[-count:] if count > 0 else []
