@@ -19,7 +19,7 @@ Each row: leases the fleet received during the fault and their p99 delivery late
 receipt, one clock), overlaps (two UAVs' received leases valid at one moment sharing volume,
 checked here, independently of the server), violations (the server's count, plus reports this
 fleet found outside the lease they name), UAVs lost (no lease in the last second of the settle
-period, or gone from the registry), the recovery time (fault's end → every UAV holds a lease
+period, or gone from the registry), the recovery time (fault's end → every UAV flies a lease
 issued after it), the worst gap between two ticks, and the server's log lines (``pharos.*``
 loggers, the access log apart) from the fault's start to the end of its settle period.
 """
@@ -82,6 +82,8 @@ class ChaosUav:
         self.destination: list[float] | None = None
         self.confirmed = True  # the server has the destination
         self.last_lease = 0.0
+        #: (issued_at, when) of each lease it adopted
+        self.adopted: list[tuple[float, float]] = []
 
     async def keep_connected(self) -> None:
         f = self.fleet
@@ -132,8 +134,12 @@ class ChaosUav:
             )
         )
         self.last_lease = now
-        if d["version"] > self.follower.version and self.follower.offer(LeaseMessage(d), now):
-            self.box = widened_one(d["min"], d["max"])
+        if d["version"] > self.follower.version:
+            if self.follower.offer(LeaseMessage(d), now):
+                self.box = widened_one(d["min"], d["max"])
+                self.adopted.append((d["issued_at"], now))
+            else:
+                f.refused.append(now)
 
 
 class ChaosFleet:
@@ -144,6 +150,8 @@ class ChaosFleet:
         self.receipts: list[Receipt] = []
         self.outside = 0
         self.reconnects = 0
+        #: when a newer lease was not adopted (the client rule: not inside it, or too late)
+        self.refused: list[float] = []
         #: why sockets ended ("code reason error"), counted
         self.closes: Counter[str] = Counter()
         self.stopping = False
@@ -267,6 +275,7 @@ class Chaos:
         self.n, self.fault_s, self.restarts, self.tick_ms, self.seed = uavs, fault_s, restarts, tick_ms, seed
         self.out = out
         self.rows: list[Row] = []
+        self._carried = 0  # violations counted by server processes a fault killed
 
     async def run(self, faults: list[str]) -> list[Row]:
         import httpx
@@ -321,9 +330,12 @@ class Chaos:
         m0 = await self._metrics()
         mark, outside0, reconnects0 = self.server.mark(), self.fleet.outside, self.fleet.reconnects
         start = time.time()
+        probe = asyncio.create_task(self._probe_health())
         end = await fault
         await asyncio.sleep(SETTLE_S)
         stop = time.time()
+        probe.cancel()
+        await asyncio.gather(probe, return_exceptions=True)
         m1 = await self._metrics()
         f = self.fleet
         during = [r for r in f.receipts if start <= r.at <= end]
@@ -341,18 +353,21 @@ class Chaos:
         row.overlaps = overlaps(
             [r for r in f.receipts if r.valid_until >= start - 1], start, stop, self.tick_ms / 2000
         )
-        violations = m1["violations_total"] - (m0["violations_total"] if m1["tick"] >= m0["tick"] else 0)
-        row.violations = max(0, violations) + (f.outside - outside0)
+        # the server's counter starts again with each process: what the killed ones counted is carried
+        row.violations = (
+            self._carried + m1["violations_total"] - m0["violations_total"] + (f.outside - outside0)
+        )
+        self._carried = 0
         row.lost = sum(1 for u in f.uavs if u.last_lease < stop - 1.0)
         registered = len(await self._get("/v1/uavs"))
         row.lost += max(0, self.n - registered)
-        # recovery: the fault's end → the moment every UAV has a lease issued after it
+        # received: the fault's end → the moment every UAV has a lease issued after it
         firsts = {}
         for r in f.receipts:
             if r.issued_at >= end and r.uav not in firsts:
                 firsts[r.uav] = r.at
         if len(firsts) == self.n:
-            row.recovery_s = max(firsts.values()) - end
+            row.extra["received_s"] = max(firsts.values()) - end
         hist = await self._get("/v1/metrics/history")
         times = np.array([t for t in hist["time"] if start <= t <= stop])
         if len(times) > 1:
@@ -363,7 +378,39 @@ class Chaos:
         row.extra["log"] = own[:40]
         row.extra["window"] = (start, end)
         row.extra["reconnects"] = f.reconnects - reconnects0
+        row.extra["refused_after"] = sum(1 for t in f.refused if end <= t <= stop)
+        # the fault's end → every UAV flies a lease issued after it
+        adopted = [min((at for issued, at in u.adopted if issued >= end), default=None) for u in f.uavs]
+        row.extra["adopted_s"] = None if None in adopted else max(adopted) - end
+        if row.extra["adopted_s"] is not None:
+            row.recovery_s = row.extra["adopted_s"]
+        row.extra["health"] = self._health
+        if self._health["readyz"]:
+            row.extra["readyz"] = self._health["readyz"]
         return row
+
+    async def _probe_health(self) -> None:
+        """/healthz every 0.2 s on a connection of its own: its slowest answer and how many
+        failed (no 200 within 5 s); and the distinct /readyz answers."""
+        import httpx
+
+        self._health = {"healthz_failed": 0, "healthz_slowest_s": 0.0, "readyz": []}
+        async with httpx.AsyncClient(base_url=self.server.url, timeout=5) as c:
+            while True:
+                t = time.monotonic()
+                try:
+                    ok = (await c.get("/healthz")).status_code == 200
+                    ready = await c.get("/readyz", timeout=5)
+                    said = ready.json().get("status") or ready.json().get("error", "")
+                    said = said.split(" since ")[0]  # (the moment varies; the kind of answer matters)
+                    if said not in self._health["readyz"]:
+                        self._health["readyz"].append(said)
+                except httpx.HTTPError:
+                    ok = False
+                took = time.monotonic() - t
+                self._health["healthz_failed"] += not ok
+                self._health["healthz_slowest_s"] = max(self._health["healthz_slowest_s"], took)
+                await asyncio.sleep(0.2)
 
     async def _redis_kill(self) -> Row:
         async def fault() -> float:
@@ -388,6 +435,7 @@ class Chaos:
 
         async def fault() -> float:
             for k in range(self.restarts):
+                self._carried += (await self._metrics())["violations_total"]  # (then it is killed)
                 self.server.kill()
                 started = self.server.start()
                 cold.append(await self.server.ready(self.client) - started)

@@ -4,6 +4,7 @@ the app turns that into the response, the socket into an error message."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from dataclasses import dataclass
@@ -67,6 +68,8 @@ async def deregister(svc: Service, uav_id: str) -> None:
     tokens = svc.tokens.of_uav(uav_id)
     for token_id in tokens:
         svc.tokens.revoke(token_id)
+    # a write still on its way may hold the UAV's lease: it is over before the records go
+    await asyncio.wrap_future(svc.committer.forget(uav_id))
     await svc.store.delete_uav(uav_id)
     for token_id in tokens:
         await svc.store.delete_token(token_id)

@@ -38,12 +38,12 @@ class Committer:
         store: Store,
         fence: Fence,
         issue_window_s: float,
-        registry: Callable[[], tuple[dict[str, str], dict[str, str]]],
+        registry: Callable[[], Commit],
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         """``issue_window_s``: how long after the last successful commit leases may still be
-        issued (the leader key's TTL less a lease's validity). ``registry``: the UAV and token
-        records (id → JSON), built on the event loop, to rewrite a wiped store."""
+        issued (the leader key's TTL less a lease's validity). ``registry``: a commit of the whole state a
+        wiped store needs again (UAV and token records, the pedestrians), built on the event loop."""
         self.store, self.fence, self.issue_window_s = store, fence, issue_window_s
         self._registry, self._clock = registry, clock
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -52,6 +52,8 @@ class Committer:
         self._waiters: list[Future] = []
         self._stopping = False
         self._thread: threading.Thread | None = None
+        self._inflight: Future | None = None  # done when the write being tried is over
+        self._forgotten: set[str] = set()  # UAVs deregistered while it was tried
         #: monotonic time the last successful commit was sent (the key was renewed no earlier)
         self.renewed_at = clock()
         #: set once another instance took the lead: nothing more is written, ever
@@ -67,9 +69,10 @@ class Committer:
 
     # --- the event loop's side ------------------------------------------------------------------
 
-    def start(self) -> None:
+    def start(self, renewed_at: float | None = None) -> None:
+        """``renewed_at``: when (this clock) the request that took the leader key was sent."""
         self._loop = asyncio.get_running_loop()
-        self.renewed_at = self._clock()
+        self.renewed_at = self._clock() if renewed_at is None else renewed_at
         if self.store.persistent:
             self._thread = threading.Thread(target=self._run, name="pharos-store-writer", daemon=True)
             self._thread.start()
@@ -126,37 +129,78 @@ class Committer:
                 commit, self._queued = self._queued, None
                 waiters, self._waiters = self._waiters, []
                 ticks, self.queued_ticks = self.queued_ticks, 0
-            sent = self._clock()
+                inflight = self._inflight = Future()
             try:
-                self.store.write(commit, self.fence)
-            except StoreWiped:
-                commit.registry = self._registry_from_loop()
-                self._requeue(commit, waiters, ticks)
-                log.warning("the store is empty (restarted without its data?): writing the whole state again")
-                continue
-            except LeaderLost as exc:
-                self.lost = exc
-                self._resolve(waiters, exc)
-                log.error("%s: this instance stops issuing leases", exc)
+                backoff = self._attempt(commit, waiters, ticks, backoff)
+            finally:
+                with self._cond:
+                    self._forgotten.clear()
+                    self._inflight = None
+                inflight.set_result(None)
+            if self.lost is not None:
                 return
-            except Exception as exc:  # (StoreError, or anything the client raised)
+
+    def _attempt(self, commit: Commit, waiters: list[Future], ticks: int, backoff: float) -> float:
+        """One try at writing ``commit``; the backoff before the next."""
+        sent = self._clock()
+        try:
+            self.store.write(commit, self.fence)
+        except StoreWiped:
+            try:
+                commit.merge(self._registry_from_loop())
+            except Exception as exc:  # (the loop busy past the timeout, or stopping): try again
                 self._failed(exc)
                 self._requeue(commit, waiters, ticks, error=exc)
-                backoff = min(0.5, max(0.05, backoff * 2))
-                with self._cond:
-                    self._cond.wait_for(lambda: self._stopping, timeout=backoff)
-                continue
-            backoff = 0.0
-            self.renewed_at = sent
-            self.commits_total += 1
-            self._recovered(len(commit.log))
-            self._resolve(waiters, None)
+                return self._pause(backoff)
+            self._requeue(commit, waiters, ticks)
+            log.warning("the store is empty (restarted without its data?): writing the whole state again")
+            return backoff
+        except LeaderLost as exc:
+            self.lost = exc
+            self._resolve(waiters, exc)
+            log.error("%s: this instance stops issuing leases", exc)
+            return backoff
+        except Exception as exc:  # (StoreError, or anything the client raised)
+            self._failed(exc)
+            self._requeue(commit, waiters, ticks, error=exc)
+            return self._pause(backoff)
+        self.renewed_at = sent
+        self.commits_total += 1
+        self._recovered(len(commit.log))
+        self._resolve(waiters, None)
+        return 0.0
+
+    def forget(self, uav_id: str) -> Future:
+        """A deregistered UAV: dropped from what is queued (a later write must not put its lease
+        or telemetry back). The future is done once no write that may still hold it is in flight:
+        then its records may be deleted from the store."""
+        with self._cond:
+            if self._queued is not None:
+                self._queued.leases.pop(uav_id, None)
+                self._queued.telemetry.pop(uav_id, None)
+            if self._inflight is not None:
+                self._forgotten.add(uav_id)  # (if that write fails, its retry leaves it out)
+                return self._inflight
+        done: Future = Future()
+        done.set_result(None)
+        return done
+
+    def _pause(self, backoff: float) -> float:
+        """Wait before the next attempt (0.05 s, doubling to 0.5 s; a stop cuts it short)."""
+        backoff = min(0.5, max(0.05, backoff * 2))
+        with self._cond:
+            self._cond.wait_for(lambda: self._stopping, timeout=backoff)
+        return backoff
 
     def _requeue(
         self, commit: Commit, waiters: list[Future], ticks: int, error: Exception | None = None
     ) -> None:
-        """Put a commit that did not go through back in front of what queued meanwhile."""
+        """Put a commit that did not go through back in front of what queued meanwhile (less the
+        UAVs deregistered since it was taken)."""
         with self._cond:
+            for uav_id in self._forgotten:
+                commit.leases.pop(uav_id, None)
+                commit.telemetry.pop(uav_id, None)
             if self._queued is not None:
                 commit.merge(self._queued)
             self._queued = commit
@@ -172,8 +216,8 @@ class Committer:
             if not w.done():
                 w.set_exception(error) if error is not None else w.set_result(None)
 
-    def _registry_from_loop(self) -> tuple[dict[str, str], dict[str, str]]:
-        async def build() -> tuple[dict[str, str], dict[str, str]]:
+    def _registry_from_loop(self) -> Commit:
+        async def build() -> Commit:
             return self._registry()
 
         fut: Future = asyncio.run_coroutine_threadsafe(build(), self._loop)

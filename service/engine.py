@@ -737,8 +737,9 @@ class Engine:
             self.restore_lease(slot, lease_text)
             self.pos[slot] = self.world.cell_centre(self.leases.far[slot])
             self.vel[slot] = 0.0
-            if telemetry is None:  # leased before its telemetry was first stored
-                self.tel_t[slot] = self.tel_rx[slot] = float(self.leases.issued[slot])
+            if telemetry is None:  # leased before its telemetry was first stored (its own clock's
+                # time of that is unknown: tel_t stays NaN, so no report of it is "older")
+                self.tel_rx[slot] = float(self.leases.issued[slot])
                 self.flown[slot] = True
         return slot
 

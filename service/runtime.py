@@ -27,7 +27,7 @@ from .engine import Engine, TickResult
 from .operator_stream import OperatorStream
 from .settings import Settings
 from .sockets import Sockets
-from .store import Fence, LeaderLost, Store, open_store
+from .store import Commit, Fence, LeaderLost, Store, open_store
 from .ticker import Ticker
 
 log = logging.getLogger("pharos.service")
@@ -99,15 +99,16 @@ class Service:
             return f"degraded: store unreachable since {since} ({c.error}); {flowing}"
         return "not ready: the last tick failed (see the log)"
 
-    def _registry(self) -> tuple[dict[str, str], dict[str, str]]:
-        """Every UAV's and token's record, as JSON, to write a wiped store again (the writer
-        thread asks; this runs on the event loop)."""
+    def _registry(self) -> Commit:
+        """What a wiped store needs besides the queued ticks: every UAV's and token's record and
+        the pedestrians (the writer thread asks; this runs on the event loop)."""
         e = self.engine
         uavs = {
             uav_id: json.dumps(actions.registry_record(self, slot, int(e.mission_tick[slot])))
             for uav_id, slot in e.slot_of.items()
         }
-        return uavs, {r["id"]: json.dumps(r) for r in self.tokens.records()}
+        tokens = {r["id"]: json.dumps(r) for r in self.tokens.records()}
+        return Commit(registry=(uavs, tokens), pedestrians=json.dumps(e.pedestrian_records()))
 
     def _deposed(self) -> None:
         """Another instance took the lead: its UAVs' sockets close, so they reconnect to it."""
@@ -126,8 +127,11 @@ class Service:
         ttl = self.ttl_ms
         # a predecessor that died without letting go holds the key until it lapses: wait that out
         deadline = time.monotonic() + 1.5 * ttl / 1000
-        while not (got := await self.store.acquire_leadership(self.instance, ttl)):
-            if time.monotonic() > deadline:
+        while True:
+            asked = time.monotonic()  # (the key's TTL runs from no earlier than this)
+            if (
+                got := await self.store.acquire_leadership(self.instance, ttl)
+            ) or time.monotonic() > deadline:
                 break
             log.warning("the leader key is held by another instance; waiting up to %.0f s", 1.5 * ttl / 1000)
             await asyncio.sleep(0.5)
@@ -145,7 +149,7 @@ class Service:
         gc.collect()
         gc.freeze()
         gc.set_threshold(*self.settings.gc_threshold)
-        self.committer.start()
+        self.committer.start(renewed_at=asked)
         self._tasks.append(asyncio.create_task(self.ticker.run(), name="pharos-tick"))
         if self.settings.insecure_no_auth:
             self._tasks.append(asyncio.create_task(self._insecure_warning(), name="pharos-insecure"))

@@ -74,6 +74,8 @@ class Ticker:
         #: how long a tick waits for its commit while the store answers (then its leases go out
         #: anyway, from memory: durable a moment later, or queued if the store has gone)
         self.commit_wait = min(0.5 * self.period, settings.redis_commit_timeout)
+        self.slow_commits = Persisting()
+        self.commits_not_durable = 0
         self._last_commit: concurrent.futures.Future = concurrent.futures.Future()
         self._last_commit.set_result(None)
         self.stopping = False
@@ -143,10 +145,14 @@ class Ticker:
                     result = e.step(publish=False)
                     done = c.submit(self._commit_of(result))
                     # while the store answers, and the last tick's commit made it: wait for this one
-                    # (blocking the loop: at most commit_wait, once an outage; see Committer.submit)
-                    if c.healthy and self._last_commit.done():
+                    # blocking the loop (see Committer.submit) for commit_wait at most, and only
+                    # if the last tick's commit made it: a store that answers slowly costs every
+                    # other tick commit_wait, and those leases go out before they are durable
+                    waited = c.healthy and self._last_commit.done()
+                    if waited:
                         with contextlib.suppress(Exception):  # (the committer logs what failed)
                             done.result(timeout=self.commit_wait)
+                    self._log_slow_commit(waited and not done.done() and c.healthy)
                     self._last_commit = done
                     if c.lost is None:  # never a lease from an instance another has deposed
                         e.publish(result)  # durable (or the store is away): readers and sockets may see it
@@ -197,6 +203,21 @@ class Ticker:
             case "end":
                 log.warning("leases again from tick %d (held %d ticks)", tick + 1, p.ticks)
         return not may_issue
+
+    def _log_slow_commit(self, slow: bool) -> None:
+        """Ticks whose leases went out before their commit was durable, logged as late ones are."""
+        p, tick = self.slow_commits, self.engine.tick
+        if slow:
+            self.commits_not_durable += 1
+        match p.seen(time.time(), tick, slow):
+            case "start":
+                log.warning("tick %d's commit took longer than %.0f ms: its leases went out before they "
+                            "were durable (the store is slow)", tick, self.commit_wait * 1e3)  # fmt: skip
+            case "still":
+                log.warning("%d ticks' leases went out before they were durable since tick %d (the store "
+                            "is slow)", p.ticks, p.first_tick)  # fmt: skip
+            case "end":
+                log.info("commits in time again since tick %d", tick)
 
     def _log_failed(self, exc: Exception | None) -> None:
         """A failing tick: its traceback once, then a line every 10 s while ticks keep failing."""

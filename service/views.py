@@ -5,7 +5,8 @@ At 1,000 UAVs building and validating those responses on the loop took 40–60 m
 tick waited behind them. Here the loop only takes a snapshot (copies of the engine's arrays and
 references to its immutable lease texts: well under a millisecond), and a thread writes the text.
 A thread holds the GIL for at most the interpreter's switch interval (5 ms) while the loop wants
-it, so a tick waits that long at most. The text matches the documented models (``UavView``,
+it, so a tick waits that long at most (each piece encoded in one C call is kept small for
+that: a UAV's row, a column of the history). The text matches the documented models (``UavView``,
 ``Airspace``, ``MetricsHistory``; the schemathesis conformance test checks it)."""
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def airspace_json(head: dict[str, Any], uavs: UavSnapshot, humans: list[tuple], 
 
 
 def history_json(fields: tuple[str, ...], rows: list[tuple]) -> str:
-    """``MetricsHistory`` (one list per field) as JSON text (in a thread)."""
+    """``MetricsHistory`` (one list per field) as JSON text (in a thread). One column at a time:
+    one encode of all 10 minutes is a single C call that holds the GIL (43 ms at 6,000 rows)."""
     cols = list(zip(*rows, strict=True)) or [()] * len(fields)
-    return _dumps(dict(zip(fields, map(list, cols), strict=True)))
+    return "{" + ",".join(f"{_dumps(f)}:{_dumps(list(c))}" for f, c in zip(fields, cols, strict=True)) + "}"

@@ -47,6 +47,9 @@ def test_store_outage_leases_flow_for_the_issue_window_then_hold(rows, fault):
     row, chaos = rows[fault]
     assert row.leases > 0, row
     assert row.extra["reconnects"] == 0, row  # the UAV sockets stay open through it
+    assert row.extra["health"]["healthz_failed"] == 0, row
+    assert any(said.startswith("degraded: store unreachable") for said in row.extra["health"]["readyz"]), row
+    assert row.extra["adopted_s"] is not None, row  # every UAV flies a lease issued after it
     start, end = row.extra["window"]
     issued = [r.issued_at for r in chaos.fleet.receipts if start + 0.3 <= r.issued_at < end]
     assert issued and max(issued) - start <= ISSUE_WINDOW_S + 0.3, (max(issued) - start, row)

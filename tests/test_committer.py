@@ -75,7 +75,7 @@ def ticks_written(store: ScriptedStore) -> list[int]:
 def test_failed_commits_are_kept_merged_and_written_in_order_when_the_store_returns():
     async def main() -> None:
         store, clock = ScriptedStore(), Clock()
-        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: ({}, {}), clock=clock)
+        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: Commit(registry=({}, {})), clock=clock)
         c.start()
         try:
             await asyncio.wrap_future(c.submit(Commit.of_tick(1, {}, {"u": {"v": 1}}, None)))
@@ -107,7 +107,7 @@ def test_failed_commits_are_kept_merged_and_written_in_order_when_the_store_retu
 def test_a_hung_store_never_blocks_the_event_loop():
     async def main() -> None:
         store = ScriptedStore()
-        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: ({}, {}))
+        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: Commit(registry=({}, {})))
         c.start()
         try:
             store.mode = "hang"
@@ -139,7 +139,7 @@ def test_a_wiped_store_gets_the_registry_from_the_loop():
 
         def registry():
             loop_thread.append(threading.current_thread())
-            return {"u": '{"id":"u"}'}, {"t": '{"id":"t"}'}
+            return Commit(registry=({"u": '{"id":"u"}'}, {"t": '{"id":"t"}'}), pedestrians="{}")
 
         c = Committer(store, Fence("a", 1, 3000), 2.7, registry)
         c.start()
@@ -149,6 +149,7 @@ def test_a_wiped_store_gets_the_registry_from_the_loop():
                 asyncio.wrap_future(c.submit(Commit.of_tick(1, {}, {"u": {"v": 1}}, None))), WAIT
             )
             assert store.written[0].registry == ({"u": '{"id":"u"}'}, {"t": '{"id":"t"}'})
+            assert store.written[0].pedestrians == "{}" and [t for t, _ in store.written[0].log] == [1]
             assert loop_thread == [threading.main_thread()]
         finally:
             c.stop()
@@ -159,7 +160,7 @@ def test_a_wiped_store_gets_the_registry_from_the_loop():
 def test_fenced_off_it_writes_nothing_more_and_issues_nothing():
     async def main() -> None:
         store = ScriptedStore()
-        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: ({}, {}))
+        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: Commit(registry=({}, {})))
         c.start()
         try:
             store.mode = "lost"
@@ -184,7 +185,11 @@ def test_ticker_issues_from_memory_for_the_window_then_holds_then_resumes():
         engine.register("u")
         store, clock = ScriptedStore(), Clock()
         c = Committer(
-            store, Fence("a", 1, 3000), Ticker.issue_window_s(settings), lambda: ({}, {}), clock=clock
+            store,
+            Fence("a", 1, 3000),
+            Ticker.issue_window_s(settings),
+            lambda: Commit(registry=({}, {})),
+            clock=clock,
         )
         fanned: list[int] = []
         ticker = Ticker(settings, engine, c, lambda r: fanned.append(r.tick))
@@ -219,6 +224,37 @@ def test_ticker_issues_from_memory_for_the_window_then_holds_then_resumes():
             ticker.stopping = True
             task.cancel()
             await asyncio.gather(task, return_exceptions=True)
+            c.stop()
+
+    asyncio.run(main())
+
+
+def test_a_deregistered_uav_is_not_written_back():
+    """Deregistered while a write holding its lease is in flight: the deletion waits for that
+    write, and the retry of a failed one (and what was queued) leaves the UAV out."""
+
+    async def main() -> None:
+        store = ScriptedStore()
+        c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: Commit(registry=({}, {})))
+        c.start()
+        try:
+            store.mode = "hang"
+            first = c.submit(Commit.of_tick(1, {"u": {"t": 1}}, {"u": {"v": 1}, "w": {"v": 1}}, None))
+            await until(lambda: store.attempts == 1, "the write in flight")
+            c.submit(Commit.of_tick(2, {}, {"u": {"v": 2}, "w": {"v": 2}}, None))  # queued behind it
+            gone = c.forget("u")
+            assert not gone.done()  # the deletion must wait for the write in flight
+            store.mode = "ok"
+            store.release.set()
+            await asyncio.wait_for(asyncio.wrap_future(gone), WAIT)
+            with pytest.raises(StoreError):
+                await asyncio.wait_for(asyncio.wrap_future(first), WAIT)
+            await until(lambda: ticks_written(store) == [1, 2], "the retry")
+            assert all("u" not in w.leases and "u" not in w.telemetry for w in store.written)
+            assert json.loads(store.written[-1].leases["w"]) == {"v": 2}
+            assert c.forget("u").done()  # nothing in flight now
+        finally:
+            store.release.set()
             c.stop()
 
     asyncio.run(main())

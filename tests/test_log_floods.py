@@ -58,11 +58,11 @@ def test_two_uavs_in_one_cell_log_a_few_lines_not_one_per_tick(caplog):
 def test_ticker_late_and_long_ticks_are_summarised(pattern, caplog):
     from service.committer import Committer
     from service.settings import Settings
-    from service.store import Fence
+    from service.store import Commit, Fence
     from service.store.memory import MemoryStore
     from service.ticker import Ticker
 
-    committer = Committer(MemoryStore(), Fence("test", 1, 3000), 2.7, lambda: ({}, {}))
+    committer = Committer(MemoryStore(), Fence("test", 1, 3000), 2.7, lambda: Commit(registry=({}, {})))
     t = Ticker(Settings(insecure_no_auth=True), Engine(WORLD, POLICY), committer, lambda r: None)
     log = t._log_late if pattern == "late" else (lambda x, period: t._log_overrun(x, period, 0.0))
     with caplog.at_level(logging.INFO, logger="pharos.service"):
