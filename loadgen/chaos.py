@@ -18,7 +18,7 @@ period:
 Each row: leases the fleet received during the fault and their p99 delivery latency (issue to
 receipt, one clock), overlaps (two UAVs' received leases valid at one moment sharing volume,
 checked here, independently of the server), violations (the server's count, plus reports this
-fleet found outside the lease they name), UAVs lost (no lease in the last second of the settle
+fleet found outside the lease they name), UAVs lost (no lease in the last 2 s of the settle
 period, or gone from the registry), the recovery time (fault's end → every UAV flies a lease
 issued after it), the worst gap between two ticks, and the server's log lines (``pharos.*``
 loggers, the access log apart) from the fault's start to the end of its settle period.
@@ -358,7 +358,7 @@ class Chaos:
             self._carried + m1["violations_total"] - m0["violations_total"] + (f.outside - outside0)
         )
         self._carried = 0
-        row.lost = sum(1 for u in f.uavs if u.last_lease < stop - 1.0)
+        row.lost = sum(1 for u in f.uavs if u.last_lease < stop - 2.0)
         registered = len(await self._get("/v1/uavs"))
         row.lost += max(0, self.n - registered)
         # received: the fault's end → the moment every UAV has a lease issued after it

@@ -53,7 +53,11 @@ def test_store_outage_leases_flow_for_the_issue_window_then_hold(rows, fault):
     start, end = row.extra["window"]
     issued = [r.issued_at for r in chaos.fleet.receipts if start + 0.3 <= r.issued_at < end]
     assert issued and max(issued) - start <= ISSUE_WINDOW_S + 0.3, (max(issued) - start, row)
-    assert row.log_lines <= 20, "\n".join(row.extra["log"])
+    # (late- or long-tick warnings a busy machine adds are not the outage's)
+    load = ("late (the event loop", "started late", "more than its", "longer than their", "on time again",
+            "fit their period")  # fmt: skip
+    outage = [line for line in row.extra["log"] if not any(word in line for word in load)]
+    assert len(outage) <= 20, "\n".join(row.extra["log"])
     assert any("store unreachable" in line for line in row.extra["log"])
     assert any("store reachable again" in line for line in row.extra["log"])
 
