@@ -104,7 +104,7 @@ def test_failed_commits_are_kept_merged_and_written_in_order_when_the_store_retu
     asyncio.run(main())
 
 
-def test_a_hung_store_never_blocks_the_event_loop():
+def test_a_hung_write_keeps_what_queues_behind_it():
     async def main() -> None:
         store = ScriptedStore()
         c = Committer(store, Fence("a", 1, 3000), 2.7, lambda: Commit(registry=({}, {})))
@@ -255,6 +255,44 @@ def test_a_deregistered_uav_is_not_written_back():
             assert c.forget("u").done()  # nothing in flight now
         finally:
             store.release.set()
+            c.stop()
+
+    asyncio.run(main())
+
+
+def test_a_hung_store_holds_the_event_loop_for_half_a_tick_at_most():
+    """The tick blocks on its commit (``Committer.submit``) for commit_wait at most, and not at
+    all while the last one has not made it: with the store hung, the loop keeps turning and the
+    leases keep going out. (Blocking without the bound would stall the loop for the whole hang.)"""
+
+    async def main() -> None:
+        settings = Settings(insecure_no_auth=True, tick_ms=100)
+        engine = Engine(WORLD, POLICY)
+        cell = WORLD.sample_cells(np.random.default_rng(2), 1, destinations=False)[0]
+        engine.register("u")
+        engine.ingest("u", WORLD.cell_centre(np.asarray(cell)).tolist(), [0.0, 0.0, 0.0], None)
+        store = ScriptedStore()
+        c = Committer(store, Fence("a", 1, 3000), Ticker.issue_window_s(settings), lambda: Commit())
+        fanned: list[int] = []
+        ticker = Ticker(settings, engine, c, lambda r: fanned.append(r.tick))
+        c.start()
+        task = asyncio.create_task(ticker.run())
+        try:
+            await until(lambda: len(fanned) >= 2, "leases")
+            store.mode = "hang"
+            n, worst, last = len(fanned), 0.0, time.monotonic()
+            deadline = last + 1.5
+            while time.monotonic() < deadline:
+                await asyncio.sleep(0.001)
+                now = time.monotonic()
+                worst, last = max(worst, now - last), now
+            assert len(fanned) >= n + 3, "leases stopped while the store hung"
+            assert worst < 0.5 + ticker.commit_wait, f"the loop stood still for {worst:.2f} s"
+        finally:
+            store.release.set()
+            ticker.stopping = True
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
             c.stop()
 
     asyncio.run(main())
