@@ -249,8 +249,8 @@ async def test_redis_commit_that_stalls_fails_within_its_timeout(
     prefix: str,
     anyio_backend: str,
 ) -> None:
-    """The tick's commit blocks the event loop (see ``RedisStore.commit_tick``), so a stalled
-    Redis must cost at most ``commit_timeout``; the failed tick stores nothing, the next one all."""
+    """A commit runs on a blocking connection (in the service's writer thread), so a stalled
+    Redis must cost it at most ``commit_timeout``; the failed tick stores nothing, the next one all."""
     raw = aioredis.from_url(redis_url)
     store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX, commit_timeout=0.3)
     await store.open()
@@ -277,9 +277,10 @@ async def test_redis_commit_refused_by_redis_is_a_store_error(
     prefix: str,
     anyio_backend: str,
 ) -> None:
-    """A command of the tick's transaction that Redis refuses (here: the leases key holds a
-    string) fails the commit as a StoreError naming Redis's complaint, and the connection stays
-    usable (every reply was read). Redis runs the rest of a MULTI/EXEC regardless: no rollback."""
+    """A command of the commit's script that Redis refuses (here: the leases key holds a string)
+    fails the commit as a StoreError naming Redis's complaint, and the connection stays usable.
+    A Lua script has no rollback: what it wrote before the failing command stays (the next
+    commit writes it all again)."""
     raw = aioredis.from_url(redis_url)
     store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
     await store.open()

@@ -161,9 +161,9 @@ class Store(Protocol):
         leases: dict[str, Record],
         pedestrians: dict[str, Record] | None,
     ) -> None:
-        """Persist one tick: changed telemetry (id → record), every lease issued in it (replacing
-        each UAV's previous one and appended to the log as one entry), and the live pedestrians
-        (None = unchanged)."""
+        """Persist one tick, unfenced (tools and tests; the service writes through ``write``):
+        changed telemetry (id → record), every lease issued in it (replacing each UAV's previous
+        one and appended to the log as one entry), and the live pedestrians (None = unchanged)."""
 
     def write(self, commit: Commit, fence: Fence | None) -> None:
         """Make ``commit`` durable, atomically, if ``fence`` still holds the lead (None: no
