@@ -16,16 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from loadgen.processes import find_redis_server
+from loadgen.processes import find_redis_server, free_port
 
 HOST = "127.0.0.1"
-
-
-def free_port() -> int:
-    """A port on 127.0.0.1 nothing listens on (at the moment of asking)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((HOST, 0))
-        return sock.getsockname()[1]
 
 
 def _answers_ping(port: int) -> bool:

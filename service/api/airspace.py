@@ -13,6 +13,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Response, WebSocke
 from ..runtime import Service
 from ..schemas import Airspace, Error, MapView, Metrics, MetricsHistory
 from ..sockets import Mailbox
+from ..store.base import LOG_PAGE_BYTES
 from ..ticker import HISTORY_FIELDS
 from ..views import UavSnapshot, airspace_json, history_json
 from .deps import Svc, principal, refuse, require_operator, ws_principal
@@ -83,10 +84,6 @@ async def metrics_history(svc: Svc):
     rows = list(svc.ticker.history)  # (rows are tuples: the copy is all the loop does)
     text = await asyncio.to_thread(history_json, HISTORY_FIELDS, rows)
     return Response(text, media_type="application/json")
-
-
-#: lease text a page of the log holds at most (past its first entry): ~16,000 leases
-LOG_PAGE_BYTES = 4 << 20
 
 
 @router.get(

@@ -111,6 +111,10 @@ class Commit:
             self.registry = later.registry
 
 
+#: lease text a page of the log holds at most (past its first entry): ~16,000 leases
+LOG_PAGE_BYTES = 4 << 20
+
+
 @dataclass(frozen=True)
 class LogPage:
     """A page of the lease log, newest last: ``entries`` (tick, JSON text of its leases list) and
@@ -171,7 +175,9 @@ class Store(Protocol):
         ``LeaderLost`` if fenced off, ``StoreWiped`` if the store lost everything, else
         ``StoreError``."""
 
-    def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
+    def lease_log_page(
+        self, count: int, before: str | None = None, max_bytes: int = LOG_PAGE_BYTES
+    ) -> LogPage:
         """Up to ``count`` log entries older than the cursor ``before`` (``<n>-<n>``, as a page's
         ``next_before`` gives it; None: the newest), and at
         most about ``max_bytes`` of lease text (always at least one entry). Safe to call from a

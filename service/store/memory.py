@@ -7,7 +7,7 @@ import copy
 import json
 from collections import deque
 
-from .base import Commit, Fence, LogPage, Record, StoredState, as_record
+from .base import LOG_PAGE_BYTES, Commit, Fence, LogPage, Record, StoredState, as_record
 
 
 class MemoryStore:
@@ -78,7 +78,9 @@ class MemoryStore:
             while self._log_bytes > self._log_cap and len(self._log) > 1:
                 self._log_bytes -= len(self._log.popleft()[1])
 
-    def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
+    def lease_log_page(
+        self, count: int, before: str | None = None, max_bytes: int = LOG_PAGE_BYTES
+    ) -> LogPage:
         """(Call it on the event loop's thread: the tick appends to the same deque.)"""
         end = len(self._log)
         if before is not None:  # the cursor "<tick>-0": the oldest entry of the page before

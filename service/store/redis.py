@@ -15,7 +15,18 @@ import redis.asyncio as aioredis
 from hiredis import pack_command
 from redis.exceptions import NoScriptError, RedisError, ResponseError
 
-from .base import Commit, Fence, LeaderLost, LogPage, Record, StoredState, StoreError, StoreWiped, to_json
+from .base import (
+    LOG_PAGE_BYTES,
+    Commit,
+    Fence,
+    LeaderLost,
+    LogPage,
+    Record,
+    StoredState,
+    StoreError,
+    StoreWiped,
+    to_json,
+)
 
 SCHEMA = "pharos.store/1"
 
@@ -316,7 +327,9 @@ class RedisStore:
             pool.release(conn)
         return reply
 
-    def lease_log_page(self, count: int, before: str | None = None, max_bytes: int = 4 << 20) -> LogPage:
+    def lease_log_page(
+        self, count: int, before: str | None = None, max_bytes: int = LOG_PAGE_BYTES
+    ) -> LogPage:
         """Read on the blocking connection in chunks (each entry may be ~250 B × the fleet), so
         a page stops near ``max_bytes``; the cursor is the stream id of the page's oldest entry."""
         if self._sync is None:
