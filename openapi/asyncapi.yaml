@@ -322,6 +322,21 @@ components:
         telemetry_rejected:
           title: Telemetry Rejected
           type: integer
+        store_reachable:
+          title: Store Reachable
+          type: boolean
+        store_outages_total:
+          title: Store Outages Total
+          type: integer
+        store_queued_ticks:
+          title: Store Queued Ticks
+          type: integer
+        ticks_held:
+          title: Ticks Held
+          type: integer
+        commits_not_durable:
+          title: Commits Not Durable
+          type: integer
       required:
       - tick
       - uavs
@@ -344,6 +359,11 @@ components:
       - ticks_late
       - telemetry_total
       - telemetry_rejected
+      - store_reachable
+      - store_outages_total
+      - store_queued_ticks
+      - ticks_held
+      - commits_not_durable
       title: Metrics
       type: object
     Telemetry:

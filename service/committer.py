@@ -64,7 +64,6 @@ class Committer:
         self.failures = 0
         self.queued_ticks = 0
         self._last_summary = 0.0
-        self.commits_total = 0
         self.outages_total = 0
 
     # --- the event loop's side ------------------------------------------------------------------
@@ -103,7 +102,6 @@ class Committer:
         if self._thread is None:  # the in-process store: written now, on the loop
             self.store.write(commit, self.fence)
             self.renewed_at = self._clock()
-            self.commits_total += 1
             done.set_result(None)
             return done
         with self._cond:
@@ -165,7 +163,6 @@ class Committer:
             self._requeue(commit, waiters, ticks, error=exc)
             return self._pause(backoff)
         self.renewed_at = sent
-        self.commits_total += 1
         self._recovered(len(commit.log))
         self._resolve(waiters, None)
         return 0.0

@@ -39,6 +39,21 @@ class ServiceCollector(Collector):
             "pharos_lease_violations", "Telemetry reports outside the UAV's own lease", e.violations_total
         )
         yield counter("pharos_arrivals", "UAVs that reached their destination", e.arrivals_total)
+        yield gauge(
+            "pharos_store_reachable", "1 while the store's commits go through", float(m["store_reachable"])
+        )
+        yield counter("pharos_store_outages", "Times the store stopped answering", m["store_outages_total"])
+        yield gauge(
+            "pharos_store_queued_ticks", "Ticks issued, not yet in the store", m["store_queued_ticks"]
+        )
+        yield counter(
+            "pharos_ticks_held", "Ticks that issued nothing: the store away too long", m["ticks_held"]
+        )
+        yield counter(
+            "pharos_commits_not_durable",
+            "Ticks whose leases went out before durable",
+            m["commits_not_durable"],
+        )
         g = GaugeMetricFamily("pharos_uavs", "Registered UAVs by state", labels=["state"])
         for state, n in m["by_state"].items():
             g.add_metric([state], n)

@@ -240,6 +240,15 @@ class Metrics(BaseModel):
     ticks_late: int
     telemetry_total: int
     telemetry_rejected: int
+    store_reachable: bool
+    """The last commit went through (false while the store is away; see /readyz)."""
+    store_outages_total: int
+    store_queued_ticks: int
+    """Ticks issued but not yet in the store (written when it answers again)."""
+    ticks_held: int
+    """Ticks in which nothing was issued: the store was away for longer than the issue window."""
+    commits_not_durable: int
+    """Ticks whose leases went out before their commit was durable (a slow store)."""
 
 
 class MetricsHistory(BaseModel):

@@ -353,6 +353,11 @@ class Ticker:
             "ticks_late": self.ticks_late,
             "telemetry_total": e.telemetry_total,
             "telemetry_rejected": e.telemetry_rejected,
+            "store_reachable": self.committer.healthy,
+            "store_outages_total": self.committer.outages_total,
+            "store_queued_ticks": self.committer.queued_ticks,
+            "ticks_held": self.ticks_held,
+            "commits_not_durable": self.commits_not_durable,
         }
 
 
