@@ -154,6 +154,13 @@ class Metrics(_Model):
     ticks_late: int
     telemetry_total: int
     telemetry_rejected: int
+    # (defaults: servers that predate them)
+    store_reachable: bool = True
+    """False while the server's store is away (it issues from memory, then holds)."""
+    store_outages_total: int = 0
+    store_queued_ticks: int = 0
+    ticks_held: int = 0
+    commits_not_durable: int = 0
 
 
 class MetricsHistory(_Model):
