@@ -419,7 +419,7 @@ class Chaos:
             self.redis.start()
             return time.time()
 
-        return await self._measured("redis-kill", fault(), self.fault_s)
+        return self._health_note(await self._measured("redis-kill", fault(), self.fault_s))
 
     async def _redis_freeze(self) -> Row:
         async def fault() -> float:
@@ -428,7 +428,15 @@ class Chaos:
             self.redis.signal(signal.SIGCONT)
             return time.time()
 
-        return await self._measured("redis-freeze", fault(), self.fault_s)
+        return self._health_note(await self._measured("redis-freeze", fault(), self.fault_s))
+
+    @staticmethod
+    def _health_note(row: Row) -> Row:
+        h = row.extra["health"]
+        degraded = any(said.startswith("degraded") for said in h["readyz"])
+        row.note = (f"/healthz failed {h['healthz_failed']}×, slowest {h['healthz_slowest_s'] * 1e3:.0f} ms; "
+                    f"/readyz {'said degraded' if degraded else 'never said degraded'}")  # fmt: skip
+        return row
 
     async def _server_restart(self) -> Row:
         cold: list[float] = []
