@@ -576,7 +576,7 @@ def table(rows: list[Row]) -> str:
     cells = [
         (
             r.fault,
-            f"{r.duration_s:g}",
+            f"{r.duration_s:g}" if r.duration_s else "—",
             str(r.leases),
             f"{r.p99_ms:.0f}",
             str(r.overlaps),
