@@ -7,6 +7,7 @@ import threading
 import time
 from uuid import uuid4
 
+import pytest
 from fastapi.testclient import TestClient
 from redis_server import redis_url  # noqa: F401  (the session fixture)
 
@@ -41,6 +42,39 @@ def test_a_slow_lease_log_read_does_not_hold_the_ticks(redis_url):  # noqa: F811
         assert r.status_code == 200 and len(r.json()) == 5
         assert during >= 5, f"only {during} ticks in a 1 s read (tick 50 ms)"
         assert where and where[0] != threading.main_thread().name
+
+
+@pytest.mark.parametrize(
+    ("path", "module", "name"),
+    [
+        ("/v1/airspace", "service.api.airspace", "airspace_json"),
+        ("/v1/metrics/history", "service.api.airspace", "history_json"),
+        ("/v1/uavs", "service.api.uavs", "uavs_json"),
+    ],
+)
+def test_the_big_views_are_written_off_the_loop(path, module, name, monkeypatch):
+    """Each view's text made to take a second: the ticks go on meanwhile (on the loop, the
+    sleep would stop them)."""
+    import importlib
+
+    app = create_app(Settings(admin_token=ADMIN, tick_ms=50))
+    target = importlib.import_module(module)
+    build = getattr(target, name)
+
+    def slow(*args):
+        time.sleep(1.0)
+        return build(*args)
+
+    monkeypatch.setattr(target, name, slow)
+    with TestClient(app) as client:
+        svc = app.state.service
+        while svc.engine.tick < 3:
+            time.sleep(0.01)
+        before = svc.engine.tick
+        r = client.get(path, headers=HEADERS)
+        assert r.status_code == 200, r.text
+        during = svc.engine.tick - before
+        assert during >= 5, f"only {during} ticks during a 1 s {path} (tick 50 ms)"
 
 
 def test_lease_log_pages_follow_the_link_through_the_log(redis_url):  # noqa: F811
