@@ -24,8 +24,6 @@ import asyncio
 import contextlib
 import math
 import secrets
-import signal
-import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -51,6 +49,7 @@ from .sdk import (
     UavSocket,
     server_unavailable,
 )
+from .signals import stop_on_signals
 
 Vec3 = tuple[float, float, float]
 DEFAULT_PERIOD = 0.1  # seconds: the server's default tick, until leases show the real one
@@ -554,15 +553,8 @@ async def fly_fleet(
     """Fly a fleet in the running event loop until ``config.seconds`` pass or ``stop`` is set;
     SIGINT/SIGTERM set it too when this runs in the main thread."""
     stop = stop or asyncio.Event()
-    loop = asyncio.get_running_loop()
-    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
-    for sig in signals:
-        loop.add_signal_handler(sig, stop.set)
-    try:
+    with stop_on_signals(stop.set):
         return await Fleet(config, echo).fly(stop)
-    finally:
-        for sig in signals:
-            loop.remove_signal_handler(sig)
 
 
 def run_fleet(

@@ -10,8 +10,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import secrets
-import signal
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,6 +28,7 @@ from .sdk import (
     TransportError,
     server_unavailable,
 )
+from .signals import stop_on_signals
 
 MAX_BATCH = 5000  # pedestrians per request: well under the server's 10,000 and its 1 MB body limit
 
@@ -105,21 +104,15 @@ async def walk_pedestrians(
     (SIGINT/SIGTERM set it too when this runs in the main thread); ``TransportError`` once no
     batch got through for ``give_up`` seconds."""
     stop = stop or asyncio.Event()
-    loop = asyncio.get_running_loop()
-    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
-    for sig in signals:
-        loop.add_signal_handler(sig, stop.set)
     try:
-        return await _walk(config, stop, echo or (lambda line: None))
+        with stop_on_signals(stop.set):
+            return await _walk(config, stop, echo or (lambda line: None))
     except PharosError as e:
         if not server_unavailable(e):
             raise
         raise TransportError(
             f"no answer from {config.server} for {config.give_up:g} s, giving up ({e})"
         ) from e
-    finally:
-        for sig in signals:
-            loop.remove_signal_handler(sig)
 
 
 async def _walk(c: PedestrianConfig, stop: asyncio.Event, echo: Callable[[str], None]) -> PedestrianReport:

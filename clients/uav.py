@@ -12,8 +12,6 @@ with ``TransportError`` once the server has been away for ``give_up`` seconds.
 from __future__ import annotations
 
 import asyncio
-import signal
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -22,6 +20,7 @@ from airspace.leases import SIM_MAX_SPEED, LeaseFollower
 
 from .fleet import TickClock
 from .sdk import APIError, AsyncPharosClient, Lease, TransportError
+from .signals import stop_on_signals
 
 Vec3 = tuple[float, float, float]
 
@@ -69,18 +68,12 @@ async def fly_uav(
     where the server has it) until ``seconds`` pass, ``stop`` is set or SIGINT/SIGTERM (in the main
     thread); with ``destination`` it is sent there first."""
     stop = stop or asyncio.Event()
-    loop = asyncio.get_running_loop()
-    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
-    for sig in signals:
-        loop.add_signal_handler(sig, stop.set)
     try:
-        async with AsyncPharosClient(server, token, give_up=give_up) as client:
-            return await _fly(client, uav_id, position, destination, seconds, rate, max_speed, stop, echo)
+        with stop_on_signals(stop.set):
+            async with AsyncPharosClient(server, token, give_up=give_up) as client:
+                return await _fly(client, uav_id, position, destination, seconds, rate, max_speed, stop, echo)
     except TransportError as e:
         raise TransportError(f"no answer from {server} for {give_up:g} s, giving up ({e})") from e
-    finally:
-        for sig in signals:
-            loop.remove_signal_handler(sig)
 
 
 async def _fly(client, uav_id, position, destination, seconds, rate, max_speed, stop, echo) -> UavRun:

@@ -24,11 +24,12 @@ import httpx
 import numpy as np
 import pytest
 import redis
+from fleet_thread import FleetThread
 from redis_server import redis_url  # noqa: F401  (fixture)
 from service_server import ROOT, Server, free_port
 
 from airspace.leases import LeaseFollower
-from clients.fleet import Fleet, FleetConfig, FleetReport, SimUav, TickClock
+from clients.fleet import Fleet, FleetConfig, SimUav, TickClock
 from clients.sdk import (
     AsyncPharosClient,
     Lease,
@@ -214,38 +215,6 @@ def until(check, what: str, timeout: float = WAIT, period: float = 0.2):
             raise AssertionError(f"no {what} in {timeout:g} s")
         time.sleep(period)
     return value
-
-
-class FleetThread(threading.Thread):
-    """A ``Fleet`` flying in its own event loop until ``stop()``."""
-
-    def __init__(self, config: FleetConfig):
-        super().__init__(daemon=True)
-        self.lines: list[str] = []
-        self.fleet = Fleet(config, self.lines.append)
-        self.result: FleetReport | None = None
-        self.error: BaseException | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._halt: asyncio.Event | None = None
-        self._running = threading.Event()
-
-    def run(self) -> None:
-        async def main() -> FleetReport:
-            self._loop, self._halt = asyncio.get_running_loop(), asyncio.Event()
-            self._running.set()
-            return await self.fleet.fly(self._halt)
-
-        try:
-            self.result = asyncio.run(main())
-        except BaseException as e:  # seen by the test
-            self.error = e
-
-    def stop(self) -> None:
-        if self._running.wait(WAIT):
-            self._loop.call_soon_threadsafe(self._halt.set)
-
-    def flying(self) -> dict[str, SimUav]:
-        return dict(self.fleet.uavs) if self.is_alive() else {}
 
 
 def kill(server: Server) -> None:

@@ -3,19 +3,18 @@ never leave their leases, however slow the machine; the feed's batches arrive.""
 
 from __future__ import annotations
 
-import asyncio
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
+from fleet_thread import FleetThread
 from service_server import ROOT, Server
 
-from clients.fleet import Fleet, FleetConfig, FleetReport, SimUav
+from clients.fleet import Fleet, FleetConfig, SimUav
 from clients.sdk import Lease, LeaseLogEntry, PharosClient
 
 TICK_MS = 100
@@ -54,41 +53,13 @@ def overlapping_pairs(a: list, b: list, same_tick: bool) -> list[tuple[str, str]
     ]
 
 
-class FleetThread(threading.Thread):
-    """A ``Fleet`` flying in its own event loop until ``stop()``; its report readable meanwhile."""
-
-    def __init__(self, config: FleetConfig, echo):
-        super().__init__(daemon=True)
-        self.fleet = Fleet(config, echo)
-        self.result: FleetReport | None = None
-        self.error: BaseException | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._halt: asyncio.Event | None = None
-        self._running = threading.Event()
-
-    def run(self) -> None:
-        async def main() -> FleetReport:
-            self._loop, self._halt = asyncio.get_running_loop(), asyncio.Event()
-            self._running.set()
-            return await self.fleet.fly(self._halt)
-
-        try:
-            self.result = asyncio.run(main())
-        except BaseException as e:  # seen by the test
-            self.error = e
-
-    def stop(self) -> None:
-        if self._running.wait(60):
-            self._loop.call_soon_threadsafe(self._halt.set)
-
-
 def test_fifty_uavs_fly_without_overlaps_or_leaving_their_leases(server):
     """50 UAVs fly until the lease log holds 300 ticks of them and one has arrived (30 s on an idle
     machine; a slow one takes longer, its UAVs hold longer, and nothing else changes): no two
     leases valid together overlap, no report lies outside the lease it names, on either side."""
     admin = PharosClient(server.url, server.admin_token)
-    lines: list[str] = []
-    fleet = FleetThread(FleetConfig(server.url, 50, server.admin_token, seed=7), lines.append)
+    fleet = FleetThread(FleetConfig(server.url, 50, server.admin_token, seed=7))
+    lines = fleet.lines
     log: dict[int, LeaseLogEntry] = {}
     deadline = time.monotonic() + 240  # bounds a hang only
     fleet.start()

@@ -38,10 +38,8 @@ has, inside the lease before. Targets are the lease's, clamped to its box (``cla
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -60,6 +58,7 @@ from clients.sdk import (
     ValidationFailed,
 )
 
+from ..signals import stop_on_signals
 from ._mav import POSITION_ONLY, RETRIES, TIMEOUT, Fence, connect, deg_e7, fence_items, mavlink
 
 log = logging.getLogger("pharos.mavlink.bridge")
@@ -461,12 +460,5 @@ def _spawn(v: Vehicle, coro, name: str) -> None:
 async def serve(config: BridgeConfig) -> None:
     """Run a bridge until SIGINT or SIGTERM."""
     bridge = Bridge(config)
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, bridge.stop)
-    try:
+    with stop_on_signals(bridge.stop):
         await bridge.run()
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(Exception):
-                loop.remove_signal_handler(sig)
