@@ -42,6 +42,11 @@ async def store(request: pytest.FixtureRequest, prefix: str, anyio_backend: str)
     await opened.close()
 
 
+def write_tick(store: Store, tick: int, telemetry: dict, leases: dict, pedestrians: dict | None) -> None:
+    """One tick's commit, unfenced (the service writes through its Committer, fenced)."""
+    store.write(Commit.of_tick(tick, telemetry, leases, pedestrians), None)
+
+
 def uav(uav_id: str) -> dict:
     return {"id": uav_id, "registered_at": 1.5, "destination": [10.0, 20.0, 30.0], "mission_tick": 0}
 
@@ -68,8 +73,8 @@ async def test_fresh_store_is_empty(store: Store) -> None:
 async def test_put_load_delete_uav(store: Store) -> None:
     await store.put_uav(uav("a"))
     await store.put_uav(uav("b"))
-    await store.commit_tick(
-        1, {"a": telemetry(1.0), "b": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, None
+    write_tick(
+        store, 1, {"a": telemetry(1.0), "b": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, None
     )
     assert (await store.load()).uavs == {"a": uav("a"), "b": uav("b")}
 
@@ -100,12 +105,12 @@ async def test_tokens_put_delete(store: Store) -> None:
     assert (await store.load()).tokens == {"t1": tokens[1]}
 
 
-async def test_commit_tick_replaces_per_uav(store: Store) -> None:
-    await store.commit_tick(
-        1, {"a": telemetry(1.0), "b": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, None
+async def test_a_tick_s_commit_replaces_per_uav(store: Store) -> None:
+    write_tick(
+        store, 1, {"a": telemetry(1.0), "b": telemetry(1.0)}, {"a": lease("a", 1), "b": lease("b", 1)}, None
     )
-    await store.commit_tick(2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
-    await store.commit_tick(3, {}, {}, None)
+    write_tick(store, 2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
+    write_tick(store, 3, {}, {}, None)
     state = await store.load()
     assert state.telemetry == {"a": telemetry(2.0), "b": telemetry(1.0)}
     assert state.leases == {"a": lease("a", 2), "b": lease("b", 1)}
@@ -114,16 +119,16 @@ async def test_commit_tick_replaces_per_uav(store: Store) -> None:
 
 async def test_pedestrians_none_keeps_previous(store: Store) -> None:
     pedestrians = {"feed-1:p7": {"position": [4.0, 5.0, 0.0], "velocity": [1.0, 0.0, 0.0], "expires_at": 9.0}}
-    await store.commit_tick(1, {}, {}, pedestrians)
-    await store.commit_tick(2, {}, {}, None)
+    write_tick(store, 1, {}, {}, pedestrians)
+    write_tick(store, 2, {}, {}, None)
     assert (await store.load()).pedestrians == pedestrians
-    await store.commit_tick(3, {}, {}, {})
+    write_tick(store, 3, {}, {}, {})
     assert (await store.load()).pedestrians == {}
 
 
 async def test_lease_log_order_count_and_trimming(store: Store) -> None:
     for tick in range(1, 9):
-        await store.commit_tick(tick, {}, {"a": lease("a", tick), "b": lease("b", tick)}, None)
+        write_tick(store, tick, {}, {"a": lease("a", tick), "b": lease("b", tick)}, None)
     # trimming is exact in both stores: the newest LOG_MAX entries remain
     log = await store.lease_log(100)
     assert [entry["tick"] for entry in log] == [4, 5, 6, 7, 8]
@@ -132,7 +137,7 @@ async def test_lease_log_order_count_and_trimming(store: Store) -> None:
     assert await store.lease_log(0) == []
 
 
-async def test_commit_tick_timing_1000_leases(store: Store) -> None:
+async def test_commit_timing_1000_leases(store: Store) -> None:
     ids = [f"uav-{i:04d}" for i in range(1000)]
     fixes = {uav_id: telemetry(0.5) for uav_id in ids}
     for with_telemetry in (False, True):
@@ -140,11 +145,11 @@ async def test_commit_tick_timing_1000_leases(store: Store) -> None:
         for tick in range(1 + 40 * with_telemetry, 41 + 40 * with_telemetry):  # (ticks only increase)
             leases = {uav_id: lease(uav_id, tick) for uav_id in ids}
             started = time.perf_counter()
-            await store.commit_tick(tick, fixes if with_telemetry else {}, leases, None)
+            write_tick(store, tick, fixes if with_telemetry else {}, leases, None)
             durations.append(time.perf_counter() - started)
         timed = durations[5:]  # the first commits grow the hashes and warm the connection
         print(
-            f"\n{store.name}: commit_tick, 1000 leases{' + 1000 telemetry' if with_telemetry else ''}: "
+            f"\n{store.name}: a tick's commit, 1000 leases{' + 1000 telemetry' if with_telemetry else ''}: "
             f"median {statistics.median(timed) * 1e3:.2f} ms, max {max(timed) * 1e3:.2f} ms"
         )
     state = await store.load()
@@ -158,8 +163,8 @@ async def test_second_redis_store_sees_everything(redis_url: str, prefix: str, a
     await first.put_uav(uav("a"))
     await first.put_token({"id": "t0", "hash": "h", "scope": "uav", "uav_id": "a", "created_at": 1.0})
     for tick in range(1, 4):
-        await first.commit_tick(
-            tick, {"a": telemetry(tick)}, {"a": lease("a", tick)}, {"p": {"position": [0, 0, 0]}}
+        write_tick(
+            first, tick, {"a": telemetry(tick)}, {"a": lease("a", tick)}, {"p": {"position": [0, 0, 0]}}
         )
     written, written_log = await first.load(), await first.lease_log()
     await first.close()
@@ -255,15 +260,15 @@ async def test_redis_commit_that_stalls_fails_within_its_timeout(
     store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX, commit_timeout=0.3)
     await store.open()
     try:
-        await store.commit_tick(1, {}, {"a": lease("a", 1)}, None)
+        write_tick(store, 1, {}, {"a": lease("a", 1)}, None)
         await raw.execute_command("CLIENT", "PAUSE", 1500, "WRITE")
         started = time.monotonic()
         with pytest.raises(StoreError, match="committing tick 2"):
-            await store.commit_tick(2, {}, {"a": lease("a", 2), "b": lease("b", 2)}, None)
+            write_tick(store, 2, {}, {"a": lease("a", 2), "b": lease("b", 2)}, None)
         assert time.monotonic() - started < 1.0
         await raw.execute_command("CLIENT", "UNPAUSE")
         assert (await store.load()).leases == {"a": lease("a", 1)}  # not half of tick 2
-        await store.commit_tick(3, {}, {"a": lease("a", 3), "b": lease("b", 3)}, None)
+        write_tick(store, 3, {}, {"a": lease("a", 3), "b": lease("b", 3)}, None)
         state = await store.load()
         assert state.tick == 3 and state.leases == {"a": lease("a", 3), "b": lease("b", 3)}
     finally:
@@ -285,13 +290,13 @@ async def test_redis_commit_refused_by_redis_is_a_store_error(
     store = RedisStore(redis_url, prefix=prefix, lease_log_max=LOG_MAX)
     await store.open()
     try:
-        await store.commit_tick(1, {"a": telemetry(1.0)}, {"a": lease("a", 1)}, None)
+        write_tick(store, 1, {"a": telemetry(1.0)}, {"a": lease("a", 1)}, None)
         await raw.delete(f"{prefix}leases")
         await raw.set(f"{prefix}leases", "not a hash")
         with pytest.raises(StoreError, match="committing tick 2.*WRONGTYPE"):
-            await store.commit_tick(2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
+            write_tick(store, 2, {"a": telemetry(2.0)}, {"a": lease("a", 2)}, None)
         await raw.delete(f"{prefix}leases")
-        await store.commit_tick(3, {"a": telemetry(3.0)}, {"a": lease("a", 3)}, None)
+        write_tick(store, 3, {"a": telemetry(3.0)}, {"a": lease("a", 3)}, None)
         state = await store.load()
         assert state.tick == 3 and state.leases == {"a": lease("a", 3)}
         assert state.telemetry == {"a": telemetry(3.0)}
@@ -386,7 +391,7 @@ async def test_lease_log_pages_walk_the_whole_log_in_order(store: Store, max_byt
     """Following ``next_before`` from the newest page gives every entry the log holds, oldest
     first once reversed, each page within its count and (past its first entry) its byte budget."""
     for tick in range(1, 12):
-        await store.commit_tick(tick, {}, {f"u{i}": lease(f"u{i}", tick) for i in range(tick % 3 + 1)}, None)
+        write_tick(store, tick, {}, {f"u{i}": lease(f"u{i}", tick) for i in range(tick % 3 + 1)}, None)
     kept = [e["tick"] for e in await store.lease_log(100)]
     assert kept == list(range(12 - LOG_MAX, 12))
     pages, before = [], None

@@ -137,7 +137,7 @@ class StoredState:
 class Store(Protocol):
     """Interface of a state store. Writes of the registry and tokens are durable when the call
     returns; ``write`` makes ticks' telemetry, leases and log entries durable (the service's
-    ``Committer`` calls it; ``commit_tick`` is one tick's, unfenced)."""
+    ``Committer`` calls it)."""
 
     name: str
     persistent: bool
@@ -157,17 +157,6 @@ class Store(Protocol):
     async def put_token(self, token: Record) -> None: ...
 
     async def delete_token(self, token_id: str) -> None: ...
-
-    async def commit_tick(
-        self,
-        tick: int,
-        telemetry: dict[str, Record],
-        leases: dict[str, Record],
-        pedestrians: dict[str, Record] | None,
-    ) -> None:
-        """Persist one tick, unfenced (tools and tests; the service writes through ``write``):
-        changed telemetry (id → record), every lease issued in it (replacing each UAV's previous
-        one and appended to the log as one entry), and the live pedestrians (None = unchanged)."""
 
     def write(self, commit: Commit, fence: Fence | None) -> None:
         """Make ``commit`` durable, atomically, if ``fence`` still holds the lead (None: no

@@ -48,15 +48,6 @@ class MemoryStore:
     async def delete_token(self, token_id: str) -> None:
         self._state.tokens.pop(token_id, None)
 
-    async def commit_tick(
-        self,
-        tick: int,
-        telemetry: dict[str, Record],
-        leases: dict[str, Record],
-        pedestrians: dict[str, Record] | None,
-    ) -> None:
-        self.write(Commit.of_tick(tick, telemetry, leases, pedestrians), None)
-
     def write(self, commit: Commit, fence: Fence | None) -> None:
         # (one process, one ticker: no fence to check; called on the event loop's thread)
         # texts are built fresh each tick by the engine and never mutated afterwards

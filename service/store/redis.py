@@ -256,16 +256,6 @@ class RedisStore:
         with self._errors("deleting a token"):
             await self._client.hdel(self._tokens, token_id)
 
-    async def commit_tick(
-        self,
-        tick: int,
-        telemetry: dict[str, Record],
-        leases: dict[str, Record],
-        pedestrians: dict[str, Record] | None,
-    ) -> None:
-        """One tick's commit, unfenced, sent blocking (at most ``commit_timeout`` seconds)."""
-        self.write(Commit.of_tick(tick, telemetry, leases, pedestrians), None)
-
     def write(self, commit: Commit, fence: Fence | None) -> None:
         """The commit as one Lua script (``_COMMIT``): the fence is checked and the leader key
         renewed in the same atomic step as the writes, so a deposed instance writes nothing.
