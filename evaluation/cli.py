@@ -22,7 +22,9 @@ evaluate_app = typer.Typer(
 def evaluate(
     ctx: typer.Context,
     scenario: Annotated[Path | None, typer.Option(help="a pharos.scenario/1 file")] = None,
-    controller: Annotated[str, typer.Option(help="pharos, astar, ipopt, greedy or hover")] = "pharos",
+    controller: Annotated[
+        str, typer.Option(help="pharos, astar, ipopt, greedy, hover, pibt or pibt-fear")
+    ] = "pharos",
     model: Annotated[Path | None, typer.Option(help="ONNX model (pharos) (default: the shipped one)")] = None,
     steps: Annotated[int | None, typer.Option(help="steps to simulate (default: the scenario's)")] = None,
     seed: Annotated[int | None, typer.Option(help="simulation seed (default: the scenario's)")] = None,

@@ -18,6 +18,8 @@ import numpy as np
 from airspace import HOVER, VectorEnv
 from airspace.controllers import Controller, greedy, hover_all, policy_controller
 
+from .pibt import pibt_controller
+
 DEFAULT_MODEL = "models/pharos-mappo.onnx"
 
 
@@ -107,7 +109,8 @@ def _ipopt() -> Controller:
 
 
 def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> ControllerSpec:
-    """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy`` or ``hover``."""
+    """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy``, ``hover``, ``pibt`` or
+    ``pibt-fear``."""
     if name == "pharos":
         from airspace.policy import load_policy
 
@@ -121,10 +124,12 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         "hover": lambda: hover_all,
         "astar": astar_controller,
         "ipopt": _ipopt,
+        "pibt": pibt_controller,
+        "pibt-fear": lambda: pibt_controller(fear=True),
     }
     if name not in builders:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
     return ControllerSpec(name, builders[name](), False)
 
 
-CONTROLLERS: tuple[str, ...] = ("pharos", "astar", "ipopt", "greedy", "hover")
+CONTROLLERS: tuple[str, ...] = ("pharos", "astar", "ipopt", "greedy", "hover", "pibt", "pibt-fear")

@@ -41,7 +41,15 @@ ROWS: tuple[tuple[str, str], ...] = (
     ("step_ms", "time/step ms (median)"),
     ("step_p99_ms", "time/step ms (p99)"),
 )
-NAMES = {"pharos": "Pharos", "astar": "A-star", "ipopt": "Ipopt", "greedy": "greedy", "hover": "hover"}
+NAMES = {
+    "pharos": "Pharos",
+    "astar": "A-star",
+    "ipopt": "Ipopt",
+    "greedy": "greedy",
+    "hover": "hover",
+    "pibt": "PIBT",
+    "pibt-fear": "PIBT-fear",
+}
 
 
 def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, float]:
