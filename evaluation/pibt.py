@@ -48,6 +48,9 @@ class _Pibt:
         self.tiebreak = self.rng.random((E, N))  # PIBT's ε_i: fixed per UAV and episode
         self.fields: list[dict[int, np.ndarray]] = [{} for _ in range(E)]  # destination → BFS
         self.learned: dict[tuple[int, int], tuple[int, dict[int, float]]] = {}  # (e, u) → LRTA*
+        self.since = np.zeros((E, N))  # steps since each UAV last got closer to its destination
+        self.last = np.full((E, N), np.inf)  # its distance to go then
+        self.last_goal = np.full((E, N), -1)
 
     def control(self, obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
         if env is not self.env or env.t == 0:
@@ -59,8 +62,6 @@ class _Pibt:
                 env.positions, env.velocity, env.human_pos, env.human_vel, env.world.cell, env.params
             ).fear_features
             fear[..., HOVER] = 0.0  # a hovering UAV causes no fear (Eq. 2); [0] is the current motion
-        # the paper's priority: time since the UAV got its destination, plus a fraction for ties
-        priority = env.mission_age + self.tiebreak
         actions = np.zeros((E, N), dtype=np.int64)
         for e in range(E):
             world = env.world.worlds[e]
@@ -68,6 +69,11 @@ class _Pibt:
             targets = keys[:, None] + world.action_offsets  # (N, 7) keys of each action's cell
             free = ~world.blocked[targets]
             score = self._distances(e, world, env.cells[e], env.dest_cells[e], goals, targets, free)
+            # priority: steps since the UAV last got closer (or a new destination), + ε_i
+            closer = (score[:, HOVER] < self.last[e]) | (goals != self.last_goal[e])
+            self.since[e] = np.where(closer, 0, self.since[e] + 1)
+            self.last[e], self.last_goal[e] = score[:, HOVER], goals
+            priority = self.since[e] + self.tiebreak[e]
             if fear is not None:
                 score = score + fear[e]
             straight = np.linalg.norm(
@@ -78,7 +84,7 @@ class _Pibt:
             held = np.isin(targets, keys)
             held[:, HOVER] = False
             enterable = mask[e] & free & ~held
-            actions[e] = _plan(np.argsort(score, axis=1), free.sum(1), targets, enterable, keys, priority[e])
+            actions[e] = _plan(np.argsort(score, axis=1), free.sum(1), targets, enterable, keys, priority)
         return env.preferences_from_actions(actions)
 
     def _distances(self, e, world: World, cells, dest, goals, targets, free) -> np.ndarray:
