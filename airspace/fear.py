@@ -9,9 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from .geometry import dot3
+from .geometry import dot3, kd_tree
 from .params import ACTIONS, DEFAULT_PARAMS, Params
 
 HF_SCALE = 25.0
@@ -64,8 +63,8 @@ def human_pairs(uav_pos: np.ndarray, human_pos: np.ndarray, radius: float, heigh
         low = np.flatnonzero(np.abs(uav_pos[e, :, 2] - height) <= radius)  # humans are on the ground
         if len(low) == 0:
             continue
-        got = cKDTree(uav_pos[e, low]).sparse_distance_matrix(
-            cKDTree(centres[e]), radius, output_type="ndarray"
+        got = kd_tree(uav_pos[e, low]).sparse_distance_matrix(
+            kd_tree(centres[e]), radius, output_type="ndarray"
         )
         uavs.append(low[got["i"]] + e * N)
         humans.append(got["j"].astype(np.int64) + e * H)

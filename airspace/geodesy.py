@@ -11,11 +11,10 @@ conversion through Earth-centred coordinates), so a round trip is exact to far b
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike
-from pyproj import Transformer
 
 from .world import GeoOrigin
 
@@ -52,13 +51,20 @@ class EnuFrame:
     def __init__(self, origin: GeoOrigin):
         _check_origin(origin)
         self.origin = origin
-        self._transformer = Transformer.from_pipeline(
+
+    @cached_property
+    def _transformer(self):
+        """The PROJ pipeline, built on first use (pyproj's import is ~0.1 s of a server's start)."""
+        from pyproj import Transformer
+
+        o = self.origin
+        return Transformer.from_pipeline(
             "+proj=pipeline"
             " +step +proj=axisswap +order=2,1"
             " +step +proj=unitconvert +xy_in=deg +xy_out=rad"
             " +step +proj=cart +ellps=WGS84"
-            f" +step +proj=topocentric +ellps=WGS84 +lat_0={origin.lat!r} +lon_0={origin.lon!r}"
-            f" +h_0={origin.alt!r}"
+            f" +step +proj=topocentric +ellps=WGS84 +lat_0={o.lat!r} +lon_0={o.lon!r}"
+            f" +h_0={o.alt!r}"
         )
 
     def to_enu(self, geodetic: ArrayLike) -> np.ndarray:

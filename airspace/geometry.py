@@ -7,6 +7,16 @@ import numpy as np
 from .params import ACTIONS
 
 
+def kd_tree(points: np.ndarray):
+    """SciPy's ``cKDTree`` of ``points`` (exact k-nearest-neighbour and radius queries).
+
+    SciPy is imported on first use: it costs ~0.3 s, which a restarting server does not spend
+    before it is ready unless its fleet is large enough to need a tree."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)
+
+
 def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Inner product over a last axis of 3 (faster than a reduction for large batches)."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]

@@ -11,10 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .fear import HumanContext, human_context
-from .geometry import dot3
+from .geometry import dot3, kd_tree
 from .params import ACTIONS, DEFAULT_PARAMS, NUM_ACTIONS, Params
 from .world import WorldBatch
 
@@ -128,7 +127,7 @@ def _knn_tree(p: np.ndarray, k: int, floor: float, rows: np.ndarray):
     N, R = len(p), len(rows)
     rho, nbr, kth_out = np.empty((R, 3)), np.empty((R, k), dtype=np.int64), np.empty(R)
     at = np.arange(R)  # where each row still asked for goes in the output
-    tree = cKDTree(p)
+    tree = kd_tree(p)
     q = min(N, k + 3)  # self + k + 2: on a lattice, ties at the k-th distance rarely reach past it
     big = np.iinfo(np.int64).max
     while len(rows):

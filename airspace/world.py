@@ -9,6 +9,7 @@ unique across envs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -140,12 +141,19 @@ class World:
         if self.npad <= PRECOMPUTED_MOVES_LIMIT:
             # per cell, what observations ask of its 7 action targets, as one row each: one
             # cache-friendly gather per UAV instead of seven scattered ones (same float32 values)
-            k = np.arange(self.npad)
-            targets = np.clip(k[:, None] + self.action_offsets, 0, self.npad - 1)
-            self.move_mask = ~self.blocked[targets]
+            # (the target key of action a at key k is k + offset, clamped to the grid: each
+            # column is the grid shifted by the offset, edges repeated; no (npad, 7) gather)
+            self.move_mask = np.empty((self.npad, 7), dtype=bool)
+            self.move_potential = np.empty((self.npad, 6), dtype=np.float32)
             self.move_mask[:, 0] = True
-            pot = self.potential32[targets]
-            self.move_potential = np.where(self.outside[targets[:, 1:]], 0.0, pot[:, 1:] - pot[:, :1])
+            free = ~self.blocked
+            for a in range(1, 7):
+                off = int(self.action_offsets[a])
+                _shifted(free, off, self.move_mask[:, a])
+                pot = _shifted(self.potential32, off)
+                pot -= self.potential32
+                pot[_shifted(self.outside, off)] = 0.0
+                self.move_potential[:, a - 1] = pot
 
     def _near_group(self, members: list[int], reach: float):
         """Like ``_near`` for a building made of several cuboids: distance to the nearest one."""
@@ -166,17 +174,19 @@ class World:
 
     def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float):
         """The grid slice of cell centres within ``reach`` of a building, and their distances."""
-        j0 = np.clip(np.floor((lo - reach - self.p_min) / self.cell - 0.5).astype(int), 0, self.shape)
-        j1 = np.clip(np.ceil((hi + reach - self.p_min) / self.cell + 0.5).astype(int), 0, self.shape)
-        if np.any(j1 <= j0):
-            return None, None
-        # the distance to a box is separable: per-axis gaps, then one broadcast sum (no meshgrid)
-        gap2 = []
-        for a in range(3):
-            c = self.p_min[a] + (np.arange(j0[a], j1[a]) + 0.5) * self.cell
+        box, gap2 = [], []
+        for a in range(3):  # (plain floats: this runs for every cuboid of a map)
+            p0, e, n = float(self.p_min[a]), self.cell, int(self.shape[a])
+            j0 = min(max(math.floor((float(lo[a]) - reach - p0) / e - 0.5), 0), n)
+            j1 = min(max(math.ceil((float(hi[a]) + reach - p0) / e + 0.5), 0), n)
+            if j1 <= j0:
+                return None, None
+            # the distance to a box is separable: per-axis gaps, then one broadcast sum
+            c = p0 + (np.arange(j0, j1) + 0.5) * e
             gap2.append(np.maximum(np.maximum(lo[a] - c, c - hi[a]), 0.0) ** 2)
+            box.append(slice(j0, j1))
         d = np.sqrt(gap2[0][:, None, None] + gap2[1][None, :, None] + gap2[2][None, None, :])
-        return tuple(slice(j0[a], j1[a]) for a in range(3)), d
+        return tuple(box), d
 
     # --- cells ------------------------------------------------------------------------------
     def cell_index(self, positions: np.ndarray) -> np.ndarray:
@@ -221,6 +231,19 @@ class World:
         if n > len(pool):
             raise ValueError(f"cannot place {n} UAVs: the world has only {len(pool)} eligible cells")
         return self.key_to_index(rng.choice(pool, size=n, replace=False))
+
+
+def _shifted(a: np.ndarray, off: int, out: np.ndarray | None = None) -> np.ndarray:
+    """``a[clip(k + off, 0, len(a) - 1)]`` for every k, by slicing (1-D ``a``)."""
+    n = len(a)
+    out = np.empty_like(a) if out is None else out
+    if off >= 0:
+        out[: n - off] = a[off:]
+        out[n - off :] = a[-1]
+    else:
+        out[-off:] = a[: n + off]
+        out[:-off] = a[0]
+    return out
 
 
 _EMPTY = np.iinfo(np.int16).max  # an empty cell of the occupancy scratch grid

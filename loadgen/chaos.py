@@ -8,8 +8,10 @@ period:
 
 - ``redis-kill``: Redis killed (SIGKILL) for ``fault_s``, then started again, empty;
 - ``redis-freeze``: Redis stopped (SIGSTOP) for ``fault_s``, then continued;
-- ``server-restart``: the server killed (SIGKILL) and started again on the same Redis, ``restarts``
-  times in a row;
+- ``worker-crash``: the server's worker (the process that ticks) killed (SIGKILL), ``restarts``
+  times in a row; its supervisor starts another from what it keeps loaded;
+- ``server-restart``: the whole server (the supervisor, and with it the worker) killed (SIGKILL)
+  and started again on the same Redis, ``restarts`` times in a row: a cold start each time;
 - ``heavy-reads``: operators read the lease log, the airspace and the metrics history as fast as
   they can for ``fault_s``;
 - ``operator-sockets``: 100 operator streams opened at the same moment;
@@ -29,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import random
 import signal
 import socket
@@ -48,6 +51,7 @@ from .websocket import HandshakeError, WebSocket, connect
 FAULTS = (
     "redis-kill",
     "redis-freeze",
+    "worker-crash",
     "server-restart",
     "heavy-reads",
     "operator-sockets",
@@ -438,13 +442,38 @@ class Chaos:
                     f"/readyz {'said degraded' if degraded else 'never said degraded'}")  # fmt: skip
         return row
 
+    async def _worker_crash(self) -> Row:
+        warm: list[float] = []
+        workers: list[int] = []
+
+        async def fault() -> float:
+            for k in range(self.restarts):
+                self._carried += (await self._metrics())["violations_total"]  # (then it is killed)
+                pid = (await self._get("/healthz"))["pid"]
+                workers.append(pid)
+                killed = time.monotonic()
+                os.kill(pid, signal.SIGKILL)
+                await _gone(pid)  # (so that the /readyz that answers is the next worker's)
+                warm.append(await self.server.ready(self.client) - killed)
+                if k < self.restarts - 1:
+                    await asyncio.sleep(2.0)
+            workers.append((await self._get("/healthz"))["pid"])
+            return time.time()
+
+        row = await self._measured(f"worker-crash ×{self.restarts}", fault(), 0.0)
+        row.extra["ready_s"], row.extra["workers"] = warm, workers
+        row.note = f"kill -9 of the worker → ready {min(warm):.2f}–{max(warm):.2f} s"
+        return row
+
     async def _server_restart(self) -> Row:
         cold: list[float] = []
 
         async def fault() -> float:
             for k in range(self.restarts):
                 self._carried += (await self._metrics())["violations_total"]  # (then it is killed)
+                worker = (await self._get("/healthz"))["pid"]
                 self.server.kill()
+                await _gone(worker)  # (its supervisor's death kills it)
                 started = self.server.start()
                 cold.append(await self.server.ready(self.client) - started)
                 if k < self.restarts - 1:
@@ -453,7 +482,7 @@ class Chaos:
 
         row = await self._measured(f"server-restart ×{self.restarts}", fault(), 0.0)
         row.extra["cold_start_s"] = cold
-        row.note = f"kill -9 → ready {min(cold):.2f}–{max(cold):.2f} s"
+        row.note = f"kill -9 of the server → ready {min(cold):.2f}–{max(cold):.2f} s (cold start)"
         return row
 
     async def _heavy_reads(self) -> Row:
@@ -557,6 +586,18 @@ class Chaos:
 
 
 # --- the command ---------------------------------------------------------------------------------
+
+
+async def _gone(pid: int, timeout: float = 10.0) -> None:
+    """Wait until process ``pid`` has ended (and been reaped by its parent)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        await asyncio.sleep(0.002)
+    raise RuntimeError(f"process {pid} still runs {timeout} s after SIGKILL")
 
 
 def table(rows: list[Row]) -> str:

@@ -101,9 +101,9 @@ def chaos(
     fault_seconds: float = typer.Option(
         10.0, help="how long Redis is away (killed, frozen) or read flat out"
     ),
-    restarts: int = typer.Option(3, help="server kill -9 + restart, in a row"),
+    restarts: int = typer.Option(3, help="kills in a row, of the worker (worker-crash) and of the server"),
     faults: str = typer.Option(
-        "redis-kill,redis-freeze,server-restart,heavy-reads,operator-sockets,idle-connections",
+        "redis-kill,redis-freeze,worker-crash,server-restart,heavy-reads,operator-sockets,idle-connections",
         help="comma-separated, run in this order",
     ),
     tick_ms: float = typer.Option(100.0, help="server tick period"),

@@ -7,7 +7,7 @@ import math
 import shlex
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -21,16 +21,8 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from airspace.osm import (
-    HeightRules,
-    ImportOptions,
-    ImportResult,
-    MapImportError,
-    box_from_bbox,
-    box_from_centre,
-    import_map,
-    save_map,
-)
+if TYPE_CHECKING:
+    from airspace.osm import ImportResult
 
 map_app = typer.Typer(help="Real city maps from OpenStreetMap.", no_args_is_help=True)
 
@@ -69,6 +61,16 @@ def import_command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress output")] = False,
 ) -> None:
     """Import the buildings inside a box of an OpenStreetMap file as a pharos.map/1 file."""
+    from airspace.osm import (
+        HeightRules,
+        ImportOptions,
+        MapImportError,
+        box_from_bbox,
+        box_from_centre,
+        import_map,
+        save_map,
+    )
+
     err = Console(stderr=True, soft_wrap=True)
     try:
         options = ImportOptions(cell, HeightRules(height_default, level_height), max_height, headroom)

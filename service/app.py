@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import os
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, HTTPException, Request
@@ -24,6 +26,7 @@ from .runtime import Service, load_world
 from .schemas import Error
 from .settings import Settings
 from .store import StoreError
+from .supervisor import worker_starts
 
 log = logging.getLogger("pharos.service")
 VERSION = "1"
@@ -83,13 +86,19 @@ async def _too_large(send, limit: int) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-def create_app(settings: Settings | None = None, service: Service | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None,
+    service: Service | None = None,
+    world: Callable[[], World | None] | None = None,
+) -> FastAPI:
+    """The ASGI app. ``service``: one built already (tests); ``world``: asked for the map's world
+    when the service starts (a supervisor's, loaded already; None from it: load the map)."""
     settings = settings or Settings()
     install_redaction(settings.admin_token)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        svc = service or Service(settings)
+        svc = service or Service(settings, world() if world is not None else None)
         app.state.service = svc
         app.state.registry = registry_for(svc)
         await svc.start()
@@ -185,7 +194,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
 
     @app.get("/healthz", tags=["health"], summary="The process is alive")
     async def healthz():
-        return {"status": "ok"}
+        # (the worker's pid and how many the supervisor has started: 0 when it runs unsupervised)
+        return {"status": "ok", "pid": os.getpid(), "worker_starts": worker_starts()}
 
     @app.get(
         "/readyz",

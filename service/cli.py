@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 import socket
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from .settings import ROOT, Settings
+
+if TYPE_CHECKING:
+    from airspace.world import World
 
 log = logging.getLogger("pharos.service")
 Opt = typer.Option
@@ -44,18 +49,7 @@ def ensure_admin_token(settings: Settings) -> Settings:
     return settings.model_copy(update={"admin_token": token})
 
 
-def _port_taken(host: str, port: int) -> bool:
-    """Whether something listens on ``host:port`` already (bound as uvicorn binds: SO_REUSEADDR)."""
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            return True
-    return False
-
-
-def _opt(name: str, help: str | None = None):
+def _opt(name: str, help: str | None = None, flag: str | None = None):
     """The ``pharos serve`` option of setting ``name``: its help (the setting's description unless
     given), the default the settings have, and the environment variable that sets it too."""
     field = Settings.model_fields[name]
@@ -65,7 +59,7 @@ def _opt(name: str, help: str | None = None):
     shown = {None: "none", False: "off"}.get(default, default) if not isinstance(default, list) else "none"
     env = f"PHAROS_{name.upper()}"
     return Opt(
-        f"--{name.replace('_', '-')}",
+        flag or f"--{name.replace('_', '-')}",
         help=f"{help or field.description} (env {env})",
         show_default=str(shown),
     )
@@ -87,6 +81,7 @@ def register(app: typer.Typer) -> None:
         insecure_no_auth: Annotated[
             bool | None, _opt("insecure_no_auth", "DEVELOPMENT ONLY: no tokens, every request is admin")
         ] = None,
+        supervise: Annotated[bool | None, _opt("supervise", flag="--supervise/--no-supervise")] = None,
         replay: Annotated[
             list[Path] | None,
             _opt("replay", "pharos.trajectory/1 file the dashboard may replay (repeatable)"),
@@ -94,11 +89,6 @@ def register(app: typer.Typer) -> None:
         log_level: Annotated[str | None, _opt("log_level", "debug, info, warning, error")] = None,
     ) -> None:
         """Run the airspace coordination server (REST + WebSocket, one lease per UAV per tick)."""
-        import uvicorn
-
-        from .app import create_app
-        from .connections import protocols
-
         settings = ensure_admin_token(
             settings_from(
                 map=map,
@@ -110,6 +100,7 @@ def register(app: typer.Typer) -> None:
                 release_after=release_after,
                 admin_token_file=admin_token_file,
                 insecure_no_auth=insecure_no_auth,
+                supervise=supervise,
                 log_level=log_level,
                 replay=replay or None,
             )  # fmt: skip
@@ -117,27 +108,25 @@ def register(app: typer.Typer) -> None:
         logging.basicConfig(
             level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
         )
-        if settings.port and _port_taken(settings.host, settings.port):
-            typer.echo(f"pharos serve: port {settings.port} on {settings.host} is taken (another server?); "
-                       "try --port", err=True)  # fmt: skip
-            raise typer.Exit(2)
-        typer.echo(
-            f"pharos: serving on http://{settings.host}:{settings.port}  (API docs at /docs)", err=True
-        )
-        http, ws = protocols(settings)
-        uvicorn.run(
-            create_app(settings),
-            host=settings.host,
-            port=settings.port,
-            log_level=settings.log_level,
-            http=http,
-            ws=ws or "none",
-            ws_max_size=settings.max_body_bytes,
-            ws_ping_interval=settings.ws_ping_interval,
-            ws_ping_timeout=settings.ws_ping_interval,
-            timeout_keep_alive=settings.idle_timeout,
-            timeout_graceful_shutdown=5,
-        )
+        from . import supervisor
+
+        try:
+            sock = supervisor.bind(settings.host, settings.port)
+        except OSError as e:
+            why = (
+                "is taken (another server?); try --port"
+                if e.errno == errno.EADDRINUSE
+                else f"failed: {e.strerror}"
+            )
+            typer.echo(f"pharos serve: port {settings.port} on {settings.host} {why}", err=True)
+            raise typer.Exit(2) from None
+        # (a random port is chosen once: every worker serves, and names itself, by the same one)
+        settings = settings.model_copy(update={"port": sock.getsockname()[1]})
+        if settings.supervise and supervisor.can_supervise():
+            _serving(settings, "supervised: a worker that dies is replaced at once")
+            raise typer.Exit(supervisor.supervise(settings, sock, lambda s, w: run_server(settings, s, w)))
+        _serving(settings, "one process")
+        raise typer.Exit(run_server(settings, sock, None))
 
     @app.command("openapi")
     def openapi(out: Annotated[Path, Opt("--out")] = Path("openapi/openapi.json")) -> None:
@@ -154,6 +143,40 @@ def register(app: typer.Typer) -> None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(asyncapi_text())
         typer.echo(f"wrote {out}")
+
+
+def _serving(settings: Settings, how: str) -> None:
+    typer.echo(f"pharos: serving on http://{settings.host}:{settings.port}  (API docs at /docs; {how})",
+               err=True)  # fmt: skip
+
+
+def run_server(settings: Settings, sock: socket.socket, world: Callable[[], World | None] | None) -> int:
+    """The service on ``sock`` until it is stopped: 0, or ``STARTUP_FAILED`` when it did not start.
+    ``world``: asked for the map's world when the service starts (the supervisor's; None: load it)."""
+    import uvicorn
+
+    from .app import create_app
+    from .connections import protocols
+    from .supervisor import STARTUP_FAILED
+
+    http, ws = protocols(settings)
+    server = uvicorn.Server(
+        uvicorn.Config(
+            create_app(settings, world=world),
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            http=http,
+            ws=ws or "none",
+            ws_max_size=settings.max_body_bytes,
+            ws_ping_interval=settings.ws_ping_interval,
+            ws_ping_timeout=settings.ws_ping_interval,
+            timeout_keep_alive=settings.idle_timeout,
+            timeout_graceful_shutdown=5,
+        )
+    )
+    server.run(sockets=[sock])
+    return 0 if server.started else STARTUP_FAILED
 
 
 def openapi_text() -> str:

@@ -15,12 +15,10 @@ import time
 from pathlib import Path
 
 from airspace.geodesy import EnuFrame
-from airspace.osm import load_map
 from airspace.policy import load_policy
-from airspace.scenario import load_scenario
 from airspace.world import World
 
-from . import actions
+from . import actions, supervisor
 from .auth import Tokens
 from .committer import Committer
 from .engine import Engine, TickResult
@@ -35,6 +33,9 @@ log = logging.getLogger("pharos.service")
 
 def load_world(path: Path) -> World:
     """A ``pharos.map/1`` or ``pharos.scenario/1`` file's world."""
+    from airspace.osm import load_map  # (pydantic models a supervised worker does not need)
+    from airspace.scenario import load_scenario
+
     head = json.loads(Path(path).read_text())
     fmt = head.get("format") if isinstance(head, dict) else None
     if fmt == "pharos.scenario/1":
@@ -43,9 +44,9 @@ def load_world(path: Path) -> World:
 
 
 class Service:
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, world: World | None = None):
         self.settings = settings
-        self.world = load_world(settings.map)
+        self.world = world if world is not None else load_world(settings.map)
         self.frame = EnuFrame(self.world.origin) if self.world.origin is not None else None
         self.policy = load_policy(settings.model, threads=settings.intra_op_threads)
         self.engine = Engine(
@@ -154,6 +155,7 @@ class Service:
         if self.settings.insecure_no_auth:
             self._tasks.append(asyncio.create_task(self._insecure_warning(), name="pharos-insecure"))
         self._started = True
+        supervisor.notify_ready()
 
     async def stop(self) -> None:
         self._started = False

@@ -38,6 +38,11 @@ class Settings(BaseSettings):
         "restarted instance takes its own key over at once (a new fencing epoch: a predecessor still "
         "alive is fenced off); another instance waits until the key lapses",
     )
+    supervise: bool = Field(
+        True,
+        description="run the airspace in a worker process that a supervisor replaces at once when it dies "
+        "(it keeps the imports, the map's grids and the listening socket; POSIX only)",
+    )
     lease_log_max: int = Field(
         1200,
         ge=1,

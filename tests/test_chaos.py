@@ -18,19 +18,24 @@ from service.ticker import Ticker
 
 UAVS = 20
 FAULT_S = 4.0
+FAULTS = ["redis-kill", "redis-freeze", "worker-crash", "server-restart", "heavy-reads"]
 ISSUE_WINDOW_S = Ticker.issue_window_s(Settings(insecure_no_auth=True))
 
 
 @pytest.fixture(scope="module")
 def rows():
     chaos = Chaos(UAVS, FAULT_S, restarts=3, tick_ms=100.0, seed=3, out=lambda *_: None)
-    found = asyncio.run(chaos.run(["redis-kill", "redis-freeze", "server-restart", "heavy-reads"]))
+    found = asyncio.run(
+        chaos.run(["redis-kill", "redis-freeze", "worker-crash", "server-restart", "heavy-reads"])
+    )
     for row in found:
         print(row)
     return {row.fault.split()[0]: (row, chaos) for row in found}
 
 
-@pytest.mark.parametrize("fault", ["redis-kill", "redis-freeze", "server-restart", "heavy-reads"])
+@pytest.mark.parametrize(
+    "fault", ["redis-kill", "redis-freeze", "worker-crash", "server-restart", "heavy-reads"]
+)
 def test_no_overlap_no_violation_no_uav_lost(rows, fault):
     row, _ = rows[fault]
     assert row.overlaps == 0, row
@@ -68,3 +73,15 @@ def test_a_restarted_server_takes_its_own_key_over_at_once(rows):
     row, _ = rows["server-restart"]
     assert all(s < 10 for s in row.extra["cold_start_s"]), row
     assert not any("leader key is held by another instance" in line for line in row.extra["log"])
+
+
+def test_a_killed_worker_is_replaced_by_its_supervisor(rows):
+    """kill -9 of the worker: the supervisor forks the next at once; each serves the restored
+    airspace (no UAV lost, no violation: the first test); the readiness time is printed."""
+    row, _ = rows["worker-crash"]
+    workers = row.extra["workers"]
+    assert len(set(workers)) == len(workers) == 3 + 1, row
+    assert all(s < 10 for s in row.extra["ready_s"]), row
+    assert sum("was killed by SIGKILL after serving" in line for line in row.extra["log"]) == 3, row.extra[
+        "log"
+    ]

@@ -1,0 +1,268 @@
+"""``pharos serve`` as two processes: a supervisor, and the worker it forks to run the airspace.
+
+The supervisor binds the listening socket and forks the first worker at once. While that worker
+imports the service (FastAPI, onnxruntime, ...), the supervisor derives the map's grids on the
+other core and hands them over a pipe, so the first start does not wait for them. Then the
+supervisor imports everything a worker needs (the service's modules, SciPy, PROJ, the Redis client)
+and keeps it. When the worker dies — a crash, an out-of-memory kill, ``kill -9`` — the supervisor
+forks another from that: it takes its own leader key over, restores from the store and is ready in a
+fraction of a second, and clients that connect meanwhile wait in the socket's backlog instead of
+being refused. A forked worker shares the supervisor's grids page by page (copy on write).
+
+- The supervisor never serves, ticks or touches the store, and it holds no thread when it forks.
+- SIGTERM, SIGINT or SIGHUP to the supervisor stop the worker gracefully (SIGTERM), then it exits
+  with the worker's status. The worker has its own process group, so a terminal's Ctrl-C reaches it
+  once, through the supervisor.
+- A worker whose supervisor dies is killed (SIGKILL: Linux's parent-death signal; elsewhere it
+  polls), so that killing the server kills it, and its port is free at once.
+- A worker that had run for ``RAN_S`` since it started serving is replaced at once. One that died
+  before that (or never started serving) is replaced after ``BACKOFF_S``, doubling with each such
+  death in a row; ``MAX_EARLY_DEATHS`` in a row end the supervisor with status 1. The very first
+  worker failing to start ends it with that worker's status: the same settings would fail again
+  (a bad map or model, another instance leading).
+
+Where ``os.fork`` is missing (Windows), or with ``supervise`` off, the service runs in one process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import gc
+import logging
+import os
+import pickle
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from functools import partial
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from airspace.world import World
+
+    from .settings import Settings
+
+log = logging.getLogger("pharos.supervisor")
+
+#: a worker's exit status when its service did not start (uvicorn's own code for it)
+STARTUP_FAILED = 3
+#: a worker that served this long before it died is replaced at once
+RAN_S = 1.0
+#: the wait before replacing a worker that died early; it doubles with each such death in a row
+BACKOFF_S = 0.5
+BACKOFF_MAX_S = 8.0
+#: this many early deaths in a row and the supervisor gives up
+MAX_EARLY_DEATHS = 5
+
+#: the worker's start count (1 for the first), set in each forked worker; 0 when unsupervised
+_starts = 0
+#: (in a worker) where it says that it serves
+_ready_fd: int | None = None
+
+
+def worker_starts() -> int:
+    """How many workers this supervisor has started, this one included (0: not supervised)."""
+    return _starts
+
+
+def notify_ready() -> None:
+    """(Called by the service once it serves.) Tell the supervisor when, on the monotonic clock
+    (one clock for every process of the machine)."""
+    global _ready_fd
+    if _ready_fd is not None:
+        with contextlib.suppress(OSError):
+            os.write(_ready_fd, f"{time.monotonic():.6f}\n".encode())
+            os.close(_ready_fd)
+        _ready_fd = None
+
+
+def _served_since(fd: int) -> float | None:
+    """When the dead worker said it served (None: it never did); closes ``fd``."""
+    try:
+        with os.fdopen(fd, "rb") as f:
+            said = f.read().split()
+        return float(said[0]) if said else None
+    except (OSError, ValueError):
+        return None
+
+
+def can_supervise() -> bool:
+    return hasattr(os, "fork")
+
+
+def bind(host: str, port: int, backlog: int = 2048) -> socket.socket:
+    """The listening socket, bound as uvicorn binds (``SO_REUSEADDR``)."""
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    sock.listen(backlog)
+    sock.set_inheritable(True)
+    return sock
+
+
+def preload(settings: Settings) -> World | None:
+    """The map's world (None if it does not load: the worker then says why, loading it itself)."""
+    from .runtime import load_world
+
+    try:
+        return load_world(settings.map)
+    except Exception:
+        return None
+
+
+def warm_up(settings: Settings) -> None:
+    """Import what a worker needs, so that a forked one starts without importing."""
+    import onnxruntime  # noqa: F401
+    import pyproj  # noqa: F401
+    import scipy.spatial  # noqa: F401  (the k-d tree of large fleets)
+
+    from . import app  # noqa: F401  (FastAPI, the routes, the engine, the stores)
+
+    if settings.redis_url:
+        import redis.asyncio  # noqa: F401
+
+
+WorldSource = Callable[[], "World | None"]
+"""What a worker asks for the map's world: the supervisor's (None: load it yourself)."""
+Worker = Callable[[socket.socket, WorldSource], int]
+
+
+def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
+    """Fork ``run(sock, world)`` as the worker and replace it whenever it dies; returns the exit
+    status for the supervisor's process."""
+    global _starts, _ready_fd
+    stopping: list[int] = []
+    worker = 0
+
+    def stop(signum, _frame) -> None:
+        if not stopping:
+            stopping.append(signum)
+            if worker:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(worker, signal.SIGTERM)
+
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, stop)
+    early = 0  # workers that died early, in a row
+    world: World | None = None
+    while True:
+        if threading.active_count() > 1:  # (a fork copies only the forking thread)
+            raise RuntimeError("the supervisor must not run threads when it forks its worker")
+        first = _starts == 0
+        hand_over = os.pipe() if first else None
+        ready_r, ready_w = os.pipe()
+        gc.collect()
+        gc.freeze()  # what is loaded now is shared with the worker: keep collections off its pages
+        _starts += 1
+        pid = os.fork()
+        if pid == 0:
+            os.close(ready_r)
+            _ready_fd = ready_w
+            if hand_over is not None:
+                os.close(hand_over[1])
+                source = partial(_receive_world, hand_over[0])
+            else:
+                source = partial(lambda w: w, world)
+            os._exit(_worker_main(sock, source, run))
+        worker = pid
+        os.close(ready_w)
+        if stopping:  # a signal came between the handler's check and the fork
+            os.kill(pid, signal.SIGTERM)
+        if hand_over is not None:
+            os.close(hand_over[0])
+            world = preload(settings)
+            _send_world(hand_over[1], world)
+            warm_up(settings)
+        _, status = os.waitpid(pid, 0)
+        died = time.monotonic()
+        worker = 0
+        served = _served_since(ready_r)
+        code = os.waitstatus_to_exitcode(status)
+        if stopping:
+            return 0 if code in (0, -signal.SIGTERM) else (code if code > 0 else 128 - code)
+        if code == 0:
+            return 0
+        how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with status {code}"
+        ran = f"after serving {died - served:.1f} s" if served is not None else "before it served"
+        early, wait = after_death(first, None if served is None else died - served, early)
+        if wait is None:
+            log.error("the worker (pid %d) %s %s; stopping (see above)", pid, how, ran)
+            return code if code > 0 else 1
+        log.error("the worker (pid %d) %s %s; starting another%s", pid, how, ran,
+                  f" in {wait:g} s" if wait else "")  # fmt: skip
+        deadline = time.monotonic() + wait
+        while not stopping and time.monotonic() < deadline:
+            time.sleep(min(0.1, deadline - time.monotonic()))
+        if stopping:
+            return 0
+
+
+def after_death(first: bool, served_s: float | None, early: int) -> tuple[int, float | None]:
+    """A worker died, having served for ``served_s`` (None: it never served), after ``early``
+    early deaths in a row → (early deaths in a row now, seconds to wait before the next worker;
+    None: give up)."""
+    if served_s is None and first:
+        return early + 1, None
+    early = 0 if served_s is not None and served_s >= RAN_S else early + 1
+    if early >= MAX_EARLY_DEATHS:
+        return early, None
+    return early, min(BACKOFF_S * 2 ** (early - 1), BACKOFF_MAX_S) if early else 0.0
+
+
+def _send_world(fd: int, world: World | None) -> None:
+    """The world, pickled, down the pipe to the first worker (nothing: it loads the map itself)."""
+    with os.fdopen(fd, "wb") as out, contextlib.suppress(BrokenPipeError):  # (it died: waitpid says)
+        if world is not None:
+            pickle.dump(world, out, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _receive_world(fd: int) -> World | None:
+    with os.fdopen(fd, "rb") as f:
+        data = f.read()
+    return pickle.loads(data) if data else None
+
+
+def _worker_main(sock: socket.socket, world: WorldSource, run: Worker) -> int:
+    """The forked worker: its own process group, default signal handlers, a parent-death signal."""
+    try:
+        os.setpgid(0, 0)
+        for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            signal.signal(s, signal.SIG_DFL)
+        _exit_with_parent()  # (the supervisor's frozen objects stay frozen: shared pages stay shared)
+        return run(sock, world)
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else 1
+    except BaseException:
+        log.exception("the worker failed")
+        return 1
+    finally:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+
+
+def _exit_with_parent() -> None:
+    """SIGKILL to this process when the supervisor dies (prctl on Linux, else a polling thread)."""
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            pr_set_pdeathsig = 1
+            if ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL) == 0:
+                if os.getppid() != parent:  # it died before the call
+                    os.kill(os.getpid(), signal.SIGKILL)
+                return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.25)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="pharos-parent-watch", daemon=True).start()
