@@ -10,16 +10,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    SpinnerColumn,
-    TextColumn,
-    TimeElapsedColumn,
-)
-from rich.table import Table
 
 if TYPE_CHECKING:
     from airspace.osm import ImportResult
@@ -61,6 +51,16 @@ def import_command(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress output")] = False,
 ) -> None:
     """Import the buildings inside a box of an OpenStreetMap file as a pharos.map/1 file."""
+    from rich.console import Console  # (rich and the importer load with this command, not with `pharos`)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
     from airspace.osm import (
         HeightRules,
         ImportOptions,
@@ -123,6 +123,9 @@ def import_command(
 
 
 def _print_summary(result: ImportResult, out: Path, plot: Path | None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
     s = result.summary
     table = Table(title=f"{out}", show_header=False, title_justify="left")
     table.add_row("buildings read", f"{s['buildings_read']} ({s['buildings_broken']} without valid geometry)")
