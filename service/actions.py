@@ -10,11 +10,22 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from . import constraints
 from .engine import EngineError
-from .schemas import Destination, Geodetic, Geodetic2, PedestrianBatch, Telemetry, TokenCreate, UavCreate
+from .schemas import (
+    ConstraintCreate,
+    Destination,
+    Geodetic,
+    Geodetic2,
+    PedestrianBatch,
+    Telemetry,
+    TokenCreate,
+    UavCreate,
+)
 from .store import as_record, as_text
 
 if TYPE_CHECKING:
+    from .auth import Principal
     from .runtime import Service
 
 log = logging.getLogger("pharos.service")
@@ -35,7 +46,7 @@ async def register(svc: Service, request: UavCreate) -> Registered:
     dest = here = None
     if request.destination is not None:
         dest = _enu(svc, request.destination.position, request.destination.geodetic, "destination")
-        e.check_position(dest, "destination.position")
+        e.check_open(e.check_position(dest, "destination.position"), "destination")
     if request.position is not None:
         here = _enu(svc, request.position.position, request.position.geodetic, "position")
         e.check_position(here, "position.position")
@@ -118,6 +129,8 @@ async def _destination(svc: Service, uav_id: str, point: list[float] | None) -> 
     engine has the one before again (the client is told nothing changed, and may retry)."""
     e = svc.engine
     slot = e.slot(uav_id)
+    if point is not None:
+        e.check_open(e.check_position(point, "position"), "destination")
     before = e.dest[slot].copy(), bool(e.has_dest[slot]), int(e.mission_tick[slot])
     e.set_destination(uav_id, point)
     try:
@@ -126,6 +139,38 @@ async def _destination(svc: Service, uav_id: str, point: list[float] | None) -> 
         e.dest[slot], e.has_dest[slot], e.mission_tick[slot] = before
         raise
     return slot
+
+
+async def create_constraint(svc: Service, request: ConstraintCreate, who: Principal) -> dict[str, Any]:
+    """A new constraint: checked, stored with its audit entry, then in force (from the next tick)."""
+    book = svc.constraints
+    if request.id in book.entries or request.id in book.pending:
+        raise EngineError(409, "id", f"constraint {request.id!r} exists already")
+    now = time.time()
+    record = constraints.check(request, svc.world, svc.frame, who, now)
+    audit = constraints.audit_entry(who, "constraint.create", request.id, now, reason=request.reason)
+    book.pending.add(request.id)  # (a second request for the id while this one is stored: 409)
+    try:
+        await svc.store.put_constraint(record, audit)
+    finally:
+        book.pending.discard(request.id)
+    entry = book.add(record)
+    log.info("constraint %s created by %s: %d cells (%s)", request.id, who.token_id, record["cells"],
+             request.reason)  # fmt: skip
+    return svc.constraints.view(entry, now)
+
+
+async def delete_constraint(svc: Service, constraint_id: str, who: Principal) -> dict[str, Any]:
+    entry = svc.constraints.entries.get(constraint_id)
+    if entry is None:
+        raise EngineError(404, "constraint_id", f"unknown constraint {constraint_id!r}")
+    now = time.time()
+    reason = entry.record["reason"]
+    audit = constraints.audit_entry(who, "constraint.delete", constraint_id, now, reason=reason)
+    await svc.store.delete_constraint(constraint_id, audit)
+    svc.constraints.remove(constraint_id)
+    log.info("constraint %s deleted by %s", constraint_id, who.token_id)
+    return svc.constraints.view(entry, now)
 
 
 def registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any]:
@@ -188,6 +233,8 @@ async def restore(svc: Service) -> None:
             telemetry=None if telemetry is None else as_record(telemetry),
             lease_text=None if lease is None else as_text(lease),
         )
+    for record in state.constraints.values():
+        svc.constraints.add(as_record(record))
     for key, h in state.pedestrians.items():
         h = as_record(h)
         e.restore_pedestrian(key, h["position"], h["velocity"], h["expires_at"])

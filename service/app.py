@@ -17,7 +17,7 @@ from starlette.routing import Match
 from airspace.world import World
 
 from . import __doc__ as _doc
-from .api import airspace, dashboard, docs, pedestrians, tokens, uavs
+from .api import airspace, constraints, dashboard, docs, pedestrians, tokens, uavs
 from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .logs import install_redaction
@@ -132,7 +132,14 @@ def create_app(
         },
     )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    for r in (uavs.router, pedestrians.router, airspace.router, tokens.router, dashboard.router):
+    for r in (
+        uavs.router,
+        pedestrians.router,
+        airspace.router,
+        constraints.router,
+        tokens.router,
+        dashboard.router,
+    ):
         app.include_router(r)
     docs.install(app)
 

@@ -37,6 +37,7 @@ from airspace.fear import human_fear
 from airspace.leases import (
     KIND_LABELS,
     STATE_LABELS,
+    Closures,
     Contingencies,
     LeaseKind,
     LeaseTable,
@@ -58,6 +59,7 @@ from airspace.world import World, WorldBatch
 log = logging.getLogger("pharos.engine")
 
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
+LEAVING_PRIORITY = 1e12  # UAVs led out of a constraint push the ones planned (never the fixed)
 
 
 UAV_COLUMNS = (
@@ -251,6 +253,15 @@ class Engine:
         self.arrivals_total = 0
         #: leases over one cell: logged when they start, every 10 s while they last, and at the end
         self.overlapping = Persisting()
+        #: the operators' constraints (``service.constraints.ConstraintBook``, set by the service)
+        #: and the cells the active ones close (``airspace.leases.closures``)
+        self.constraint_book = None
+        self.closures = Closures(world)
+        self._closures_of: tuple[int, tuple[str, ...]] = (-1, ())
+        #: the tick the active constraints last changed (the operator stream sends them then)
+        self.constraints_tick = 0
+        #: leases from an open cell into a closed one (0 by construction; counted as a check)
+        self.intrusions_total = 0
 
     # --- slots -------------------------------------------------------------------------------
 
@@ -366,6 +377,26 @@ class Engine:
         if self._blocked[(cell[0] + pad) * s0 + (cell[1] + pad) * s1 + (cell[2] + pad) * s2]:
             raise EngineError(422, field, f"({x:g}, {y:g}, {z:g}) is in a cell occupied by a building")
         return cell
+
+    def check_open(self, cell: tuple[int, int, int], field: str) -> None:
+        """Refuse (409) a cell an active constraint closes, naming the constraint."""
+        key = int(self.world.key(np.array(cell)))
+        closing = self.closures.closing(key)
+        if closing is not None:
+            reason = self.constraint_book.entries[closing].record["reason"] if self.constraint_book else ""
+            raise EngineError(409, field, f"inside constraint {closing!r} ({reason})")
+
+    def _update_closures(self, now: float) -> None:
+        """The cells of the constraints active at ``now`` (rebuilt only when that set changed)."""
+        book = self.constraint_book
+        if book is None:
+            return
+        active = book.active(now)
+        seen = (book.version, tuple(sorted(active)))
+        if seen != self._closures_of:
+            self.closures.update(active)
+            self.constraints_tick = self.tick
+            self._closures_of = seen
 
     def ingest(
         self,
@@ -484,6 +515,7 @@ class Engine:
         tick = self.tick
         world, batch, L = self.world, self.batch, self.leases
         self._expire_humans(now)
+        self._update_closures(now)
 
         ids = np.flatnonzero(~np.isnan(self.tel_rx[: self.capacity]))
         n = len(ids)
@@ -520,7 +552,12 @@ class Engine:
         me = np.arange(n)
         res = self.reservations
 
+        closures = self.closures
         try:
+            # cells of active constraints are closed to everyone (its own lease's cells excepted:
+            # they are held for it below, and it is led out from there)
+            if len(closures.keys):
+                res.hold(closures.keys, Reservations.CLOSED)
             # cells of every still-valid lease stay reserved for its holder
             held = L.held(ids, tick, self.timing)
             hlo, hhi = L.lo[ids], L.hi[ids]
@@ -541,7 +578,8 @@ class Engine:
 
             # broken rules: two UAVs in one cell, or a UAV inside another's valid lease
             inside = res.holder(keys)
-            conflict = (inside != -1) & (inside != me)  # in a cell another's valid lease holds
+            # in a cell another's valid lease holds (a closed cell is no one's: it is led out)
+            conflict = (inside != -1) & (inside != me) & (inside != Reservations.CLOSED)
             # two in one cell: one keeps it, the cell's holder if that is one of them (the one
             # that broke no rule), else the first in slot order; the others are in conflict
             order = np.lexsort((conflict, keys))
@@ -582,7 +620,10 @@ class Engine:
             hpos, hvel = self._human_arrays()
             fixed = stale | conflict | silent
             # (one placed at registration holds until it reports: nobody flies its lease before)
-            plan = fresh & has_dest & ~arrived & ~conflict & ~silent & ~recovering & self.flown[ids]
+            movable = fresh & ~conflict & ~silent & ~recovering & self.flown[ids]
+            plan = movable & has_dest & ~arrived
+            # a UAV in a closed cell is led out (whether it has a destination or not)
+            leaving = np.flatnonzero(movable & closures.closed(keys)) if len(closures.keys) else me[:0]
             # only the policy reads ρ; the neighbours found before (by ``prepare``) are reused
             # wherever they still hold
             rho, self._neighbours = repulsion_update(
@@ -590,6 +631,12 @@ class Engine:
             )  # fmt: skip
             # moves into cells reserved for another UAV are off the table, for policy and shield
             reserved = res.moves_into_others(keys, world.action_offsets, me)
+            if len(leaving):  # outward moves only: into closed cells nearer the outside, or out
+                outward = closures.outward(keys[leaving], world.action_offsets)
+                held_by = res.holder(keys[leaving, None] + world.action_offsets)
+                reserved[leaving] = np.where(
+                    held_by == Reservations.CLOSED, ~outward, reserved[leaving] | ~outward
+                )
             obs = observe(
                 self.policy.spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None],
                 self.policy.fleet_size, rho=rho[None], reserved=reserved[None],
@@ -601,6 +648,15 @@ class Engine:
             if len(chosen):
                 prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
             priority = np.where(plan, (tick - self.mission_tick[ids] + 1).astype(np.float64), 0.0)
+            if len(leaving):
+                # the shortest way out, the move nearest its destination first; ahead of everyone
+                # planned (it may push them), behind the stale and conflicting
+                after = world.cell_centre(cells[leaving, None] + ACTIONS) - dest[leaving, None]
+                prefs[leaving] = np.where(
+                    mask[leaving], 1.0 / (1.0 + np.sqrt(np.sum(after * after, -1))), 0.0
+                )
+                prefs[leaving, HOVER] = 1e-6
+                priority[leaving] = LEAVING_PRIORITY + priority[leaving]
             priority[fixed] = TOP_PRIORITY
             result = shield(
                 batch, cells[None], prefs[None], priority[None], hpos[None], hvel[None], observation=obs
@@ -630,6 +686,13 @@ class Engine:
         far[keep] = cells[keep]
 
         overlaps = self._check(lo, hi, ids, kind, now)
+        if len(closures.keys):
+            far_keys = world.key(far)
+            into = ~closures.closed(keys) & closures.closed(far_keys) & ~stale
+            if into.any():
+                self.intrusions_total += int(into.sum())
+                log.error("tick %d: %d lease(s) lead into a closed cell (UAVs %s)", tick, int(into.sum()),
+                          [self.ids[s] for s in ids[into][:5].tolist()])  # fmt: skip
         newly_arrived = arrived & (self.state[ids] == UAVState.ACTIVE)
         self.arrivals_total += int(newly_arrived.sum())
         L.issue(ids, tick, now, lo, hi, far, kind, actions)

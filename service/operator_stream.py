@@ -51,6 +51,8 @@ class OperatorStream:
                     pick = [i for i, u in enumerate(ids) if prev.get(u) != cur[u]]
                     removed = [u for u in prev if u not in cur]
                     head = {"type": "diff", "tick": tick, "after": self._tick}
+                    if self.engine.constraints_tick > (self._tick or 0):  # (changed since that frame)
+                        head["constraints"] = self._constraints(now)
                     diff = self._text(head, now, ids, m, state, kind, pick, removed)
                 box.put(diff)
             else:
@@ -75,9 +77,13 @@ class OperatorStream:
         return ids, *e.uav_columns(slots, now)
 
     def _snapshot(self, tick: int, now: float, ids, m, state, kind) -> str:
-        head = {"type": "snapshot", "tick": tick}
+        head = {"type": "snapshot", "tick": tick, "constraints": self._constraints(now)}
         fields = {"uav_fields": UAV_FIELDS, "human_fields": HUMAN_FIELDS}
         return self._text(head, now, ids, m, state, kind, range(len(ids)), [], fields)
+
+    def _constraints(self, now: float) -> list[dict]:
+        book = self.engine.constraint_book
+        return [] if book is None else book.views(now)
 
     def _text(self, head, now, ids, m, state, kind, pick, removed, fields=None) -> str:
         """A frame's JSON: ``head``, then the UAVs ``pick`` (columnar: ``id``, ``state``, ``kind``

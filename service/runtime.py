@@ -21,6 +21,7 @@ from airspace.world import World
 from . import actions, supervisor
 from .auth import Tokens
 from .committer import Committer
+from .constraints import ConstraintBook
 from .engine import Engine, TickResult
 from .operator_stream import OperatorStream
 from .settings import Settings
@@ -61,6 +62,8 @@ class Service:
             max_pedestrians=settings.max_pedestrians,
             pedestrian_ttl_max=settings.pedestrian_ttl_max,
         )
+        self.constraints = ConstraintBook()
+        self.engine.constraint_book = self.constraints
         self.store: Store = open_store(
             settings.redis_url, settings.redis_prefix, settings.lease_log_max, settings.redis_commit_timeout
         )

@@ -5,7 +5,15 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator, model_validator
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    field_validator,
+    model_validator,
+)
 
 from airspace import leases
 
@@ -283,16 +291,6 @@ class MapView(BaseModel):
     """``{id, min, max}`` of every cuboid (ENU metres)."""
 
 
-class Airspace(BaseModel):
-    tick: int
-    time: float
-    bounds: dict[str, list[float]]
-    cell: float
-    uavs: list[UavView]
-    humans: list[Human]
-    metrics: Metrics
-
-
 class ErrorItem(BaseModel):
     field: str
     message: str
@@ -301,3 +299,104 @@ class ErrorItem(BaseModel):
 class Error(BaseModel):
     error: str
     detail: list[ErrorItem] = []
+
+
+# --- constraints (operators' restricted volumes) --------------------------------------------------
+
+LatLon = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+
+
+class ConstraintBox(_In):
+    """An ENU box, metres: ``min`` < ``max`` on every axis."""
+
+    min: Vec3
+    max: Vec3
+
+
+class ConstraintVolume(_In):
+    """Exactly one of ``box`` (ENU metres) or ``polygon`` (WGS84 ``[lat, lon]`` vertices, 3 to
+    100, not crossing itself) with ``altitude`` ``[lower, upper]`` (metres above the WGS84
+    ellipsoid, as Volume4D)."""
+
+    box: ConstraintBox | None = None
+    polygon: Annotated[list[LatLon], Field(min_length=3, max_length=100)] | None = None
+    altitude: Annotated[list[Finite], Field(min_length=2, max_length=2)] | None = None
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> ConstraintVolume:
+        if (self.box is None) == (self.polygon is None):
+            raise ValueError("give exactly one of box (ENU metres) or polygon (WGS84, with altitude)")
+        if self.polygon is not None and self.altitude is None:
+            raise ValueError("a polygon needs its altitude band [lower, upper] (metres, WGS84 ellipsoid)")
+        if self.box is not None and self.altitude is not None:
+            raise ValueError("altitude goes with a polygon; a box gives z in min and max")
+        return self
+
+
+class ConstraintCreate(_In):
+    """A restricted volume: while active (``start`` ≤ now < ``end``; either may be omitted) no
+    lease meets it, UAVs inside are led out, and no destination may lie in it."""
+
+    id: UavId
+    volume: ConstraintVolume
+    start: AwareDatetime | None = None
+    end: AwareDatetime | None = None
+    reason: Annotated[str, StringConstraints(min_length=1, max_length=500)]
+
+
+class ConstraintEnu(BaseModel):
+    outline: list[list[float]]
+    """(x, y) vertices, metres, counter-clockwise."""
+    z: list[float]
+
+
+class ConstraintGeo(BaseModel):
+    outline: list[list[float]]
+    """``[lat, lon]`` vertices."""
+    altitude: list[float]
+
+
+class Constraint(BaseModel):
+    id: str
+    volume: dict
+    """As given: ``{"box": {"min", "max"}}`` or ``{"polygon", "altitude"}``."""
+    enu: ConstraintEnu
+    geo: ConstraintGeo | None
+    """The volume in WGS84 (None on a map without a geodetic origin)."""
+    cells: int
+    """Cells it closes: every free cell that meets the volume with positive volume."""
+    start: str | None
+    end: str | None
+    active: bool
+    reason: str
+    created_by: str
+    """The id of the token that made it."""
+    created_at: str
+
+
+class Constraints(BaseModel):
+    constraints: list[Constraint]
+
+
+class AuditEntry(BaseModel):
+    at: str
+    by: str
+    """The id of the token that did it."""
+    action: str
+    target: str
+    detail: dict = {}
+
+
+class AuditLog(BaseModel):
+    entries: list[AuditEntry]
+
+
+class Airspace(BaseModel):
+    tick: int
+    time: float
+    bounds: dict[str, list[float]]
+    cell: float
+    constraints: list[Constraint]
+    uavs: list[UavView]
+    humans: list[Human]
+    metrics: Metrics

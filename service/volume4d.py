@@ -176,3 +176,34 @@ def _rfc3339_ms(ms: int) -> str:
     except OverflowError:
         raise ValueError(f"time {ms / 1000} s lies outside the years 1 to 9999") from None
     return t.replace(tzinfo=None).isoformat(timespec="milliseconds") + "Z"
+
+
+#: how far ahead a constraint without an end is said to last (F3548 volumes carry an end time)
+OPEN_END_S = 24 * 3600.0
+
+
+def constraint_volumes(record: dict) -> list[Volume4D]:
+    """A constraint (``service.constraints``' record, with its WGS84 ``geo``) as the Volume4D list of
+    an F3548 constraint reference: its outline and altitude band, from its start (or creation)
+    to its end (or, without one, ``OPEN_END_S`` from now: asked again, it moves on)."""
+    geo = record["geo"]
+    lower, upper = geo["altitude"]
+    start = _unix(record["start"] or record["created_at"])
+    end = _unix(record["end"]) if record["end"] else max(start, datetime.now(UTC).timestamp()) + OPEN_END_S
+    return [
+        Volume4D(
+            volume=Volume3D(
+                outline_polygon=Polygon(
+                    vertices=[LatLngPoint(lat=lat, lng=lon) for lat, lon in geo["outline"]]
+                ),
+                altitude_lower=Altitude(value=math.floor(Fraction(lower) * 1000) / 1000),
+                altitude_upper=Altitude(value=math.ceil(Fraction(upper) * 1000) / 1000),
+            ),
+            time_start=Time(value=_rfc3339_ms(math.floor(Fraction(start) * 1000))),
+            time_end=Time(value=_rfc3339_ms(math.ceil(Fraction(end) * 1000))),
+        )
+    ]
+
+
+def _unix(text: str) -> float:
+    return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()

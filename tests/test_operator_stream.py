@@ -93,10 +93,13 @@ def test_a_resync_request_gets_a_snapshot_and_other_messages_are_ignored(server)
 
 
 class FakeEngine:
-    """What ``OperatorStream`` reads of the engine: ids by slot, their columns, the pedestrians."""
+    """What ``OperatorStream`` reads of the engine: ids by slot, their columns, the pedestrians,
+    the constraints (none here)."""
 
     def __init__(self) -> None:
         self.tick = 0
+        self.constraint_book = None
+        self.constraints_tick = 0
         self.slot_of: dict[str, int] = {}
         self.rows: dict[str, list[float]] = {}
         self.humans: dict[str, tuple] = {}

@@ -15,6 +15,8 @@ A *lease* is a cuboid of cells ``[lo, hi)`` that only its UAV may occupy from it
   table, for the policy (it is in the observation) and for the shield alike.
 * **Compliance.** A report complies when it lies inside the lease it names (the box widened by
   ``TOL``); naming none, inside one of the UAV's newest leases.
+* **Closed cells.** Cells of an active constraint are held by ``Reservations.CLOSED``: no move
+  leads into one, except a UAV's inside it, and that only to a cell nearer the outside (``closures``).
 * **The client rule** (``LeaseFollower``): adopt a newer lease only from inside it and only if its
   target can be reached before it lapses; fly straight to the target, clamped to the box; hold
   once the lease has lapsed. Every report then lies inside the lease it names.
@@ -24,7 +26,8 @@ report needs; ``tests/test_leases.py`` checks the fast versions against scalar r
 Import from the package; its modules: ``protocol`` (constants, kinds, states, ``Timing``),
 ``boxes`` (cells ↔ metres, containment, WGS84), ``client`` (the client rule), ``table`` (the
 server's lease table and compliance), ``reservations`` (and the reserved-cell mask),
-``contingency``, ``check`` (the independent overlap check) and ``text`` (the lease's JSON).
+``contingency``, ``check`` (the independent overlap check), ``closures`` (constraints' closed
+cells and the way out) and ``text`` (the lease's JSON).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from .boxes import (
 )
 from .check import Cover, check_cover
 from .client import LeaseFollower, LeaseLike, LeaseMessage, may_adopt
+from .closures import NO_WAY_OUT, Closures, Volume, volume_cells
 from .contingency import Contingencies, grow_box
 from .protocol import (
     HISTORY_DEPTH,
@@ -60,6 +64,7 @@ from .table import LeaseTable
 from .text import LeaseWriter, grid_number
 
 __all__ = [
+    "Closures",
     "Contingencies",
     "Cover",
     "HISTORY_DEPTH",
@@ -70,6 +75,7 @@ __all__ = [
     "LeaseMessage",
     "LeaseTable",
     "LeaseWriter",
+    "NO_WAY_OUT",
     "Reservations",
     "SIM_MAX_SPEED",
     "STATE_LABELS",
@@ -77,6 +83,7 @@ __all__ = [
     "Timing",
     "UAVState",
     "UNNAMED_DEPTH",
+    "Volume",
     "box_cells",
     "box_metres",
     "check_cover",
@@ -92,5 +99,6 @@ __all__ = [
     "small_box",
     "wgs84_footprint",
     "widened",
+    "volume_cells",
     "widened_one",
 ]

@@ -13,6 +13,9 @@ class Reservations:
 
     NOBODY = -2
     """Holder of cells no UAV of this decision may enter (e.g. a departed UAV's lease)."""
+    CLOSED = -3
+    """Holder of the cells of active constraints (``closures``): no UAV may enter one, except a UAV
+    inside, on its way out."""
 
     def __init__(self, size: int):
         self.owner = np.full(size, -1, dtype=np.int64)

@@ -36,6 +36,7 @@ async def airspace(svc: Svc):
         "time": now,
         "bounds": {"min": svc.world.p_min.tolist(), "max": svc.world.p_max.tolist()},
         "cell": svc.world.cell,
+        "constraints": svc.constraints.views(now),
     }
     snap, humans, metrics = UavSnapshot.of(e, now), list(e.humans.items()), svc.ticker.metrics()
     text = await asyncio.to_thread(airspace_json, head, snap, humans, metrics)

@@ -10,7 +10,9 @@ The engine holds the hot state in arrays; a store is where it survives a restart
 - ``telemetry``: id → latest accepted telemetry ``{"position", "velocity", "t", "received_at"}``
 - ``leases``: id → latest lease (the service's ``Lease`` model dumped)
 - ``pedestrians``: feed-scoped key → ``{"position", "velocity", "expires_at"}``
+- ``constraints``: id → an operator's restricted volume (``service/constraints.py``)
 - the lease log: one append-only entry per tick with every lease issued in it (audit)
+- the audit log: who did what (a constraint made or deleted), newest kept ``AUDIT_MAX``
 """
 
 from __future__ import annotations
@@ -111,6 +113,9 @@ class Commit:
             self.registry = later.registry
 
 
+#: entries of the audit log a store keeps (the oldest go)
+AUDIT_MAX = 10_000
+
 #: lease text a page of the log holds at most (past its first entry): ~16,000 leases
 LOG_PAGE_BYTES = 4 << 20
 
@@ -131,6 +136,7 @@ class StoredState:
     telemetry: dict[str, Record] = field(default_factory=dict)
     leases: dict[str, Record] = field(default_factory=dict)
     pedestrians: dict[str, Record] = field(default_factory=dict)
+    constraints: dict[str, Record] = field(default_factory=dict)
     tick: int = 0
 
 
@@ -157,6 +163,15 @@ class Store(Protocol):
     async def put_token(self, token: Record) -> None: ...
 
     async def delete_token(self, token_id: str) -> None: ...
+
+    async def put_constraint(self, constraint: Record, audit: Record) -> None:
+        """Store a constraint and its audit entry together."""
+
+    async def delete_constraint(self, constraint_id: str, audit: Record) -> None:
+        """Remove a constraint and append its audit entry, together."""
+
+    async def audit(self, count: int = 100) -> list[Record]:
+        """The newest ``count`` audit entries, newest first."""
 
     def write(self, commit: Commit, fence: Fence | None) -> None:
         """Make ``commit`` durable, atomically, if ``fence`` still holds the lead (None: no

@@ -7,7 +7,7 @@ import copy
 import json
 from collections import deque
 
-from .base import LOG_PAGE_BYTES, Commit, Fence, LogPage, Record, StoredState, as_record
+from .base import AUDIT_MAX, LOG_PAGE_BYTES, Commit, Fence, LogPage, Record, StoredState, as_record
 
 
 class MemoryStore:
@@ -21,6 +21,7 @@ class MemoryStore:
         self._log: deque[tuple[int, str]] = deque(maxlen=lease_log_max)
         self._log_bytes = 0
         self._log_cap = lease_log_bytes  # whatever the fleet size
+        self._audit: deque[Record] = deque(maxlen=AUDIT_MAX)
 
     async def open(self) -> None:
         return None
@@ -47,6 +48,17 @@ class MemoryStore:
 
     async def delete_token(self, token_id: str) -> None:
         self._state.tokens.pop(token_id, None)
+
+    async def put_constraint(self, constraint: Record, audit: Record) -> None:
+        self._state.constraints[constraint["id"]] = copy.deepcopy(constraint)
+        self._audit.append(copy.deepcopy(audit))
+
+    async def delete_constraint(self, constraint_id: str, audit: Record) -> None:
+        self._state.constraints.pop(constraint_id, None)
+        self._audit.append(copy.deepcopy(audit))
+
+    async def audit(self, count: int = 100) -> list[Record]:
+        return [copy.deepcopy(e) for e in list(self._audit)[::-1][:count]]
 
     def write(self, commit: Commit, fence: Fence | None) -> None:
         # (one process, one ticker: no fence to check; called on the event loop's thread)

@@ -16,6 +16,7 @@ from hiredis import pack_command
 from redis.exceptions import NoScriptError, RedisError, ResponseError
 
 from .base import (
+    AUDIT_MAX,
     LOG_PAGE_BYTES,
     Commit,
     Fence,
@@ -156,6 +157,8 @@ class RedisStore:
         self._leader = f"{prefix}leader"
         self._schema = f"{prefix}schema"
         self._epoch = f"{prefix}leader-epoch"
+        self._constraints = f"{prefix}constraints"
+        self._audit = f"{prefix}audit"
         self._commit_keys = [
             k.encode()
             for k in (self._leader, self._epoch, self._schema, self._telemetry, self._leases,
@@ -226,13 +229,15 @@ class RedisStore:
                 pipe.hgetall(self._leases)
                 pipe.get(self._pedestrians)
                 pipe.get(self._tick)
-                uavs, tokens, telemetry, leases, pedestrians, tick = await pipe.execute()
+                pipe.hgetall(self._constraints)
+                uavs, tokens, telemetry, leases, pedestrians, tick, constraints = await pipe.execute()
         return StoredState(
             uavs=_decode_hash(uavs),
             tokens=_decode_hash(tokens),
             telemetry=_decode_hash(telemetry),
             leases=_decode_hash(leases),
             pedestrians=json.loads(pedestrians) if pedestrians is not None else {},
+            constraints=_decode_hash(constraints),
             tick=int(tick) if tick is not None else 0,
         )
 
@@ -255,6 +260,27 @@ class RedisStore:
     async def delete_token(self, token_id: str) -> None:
         with self._errors("deleting a token"):
             await self._client.hdel(self._tokens, token_id)
+
+    async def put_constraint(self, constraint: Record, audit: Record) -> None:
+        with self._errors("storing a constraint"):
+            async with self._client.pipeline(transaction=True) as pipe:
+                pipe.hset(self._constraints, constraint["id"], _dumps(constraint))
+                pipe.lpush(self._audit, _dumps(audit))
+                pipe.ltrim(self._audit, 0, AUDIT_MAX - 1)
+                await pipe.execute()
+
+    async def delete_constraint(self, constraint_id: str, audit: Record) -> None:
+        with self._errors("deleting a constraint"):
+            async with self._client.pipeline(transaction=True) as pipe:
+                pipe.hdel(self._constraints, constraint_id)
+                pipe.lpush(self._audit, _dumps(audit))
+                pipe.ltrim(self._audit, 0, AUDIT_MAX - 1)
+                await pipe.execute()
+
+    async def audit(self, count: int = 100) -> list[Record]:
+        with self._errors("reading the audit log"):
+            raw = await self._client.lrange(self._audit, 0, count - 1)
+        return [json.loads(x) for x in raw]
 
     def write(self, commit: Commit, fence: Fence | None) -> None:
         """The commit as one Lua script (``_COMMIT``): the fence is checked and the leader key

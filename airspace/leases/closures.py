@@ -1,0 +1,172 @@
+"""Closed airspace: the cells of active constraints, and the way out of them.
+
+A constraint (an operator's restricted volume) closes every cell that meets it with positive
+volume. While it is active:
+
+* **No lease enters it.** Its cells are held in ``Reservations`` by ``CLOSED``, so a move into
+  one is off the table (the reserved-cell action mask, for the policy and the shield alike) and
+  no contingency volume grows into one.
+* **A UAV inside is led out, outward only.** ``depth`` is each closed cell's distance, in moves,
+  to the nearest open free cell (6-connected, through free cells; buildings and the world's
+  outside are no way out). From a closed cell only moves to a cell of smaller depth are allowed,
+  so every lease of a UAV inside takes it one cell nearer the outside, by a shortest way; a UAV
+  whose every way out is taken hovers (the shield's last resort). A cell from which there is no
+  way out at all has depth ``NO_WAY_OUT``: its UAV holds there.
+* **No destination inside it** (the service refuses one with 409, naming the constraint).
+
+The polygon of a WGS84 constraint is turned into ENU metres by the caller; here a volume is an
+ENU box or an ENU polygon (x, y) with a z band, and its cells are found conservatively: a cell
+is closed if its column meets the polygon's area, not only if its centre lies inside.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..params import HOVER
+
+if TYPE_CHECKING:
+    from ..world import World
+
+#: depth of a closed cell with no way out (buildings and the world's edge all round it)
+NO_WAY_OUT = np.iinfo(np.int32).max
+
+
+@dataclass(frozen=True)
+class Volume:
+    """An ENU volume: a polygon ``outline`` (V, 2) in x, y (metres), between ``z`` lower and upper."""
+
+    outline: np.ndarray
+    z: tuple[float, float]
+
+    @classmethod
+    def box(cls, mn: Sequence[float], mx: Sequence[float]) -> Volume:
+        (x0, y0, z0), (x1, y1, z1) = mn, mx
+        return cls(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64), (z0, z1))
+
+
+def volume_cells(world: World, volume: Volume) -> np.ndarray:
+    """(C, 3) indices of the world's cells that meet ``volume`` with positive volume."""
+    p0, e = world.p_min, world.cell
+    eps = 1e-9
+    k0 = max(int(np.floor((volume.z[0] - p0[2]) / e + eps)), 0)
+    k1 = min(int(np.ceil((volume.z[1] - p0[2]) / e - eps)), int(world.shape[2]))
+    if k1 <= k0:
+        return np.zeros((0, 3), dtype=np.int64)
+    columns = _polygon_columns(volume.outline, p0[:2], e, world.shape[:2])
+    if len(columns) == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    ks = np.arange(k0, k1)
+    out = np.empty((len(columns) * len(ks), 3), dtype=np.int64)
+    out[:, :2] = np.repeat(columns, len(ks), axis=0)
+    out[:, 2] = np.tile(ks, len(columns))
+    return out
+
+
+def _polygon_columns(poly: np.ndarray, p0: np.ndarray, e: float, shape: Sequence[int]) -> np.ndarray:
+    """(M, 2) indices of the columns (cells in x, y) whose open square meets the polygon's
+    interior: its centre inside (even-odd rule), or an edge crossing it, or a vertex in it."""
+    poly = np.asarray(poly, dtype=np.float64)
+    lo = np.maximum(np.floor((poly.min(axis=0) - p0) / e).astype(int), 0)
+    hi = np.minimum(np.ceil((poly.max(axis=0) - p0) / e).astype(int), np.asarray(shape))
+    if np.any(hi <= lo):
+        return np.zeros((0, 2), dtype=np.int64)
+    ii, jj = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
+    sx0, sy0 = p0[0] + ii * e, p0[1] + jj * e  # each square's lower corner
+    cx, cy = sx0 + e / 2, sy0 + e / 2
+    inside = np.zeros(ii.shape, dtype=bool)
+    crossed = np.zeros(ii.shape, dtype=bool)
+    a, b = poly, np.roll(poly, -1, axis=0)
+    for (ax, ay), (bx, by) in zip(a, b, strict=True):
+        # even-odd ray cast of each centre along +x
+        straddle = (ay > cy) != (by > cy)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = ax + (cy - ay) * (bx - ax) / (by - ay)
+        inside ^= straddle & (cx < x_at)
+        crossed |= _segment_meets_squares(ax, ay, bx, by, sx0, sy0, e)
+    hit = inside | crossed
+    return np.stack([ii[hit], jj[hit]], axis=-1).astype(np.int64)
+
+
+def _segment_meets_squares(ax, ay, bx, by, sx0, sy0, e) -> np.ndarray:
+    """Whether segment a–b meets each open square [sx0, sx0+e) × [sy0, sy0+e) (separating axes:
+    the two box axes and the segment's normal)."""
+    tol = 1e-9 * e
+    meets = (max(ax, bx) > sx0 + tol) & (min(ax, bx) < sx0 + e - tol)
+    meets &= (max(ay, by) > sy0 + tol) & (min(ay, by) < sy0 + e - tol)
+    nx, ny = ay - by, bx - ax  # the segment's normal
+    corners = ((sx0, sy0), (sx0 + e, sy0), (sx0, sy0 + e), (sx0 + e, sy0 + e))
+    d = [nx * (x - ax) + ny * (y - ay) for x, y in corners]
+    lo = np.minimum(np.minimum(d[0], d[1]), np.minimum(d[2], d[3]))
+    hi = np.maximum(np.maximum(d[0], d[1]), np.maximum(d[2], d[3]))
+    scale = tol * (abs(nx) + abs(ny))
+    return meets & (((lo < -scale) & (hi > scale)) | ((nx == 0) & (ny == 0)))
+
+
+class Closures:
+    """The closed cells of the active constraints of one world, and their depth (see the module).
+
+    ``update(volumes)`` sets the active constraints (id → Volume); ``keys`` are then the closed
+    cells' padded-grid keys, ``owner`` which constraint closes each (the first by id), ``depth``
+    the per-cell distance out (0: open)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.ids: tuple[str, ...] = ()
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.depth = np.zeros(world.npad, dtype=np.int32)
+        self._closed = np.zeros(world.npad, dtype=bool)
+        self.cells_of: dict[str, np.ndarray] = {}
+
+    def update(self, volumes: dict[str, Volume]) -> None:
+        w = self.world
+        self._closed[self.keys] = False
+        self.depth[self.keys] = 0
+        self.cells_of = {c: w.key(volume_cells(w, v)) for c, v in sorted(volumes.items())}
+        parts = [k for k in self.cells_of.values() if len(k)]
+        keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        keys = keys[~w.blocked[keys]]  # (a building's cells are closed already)
+        self.keys, self.ids = keys, tuple(sorted(volumes))
+        self._closed[keys] = True
+        self.depth[keys] = _depth_out(w, self._closed, keys)
+
+    def closed(self, keys: np.ndarray) -> np.ndarray:
+        return self._closed[keys]
+
+    def closing(self, key: int) -> str | None:
+        """The id of a constraint that closes cell ``key`` (None: open)."""
+        if not self._closed[key]:
+            return None
+        return next(c for c, k in self.cells_of.items() if np.any(k == key))
+
+    def outward(self, keys: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """(M, 7) for UAVs in cells ``keys`` (M,): True where the move leads to a cell of smaller
+        depth (for a UAV in an open cell: every move). Hover is always allowed."""
+        here = self.depth[keys][:, None]
+        ok = (here == 0) | (self.depth[keys[:, None] + offsets] < here)
+        ok[:, HOVER] = True
+        return ok
+
+
+def _depth_out(world: World, closed: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Breadth-first distance of each closed cell ``keys`` to the nearest open free cell, moving
+    through free cells (``NO_WAY_OUT`` where there is none)."""
+    depth = np.full(world.npad, NO_WAY_OUT, dtype=np.int32)
+    offsets = world.action_offsets[1:]
+    free_open = ~world.blocked & ~closed
+    nbrs = keys[:, None] + offsets
+    frontier = keys[np.any(free_open[nbrs], axis=1)]
+    d = 1
+    todo = np.zeros(world.npad, dtype=bool)
+    todo[keys] = True
+    while len(frontier):
+        depth[frontier] = d
+        todo[frontier] = False
+        nxt = (frontier[:, None] + offsets).ravel()
+        frontier = np.unique(nxt[todo[nxt]])
+        d += 1
+    return depth[keys]
