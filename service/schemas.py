@@ -315,8 +315,9 @@ class ConstraintBox(_In):
 
 class ConstraintVolume(_In):
     """Exactly one of ``box`` (ENU metres) or ``polygon`` (WGS84 ``[lat, lon]`` vertices, 3 to
-    100, not crossing itself) with ``altitude`` ``[lower, upper]`` (metres above the WGS84
-    ellipsoid, as Volume4D)."""
+    100, not crossing itself, with an area) with ``altitude`` ``[lower, upper]`` (metres above the
+    WGS84 ellipsoid, as Volume4D; lower < upper). The volume must meet the world and close some
+    free cell, but not every one (else 422)."""
 
     box: ConstraintBox | None = None
     polygon: Annotated[list[LatLon], Field(min_length=3, max_length=100)] | None = None
@@ -334,8 +335,9 @@ class ConstraintVolume(_In):
 
 
 class ConstraintCreate(_In):
-    """A restricted volume: while active (``start`` ≤ now < ``end``; either may be omitted) no
-    lease meets it, UAVs inside are led out, and no destination may lie in it."""
+    """A restricted volume: while active (``start`` ≤ now < ``end``; either may be omitted; an
+    ``end`` must lie after ``start`` and in the future) no lease meets it, UAVs inside are led
+    out, and no destination may lie in it."""
 
     id: UavId
     volume: ConstraintVolume
