@@ -2,6 +2,7 @@
 
 client = PharosClient("http://127.0.0.1:8000", token)
 for lease in client.leases("u1"): ...
+client.create_constraint("crane-1", box=((10, 0, 0), (30, 20, 60)), reason="crane lift")
 """
 
 from ._client import AsyncPharosClient, PharosClient, UavSocket
@@ -22,8 +23,15 @@ from ._exceptions import (
 )
 from ._models import (
     Airspace,
+    AuditEntry,
     Bounds,
+    Box,
     Building,
+    Constraint,
+    ConstraintVolume,
+    ConstraintVolume4D,
+    EnuOutline,
+    GeoOutline,
     GeoPoint,
     Health,
     Human,
@@ -47,12 +55,19 @@ __all__ = [
     "APIError",
     "Airspace",
     "AsyncPharosClient",
+    "AuditEntry",
     "AuthError",
     "Bounds",
+    "Box",
     "Building",
     "Conflict",
+    "Constraint",
+    "ConstraintVolume",
+    "ConstraintVolume4D",
+    "EnuOutline",
     "FieldError",
     "Forbidden",
+    "GeoOutline",
     "GeoPoint",
     "Gone",
     "Health",

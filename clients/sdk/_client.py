@@ -31,6 +31,7 @@ import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Any, TypeVar
 from urllib.parse import quote
 
@@ -51,9 +52,15 @@ from ._exceptions import (
 )
 from ._models import (
     Airspace,
+    AuditEntry,
+    Bounds,
+    Box,
+    Constraint,
+    ConstraintVolume4D,
     GeoPoint,
     Health,
     Human,
+    LatLon,
     Lease,
     LeaseLogEntry,
     MapView,
@@ -72,6 +79,10 @@ from ._models import (
 T = TypeVar("T")
 Place = Sequence[float] | GeoPoint
 """Where something is: ENU metres ``(x, y, z)`` of the map, or a WGS84 ``GeoPoint``."""
+BoxLike = Box | Bounds | Mapping[str, Sequence[float]] | tuple[Sequence[float], Sequence[float]]
+"""An ENU box: a ``Box`` (or ``Bounds``), ``{"min": [x, y, z], "max": [x, y, z]}``, or ``(min, max)``."""
+When = datetime | str
+"""A time: an aware ``datetime`` (sent in UTC), or an RFC 3339 string as it is."""
 
 RETRY_STATUSES = frozenset({502, 503, 504})  # (server_unavailable names the same)
 MAX_DELAY = 2.0  # seconds, the longest backoff: a client is back within it once the server is
@@ -104,6 +115,19 @@ def _model(cls: type[T]) -> Callable[[int, bytes], T]:
 def _list_of(cls: type[T]) -> Callable[[int, bytes], list[T]]:
     adapter = pydantic.TypeAdapter(list[cls])
     return lambda status, body: adapter.validate_json(body)
+
+
+def _items(key: str, cls: type[T]) -> Callable[[int, bytes], list[T]]:
+    """The list under ``key`` of a ``{key: [...]}`` answer."""
+    adapter = pydantic.TypeAdapter(list[cls])
+    return lambda status, body: adapter.validate_python(json.loads(body)[key])
+
+
+def _volume4d_list(status: int, body: bytes) -> list[ConstraintVolume4D]:
+    doc = json.loads(body)
+    if isinstance(doc, dict):  # (one Volume4D, or the list under one key)
+        doc = [doc] if "volume" in doc else next((v for v in doc.values() if isinstance(v, list)), [])
+    return pydantic.TypeAdapter(list[ConstraintVolume4D]).validate_python(doc)
 
 
 def _readiness(status: int, body: bytes) -> Readiness:
@@ -142,6 +166,68 @@ def _telemetry(
     return body
 
 
+def _box(box: BoxLike) -> dict[str, list[float]]:
+    if isinstance(box, (Box, Bounds)):
+        lo, hi = box.min, box.max
+    elif isinstance(box, Mapping):
+        if set(box) != {"min", "max"}:
+            raise ValueError(f'box must be {{"min": [x, y, z], "max": [x, y, z]}}, got {box!r}')
+        lo, hi = box["min"], box["max"]
+    else:
+        try:
+            lo, hi = box
+        except (TypeError, ValueError):
+            raise ValueError(f"box must be (min, max) ENU corners, got {box!r}") from None
+    return {"min": _numbers(lo, 3, "box min"), "max": _numbers(hi, 3, "box max")}
+
+
+def _polygon(polygon: Iterable[Sequence[float] | LatLon | GeoPoint]) -> list[list[float]]:
+    out = []
+    for i, v in enumerate(polygon):
+        if isinstance(v, (LatLon, GeoPoint)):
+            v = (v.lat, v.lon)
+        out.append(_numbers(v, 2, f"polygon vertex {i} (lat°, lon°)"))
+    return out
+
+
+def _when(t: When | None, what: str) -> str | None:
+    if t is None or isinstance(t, str):
+        return t
+    if not isinstance(t, datetime):
+        raise ValueError(f"{what} must be an aware datetime or an RFC 3339 string, got {t!r}")
+    if t.tzinfo is None or t.utcoffset() is None:
+        raise ValueError(f"{what} must be an aware datetime (with a tzinfo, e.g. UTC), got {t!r}")
+    return t.astimezone(UTC).isoformat().replace("+00:00", "Z")
+
+
+def _constraint(
+    constraint_id: str,
+    box: BoxLike | None,
+    polygon: Iterable[Sequence[float] | LatLon | GeoPoint] | None,
+    altitude: Sequence[float] | None,
+    start: When | None,
+    end: When | None,
+    reason: str,
+) -> dict[str, Any]:
+    """The body of POST /v1/constraints; a call that cannot be right is refused before sending
+    (the server checks the geometry, the times and the lengths, 422 naming the field)."""
+    if (box is None) == (polygon is None):
+        raise ValueError("give exactly one of box (ENU) and polygon (WGS84, with altitude)")
+    if box is not None:
+        if altitude is not None:
+            raise ValueError("altitude goes with a polygon; a box has its own z")
+        volume: dict[str, Any] = {"box": _box(box)}
+    else:
+        if altitude is None:
+            raise ValueError("a polygon needs its altitude band (lower, upper), metres above the ellipsoid")
+        volume = {"polygon": _polygon(polygon), "altitude": _numbers(altitude, 2, "altitude")}
+    body: dict[str, Any] = {"id": constraint_id, "volume": volume, "reason": reason}
+    for name, t in (("start", start), ("end", end)):
+        if (value := _when(t, name)) is not None:
+            body[name] = value
+    return body
+
+
 def _pedestrian(p: Pedestrian | Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(p, Pedestrian):
         p = Pedestrian.model_validate(p)
@@ -150,6 +236,10 @@ def _pedestrian(p: Pedestrian | Mapping[str, Any]) -> dict[str, Any]:
 
 def _uav(uav_id: str) -> str:
     return "/v1/uavs/" + quote(uav_id, safe="")
+
+
+def _constraint_path(constraint_id: str) -> str:
+    return "/v1/constraints/" + quote(constraint_id, safe="")
 
 
 class _Calls:
@@ -241,6 +331,31 @@ class _Calls:
     @staticmethod
     def revoke_token(token_id: str) -> _Call:
         return _Call("DELETE", "/v1/tokens/" + quote(token_id, safe=""))
+
+    @staticmethod
+    def create_constraint(constraint_id: str, box, polygon, altitude, start, end, reason: str) -> _Call:
+        body = _constraint(constraint_id, box, polygon, altitude, start, end, reason)
+        return _Call("POST", "/v1/constraints", _model(Constraint), body, resend=False)
+
+    @staticmethod
+    def constraints() -> _Call:
+        return _Call("GET", "/v1/constraints", _items("constraints", Constraint))
+
+    @staticmethod
+    def constraint(constraint_id: str) -> _Call:
+        return _Call("GET", _constraint_path(constraint_id), _model(Constraint))
+
+    @staticmethod
+    def delete_constraint(constraint_id: str) -> _Call:
+        return _Call("DELETE", _constraint_path(constraint_id), _model(Constraint))
+
+    @staticmethod
+    def constraint_volume4d(constraint_id: str) -> _Call:
+        return _Call("GET", _constraint_path(constraint_id) + "/volume4d", _volume4d_list)
+
+    @staticmethod
+    def audit(count: int) -> _Call:
+        return _Call("GET", "/v1/audit", _items("entries", AuditEntry), params={"count": int(count)})
 
     @staticmethod
     def healthz() -> _Call:
@@ -582,6 +697,65 @@ class PharosClient(_Base):
         """Revoke a token; sockets opened with it close with 4401."""
         self._send(_Calls.revoke_token(token_id))
 
+    # constraints (restricted volumes) and the audit log
+    def create_constraint(
+        self,
+        constraint_id: str,
+        *,
+        box: BoxLike | None = None,
+        polygon: Iterable[Sequence[float] | LatLon | GeoPoint] | None = None,
+        altitude: Sequence[float] | None = None,
+        start: When | None = None,
+        end: When | None = None,
+        reason: str,
+    ) -> Constraint:
+        """Close a volume of the airspace (operator or admin token): an ENU ``box`` ``(min, max)``,
+        or a WGS84 ``polygon`` of ``(lat°, lon°)`` with its ``altitude`` band ``(lower, upper)``
+        (metres above the ellipsoid). From ``start`` (None: now) to ``end`` (None: until deleted).
+
+            c = client.create_constraint("crane-1", box=((10, 0, 0), (30, 20, 60)),
+                                         reason="crane lift on Aleksanterinkatu")
+            c.cells, c.active, c.geo.outline   # the cells it closes, whether it holds now, WGS84
+
+        Conflict (409) when the id is taken; ValidationFailed (422) naming the field for a bad
+        volume or time (``e.fields``); ValueError before sending for neither or both of box and
+        polygon, a polygon without altitude, or a naive datetime. Never resent once it may have
+        reached the server (a second copy would be refused as a duplicate)."""
+        return self._send(_Calls.create_constraint(constraint_id, box, polygon, altitude, start, end, reason))
+
+    def constraints(self) -> list[Constraint]:
+        """The active and future constraints (any token; expired ones drop out).
+
+        active = [c.id for c in client.constraints() if c.active]"""
+        return self._send(_Calls.constraints())
+
+    def constraint(self, constraint_id: str) -> Constraint:
+        """One constraint (any token); NotFound for an unknown id.
+
+        client.constraint("crane-1").reason"""
+        return self._send(_Calls.constraint(constraint_id))
+
+    def delete_constraint(self, constraint_id: str) -> Constraint | None:
+        """Reopen the volume (operator or admin): the constraint as it was; NotFound for an
+        unknown id. None if a retried request found it gone (the first attempt deleted it).
+
+        client.delete_constraint("crane-1")"""
+        return self._send(_Calls.delete_constraint(constraint_id))
+
+    def constraint_volume4d(self, constraint_id: str) -> list[ConstraintVolume4D]:
+        """The constraint as ASTM F3548 Volume4Ds (its reference shape, WGS84; without an end, the
+        server gives a horizon that moves on); NotFound for an unknown id or a map without a
+        geodetic origin.
+
+        v = client.constraint_volume4d("crane-1")[0]; v.volume.outline_polygon.vertices"""
+        return self._send(_Calls.constraint_volume4d(constraint_id))
+
+    def audit(self, count: int = 100) -> list[AuditEntry]:
+        """The newest ``count`` (1..1000) entries of the audit log, newest first (operator or admin).
+
+        for e in client.audit(10): print(e.at, e.by, e.action, e.target)"""
+        return self._send(_Calls.audit(count))
+
     # health
     def healthz(self) -> Health:
         return self._send(_Calls.healthz())
@@ -745,6 +919,43 @@ class AsyncPharosClient(_Base):
 
     async def revoke_token(self, token_id: str) -> None:
         await self._send(_Calls.revoke_token(token_id))
+
+    # constraints and the audit log (see PharosClient for each method's documentation)
+    async def create_constraint(
+        self,
+        constraint_id: str,
+        *,
+        box: BoxLike | None = None,
+        polygon: Iterable[Sequence[float] | LatLon | GeoPoint] | None = None,
+        altitude: Sequence[float] | None = None,
+        start: When | None = None,
+        end: When | None = None,
+        reason: str,
+    ) -> Constraint:
+        """Close a volume (operator or admin), like ``PharosClient.create_constraint``.
+
+        c = await client.create_constraint("crane-1", box=((10, 0, 0), (30, 20, 60)), reason="crane")
+        """
+        return await self._send(
+            _Calls.create_constraint(constraint_id, box, polygon, altitude, start, end, reason)
+        )
+
+    async def constraints(self) -> list[Constraint]:
+        """The active and future constraints: ``[c.id for c in await client.constraints()]``."""
+        return await self._send(_Calls.constraints())
+
+    async def constraint(self, constraint_id: str) -> Constraint:
+        return await self._send(_Calls.constraint(constraint_id))
+
+    async def delete_constraint(self, constraint_id: str) -> Constraint | None:
+        return await self._send(_Calls.delete_constraint(constraint_id))
+
+    async def constraint_volume4d(self, constraint_id: str) -> list[ConstraintVolume4D]:
+        return await self._send(_Calls.constraint_volume4d(constraint_id))
+
+    async def audit(self, count: int = 100) -> list[AuditEntry]:
+        """The newest audit entries, newest first: ``(await client.audit(10))[0].action``."""
+        return await self._send(_Calls.audit(count))
 
     # health
     async def healthz(self) -> Health:

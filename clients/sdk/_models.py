@@ -6,6 +6,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from datetime import datetime
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -260,6 +262,82 @@ class Volume4D(_Model):
     volume: Volume3D
     time_start: Time
     time_end: Time
+
+
+class ConstraintVolume4D(_Model):
+    """One Volume4D of a constraint (ASTM F3548 constraint reference shape). ``time_start`` or
+    ``time_end`` is None where the constraint has no start (from now) or no end (until deleted)
+    and the server leaves the bound out."""
+
+    volume: Volume3D
+    time_start: Time | None = None
+    time_end: Time | None = None
+
+
+class Box(_Model):
+    """An ENU box, metres of the map: ``min`` and ``max`` corners."""
+
+    min: Vec3
+    max: Vec3
+
+
+class ConstraintVolume(_Model):
+    """A constraint's volume as it was given: an ENU ``box``, or a WGS84 ``polygon`` of
+    ``[lat°, lon°]`` vertices with an ``altitude`` band ``[lower, upper]`` (metres above the
+    WGS84 ellipsoid, as Volume4D). Exactly one of ``box`` and ``polygon`` is set."""
+
+    box: Box | None = None
+    polygon: list[Vec2] | None = None
+    altitude: Vec2 | None = None
+
+
+class EnuOutline(_Model):
+    """The volume in the map's ENU frame: ``outline`` ``[x, y]`` vertices (a box: its 4 corners,
+    counter-clockwise) and ``z`` ``[lower, upper]``, metres."""
+
+    outline: list[Vec2]
+    z: Vec2
+
+
+class GeoOutline(_Model):
+    """The volume in WGS84: ``outline`` ``[lat°, lon°]`` vertices and ``altitude`` ``[lower,
+    upper]`` metres above the ellipsoid."""
+
+    outline: list[Vec2]
+    altitude: Vec2
+
+
+class Constraint(_Model):
+    """A restricted volume (an operator's closure): while ``active`` (``start <= now < end``) no
+    lease meets it, UAVs inside are led out and destinations inside are refused with 409."""
+
+    id: str
+    volume: ConstraintVolume
+    enu: EnuOutline
+    geo: GeoOutline | None
+    """None when the map has no geodetic origin."""
+    cells: int
+    """Cells of the grid it closes."""
+    start: datetime | None
+    """None: from its creation."""
+    end: datetime | None
+    """None: until deleted."""
+    active: bool
+    reason: str
+    created_by: str
+    """The id of the token that made it (``tok_…``), or ``admin``."""
+    created_at: datetime
+
+
+class AuditEntry(_Model):
+    """One entry of the audit log: who (``by``: a token id or ``admin``) did what (``action``,
+    e.g. ``constraint.create``, ``constraint.delete``) to what (``target``), and when."""
+
+    at: datetime
+    by: str
+    action: str
+    target: str
+    detail: dict[str, Any] = {}
 
 
 class Health(_Model):
