@@ -17,14 +17,25 @@ _HOMES = {
     "BridgeConfig": "bridge",
     "BridgeError": "bridge",
     "lease_fence": "bridge",
+    "constraint_exclusion": "bridge",
+    "Exclusion": "_mav",
     "Fence": "_mav",
     "SimVehicle": "sim_vehicle",
 }
-__all__ = ["Bridge", "BridgeConfig", "BridgeError", "Fence", "SimVehicle", "lease_fence"]
+__all__ = [
+    "Bridge",
+    "BridgeConfig",
+    "BridgeError",
+    "Exclusion",
+    "Fence",
+    "SimVehicle",
+    "constraint_exclusion",
+    "lease_fence",
+]
 
 if TYPE_CHECKING:
-    from ._mav import Fence
-    from .bridge import Bridge, BridgeConfig, BridgeError, lease_fence
+    from ._mav import Exclusion, Fence
+    from .bridge import Bridge, BridgeConfig, BridgeError, constraint_exclusion, lease_fence
     from .sim_vehicle import SimVehicle
 
 

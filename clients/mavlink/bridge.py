@@ -33,6 +33,20 @@ came late, its fence took long to upload, or the vehicle is not there yet) is no
 (unless it failed only after the upload), no target, and the telemetry goes on naming the lease
 before, so the server issues it again with a fresh validity; the vehicle holds at the target it
 has, inside the lease before. Targets are the lease's, clamped to its box (``clamp``).
+
+Constraints. Every ``constraints_every`` seconds the bridge reads GET /v1/constraints (any token
+may) and, whenever the set of active ones changes, uploads them to every vehicle it serves as
+exclusion fences: one ``MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION`` polygon per constraint, its
+``geo.outline`` (WGS84; a constraint without one, on a map with no geodetic origin, is skipped
+with a warning). A polygon fence is 2-D: the constraint's altitude band is not expressible, so
+the whole column above and below its outline is fenced (conservative: the vehicle may not pass
+over or under it either). An upload replaces the vehicle's whole fence plan, so in ``fence`` mode
+every upload carries the lease's inclusion polygon and the exclusions together (see ``_mav``); an
+empty set clears the exclusions (in ``guided`` mode an empty plan, count 0). A vehicle that has no
+room for the exclusions (MAV_MISSION_NO_SPACE) keeps its lease fence alone, said once: the
+server's leases keep out of active constraints anyway. A failed read or upload is tried again
+(each mission step on its timeout, a failed upload after ``UPLOAD_BACKOFF``, a failed read at the
+next poll), and each kind of failure is logged once until it clears.
 """
 
 from __future__ import annotations
@@ -49,8 +63,10 @@ from airspace.geodesy import EnuFrame
 from airspace.leases import clamp, may_adopt, wgs84_footprint
 from airspace.world import GeoOrigin
 from clients.sdk import (
+    APIError,
     AsyncPharosClient,
     Conflict,
+    Constraint,
     Forbidden,
     Lease,
     PharosError,
@@ -59,7 +75,7 @@ from clients.sdk import (
 )
 
 from ..signals import stop_on_signals
-from ._mav import POSITION_ONLY, RETRIES, TIMEOUT, Fence, connect, deg_e7, fence_items, mavlink
+from ._mav import POSITION_ONLY, RETRIES, TIMEOUT, Exclusion, Fence, connect, deg_e7, mavlink, plan_items
 
 log = logging.getLogger("pharos.mavlink.bridge")
 
@@ -72,6 +88,8 @@ REGISTER_RETRY = 5.0
 UPLOAD_BACKOFF = 1.0
 """Seconds before a refused or timed-out fence is tried again."""
 HOUSEKEEPING = 0.25
+CONSTRAINTS_TIMEOUT = 5.0
+"""Seconds a read of the constraints may take (it is tried again at the next poll)."""
 
 
 class BridgeError(Exception):
@@ -99,6 +117,9 @@ class BridgeConfig:
     speed: float = 10.0
     """The vehicles' cruise speed, m/s (ArduCopter: WPNAV_SPEED / 100, 10 by default): a lease
     whose target cannot be reached at this speed while it is valid is not flown."""
+    constraints_every: float = 2.0
+    """Seconds between reads of GET /v1/constraints, whose active ones the vehicles get as
+    exclusion fences; 0: constraints are not read (and no exclusion fences are uploaded)."""
 
 
 @dataclass
@@ -135,7 +156,28 @@ class Vehicle:
     mission_inbox: asyncio.Queue = field(default_factory=asyncio.Queue)
     uploading: bool = False
     upload_failed_at: float = -math.inf
+    inclusion: Fence | None = None
+    """The lease fence the vehicle holds (fence mode), carried again by exclusion-only changes."""
+    exclusions_held: tuple[Exclusion, ...] = ()
+    """The constraints whose exclusion fences the vehicle accepted last (``Bridge.exclusions``)."""
+    no_room_for: tuple[Exclusion, ...] | None = None
+    """A set of exclusions the vehicle had no room for (then uploaded without them)."""
+    upload_trouble: str | None = None
+    """The kind of the last failed fence upload, logged once (None: the last one went through)."""
+    served: bool = True
+    """False once the server refused to let this bridge serve the UAV (its fences are left alone)."""
     tasks: set[asyncio.Task] = field(default_factory=set)
+
+
+def constraint_exclusion(constraint: Constraint) -> Exclusion | None:
+    """The exclusion polygon of a constraint: its ``geo.outline`` (without a closing vertex that
+    repeats the first), the whole column; None when it has no WGS84 outline."""
+    if constraint.geo is None:
+        return None
+    vertices = [(float(lat), float(lon)) for lat, lon in constraint.geo.outline]
+    if len(vertices) > 1 and vertices[0] == vertices[-1]:
+        vertices.pop()
+    return Exclusion(constraint.id, tuple(vertices))
 
 
 def lease_fence(lo, hi, frame: EnuFrame, geoid_height: float = 0.0) -> Fence:
@@ -154,6 +196,8 @@ class Bridge:
             raise ValueError(f"mode must be 'fence' or 'guided', got {config.mode!r}")
         if not (math.isfinite(config.speed) and config.speed > 0):
             raise ValueError(f"speed must be a positive number of m/s, got {config.speed}")
+        if not (math.isfinite(config.constraints_every) and config.constraints_every >= 0):
+            raise ValueError(f"constraints_every must be seconds >= 0, got {config.constraints_every}")
         self.config = config
         self.vehicles: dict[int, Vehicle] = {}
         self.frame: EnuFrame | None = None
@@ -162,6 +206,9 @@ class Bridge:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._boot = time.monotonic()
+        self.exclusions: tuple[Exclusion, ...] | None = None
+        """The active constraints' exclusion polygons, by id (None until the first read)."""
+        self._without_outline: set[str] = set()  # constraints skipped (no geo), said once each
         self.ready = threading.Event()
         """Set once the MAVLink link is open (for threads that start a bridge and wait for it)."""
 
@@ -180,13 +227,16 @@ class Bridge:
                 raise BridgeError(f"cannot open the MAVLink link {cfg.mavlink!r}: {e}") from e
             self._loop.add_reader(self._conn.fd, self._on_readable)
             housekeeping = asyncio.create_task(self._housekeeping())
+            background = [housekeeping]
+            if cfg.constraints_every > 0:
+                background.append(asyncio.create_task(self._poll_constraints()))
             self.ready.set()
             log.info("bridge %s ↔ %s (%s mode)", cfg.mavlink, cfg.server, cfg.mode)
             try:
                 await self._stop.wait()
             finally:
                 self._loop.remove_reader(self._conn.fd)
-                tasks = [housekeeping, *(t for v in self.vehicles.values() for t in v.tasks)]
+                tasks = [*background, *(t for v in self.vehicles.values() for t in v.tasks)]
                 for t in tasks:
                     t.cancel()
                 await asyncio.gather(*tasks, return_exceptions=True)
@@ -228,7 +278,71 @@ class Bridge:
                     v.stale = True
                     log.warning("%s (system %d) is stale: no HEARTBEAT for %.1f s; its telemetry stops",
                                 v.uav_id, v.sysid, now - v.last_heartbeat)  # fmt: skip
+                if not v.stale and self._exclusions_due(v):
+                    self._kick(v)  # (a new set of constraints, or a failed upload to try again)
             await asyncio.sleep(HOUSEKEEPING)
+
+    # --- constraints ----------------------------------------------------------------------------
+
+    async def _poll_constraints(self) -> None:
+        """Read the constraints every ``constraints_every`` seconds; a changed active set goes to
+        the vehicles. A failed read keeps the fences as they are, and is said once per kind."""
+        cfg = self.config
+        trouble: str | None = None
+        async with AsyncPharosClient(
+            cfg.server, cfg.token, timeout=CONSTRAINTS_TIMEOUT, retries=1, give_up=CONSTRAINTS_TIMEOUT
+        ) as client:
+            while True:
+                try:
+                    found = await client.constraints()
+                except PharosError as e:
+                    kind = type(e).__name__ + (f" {e.status}" if isinstance(e, APIError) else "")
+                    if kind != trouble:
+                        log.warning("constraints not read (%s); the fences stay as they are, trying "
+                                    "again every %g s", e, cfg.constraints_every)  # fmt: skip
+                        trouble = kind
+                else:
+                    if trouble is not None:
+                        log.info("constraints read again")
+                        trouble = None
+                    self.set_constraints(found)
+                await asyncio.sleep(cfg.constraints_every)
+
+    def set_constraints(self, constraints: list[Constraint]) -> None:
+        """Take the server's constraints: when the set of active ones (with a WGS84 outline)
+        changed, every vehicle gets its exclusion fences again."""
+        exclusions = []
+        for c in sorted(constraints, key=lambda c: c.id):
+            if not c.active:
+                continue
+            exclusion = constraint_exclusion(c)
+            if exclusion is None:
+                if c.id not in self._without_outline:
+                    log.warning("constraint %r has no WGS84 outline (the server's map has no geodetic "
+                                "origin): no exclusion fence for it", c.id)  # fmt: skip
+                    self._without_outline.add(c.id)
+                continue
+            exclusions.append(exclusion)
+        exclusions = tuple(exclusions)
+        if exclusions == self.exclusions:
+            return
+        if self.exclusions is not None or exclusions:
+            log.info("active constraints: %s; uploading them as exclusion fences",
+                     ", ".join(e.id for e in exclusions) or "none")  # fmt: skip
+        self.exclusions = exclusions
+        for v in self.vehicles.values():
+            if not v.stale and self._exclusions_due(v):
+                self._kick(v)
+
+    def _exclusions_due(self, v: Vehicle) -> bool:
+        return v.served and self.exclusions is not None and v.exclusions_held != self.exclusions
+
+    def _kick(self, v: Vehicle) -> None:
+        """Start the vehicle's fence uploads, unless they run or failed a moment ago."""
+        if v.uploading or not v.served or time.monotonic() - v.upload_failed_at < UPLOAD_BACKOFF:
+            return
+        v.uploading = True
+        _spawn(v, self._push_fences(v), f"fence {v.uav_id}")
 
     # --- MAVLink in -----------------------------------------------------------------------------
 
@@ -314,6 +428,7 @@ class Bridge:
                 log.error("%s: %s; still trying", v.uav_id, e)
             except PharosError as e:  # 4401/4403/4404/4410: this token cannot serve this UAV
                 log.error("%s is not served: %s", v.uav_id, e)
+                v.served = False
                 return
 
     async def _register(self, v: Vehicle) -> str | None:
@@ -357,9 +472,8 @@ class Bridge:
             self._send_target(v, lease)
         elif not self._may_fly(v, lease, time.time()):
             self._not_flown(v, lease)  # no fence either
-        elif not v.uploading and time.monotonic() - v.upload_failed_at >= UPLOAD_BACKOFF:
-            v.uploading = True
-            _spawn(v, self._push_fences(v), f"fence {v.uav_id}")
+        else:
+            self._kick(v)
 
     def _may_fly(self, v: Vehicle, lease: Lease, now: float) -> bool:
         """The client rule: the lease it flies, or a newer one it lies in and can reach the target
@@ -377,20 +491,47 @@ class Bridge:
                   "%s before it lapses in %.0f ms", v.uav_id, lease.tick, lease.version, v.position,
                   lease.target, (lease.valid_until - time.time()) * 1e3)  # fmt: skip
 
+    def _lease_due(self, v: Vehicle) -> bool:
+        """Fence mode: the newest lease's fence is not on the vehicle yet, and it may be flown."""
+        return (
+            self.config.mode == "fence"
+            and v.lease is not None
+            and v.lease.version != v.fence_confirmed_version
+            and self._may_fly(v, v.lease, time.time())
+        )
+
     async def _push_fences(self, v: Vehicle) -> None:
-        """Upload the newest lease's fence until the vehicle holds the current one."""
+        """Upload fence plans until the vehicle holds the newest lease's fence (fence mode) and the
+        exclusions of the active constraints."""
         try:
-            while (
-                v.lease is not None
-                and v.lease.version != v.fence_confirmed_version
-                and self._may_fly(v, v.lease, time.time())
-            ):
-                lease = v.lease
-                fence = lease_fence(lease.min, lease.max, self.frame, self.config.geoid_height)
+            while (lease_due := self._lease_due(v)) or self._exclusions_due(v):
+                lease = v.lease if lease_due else None
+                if lease is not None:
+                    inclusion = lease_fence(lease.min, lease.max, self.frame, self.config.geoid_height)
+                else:
+                    inclusion = v.inclusion  # only the constraints changed: the same lease fence
+                exclusions = self.exclusions or ()
+                sent = () if v.no_room_for == exclusions else exclusions
                 began = time.monotonic()
-                if not await self._upload(v, fence):
+                result = await self._upload(v, inclusion, sent)
+                if result == mavlink.MAV_MISSION_NO_SPACE and sent:
+                    n = len(plan_items(None, sent, v.sysid, v.compid))
+                    log.warning("%s has no room for the %d exclusion fence items of %d constraints; "
+                                "it keeps its lease fence alone (the leases keep out of them anyway)",
+                                v.uav_id, n, len(sent))  # fmt: skip
+                    v.no_room_for = exclusions
+                    continue
+                if result != mavlink.MAV_MISSION_ACCEPTED:
                     v.upload_failed_at = time.monotonic()
                     return
+                if v.upload_trouble is not None:
+                    log.info("%s: fence uploads go through again", v.uav_id)
+                    v.upload_trouble = None
+                v.inclusion, v.exclusions_held = inclusion, exclusions
+                if lease is None:
+                    log.debug("%s holds the exclusion fences of %s (%.1f ms)", v.uav_id,
+                              [e.id for e in sent], (time.monotonic() - began) * 1e3)  # fmt: skip
+                    continue
                 log.debug("%s holds the fence of lease version %d (%.1f ms)", v.uav_id, lease.version,
                           (time.monotonic() - began) * 1e3)  # fmt: skip
                 v.fence_confirmed_version = lease.version
@@ -399,14 +540,22 @@ class Bridge:
         finally:
             v.uploading = False
 
-    async def _upload(self, v: Vehicle, fence: Fence) -> bool:
-        """One fence upload through the mission protocol; True once the vehicle accepted it."""
-        items = fence_items(fence, v.sysid, v.compid)
+    def _trouble(self, v: Vehicle, kind: str, message: str, *args) -> None:
+        """Say a failed upload, once per kind in a row."""
+        if v.upload_trouble != kind:
+            log.warning(message, *args)
+            v.upload_trouble = kind
+
+    async def _upload(self, v: Vehicle, fence: Fence | None, exclusions: tuple[Exclusion, ...]) -> int | None:
+        """One fence plan upload through the mission protocol (the inclusion ``fence``, if any, and
+        the ``exclusions``; nothing: clear the fence): the vehicle's MAV_MISSION_RESULT, or None
+        when it stopped answering."""
+        items = plan_items(fence, exclusions, v.sysid, v.compid)
         inbox = v.mission_inbox
         while not inbox.empty():
             inbox.get_nowait()  # answers to an earlier upload
         last = mavlink.MAVLink_mission_count_message(v.sysid, v.compid, len(items), FENCE)
-        sent_all = False
+        sent_all = not items
         retries = 0
         self._conn.mav.send(last)
         while True:
@@ -415,18 +564,19 @@ class Bridge:
             except TimeoutError:
                 retries += 1
                 if retries > RETRIES:
-                    log.warning("%s: fence upload timed out", v.uav_id)
-                    return False
+                    self._trouble(v, "timeout", "%s: fence upload timed out (trying again)", v.uav_id)
+                    return None
                 self._conn.mav.send(last)
                 continue
             if msg.get_type() == "MISSION_ACK":
                 if msg.type == mavlink.MAV_MISSION_ACCEPTED:
                     if sent_all:
-                        return True
+                        return msg.type
                     continue  # a late answer to an earlier upload
-                name = mavlink.enums["MAV_MISSION_RESULT"][msg.type].name
-                log.warning("%s: fence refused by the vehicle (%s)", v.uav_id, name)
-                return False
+                if msg.type != mavlink.MAV_MISSION_NO_SPACE or not exclusions:
+                    name = mavlink.enums["MAV_MISSION_RESULT"][msg.type].name
+                    self._trouble(v, name, "%s: fence refused by the vehicle (%s)", v.uav_id, name)
+                return msg.type
             if 0 <= msg.seq < len(items):
                 last = items[msg.seq]
                 sent_all |= msg.seq == len(items) - 1

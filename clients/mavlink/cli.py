@@ -78,9 +78,13 @@ def register(app: typer.Typer) -> None:
         speed: Annotated[
             float, Opt(min=0.1, help="cruise speed, m/s: leases the vehicles cannot fly in time are not sent")
         ] = 10.0,
+        constraints_every: Annotated[
+            float,
+            Opt(min=0, help="seconds between reads of the constraints (exclusion fences); 0: not read"),
+        ] = 2.0,
         log_level: Annotated[str, Opt(help="debug, info, warning, error")] = "info",
     ) -> None:
-        """Bridge MAVLink vehicles to a Pharos server: telemetry up, leases down."""
+        """Bridge MAVLink vehicles to a Pharos server: telemetry up, leases and constraints down."""
         import asyncio
 
         from .bridge import BridgeConfig, BridgeError, serve
@@ -89,6 +93,7 @@ def register(app: typer.Typer) -> None:
         config = BridgeConfig(
             mavlink, server, resolve_token(token), mode=mode.value, uav_prefix=uav_prefix,
             origin=_origin(origin), geoid_height=geoid_height, stale_after=stale_after, speed=speed,
+            constraints_every=constraints_every,
         )  # fmt: skip
         try:
             asyncio.run(serve(config))

@@ -5,8 +5,9 @@ mission protocol and position targets, and flies toward its target without leavi
 >>> threading.Thread(target=sim.run).start(); ...; sim.geodetic(); sim.stop()
 
 Out: HEARTBEAT at 1 Hz; GLOBAL_POSITION_INT (and LOCAL_POSITION_NED about its start) at 10 Hz.
-In: a ``MAV_MISSION_TYPE_FENCE`` upload in MISSION_ITEM_INT items (one inclusion polygon, altitude
-limits in the items; see ``_mav``), its download and MISSION_CLEAR_ALL, and
+In: a ``MAV_MISSION_TYPE_FENCE`` upload in MISSION_ITEM_INT items (at most one inclusion polygon
+with altitude limits in its items, then any exclusion polygons; see ``_mav``), its download and
+MISSION_CLEAR_ALL, and
 SET_POSITION_TARGET_GLOBAL_INT (frames GLOBAL_INT and GLOBAL_RELATIVE_ALT_INT). Altitudes are
 metres above the WGS84 ellipsoid and reported as if they were above mean sea level: the simulator
 has no geoid, so its "MSL" is the ellipsoid (the bridge's ``geoid_height`` is 0 for it).
@@ -14,7 +15,8 @@ has no geoid, so its "MSL" is the ellipsoid (the bridge's ``geoid_height`` is 0 
 The motion is exact in continuous time: a straight line at ``speed`` toward the goal, re-planned
 whenever anything changes. The goal is the target, or its nearest point inside the fence; a step
 that would cross the fence's edge stops on it; a vehicle outside its (new) fence heads for the
-nearest point inside first.
+nearest point inside first. Exclusion polygons are stored and reported (``exclusions``, the
+download) but not flown around: the server's leases keep a vehicle out of its constraints.
 """
 
 from __future__ import annotations
@@ -34,12 +36,12 @@ import numpy as np
 from airspace.geodesy import EnuFrame
 from airspace.world import GeoOrigin
 
-from ._mav import ITEM_TIMEOUT, POSITION_BITS, RETRIES, Fence, connect, deg_e7, fence_items, mavlink
+from ._mav import ITEM_TIMEOUT, POSITION_BITS, RETRIES, Fence, connect, deg_e7, mavlink, plan_items
 
 log = logging.getLogger("pharos.mavlink.sim")
 
 MAX_VERTICES = 64
-"""Longest fence accepted (MAV_MISSION_NO_SPACE beyond)."""
+"""Most items (vertices of all polygons together) a fence plan may have (MAV_MISSION_NO_SPACE beyond)."""
 HEARTBEAT_PERIOD = 1.0
 POSITION_PERIOD = 0.1
 TRACK_LENGTH = 20_000
@@ -48,6 +50,8 @@ _EPS = 1e-9
 
 FENCE = mavlink.MAV_MISSION_TYPE_FENCE
 GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
+INCLUSION = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+EXCLUSION = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
 
 
 @dataclass
@@ -66,7 +70,8 @@ class SimVehicle:
     """One simulated vehicle on a pymavlink connection ``conn``; ``run()`` blocks until ``stop()``.
 
     ``lat``/``lon`` degrees, ``alt`` metres above the ellipsoid: where it starts (its home);
-    ``speed`` m/s. Safe to read from other threads: ``geodetic()``, ``track()``, ``fence``.
+    ``speed`` m/s. Safe to read from other threads: ``geodetic()``, ``track()``, ``fence``,
+    ``exclusions``, ``fence_uploads``.
     """
 
     def __init__(
@@ -103,6 +108,9 @@ class SimVehicle:
         self._fence: Fence | None = None
         self._polygon: np.ndarray | None = None  # (V, 2) local x, y of the fence's vertices
         self._slab = (-math.inf, math.inf)  # local z of the fence's floor and ceiling
+        self._exclusions: tuple[np.ndarray, ...] = ()  # (V, 2) lat°, lon° of each exclusion polygon
+        self.fence_uploads = 0
+        """Fence plans accepted so far (uploads, empty ones and MISSION_CLEAR_ALL included)."""
         self._upload: _Upload | None = None
         self._last_ack: tuple[int, int, int, int] | None = None  # (sysid, compid, count, result)
         self._track: collections.deque = collections.deque(maxlen=TRACK_LENGTH)
@@ -126,8 +134,14 @@ class SimVehicle:
 
     @property
     def fence(self) -> Fence | None:
-        """The fence on board (the last upload that was accepted), or None."""
+        """The inclusion fence on board (of the last upload that was accepted), or None."""
         return self._fence
+
+    @property
+    def exclusions(self) -> list[np.ndarray]:
+        """The exclusion polygons on board (of the last upload that was accepted), in plan order:
+        (V, 2) ``[lat°, lon°]`` each, as the items carried them (1e-7° steps)."""
+        return [p.copy() for p in self._exclusions]
 
     # --- the loop -----------------------------------------------------------------------------
 
@@ -266,6 +280,7 @@ class SimVehicle:
         self._upload = None
         if msg.count == 0:  # an empty plan clears the fence
             self._set_fence(None)
+            self.fence_uploads += 1
             return self._finish(src, comp, 0, mavlink.MAV_MISSION_ACCEPTED)
         if msg.count > MAX_VERTICES:
             return self._finish(src, comp, msg.count, mavlink.MAV_MISSION_NO_SPACE)
@@ -302,7 +317,7 @@ class SimVehicle:
             return
         if msg.seq != len(up.items):  # out of sequence: dropped, the expected one asked for again
             return self._request(len(up.items))
-        result = _check_item(msg, up.count, up.items[0] if up.items else None)
+        result = _check_item(msg, up.count, up.items)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             log.warning("vehicle %d: fence item %d refused (%s)", self.sysid, msg.seq,
                         mavlink.enums["MAV_MISSION_RESULT"][result].name)  # fmt: skip
@@ -310,19 +325,32 @@ class SimVehicle:
         up.items.append(msg)
         if len(up.items) < up.count:
             return self._request(len(up.items))
-        vertices = np.array([[m.x * 1e-7, m.y * 1e-7] for m in up.items])
-        fence = Fence(vertices, float(up.items[0].param3), float(up.items[0].z))
-        try:
-            polygon = self._frame.to_enu(np.c_[vertices, np.full(len(vertices), fence.floor)])[:, :2]
-        except ValueError:
-            return self._finish(src, comp, up.count, mavlink.MAV_MISSION_INVALID_PARAM5_X)
-        if not _simple(polygon):
-            return self._finish(src, comp, up.count, mavlink.MAV_MISSION_INVALID)
-        self._set_fence(fence, polygon)
+        fence = polygon = None
+        exclusions = []
+        for group in _polygons(up.items):
+            vertices = np.array([[m.x * 1e-7, m.y * 1e-7] for m in group])
+            first = group[0]
+            alt = float(first.param3) if first.command == INCLUSION else self.home.alt
+            try:
+                local = self._frame.to_enu(np.c_[vertices, np.full(len(vertices), alt)])[:, :2]
+            except ValueError:
+                return self._finish(src, comp, up.count, mavlink.MAV_MISSION_INVALID_PARAM5_X)
+            if not _simple(local):
+                return self._finish(src, comp, up.count, mavlink.MAV_MISSION_INVALID)
+            if first.command == EXCLUSION:
+                exclusions.append(vertices)
+            elif fence is not None:  # one inclusion polygon: the motion model knows no union
+                return self._finish(src, comp, up.count, mavlink.MAV_MISSION_UNSUPPORTED)
+            else:
+                fence, polygon = Fence(vertices, float(first.param3), float(first.z)), local
+        self._set_fence(fence, polygon, exclusions)
+        self.fence_uploads += 1
         self._finish(src, comp, up.count, mavlink.MAV_MISSION_ACCEPTED)
 
-    def _set_fence(self, fence: Fence | None, polygon: np.ndarray | None = None) -> None:
-        self._fence, self._polygon = fence, polygon
+    def _set_fence(
+        self, fence: Fence | None, polygon: np.ndarray | None = None, exclusions: list | tuple = ()
+    ) -> None:
+        self._fence, self._polygon, self._exclusions = fence, polygon, tuple(exclusions)
         if fence is None:
             self._slab = (-math.inf, math.inf)
             return
@@ -330,20 +358,26 @@ class SimVehicle:
         z = self._frame.to_enu([[lat, lon, fence.floor], [lat, lon, fence.ceiling]])[:, 2]
         self._slab = (float(z[0]), float(z[1]))
 
+    def _plan(self, sysid: int, compid: int) -> list:
+        return plan_items(self._fence, self._exclusions, sysid, compid)
+
     def _on_request_list(self, msg) -> None:
-        n = len(self._fence.vertices) if msg.mission_type == FENCE and self._fence is not None else 0
-        self._conn.mav.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), n, msg.mission_type)
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        n = len(self._plan(src, comp)) if msg.mission_type == FENCE else 0
+        self._conn.mav.mission_count_send(src, comp, n, msg.mission_type)
 
     def _on_item_request(self, msg) -> None:
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
-        if msg.mission_type != FENCE or self._fence is None or msg.seq >= len(self._fence.vertices):
+        plan = self._plan(src, comp) if msg.mission_type == FENCE else []
+        if msg.seq >= len(plan):
             return self._ack(src, comp, mavlink.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
-        self._conn.mav.send(fence_items(self._fence, src, comp)[msg.seq])
+        self._conn.mav.send(plan[msg.seq])
 
     def _on_clear_all(self, msg) -> None:
         if msg.mission_type == FENCE:
             self._upload = None
             self._set_fence(None)
+            self.fence_uploads += 1
         self._ack(msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ACCEPTED, msg.mission_type)
 
     def _send_heartbeat(self) -> None:
@@ -369,23 +403,43 @@ class SimVehicle:
 # --- fence geometry (polygons (V, 2), local metres) --------------------------------------------
 
 
-def _check_item(msg, count: int, first) -> int:
-    """The MAV_MISSION_RESULT of one fence vertex (``first``: the upload's item 0, if any)."""
+def _polygons(items: list) -> list[list]:
+    """The items of a plan cut into polygons: each starts a run of ``param1`` items (the last
+    run may be short while the upload is under way)."""
+    out, start = [], 0
+    while start < len(items):
+        n = max(int(items[start].param1), 1)
+        out.append(items[start : start + n])
+        start += n
+    return out
+
+
+def _check_item(msg, count: int, before: list) -> int:
+    """The MAV_MISSION_RESULT of one fence vertex, given the upload's items ``before`` it: it
+    opens a polygon of ``param1`` vertices, or continues the one open (same command, count and,
+    for an inclusion, the same floor and ceiling)."""
     m = mavlink
-    if msg.command != m.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION:
+    groups = _polygons(before)
+    first = groups[-1][0] if groups and len(groups[-1]) < int(groups[-1][0].param1) else None
+    if msg.command not in (INCLUSION, EXCLUSION) or (first is not None and msg.command != first.command):
         return m.MAV_MISSION_UNSUPPORTED
     if msg.frame not in GLOBAL_FRAMES:
         return m.MAV_MISSION_UNSUPPORTED_FRAME
-    if msg.param1 != count or count < 3:  # one polygon: every vertex names the item count
+    if first is not None:
+        if msg.param1 != first.param1:  # every vertex names its polygon's vertex count
+            return m.MAV_MISSION_INVALID_PARAM1
+    elif msg.param1 != int(msg.param1) or msg.param1 < 3 or len(before) + msg.param1 > count:
         return m.MAV_MISSION_INVALID_PARAM1
     if msg.param2 < 0 or msg.param2 != int(msg.param2):
         return m.MAV_MISSION_INVALID_PARAM2
-    if not math.isfinite(msg.param3) or (first is not None and msg.param3 != first.param3):
-        return m.MAV_MISSION_INVALID_PARAM3
     if abs(msg.x) > 900_000_000:
         return m.MAV_MISSION_INVALID_PARAM5_X
     if abs(msg.y) > 1_800_000_000:
         return m.MAV_MISSION_INVALID_PARAM6_Y
+    if msg.command == EXCLUSION:
+        return m.MAV_MISSION_ACCEPTED  # the whole column: no altitudes
+    if not math.isfinite(msg.param3) or (first is not None and msg.param3 != first.param3):
+        return m.MAV_MISSION_INVALID_PARAM3
     if not math.isfinite(msg.z) or msg.z <= msg.param3 or (first is not None and msg.z != first.z):
         return m.MAV_MISSION_INVALID_PARAM7
     return m.MAV_MISSION_ACCEPTED
