@@ -34,12 +34,21 @@ class Entry:
     volume: Volume
     start: float
     end: float
+    keys: np.ndarray
+    """The sorted keys of the cells it closes."""
+
+    def closes(self, key: int, now: float) -> bool:
+        if not self.start <= now < self.end:
+            return False
+        i = int(np.searchsorted(self.keys, key))
+        return i < len(self.keys) and int(self.keys[i]) == key
 
 
 class ConstraintBook:
     """Every constraint the service knows, by id (active, future, or past until it is swept)."""
 
-    def __init__(self) -> None:
+    def __init__(self, world: World) -> None:
+        self.world = world
         self.entries: dict[str, Entry] = {}
         #: counts changes (the engine rebuilds its closed cells when it moved on)
         self.version = 0
@@ -51,7 +60,8 @@ class ConstraintBook:
         volume = Volume(np.asarray(record["enu"]["outline"], dtype=np.float64), tuple(record["enu"]["z"]))
         start = _seconds(record["start"], -math.inf)
         end = _seconds(record["end"], math.inf)
-        entry = Entry(record, volume, start, end)
+        keys = np.unique(self.world.key(volume_cells(self.world, volume)))
+        entry = Entry(record, volume, start, end, keys)
         self.entries[record["id"]] = entry
         self.version += 1
         return entry
@@ -59,6 +69,10 @@ class ConstraintBook:
     def remove(self, constraint_id: str) -> Entry:
         self.version += 1
         return self.entries.pop(constraint_id)
+
+    def closing(self, key: int, now: float) -> Entry | None:
+        """An active constraint that closes cell ``key`` (None: it is open)."""
+        return next((e for e in self.entries.values() if e.closes(key, now)), None)
 
     def active(self, now: float) -> dict[str, Volume]:
         return {c: e.volume for c, e in self.entries.items() if e.start <= now < e.end}
@@ -116,14 +130,14 @@ def check(
         except ValueError as e:
             raise EngineError(422, "volume.polygon", str(e)) from None
         outline = low[:, :2]
-        if len(outline) < 3 or abs(_area(outline)) < 1e-6:
-            raise EngineError(
-                422, "volume.polygon", "has no area (fewer than 3 distinct vertices, or all in a line)"
-            )
         crossing = _self_crossing(outline)
         if crossing is not None:
             raise EngineError(
                 422, "volume.polygon", f"crosses itself (edges {crossing[0]} and {crossing[1]})"
+            )
+        if len(outline) < 3 or abs(_area(outline)) < 1e-6:
+            raise EngineError(
+                422, "volume.polygon", "has no area (fewer than 3 distinct vertices, or all in a line)"
             )
         z0, z1 = float(low[:, 2].min()), float(high[:, 2].max())
         if z1 <= world.p_min[2] or z0 >= world.p_max[2]:

@@ -380,11 +380,12 @@ class Engine:
 
     def check_open(self, cell: tuple[int, int, int], field: str) -> None:
         """Refuse (409) a cell an active constraint closes, naming the constraint."""
-        key = int(self.world.key(np.array(cell)))
-        closing = self.closures.closing(key)
-        if closing is not None:
-            reason = self.constraint_book.entries[closing].record["reason"] if self.constraint_book else ""
-            raise EngineError(409, field, f"inside constraint {closing!r} ({reason})")
+        if self.constraint_book is None:
+            return
+        entry = self.constraint_book.closing(int(self.world.key(np.array(cell))), time.time())
+        if entry is not None:
+            said = entry.record
+            raise EngineError(409, field, f"inside constraint {said['id']!r} ({said['reason']})")
 
     def _update_closures(self, now: float) -> None:
         """The cells of the constraints active at ``now`` (rebuilt only when that set changed)."""

@@ -111,8 +111,7 @@ class Closures:
     """The closed cells of the active constraints of one world, and their depth (see the module).
 
     ``update(volumes)`` sets the active constraints (id → Volume); ``keys`` are then the closed
-    cells' padded-grid keys, ``owner`` which constraint closes each (the first by id), ``depth``
-    the per-cell distance out (0: open)."""
+    cells' padded-grid keys and ``depth`` the per-cell distance out (0: open)."""
 
     def __init__(self, world: World) -> None:
         self.world = world
@@ -120,14 +119,12 @@ class Closures:
         self.keys = np.zeros(0, dtype=np.int64)
         self.depth = np.zeros(world.npad, dtype=np.int32)
         self._closed = np.zeros(world.npad, dtype=bool)
-        self.cells_of: dict[str, np.ndarray] = {}
 
     def update(self, volumes: dict[str, Volume]) -> None:
         w = self.world
         self._closed[self.keys] = False
         self.depth[self.keys] = 0
-        self.cells_of = {c: w.key(volume_cells(w, v)) for c, v in sorted(volumes.items())}
-        parts = [k for k in self.cells_of.values() if len(k)]
+        parts = [k for _, v in sorted(volumes.items()) if len(k := w.key(volume_cells(w, v)))]
         keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
         keys = keys[~w.blocked[keys]]  # (a building's cells are closed already)
         self.keys, self.ids = keys, tuple(sorted(volumes))
@@ -136,12 +133,6 @@ class Closures:
 
     def closed(self, keys: np.ndarray) -> np.ndarray:
         return self._closed[keys]
-
-    def closing(self, key: int) -> str | None:
-        """The id of a constraint that closes cell ``key`` (None: open)."""
-        if not self._closed[key]:
-            return None
-        return next(c for c, k in self.cells_of.items() if np.any(k == key))
 
     def outward(self, keys: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """(M, 7) for UAVs in cells ``keys`` (M,): True where the move leads to a cell of smaller
