@@ -366,8 +366,25 @@ def test_live_fleet(tab, server, fleet):
     assert "Telemetry age" in fields and "Lease min" in fields and "Destination" in fields
     fleet.park.clear()
     tab.wait(f"window.pharos.fleet.metrics.by_state.active >= {FLEET // 2}")
-    page.wait_for_timeout(300)  # a frame with the selection marker for the picture
-    shot = snap(page, "selected")
+    # two constraints for the picture, under the fleet (it flies at 26.5 m and up): one active, one
+    # that starts in an hour
+    later = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(time.time() + 3600))
+    shown = [
+        {"id": "crane-lift", "volume": {"box": {"min": [-12, -22, 0], "max": [4, -8, 20]}},
+         "reason": "crane lift on the square"},
+        {"id": "parade", "volume": {"box": {"min": [-6, 20, 0], "max": [4, 40, 12]}},
+         "reason": "parade on Aleksanterinkatu", "start": later},
+    ]  # fmt: skip
+    try:
+        for body in shown:
+            r = admin.post("/v1/constraints", json=body)
+            assert r.status_code == 201, r.text
+        tab.wait("document.getElementById('scene').dataset.constraints == 2")
+        page.wait_for_timeout(300)  # a frame with the selection marker for the picture
+        shot = snap(page, "selected")
+    finally:  # the other tests start without any
+        for body in shown:
+            admin.delete(f"/v1/constraints/{body['id']}")
     if os.environ.get("PHAROS_UPDATE_SCREENSHOT") == "1":
         shutil.copyfile(shot, ROOT / "docs" / "figures" / "dashboard.png")
     # the plot has a point per tick since the server started: the history it was seeded with (every
@@ -469,3 +486,166 @@ def test_a_broken_trajectory_names_its_line(tab, tmp_path):
     tab.page.set_input_files("#replay-file", str(bad))
     tab.wait("document.getElementById('message').textContent.includes('line 2')")
     assert tab.data("body", "mode") == "live"
+
+
+# --- constraints and the audit log ---------------------------------------------------------------
+
+LOW = (0.0, 8.0)
+"""The z band of the tests' constraints: under every UAV of the fleet (they fly at 26.5 m and up),
+so no lease of theirs meets one and no destination of theirs is refused."""
+
+
+def box(lo: tuple[float, float], hi: tuple[float, float]) -> dict:
+    return {"box": {"min": [*lo, LOW[0]], "max": [*hi, LOW[1]]}}
+
+
+def listed(page) -> dict[str, str]:
+    """The constraints panel's rows: id → data-active."""
+    return page.evaluate(
+        "Object.fromEntries(Array.from(document.querySelectorAll('#constraint-list li'),"
+        " li => [li.dataset.id, li.dataset.active]))"
+    )
+
+
+def drawn(page) -> dict[str, bool]:
+    """What the scene draws: constraint id → active."""
+    return page.evaluate(
+        "Object.fromEntries(window.pharos.scene.constraintMeshes.map(c => [c.id, c.active]))"
+    )
+
+
+def audited(page) -> list[tuple[str, str, str]]:
+    """The audit panel's rows: (by, action, target), newest first."""
+    return [
+        tuple(row)
+        for row in page.evaluate(
+            "Array.from(document.querySelectorAll('#audit-rows tr'),"
+            " tr => Array.from(tr.cells).slice(1).map(td => td.textContent))"
+        )
+    ]
+
+
+def test_constraints_drawn_created_and_deleted_from_the_page_and_audited(tab, server, fleet):
+    admin = server.client()
+    assert "constraints" in admin.get("/v1/airspace").json(), "this server serves no constraints"
+    r = admin.post("/v1/tokens", json={"scope": "operator", "name": "dashboard constraints"})
+    assert r.status_code == 201, r.text
+    operator, operator_id = r.json()["token"], r.json()["id"]
+    try:
+        page = tab.page
+        tab.login(operator)
+        page.wait_for_selector("#constraints:not([hidden])", timeout=WAIT * 1000)
+        page.wait_for_selector("#audit:not([hidden])", timeout=WAIT * 1000)
+
+        # made over REST: listed and drawn (the stream's list), the one with a future start apart
+        later = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(time.time() + 3600))
+        for body in (
+            {"id": "rest-1", "volume": box((-70, -60), (-55, -45)), "reason": "crane lift, REST"},
+            {"id": "later-1", "volume": box((55, 45), (70, 60)), "reason": "parade", "start": later},
+        ):
+            r = admin.post("/v1/constraints", json=body)
+            assert r.status_code == 201, r.text
+        admin_id = r.json()["created_by"]  # the admin token's id
+        until(
+            lambda: listed(page) == {"rest-1": "true", "later-1": "false"},
+            lambda: f"both listed ({listed(page)})",
+        )
+        until(
+            lambda: drawn(page) == {"rest-1": True, "later-1": False}, lambda: f"both drawn ({drawn(page)})"
+        )
+        assert tab.data("#scene", "constraints") == "2" and tab.data("#scene", "active-constraints") == "1"
+        label = page.locator("#scene .constraint-label[data-id='rest-1']")
+        assert "crane lift, REST" in label.text_content() and label.is_visible()
+        assert "active" in page.text_content("#constraint-list li[data-id='rest-1'] .status")
+        assert "from" in page.text_content("#constraint-list li[data-id='later-1'] .status")
+
+        # from the form, its ground corners picked in the scene: the server has it, made by this token
+        lo, hi = (20.0, -60.0), (35.0, -45.0)
+        page.click("#constraint-pick")
+        for corner in (hi, lo):
+            at = page.evaluate(f"window.pharos.screenAt([{corner[0]}, {corner[1]}, 0])")
+            page.mouse.click(at["x"], at["y"])
+        picked = [float(page.input_value(f"#constraint-{k}")) for k in ("min-x", "min-y", "max-x", "max-y")]
+        assert np.allclose(picked, [*lo, *hi], atol=1.0), picked
+        page.fill("#constraint-min-z", str(LOW[0]))
+        page.fill("#constraint-max-z", str(LOW[1]))
+        page.fill("#constraint-id", "form-1")
+        page.fill("#constraint-reason", "made on the page")
+        page.click("#constraint-form button[type=submit]")
+        until(lambda: admin.get("/v1/constraints/form-1").status_code == 200, "form-1 on the server")
+        made = admin.get("/v1/constraints/form-1").json()
+        assert made["created_by"] == operator_id and made["reason"] == "made on the page" and made["active"]
+        assert np.allclose(made["volume"]["box"]["min"][:2], lo, atol=1.0), made["volume"]
+        until(lambda: "form-1" in drawn(page) and "form-1" in listed(page), "form-1 drawn and listed")
+
+        # a refusal shows the server's own words next to the form
+        body = {"id": "form-1", "volume": box((0, 0), (5, 5)), "reason": "taken"}
+        refusal = admin.post("/v1/constraints", json=body)
+        assert refusal.status_code == 409, refusal.text
+        for name, value in (("id", "form-1"), ("reason", "taken"), ("min-x", "0"), ("min-y", "0"),
+                            ("max-x", "5"), ("max-y", "5")):  # fmt: skip
+            page.fill(f"#constraint-{name}", value)
+        page.click("#constraint-form button[type=submit]")
+        page.wait_for_selector("#constraint-error[data-kind=error]", timeout=WAIT * 1000)
+        assert page.text_content("#constraint-error") == refusal.json()["error"]
+        tab.allow("status of 409")
+
+        # deleted from the page (a second click confirms): gone from the server, the list and the scene
+        button = "#constraint-list li[data-id='rest-1'] button.delete"
+        page.click(button)
+        assert admin.get("/v1/constraints/rest-1").status_code == 200  # one click only arms it
+        page.click(button)
+        until(lambda: admin.get("/v1/constraints/rest-1").status_code == 404, "rest-1 deleted")
+        until(
+            lambda: "rest-1" not in drawn(page) and "rest-1" not in listed(page), "rest-1 gone from the page"
+        )
+
+        # the audit panel: both of the page's actions, by its token, newest first
+        mine = [("constraint.delete", "rest-1"), ("constraint.create", "form-1")]
+        until(
+            lambda: [(a, t) for by, a, t in audited(page) if by == operator_id] == mine,
+            lambda: f"the page's actions in the audit panel ({audited(page)})",
+        )
+        assert (admin_id, "constraint.create", "later-1") in audited(page)
+        assert any(f"{server.url}/v1/audit?count=50" == u for u, _ in tab.api)
+
+        # a deletion over REST reaches the page by the stream
+        for cid in ("later-1", "form-1"):
+            assert admin.delete(f"/v1/constraints/{cid}").status_code == 200
+        until(lambda: drawn(page) == {} and listed(page) == {}, lambda: f"nothing drawn ({drawn(page)})")
+        assert tab.data("#scene", "constraints") == "0"
+        snap(page, "constraints")
+    finally:  # the other tests start without any
+        for cid in ("rest-1", "later-1", "form-1"):
+            admin.delete(f"/v1/constraints/{cid}")
+
+
+def test_a_server_without_constraints_gets_no_constraint_panels(tab, server):
+    """An older server (no "constraints" in /v1/airspace nor in the stream): no panels, and nothing
+    asked of /v1/constraints or /v1/audit (whose 404s the console would show)."""
+
+    def strip(route) -> None:
+        response = route.fetch()
+        body = response.json()
+        body.pop("constraints", None)
+        route.fulfill(response=response, body=json.dumps(body))
+
+    def proxy(page_side) -> None:
+        server_side = page_side.connect_to_server()
+
+        def down(message) -> None:
+            f = json.loads(message)
+            f.pop("constraints", None)
+            page_side.send(json.dumps(f))
+
+        server_side.on_message(down)
+        page_side.on_message(server_side.send)
+
+    tab.page.route(re.compile(r".*/v1/airspace$"), strip)
+    tab.page.route_web_socket(re.compile(r".*/v1/airspace/ws.*"), proxy)
+    tab.login(operator_token(server))
+    tab.wait("window.pharos.fleet.tick >= 0")
+    tick = tab.page.evaluate("window.pharos.fleet.tick")
+    tab.wait(f"window.pharos.fleet.tick > {tick + 5}")  # the stream's frames came and went
+    assert tab.page.is_hidden("#constraints") and tab.page.is_hidden("#audit")
+    assert not [u for u, _ in tab.api if "/v1/constraints" in u or "/v1/audit" in u]

@@ -30,14 +30,21 @@ export function explain(status, detail) {
   return detail || "the server answered " + status;
 }
 
-export async function get(path) {
+export const get = (path) => request("GET", path);
+
+/** `method` on `path` with `body` (JSON) if any: the response, or an ApiError that says why not
+ * (a 4xx's message is the server's `error` text). */
+export async function request(method, path, body = undefined) {
   const headers = {};
   const t = token.get();
   if (t) headers.Authorization = "Bearer " + t;
+  if (body !== undefined) headers["Content-Type"] = "application/json";
   let response;
   try {
     response = await fetch(new URL(path, document.baseURI), {
+      method,
       headers,
+      body: body === undefined ? undefined : JSON.stringify(body),
       cache: "no-cache",
     });
   } catch (e) {
@@ -56,6 +63,7 @@ export async function get(path) {
 }
 
 export const getJson = async (path) => (await get(path)).json();
+export const sendJson = async (method, path, body) => (await request(method, path, body)).json();
 
 /**
  * The operator stream, reconnecting after drops: `onFrame(message)` for every snapshot/diff,

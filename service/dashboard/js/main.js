@@ -1,17 +1,21 @@
 // The dashboard page: sign in with a token, draw the live airspace from the operator stream, the
-// stats and their plot, a clicked UAV's details, and replays of trajectory files.
+// stats and their plot, a clicked UAV's details, constraints (drawn, listed, created and deleted)
+// with the audit log, and replays of trajectory files.
 // `window.pharos` exposes the scene and the fleet to the browser console and to the tests.
 
 import { OperatorSocket, get, getJson, token } from "./api.js";
 import { Fleet, STATES } from "./fleet.js";
 import { Plot } from "./plot.js";
+import { Audit, Constraints } from "./constraints.js";
 import { ACTION_NAMES, Player, parseTrajectory, stepView } from "./replay.js";
-import { AirspaceScene, HUMAN_COLOUR, LEASE_COLOURS, UAV_COLOURS } from "./scene.js";
+import { AirspaceScene, CONSTRAINT_COLOURS, HUMAN_COLOUR, LEASE_COLOURS, UAV_COLOURS } from "./scene.js";
 
 const $ = (id) => document.getElementById(id);
 const sceneEl = $("scene");
 const scene = new AirspaceScene(sceneEl);
 const fleet = new Fleet();
+const audit = new Audit();
+const constraints = new Constraints(scene, audit);
 const plot = new Plot($("plot"), [
   { key: "uavs", label: "UAVs", colour: "#22d3ee", digits: 0 },
   { key: "tick_ms", label: "tick latency (ms)", colour: "#a78bfa", digits: 1 },
@@ -50,18 +54,25 @@ function refused(error) {
 async function connect() {
   if (socket) socket.close();
   socket = null;
+  audit.stop();
   connection("connecting", "connecting…");
+  let airspace;
   try {
     map = await getJson("v1/airspace/map");
     const history = await getJson("v1/metrics/history");
     plot.seed(history);
     drawPlot();
+    airspace = await getJson("v1/airspace");
   } catch (e) {
     refused(e);
     return;
   }
   say(null);
   scene.setMap(map);
+  constraints.setMap(map);
+  constraints.load(airspace.constraints); // absent: a server that knows none (no panels then)
+  if (constraints.supported) audit.start();
+  else audit.hide();
   if (replay) scene.fit(replay.min, replay.max);
   listReplays();
   socket = new OperatorSocket(onFrame, (state, text) => {
@@ -74,6 +85,12 @@ async function connect() {
 // --- the live stream --------------------------------------------------------------------------
 
 function onFrame(msg) {
+  if (msg.constraints !== undefined) {
+    // the whole list, on the ticks it changed (and in every snapshot)
+    const was = constraints.supported;
+    constraints.load(msg.constraints);
+    if (!was) audit.start();
+  }
   if (!fleet.apply(msg)) {
     socket?.resync(); // a frame was missed: the view waits for a snapshot
     return;
@@ -195,6 +212,10 @@ sceneEl.addEventListener("pointerdown", (e) => {
 });
 sceneEl.addEventListener("pointerup", (e) => {
   if (!down || Math.hypot(e.clientX - down[0], e.clientY - down[1]) > 5) return; // a drag: orbit
+  if (constraints.picking) {
+    constraints.pick(scene.groundAt(e.clientX, e.clientY)); // a corner of a new constraint's box
+    return;
+  }
   const i = scene.pick(e.clientX, e.clientY);
   select(i >= 0 ? scene.view.ids[i] : null);
 });
@@ -237,6 +258,7 @@ function startReplay(text, name) {
   replay.player = new Player(parsed.steps.length, showStep);
   replay.player.speed = Number($("replay-speed").value);
   document.body.dataset.mode = "replay";
+  scene.showConstraints(false); // the live airspace's, not the replay's
   $("replay-controls").hidden = false;
   $("replay-slider").max = String(parsed.steps.length - 1);
   const h = parsed.header;
@@ -271,6 +293,7 @@ function stopReplay() {
   replay.player.pause();
   replay = null;
   document.body.dataset.mode = "live";
+  scene.showConstraints($("show-constraints").checked);
   $("replay-controls").hidden = true;
   $("replay").dataset.state = "none";
   if (map) scene.fit(map.min, map.max);
@@ -342,9 +365,11 @@ $("forget").addEventListener("click", () => {
   $("token").value = "";
   if (socket) socket.close();
   socket = null;
+  audit.stop();
   connection("idle", "not connected");
 });
 $("show-buildings").addEventListener("change", (e) => scene.showBuildings(e.target.checked));
+$("show-constraints").addEventListener("change", (e) => scene.showConstraints(e.target.checked && !replay));
 $("fit-view").addEventListener("click", () => scene.bounds && scene.fit(...scene.bounds));
 
 $("legend").replaceChildren(
@@ -352,6 +377,8 @@ $("legend").replaceChildren(
     ...STATES.map((s, i) => [`UAV ${s}`, UAV_COLOURS[i], true]),
     ...["normal", "contingency", "conflict"].map((k, i) => [`${k} lease`, LEASE_COLOURS[i + 1], false]),
     ["human", HUMAN_COLOUR, true],
+    ["constraint, active", CONSTRAINT_COLOURS.active, false],
+    ["constraint, not yet", CONSTRAINT_COLOURS.future, false],
   ].map(([label, colour, round]) => {
     const li = document.createElement("li");
     const swatch = document.createElement("span");
@@ -369,6 +396,14 @@ window.pharos = {
   /** Client pixels of a UAV (by id) in what the scene shows now, or null. */
   screenOf: (id) => (scene.view ? scene.screenOf(scene.view.ids.indexOf(id)) : null),
   select,
+  constraints,
+  audit,
+  /** Client pixels of the top centre of a constraint (by id) as drawn, or null. */
+  constraintScreen: (id) => scene.constraintScreen(id),
+  /** Client pixels of an ENU point [x, y, z], or null. */
+  screenAt: (point) => scene.toScreen(point),
+  /** The ENU ground point under client pixels (what a corner pick takes), or null. */
+  groundAt: (x, y) => scene.groundAt(x, y)?.toArray() ?? null,
 };
 
 $("token").value = token.get();

@@ -1,4 +1,5 @@
-// The 3-D airspace: buildings, UAVs, humans and every lease, in the map's ENU metres (z up).
+// The 3-D airspace: buildings, UAVs, humans, every lease and every constraint (a restricted
+// volume), in the map's ENU metres (z up).
 // One instanced mesh per kind of thing, so 1,000 UAVs and their leases are a handful of draw
 // calls; instance buffers are written in place each tick and the scene renders only on change.
 //
@@ -38,6 +39,9 @@ export const UAV_COLOURS = ["#94a3b8", "#e2e8f0", "#22d3ee", "#4ade80", "#fbbf24
 /** Lease colours by kind: (none), normal, contingency, conflict. */
 export const LEASE_COLOURS = [null, "#38bdf8", "#f59e0b", "#ff1f3d"];
 export const HUMAN_COLOUR = "#f472b6";
+/** Constraint (restricted volume) colours: active now, and not yet (a future start). */
+export const CONSTRAINT_COLOURS = { active: "#d946ef", future: "#818cf8" };
+const DOUBLE_SIDE = 2; // three's DoubleSide (the bundle need not export a number)
 const CONFLICT = 3;
 const UAV_RADIUS = 0.7;
 // the twelve edges of the unit cube as corner-index pairs (corner bits: x, y, z)
@@ -233,7 +237,11 @@ export class AirspaceScene {
       m.visible = false;
       this.scene.add(m);
     }
+    this.constraintMeshes = []; // [{id, active, objects, anchor, label}]
+    this.constraintsOn = true;
+    this.preview = null; // the box the create form describes, drawn dashed
     this.ground = null;
+    this.groundZ = 0;
     this.bounds = null; // [min, max] the camera was last fitted to
     this.view = null;
     this.frames = 0;
@@ -258,6 +266,7 @@ export class AirspaceScene {
       this.pending = false;
       this.controls.update(); // while damping: dispatches "change", which asks for the next frame
       this.renderer.render(this.scene, this.camera);
+      this.placeLabels();
       this.container.dataset.frames = ++this.frames;
     });
   }
@@ -294,6 +303,7 @@ export class AirspaceScene {
     grid.rotation.x = Math.PI / 2; // GridHelper lies in x-z; ours is the x-y ground
     grid.position.set(cx, cy, min[2] - 0.01);
     this.ground = [plate, grid];
+    this.groundZ = min[2];
     this.scene.add(plate, grid);
     this.fit(min, max);
   }
@@ -310,6 +320,117 @@ export class AirspaceScene {
     this.camera.updateProjectionMatrix();
     this.controls.update();
     this.requestRender();
+  }
+
+  /** Every constraint as a translucent prism: its `enu.outline` extruded over `enu.z`, coloured
+   * by whether it is active yet, with a label (id and reason) over it. */
+  setConstraints(list) {
+    for (const c of this.constraintMeshes) {
+      this.scene.remove(...c.objects);
+      for (const o of c.objects) o.geometry.dispose();
+      c.label.remove();
+    }
+    this.constraintMeshes = list.map((c) => {
+      const colour = c.active ? CONSTRAINT_COLOURS.active : CONSTRAINT_COLOURS.future;
+      const { objects, anchor } = prism(c.enu.outline, c.enu.z, colour, c.active ? 0.2 : 0.1);
+      for (const o of objects) o.visible = this.constraintsOn;
+      this.scene.add(...objects);
+      const label = document.createElement("div");
+      label.className = "constraint-label";
+      label.dataset.id = c.id;
+      label.dataset.active = c.active;
+      const name = document.createElement("b");
+      name.textContent = c.id;
+      const reason = document.createElement("span");
+      reason.textContent = c.reason;
+      label.append(name, reason);
+      label.title = `${c.id}: ${c.reason}${c.active ? "" : " (not active yet)"}`;
+      label.hidden = !this.constraintsOn;
+      this.container.appendChild(label);
+      return { id: c.id, active: c.active, objects, anchor, label };
+    });
+    Object.assign(this.container.dataset, {
+      constraints: list.length,
+      activeConstraints: list.filter((c) => c.active).length,
+    });
+    this.requestRender();
+  }
+
+  showConstraints(on) {
+    this.constraintsOn = on;
+    for (const c of this.constraintMeshes) {
+      for (const o of c.objects) o.visible = on;
+      c.label.hidden = !on;
+    }
+    if (this.preview) for (const o of this.preview) o.visible = on;
+    this.requestRender();
+  }
+
+  /** The box the create form describes ([min, max] ENU corners), or none (null). */
+  setPreview(box) {
+    if (this.preview) {
+      this.scene.remove(...this.preview);
+      for (const o of this.preview) o.geometry.dispose();
+      this.preview = null;
+    }
+    if (box) {
+      const [lo, hi] = box;
+      const outline = [
+        [lo[0], lo[1]],
+        [hi[0], lo[1]],
+        [hi[0], hi[1]],
+        [lo[0], hi[1]],
+      ];
+      this.preview = prism(outline, [lo[2], hi[2]], "#fde047", 0.08).objects;
+      for (const o of this.preview) o.visible = this.constraintsOn;
+      this.scene.add(...this.preview);
+    }
+    this.requestRender();
+  }
+
+  /** Client pixels of a constraint's label anchor (the top of its centre), or null. */
+  constraintScreen(id) {
+    const c = this.constraintMeshes.find((m) => m.id === id);
+    return c ? this.toScreen(c.anchor) : null;
+  }
+
+  /** Client pixels of an ENU point ([x, y, z] or a Vector3), or null when it is behind us. */
+  toScreen(point) {
+    if (Array.isArray(point)) point = new Vector3(...point);
+    const p = point.clone().project(this.camera);
+    if (p.z > 1 || p.z < -1) return null;
+    const r = this.renderer.domElement.getBoundingClientRect();
+    return {
+      x: r.left + ((p.x + 1) / 2) * r.width,
+      y: r.top + ((1 - p.y) / 2) * r.height,
+    };
+  }
+
+  placeLabels() {
+    if (!this.constraintMeshes.length) return;
+    const box = this.container.getBoundingClientRect();
+    for (const c of this.constraintMeshes) {
+      const s = this.constraintsOn ? this.toScreen(c.anchor) : null;
+      c.label.hidden = !s;
+      if (!s) continue;
+      c.label.style.left = `${s.x - box.left}px`;
+      c.label.style.top = `${s.y - box.top}px`;
+    }
+  }
+
+  /** The ENU point of the ground (z = the map's floor) under client pixels, or null (sky). */
+  groundAt(clientX, clientY) {
+    const r = this.renderer.domElement.getBoundingClientRect();
+    const ndc = new Vector3(
+      ((clientX - r.left) / r.width) * 2 - 1,
+      1 - ((clientY - r.top) / r.height) * 2,
+      0.5,
+    );
+    const dir = ndc.unproject(this.camera).sub(this.camera.position);
+    if (Math.abs(dir.z) < 1e-9) return null;
+    const t = (this.groundZ - this.camera.position.z) / dir.z;
+    if (t <= 0) return null;
+    return this.camera.position.clone().addScaledVector(dir, t);
   }
 
   /** Draw one moment (see the view format at the top); `selected` is a UAV index or -1. */
@@ -416,6 +537,99 @@ export class AirspaceScene {
     }
     return best;
   }
+}
+
+/** A translucent prism over a ground `outline` ([[x, y], ...]) from `z[0]` to `z[1]`: its walls and
+ * caps (one mesh, both faces drawn, seen through) and its edges; `anchor` is the top's centre. */
+function prism(outline, [z0, z1], colour, opacity) {
+  let ring = outline.map(([x, y]) => [x, y]);
+  if (ring.length > 1 && ring[0][0] === ring.at(-1)[0] && ring[0][1] === ring.at(-1)[1]) ring.pop();
+  if (signedArea(ring) < 0) ring.reverse();
+  const n = ring.length;
+  const pos = new Float32Array(6 * n); // bottom ring, then top ring
+  ring.forEach(([x, y], i) => {
+    pos.set([x, y, z0], 3 * i);
+    pos.set([x, y, z1], 3 * (n + i));
+  });
+  const index = [];
+  for (let i = 0; i < n; i++) {
+    const j = (i + 1) % n;
+    index.push(i, j, n + j, i, n + j, n + i);
+  }
+  for (const [a, b, c] of triangulate(ring)) index.push(a, c, b, n + a, n + b, n + c);
+  const faces = new BufferGeometry().setAttribute("position", new BufferAttribute(pos, 3));
+  faces.setIndex(index);
+  const mesh = new Mesh(
+    faces,
+    new MeshBasicMaterial({
+      color: colour,
+      transparent: true,
+      opacity,
+      depthWrite: false,
+      side: DOUBLE_SIDE,
+    }),
+  );
+  mesh.renderOrder = 1;
+  const edges = [];
+  for (let i = 0; i < n; i++) {
+    const j = (i + 1) % n;
+    edges.push(i, j, n + i, n + j, i, n + i);
+  }
+  const lineGeometry = new BufferGeometry().setAttribute("position", new BufferAttribute(pos, 3));
+  lineGeometry.setIndex(edges);
+  // the edges show through buildings: a closure behind a tower is still there
+  const lines = new LineSegments(
+    lineGeometry,
+    new LineBasicMaterial({ color: colour, transparent: true, opacity: 0.85, depthTest: false }),
+  );
+  lines.renderOrder = 4;
+  const cx = ring.reduce((s, p) => s + p[0], 0) / n;
+  const cy = ring.reduce((s, p) => s + p[1], 0) / n;
+  return { objects: [mesh, lines], anchor: new Vector3(cx, cy, z1) };
+}
+
+function signedArea(ring) {
+  let a = 0;
+  for (let i = 0; i < ring.length; i++) {
+    const [x0, y0] = ring[i];
+    const [x1, y1] = ring[(i + 1) % ring.length];
+    a += x0 * y1 - x1 * y0;
+  }
+  return a / 2;
+}
+
+/** Triangles (index triples, counter-clockwise) of a simple counter-clockwise polygon: ear
+ * clipping, which a box or a hand-drawn polygon of a few dozen corners needs no better than. */
+function triangulate(ring) {
+  const left = ring.map((_, i) => i);
+  const out = [];
+  const cross = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+  let guard = 0;
+  while (left.length > 3 && guard++ < 10000) {
+    let clipped = false;
+    for (let k = 0; k < left.length; k++) {
+      const [ia, ib, ic] = [left[(k + left.length - 1) % left.length], left[k], left[(k + 1) % left.length]];
+      const [a, b, c] = [ring[ia], ring[ib], ring[ic]];
+      if (cross(a, b, c) <= 0) continue; // a reflex corner: no ear
+      const inside = left.some(
+        (j) =>
+          j !== ia &&
+          j !== ib &&
+          j !== ic &&
+          cross(a, b, ring[j]) >= 0 &&
+          cross(b, c, ring[j]) >= 0 &&
+          cross(c, a, ring[j]) >= 0,
+      );
+      if (inside) continue;
+      out.push([ia, ib, ic]);
+      left.splice(k, 1);
+      clipped = true;
+      break;
+    }
+    if (!clipped) break; // degenerate (collinear corners): what is left gets a fan
+  }
+  for (let k = 1; k + 1 < left.length; k++) out.push([left[0], left[k], left[k + 1]]);
+  return out;
 }
 
 /** Whether WebGL here is drawn on the CPU (what a throwaway context says its renderer is). */
