@@ -62,7 +62,7 @@ class Service:
             max_pedestrians=settings.max_pedestrians,
             pedestrian_ttl_max=settings.pedestrian_ttl_max,
         )
-        self.constraints = ConstraintBook()
+        self.constraints = ConstraintBook(self.world)
         self.engine.constraint_book = self.constraints
         self.store: Store = open_store(
             settings.redis_url, settings.redis_prefix, settings.lease_log_max, settings.redis_commit_timeout
@@ -104,15 +104,18 @@ class Service:
         return "not ready: the last tick failed (see the log)"
 
     def _registry(self) -> Commit:
-        """What a wiped store needs besides the queued ticks: every UAV's and token's record and
-        the pedestrians (the writer thread asks; this runs on the event loop)."""
+        """What a wiped store needs besides the queued ticks: every UAV's, token's and constraint's
+        record and the pedestrians (the writer thread asks; this runs on the event loop)."""
         e = self.engine
         uavs = {
             uav_id: json.dumps(actions.registry_record(self, slot, int(e.mission_tick[slot])))
             for uav_id, slot in e.slot_of.items()
         }
         tokens = {r["id"]: json.dumps(r) for r in self.tokens.records()}
-        return Commit(registry=(uavs, tokens), pedestrians=json.dumps(e.pedestrian_records()))
+        constraints = {c: json.dumps(entry.record) for c, entry in self.constraints.entries.items()}
+        return Commit(
+            registry=(uavs, tokens), constraints=constraints, pedestrians=json.dumps(e.pedestrian_records())
+        )
 
     def _deposed(self) -> None:
         """Another instance took the lead: its UAVs' sockets close, so they reconnect to it."""

@@ -5,6 +5,7 @@ the REST surface with its bad inputs, persistence and audit."""
 from __future__ import annotations
 
 import itertools
+import json
 from collections import deque
 
 import httpx
@@ -356,3 +357,28 @@ def test_constraints_survive_a_restart_on_redis(tmp_path, redis_url):  # noqa: F
         assert [x["id"] for x in c.get("/v1/constraints").json()["constraints"]] == ["kept"]
         assert c.get("/v1/audit").json()["entries"][0]["target"] == "kept"
         assert httpx.get(s.url + "/readyz").status_code == 200
+
+
+@pytest.mark.parametrize("kind", ["memory", "redis"])
+def test_a_wiped_store_gets_the_constraints_back_with_the_registry(kind, redis_url):  # noqa: F811
+    """The writer rewrites a store that came back empty from the service's memory: constraints
+    included (``Service._registry``)."""
+    import asyncio
+    import secrets
+
+    from service.store import Commit, MemoryStore
+    from service.store.redis import RedisStore
+
+    async def run() -> dict:
+        store = MemoryStore() if kind == "memory" else RedisStore(redis_url, f"wiped-{secrets.token_hex(4)}:")
+        await store.open()
+        try:
+            record = {"id": "kept", "reason": "r"}
+            store.write(Commit(tick=5, registry=({}, {}), constraints={"kept": json.dumps(record)}), None)
+            return (await store.load()).constraints
+        finally:
+            await store.close()
+
+    assert {k: v if isinstance(v, dict) else json.loads(v) for k, v in asyncio.run(run()).items()} == {
+        "kept": {"id": "kept", "reason": "r"}
+    }

@@ -82,6 +82,8 @@ class Commit:
     pedestrians: str | None = None
     log: list[tuple[int, str]] = field(default_factory=list)
     registry: tuple[dict[str, str], dict[str, str]] | None = None
+    constraints: dict[str, str] = field(default_factory=dict)
+    """With ``registry``: every constraint (id → JSON), rewritten with it."""
 
     @classmethod
     def of_tick(
@@ -111,6 +113,7 @@ class Commit:
         self.log.extend(later.log)
         if later.registry is not None:
             self.registry = later.registry
+            self.constraints = later.constraints
 
 
 #: entries of the audit log a store keeps (the oldest go)

@@ -72,6 +72,7 @@ class MemoryStore:
             uavs, tokens = commit.registry
             state.uavs.update((k, as_record(v)) for k, v in uavs.items())
             state.tokens.update((k, as_record(v)) for k, v in tokens.items())
+            state.constraints.update((k, as_record(v)) for k, v in commit.constraints.items())
         state.tick = max(state.tick, commit.tick)
         for tick, text in commit.log:
             if len(self._log) == self._log.maxlen:

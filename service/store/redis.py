@@ -54,14 +54,15 @@ return 0
 # One commit, atomic, fenced. KEYS: leader, epoch, schema, telemetry, leases, pedestrians, tick,
 # lease-log, uavs, tokens. ARGV: instance ('' = no fence), epoch, ttl ms, log max length, tick,
 # pedestrians JSON ('' = unchanged), schema ('' unless rewriting a wiped store), then counts of
-# telemetry pairs, lease pairs, log entries, UAV pairs, token pairs, and those values in turn.
+# telemetry pairs, lease pairs, log entries, UAV pairs, token pairs, constraint pairs, and those
+# values in turn.
 # A commit whose tick the store has already (sent again after a timeout that hid its success, or
 # overtaken by a later one) writes nothing, and log entries of ticks stored already are skipped:
 # re-sending is idempotent. Returns 1 written, -1 fenced off (another instance took the lead:
 # nothing written), -2 the store lost everything (nothing written; the caller rewrites it with the
 # registry).
 _COMMIT = """
-local n = 13
+local n = 14
 if redis.call('EXISTS', KEYS[3]) == 0 and ARGV[7] == '' then return -2 end
 if ARGV[1] ~= '' then
   local epoch = redis.call('GET', KEYS[2])
@@ -97,6 +98,7 @@ end
 n = n + 2 * entries
 hset(KEYS[9], tonumber(ARGV[11]))
 hset(KEYS[10], tonumber(ARGV[12]))
+hset(KEYS[11], tonumber(ARGV[13]))
 if ARGV[6] ~= '' then redis.call('SET', KEYS[6], ARGV[6]) end
 redis.call('SET', KEYS[7], ARGV[5])
 return 1
@@ -162,7 +164,8 @@ class RedisStore:
         self._commit_keys = [
             k.encode()
             for k in (self._leader, self._epoch, self._schema, self._telemetry, self._leases,
-                      self._pedestrians, self._tick, self._log, self._uavs, self._tokens)
+                      self._pedestrians, self._tick, self._log, self._uavs, self._tokens,
+                      self._constraints)
         ]  # fmt: skip
 
     @contextmanager
@@ -304,13 +307,14 @@ class RedisStore:
             b"%d" % len(commit.log),
             b"%d" % len(uavs),
             b"%d" % len(tokens),
+            b"%d" % len(commit.constraints),
         ]
         # (str as they are: hiredis encodes them in C, no Python loop over thousands of texts)
         for mapping in (commit.telemetry, commit.leases):
             args += chain.from_iterable(mapping.items())
         for tick, text in commit.log:
             args += [b"%d" % tick, text]
-        for mapping in (uavs, tokens):
+        for mapping in (uavs, tokens, commit.constraints):
             args += chain.from_iterable(mapping.items())
         keys = self._commit_keys
         with self._errors(f"committing tick {commit.tick}"):
