@@ -489,6 +489,9 @@ components:
             - arrived
             - stale
             - conflict
+            - held
+            - landing
+            - landed
         kind:
           type: array
           items:

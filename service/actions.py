@@ -10,9 +10,12 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from . import constraints
-from .engine import EngineError
+from .engine import Command, EngineError
 from .schemas import (
+    CommandIn,
     ConstraintCreate,
     Destination,
     Geodetic,
@@ -51,6 +54,7 @@ async def register(svc: Service, request: UavCreate) -> Registered:
         here = _enu(svc, request.position.position, request.position.geodetic, "position")
         e.check_position(here, "position.position")
     slot = e.register(request.id)
+    e.priority[slot] = request.priority
     if dest is not None:
         e.set_destination(request.id, dest)
     if here is not None:
@@ -173,6 +177,78 @@ async def delete_constraint(svc: Service, constraint_id: str, who: Principal) ->
     return svc.constraints.view(entry, now)
 
 
+async def command(svc: Service, request: CommandIn, who: Principal) -> list[str]:
+    """An operator's hold, land or resume for some UAVs, a zone's or all; stored (each UAV's
+    registry record) and audited before it takes effect; returns the UAVs it applies to."""
+    e = svc.engine
+    if request.all:
+        uavs, target = list(e.slot_of), "all"
+    elif request.box is not None:
+        uavs = e.uavs_in(np.asarray(request.box.min), np.asarray(request.box.max))
+        target = f"box {request.box.min}–{request.box.max}"
+    else:
+        for uav_id in request.uavs:
+            e.slot(uav_id)  # 404 for an unknown one, before anything changes
+        uavs, target = list(dict.fromkeys(request.uavs)), ",".join(request.uavs[:10])
+    code = {"hold": Command.HOLD, "land": Command.LAND, "resume": Command.NONE}[request.command]
+    before = {u: int(e.command[e.slot(u)]) for u in uavs}
+    e.set_command(uavs, code)
+    try:
+        for u in uavs:
+            await svc.store.put_uav(registry_record(svc, e.slot(u), int(e.mission_tick[e.slot(u)])))
+        await svc.store.append_audit(
+            constraints.audit_entry(
+                who,
+                f"command.{request.command}",
+                target,
+                time.time(),
+                uavs=uavs[:1000],
+                reason=request.reason,
+            )  # fmt: skip
+        )
+    except Exception:
+        for u, c in before.items():
+            if u in e.slot_of:
+                e.command[e.slot(u)] = c
+        raise
+    log.info("%s for %d UAV(s) (%s) by %s", request.command, len(uavs), target, who.token_id)
+    return uavs
+
+
+async def set_priority(svc: Service, uav_id: str, priority: int, who: Principal) -> int:
+    e = svc.engine
+    slot = e.slot(uav_id)
+    before = int(e.priority[slot])
+    e.set_priority(uav_id, priority)
+    try:
+        await svc.store.put_uav(registry_record(svc, slot, int(e.mission_tick[slot])))
+        await svc.store.append_audit(
+            constraints.audit_entry(who, "uav.priority", uav_id, time.time(), priority=priority, was=before)
+        )
+    except Exception:
+        e.priority[slot] = before
+        raise
+    return slot
+
+
+async def set_emergency(svc: Service, uav_id: str, reason: str | None, who: Principal) -> int:
+    """Declare (``reason``) or end (None) a UAV's emergency."""
+    e = svc.engine
+    slot = e.slot(uav_id)
+    before = bool(e.emergency[slot])
+    e.set_emergency(uav_id, reason is not None)
+    try:
+        await svc.store.put_uav(registry_record(svc, slot, int(e.mission_tick[slot])))
+        action = "uav.emergency" if reason is not None else "uav.emergency_end"
+        await svc.store.append_audit(constraints.audit_entry(who, action, uav_id, time.time(), reason=reason))
+    except Exception:
+        e.emergency[slot] = before
+        raise
+    if reason is not None:
+        log.warning("UAV %s declared an emergency (by %s): %s", uav_id, who.token_id, reason)
+    return slot
+
+
 def registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any]:
     """The UAV's entry in the store's registry. ``mission_tick``: the tick its destination was
     set in (the engine's priority for older missions; unused without a destination)."""
@@ -182,6 +258,9 @@ def registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any
         "registered_at": round(time.time(), 3),
         "destination": view["destination"],
         "mission_tick": int(mission_tick) if view["destination"] is not None else 0,
+        "priority": view["priority"],
+        "emergency": view["emergency"],
+        "command": view["command"],
     }
 
 
@@ -233,6 +312,10 @@ async def restore(svc: Service) -> None:
             telemetry=None if telemetry is None else as_record(telemetry),
             lease_text=None if lease is None else as_text(lease),
         )
+        slot = e.slot_of[uav_id]
+        e.priority[slot] = int(uav.get("priority", 0))
+        e.emergency[slot] = bool(uav.get("emergency", False))
+        e.command[slot] = {"hold": Command.HOLD, "land": Command.LAND}.get(uav.get("command"), Command.NONE)
     for record in state.constraints.values():
         svc.constraints.add(as_record(record))
     for key, h in state.pedestrians.items():

@@ -30,6 +30,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 
@@ -58,8 +59,46 @@ from airspace.world import World, WorldBatch
 
 log = logging.getLogger("pharos.engine")
 
+# The shield's right of way (a UAV is never pushed by one of lower priority), from the top:
 TOP_PRIORITY = 1e15  # stale and conflicting UAVs are never pushed
-LEAVING_PRIORITY = 1e12  # UAVs led out of a constraint push the ones planned (never the fixed)
+EMERGENCY_PRIORITY = 1e14  # emergencies: planned first, ahead of everyone movable
+COMMANDED_PRIORITY = 1e13  # held or landing on an operator's command: kept where told
+LEAVING_PRIORITY = 1e12  # led out of a constraint: ahead of every mission
+PRIORITY_STEP = 1e7  # then each F3548 priority level (0–1000) ahead of the one below, and within
+MAX_PRIORITY = 1000  # a level the older mission first (ticks since its destination, < 1e7)
+DOWN = 6  # (the action −z)
+CLEAR_AHEAD = 4  # cells of an emergency's way kept clear ahead of it
+
+
+def direct_path(world: World, start: int, goal: int, length: int) -> list[tuple[int, int]]:
+    """Up to ``length`` (key, action) steps of the direct way from key ``start`` to ``goal``:
+    each step along the axis with the most left to go (x, y, z on ties), stopping before a
+    blocked cell."""
+    path, here = [], world.key_to_index(np.int64(start))
+    there = world.key_to_index(np.int64(goal))
+    for _ in range(length):
+        left = there - here
+        if not np.any(left):
+            break
+        axis = int(np.argmax(np.abs(left)))
+        action = 1 + 2 * axis + (0 if left[axis] > 0 else 1)  # +x −x +y −y +z −z
+        here = here + ACTIONS[action]
+        key = int(world.key(here))
+        if world.blocked[key]:
+            break
+        path.append((key, action))
+    return path
+
+
+class Command(IntEnum):
+    """An operator's command to a UAV (``Engine.set_command``)."""
+
+    NONE = 0
+    HOLD = 1
+    LAND = 2
+
+
+COMMAND_LABELS = (None, "hold", "land")
 
 
 UAV_COLUMNS = (
@@ -286,6 +325,9 @@ class Engine:
         grow("violations", (), 0, np.int64)
         grow("ack", (), -1, np.int64)  # lease version the last report acknowledged; -1: none given
         grow("flown", (), False, bool)  # has sent telemetry (not only a position at registration)
+        grow("priority", (), 0, np.int64)  # right of way (F3548 priority: higher wins)
+        grow("emergency", (), False, bool)  # declared: planned first, ahead of every priority
+        grow("command", (), Command.NONE, np.int8)  # an operator's hold or land
         if old:
             self.leases.grow(capacity)
             self.contingencies.grow(capacity)
@@ -308,7 +350,7 @@ class Engine:
         for name, value in (
             ("pos", np.nan), ("vel", 0.0), ("tel_t", np.nan), ("tel_rx", np.nan), ("dest", np.nan),
             ("has_dest", False), ("mission_tick", 0), ("state", UAVState.PENDING), ("violations", 0),
-            ("ack", -1), ("flown", False),
+            ("ack", -1), ("flown", False), ("priority", 0), ("emergency", False), ("command", Command.NONE),
         ):  # fmt: skip
             getattr(self, name)[slot] = value
         self.leases.clear(slot)
@@ -377,6 +419,27 @@ class Engine:
         if self._blocked[(cell[0] + pad) * s0 + (cell[1] + pad) * s1 + (cell[2] + pad) * s2]:
             raise EngineError(422, field, f"({x:g}, {y:g}, {z:g}) is in a cell occupied by a building")
         return cell
+
+    def set_command(self, uav_ids: list[str], command: Command) -> None:
+        """An operator's hold, land or (``Command.NONE``) resume, from the next tick."""
+        self.command[[self.slot(u) for u in uav_ids]] = command
+
+    def set_priority(self, uav_id: str, priority: int) -> None:
+        if not 0 <= priority <= MAX_PRIORITY:
+            raise EngineError(422, "priority", f"must lie in [0, {MAX_PRIORITY}], got {priority}")
+        self.priority[self.slot(uav_id)] = priority
+
+    def set_emergency(self, uav_id: str, emergency: bool) -> None:
+        self.emergency[self.slot(uav_id)] = emergency
+
+    def uavs_in(self, lo: np.ndarray, hi: np.ndarray) -> list[str]:
+        """The UAVs whose last position lies in the box [lo, hi] (ENU metres)."""
+        slots = np.array(list(self.slot_of.values()), dtype=np.int64)
+        if not len(slots):
+            return []
+        p = self.pos[slots]
+        inside = np.all((p >= lo) & (p <= hi), axis=1)  # (NaN: no position yet: not inside)
+        return [self.ids[s] for s in slots[inside].tolist()]
 
     def check_open(self, cell: tuple[int, int, int], field: str) -> None:
         """Refuse (409) a cell an active constraint closes, naming the constraint."""
@@ -625,11 +688,39 @@ class Engine:
             plan = movable & has_dest & ~arrived
             # a UAV in a closed cell is led out (whether it has a destination or not)
             leaving = np.flatnonzero(movable & closures.closed(keys)) if len(closures.keys) else me[:0]
+            # then operators' commands (a UAV led out of a constraint obeys once it is out)
+            cmd = self.command[ids]
+            commanded = movable & (cmd != Command.NONE)
+            commanded[leaving] = False
+            plan &= ~commanded
+            landing = np.flatnonzero(commanded & (cmd == Command.LAND))
+            ground = world.blocked[keys[landing] + world.action_offsets[DOWN]]  # on a roof or the ground
+            landed, landing = landing[ground], landing[~ground]
             # only the policy reads ρ; the neighbours found before (by ``prepare``) are reused
             # wherever they still hold
             rho, self._neighbours = repulsion_update(
                 self._neighbours, ids, pos, self.policy.fleet_size - 1, DEFAULT_PARAMS.distance_floor, plan
             )  # fmt: skip
+            # an emergency flies the direct way; the free cells of its next ``CLEAR_AHEAD`` are
+            # reserved for it, and UAVs in them are made to leave (they hover only if they cannot)
+            emergency = np.flatnonzero(plan & self.emergency[ids])
+            first_move, clearing = {}, np.zeros(n, dtype=bool)
+            if len(emergency):
+                self._occ[keys] = me
+                try:
+                    for i in emergency.tolist():
+                        path = direct_path(
+                            world, int(keys[i]), int(world.key(world.cell_index(dest[i]))), CLEAR_AHEAD
+                        )
+                        if not path:
+                            continue
+                        first_move[i] = path[0][1]
+                        ahead = np.array([k for k, _ in path], dtype=np.int64)
+                        holder, there = res.holder(ahead), self._occ[ahead]
+                        res.hold(ahead[(holder == -1) & (there < 0)], i)
+                        clearing[there[(there >= 0) & (there != i)]] = True
+                finally:
+                    self._occ[keys] = -1
             # moves into cells reserved for another UAV are off the table, for policy and shield
             reserved = res.moves_into_others(keys, world.action_offsets, me)
             if len(leaving):  # outward moves only: into closed cells nearer the outside, or out
@@ -648,7 +739,20 @@ class Engine:
             chosen = np.flatnonzero(plan)
             if len(chosen):
                 prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
-            priority = np.where(plan, (tick - self.mission_tick[ids] + 1).astype(np.float64), 0.0)
+            age = np.minimum(tick - self.mission_tick[ids] + 1, PRIORITY_STEP - 1).astype(np.float64)
+            priority = np.where(plan, self.priority[ids] * PRIORITY_STEP + age, 0.0)
+            priority[self.emergency[ids] & plan] += EMERGENCY_PRIORITY
+            for i, a in first_move.items():
+                prefs[i] = 0.0
+                prefs[i, a] = 1.0
+                prefs[i, HOVER] = 1e-6
+            if clearing.any():  # out of an emergency's way: any move first, hovering last
+                prefs[clearing] = np.where(mask[clearing], np.maximum(prefs[clearing], 1e-3), 0.0)
+                prefs[clearing, HOVER] = 1e-6
+            if len(landing):  # straight down (the shield keeps it there if the cell below is taken)
+                prefs[landing, DOWN] = 1.0
+                prefs[landing, HOVER] = 1e-6
+            priority[commanded] = COMMANDED_PRIORITY
             if len(leaving):
                 # the shortest way out, the move nearest its destination first; ahead of everyone
                 # planned (it may push them), behind the stale and conflicting
@@ -671,6 +775,9 @@ class Engine:
         kind = np.where(conflict & fresh, LeaseKind.CONFLICT, LeaseKind.NORMAL).astype(np.int8)
         st = np.where(has_dest, np.where(arrived, UAVState.ARRIVED, UAVState.ACTIVE), UAVState.IDLE)
         st = st.astype(np.int8)
+        st[commanded & (cmd == Command.HOLD)] = UAVState.HELD
+        st[landing] = UAVState.LANDING
+        st[landed] = UAVState.LANDED
         st[conflict] = UAVState.CONFLICT
         kind[stale] = LeaseKind.CONTINGENCY
         st[stale] = UAVState.STALE
@@ -867,6 +974,9 @@ class Engine:
             "telemetry_age": round(now - self.tel_rx[slot], 3) if has_tel else None,
             "lease": self.lease_dict(slot),
             "violations": int(self.violations[slot]),
+            "priority": int(self.priority[slot]),
+            "emergency": bool(self.emergency[slot]),
+            "command": COMMAND_LABELS[self.command[slot]],
         }
 
     def uav_columns(self, slots: np.ndarray, now: float) -> tuple[np.ndarray, list[str], list[str]]:

@@ -114,6 +114,8 @@ class UavCreate(_In):
     position: Destination | None = None
     """Where it is now (e.g. its launch pad): it holds that cell from registration on, so no
     lease is given into it before its first telemetry."""
+    priority: Annotated[int, Field(strict=True, ge=0, le=1000)] = 0
+    """Right of way, as F3548 priorities (higher wins; an operator may change it)."""
 
 
 class UavTokenCreate(_In):
@@ -186,6 +188,12 @@ class UavView(BaseModel):
     lease: Lease | None
     violations: int
     """Telemetry reports that were outside the UAV's own valid lease."""
+    priority: int
+    """Right of way (as F3548 priorities: higher wins), 0–1000."""
+    emergency: bool
+    """Declared an emergency: planned first, ahead of every priority."""
+    command: Literal["hold", "land"] | None
+    """An operator's standing command (None: flies its mission)."""
 
 
 class UavCreated(BaseModel):
@@ -402,3 +410,41 @@ class Airspace(BaseModel):
     uavs: list[UavView]
     humans: list[Human]
     metrics: Metrics
+
+
+# --- operators' controls --------------------------------------------------------------------------
+
+
+class PriorityIn(_In):
+    priority: Annotated[int, Field(strict=True, ge=0, le=1000)]
+    """Right of way, as F3548 priorities: a UAV is never pushed aside by one of lower priority."""
+
+
+class EmergencyIn(_In):
+    reason: Annotated[str, StringConstraints(min_length=1, max_length=500)]
+
+
+class CommandIn(_In):
+    """``hold`` (leases keep each UAV where it is), ``land`` (straight down to the ground or the
+    roof below) or ``resume``, for the UAVs listed in ``uavs``, every UAV in ``box`` (ENU metres:
+    a zone), or ``all``: exactly one of the three."""
+
+    command: Literal["hold", "land", "resume"]
+    uavs: Annotated[list[UavId], Field(min_length=1, max_length=10_000)] | None = None
+    box: ConstraintBox | None = None
+    all: bool = False
+    reason: Annotated[str, StringConstraints(max_length=500)] = ""
+
+    @model_validator(mode="after")
+    def _one_target(self) -> CommandIn:
+        if sum((self.uavs is not None, self.box is not None, self.all)) != 1:
+            raise ValueError(
+                "give exactly one of uavs (a list of ids), box (a zone, ENU metres) or all: true"
+            )
+        return self
+
+
+class CommandDone(BaseModel):
+    command: str
+    uavs: list[str]
+    """The UAVs it now applies to."""

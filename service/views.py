@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import STATE_LABELS, Engine
+from .engine import COMMAND_LABELS, STATE_LABELS, Engine
 
 _LEASE_HEAD = '{"type":"lease",'
 _dumps = json.JSONEncoder(separators=(",", ":")).encode
@@ -36,6 +36,9 @@ class UavSnapshot:
     tel_rx: np.ndarray
     violations: np.ndarray
     leases: list[str | None]
+    priority: np.ndarray
+    emergency: np.ndarray
+    command: np.ndarray
 
     @classmethod
     def of(cls, e: Engine, now: float) -> UavSnapshot:
@@ -44,7 +47,8 @@ class UavSnapshot:
         slots = np.fromiter(e.slot_of.values(), dtype=np.int64, count=len(ids))
         texts = e.lease_texts
         return cls(now, ids, e.state[slots], e.pos[slots], e.vel[slots], e.dest[slots], e.has_dest[slots],
-                   e.tel_rx[slots], e.violations[slots], [texts[s] for s in slots.tolist()])  # fmt: skip
+                   e.tel_rx[slots], e.violations[slots], [texts[s] for s in slots.tolist()],
+                   e.priority[slots], e.emergency[slots], e.command[slots])  # fmt: skip
 
 
 def _lease(text: str | None) -> str:
@@ -72,6 +76,9 @@ def uavs_json(s: UavSnapshot) -> str:
             "destination": dest[i] if s.has_dest[i] else None,
             "telemetry_age": round(s.now - rx[i], 3) if told else None,
             "violations": int(s.violations[i]),
+            "priority": int(s.priority[i]),
+            "emergency": bool(s.emergency[i]),
+            "command": COMMAND_LABELS[int(s.command[i])],
         }
         parts.append(_dumps(view)[:-1] + ',"lease":' + _lease(s.leases[i]) + "}")
     return "[" + ",".join(parts) + "]"

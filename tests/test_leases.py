@@ -262,7 +262,9 @@ def test_the_wgs84_footprint_contains_every_corner_of_the_box():
 
 def test_kinds_and_states_have_the_wire_labels():
     assert [k.label for k in LeaseKind] == ["none", "normal", "contingency", "conflict"]
-    assert [s.label for s in UAVState] == ["pending", "idle", "active", "arrived", "stale", "conflict"]
+    assert [s.label for s in UAVState] == [
+        "pending", "idle", "active", "arrived", "stale", "conflict", "held", "landing", "landed"
+    ]  # fmt: skip
     assert LeaseKind.parse("contingency") is LeaseKind.CONTINGENCY
 
 

@@ -52,6 +52,12 @@ class UAVState(IntEnum):
     """Silent for ``stale_ticks`` (or reporting, naming a lease older than its contingency):
     holds a contingency volume."""
     CONFLICT = 5
+    HELD = 6
+    """An operator's hold: leases keep it where it is (until ``resume``)."""
+    LANDING = 7
+    """An operator's land: leases take it straight down."""
+    LANDED = 8
+    """Landed on the ground or a roof (or as low as it can go), after a land command."""
 
     @property
     def label(self) -> str:

@@ -1,4 +1,5 @@
-"""``/v1/constraints``: operators' restricted volumes, and ``/v1/audit``: who changed what."""
+"""Operators' controls: ``/v1/constraints`` (restricted volumes), ``/v1/commands`` (hold, land,
+resume) and ``/v1/audit`` (who changed what)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,16 @@ from fastapi import APIRouter, Depends, Query
 from .. import actions
 from ..auth import Principal
 from ..engine import EngineError
-from ..schemas import AuditLog, Constraint, ConstraintCreate, Constraints, Error, UavId
+from ..schemas import (
+    AuditLog,
+    CommandDone,
+    CommandIn,
+    Constraint,
+    ConstraintCreate,
+    Constraints,
+    Error,
+    UavId,
+)
 from ..volume4d import constraint_volumes
 from .deps import Svc, Who, require_scope
 
@@ -87,6 +97,20 @@ async def get_constraint_volume4d(constraint_id: UavId, svc: Svc, who: Who):
 )
 async def delete_constraint(constraint_id: UavId, svc: Svc, who: Operator):
     return await actions.delete_constraint(svc, constraint_id, who)
+
+
+@router.post(
+    "/commands",
+    response_model=CommandDone,
+    summary="Hold, land or resume UAVs: listed, in a zone, or all (operator token)",
+    operation_id="command",
+    responses={
+        404: {"model": Error, "description": "A listed UAV is unknown (nothing changed)"},
+        503: {"model": Error, "description": "The store is unreachable (nothing changed; retry)"},
+    },
+)
+async def command(body: CommandIn, svc: Svc, who: Operator):
+    return {"command": body.command, "uavs": await actions.command(svc, body, who)}
 
 
 @router.get(

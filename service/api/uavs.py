@@ -4,15 +4,28 @@ from __future__ import annotations
 
 import asyncio
 import time
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Response
 
 from .. import actions
+from ..auth import Principal
 from ..runtime import Service
-from ..schemas import Destination, Error, Lease, Telemetry, UavCreate, UavCreated, UavId, UavView
+from ..schemas import (
+    Destination,
+    EmergencyIn,
+    Error,
+    Lease,
+    PriorityIn,
+    Telemetry,
+    UavCreate,
+    UavCreated,
+    UavId,
+    UavView,
+)
 from ..views import UavSnapshot, uavs_json
 from ..volume4d import Volume4D, lease_volume4d
-from .deps import Svc, require_admin, require_operator, uav_access, uav_read_access
+from .deps import Svc, Who, require_admin, require_operator, require_scope, uav_access, uav_read_access
 
 router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
 
@@ -152,3 +165,49 @@ def _lease(svc: Service, uav_id: str) -> dict:
         message = f"UAV {uav_id!r} has no lease yet (one comes with the tick after its first report)"
         raise HTTPException(404, [{"field": "uav_id", "message": message}])
     return lease
+
+
+def uav_or_operator(uav_id: UavId, who: Who) -> Principal:
+    """Its own token, an operator's or an admin's."""
+    if not (who.is_uav(uav_id) or who.can_read()):
+        said = f"a {who.scope} token cannot do this for UAV {uav_id!r} (needs its own, operator or admin)"
+        raise HTTPException(403, [{"field": "authorization", "message": said}])
+    return who
+
+
+Controller = Annotated[Principal, Depends(require_scope("operator", "admin", to="change a UAV's priority"))]
+
+
+@router.put(
+    "/{uav_id}/priority",
+    response_model=UavView,
+    summary="Set the UAV's right of way (operator token)",
+    operation_id="set_priority",
+)
+async def set_priority(uav_id: UavId, body: PriorityIn, svc: Svc, who: Controller):
+    slot = await actions.set_priority(svc, uav_id, body.priority, who)
+    return svc.engine.uav_view(slot, time.time())
+
+
+@router.post(
+    "/{uav_id}/emergency",
+    response_model=UavView,
+    summary="Declare an emergency (own or operator token): planned first, ahead of every priority",
+    operation_id="declare_emergency",
+)
+async def declare_emergency(
+    uav_id: UavId, body: EmergencyIn, svc: Svc, who: Annotated[Principal, Depends(uav_or_operator)]
+):
+    slot = await actions.set_emergency(svc, uav_id, body.reason, who)
+    return svc.engine.uav_view(slot, time.time())
+
+
+@router.delete(
+    "/{uav_id}/emergency",
+    response_model=UavView,
+    summary="End the UAV's emergency (own or operator token)",
+    operation_id="end_emergency",
+)
+async def end_emergency(uav_id: UavId, svc: Svc, who: Annotated[Principal, Depends(uav_or_operator)]):
+    slot = await actions.set_emergency(svc, uav_id, None, who)
+    return svc.engine.uav_view(slot, time.time())

@@ -173,6 +173,8 @@ class Store(Protocol):
     async def delete_constraint(self, constraint_id: str, audit: Record) -> None:
         """Remove a constraint and append its audit entry, together."""
 
+    async def append_audit(self, entry: Record) -> None: ...
+
     async def audit(self, count: int = 100) -> list[Record]:
         """The newest ``count`` audit entries, newest first."""
 

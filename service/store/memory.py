@@ -57,6 +57,9 @@ class MemoryStore:
         self._state.constraints.pop(constraint_id, None)
         self._audit.append(copy.deepcopy(audit))
 
+    async def append_audit(self, entry: Record) -> None:
+        self._audit.append(copy.deepcopy(entry))
+
     async def audit(self, count: int = 100) -> list[Record]:
         return [copy.deepcopy(e) for e in list(self._audit)[::-1][:count]]
 

@@ -280,6 +280,13 @@ class RedisStore:
                 pipe.ltrim(self._audit, 0, AUDIT_MAX - 1)
                 await pipe.execute()
 
+    async def append_audit(self, entry: Record) -> None:
+        with self._errors("writing the audit log"):
+            async with self._client.pipeline(transaction=True) as pipe:
+                pipe.lpush(self._audit, _dumps(entry))
+                pipe.ltrim(self._audit, 0, AUDIT_MAX - 1)
+                await pipe.execute()
+
     async def audit(self, count: int = 100) -> list[Record]:
         with self._errors("reading the audit log"):
             raw = await self._client.lrange(self._audit, 0, count - 1)

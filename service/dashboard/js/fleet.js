@@ -2,7 +2,17 @@
 // UAVs whose row changed since the frame each names. Kept columnar (one Float64Array of rows, slots swap-removed) so a tick of
 // 1,000 UAVs is a few typed-array writes, and turned into the scene's `view` (see scene.js).
 
-export const STATES = ["pending", "idle", "active", "arrived", "stale", "conflict"];
+export const STATES = [
+  "pending",
+  "idle",
+  "active",
+  "arrived",
+  "stale",
+  "conflict",
+  "held",
+  "landing",
+  "landed",
+];
 export const KINDS = ["none", "normal", "contingency", "conflict"];
 const STATE_CODE = Object.fromEntries(STATES.map((s, i) => [s, i]));
 const KIND_CODE = Object.fromEntries(KINDS.map((k, i) => [k, i]));
@@ -130,8 +140,12 @@ export class Fleet {
     const r = i * this.width;
     const c = this.col;
     const at = (name) => this.rows[r + c[name]];
-    const vec = (a, b, d) => (Number.isNaN(at(a)) ? null : [at(a), at(b), at(d)]);
-    const since = this.time - this.rowTime[i] + (performance.now() - this.receivedAt) / 1000;
+    const vec = (a, b, d) =>
+      Number.isNaN(at(a)) ? null : [at(a), at(b), at(d)];
+    const since =
+      this.time -
+      this.rowTime[i] +
+      (performance.now() - this.receivedAt) / 1000;
     const age = at("telemetry_age");
     return {
       id: this.ids[i],

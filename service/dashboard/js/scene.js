@@ -34,8 +34,19 @@ import {
   WebGLRenderer,
 } from "../vendor/three.module.min.js";
 
-/** UAV colours in STATES order (fleet.js): pending, idle, active, arrived, stale, conflict. */
-export const UAV_COLOURS = ["#94a3b8", "#e2e8f0", "#22d3ee", "#4ade80", "#fbbf24", "#ff1f3d"];
+/** UAV colours in STATES order (fleet.js): pending, idle, active, arrived, stale, conflict, and an
+ * operator's held, landing, landed. */
+export const UAV_COLOURS = [
+  "#94a3b8",
+  "#e2e8f0",
+  "#22d3ee",
+  "#4ade80",
+  "#fbbf24",
+  "#ff1f3d",
+  "#c084fc",
+  "#a78bfa",
+  "#7c3aed",
+];
 /** Lease colours by kind: (none), normal, contingency, conflict. */
 export const LEASE_COLOURS = [null, "#38bdf8", "#f59e0b", "#ff1f3d"];
 export const HUMAN_COLOUR = "#f472b6";
@@ -45,7 +56,9 @@ const DOUBLE_SIDE = 2; // three's DoubleSide (the bundle need not export a numbe
 const CONFLICT = 3;
 const UAV_RADIUS = 0.7;
 // the twelve edges of the unit cube as corner-index pairs (corner bits: x, y, z)
-const EDGES = [0, 1, 2, 3, 4, 5, 6, 7, 0, 2, 1, 3, 4, 6, 5, 7, 0, 4, 1, 5, 2, 6, 3, 7];
+const EDGES = [
+  0, 1, 2, 3, 4, 5, 6, 7, 0, 2, 1, 3, 4, 6, 5, 7, 0, 4, 1, 5, 2, 6, 3, 7,
+];
 
 const rgb = (hex) => new Color(hex).toArray();
 const UAV_RGB = UAV_COLOURS.map(rgb);
@@ -74,9 +87,16 @@ class Instances {
         this.mesh.dispose();
       }
       this.capacity = Math.max(64, n, 2 * this.capacity);
-      const mesh = new InstancedMesh(this.geometry, this.material, this.capacity);
+      const mesh = new InstancedMesh(
+        this.geometry,
+        this.material,
+        this.capacity,
+      );
       mesh.instanceMatrix.setUsage(DynamicDrawUsage);
-      mesh.instanceColor = new InstancedBufferAttribute(new Float32Array(3 * this.capacity), 3);
+      mesh.instanceColor = new InstancedBufferAttribute(
+        new Float32Array(3 * this.capacity),
+        3,
+      );
       mesh.instanceColor.setUsage(DynamicDrawUsage);
       mesh.frustumCulled = false; // the bounding sphere would be the one instance's
       mesh.renderOrder = this.renderOrder;
@@ -131,8 +151,12 @@ class Outlines {
     if (n > this.capacity || this.capacity === 0) {
       this.capacity = Math.max(64, n, 2 * this.capacity);
       const size = this.stride * this.capacity;
-      const pos = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
-      const col = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
+      const pos = new BufferAttribute(new Float32Array(size), 3).setUsage(
+        DynamicDrawUsage,
+      );
+      const col = new BufferAttribute(new Float32Array(size), 3).setUsage(
+        DynamicDrawUsage,
+      );
       this.geometry.setAttribute("position", pos);
       this.geometry.setAttribute("color", col);
     }
@@ -210,23 +234,52 @@ export class AirspaceScene {
       new SphereGeometry(UAV_RADIUS, 14, 10),
       new MeshLambertMaterial({ color: "#ffffff" }),
     );
-    const human = new CylinderGeometry(0.35, 0.35, 1.8, 10).rotateX(Math.PI / 2).translate(0, 0, 0.9);
-    this.humans = new Instances(this.scene, human, new MeshLambertMaterial({ color: HUMAN_COLOUR }));
+    const human = new CylinderGeometry(0.35, 0.35, 1.8, 10)
+      .rotateX(Math.PI / 2)
+      .translate(0, 0, 0.9);
+    this.humans = new Instances(
+      this.scene,
+      human,
+      new MeshLambertMaterial({ color: HUMAN_COLOUR }),
+    );
     const box = new BoxGeometry(1, 1, 1);
-    this.buildings = new Instances(this.scene, box, new MeshLambertMaterial({ color: "#64748b" }));
+    this.buildings = new Instances(
+      this.scene,
+      box,
+      new MeshLambertMaterial({ color: "#64748b" }),
+    );
     this.buildingEdges = new Outlines(this.scene, lineMaterial(0.35));
     this.leases = new Instances(this.scene, box, basic("#ffffff", 0.13), 1);
     // conflicts show through buildings and everything else, more opaque, drawn last
-    this.conflicts = new Instances(this.scene, box, basic("#ffffff", 0.55, { depthTest: false }), 3);
+    this.conflicts = new Instances(
+      this.scene,
+      box,
+      basic("#ffffff", 0.55, { depthTest: false }),
+      3,
+    );
     this.leaseEdges = new Outlines(this.scene, lineMaterial(0.55), 2);
-    this.conflictEdges = new Outlines(this.scene, lineMaterial(1, { depthTest: false }), 4, true);
+    this.conflictEdges = new Outlines(
+      this.scene,
+      lineMaterial(1, { depthTest: false }),
+      4,
+      true,
+    );
 
     const marker = basic("#ffffff", 0.9, { wireframe: true });
-    this.selected = new Mesh(new SphereGeometry(UAV_RADIUS * 2.2, 16, 10), marker);
+    this.selected = new Mesh(
+      new SphereGeometry(UAV_RADIUS * 2.2, 16, 10),
+      marker,
+    );
     const destMarker = basic("#4ade80", 0.9, { wireframe: true });
-    this.selectedDest = new Mesh(new SphereGeometry(UAV_RADIUS * 1.2, 8, 6), destMarker);
+    this.selectedDest = new Mesh(
+      new SphereGeometry(UAV_RADIUS * 1.2, 8, 6),
+      destMarker,
+    );
     this.selectedLine = new LineSegments(
-      new BufferGeometry().setAttribute("position", new BufferAttribute(new Float32Array(6), 3)),
+      new BufferGeometry().setAttribute(
+        "position",
+        new BufferAttribute(new Float32Array(6), 3),
+      ),
       new LineBasicMaterial({
         color: "#4ade80",
         transparent: true,
@@ -296,10 +349,18 @@ export class AirspaceScene {
     if (this.ground) this.scene.remove(...this.ground);
     const [dx, dy] = [max[0] - min[0], max[1] - min[1]];
     const [cx, cy] = [(min[0] + max[0]) / 2, (min[1] + max[1]) / 2];
-    const plate = new Mesh(new PlaneGeometry(dx, dy), new MeshLambertMaterial({ color: "#111827" }));
+    const plate = new Mesh(
+      new PlaneGeometry(dx, dy),
+      new MeshLambertMaterial({ color: "#111827" }),
+    );
     plate.position.set(cx, cy, min[2] - 0.02);
     const divisions = Math.max(1, Math.round(Math.max(dx, dy) / 10));
-    const grid = new GridHelper(divisions * 10, divisions, "#334155", "#1f2937");
+    const grid = new GridHelper(
+      divisions * 10,
+      divisions,
+      "#334155",
+      "#1f2937",
+    );
     grid.rotation.x = Math.PI / 2; // GridHelper lies in x-z; ours is the x-y ground
     grid.position.set(cx, cy, min[2] - 0.01);
     this.ground = [plate, grid];
@@ -311,11 +372,21 @@ export class AirspaceScene {
   /** The camera south of [min, max] and above it, far enough back to see all of it. */
   fit(min, max) {
     this.bounds = [min, max];
-    const centre = new Vector3().fromArray(min).add(new Vector3().fromArray(max)).multiplyScalar(0.5);
-    const radius = Math.max(5, new Vector3().fromArray(max).sub(new Vector3().fromArray(min)).length() / 2);
-    const distance = (0.9 * radius) / Math.tan(((this.camera.fov / 2) * Math.PI) / 180);
+    const centre = new Vector3()
+      .fromArray(min)
+      .add(new Vector3().fromArray(max))
+      .multiplyScalar(0.5);
+    const radius = Math.max(
+      5,
+      new Vector3().fromArray(max).sub(new Vector3().fromArray(min)).length() /
+        2,
+    );
+    const distance =
+      (0.9 * radius) / Math.tan(((this.camera.fov / 2) * Math.PI) / 180);
     this.controls.target.copy(centre);
-    this.camera.position.copy(centre).addScaledVector(new Vector3(0.15, -0.75, 0.65).normalize(), distance);
+    this.camera.position
+      .copy(centre)
+      .addScaledVector(new Vector3(0.15, -0.75, 0.65).normalize(), distance);
     this.camera.far = 20 * (radius + distance);
     this.camera.updateProjectionMatrix();
     this.controls.update();
@@ -331,8 +402,15 @@ export class AirspaceScene {
       c.label.remove();
     }
     this.constraintMeshes = list.map((c) => {
-      const colour = c.active ? CONSTRAINT_COLOURS.active : CONSTRAINT_COLOURS.future;
-      const { objects, anchor } = prism(c.enu.outline, c.enu.z, colour, c.active ? 0.2 : 0.1);
+      const colour = c.active
+        ? CONSTRAINT_COLOURS.active
+        : CONSTRAINT_COLOURS.future;
+      const { objects, anchor } = prism(
+        c.enu.outline,
+        c.enu.z,
+        colour,
+        c.active ? 0.2 : 0.1,
+      );
       for (const o of objects) o.visible = this.constraintsOn;
       this.scene.add(...objects);
       const label = document.createElement("div");
@@ -543,7 +621,12 @@ export class AirspaceScene {
  * caps (one mesh, both faces drawn, seen through) and its edges; `anchor` is the top's centre. */
 function prism(outline, [z0, z1], colour, opacity) {
   let ring = outline.map(([x, y]) => [x, y]);
-  if (ring.length > 1 && ring[0][0] === ring.at(-1)[0] && ring[0][1] === ring.at(-1)[1]) ring.pop();
+  if (
+    ring.length > 1 &&
+    ring[0][0] === ring.at(-1)[0] &&
+    ring[0][1] === ring.at(-1)[1]
+  )
+    ring.pop();
   if (signedArea(ring) < 0) ring.reverse();
   const n = ring.length;
   const pos = new Float32Array(6 * n); // bottom ring, then top ring
@@ -556,8 +639,12 @@ function prism(outline, [z0, z1], colour, opacity) {
     const j = (i + 1) % n;
     index.push(i, j, n + j, i, n + j, n + i);
   }
-  for (const [a, b, c] of triangulate(ring)) index.push(a, c, b, n + a, n + b, n + c);
-  const faces = new BufferGeometry().setAttribute("position", new BufferAttribute(pos, 3));
+  for (const [a, b, c] of triangulate(ring))
+    index.push(a, c, b, n + a, n + b, n + c);
+  const faces = new BufferGeometry().setAttribute(
+    "position",
+    new BufferAttribute(pos, 3),
+  );
   faces.setIndex(index);
   const mesh = new Mesh(
     faces,
@@ -575,12 +662,20 @@ function prism(outline, [z0, z1], colour, opacity) {
     const j = (i + 1) % n;
     edges.push(i, j, n + i, n + j, i, n + i);
   }
-  const lineGeometry = new BufferGeometry().setAttribute("position", new BufferAttribute(pos, 3));
+  const lineGeometry = new BufferGeometry().setAttribute(
+    "position",
+    new BufferAttribute(pos, 3),
+  );
   lineGeometry.setIndex(edges);
   // the edges show through buildings: a closure behind a tower is still there
   const lines = new LineSegments(
     lineGeometry,
-    new LineBasicMaterial({ color: colour, transparent: true, opacity: 0.85, depthTest: false }),
+    new LineBasicMaterial({
+      color: colour,
+      transparent: true,
+      opacity: 0.85,
+      depthTest: false,
+    }),
   );
   lines.renderOrder = 4;
   const cx = ring.reduce((s, p) => s + p[0], 0) / n;
@@ -603,12 +698,17 @@ function signedArea(ring) {
 function triangulate(ring) {
   const left = ring.map((_, i) => i);
   const out = [];
-  const cross = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+  const cross = (o, a, b) =>
+    (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
   let guard = 0;
   while (left.length > 3 && guard++ < 10000) {
     let clipped = false;
     for (let k = 0; k < left.length; k++) {
-      const [ia, ib, ic] = [left[(k + left.length - 1) % left.length], left[k], left[(k + 1) % left.length]];
+      const [ia, ib, ic] = [
+        left[(k + left.length - 1) % left.length],
+        left[k],
+        left[(k + 1) % left.length],
+      ];
       const [a, b, c] = [ring[ia], ring[ib], ring[ic]];
       if (cross(a, b, c) <= 0) continue; // a reflex corner: no ear
       const inside = left.some(
@@ -628,7 +728,8 @@ function triangulate(ring) {
     }
     if (!clipped) break; // degenerate (collinear corners): what is left gets a fan
   }
-  for (let k = 1; k + 1 < left.length; k++) out.push([left[0], left[k], left[k + 1]]);
+  for (let k = 1; k + 1 < left.length; k++)
+    out.push([left[0], left[k], left[k + 1]]);
   return out;
 }
 
@@ -637,7 +738,9 @@ function softwareGl() {
   const gl = document.createElement("canvas").getContext("webgl2");
   if (!gl) return false;
   const info = gl.getExtension("WEBGL_debug_renderer_info");
-  const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  const name = String(
+    gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER),
+  );
   gl.getExtension("WEBGL_lose_context")?.loseContext();
   return /swiftshader|llvmpipe|softpipe|software/i.test(name);
 }
