@@ -746,6 +746,7 @@ class Engine:
                 prefs[i] = 0.0
                 prefs[i, a] = 1.0
                 prefs[i, HOVER] = 1e-6
+            clearing &= ~fixed  # (the stale, conflicting and unacknowledged stay as they are)
             if clearing.any():  # out of an emergency's way: any move first, hovering last
                 prefs[clearing] = np.where(mask[clearing], np.maximum(prefs[clearing], 1e-3), 0.0)
                 prefs[clearing, HOVER] = 1e-6
