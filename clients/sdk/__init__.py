@@ -3,6 +3,7 @@
 client = PharosClient("http://127.0.0.1:8000", token)
 for lease in client.leases("u1"): ...
 client.create_constraint("crane-1", box=((10, 0, 0), (30, 20, 60)), reason="crane lift")
+client.command("hold", all=True, reason="drill"); client.command("resume", all=True)
 """
 
 from ._client import AsyncPharosClient, PharosClient, UavSocket
@@ -22,11 +23,14 @@ from ._exceptions import (
     server_unavailable,
 )
 from ._models import (
+    COMMANDED_STATES,
+    UAV_STATES,
     Airspace,
     AuditEntry,
     Bounds,
     Box,
     Building,
+    CommandDone,
     Constraint,
     ConstraintVolume,
     ConstraintVolume4D,
@@ -52,6 +56,8 @@ from ._models import (
 )
 
 __all__ = [
+    "COMMANDED_STATES",
+    "UAV_STATES",
     "APIError",
     "Airspace",
     "AsyncPharosClient",
@@ -60,6 +66,7 @@ __all__ = [
     "Bounds",
     "Box",
     "Building",
+    "CommandDone",
     "Conflict",
     "Constraint",
     "ConstraintVolume",

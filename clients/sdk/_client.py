@@ -55,6 +55,7 @@ from ._models import (
     AuditEntry,
     Bounds,
     Box,
+    CommandDone,
     Constraint,
     ConstraintVolume4D,
     GeoPoint,
@@ -228,6 +229,25 @@ def _constraint(
     return body
 
 
+def _command(
+    command: str, uavs: Iterable[str] | None, box: BoxLike | None, everyone: bool, reason: str
+) -> dict[str, Any]:
+    """The body of POST /v1/commands: exactly one of ``uavs``, ``box`` and ``all`` (else
+    ValueError before sending; the server checks the command and the ids: 422, 404)."""
+    if isinstance(uavs, str):
+        raise ValueError(f"uavs must be a list of UAV ids, not one string ({uavs!r}): uavs=[{uavs!r}]")
+    if sum((uavs is not None, box is not None, bool(everyone))) != 1:
+        raise ValueError("give exactly one of uavs (a list of ids), box (a zone, ENU metres) or all=True")
+    body: dict[str, Any] = {"command": command, "reason": reason}
+    if uavs is not None:
+        body["uavs"] = list(uavs)
+    elif box is not None:
+        body["box"] = _box(box)
+    else:
+        body["all"] = True
+    return body
+
+
 def _pedestrian(p: Pedestrian | Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(p, Pedestrian):
         p = Pedestrian.model_validate(p)
@@ -246,13 +266,35 @@ class _Calls:
     """Every REST resource of the protocol, once."""
 
     @staticmethod
-    def register_uav(uav_id: str, position: Place | None, destination: Place | None) -> _Call:
+    def register_uav(
+        uav_id: str, position: Place | None, destination: Place | None, priority: int | None = None
+    ) -> _Call:
         body: dict[str, Any] = {"id": uav_id}
+        if priority is not None:
+            body["priority"] = priority
         if position is not None:
             body["position"] = _place(position, "position")
         if destination is not None:
             body["destination"] = _place(destination, "destination")
         return _Call("POST", "/v1/uavs", _model(Registration), body, resend=False)
+
+    @staticmethod
+    def command(command: str, uavs, box, everyone: bool, reason: str) -> _Call:
+        # (the same command again leaves the same state: safe to resend; the audit may show it twice)
+        body = _command(command, uavs, box, everyone, reason)
+        return _Call("POST", "/v1/commands", _model(CommandDone), body)
+
+    @staticmethod
+    def set_priority(uav_id: str, priority: int) -> _Call:
+        return _Call("PUT", _uav(uav_id) + "/priority", _model(Uav), {"priority": priority})
+
+    @staticmethod
+    def declare_emergency(uav_id: str, reason: str) -> _Call:
+        return _Call("POST", _uav(uav_id) + "/emergency", _model(Uav), {"reason": reason})
+
+    @staticmethod
+    def end_emergency(uav_id: str) -> _Call:
+        return _Call("DELETE", _uav(uav_id) + "/emergency", _model(Uav))
 
     @staticmethod
     def deregister_uav(uav_id: str) -> _Call:
@@ -567,11 +609,19 @@ class PharosClient(_Base):
 
     # UAVs
     def register_uav(
-        self, uav_id: str, *, position: Place | None = None, destination: Place | None = None
+        self,
+        uav_id: str,
+        *,
+        position: Place | None = None,
+        destination: Place | None = None,
+        priority: int | None = None,
     ) -> Registration:
         """Register a UAV (admin). Give ``position`` (where it is, e.g. its pad) so that its cell
-        is reserved from now on. The result carries the UAV's own token, shown only this once."""
-        return self._send(_Calls.register_uav(uav_id, position, destination))
+        is reserved from now on; ``priority`` its right of way (ASTM F3548, 0–1000, higher wins;
+        None: the server's 0). The result carries the UAV's own token, shown only this once.
+
+            reg = client.register_uav("u1", position=(0, 0, 30.5), priority=5); reg.token"""
+        return self._send(_Calls.register_uav(uav_id, position, destination, priority))
 
     def deregister_uav(self, uav_id: str) -> None:
         """Deregister a UAV and revoke its tokens (admin); its socket closes with 4410."""
@@ -756,6 +806,52 @@ class PharosClient(_Base):
         for e in client.audit(10): print(e.at, e.by, e.action, e.target)"""
         return self._send(_Calls.audit(count))
 
+    # operators' controls: commands, priority, emergencies
+    def command(
+        self,
+        command: str,
+        *,
+        uavs: Iterable[str] | None = None,
+        box: BoxLike | None = None,
+        all: bool = False,
+        reason: str = "",
+    ) -> CommandDone:
+        """An operator's command (operator or admin token): ``hold`` (leases keep each UAV where it
+        is: state ``held``), ``land`` (straight down to the ground or the roof below: ``landing``,
+        then ``landed``) or ``resume`` (back to its mission), for the UAVs listed in ``uavs``,
+        every UAV whose position lies in ``box`` (ENU metres: a zone), or ``all``: exactly one of
+        the three (ValueError before sending otherwise). Returns the UAVs it now applies to.
+
+            client.command("hold", box=((-50, -50, 0), (50, 50, 120)), reason="police helicopter")
+            client.command("land", uavs=["u1", "u2"]); client.command("resume", all=True)
+
+        Forbidden (403) for a UAV's or feed token; NotFound (404) for an unknown listed id
+        (nothing changed); ValidationFailed (422) for an unknown command. Every command is in the
+        audit log (``command.hold``, ...) with the token that gave it."""
+        return self._send(_Calls.command(command, uavs, box, all, reason))
+
+    def set_priority(self, uav_id: str, priority: int) -> Uav:
+        """Set the UAV's right of way (operator or admin token): an ASTM F3548 priority, 0–1000,
+        higher wins (a UAV is never pushed aside by one of lower priority). ValidationFailed (422)
+        outside 0–1000, Forbidden for a UAV's own token, NotFound for an unknown UAV.
+
+            client.set_priority("u1", 7).priority   # 7"""
+        return self._send(_Calls.set_priority(uav_id, priority))
+
+    def declare_emergency(self, uav_id: str, reason: str) -> Uav:
+        """Declare the UAV's emergency (its own token, an operator's or admin): it is planned
+        first, ahead of every priority, and its way ahead is cleared. ``reason`` (1–500 chars)
+        goes to the audit log. Forbidden for another UAV's token.
+
+            client.declare_emergency("u1", "low battery").emergency   # True"""
+        return self._send(_Calls.declare_emergency(uav_id, reason))
+
+    def end_emergency(self, uav_id: str) -> Uav:
+        """End the UAV's emergency (its own token, an operator's or admin).
+
+        client.end_emergency("u1").emergency   # False"""
+        return self._send(_Calls.end_emergency(uav_id))
+
     # health
     def healthz(self) -> Health:
         return self._send(_Calls.healthz())
@@ -826,9 +922,14 @@ class AsyncPharosClient(_Base):
 
     # UAVs (see PharosClient for each method's documentation)
     async def register_uav(
-        self, uav_id: str, *, position: Place | None = None, destination: Place | None = None
+        self,
+        uav_id: str,
+        *,
+        position: Place | None = None,
+        destination: Place | None = None,
+        priority: int | None = None,
     ) -> Registration:
-        return await self._send(_Calls.register_uav(uav_id, position, destination))
+        return await self._send(_Calls.register_uav(uav_id, position, destination, priority))
 
     async def deregister_uav(self, uav_id: str) -> None:
         await self._send(_Calls.deregister_uav(uav_id))
@@ -956,6 +1057,34 @@ class AsyncPharosClient(_Base):
     async def audit(self, count: int = 100) -> list[AuditEntry]:
         """The newest audit entries, newest first: ``(await client.audit(10))[0].action``."""
         return await self._send(_Calls.audit(count))
+
+    # operators' controls (see PharosClient for each method's documentation)
+    async def command(
+        self,
+        command: str,
+        *,
+        uavs: Iterable[str] | None = None,
+        box: BoxLike | None = None,
+        all: bool = False,
+        reason: str = "",
+    ) -> CommandDone:
+        """Hold, land or resume UAVs (operator or admin), like ``PharosClient.command``.
+
+        done = await client.command("land", uavs=["u1"], reason="battery"); done.uavs
+        """
+        return await self._send(_Calls.command(command, uavs, box, all, reason))
+
+    async def set_priority(self, uav_id: str, priority: int) -> Uav:
+        """``(await client.set_priority("u1", 7)).priority``"""
+        return await self._send(_Calls.set_priority(uav_id, priority))
+
+    async def declare_emergency(self, uav_id: str, reason: str) -> Uav:
+        """``await client.declare_emergency("u1", "low battery")`` (own, operator or admin token)"""
+        return await self._send(_Calls.declare_emergency(uav_id, reason))
+
+    async def end_emergency(self, uav_id: str) -> Uav:
+        """``await client.end_emergency("u1")``"""
+        return await self._send(_Calls.end_emergency(uav_id))
 
     # health
     async def healthz(self) -> Health:

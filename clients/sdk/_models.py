@@ -68,7 +68,8 @@ class Lease(_Model):
 class Uav(_Model):
     id: str
     state: str
-    """``pending``, ``idle``, ``active``, ``arrived``, ``stale`` or ``conflict``."""
+    """``pending``, ``idle``, ``active``, ``arrived``, ``stale``, ``conflict``, or on an operator's
+    command ``held``, ``landing`` and ``landed``."""
     position: Vec3 | None
     velocity: Vec3 | None
     destination: Vec3 | None
@@ -77,6 +78,26 @@ class Uav(_Model):
     lease: Lease | None
     violations: int
     """Telemetry reports that were outside the UAV's own valid lease."""
+    # (defaults: servers that predate operators' controls)
+    priority: int = 0
+    """Right of way, as ASTM F3548 priorities (0–1000, higher wins)."""
+    emergency: bool = False
+    """Declared an emergency: planned first, ahead of every priority."""
+    command: str | None = None
+    """An operator's standing command: ``hold`` or ``land`` (None: it flies its mission)."""
+
+
+UAV_STATES = ("pending", "idle", "active", "arrived", "stale", "conflict", "held", "landing", "landed")
+"""The states a server names today (``Uav.state`` is a plain string: a newer one may add some)."""
+COMMANDED_STATES = ("held", "landing", "landed")
+"""The states of a UAV under an operator's ``hold`` or ``land``."""
+
+
+class CommandDone(_Model):
+    """What ``POST /v1/commands`` did: the ``command`` and the UAVs it now applies to."""
+
+    command: str
+    uavs: list[str]
 
 
 class Registration(_Model):
@@ -331,7 +352,9 @@ class Constraint(_Model):
 
 class AuditEntry(_Model):
     """One entry of the audit log: who (``by``: a token id or ``admin``) did what (``action``,
-    e.g. ``constraint.create``, ``constraint.delete``) to what (``target``), and when."""
+    e.g. ``constraint.create``, ``constraint.delete``, ``command.hold``, ``command.land``,
+    ``command.resume``, ``uav.priority``, ``uav.emergency``, ``uav.emergency_end``) to what
+    (``target``: an id, ``all``, or a box), and when; ``detail`` e.g. the ``reason``."""
 
     at: datetime
     by: str
