@@ -47,6 +47,24 @@ room for the exclusions (MAV_MISSION_NO_SPACE) keeps its lease fence alone, said
 server's leases keep out of active constraints anyway. A failed read or upload is tried again
 (each mission step on its timeout, a failed upload after ``UPLOAD_BACKOFF``, a failed read at the
 next poll), and each kind of failure is logged once until it clears.
+
+Operators' commands. Every ``state_every`` seconds the bridge reads each vehicle's UAV
+(GET /v1/uavs/{id}, with the token it serves it with) and logs changes of its state; its
+``command`` decides how the vehicle flies:
+
+* ``land`` (state ``landing``, then ``landed``): the vehicle gets ``MAV_CMD_NAV_LAND``
+  (COMMAND_LONG, its current position: lat/lon 0, altitude NaN) once, and no position targets
+  and no lease fences from then on: the autopilot lands by itself. The telemetry goes on naming
+  each newer lease the vehicle lies in (the client rule, no target sent), so the server follows
+  it down. A COMMAND_ACK that refuses it is logged and the LAND sent again at the next poll; one
+  that never comes, after ``LAND_RETRY`` seconds.
+* ``hold`` (state ``held``): the bridge brakes the vehicle where it is (one position target at
+  its current position, inside the lease it flies), then flies the server's hold leases as any
+  others: they keep it in its cell. No mode change: the vehicle stays in GUIDED.
+* none (``resume``): back to following the leases. After a land, the vehicle first gets
+  ``MAV_CMD_DO_SET_MODE`` (custom mode GUIDED, ArduCopter's 4) and then the newest lease's target
+  (a real vehicle that has landed and disarmed needs arming and a take-off, which the bridge
+  does not do).
 """
 
 from __future__ import annotations
@@ -90,6 +108,13 @@ UPLOAD_BACKOFF = 1.0
 HOUSEKEEPING = 0.25
 CONSTRAINTS_TIMEOUT = 5.0
 """Seconds a read of the constraints may take (it is tried again at the next poll)."""
+STATE_TIMEOUT = 5.0
+"""Seconds a read of a UAV's state may take (it is tried again at the next poll)."""
+GUIDED = 4
+"""ArduCopter's custom mode number of GUIDED (MAV_CMD_DO_SET_MODE after a land)."""
+COMMANDED = ("held", "landing", "landed")
+LAND_RETRY = 5.0
+"""Seconds without a COMMAND_ACK after which MAV_CMD_NAV_LAND is sent again."""
 
 
 class BridgeError(Exception):
@@ -120,6 +145,9 @@ class BridgeConfig:
     constraints_every: float = 2.0
     """Seconds between reads of GET /v1/constraints, whose active ones the vehicles get as
     exclusion fences; 0: constraints are not read (and no exclusion fences are uploaded)."""
+    state_every: float = 1.0
+    """Seconds between reads of each vehicle's UAV (its state and an operator's command: hold,
+    land, resume); 0: not read (commands are then not obeyed beyond the leases)."""
 
 
 @dataclass
@@ -166,6 +194,18 @@ class Vehicle:
     """The kind of the last failed fence upload, logged once (None: the last one went through)."""
     served: bool = True
     """False once the server refused to let this bridge serve the UAV (its fences are left alone)."""
+    state: str | None = None
+    """The UAV's state as the server said last (None before the first read)."""
+    command: str | None = None
+    """The operator's command the vehicle obeys: ``hold``, ``land`` or None."""
+    land_acked: bool = False
+    """The vehicle accepted the MAV_CMD_NAV_LAND of the current land command."""
+    land_refused: bool = False
+    land_sent_at: float = -math.inf
+    lands_sent: int = 0
+    """MAV_CMD_NAV_LAND commands sent (one per land command, unless the vehicle refused it)."""
+    landed_state: int | None = None
+    """EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE_…), None before the first."""
     tasks: set[asyncio.Task] = field(default_factory=set)
 
 
@@ -198,6 +238,8 @@ class Bridge:
             raise ValueError(f"speed must be a positive number of m/s, got {config.speed}")
         if not (math.isfinite(config.constraints_every) and config.constraints_every >= 0):
             raise ValueError(f"constraints_every must be seconds >= 0, got {config.constraints_every}")
+        if not (math.isfinite(config.state_every) and config.state_every >= 0):
+            raise ValueError(f"state_every must be seconds >= 0, got {config.state_every}")
         self.config = config
         self.vehicles: dict[int, Vehicle] = {}
         self.frame: EnuFrame | None = None
@@ -359,6 +401,17 @@ class Bridge:
                 continue
             elif kind == "GLOBAL_POSITION_INT":
                 self._on_position(msg, v)
+            elif kind == "EXTENDED_SYS_STATE":
+                if msg.landed_state != v.landed_state:
+                    log.debug("%s: landed state %d", v.uav_id, msg.landed_state)
+                v.landed_state = msg.landed_state
+            elif kind == "COMMAND_ACK":
+                if msg.command == mavlink.MAV_CMD_NAV_LAND and v.command == "land":
+                    v.land_acked = msg.result in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS)
+                    v.land_refused = not v.land_acked
+                    if v.land_refused:
+                        log.warning("%s refused MAV_CMD_NAV_LAND (result %d); sent again at the next poll",
+                                    v.uav_id, msg.result)  # fmt: skip
             elif kind == "LOCAL_POSITION_NED":
                 v.local_velocity = (msg.vy, msg.vx, -msg.vz)  # NED → ENU
                 v.local_velocity_at = time.monotonic()
@@ -413,6 +466,8 @@ class Bridge:
     async def _serve(self, v: Vehicle) -> None:
         """Register the vehicle if need be, then carry its telemetry up and its leases down."""
         token = await self._register(v)
+        if self.config.state_every > 0:
+            _spawn(v, self._poll_state(v, token), f"state {v.uav_id}")
         while True:
             try:
                 async with self._client.uav_socket(v.uav_id, token=token) as socket:
@@ -464,11 +519,80 @@ class Bridge:
             )
             v.telemetry_sent += 1
 
+    # --- operators' commands ----------------------------------------------------------------------
+
+    async def _poll_state(self, v: Vehicle, token: str | None) -> None:
+        """Read the UAV every ``state_every`` seconds and obey its command (module docstring)."""
+        cfg = self.config
+        trouble: str | None = None
+        async with AsyncPharosClient(
+            cfg.server, token or cfg.token, timeout=STATE_TIMEOUT, retries=1, give_up=STATE_TIMEOUT
+        ) as client:
+            while v.served:
+                try:
+                    view = await client.get_uav(v.uav_id)
+                except PharosError as e:
+                    kind = type(e).__name__ + (f" {e.status}" if isinstance(e, APIError) else "")
+                    if kind != trouble:
+                        log.warning("%s: state not read (%s); trying again every %g s",
+                                    v.uav_id, e, cfg.state_every)  # fmt: skip
+                        trouble = kind
+                else:
+                    trouble = None
+                    self.on_state(v, view.state, view.command)
+                await asyncio.sleep(cfg.state_every)
+
+    def on_state(self, v: Vehicle, state: str, command: str | None) -> None:
+        """The UAV's state and command as the server has them now."""
+        if state != v.state:
+            if state in COMMANDED or v.state in COMMANDED:
+                log.info("%s is %s%s", v.uav_id, state, f" (command {command})" if command else "")
+            v.state = state
+        before, v.command = v.command, command
+        if command == "land":
+            if before != "land":
+                v.land_acked, v.land_refused, v.land_sent_at = False, False, -math.inf
+            late = time.monotonic() - v.land_sent_at > LAND_RETRY
+            if not v.land_acked and (v.land_refused or late):
+                self._send_land(v)  # (once, unless the vehicle refused it or never answered)
+        elif command == "hold":
+            if before != "hold":
+                self._brake(v)
+        elif before == "land":  # resumed after a land: GUIDED again, and the newest lease
+            self._conn.mav.command_long_send(
+                v.sysid, v.compid, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+            log.info("%s resumes: GUIDED again, following the leases", v.uav_id)
+            if v.lease is not None:
+                self._on_lease(v, v.lease)
+        elif before == "hold":
+            log.info("%s resumes: following the leases", v.uav_id)
+
+    def _send_land(self, v: Vehicle) -> None:
+        v.lands_sent += 1
+        v.land_refused, v.land_sent_at = False, time.monotonic()
+        self._conn.mav.command_long_send(
+            v.sysid, v.compid, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, math.nan, 0, 0, math.nan
+        )
+        log.info("%s: MAV_CMD_NAV_LAND sent (an operator's land); no more position targets", v.uav_id)
+
+    def _brake(self, v: Vehicle) -> None:
+        """Stop the vehicle where it is: a target at its position, inside the lease it flies."""
+        if v.position is None or v.lease is None or v.lease.version != v.flying_version:
+            return  # (nothing flown yet, or mid-change: the hold leases will do)
+        self._target(v, clamp(v.position, v.lease.min, v.lease.max))
+
     # --- leases down ----------------------------------------------------------------------------
 
     def _on_lease(self, v: Vehicle, lease: Lease) -> None:
         v.lease = lease
-        if self.config.mode == "guided" or lease.version == v.fence_confirmed_version:
+        if v.command == "land":  # the autopilot lands: the leases it lies in are named, not flown
+            if self._may_fly(v, lease, time.time()):
+                v.flying_version = lease.version
+            else:
+                self._not_flown(v, lease)
+        elif self.config.mode == "guided" or lease.version == v.fence_confirmed_version:
             self._send_target(v, lease)
         elif not self._may_fly(v, lease, time.time()):
             self._not_flown(v, lease)  # no fence either
@@ -492,9 +616,11 @@ class Bridge:
                   lease.target, (lease.valid_until - time.time()) * 1e3)  # fmt: skip
 
     def _lease_due(self, v: Vehicle) -> bool:
-        """Fence mode: the newest lease's fence is not on the vehicle yet, and it may be flown."""
+        """Fence mode: the newest lease's fence is not on the vehicle yet, and it may be flown
+        (not while the vehicle lands on an operator's command)."""
         return (
             self.config.mode == "fence"
+            and v.command != "land"
             and v.lease is not None
             and v.lease.version != v.fence_confirmed_version
             and self._may_fly(v, v.lease, time.time())
@@ -535,7 +661,7 @@ class Bridge:
                 log.debug("%s holds the fence of lease version %d (%.1f ms)", v.uav_id, lease.version,
                           (time.monotonic() - began) * 1e3)  # fmt: skip
                 v.fence_confirmed_version = lease.version
-                if v.lease.version == lease.version:
+                if v.lease.version == lease.version and v.command != "land":
                     self._send_target(v, v.lease)
         finally:
             v.uploading = False
@@ -590,7 +716,13 @@ class Bridge:
             self._not_flown(v, lease)
             return
         v.flying_version = lease.version
-        lat, lon, h = self.frame.to_geodetic(clamp(lease.target, lease.min, lease.max)).tolist()
+        self._target(v, clamp(lease.target, lease.min, lease.max))
+
+    def _target(self, v: Vehicle, enu) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT to the ENU point ``enu``."""
+        if v.command == "land":
+            return  # the autopilot lands: no targets
+        lat, lon, h = self.frame.to_geodetic(enu).tolist()
         self._conn.mav.set_position_target_global_int_send(
             int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF, v.sysid, v.compid,
             mavlink.MAV_FRAME_GLOBAL_INT, POSITION_ONLY, deg_e7(lat), deg_e7(lon),

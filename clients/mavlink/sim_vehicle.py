@@ -7,8 +7,10 @@ mission protocol and position targets, and flies toward its target without leavi
 Out: HEARTBEAT at 1 Hz; GLOBAL_POSITION_INT (and LOCAL_POSITION_NED about its start) at 10 Hz.
 In: a ``MAV_MISSION_TYPE_FENCE`` upload in MISSION_ITEM_INT items (at most one inclusion polygon
 with altitude limits in its items, then any exclusion polygons; see ``_mav``), its download and
-MISSION_CLEAR_ALL, and
-SET_POSITION_TARGET_GLOBAL_INT (frames GLOBAL_INT and GLOBAL_RELATIVE_ALT_INT). Altitudes are
+MISSION_CLEAR_ALL,
+SET_POSITION_TARGET_GLOBAL_INT (frames GLOBAL_INT and GLOBAL_RELATIVE_ALT_INT), and COMMAND_LONG
+``MAV_CMD_NAV_LAND`` and ``MAV_CMD_DO_SET_MODE`` (each answered with COMMAND_ACK; any other
+command is ``MAV_RESULT_UNSUPPORTED``). Altitudes are
 metres above the WGS84 ellipsoid and reported as if they were above mean sea level: the simulator
 has no geoid, so its "MSL" is the ellipsoid (the bridge's ``geoid_height`` is 0 for it).
 
@@ -17,6 +19,14 @@ whenever anything changes. The goal is the target, or its nearest point inside t
 that would cross the fence's edge stops on it; a vehicle outside its (new) fence heads for the
 nearest point inside first. Exclusion polygons are stored and reported (``exclusions``, the
 download) but not flown around: the server's leases keep a vehicle out of its constraints.
+
+Landing. ``MAV_CMD_NAV_LAND`` stops it where it is and takes it straight down at ``land_speed``
+(m/s) to ``ground`` (metres above the ellipsoid; the simulator knows no buildings), fence or not
+(autopilots do not fence a landing); position targets are ignored meanwhile (counted in
+``targets_ignored``). EXTENDED_SYS_STATE (1 Hz, and at each change) reports ``landed_state``:
+``MAV_LANDED_STATE_IN_AIR``, ``_LANDING`` on the way down, ``_ON_GROUND`` once down. Any
+``MAV_CMD_DO_SET_MODE`` ends the landing (as a switch back to GUIDED would): it flies to the next
+target again. (It stays armed: a real vehicle on the ground would need arming and a take-off.)
 """
 
 from __future__ import annotations
@@ -83,17 +93,30 @@ class SimVehicle:
         alt: float = 56.5,
         speed: float = 12.0,
         local_position: bool = True,
+        ground: float | None = None,
+        land_speed: float = 1.5,
     ):
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid must lie in [1, 255], got {sysid}")
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be a positive number of m/s, got {speed}")
+        if not (math.isfinite(land_speed) and land_speed > 0):
+            raise ValueError(f"land_speed must be a positive number of m/s, got {land_speed}")
         self.sysid = sysid
         self.compid = mavlink.MAV_COMP_ID_AUTOPILOT1
         self.speed = float(speed)
         self.local_position = local_position
         self.home = GeoOrigin(float(lat), float(lon), float(alt))
         self._frame = EnuFrame(self.home)  # the simulation runs in the ENU frame of its home
+        self.ground = self.home.alt if ground is None else float(ground)
+        """Metres above the ellipsoid where a landing touches down (default: its home's altitude)."""
+        self.land_speed = float(land_speed)
+        self._landing = False  # on a MAV_CMD_NAV_LAND, until a MAV_CMD_DO_SET_MODE
+        self._landed_state = mavlink.MAV_LANDED_STATE_IN_AIR
+        self.commands: list[int] = []
+        """The COMMAND_LONG commands received, in order (MAV_CMD_… numbers)."""
+        self.targets_ignored = 0
+        """Position targets that came while it was landing."""
         self._conn = connect(conn, sysid, self.compid)
         self._wake_r, self._wake_w = socket.socketpair()  # stop() wakes the loop's select
         self._wake_w.setblocking(False)
@@ -138,6 +161,13 @@ class SimVehicle:
         return self._fence
 
     @property
+    def landed_state(self) -> int:
+        """``MAV_LANDED_STATE_IN_AIR``, ``_LANDING`` or ``_ON_GROUND`` (as EXTENDED_SYS_STATE says)."""
+        with self._lock:
+            self._advance(time.monotonic())
+            return self._landed_state
+
+    @property
     def exclusions(self) -> list[np.ndarray]:
         """The exclusion polygons on board (of the last upload that was accepted), in plan order:
         (V, 2) ``[lat°, lon°]`` each, as the items carried them (1e-7° steps)."""
@@ -167,6 +197,7 @@ class SimVehicle:
                 now = time.monotonic()
                 if now >= next_heartbeat:
                     self._send_heartbeat()
+                    self._send_landed_state()
                     next_heartbeat = max(next_heartbeat + HEARTBEAT_PERIOD, now)
                 if now >= next_position:
                     with self._lock:
@@ -199,6 +230,9 @@ class SimVehicle:
         if dt <= 0:
             return
         self._t = now
+        if self._landing:
+            self._descend(dt)
+            return
         goal = self._goal()
         d = np.zeros(3) if goal is None else goal - self._p
         dist = float(np.linalg.norm(d))
@@ -213,6 +247,21 @@ class SimVehicle:
             if step < dist and free == 1.0:  # still on its way (neither there nor stopped by the fence)
                 self._v = d * (self.speed / dist)
             self._p = q
+        self._record()
+
+    def _descend(self, dt: float) -> None:
+        """Straight down at ``land_speed`` to the ground (no fence: a landing is not fenced)."""
+        ground = float(self._frame.to_enu([self.home.lat, self.home.lon, self.ground])[2])
+        left = self._p[2] - ground
+        step = min(self.land_speed * dt, max(left, 0.0))
+        self._v = np.array([0.0, 0.0, -self.land_speed if step < left else 0.0])
+        self._p = self._p + np.array([0.0, 0.0, -step])
+        state = (
+            mavlink.MAV_LANDED_STATE_ON_GROUND if left - step <= _EPS else mavlink.MAV_LANDED_STATE_LANDING
+        )
+        if state != self._landed_state:
+            self._landed_state = state
+            self._send_landed_state()
         self._record()
 
     def _goal(self) -> np.ndarray | None:
@@ -248,8 +297,32 @@ class SimVehicle:
             self._on_item_request(msg)
         elif kind == "MISSION_CLEAR_ALL":
             self._on_clear_all(msg)
+        elif kind == "COMMAND_LONG":
+            self._on_command(msg)
+
+    def _on_command(self, msg) -> None:
+        self.commands.append(msg.command)
+        if msg.command == mavlink.MAV_CMD_NAV_LAND:
+            if not self._landing:
+                log.info("vehicle %d: landing", self.sysid)
+            self._landing, self._target = True, None
+            result = mavlink.MAV_RESULT_ACCEPTED
+        elif msg.command == mavlink.MAV_CMD_DO_SET_MODE:
+            if self._landing:
+                log.info("vehicle %d: landing ended (mode change)", self.sysid)
+            self._landing, self._target = False, None
+            result = mavlink.MAV_RESULT_ACCEPTED
+        else:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        self._conn.mav.command_ack_send(
+            msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self._send_landed_state()
 
     def _on_position_target(self, msg) -> None:
+        if self._landing:
+            self.targets_ignored += 1
+            return
         if msg.type_mask & POSITION_BITS:
             log.warning("vehicle %d: position target without a position (type_mask %#x) ignored",
                         self.sysid, msg.type_mask)  # fmt: skip
@@ -385,6 +458,13 @@ class SimVehicle:
         self._conn.mav.heartbeat_send(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, mode, 0, mavlink.MAV_STATE_ACTIVE
         )
+
+    def _send_landed_state(self) -> None:
+        if not self._landing and self._landed_state != mavlink.MAV_LANDED_STATE_IN_AIR:
+            ground = float(self._frame.to_enu([self.home.lat, self.home.lon, self.ground])[2])
+            if self._p[2] - ground > 0.1 or self._target is not None:  # (off again)
+                self._landed_state = mavlink.MAV_LANDED_STATE_IN_AIR
+        self._conn.mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_MC, self._landed_state)
 
     def _send_position(self, now: float) -> None:
         boot_ms = int((now - self._boot) * 1000) & 0xFFFFFFFF
