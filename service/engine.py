@@ -723,12 +723,15 @@ class Engine:
                     self._occ[keys] = -1
             # moves into cells reserved for another UAV are off the table, for policy and shield
             reserved = res.moves_into_others(keys, world.action_offsets, me)
+            if len(closures.keys):  # no move into a closed cell, not even one of its own lease
+                reserved |= closures.closed(keys[:, None] + world.action_offsets)
+                reserved[:, HOVER] = False
             if len(leaving):  # outward moves only: into closed cells nearer the outside, or out
                 outward = closures.outward(keys[leaving], world.action_offsets)
                 held_by = res.holder(keys[leaving, None] + world.action_offsets)
-                reserved[leaving] = np.where(
-                    held_by == Reservations.CLOSED, ~outward, reserved[leaving] | ~outward
-                )
+                mine = held_by == me[leaving, None]  # (its own lease's cells: held by it, not CLOSED)
+                taken = (held_by != -1) & ~mine & (held_by != Reservations.CLOSED)
+                reserved[leaving] = taken | ~outward
             obs = observe(
                 self.policy.spec, batch, pos[None], vel[None], dest[None], hpos[None], hvel[None],
                 self.policy.fleet_size, rho=rho[None], reserved=reserved[None],

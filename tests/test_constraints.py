@@ -172,9 +172,10 @@ def _meets(lo, hi, box) -> bool:
 
 
 def test_a_constraint_dropped_across_a_busy_street_is_cleared_and_kept_clear():
-    """50 UAVs cross the street from west to east; at 2 s a constraint closes its middle. Within
-    2 s no lease meets it, and from then on none does; leases never overlap; every UAV arrives or
-    holds outside it."""
+    """50 UAVs cross the street from west to east, 6 start in its middle (3 bound for a cell in
+    there), 5 fly to destinations there; at 2 s a constraint closes the middle. Within 2 s no
+    lease meets it, and from then on none does (those bound inside stop outside); leases never
+    overlap; every UAV arrives or holds outside."""
     rng = np.random.default_rng(7)
     e = Engine(WORLD, POLICY)
     starts, dests = [], []
@@ -188,12 +189,11 @@ def test_a_constraint_dropped_across_a_busy_street_is_cleared_and_kept_clear():
             & (4 < c[:, 2])
             & (c[:, 2] < 30)
         )
-        (starts if x0 < 0 else dests).append(
-            WORLD.key_to_index(rng.choice(WORLD.free_keys[here], 50, replace=False))
-        )
+        picked = rng.choice(WORLD.free_keys[here], 55, replace=False)  # (5 spare, for the "to" UAVs)
+        (starts if x0 < 0 else dests).append(WORLD.key_to_index(picked))
     now = 1_000.0
     pos = {}
-    for i, (a, b) in enumerate(zip(starts[0], dests[0], strict=True)):
+    for i, (a, b) in enumerate(zip(starts[0][:50], dests[0][:50], strict=True)):
         uav = f"u{i}"
         e.register(uav)
         e.set_destination(uav, WORLD.cell_centre(b).tolist())
@@ -201,11 +201,18 @@ def test_a_constraint_dropped_across_a_busy_street_is_cleared_and_kept_clear():
     # UAVs already in the street's middle when it closes: a few start there
     centres = WORLD.cell_centre(WORLD.key_to_index(WORLD.free_keys))
     in_street = WORLD.free_keys[[_meets(c - 0.5, c + 0.5, STREET) for c in centres]]
-    for i, cell in enumerate(WORLD.key_to_index(rng.choice(in_street, 6, replace=False))):
+    inside = WORLD.key_to_index(rng.choice(in_street, 9, replace=False))
+    for i, cell in enumerate(inside[:6]):  # (half of them bound for a cell in there too)
         uav = f"in{i}"
         e.register(uav)
-        e.set_destination(uav, WORLD.cell_centre(dests[0][i]).tolist())
+        e.set_destination(uav, WORLD.cell_centre(dests[0][i] if i % 2 else inside[6 + i // 2]).tolist())
         pos[uav] = WORLD.cell_centre(cell).tolist()
+    # and some whose destinations the constraint will close (set before it): they must stop short
+    for i, cell in enumerate(WORLD.key_to_index(rng.choice(in_street, 5, replace=False))):
+        uav = f"to{i}"
+        e.register(uav)
+        e.set_destination(uav, WORLD.cell_centre(cell).tolist())
+        pos[uav] = WORLD.cell_centre(starts[0][50 + i]).tolist()
     closed_at = None
     for k in range(400):
         for uav, p in pos.items():
