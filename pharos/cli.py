@@ -47,6 +47,21 @@ def bench_decision(
     run_decision_benchmark(model, ticks, seed)
 
 
+@bench.command("tick")
+def bench_tick(
+    uavs: int = typer.Option(1000, help="UAVs flying"),
+    ticks: int = typer.Option(150, help="ticks per case"),
+    box: str = typer.Option("-70,-60,0,0,0,34", help="the constraint's ENU box: min x,y,z,max x,y,z"),
+    map: str = typer.Option("maps/helsinki-block.json"),
+    model: str = typer.Option("models/pharos-mappo.onnx"),
+    seed: int = typer.Option(0),
+) -> None:
+    """The engine's tick in-process: plain, with an operator's constraint, and with an emergency."""
+    from service.tick_bench import run_tick_benchmark
+
+    run_tick_benchmark(map, model, uavs, ticks, [float(v) for v in box.split(",")], seed)
+
+
 @bench.command("service")
 def bench_service(
     uavs: str = typer.Option("100,1000", help="comma-separated fleet sizes"),
