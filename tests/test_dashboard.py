@@ -514,15 +514,15 @@ def drawn(page) -> dict[str, bool]:
     )
 
 
-def audited(page) -> list[tuple[str, str, str]]:
-    """The audit panel's rows: (by, action, target), newest first."""
-    return [
-        tuple(row)
-        for row in page.evaluate(
-            "Array.from(document.querySelectorAll('#audit-rows tr'),"
-            " tr => Array.from(tr.cells).slice(1).map(td => td.textContent))"
-        )
-    ]
+def audited(page, detail: bool = False) -> list[tuple[str, ...]]:
+    """The audit panel's rows: (by, action, target), newest first; with ``detail``, also the line
+    under the target (a command's count of UAVs, a priority, the reason)."""
+    rows = page.evaluate(
+        "Array.from(document.querySelectorAll('#audit-rows tr[data-action]'), tr => [tr.cells[1].textContent,"
+        " tr.cells[2].textContent, tr.cells[3].textContent, tr.nextElementSibling"
+        " && tr.nextElementSibling.classList.contains('detail') ? tr.nextElementSibling.textContent : ''])"
+    )
+    return [tuple(row if detail else row[:3]) for row in rows]
 
 
 def test_constraints_drawn_created_and_deleted_from_the_page_and_audited(tab, server, fleet):
@@ -649,3 +649,162 @@ def test_a_server_without_constraints_gets_no_constraint_panels(tab, server):
     tab.wait(f"window.pharos.fleet.tick > {tick + 5}")  # the stream's frames came and went
     assert tab.page.is_hidden("#constraints") and tab.page.is_hidden("#audit")
     assert not [u for u, _ in tab.api if "/v1/constraints" in u or "/v1/audit" in u]
+
+
+# --- operators' controls -------------------------------------------------------------------------
+
+
+def chips(page) -> list[str]:
+    """The ids the controls panel has selected."""
+    return page.evaluate(
+        "Array.from(document.querySelectorAll('#controls-selection li'), li => li.dataset.id)"
+    )
+
+
+def field(page, name: str) -> str | None:
+    """What the selected UAV's details say under ``name``."""
+    return page.evaluate(
+        "name => { const dt = Array.from(document.querySelectorAll('#selection-fields dt'))"
+        ".find(d => d.textContent === name); return dt ? dt.nextElementSibling.textContent : null; }",
+        name,
+    )
+
+
+def refusal_text(response) -> str:
+    """What the page shows of a refusal: the server's error, and for a 422 each field's message."""
+    body = response.json()
+    if response.status_code != 422:
+        return body["error"]
+    return body["error"] + ": " + "; ".join(f"{d['field']} — {d['message']}" for d in body["detail"])
+
+
+def test_hold_resume_land_all_priority_and_emergency_from_the_page_and_audited(tab, server, fleet):
+    admin = server.client()
+    r = admin.post("/v1/tokens", json={"scope": "operator", "name": "dashboard controls"})
+    assert r.status_code == 201, r.text
+    operator, operator_id = r.json()["token"], r.json()["id"]
+    n = FLEET + len(ROGUES)
+    uid = "uav-03"
+    page = tab.page
+
+    def uav() -> dict:
+        return admin.get(f"/v1/uavs/{uid}").json()
+
+    def audit_has(entry: tuple[str, ...]):
+        until(
+            lambda: entry in audited(page, detail=True),
+            lambda: f"{entry} in the audit panel ({audited(page, True)[:6]})",
+        )
+
+    try:
+        tab.login(operator)
+        page.wait_for_selector("#controls:not([hidden])", timeout=WAIT * 1000)
+        tab.wait(f"document.getElementById('controls-total').textContent == '{n} UAVs'")
+        legend = set(
+            page.evaluate("Array.from(document.querySelectorAll('#legend li'), li => li.dataset.label)")
+        )
+        assert {"UAV held", "UAV landing", "UAV landed", "UAV in emergency"} <= legend, legend
+        assert chips(page) == [] and page.is_disabled("#controls-hold")
+
+        # a click on a UAV in the scene selects it for the controls; Clear drops it
+        tab.wait(f"document.getElementById('scene').dataset.visibleUavs == {n}")
+        page.mouse.click(**page.evaluate(f"window.pharos.screenOf('{uid}')"))
+        page.wait_for_selector("#selection:not([hidden])", timeout=WAIT * 1000)
+        assert chips(page) == [page.text_content("#selection-id")]
+        page.click("#controls-clear")
+        assert chips(page) == [] and page.is_disabled("#controls-hold")
+
+        # found by id: selected, its details shown with its priority, emergency and command
+        page.fill("#controls-find", uid)
+        page.press("#controls-find", "Enter")
+        until(lambda: chips(page) == [uid], lambda: f"{uid} selected ({chips(page)})")
+        assert page.text_content("#selection-id") == uid
+        tab.wait("document.getElementById('uav-controls').hidden === false")
+        assert field(page, "Priority") == "0" and field(page, "Emergency") == "no"
+        assert field(page, "Command").startswith("none")
+
+        # a refusal shows the server's words (a reason longer than it takes, set past the field's limit)
+        long = "x" * 501
+        page.evaluate(f"document.getElementById('controls-reason').value = '{long}'")
+        page.click("#controls-hold")
+        page.wait_for_selector("#controls-note[data-kind=error]", timeout=WAIT * 1000)
+        refused = admin.post("/v1/commands", json={"command": "hold", "uavs": [uid], "reason": long})
+        assert refused.status_code == 422, refused.text
+        assert page.text_content("#controls-note") == refusal_text(refused)
+        assert uav()["command"] is None
+        tab.allow("status of 422")
+
+        # hold, with a reason: the server has it, the page says so, the audit panel shows who and why
+        page.fill("#controls-reason", "checking the page")
+        page.click("#controls-hold")
+        until(lambda: uav()["command"] == "hold", f"{uid} held")
+        page.wait_for_selector("#controls-note[data-kind=ok]", timeout=WAIT * 1000)
+        audit_has((operator_id, "command.hold", uid, "1 UAV · “checking the page”"))
+        tab.wait("document.getElementById('selection-fields').textContent.includes('held')")  # its state
+        assert field(page, "Command") == "hold"
+
+        # resume
+        page.click("#controls-resume")
+        until(lambda: uav()["command"] is None, f"{uid} resumed")
+        audit_has((operator_id, "command.resume", uid, "1 UAV"))
+
+        # land all: the first click only arms the button, the second sends
+        page.click("#controls-land-all")
+        assert page.get_attribute("#controls-land-all", "data-armed") == "true"
+        assert "Confirm" in page.text_content("#controls-land-all")
+        assert all(u["command"] is None for u in admin.get("/v1/uavs").json())
+        page.click("#controls-land-all")
+        until(
+            lambda: [u["command"] for u in admin.get("/v1/uavs").json()] == ["land"] * n, "every UAV landing"
+        )
+        assert page.get_attribute("#controls-land-all", "data-armed") is None
+        audit_has((operator_id, "command.land", "all", f"{n} UAVs"))
+        tab.wait("(window.pharos.fleet.metrics.by_state.landing || 0)"
+                 " + (window.pharos.fleet.metrics.by_state.landed || 0) > 0")  # fmt: skip
+        snap(page, "land-all")
+        page.click("#controls-resume-all")
+        page.click("#controls-resume-all")
+        until(lambda: all(u["command"] is None for u in admin.get("/v1/uavs").json()), "every UAV resumed")
+        audit_has((operator_id, "command.resume", "all", f"{n} UAVs"))
+
+        # priority: refused out of range (the server's words), then set
+        page.fill("#uav-priority", "1001")
+        page.click("#uav-priority-set")
+        page.wait_for_selector("#uav-note[data-kind=error]", timeout=WAIT * 1000)
+        refused = admin.put(f"/v1/uavs/{uid}/priority", json={"priority": 1001})
+        assert refused.status_code == 422 and page.text_content("#uav-note") == refusal_text(refused)
+        tab.allow("status of 422")
+        page.fill("#uav-priority", "7")
+        page.click("#uav-priority-set")
+        until(lambda: uav()["priority"] == 7, f"{uid} at priority 7")
+        audit_has((operator_id, "uav.priority", uid, "priority 7 (was 0)"))
+        until(lambda: field(page, "Priority") == "7", "priority 7 in the details")
+
+        # an emergency: a reason is asked for; declared, it stands out in the scene; then ended
+        page.click("#uav-emergency-declare")
+        page.wait_for_selector("#uav-note[data-kind=error]", timeout=WAIT * 1000)
+        assert "reason" in page.text_content("#uav-note") and uav()["emergency"] is False
+        page.fill("#uav-emergency-reason", "motor failure")
+        page.click("#uav-emergency-declare")
+        until(lambda: uav()["emergency"] is True, f"{uid} in an emergency")
+        tab.wait(f"document.getElementById('scene').dataset.emergencyIds == '{uid}'")
+        audit_has((operator_id, "uav.emergency", uid, "emergency declared · “motor failure”"))
+        until(
+            lambda: "motor failure" in (field(page, "Emergency") or ""),
+            "the emergency's reason in the details",
+        )
+        assert page.is_visible("#uav-emergency-end") and page.is_hidden("#uav-emergency-declare")
+        assert page.get_attribute(f"#controls-selection li[data-id='{uid}']", "data-emergency") == "true"
+        page.wait_for_timeout(300)  # a frame with the marker for the picture
+        snap(page, "emergency")
+        for panel in ("selection", "controls", "audit"):  # the side panels, scrolled into view
+            page.locator(f"#{panel}").screenshot(path=str(ARTIFACTS / f"emergency-{panel}.png"))
+        page.click("#uav-emergency-end")
+        until(lambda: uav()["emergency"] is False, f"{uid}'s emergency over")
+        tab.wait("document.getElementById('scene').dataset.emergencies == 0")
+        audit_has((operator_id, "uav.emergency_end", uid, "emergency over"))
+        assert field(page, "Emergency") == "no" and page.is_visible("#uav-emergency-declare")
+    finally:  # the fleet flies on for whatever comes next
+        admin.post("/v1/commands", json={"command": "resume", "all": True})
+        admin.delete(f"/v1/uavs/{uid}/emergency")
+        admin.put(f"/v1/uavs/{uid}/priority", json={"priority": 0})

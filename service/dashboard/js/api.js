@@ -53,7 +53,12 @@ export async function request(method, path, body = undefined) {
   if (!response.ok) {
     let detail = "";
     try {
-      detail = (await response.json()).error || "";
+      const body = await response.json();
+      detail = body.error || "";
+      if (response.status === 422 && Array.isArray(body.detail) && body.detail.length) {
+        // "invalid request" says little: each field and what is wrong with it
+        detail += ": " + body.detail.map((d) => `${d.field} — ${d.message}`).join("; ");
+      }
     } catch {
       // not our JSON error body (a proxy's page): the status says enough
     }

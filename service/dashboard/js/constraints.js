@@ -29,6 +29,26 @@ export function status(c) {
   return "from " + when(c.start) + (c.end ? " to " + when(c.end) : "");
 }
 
+/** What an audit entry's detail says, in a line: how many UAVs a command took, a priority and
+ * what it was, an emergency declared or over, and the reason given. */
+export function detailOf(entry) {
+  const d = entry.detail || {};
+  const action = entry.action || "";
+  const parts = [];
+  if (action.startsWith("command.") && Array.isArray(d.uavs)) {
+    const n = d.uavs.length; // (the log keeps the first 1,000)
+    parts.push(`${n >= 1000 ? "1,000 or more" : n} UAV${n === 1 ? "" : "s"}`);
+  } else if (action === "uav.priority") {
+    parts.push(`priority ${d.priority}` + (d.was === undefined ? "" : ` (was ${d.was})`));
+  } else if (action === "uav.emergency") {
+    parts.push("emergency declared");
+  } else if (action === "uav.emergency_end") {
+    parts.push("emergency over");
+  }
+  if (d.reason) parts.push(`“${d.reason}”`);
+  return parts.join(" · ");
+}
+
 /** A datetime-local input's value (read as UTC) as RFC 3339, or null when empty. */
 const utc = (value) => (value ? value + (value.length === 16 ? ":00" : "") + "Z" : null);
 
@@ -316,18 +336,31 @@ export class Audit {
   }
 
   render() {
-    const rows = this.entries.map((e) => {
+    // each entry a row (at, by, action, target), and under it, across the last three columns,
+    // what its detail says (a command's count of UAVs, a priority, the reason) when it says anything
+    const rows = this.entries.flatMap((e) => {
+      const title = e.detail ? JSON.stringify(e.detail) : "";
       const tr = el(
         "tr",
-        {},
+        { title },
         el("td", { textContent: when(e.at).replace(/Z$/, ""), title: e.at }),
         el("td", { textContent: e.by, title: e.by }),
         el("td", { textContent: e.action }),
-        el("td", { textContent: e.target ?? "", title: e.detail ? JSON.stringify(e.detail) : "" }),
+        el("td", { className: "target", textContent: (e.target ?? "").replaceAll(",", ", ") }),
       );
       tr.dataset.action = e.action;
       tr.dataset.target = e.target ?? "";
-      return tr;
+      const said = detailOf(e);
+      if (!said) return [tr];
+      tr.classList.add("has-detail");
+      const more = el(
+        "tr",
+        { className: "detail", title },
+        el("td"),
+        el("td", { colSpan: 3, textContent: said }),
+      );
+      more.dataset.of = e.action;
+      return [tr, more];
     });
     $("audit-rows").replaceChildren(...rows);
     $("audit").dataset.entries = this.entries.length;

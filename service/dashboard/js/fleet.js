@@ -140,12 +140,8 @@ export class Fleet {
     const r = i * this.width;
     const c = this.col;
     const at = (name) => this.rows[r + c[name]];
-    const vec = (a, b, d) =>
-      Number.isNaN(at(a)) ? null : [at(a), at(b), at(d)];
-    const since =
-      this.time -
-      this.rowTime[i] +
-      (performance.now() - this.receivedAt) / 1000;
+    const vec = (a, b, d) => (Number.isNaN(at(a)) ? null : [at(a), at(b), at(d)]);
+    const since = this.time - this.rowTime[i] + (performance.now() - this.receivedAt) / 1000;
     const age = at("telemetry_age");
     return {
       id: this.ids[i],

@@ -1,14 +1,23 @@
 // The dashboard page: sign in with a token, draw the live airspace from the operator stream, the
-// stats and their plot, a clicked UAV's details, constraints (drawn, listed, created and deleted)
-// with the audit log, and replays of trajectory files.
+// stats and their plot, a clicked UAV's details, operators' controls (hold, land, resume; a UAV's
+// priority and emergency), constraints (drawn, listed, created and deleted) with the audit log,
+// and replays of trajectory files.
 // `window.pharos` exposes the scene and the fleet to the browser console and to the tests.
 
 import { OperatorSocket, get, getJson, token } from "./api.js";
 import { Fleet, STATES } from "./fleet.js";
 import { Plot } from "./plot.js";
 import { Audit, Constraints } from "./constraints.js";
+import { Controls } from "./controls.js";
 import { ACTION_NAMES, Player, parseTrajectory, stepView } from "./replay.js";
-import { AirspaceScene, CONSTRAINT_COLOURS, HUMAN_COLOUR, LEASE_COLOURS, UAV_COLOURS } from "./scene.js";
+import {
+  AirspaceScene,
+  CONSTRAINT_COLOURS,
+  EMERGENCY_COLOUR,
+  HUMAN_COLOUR,
+  LEASE_COLOURS,
+  UAV_COLOURS,
+} from "./scene.js";
 
 const $ = (id) => document.getElementById(id);
 const sceneEl = $("scene");
@@ -16,6 +25,14 @@ const scene = new AirspaceScene(sceneEl);
 const fleet = new Fleet();
 const audit = new Audit();
 const constraints = new Constraints(scene, audit);
+const controls = new Controls(
+  audit,
+  () => {
+    scene.setEmergencies(replay ? [] : controls.emergencies());
+    showSelection();
+  },
+  (id) => select(id),
+);
 const plot = new Plot($("plot"), [
   { key: "uavs", label: "UAVs", colour: "#22d3ee", digits: 0 },
   { key: "tick_ms", label: "tick latency (ms)", colour: "#a78bfa", digits: 1 },
@@ -55,6 +72,7 @@ async function connect() {
   if (socket) socket.close();
   socket = null;
   audit.stop();
+  controls.stop();
   connection("connecting", "connecting…");
   let airspace;
   try {
@@ -73,6 +91,7 @@ async function connect() {
   constraints.load(airspace.constraints); // absent: a server that knows none (no panels then)
   if (constraints.supported) audit.start();
   else audit.hide();
+  controls.start(); // (hides itself on a server whose UAVs take no commands)
   if (replay) scene.fit(replay.min, replay.max);
   listReplays();
   socket = new OperatorSocket(onFrame, (state, text) => {
@@ -187,6 +206,7 @@ function showSelection() {
       ["Lease max", lease ? vec(lease.max) : "—"],
       ["Telemetry age", d.telemetryAge === null ? "no telemetry yet" : `${d.telemetryAge.toFixed(2)} s`],
       ["Violations", String(d.violations)],
+      ...controls.fields(selectedId),
     ];
   }
   $("selection-fields").replaceChildren(
@@ -203,6 +223,7 @@ function showSelection() {
 function select(id) {
   selectedId = id;
   scene.highlight(selectedIndex());
+  controls.showFor(replay ? null : id);
   showSelection();
 }
 
@@ -217,7 +238,10 @@ sceneEl.addEventListener("pointerup", (e) => {
     return;
   }
   const i = scene.pick(e.clientX, e.clientY);
-  select(i >= 0 ? scene.view.ids[i] : null);
+  const id = i >= 0 ? scene.view.ids[i] : null;
+  const add = e.shiftKey || e.ctrlKey || e.metaKey;
+  if (!replay) controls.pick(id, add); // shift/ctrl-click adds a UAV to the selection (or drops it)
+  if (id !== null || !add) select(id);
 });
 
 // --- replay -----------------------------------------------------------------------------------
@@ -259,6 +283,8 @@ function startReplay(text, name) {
   replay.player.speed = Number($("replay-speed").value);
   document.body.dataset.mode = "replay";
   scene.showConstraints(false); // the live airspace's, not the replay's
+  scene.setEmergencies([]);
+  controls.showFor(null);
   $("replay-controls").hidden = false;
   $("replay-slider").max = String(parsed.steps.length - 1);
   const h = parsed.header;
@@ -294,6 +320,8 @@ function stopReplay() {
   replay = null;
   document.body.dataset.mode = "live";
   scene.showConstraints($("show-constraints").checked);
+  scene.setEmergencies(controls.emergencies());
+  controls.showFor(selectedId);
   $("replay-controls").hidden = true;
   $("replay").dataset.state = "none";
   if (map) scene.fit(map.min, map.max);
@@ -366,6 +394,7 @@ $("forget").addEventListener("click", () => {
   if (socket) socket.close();
   socket = null;
   audit.stop();
+  controls.stop();
   connection("idle", "not connected");
 });
 $("show-buildings").addEventListener("change", (e) => scene.showBuildings(e.target.checked));
@@ -376,14 +405,21 @@ $("legend").replaceChildren(
   ...[
     ...STATES.map((s, i) => [`UAV ${s}`, UAV_COLOURS[i], true]),
     ...["normal", "contingency", "conflict"].map((k, i) => [`${k} lease`, LEASE_COLOURS[i + 1], false]),
+    ["UAV in emergency", EMERGENCY_COLOUR, "ring"],
     ["human", HUMAN_COLOUR, true],
     ["constraint, active", CONSTRAINT_COLOURS.active, false],
     ["constraint, not yet", CONSTRAINT_COLOURS.future, false],
   ].map(([label, colour, round]) => {
     const li = document.createElement("li");
     const swatch = document.createElement("span");
-    swatch.className = round ? "swatch round" : "swatch";
-    swatch.style.background = colour;
+    if (round === "ring") {
+      swatch.className = "swatch ring";
+      swatch.style.borderColor = colour;
+    } else {
+      swatch.className = round ? "swatch round" : "swatch";
+      swatch.style.background = colour;
+    }
+    li.dataset.label = label;
     li.append(swatch, label);
     return li;
   }),
@@ -398,6 +434,7 @@ window.pharos = {
   select,
   constraints,
   audit,
+  controls,
   /** Client pixels of the top centre of a constraint (by id) as drawn, or null. */
   constraintScreen: (id) => scene.constraintScreen(id),
   /** Client pixels of an ENU point [x, y, z], or null. */

@@ -50,15 +50,16 @@ export const UAV_COLOURS = [
 /** Lease colours by kind: (none), normal, contingency, conflict. */
 export const LEASE_COLOURS = [null, "#38bdf8", "#f59e0b", "#ff1f3d"];
 export const HUMAN_COLOUR = "#f472b6";
+/** The pulsing marker (and the beacon up from the ground) of a UAV in an emergency. */
+export const EMERGENCY_COLOUR = "#ff7a1a";
+const PULSE_HZ = 1.25;
 /** Constraint (restricted volume) colours: active now, and not yet (a future start). */
 export const CONSTRAINT_COLOURS = { active: "#d946ef", future: "#818cf8" };
 const DOUBLE_SIDE = 2; // three's DoubleSide (the bundle need not export a number)
 const CONFLICT = 3;
 const UAV_RADIUS = 0.7;
 // the twelve edges of the unit cube as corner-index pairs (corner bits: x, y, z)
-const EDGES = [
-  0, 1, 2, 3, 4, 5, 6, 7, 0, 2, 1, 3, 4, 6, 5, 7, 0, 4, 1, 5, 2, 6, 3, 7,
-];
+const EDGES = [0, 1, 2, 3, 4, 5, 6, 7, 0, 2, 1, 3, 4, 6, 5, 7, 0, 4, 1, 5, 2, 6, 3, 7];
 
 const rgb = (hex) => new Color(hex).toArray();
 const UAV_RGB = UAV_COLOURS.map(rgb);
@@ -87,16 +88,9 @@ class Instances {
         this.mesh.dispose();
       }
       this.capacity = Math.max(64, n, 2 * this.capacity);
-      const mesh = new InstancedMesh(
-        this.geometry,
-        this.material,
-        this.capacity,
-      );
+      const mesh = new InstancedMesh(this.geometry, this.material, this.capacity);
       mesh.instanceMatrix.setUsage(DynamicDrawUsage);
-      mesh.instanceColor = new InstancedBufferAttribute(
-        new Float32Array(3 * this.capacity),
-        3,
-      );
+      mesh.instanceColor = new InstancedBufferAttribute(new Float32Array(3 * this.capacity), 3);
       mesh.instanceColor.setUsage(DynamicDrawUsage);
       mesh.frustumCulled = false; // the bounding sphere would be the one instance's
       mesh.renderOrder = this.renderOrder;
@@ -151,12 +145,8 @@ class Outlines {
     if (n > this.capacity || this.capacity === 0) {
       this.capacity = Math.max(64, n, 2 * this.capacity);
       const size = this.stride * this.capacity;
-      const pos = new BufferAttribute(new Float32Array(size), 3).setUsage(
-        DynamicDrawUsage,
-      );
-      const col = new BufferAttribute(new Float32Array(size), 3).setUsage(
-        DynamicDrawUsage,
-      );
+      const pos = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
+      const col = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
       this.geometry.setAttribute("position", pos);
       this.geometry.setAttribute("color", col);
     }
@@ -234,52 +224,23 @@ export class AirspaceScene {
       new SphereGeometry(UAV_RADIUS, 14, 10),
       new MeshLambertMaterial({ color: "#ffffff" }),
     );
-    const human = new CylinderGeometry(0.35, 0.35, 1.8, 10)
-      .rotateX(Math.PI / 2)
-      .translate(0, 0, 0.9);
-    this.humans = new Instances(
-      this.scene,
-      human,
-      new MeshLambertMaterial({ color: HUMAN_COLOUR }),
-    );
+    const human = new CylinderGeometry(0.35, 0.35, 1.8, 10).rotateX(Math.PI / 2).translate(0, 0, 0.9);
+    this.humans = new Instances(this.scene, human, new MeshLambertMaterial({ color: HUMAN_COLOUR }));
     const box = new BoxGeometry(1, 1, 1);
-    this.buildings = new Instances(
-      this.scene,
-      box,
-      new MeshLambertMaterial({ color: "#64748b" }),
-    );
+    this.buildings = new Instances(this.scene, box, new MeshLambertMaterial({ color: "#64748b" }));
     this.buildingEdges = new Outlines(this.scene, lineMaterial(0.35));
     this.leases = new Instances(this.scene, box, basic("#ffffff", 0.13), 1);
     // conflicts show through buildings and everything else, more opaque, drawn last
-    this.conflicts = new Instances(
-      this.scene,
-      box,
-      basic("#ffffff", 0.55, { depthTest: false }),
-      3,
-    );
+    this.conflicts = new Instances(this.scene, box, basic("#ffffff", 0.55, { depthTest: false }), 3);
     this.leaseEdges = new Outlines(this.scene, lineMaterial(0.55), 2);
-    this.conflictEdges = new Outlines(
-      this.scene,
-      lineMaterial(1, { depthTest: false }),
-      4,
-      true,
-    );
+    this.conflictEdges = new Outlines(this.scene, lineMaterial(1, { depthTest: false }), 4, true);
 
     const marker = basic("#ffffff", 0.9, { wireframe: true });
-    this.selected = new Mesh(
-      new SphereGeometry(UAV_RADIUS * 2.2, 16, 10),
-      marker,
-    );
+    this.selected = new Mesh(new SphereGeometry(UAV_RADIUS * 2.2, 16, 10), marker);
     const destMarker = basic("#4ade80", 0.9, { wireframe: true });
-    this.selectedDest = new Mesh(
-      new SphereGeometry(UAV_RADIUS * 1.2, 8, 6),
-      destMarker,
-    );
+    this.selectedDest = new Mesh(new SphereGeometry(UAV_RADIUS * 1.2, 8, 6), destMarker);
     this.selectedLine = new LineSegments(
-      new BufferGeometry().setAttribute(
-        "position",
-        new BufferAttribute(new Float32Array(6), 3),
-      ),
+      new BufferGeometry().setAttribute("position", new BufferAttribute(new Float32Array(6), 3)),
       new LineBasicMaterial({
         color: "#4ade80",
         transparent: true,
@@ -290,6 +251,25 @@ export class AirspaceScene {
       m.visible = false;
       this.scene.add(m);
     }
+    // emergencies: a wireframe ball round each, seen through everything, with a line down to the
+    // ground (found in a big map), pulsing while there are any
+    this.emergencyMaterial = basic(EMERGENCY_COLOUR, 0.9, { wireframe: true, depthTest: false });
+    this.emergencyMarks = new Instances(
+      this.scene,
+      new SphereGeometry(UAV_RADIUS * 3, 12, 8),
+      this.emergencyMaterial,
+      5,
+    );
+    this.emergencyBeacons = new LineSegments(
+      new BufferGeometry(),
+      new LineBasicMaterial({ color: EMERGENCY_COLOUR, transparent: true, opacity: 0.9, depthTest: false }),
+    );
+    this.emergencyBeacons.frustumCulled = false;
+    this.emergencyBeacons.renderOrder = 5;
+    this.scene.add(this.emergencyBeacons);
+    this.emergencyIds = new Set();
+    this.emergencyCount = 0;
+    setInterval(() => this.emergencyCount && this.requestRender(), 80); // the pulse
     this.constraintMeshes = []; // [{id, active, objects, anchor, label}]
     this.constraintsOn = true;
     this.preview = null; // the box the create form describes, drawn dashed
@@ -318,6 +298,11 @@ export class AirspaceScene {
     requestAnimationFrame(() => {
       this.pending = false;
       this.controls.update(); // while damping: dispatches "change", which asks for the next frame
+      if (this.emergencyCount) {
+        const phase = 0.5 + 0.5 * Math.sin((performance.now() / 1000) * 2 * Math.PI * PULSE_HZ);
+        this.emergencyMaterial.opacity = 0.3 + 0.7 * phase;
+        this.emergencyBeacons.material.opacity = 0.4 + 0.6 * phase;
+      }
       this.renderer.render(this.scene, this.camera);
       this.placeLabels();
       this.container.dataset.frames = ++this.frames;
@@ -349,18 +334,10 @@ export class AirspaceScene {
     if (this.ground) this.scene.remove(...this.ground);
     const [dx, dy] = [max[0] - min[0], max[1] - min[1]];
     const [cx, cy] = [(min[0] + max[0]) / 2, (min[1] + max[1]) / 2];
-    const plate = new Mesh(
-      new PlaneGeometry(dx, dy),
-      new MeshLambertMaterial({ color: "#111827" }),
-    );
+    const plate = new Mesh(new PlaneGeometry(dx, dy), new MeshLambertMaterial({ color: "#111827" }));
     plate.position.set(cx, cy, min[2] - 0.02);
     const divisions = Math.max(1, Math.round(Math.max(dx, dy) / 10));
-    const grid = new GridHelper(
-      divisions * 10,
-      divisions,
-      "#334155",
-      "#1f2937",
-    );
+    const grid = new GridHelper(divisions * 10, divisions, "#334155", "#1f2937");
     grid.rotation.x = Math.PI / 2; // GridHelper lies in x-z; ours is the x-y ground
     grid.position.set(cx, cy, min[2] - 0.01);
     this.ground = [plate, grid];
@@ -372,21 +349,11 @@ export class AirspaceScene {
   /** The camera south of [min, max] and above it, far enough back to see all of it. */
   fit(min, max) {
     this.bounds = [min, max];
-    const centre = new Vector3()
-      .fromArray(min)
-      .add(new Vector3().fromArray(max))
-      .multiplyScalar(0.5);
-    const radius = Math.max(
-      5,
-      new Vector3().fromArray(max).sub(new Vector3().fromArray(min)).length() /
-        2,
-    );
-    const distance =
-      (0.9 * radius) / Math.tan(((this.camera.fov / 2) * Math.PI) / 180);
+    const centre = new Vector3().fromArray(min).add(new Vector3().fromArray(max)).multiplyScalar(0.5);
+    const radius = Math.max(5, new Vector3().fromArray(max).sub(new Vector3().fromArray(min)).length() / 2);
+    const distance = (0.9 * radius) / Math.tan(((this.camera.fov / 2) * Math.PI) / 180);
     this.controls.target.copy(centre);
-    this.camera.position
-      .copy(centre)
-      .addScaledVector(new Vector3(0.15, -0.75, 0.65).normalize(), distance);
+    this.camera.position.copy(centre).addScaledVector(new Vector3(0.15, -0.75, 0.65).normalize(), distance);
     this.camera.far = 20 * (radius + distance);
     this.camera.updateProjectionMatrix();
     this.controls.update();
@@ -402,15 +369,8 @@ export class AirspaceScene {
       c.label.remove();
     }
     this.constraintMeshes = list.map((c) => {
-      const colour = c.active
-        ? CONSTRAINT_COLOURS.active
-        : CONSTRAINT_COLOURS.future;
-      const { objects, anchor } = prism(
-        c.enu.outline,
-        c.enu.z,
-        colour,
-        c.active ? 0.2 : 0.1,
-      );
+      const colour = c.active ? CONSTRAINT_COLOURS.active : CONSTRAINT_COLOURS.future;
+      const { objects, anchor } = prism(c.enu.outline, c.enu.z, colour, c.active ? 0.2 : 0.1);
       for (const o of objects) o.visible = this.constraintsOn;
       this.scene.add(...objects);
       const label = document.createElement("div");
@@ -559,6 +519,7 @@ export class AirspaceScene {
       paint(hc, j, [1, 1, 1]);
     }
     this.humans.commit(view.h);
+    this.drawEmergencies();
     this.highlight(selected);
     Object.assign(this.container.dataset, {
       uavs: n,
@@ -568,6 +529,43 @@ export class AirspaceScene {
       humans: view.h,
     });
     this.requestRender();
+  }
+
+  /** Mark the UAVs with these ids as in an emergency (an empty list: none). */
+  setEmergencies(ids) {
+    this.emergencyIds = new Set(ids);
+    this.drawEmergencies();
+    this.requestRender();
+  }
+
+  drawEmergencies() {
+    const v = this.view;
+    const marked = [];
+    if (v && this.emergencyIds.size) {
+      for (let i = 0; i < v.n; i++) {
+        if (this.emergencyIds.has(v.ids[i]) && !Number.isNaN(v.pos[3 * i])) marked.push(i);
+      }
+    }
+    const [m, c] = this.emergencyMarks.reserve(marked.length);
+    const beacons = this.emergencyBeacons.geometry;
+    let line = beacons.attributes.position;
+    if (!line || line.count < 2 * marked.length) {
+      const size = 6 * Math.max(16, 2 * marked.length);
+      line = new BufferAttribute(new Float32Array(size), 3).setUsage(DynamicDrawUsage);
+      beacons.setAttribute("position", line);
+    }
+    marked.forEach((i, k) => {
+      const [x, y, z] = [v.pos[3 * i], v.pos[3 * i + 1], v.pos[3 * i + 2]];
+      place(m, k, x, y, z, 1, 1, 1);
+      paint(c, k, [1, 1, 1]);
+      line.array.set([x, y, this.groundZ, x, y, z], 6 * k);
+    });
+    line.needsUpdate = true;
+    beacons.setDrawRange(0, 2 * marked.length);
+    this.emergencyMarks.commit(marked.length);
+    this.emergencyCount = marked.length;
+    this.container.dataset.emergencies = marked.length;
+    this.container.dataset.emergencyIds = marked.map((i) => v.ids[i]).join(" ");
   }
 
   highlight(i) {
@@ -621,12 +619,7 @@ export class AirspaceScene {
  * caps (one mesh, both faces drawn, seen through) and its edges; `anchor` is the top's centre. */
 function prism(outline, [z0, z1], colour, opacity) {
   let ring = outline.map(([x, y]) => [x, y]);
-  if (
-    ring.length > 1 &&
-    ring[0][0] === ring.at(-1)[0] &&
-    ring[0][1] === ring.at(-1)[1]
-  )
-    ring.pop();
+  if (ring.length > 1 && ring[0][0] === ring.at(-1)[0] && ring[0][1] === ring.at(-1)[1]) ring.pop();
   if (signedArea(ring) < 0) ring.reverse();
   const n = ring.length;
   const pos = new Float32Array(6 * n); // bottom ring, then top ring
@@ -639,12 +632,8 @@ function prism(outline, [z0, z1], colour, opacity) {
     const j = (i + 1) % n;
     index.push(i, j, n + j, i, n + j, n + i);
   }
-  for (const [a, b, c] of triangulate(ring))
-    index.push(a, c, b, n + a, n + b, n + c);
-  const faces = new BufferGeometry().setAttribute(
-    "position",
-    new BufferAttribute(pos, 3),
-  );
+  for (const [a, b, c] of triangulate(ring)) index.push(a, c, b, n + a, n + b, n + c);
+  const faces = new BufferGeometry().setAttribute("position", new BufferAttribute(pos, 3));
   faces.setIndex(index);
   const mesh = new Mesh(
     faces,
@@ -662,10 +651,7 @@ function prism(outline, [z0, z1], colour, opacity) {
     const j = (i + 1) % n;
     edges.push(i, j, n + i, n + j, i, n + i);
   }
-  const lineGeometry = new BufferGeometry().setAttribute(
-    "position",
-    new BufferAttribute(pos, 3),
-  );
+  const lineGeometry = new BufferGeometry().setAttribute("position", new BufferAttribute(pos, 3));
   lineGeometry.setIndex(edges);
   // the edges show through buildings: a closure behind a tower is still there
   const lines = new LineSegments(
@@ -698,17 +684,12 @@ function signedArea(ring) {
 function triangulate(ring) {
   const left = ring.map((_, i) => i);
   const out = [];
-  const cross = (o, a, b) =>
-    (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+  const cross = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
   let guard = 0;
   while (left.length > 3 && guard++ < 10000) {
     let clipped = false;
     for (let k = 0; k < left.length; k++) {
-      const [ia, ib, ic] = [
-        left[(k + left.length - 1) % left.length],
-        left[k],
-        left[(k + 1) % left.length],
-      ];
+      const [ia, ib, ic] = [left[(k + left.length - 1) % left.length], left[k], left[(k + 1) % left.length]];
       const [a, b, c] = [ring[ia], ring[ib], ring[ic]];
       if (cross(a, b, c) <= 0) continue; // a reflex corner: no ear
       const inside = left.some(
@@ -728,8 +709,7 @@ function triangulate(ring) {
     }
     if (!clipped) break; // degenerate (collinear corners): what is left gets a fan
   }
-  for (let k = 1; k + 1 < left.length; k++)
-    out.push([left[0], left[k], left[k + 1]]);
+  for (let k = 1; k + 1 < left.length; k++) out.push([left[0], left[k], left[k + 1]]);
   return out;
 }
 
@@ -738,9 +718,7 @@ function softwareGl() {
   const gl = document.createElement("canvas").getContext("webgl2");
   if (!gl) return false;
   const info = gl.getExtension("WEBGL_debug_renderer_info");
-  const name = String(
-    gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER),
-  );
+  const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
   gl.getExtension("WEBGL_lose_context")?.loseContext();
   return /swiftshader|llvmpipe|softpipe|software/i.test(name);
 }
