@@ -157,6 +157,98 @@ operations:
     - $ref: '#/channels/operator/messages/resync'
 components:
   schemas:
+    Constraint:
+      properties:
+        id:
+          title: Id
+          type: string
+        volume:
+          additionalProperties: true
+          title: Volume
+          type: object
+        enu:
+          $ref: '#/components/schemas/ConstraintEnu'
+        geo:
+          anyOf:
+          - $ref: '#/components/schemas/ConstraintGeo'
+          - type: 'null'
+        cells:
+          title: Cells
+          type: integer
+        start:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Start
+        end:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: End
+        active:
+          title: Active
+          type: boolean
+        reason:
+          title: Reason
+          type: string
+        created_by:
+          title: Created By
+          type: string
+        created_at:
+          title: Created At
+          type: string
+      required:
+      - id
+      - volume
+      - enu
+      - geo
+      - cells
+      - start
+      - end
+      - active
+      - reason
+      - created_by
+      - created_at
+      title: Constraint
+      type: object
+    ConstraintEnu:
+      properties:
+        outline:
+          items:
+            items:
+              type: number
+            type: array
+          title: Outline
+          type: array
+        z:
+          items:
+            type: number
+          title: Z
+          type: array
+      required:
+      - outline
+      - z
+      title: ConstraintEnu
+      type: object
+    ConstraintGeo:
+      properties:
+        outline:
+          items:
+            items:
+              type: number
+            type: array
+          title: Outline
+          type: array
+        altitude:
+          items:
+            type: number
+          title: Altitude
+          type: array
+      required:
+      - outline
+      - altitude
+      title: ConstraintGeo
+      type: object
     ErrorItem:
       properties:
         field:
@@ -537,6 +629,7 @@ components:
       - metrics
       - uav_fields
       - human_fields
+      - constraints
       - uavs
       - humans
       properties:
@@ -582,6 +675,11 @@ components:
           - y
           - vx
           - vy
+        constraints:
+          type: array
+          items:
+            $ref: '#/components/schemas/Constraint'
+          description: Every constraint in force or to come, as GET /v1/constraints lists them.
         uavs:
           $ref: '#/components/schemas/UavColumns'
         humans:
@@ -624,6 +722,11 @@ components:
           $ref: '#/components/schemas/UavColumns'
         humans:
           $ref: '#/components/schemas/HumanRows'
+        constraints:
+          type: array
+          items:
+            $ref: '#/components/schemas/Constraint'
+          description: Only when the list changed since the frame of `after`.
     ResyncRequest:
       type: object
       description: 'Ask for a snapshot: the next tick''s frame to this socket is one.'

@@ -18,7 +18,7 @@ from airspace.params import ACTION_NAMES
 from .api.uav_socket import BURST, _error
 from .app import VERSION
 from .operator_stream import HUMAN_FIELDS, UAV_FIELDS
-from .schemas import ErrorItem, Lease, Metrics, Telemetry, UavId
+from .schemas import Constraint, ErrorItem, Lease, Metrics, Telemetry, UavId
 from .settings import Settings
 
 # Literals of the handlers, mirrored here because the code has no named constant for them.
@@ -98,7 +98,7 @@ def _schemas() -> dict[str, Any]:
     """The pydantic models as they are on the wire, and the frames built around them."""
     _, defs = models_json_schema(
         [(Telemetry, "validation"), (Lease, "serialization"), (ErrorItem, "serialization"),
-         (Metrics, "serialization")],
+         (Metrics, "serialization"), (Constraint, "serialization")],
         ref_template=SCHEMAS + "{model}",
     )  # fmt: skip
     schemas = dict(defs["$defs"])
@@ -139,7 +139,15 @@ def _schemas() -> dict[str, Any]:
         },
     }
 
-    def operator_frame(kind: str, description: str, extra: dict[str, Any]) -> dict[str, Any]:
+    constraints = {
+        "type": "array",
+        "items": _ref(SCHEMAS + "Constraint"),
+        "description": "Every constraint in force or to come, as GET /v1/constraints lists them.",
+    }
+
+    def operator_frame(
+        kind: str, description: str, extra: dict[str, Any], optional: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
         properties = {
             "type": {"const": kind},
             "tick": {"type": "integer", "description": "The tick this frame shows."},
@@ -155,7 +163,7 @@ def _schemas() -> dict[str, Any]:
             "type": "object",
             "description": description,
             "required": list(properties),
-            "properties": properties,
+            "properties": properties | (optional or {}),
         }
 
     schemas |= {
@@ -202,6 +210,7 @@ def _schemas() -> dict[str, Any]:
                 "removed": {"description": "Always empty in a snapshot."},
                 "uav_fields": {"const": list(UAV_FIELDS)},
                 "human_fields": {"const": list(HUMAN_FIELDS)},
+                "constraints": constraints,
             },
         ),
         "DiffFrame": operator_frame(
@@ -216,6 +225,10 @@ def _schemas() -> dict[str, Any]:
                     "frame on this socket (a tick that failed has no frame, so it may be less "
                     "than `tick` - 1). Any other value is a gap: ask for a resync.",
                 },
+            },
+            {
+                "constraints": constraints
+                | {"description": "Only when the list changed since the frame of `after`."}
             },
         ),
         "ResyncRequest": {
