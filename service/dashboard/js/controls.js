@@ -36,6 +36,7 @@ export class Controls {
     this.timer = 0;
     this.busy = false;
     this.again = false;
+    this.listed = null; // the ids the find field's list offers, one a line
 
     $("controls-find-form").addEventListener("submit", (e) => {
       e.preventDefault();
@@ -212,9 +213,12 @@ export class Controls {
     $("controls-none").hidden = ids.length > 0;
     $("controls-clear").disabled = !ids.length;
     for (const command of Object.keys(VERB)) $(`controls-${command}`).disabled = !ids.length;
-    $("controls-ids").replaceChildren(
-      ...[...this.info.keys()].sort().map((id) => el("option", { value: id })),
-    );
+    const known = [...this.info.keys()].sort();
+    if (known.join("\n") !== this.listed) {
+      // (only when the ids changed: a list open under the find field stays open)
+      this.listed = known.join("\n");
+      $("controls-ids").replaceChildren(...known.map((id) => el("option", { value: id })));
+    }
     $("controls-total").textContent = plural(this.info.size, "UAV");
   }
 
