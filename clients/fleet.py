@@ -14,6 +14,13 @@ the server no longer knows (a store wiped by the restart) is registered again wh
 the tick clock is learnt afresh. A server away for longer than ``give_up`` seconds ends the run
 with ``TransportError``.
 
+Operators' commands (hold, land, resume) need nothing of the fleet: the server's leases hold or
+land its UAVs, the fleet flies them as any others, and the server keeps a command through a
+destination sent again or a registration restored from its store. A held or landed UAV never
+"arrives" (its hover lease is not at its destination), so it keeps its destination for when it
+is resumed, and it is not lost. With ``echo``, each status line reads the UAVs' states and says
+who became held, landing or landed (and who flies again), with the counts in the status line.
+
     report = run_fleet("http://127.0.0.1:8000", 50, admin_token, seconds=30)
     assert not report.violations
 """
@@ -53,6 +60,8 @@ from .signals import stop_on_signals
 
 Vec3 = tuple[float, float, float]
 DEFAULT_PERIOD = 0.1  # seconds: the server's default tick, until leases show the real one
+COMMANDED = ("held", "landing", "landed")  # the states of an operator's hold or land
+SAID = 20  # state changes said one by one per status line (then a count)
 
 
 @dataclass
@@ -128,6 +137,8 @@ class FleetReport:
     """Times a UAV's socket connected again after losing the server."""
     registered_again: int = 0
     """UAVs registered again because the server no longer knew them (its store was wiped)."""
+    commanded: dict[str, str] = field(default_factory=dict)
+    """UAVs held, landing or landed on an operator's command (as the last status line read them)."""
     latency: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     """Seconds from each lease's issue to its receipt (the newest 100,000)."""
 
@@ -146,6 +157,7 @@ class FleetReport:
             f"{len(self.violations)} violations"
             + (f" · {self.too_late} too late to fly" if self.too_late else "")
             + (f" · {len(self.refused)} refused" if self.refused else "")
+            + "".join(f" · {n} {s}" for s in COMMANDED if (n := sum(v == s for v in self.commanded.values())))
             + (f" · {len(self.lost)} lost" if self.lost else "")
             + (f" · {self.reconnections} reconnections" if self.reconnections else "")
             + (f" · {self.registered_again} registered again" if self.registered_again else "")
@@ -488,9 +500,36 @@ class Fleet:
                 self.echo(f"... {len(report.violations) - 20} more violations")
         return report
 
+    async def _commanded(self, client: AsyncPharosClient) -> None:
+        """Read the UAVs' states; say who became held, landing or landed, or flies again."""
+        try:
+            uavs = await asyncio.wait_for(client.list_uavs(), self.config.status_every)
+        except (PharosError, TimeoutError):
+            return  # (an outage is the UAVs' to ride out; the next status line reads again)
+        ours, before = set(self.uavs), self.report.commanded
+        now = {u.id: u.state for u in uavs if u.id in ours and u.state in COMMANDED}
+        changes = [f"{u}: {s}" for u, s in sorted(now.items()) if before.get(u) != s]
+        changes += [f"{u}: flies again" for u in sorted(set(before) - set(now))]
+        self.report.commanded = now
+        for line in changes[:SAID]:
+            self.echo(line)
+        if len(changes) > SAID:
+            self.echo(f"... {len(changes) - SAID} more UAVs changed state")
+
     async def _monitor(self, stop: asyncio.Event, t0: float) -> None:
         c, report = self.config, self.report
         last_t, last_leases = time.monotonic(), report.leases
+        states = None
+        if self.echo is not None:  # (its own client: a state read never waits out an outage)
+            states = AsyncPharosClient(c.server, c.token, timeout=c.status_every, retries=0, give_up=0)
+        try:
+            await self._watch(stop, t0, states, last_t, last_leases)
+        finally:
+            if states is not None:
+                await states.aclose()
+
+    async def _watch(self, stop, t0, states, last_t, last_leases) -> None:
+        c, report = self.config, self.report
         while not stop.is_set():
             timeout = c.status_every
             if c.seconds is not None:
@@ -499,6 +538,8 @@ class Fleet:
                 await asyncio.wait_for(stop.wait(), max(timeout, 0.0))
             now = time.monotonic()
             if self.echo is not None and now - last_t >= c.status_every * 0.999:
+                if states is not None:
+                    await self._commanded(states)
                 self.echo(report.status(now - t0, (report.leases - last_leases) / (now - last_t)))
                 last_t, last_leases = now, report.leases
             if c.seconds is not None and now - t0 >= c.seconds:

@@ -5,6 +5,10 @@ never goes stale while you look at it. It rides out an outage of the server (aft
 learns the tick clock afresh and sends ``--destination`` again until it has arrived) and exits
 with ``TransportError`` once the server has been away for ``give_up`` seconds.
 
+Operators' commands: it reads its state every second and says when it becomes ``held``,
+``landing`` or ``landed`` (an operator's hold or land, which the leases carry out) and when it
+flies again (resume). A held or landed UAV has not arrived: its destination stays.
+
     PHAROS_TOKEN=<the UAV's own token> pharos uav u1            # where it was registered
     PHAROS_TOKEN=... pharos uav u1 --position 0,0,30 --destination 40,20,30
 """
@@ -12,17 +16,20 @@ with ``TransportError`` once the server has been away for ``give_up`` seconds.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from airspace.leases import SIM_MAX_SPEED, LeaseFollower
 
 from .fleet import TickClock
-from .sdk import APIError, AsyncPharosClient, Lease, TransportError
+from .sdk import APIError, AsyncPharosClient, Lease, PharosError, TransportError
 from .signals import stop_on_signals
 
 Vec3 = tuple[float, float, float]
+COMMANDED = ("held", "landing", "landed")
+STATE_EVERY = 1.0  # seconds between reads of its state
 
 
 @dataclass
@@ -36,6 +43,9 @@ class UavRun:
     """Newer leases not flown (not inside them yet, or too late to reach their target): the
     reports went on naming the one before, and the server issued it again."""
     arrivals: int = 0
+    states: list[str] = field(default_factory=list)
+    """Its states under an operator's command as they changed (``held``, ``landing``, ``landed``,
+    and ``flying`` when resumed)."""
 
 
 def lease_line(lease: Lease) -> str:
@@ -97,6 +107,35 @@ async def _fly(client, uav_id, position, destination, seconds, rate, max_speed, 
     period = 1.0 / rate
     t0 = due = asyncio.get_running_loop().time()
     resend: asyncio.Task | None = None  # ``destination`` sent again after a reconnect
+    watcher = asyncio.create_task(_watch_state(client, uav_id, view.state, run, echo))
+    try:
+        return await _follow(client, uav_id, start, destination, goal, seconds, rate, max_speed, stop,
+                             echo, run, clock, follower, shown, period, t0, due, resend)  # fmt: skip
+    finally:
+        watcher.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await watcher
+
+
+async def _watch_state(client, uav_id: str, state: str, run: UavRun, echo) -> None:
+    """Say the UAV's changes into and out of an operator's hold or land."""
+    commanded = state if state in COMMANDED else None
+    while True:
+        await asyncio.sleep(STATE_EVERY)
+        try:
+            state = (await asyncio.wait_for(client.get_uav(uav_id), STATE_EVERY * 5)).state
+        except (PharosError, TimeoutError):
+            continue  # (an outage: the socket rides it out and says so)
+        now = state if state in COMMANDED else None
+        if now != commanded:
+            said = now or "flying"
+            run.states.append(said)
+            echo(f"{uav_id}: {said} (an operator's command)" if now else f"{uav_id}: flies again (resumed)")
+            commanded = now
+
+
+async def _follow(client, uav_id, start, destination, goal, seconds, rate, max_speed, stop, echo, run,
+                  clock, follower, shown, period, t0, due, resend) -> UavRun:  # fmt: skip
     async with client.uav_socket(uav_id) as socket:
         reconnections = 0
         while not stop.is_set():

@@ -6,6 +6,7 @@ made before sending) and the audit entries. Every wait is a hang bound, never a 
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 import numpy as np
@@ -217,3 +218,67 @@ def test_commands_priority_and_emergencies_async(server, world):
             await admin.deregister_uav("as-a")
 
     asyncio.run(main())
+
+
+def test_the_fleet_and_pharos_uav_say_held_landed_and_resumed(server, world):
+    """A simulated fleet and ``pharos uav`` under an operator's hold, land and resume: they say so,
+    nobody is lost, and the fleet flies on afterwards."""
+    from fleet_thread import FleetThread
+
+    from clients.fleet import FleetConfig
+    from clients.uav import fly_uav
+
+    op_token, _ = operator(server)
+    fleet = FleetThread(
+        FleetConfig(server.url, 3, server.admin_token, seed=5, prefix="ctl", status_every=0.2)
+    )
+    fleet.start()
+    lines: list[str] = []
+    p0 = free_cell(world, -40, 40, 20)
+    with PharosClient(server.url, server.admin_token) as admin, PharosClient(server.url, op_token) as op:
+        reg = admin.register_uav("cli-u", position=p0)
+        stop = threading.Event()
+
+        async def fly() -> None:
+            halt = asyncio.Event()
+            task = asyncio.create_task(fly_uav(server.url, "cli-u", reg.token, stop=halt, echo=lines.append))
+            while not stop.is_set():
+                await asyncio.sleep(0.05)
+            halt.set()
+            await task
+
+        uav_thread = threading.Thread(target=asyncio.run, args=(fly(),), daemon=True)
+        uav_thread.start()
+        try:
+
+            def said(text: str) -> bool:
+                return any(text in line for line in fleet.lines) and any(text in line for line in lines)
+
+            deadline = time.monotonic() + WAIT
+            while len(fleet.flying()) < 3 and time.monotonic() < deadline:
+                time.sleep(0.1)
+            op.command("hold", all=True)
+            deadline = time.monotonic() + WAIT
+            while not said(": held") and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert said(": held"), (fleet.lines[-10:], lines[-10:])
+            op.command("land", all=True)
+            while not said(": landed") and time.monotonic() < deadline + WAIT:
+                time.sleep(0.1)
+            assert said(": landed"), (fleet.lines[-10:], lines[-10:])
+            op.command("resume", all=True)
+            while not said("flies again") and time.monotonic() < deadline + 2 * WAIT:
+                time.sleep(0.1)
+            assert said("flies again"), (fleet.lines[-10:], lines[-10:])
+            arrivals = fleet.fleet.report.arrivals
+            while fleet.fleet.report.arrivals == arrivals and time.monotonic() < deadline + 3 * WAIT:
+                time.sleep(0.1)
+            assert fleet.fleet.report.arrivals > arrivals  # it flies its missions again
+        finally:
+            stop.set()
+            uav_thread.join(WAIT)
+            fleet.stop()
+            fleet.join(WAIT)
+        assert fleet.error is None, fleet.error
+        assert not fleet.result.lost and not fleet.result.violations
+        admin.deregister_uav("cli-u")
