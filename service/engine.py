@@ -740,6 +740,11 @@ class Engine:
             prefs = np.zeros((n, NUM_ACTIONS), dtype=np.float32)
             prefs[:, HOVER] = 1.0
             chosen = np.flatnonzero(plan)
+            if len(chosen) and len(closures.boxes) and self.policy.spec == "pharos-v1":
+                # active constraints count in the building potential features like buildings
+                obs.obs[0, chosen, 24:30] += closures.potential_differences(
+                    keys[chosen], DEFAULT_PARAMS.apf_radius
+                )
             if len(chosen):
                 prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
             age = np.minimum(tick - self.mission_tick[ids] + 1, PRIORITY_STEP - 1).astype(np.float64)

@@ -389,3 +389,26 @@ def test_a_wiped_store_gets_the_constraints_back_with_the_registry(kind, redis_u
     assert {k: v if isinstance(v, dict) else json.loads(v) for k, v in asyncio.run(run()).items()} == {
         "kept": {"id": "kept", "reason": "r"}
     }
+
+
+def test_the_policy_sees_a_constraint_as_it_would_a_building():
+    """The observation's building features (potential differences, static mask) next to a box
+    constraint equal those next to a building of the same box (slow reference: another world)."""
+    from airspace.params import DEFAULT_PARAMS
+
+    box = np.array([[6.0, 4.0, 0.0], [9.0, 7.0, 5.0]])
+    bare = World([0, 0, 0], [20, 16, 10], 1.0)
+    built = World([0, 0, 0], [20, 16, 10], 1.0, buildings=[box])
+    c = Closures(bare)
+    c.update({"box": Volume.box(box[0], box[1])})
+    cells = np.array([[i, j, k] for i in range(0, 20, 2) for j in range(0, 16, 3) for k in (0, 4, 8)])
+    cells = cells[~built.blocked[built.key(cells)]]
+    got = bare.move_potential[bare.key(cells)] + c.potential_differences(
+        bare.key(cells), DEFAULT_PARAMS.apf_radius
+    )
+    want = built.move_potential[built.key(cells)]
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    # and the moves into it are masked as moves into the building are
+    closed_move = c.closed(bare.key(cells)[:, None] + bare.action_offsets)
+    off_table = ~bare.move_mask[bare.key(cells)] | closed_move  # (the world's edge, and the constraint)
+    np.testing.assert_array_equal(off_table[:, 1:], ~built.move_mask[built.key(cells)][:, 1:])

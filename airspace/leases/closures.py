@@ -13,6 +13,9 @@ volume. While it is active:
   whose every way out is taken hovers (the shield's last resort). A cell from which there is no
   way out at all has depth ``NO_WAY_OUT``: its UAV holds there.
 * **No destination inside it** (the service refuses one with 409, naming the constraint).
+* **The policy sees it as a building.** Moves into it are masked in the observation as moves into
+  a building are, and its bounding box adds to the building potential differences
+  (``potential_differences``) as a building's cuboid would.
 
 The polygon of a WGS84 constraint is turned into ENU metres by the caller; here a volume is an
 ENU box or an ENU polygon (x, y) with a z band, and its cells are found conservatively: a cell
@@ -27,6 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..geometry import point_cuboid_distance
 from ..params import HOVER
 
 if TYPE_CHECKING:
@@ -117,6 +121,8 @@ class Closures:
         self.world = world
         self.ids: tuple[str, ...] = ()
         self.keys = np.zeros(0, dtype=np.int64)
+        #: (C, 2, 3) each active constraint's bounding box [min, max], metres
+        self.boxes = np.zeros((0, 2, 3))
         self.depth = np.zeros(world.npad, dtype=np.int32)
         self._closed = np.zeros(world.npad, dtype=bool)
 
@@ -128,11 +134,31 @@ class Closures:
         keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
         keys = keys[~w.blocked[keys]]  # (a building's cells are closed already)
         self.keys, self.ids = keys, tuple(sorted(volumes))
+        self.boxes = np.array(
+            [
+                [[*v.outline.min(axis=0), v.z[0]], [*v.outline.max(axis=0), v.z[1]]]
+                for _, v in sorted(volumes.items())
+            ]
+        ).reshape(-1, 2, 3)
         self._closed[keys] = True
         self.depth[keys] = _depth_out(w, self._closed, keys)
 
     def closed(self, keys: np.ndarray) -> np.ndarray:
         return self._closed[keys]
+
+    def potential_differences(self, keys: np.ndarray, radius: float) -> np.ndarray:
+        """(M,) keys → (M, 6): the active constraints' share of the observation's building
+        potential differences φ(p + e_k) − φ(p) (SPEC.md's extension), each constraint counted like
+        a building: its bounding box, ``1/(1 + d) − 1/(1 + R)`` within ``radius`` R of a cell centre,
+        0 for a move out of the world."""
+        w = self.world
+        if not len(self.boxes):
+            return np.zeros((len(keys), 6))
+        centres = w.cell_centre(w.key_to_index(keys[:, None] + w.action_offsets))  # (M, 7, 3)
+        d = point_cuboid_distance(centres[:, :, None, :], self.boxes[:, 0], self.boxes[:, 1])  # (M, 7, C)
+        phi = np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + radius), 0.0).sum(axis=-1)
+        diff = phi[:, 1:] - phi[:, :1]
+        return np.where(w.outside[keys[:, None] + w.action_offsets[1:]], 0.0, diff)
 
     def outward(self, keys: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """(M, 7) for UAVs in cells ``keys`` (M,): True where the move leads to a cell of smaller
