@@ -2,12 +2,12 @@
 
 The supervisor binds the listening socket and forks the first worker at once. While that worker
 imports the service (FastAPI, onnxruntime, ...), the supervisor derives the map's grids on the
-other core and hands them over a pipe, so the first start does not wait for them. Then the
-supervisor imports everything a worker needs (the service's modules, SciPy, PROJ, the Redis client)
-and keeps it. When the worker dies — a crash, an out-of-memory kill, ``kill -9`` — the supervisor
-forks another from that: it takes its own leader key over, restores from the store and is ready in a
-fraction of a second, and clients that connect meanwhile wait in the socket's backlog instead of
-being refused. A forked worker shares the supervisor's grids page by page (copy on write).
+other core and hands them over a pipe, so the first start does not wait for them. Once the worker
+serves, the supervisor imports everything a worker needs (the service's modules, SciPy, PROJ, the
+Redis client) and keeps it. When the worker dies — a crash, an out-of-memory kill, ``kill -9`` —
+the supervisor forks another from that: it takes its own leader key over, restores from the store
+and is ready in a fraction of a second, and clients that connect meanwhile wait in the socket's
+backlog instead of being refused. A forked worker shares the supervisor's grids page by page (copy on write).
 
 - The supervisor never serves, ticks or touches the store, and it holds no thread when it forks.
 - SIGTERM, SIGINT or SIGHUP to the supervisor stop the worker gracefully (SIGTERM), then it exits
@@ -81,7 +81,8 @@ def notify_ready() -> None:
 
 
 def _served_since(fd: int) -> float | None:
-    """When the dead worker said it served (None: it never did); closes ``fd``."""
+    """When the worker says it serves (None: it ended first); blocks until one or the other,
+    then closes ``fd``."""
     try:
         with os.fdopen(fd, "rb") as f:
             said = f.read().split()
@@ -180,11 +181,12 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
             os.close(hand_over[0])
             world = preload(settings)
             _send_world(hand_over[1], world)
-            warm_up(settings)
+        served = _served_since(ready_r)  # (blocks until it serves, or dies first)
+        if served is not None and first:
+            warm_up(settings)  # (not before: on a busy machine that would slow its first start)
         _, status = os.waitpid(pid, 0)
         died = time.monotonic()
         worker = 0
-        served = _served_since(ready_r)
         code = os.waitstatus_to_exitcode(status)
         if stopping:
             return 0 if code in (0, -signal.SIGTERM) else (code if code > 0 else 128 - code)

@@ -1,5 +1,5 @@
 """Every HTTP route under /v1 declares who may call it: without a token each answers 401, and with
-a pedestrian feed's token every one but the two open to it answers 403, before reading any body."""
+a pedestrian feed's token every one but those open to it answers 403, before reading any body."""
 
 from __future__ import annotations
 
@@ -11,7 +11,15 @@ from service.app import create_app
 from service.settings import Settings
 
 ADMIN = "test-admin-token"
-OPEN_TO_A_FEED = {("post", "/v1/pedestrians"), ("get", "/v1/airspace/map")}
+# (what is closed, like the map, is public knowledge for any caller the service knows: a UAV's
+# bridge uploads it to its autopilot)
+OPEN_TO_A_FEED = {
+    ("post", "/v1/pedestrians"),
+    ("get", "/v1/airspace/map"),
+    ("get", "/v1/constraints"),
+    ("get", "/v1/constraints/someone"),
+    ("get", "/v1/constraints/someone/volume4d"),
+}
 
 
 def test_every_route_refuses_callers_without_the_scope_it_declares():

@@ -71,7 +71,9 @@ def test_a_restarted_server_takes_its_own_key_over_at_once(rows):
     """kill -9 and start again on the same host and port: the leader key is its own, so it does
     not wait for it to lapse (the cold start itself is printed, not asserted)."""
     row, _ = rows["server-restart"]
-    assert all(s < 10 for s in row.extra["cold_start_s"]), row
+    # (a bound for a hang only: a cold start on this 2-core machine under a full test run takes
+    # 2–15 s; waiting for the key would add its 3 s TTL, which the log line below would show)
+    assert all(s < 60 for s in row.extra["cold_start_s"]), row
     assert not any("leader key is held by another instance" in line for line in row.extra["log"])
 
 
@@ -81,7 +83,7 @@ def test_a_killed_worker_is_replaced_by_its_supervisor(rows):
     row, _ = rows["worker-crash"]
     workers = row.extra["workers"]
     assert len(set(workers)) == len(workers) == 3 + 1, row
-    assert all(s < 10 for s in row.extra["ready_s"]), row
+    assert all(s < 60 for s in row.extra["ready_s"]), row  # (a hang guard; the time is printed)
     assert sum("was killed by SIGKILL after serving" in line for line in row.extra["log"]) == 3, row.extra[
         "log"
     ]
