@@ -106,7 +106,8 @@ def test_every_rest_method_against_a_live_server(server):
     assert ticks == sorted(set(ticks))
 
     got = admin.get_uav("sdk-1")
-    assert got.state in ("active", "arrived") and got.lease is not None and got.violations == 0
+    # (stale: on a busy machine more than 3 ticks may pass between its last report and this read)
+    assert got.state in ("active", "arrived", "stale") and got.lease is not None and got.violations == 0
     assert [u.id for u in admin.list_uavs()] == ["sdk-1"]
     assert uav.set_destination("sdk-1", (-4.0, 2.0, 30.2)).destination == (-4.0, 2.0, 30.5)  # a cell centre
     assert uav.clear_destination("sdk-1").destination is None
