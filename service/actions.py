@@ -145,41 +145,55 @@ async def _destination(svc: Service, uav_id: str, point: list[float] | None) -> 
     return slot
 
 
+#: constraints the service keeps at most (each closes its cells every tick while active)
+MAX_CONSTRAINTS = 1000
+
+
 async def create_constraint(svc: Service, request: ConstraintCreate, who: Principal) -> dict[str, Any]:
-    """A new constraint: checked, stored with its audit entry, then in force (from the next tick)."""
-    book = svc.constraints
-    if request.id in book.entries or request.id in book.pending:
+    """A new constraint: checked (off the loop: a large polygon takes a while), stored with its
+    audit entry, then in force from the next tick. An id whose constraint is over may be reused."""
+    book, now = svc.constraints, time.time()
+    old = book.entries.get(request.id)
+    if (old is not None and old.end > now) or request.id in book.pending:
         raise EngineError(409, "id", f"constraint {request.id!r} exists already")
-    now = time.time()
-    record = constraints.check(request, svc.world, svc.frame, who, now)
-    audit = constraints.audit_entry(who, "constraint.create", request.id, now, reason=request.reason)
-    book.pending.add(request.id)  # (a second request for the id while this one is stored: 409)
+    if sum(e.end > now for e in book.entries.values()) >= MAX_CONSTRAINTS:
+        raise EngineError(
+            409, "id", f"the airspace has {MAX_CONSTRAINTS} constraints already: delete some first"
+        )
+    book.pending.add(request.id)  # (a second request for the id while this one is checked or stored: 409)
     try:
+        record = await asyncio.to_thread(constraints.check, request, svc.world, svc.frame, who, now)
+        audit = constraints.audit_entry(who, "constraint.create", request.id, now, reason=request.reason)
         await svc.store.put_constraint(record, audit)
     finally:
         book.pending.discard(request.id)
     entry = book.add(record)
     log.info("constraint %s created by %s: %d cells (%s)", request.id, who.token_id, record["cells"],
              request.reason)  # fmt: skip
-    return svc.constraints.view(entry, now)
+    return book.view(entry, now)
 
 
 async def delete_constraint(svc: Service, constraint_id: str, who: Principal) -> dict[str, Any]:
-    entry = svc.constraints.entries.get(constraint_id)
-    if entry is None:
+    book, now = svc.constraints, time.time()
+    entry = book.entries.get(constraint_id)
+    if entry is None or entry.end <= now or constraint_id in book.pending:
         raise EngineError(404, "constraint_id", f"unknown constraint {constraint_id!r}")
-    now = time.time()
     reason = entry.record["reason"]
     audit = constraints.audit_entry(who, "constraint.delete", constraint_id, now, reason=reason)
-    await svc.store.delete_constraint(constraint_id, audit)
-    svc.constraints.remove(constraint_id)
+    book.pending.add(constraint_id)  # (a second delete meanwhile: 404)
+    try:
+        await svc.store.delete_constraint(constraint_id, audit)
+    finally:
+        book.pending.discard(constraint_id)
+    book.remove(constraint_id)
     log.info("constraint %s deleted by %s", constraint_id, who.token_id)
-    return svc.constraints.view(entry, now)
+    return book.view(entry, now)
 
 
 async def command(svc: Service, request: CommandIn, who: Principal) -> list[str]:
-    """An operator's hold, land or resume for some UAVs, a zone's or all; stored (each UAV's
-    registry record) and audited before it takes effect; returns the UAVs it applies to."""
+    """An operator's hold, land or resume for some UAVs, a zone's or all; returns the UAVs it
+    applies to. The engine has it at once; each UAV's registry record and the audit entry are
+    stored next, and if the store refuses, the engine is set back (the caller may retry)."""
     e = svc.engine
     if request.all:
         uavs, target = list(e.slot_of), "all"

@@ -66,9 +66,9 @@ class ConstraintBook:
         self.version += 1
         return entry
 
-    def remove(self, constraint_id: str) -> Entry:
+    def remove(self, constraint_id: str) -> Entry | None:
         self.version += 1
-        return self.entries.pop(constraint_id)
+        return self.entries.pop(constraint_id, None)
 
     def closing(self, key: int, now: float) -> Entry | None:
         """An active constraint that closes cell ``key`` (None: it is open)."""
@@ -83,9 +83,6 @@ class ConstraintBook:
     def views(self, now: float) -> list[dict[str, Any]]:
         """Every constraint not yet over, by id."""
         return [self.view(e, now) for _, e in sorted(self.entries.items()) if e.end > now]
-
-    def expired(self, now: float) -> list[str]:
-        return [c for c, e in self.entries.items() if e.end <= now]
 
 
 def _seconds(text: str | None, default: float) -> float:

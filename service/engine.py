@@ -5,8 +5,11 @@ onnxruntime call for those on a mission → ``airspace.shield`` → one lease pe
 lives in arrays indexed by slot; the store is where it survives a restart.
 
 The rules of a lease are not here: they are ``airspace.leases`` (the lease table, reservation,
-contingency growth, the reserved-cell mask, the one compliance rule, the lease text), written out
-for integrators in ``docs/protocol.md``. This module applies them each tick:
+contingency growth, the reserved-cell mask, closed cells and the way out of them, the one
+compliance rule, the lease text), written out for integrators in ``docs/protocol.md``. This module
+applies them each tick, and composes the shield's right of way from operators' controls
+(``TOP_PRIORITY`` … ``PRIORITY_STEP``: emergencies, commands, UAVs leaving a constraint, F3548
+priority, mission age):
 
 * Cells of every still-valid lease are reserved for its holder (``LeaseTable.held``); moves into
   them are masked for policy and shield (``Reservations.moves_into_others`` → ``observe``).
@@ -70,10 +73,12 @@ DOWN = 6  # (the action −z)
 CLEAR_AHEAD = 4  # cells of an emergency's way kept clear ahead of it
 
 
-def direct_path(world: World, start: int, goal: int, length: int) -> list[tuple[int, int]]:
+def direct_path(
+    world: World, start: int, goal: int, length: int, closed: np.ndarray | None = None
+) -> list[tuple[int, int]]:
     """Up to ``length`` (key, action) steps of the direct way from key ``start`` to ``goal``:
     each step along the axis with the most left to go (x, y, z on ties), stopping before a
-    blocked cell."""
+    blocked cell (or one of ``closed``, a per-key bool array)."""
     path, here = [], world.key_to_index(np.int64(start))
     there = world.key_to_index(np.int64(goal))
     for _ in range(length):
@@ -84,7 +89,7 @@ def direct_path(world: World, start: int, goal: int, length: int) -> list[tuple[
         action = 1 + 2 * axis + (0 if left[axis] > 0 else 1)  # +x −x +y −y +z −z
         here = here + ACTIONS[action]
         key = int(world.key(here))
-        if world.blocked[key]:
+        if world.blocked[key] or (closed is not None and closed[key]):
             break
         path.append((key, action))
     return path
@@ -694,7 +699,8 @@ class Engine:
             commanded[leaving] = False
             plan &= ~commanded
             landing = np.flatnonzero(commanded & (cmd == Command.LAND))
-            ground = world.blocked[keys[landing] + world.action_offsets[DOWN]]  # on a roof or the ground
+            below = keys[landing] + world.action_offsets[DOWN]
+            ground = world.blocked[below] | closures.closed(below)  # a roof, the ground, or closed below
             landed, landing = landing[ground], landing[~ground]
             # only the policy reads ρ; the neighbours found before (by ``prepare``) are reused
             # wherever they still hold
@@ -709,9 +715,8 @@ class Engine:
                 self._occ[keys] = me
                 try:
                     for i in emergency.tolist():
-                        path = direct_path(
-                            world, int(keys[i]), int(world.key(world.cell_index(dest[i]))), CLEAR_AHEAD
-                        )
+                        goal = int(world.key(world.cell_index(dest[i])))
+                        path = direct_path(world, int(keys[i]), goal, CLEAR_AHEAD, closures.closed_grid)
                         if not path:
                             continue
                         first_move[i] = path[0][1]
@@ -748,13 +753,13 @@ class Engine:
             if len(chosen):
                 prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
             age = np.minimum(tick - self.mission_tick[ids] + 1, PRIORITY_STEP - 1).astype(np.float64)
-            priority = np.where(plan, self.priority[ids] * PRIORITY_STEP + age, 0.0)
+            # (priority counts for every UAV that may move, on a mission or not; age only on one)
+            priority = np.where(movable, self.priority[ids] * PRIORITY_STEP + np.where(plan, age, 0.0), 0.0)
             priority[self.emergency[ids] & plan] += EMERGENCY_PRIORITY
-            for i, a in first_move.items():
-                prefs[i] = 0.0
-                prefs[i, a] = 1.0
-                prefs[i, HOVER] = 1e-6
-            clearing &= ~fixed  # (the stale, conflicting and unacknowledged stay as they are)
+            for i, a in first_move.items():  # first the direct way; if it is taken, the policy's next
+                prefs[i, a] = prefs[i].max() + 1.0
+            # (the stale, conflicting and unacknowledged stay as they are; so do the commanded)
+            clearing &= ~fixed & ~commanded
             if clearing.any():  # out of an emergency's way: any move first, hovering last
                 prefs[clearing] = np.where(mask[clearing], np.maximum(prefs[clearing], 1e-3), 0.0)
                 prefs[clearing, HOVER] = 1e-6

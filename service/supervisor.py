@@ -11,8 +11,9 @@ backlog instead of being refused. A forked worker shares the supervisor's grids 
 
 - The supervisor never serves, ticks or touches the store, and it holds no thread when it forks.
 - SIGTERM, SIGINT or SIGHUP to the supervisor stop the worker gracefully (SIGTERM), then it exits
-  with the worker's status. The worker has its own process group, so a terminal's Ctrl-C reaches it
-  once, through the supervisor.
+  with the worker's status. A worker that ends by itself with status 0 (stopped directly, by
+  SIGTERM to its own pid) ends the supervisor too: it was stopped, not lost. The worker has its
+  own process group, so a terminal's Ctrl-C reaches it once, through the supervisor.
 - A worker whose supervisor dies is killed (SIGKILL: Linux's parent-death signal; elsewhere it
   polls), so that killing the server kills it, and its port is free at once.
 - A worker that had run for ``RAN_S`` since it started serving is replaced at once. One that died
@@ -48,6 +49,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("pharos.supervisor")
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 #: a worker's exit status when its service did not start (uvicorn's own code for it)
 STARTUP_FAILED = 3
 #: a worker that served this long before it died is replaced at once
@@ -150,7 +152,7 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(worker, signal.SIGTERM)
 
-    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+    for s in STOP_SIGNALS:
         signal.signal(s, stop)
     early = 0  # workers that died early, in a row
     world: World | None = None
@@ -163,6 +165,9 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
         gc.collect()
         gc.freeze()  # what is loaded now is shared with the worker: keep collections off its pages
         _starts += 1
+        # (signals wait while it forks: one that came between fork and the worker's own handlers
+        # would run the supervisor's handler in the worker, and be lost)
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         pid = os.fork()
         if pid == 0:
             os.close(ready_r)
@@ -174,8 +179,9 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
                 source = partial(lambda w: w, world)
             os._exit(_worker_main(sock, source, run))
         worker = pid
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # (a pending one is handled now)
         os.close(ready_w)
-        if stopping:  # a signal came between the handler's check and the fork
+        if stopping:  # a signal came before the fork
             os.kill(pid, signal.SIGTERM)
         if hand_over is not None:
             os.close(hand_over[0])
@@ -221,9 +227,12 @@ def after_death(first: bool, served_s: float | None, early: int) -> tuple[int, f
 
 def _send_world(fd: int, world: World | None) -> None:
     """The world, pickled, down the pipe to the first worker (nothing: it loads the map itself)."""
-    with os.fdopen(fd, "wb") as out, contextlib.suppress(BrokenPipeError):  # (it died: waitpid says)
-        if world is not None:
-            pickle.dump(world, out, protocol=pickle.HIGHEST_PROTOCOL)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            if world is not None:
+                pickle.dump(world, out, protocol=pickle.HIGHEST_PROTOCOL)
+    except BrokenPipeError:  # (it died before it read it: waitpid says how)
+        pass
 
 
 def _receive_world(fd: int) -> World | None:
@@ -236,12 +245,13 @@ def _worker_main(sock: socket.socket, world: WorldSource, run: Worker) -> int:
     """The forked worker: its own process group, default signal handlers, a parent-death signal."""
     try:
         os.setpgid(0, 0)
-        for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         _exit_with_parent()  # (the supervisor's frozen objects stay frozen: shared pages stay shared)
         return run(sock, world)
     except SystemExit as e:
-        return e.code if isinstance(e.code, int) else 1
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except BaseException:
         log.exception("the worker failed")
         return 1

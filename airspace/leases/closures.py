@@ -146,6 +146,11 @@ class Closures:
     def closed(self, keys: np.ndarray) -> np.ndarray:
         return self._closed[keys]
 
+    @property
+    def closed_grid(self) -> np.ndarray:
+        """(npad,) whether each cell is closed (read only)."""
+        return self._closed
+
     def potential_differences(self, keys: np.ndarray, radius: float) -> np.ndarray:
         """(M,) keys → (M, 6): the active constraints' share of the observation's building
         potential differences φ(p + e_k) − φ(p) (SPEC.md's extension), each constraint counted like

@@ -26,6 +26,7 @@ from .deps import Svc, Who, require_scope
 
 router = APIRouter(prefix="/v1", tags=["constraints"])
 Operator = Annotated[Principal, Depends(require_scope("operator", "admin", to="change constraints"))]
+Commander = Annotated[Principal, Depends(require_scope("operator", "admin", to="command UAVs"))]
 Reader = Annotated[Principal, Depends(require_scope("operator", "admin", to="read the audit log"))]
 
 
@@ -109,7 +110,7 @@ async def delete_constraint(constraint_id: UavId, svc: Svc, who: Operator):
         503: {"model": Error, "description": "The store is unreachable (nothing changed; retry)"},
     },
 )
-async def command(body: CommandIn, svc: Svc, who: Operator):
+async def command(body: CommandIn, svc: Svc, who: Commander):
     return {"command": body.command, "uavs": await actions.command(svc, body, who)}
 
 

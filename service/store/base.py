@@ -12,7 +12,8 @@ The engine holds the hot state in arrays; a store is where it survives a restart
 - ``pedestrians``: feed-scoped key → ``{"position", "velocity", "expires_at"}``
 - ``constraints``: id → an operator's restricted volume (``service/constraints.py``)
 - the lease log: one append-only entry per tick with every lease issued in it (audit)
-- the audit log: who did what (a constraint made or deleted), newest kept ``AUDIT_MAX``
+- the audit log: who did what (constraints made or deleted, commands, priorities, emergencies),
+  the newest ``AUDIT_MAX`` kept
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ return 0
 """
 
 # One commit, atomic, fenced. KEYS: leader, epoch, schema, telemetry, leases, pedestrians, tick,
-# lease-log, uavs, tokens. ARGV: instance ('' = no fence), epoch, ttl ms, log max length, tick,
+# lease-log, uavs, tokens, constraints. ARGV: instance ('' = no fence), epoch, ttl ms, log max length, tick,
 # pedestrians JSON ('' = unchanged), schema ('' unless rewriting a wiped store), then counts of
 # telemetry pairs, lease pairs, log entries, UAV pairs, token pairs, constraint pairs, and those
 # values in turn.
