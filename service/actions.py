@@ -208,8 +208,9 @@ async def command(svc: Service, request: CommandIn, who: Principal) -> list[str]
     before = {u: int(e.command[e.slot(u)]) for u in uavs}
     e.set_command(uavs, code)
     try:
-        for u in uavs:
-            await svc.store.put_uav(registry_record(svc, e.slot(u), int(e.mission_tick[e.slot(u)])))
+        await svc.store.put_uavs(
+            [registry_record(svc, e.slot(u), int(e.mission_tick[e.slot(u)])) for u in uavs]
+        )
         await svc.store.append_audit(
             constraints.audit_entry(
                 who,

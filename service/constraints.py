@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -15,16 +14,13 @@ from airspace.leases.closures import Volume, volume_cells
 
 from .engine import EngineError
 from .schemas import ConstraintCreate
+from .volume4d import rfc3339, unix_seconds
 
 if TYPE_CHECKING:
     from airspace.geodesy import EnuFrame
     from airspace.world import World
 
     from .auth import Principal
-
-
-def rfc3339(t: float) -> str:
-    return datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 @dataclass(frozen=True)
@@ -86,9 +82,7 @@ class ConstraintBook:
 
 
 def _seconds(text: str | None, default: float) -> float:
-    if text is None:
-        return default
-    return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
+    return default if text is None else unix_seconds(text)
 
 
 def check(

@@ -463,7 +463,7 @@ class Engine:
         active = book.active(now)
         seen = (book.version, tuple(sorted(active)))
         if seen != self._closures_of:
-            self.closures.update(active)
+            self.closures.update(active, {c: book.entries[c].keys for c in active})
             self.constraints_tick = self.tick
             self._closures_of = seen
 

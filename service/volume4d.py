@@ -188,8 +188,12 @@ def constraint_volumes(record: dict) -> list[Volume4D]:
     to its end (or, without one, ``OPEN_END_S`` from now: asked again, it moves on)."""
     geo = record["geo"]
     lower, upper = geo["altitude"]
-    start = _unix(record["start"] or record["created_at"])
-    end = _unix(record["end"]) if record["end"] else max(start, datetime.now(UTC).timestamp()) + OPEN_END_S
+    start = unix_seconds(record["start"] or record["created_at"])
+    end = (
+        unix_seconds(record["end"])
+        if record["end"]
+        else max(start, datetime.now(UTC).timestamp()) + OPEN_END_S
+    )
     return [
         Volume4D(
             volume=Volume3D(
@@ -205,5 +209,11 @@ def constraint_volumes(record: dict) -> list[Volume4D]:
     ]
 
 
-def _unix(text: str) -> float:
+def unix_seconds(text: str) -> float:
+    """An RFC 3339 time (``Z`` or an offset) → unix seconds."""
     return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
+
+
+def rfc3339(t: float) -> str:
+    """Unix seconds → RFC 3339 in UTC to the millisecond (``…Z``)."""
+    return _rfc3339_ms(round(Fraction(t) * 1000))

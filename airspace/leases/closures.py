@@ -126,11 +126,13 @@ class Closures:
         self.depth = np.zeros(world.npad, dtype=np.int32)
         self._closed = np.zeros(world.npad, dtype=bool)
 
-    def update(self, volumes: dict[str, Volume]) -> None:
+    def update(self, volumes: dict[str, Volume], cells: dict[str, np.ndarray] | None = None) -> None:
+        """``cells``: each volume's cell keys when the caller has them already (else found here)."""
         w = self.world
         self._closed[self.keys] = False
         self.depth[self.keys] = 0
-        parts = [k for _, v in sorted(volumes.items()) if len(k := w.key(volume_cells(w, v)))]
+        found = cells if cells is not None else {c: w.key(volume_cells(w, v)) for c, v in volumes.items()}
+        parts = [k for _, k in sorted(found.items()) if len(k)]
         keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
         keys = keys[~w.blocked[keys]]  # (a building's cells are closed already)
         self.keys, self.ids = keys, tuple(sorted(volumes))

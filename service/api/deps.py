@@ -79,7 +79,8 @@ def uav_access(uav_id: UavId, who: Who) -> Principal:
 
 
 def uav_read_access(uav_id: UavId, who: Who) -> Principal:
-    """A dependency for reading ``/v1/uavs/{uav_id}/...``: its own token, operator or admin."""
+    """A dependency for reading ``/v1/uavs/{uav_id}/...`` (and declaring its emergency): its own
+    token, operator or admin."""
     if not (who.is_uav(uav_id) or who.can_read()):
         raise _not_its(who, uav_id)
     return who

@@ -25,7 +25,7 @@ from ..schemas import (
 )
 from ..views import UavSnapshot, uavs_json
 from ..volume4d import Volume4D, lease_volume4d
-from .deps import Svc, Who, require_admin, require_operator, require_scope, uav_access, uav_read_access
+from .deps import Svc, require_admin, require_operator, require_scope, uav_access, uav_read_access
 
 router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
 
@@ -167,14 +167,6 @@ def _lease(svc: Service, uav_id: str) -> dict:
     return lease
 
 
-def uav_or_operator(uav_id: UavId, who: Who) -> Principal:
-    """Its own token, an operator's or an admin's."""
-    if not (who.is_uav(uav_id) or who.can_read()):
-        said = f"a {who.scope} token cannot do this for UAV {uav_id!r} (needs its own, operator or admin)"
-        raise HTTPException(403, [{"field": "authorization", "message": said}])
-    return who
-
-
 Controller = Annotated[Principal, Depends(require_scope("operator", "admin", to="change a UAV's priority"))]
 
 
@@ -196,7 +188,7 @@ async def set_priority(uav_id: UavId, body: PriorityIn, svc: Svc, who: Controlle
     operation_id="declare_emergency",
 )
 async def declare_emergency(
-    uav_id: UavId, body: EmergencyIn, svc: Svc, who: Annotated[Principal, Depends(uav_or_operator)]
+    uav_id: UavId, body: EmergencyIn, svc: Svc, who: Annotated[Principal, Depends(uav_read_access)]
 ):
     slot = await actions.set_emergency(svc, uav_id, body.reason, who)
     return svc.engine.uav_view(slot, time.time())
@@ -208,6 +200,6 @@ async def declare_emergency(
     summary="End the UAV's emergency (own or operator token)",
     operation_id="end_emergency",
 )
-async def end_emergency(uav_id: UavId, svc: Svc, who: Annotated[Principal, Depends(uav_or_operator)]):
+async def end_emergency(uav_id: UavId, svc: Svc, who: Annotated[Principal, Depends(uav_read_access)]):
     slot = await actions.set_emergency(svc, uav_id, None, who)
     return svc.engine.uav_view(slot, time.time())

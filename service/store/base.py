@@ -161,6 +161,9 @@ class Store(Protocol):
 
     async def put_uav(self, uav: Record) -> None: ...
 
+    async def put_uavs(self, uavs: list[Record]) -> None:
+        """Several UAVs' records in one write."""
+
     async def delete_uav(self, uav_id: str) -> None:
         """Remove the UAV with its telemetry and lease (its tokens are removed separately)."""
 

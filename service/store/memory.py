@@ -36,7 +36,10 @@ class MemoryStore:
         return state
 
     async def put_uav(self, uav: Record) -> None:
-        self._state.uavs[uav["id"]] = copy.deepcopy(uav)
+        await self.put_uavs([uav])
+
+    async def put_uavs(self, uavs: list[Record]) -> None:
+        self._state.uavs.update((u["id"], copy.deepcopy(u)) for u in uavs)
 
     async def delete_uav(self, uav_id: str) -> None:
         self._state.uavs.pop(uav_id, None)

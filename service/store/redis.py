@@ -245,8 +245,13 @@ class RedisStore:
         )
 
     async def put_uav(self, uav: Record) -> None:
-        with self._errors("storing a UAV"):
-            await self._client.hset(self._uavs, uav["id"], _dumps(uav))
+        await self.put_uavs([uav])
+
+    async def put_uavs(self, uavs: list[Record]) -> None:
+        if not uavs:
+            return
+        with self._errors("storing UAVs" if len(uavs) > 1 else "storing a UAV"):
+            await self._client.hset(self._uavs, mapping={u["id"]: _dumps(u) for u in uavs})
 
     async def delete_uav(self, uav_id: str) -> None:
         with self._errors("deleting a UAV"):
