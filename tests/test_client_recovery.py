@@ -453,4 +453,6 @@ def test_a_pedestrian_feed_posts_on_after_a_restart_that_forgot_its_token(tmp_pa
         proc.wait(10)
         if server.proc is not None:
             kill(server)
-    assert "a new one" in out and "posting again" in out, out
+    assert "a new one" in out, out
+    # a batch fails only if the restart outlasted the feed's retries (0.6 s here); then it posts again
+    assert ("batch not posted" in out) <= ("posting again" in out), out
