@@ -39,6 +39,7 @@ import numpy as np
 
 from airspace.fear import human_fear
 from airspace.leases import (
+    CONTESTED,
     KIND_LABELS,
     STATE_LABELS,
     Closures,
@@ -54,11 +55,14 @@ from airspace.leases import (
     move_box,
     small_box,
 )
+from airspace.leases.zones import Frontier, ZoneSnapshot
 from airspace.observation import Neighbours, observe, repulsion_update
 from airspace.params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS
 from airspace.policy import Policy
 from airspace.shield import shield
 from airspace.world import World, WorldBatch
+
+from .zoning import ZoneLink
 
 log = logging.getLogger("pharos.engine")
 
@@ -170,6 +174,8 @@ class TickResult:
     """The lease message (JSON) of each of those slots."""
     compute_ms: float
     overlaps: int
+    snapshots: list = field(default_factory=list)
+    """With zones: what this owner publishes for each of its zones (``ZoneSnapshot``)."""
 
 
 @dataclass
@@ -306,6 +312,8 @@ class Engine:
         self.constraints_tick = 0
         #: leases from an open cell into a closed one (0 by construction; counted as a check)
         self.intrusions_total = 0
+        #: with zones (``join_zones``): the boundary with the other owners; None: the whole map
+        self.zones: ZoneLink | None = None
 
     # --- slots -------------------------------------------------------------------------------
 
@@ -593,7 +601,9 @@ class Engine:
             self.hf = 0.0
             if self.overlapping.seen(now, tick, False) == "end":
                 self._overlaps_ended()
-            return TickResult(tick, now, ids, [], [], (time.perf_counter() - t0) * 1e3, 0)
+            none = np.zeros((0, 3), np.int64)
+            snaps = self._publish_zones(tick, ids, none, none, none, none, [])
+            return TickResult(tick, now, ids, [], [], (time.perf_counter() - t0) * 1e3, 0, snaps)
         tel = self.pos[ids]
         cells = world.cell_index(tel)
         kind_was = L.kind[ids]
@@ -627,6 +637,9 @@ class Engine:
             # they are held for it below, and it is led out from there)
             if len(closures.keys):
                 res.hold(closures.keys, Reservations.CLOSED)
+            zl = self.zones
+            if zl is not None:  # the other zones' leases, and the boundary cells they may take
+                self._hold_boundary(zl, tick, res)
             # cells of every still-valid lease stay reserved for its holder
             held = L.held(ids, tick, self.timing)
             hlo, hhi = L.lo[ids], L.hi[ids]
@@ -649,6 +662,7 @@ class Engine:
             inside = res.holder(keys)
             # in a cell another's valid lease holds (a closed cell is no one's: it is led out)
             conflict = (inside != -1) & (inside != me) & (inside != Reservations.CLOSED)
+            conflict &= inside != CONTESTED  # (a boundary cell another zone may take: no one's yet)
             # two in one cell: one keeps it, the cell's holder if that is one of them (the one
             # that broke no rule), else the first in slot order; the others are in conflict
             order = np.lexsort((conflict, keys))
@@ -690,6 +704,12 @@ class Engine:
             fixed = stale | conflict | silent
             # (one placed at registration holds until it reports: nobody flies its lease before)
             movable = fresh & ~conflict & ~silent & ~recovering & self.flown[ids]
+            if zl is not None:  # on a boundary, only from a cell of its lease (the others saw it)
+                inside_last = L.tick[ids] == tick - 1
+                inside_last &= np.all((cells >= L.lo[ids]) & (cells < L.hi[ids]), axis=1)
+                astray = ~zl.frontier.owns(cells) | (zl.frontier.in_ring(keys) & ~inside_last)
+                fixed |= astray
+                movable &= ~astray
             plan = movable & has_dest & ~arrived
             # a UAV in a closed cell is led out (whether it has a destination or not)
             leaving = np.flatnonzero(movable & closures.closed(keys)) if len(closures.keys) else me[:0]
@@ -817,6 +837,8 @@ class Engine:
                           [self.ids[s] for s in ids[into][:5].tolist()])  # fmt: skip
         newly_arrived = arrived & (self.state[ids] == UAVState.ACTIVE)
         self.arrivals_total += int(newly_arrived.sum())
+        if zl is not None:  # versions unique across owners: the tick, then the owner's zone
+            L.version_seq = max(L.version_seq, (tick << 32) | (zl.version_base << 20))
         L.issue(ids, tick, now, lo, hi, far, kind, actions)
         self.state[ids] = st
         self.contingencies.follow(ids[~stale], lo[~stale], hi[~stale])
@@ -830,7 +852,8 @@ class Engine:
         self.hf = human_fear(float(fear.sum()), len(hpos))
         self.window.add(keys, self.hf)
         uav_ids = [self.ids[s] for s in ids.tolist()]
-        result = TickResult(tick, now, ids, uav_ids, texts, (time.perf_counter() - t0) * 1e3, overlaps)
+        snaps = self._publish_zones(tick, ids, cells, lo, hi, far, texts)
+        result = TickResult(tick, now, ids, uav_ids, texts, (time.perf_counter() - t0) * 1e3, overlaps, snaps)
         if publish:
             self.publish(result)
         return result
@@ -864,6 +887,115 @@ class Engine:
         for s, uav, text in zip(result.slots.tolist(), result.uav_ids, result.texts, strict=True):
             if ids[s] == uav:
                 texts[s] = text
+
+    # --- zones ---------------------------------------------------------------------------------
+
+    def join_zones(self, frontier: Frontier) -> None:
+        """Tick only the zones of ``frontier`` (other owners tick the rest): from now on the
+        engine reads their snapshots (``receive``) and publishes its own (``TickResult.snapshots``)."""
+        self.zones = ZoneLink(frontier)
+
+    def receive(self, snapshot: ZoneSnapshot) -> list[str]:
+        """A neighbouring zone's snapshot, before the next tick: takes over the UAVs handed to
+        this owner's zones; returns their ids."""
+        if self.zones is None:
+            raise RuntimeError("the engine ticks the whole map: it has no neighbours")
+        taken = []
+        for record in self.zones.receive(snapshot, self.slot_of):
+            self.adopt(record)
+            taken.append(record["id"])
+        return taken
+
+    def adopt(self, record: dict) -> int:
+        """Take over a UAV another owner handed over (``ZoneLink.record``), with the lease it
+        crossed under: it is inside that lease's box, and holds there until its next lease."""
+        uav = record["id"]
+        tel = record["telemetry"]
+        telemetry = None
+        if tel is not None:
+            t = tel["t"]
+            telemetry = {**tel, "t": math.nan if t is None else t}
+        slot = self.restore_uav(
+            uav, destination=record["destination"], mission_tick=record["mission_tick"],
+            telemetry=telemetry, lease_text=record["lease"],
+        )  # fmt: skip
+        self.priority[slot] = record["priority"]
+        self.emergency[slot] = record["emergency"]
+        self.command[slot] = record["command"]
+        self.ack[slot] = record["ack"]
+        self.violations[slot] = record["violations"]
+        self.flown[slot] = record["flown"]
+        self.zones.adopted_now(uav, record["version"], self.tick)
+        return slot
+
+    def _hold_boundary(self, zl: ZoneLink, tick: int, res: Reservations) -> None:
+        """Before this owner's UAVs are held: the neighbours' leases of the tick before (and
+        the boxes of UAVs handed over, still unconfirmed) as nobody's to enter, and the boundary
+        cells another zone may take in this tick as contested."""
+        flo, fhi, fzone, mine = zl.foreign_boxes(tick, self.slot_of)
+        plo, phi, pfar = zl.pending_boxes()
+        los, his, zones = [flo, plo], [fhi, phi], [fzone, self.zones.tiling.zone_of_cells(pfar)]
+        last = zl.last
+        if last is not None and last.tick == tick - 1:
+            los.append(last.lo)
+            his.append(last.hi)
+            zones.append(last.zone)
+        lo, hi, zone = np.concatenate(los), np.concatenate(his), np.concatenate(zones)
+        res.hold(zl.frontier.contested(lo, hi, zone, zl.unknown(tick)), CONTESTED)
+        others = np.concatenate([flo[~mine], plo]), np.concatenate([fhi[~mine], phi])
+        if len(others[0]):
+            world = self.world
+            res.hold(np.concatenate([cuboid_keys(world, a, b) for a, b in zip(*others, strict=True)]),
+                     Reservations.NOBODY)  # fmt: skip
+
+    def _publish_zones(self, tick: int, ids: np.ndarray, cells: np.ndarray, lo: np.ndarray,
+                       hi: np.ndarray, far: np.ndarray, texts: list[str]) -> list[ZoneSnapshot]:  # fmt: skip
+        """With zones, after a tick: hand over the UAVs whose far cell left this owner's zones
+        (they keep the lease just issued, sent as usual) and build the snapshots."""
+        zl = self.zones
+        if zl is None:
+            return []
+        leaving = ~zl.frontier.owns(far) if len(far) else np.zeros(0, bool)
+        for i in np.flatnonzero(leaving).tolist():
+            slot = int(ids[i])
+            uav = self.ids[slot]
+            zl.hand_over(uav, self._handoff_fields(slot), texts[i], lo[i], hi[i], far[i])
+            self._forget(uav)
+        stay = ~leaving
+        names = [self.ids[s] for s in ids[stay].tolist()]
+        return zl.snapshots(tick, names, lo[stay], hi[stay], far[stay])
+
+    def _handoff_fields(self, slot: int) -> dict:
+        has_tel = not math.isnan(self.tel_rx[slot])
+        t = float(self.tel_t[slot])
+        return {
+            "destination": self.dest[slot].tolist() if self.has_dest[slot] else None,
+            "mission_tick": int(self.mission_tick[slot]),
+            "priority": int(self.priority[slot]),
+            "emergency": bool(self.emergency[slot]),
+            "command": int(self.command[slot]),
+            "ack": int(self.ack[slot]),
+            "violations": int(self.violations[slot]),
+            "flown": bool(self.flown[slot]),
+            "telemetry": {
+                "position": self.pos[slot].tolist(),
+                "velocity": self.vel[slot].tolist(),
+                "t": None if math.isnan(t) else t,
+                "received_at": float(self.tel_rx[slot]),
+            }
+            if has_tel
+            else None,
+        }
+
+    def _forget(self, uav_id: str) -> None:
+        """Drop a UAV handed to another owner (its lease box stays held in the outbox)."""
+        slot = self.slot_of.pop(uav_id)
+        self.contingencies.forget([slot])
+        self.ids[slot] = None
+        self.lease_texts[slot] = None
+        self.leases.kind[slot] = LeaseKind.NONE
+        self.tel_rx[slot] = np.nan
+        self._free.append(slot)
 
     def _check(self, lo: np.ndarray, hi: np.ndarray, ids: np.ndarray, kind: np.ndarray, now: float) -> int:
         """Independent check of this tick's leases: cells covered twice, or blocked or outside."""

@@ -17,6 +17,8 @@ A *lease* is a cuboid of cells ``[lo, hi)`` that only its UAV may occupy from it
   ``TOL``); naming none, inside one of the UAV's newest leases.
 * **Closed cells.** Cells of an active constraint are held by ``Reservations.CLOSED``: no move
   leads into one, except a UAV's inside it, and that only to a cell nearer the outside (``closures``).
+* **Zones.** With several owners, each ticks its zones; along a boundary a cell may be taken
+  only by the one zone that every owner's published leases give it to (``zones``).
 * **The client rule** (``LeaseFollower``): adopt a newer lease only from inside it and only if its
   target can be reached before it lapses; fly straight to the target, clamped to the box; hold
   once the lease has lapsed. Every report then lies inside the lease it names.
@@ -27,7 +29,8 @@ Import from the package; its modules: ``protocol`` (constants, kinds, states, ``
 ``boxes`` (cells ↔ metres, containment, WGS84), ``client`` (the client rule), ``table`` (the
 server's lease table and compliance), ``reservations`` (and the reserved-cell mask),
 ``contingency``, ``check`` (the independent overlap check), ``closures`` (constraints' closed
-cells and the way out) and ``text`` (the lease's JSON).
+cells and the way out), ``zones`` (tiles, boundary permissions, snapshots) and ``text`` (the
+lease's JSON).
 """
 
 from __future__ import annotations
@@ -62,11 +65,14 @@ from .protocol import (
 from .reservations import Reservations, reserved_moves, small_box
 from .table import LeaseTable
 from .text import LeaseWriter, grid_number
+from .zones import CONTESTED, Frontier, Tiling, ZoneSnapshot
 
 __all__ = [
+    "CONTESTED",
     "Closures",
     "Contingencies",
     "Cover",
+    "Frontier",
     "HISTORY_DEPTH",
     "KIND_LABELS",
     "LeaseFollower",
@@ -80,10 +86,12 @@ __all__ = [
     "SIM_MAX_SPEED",
     "STATE_LABELS",
     "TOL",
+    "Tiling",
     "Timing",
     "UAVState",
     "UNNAMED_DEPTH",
     "Volume",
+    "ZoneSnapshot",
     "box_cells",
     "box_metres",
     "check_cover",

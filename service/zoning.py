@@ -1,0 +1,175 @@
+"""An engine's side of the zones it ticks: its neighbours' snapshots, the UAVs it hands over and
+takes over, and what it publishes each tick (``airspace.leases.zones`` holds the rule).
+
+A UAV crosses from zone A to zone B in three steps:
+
+1. A's tick issues it a lease whose far cell is in B. A sends that lease to the UAV as usual and
+   puts the UAV's record in its *outbox*: A's snapshots carry it, and A keeps its lease box
+   reserved, tick after tick, until B says it has the UAV (the aircraft is inside that box, and
+   stays there after the lease lapses, until someone gives it another).
+2. B's owner reads A's snapshot before its next tick and *adopts* the UAV from the record (its
+   registration, telemetry and that lease), then plans it like any other.
+3. B's snapshots list the UAV as adopted; when A reads that, the outbox entry goes.
+
+So a UAV always has exactly one planner or is held in place, and its space is reserved
+throughout, whatever the delay between the two owners.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from airspace.leases.zones import Frontier, ZoneSnapshot
+
+#: ticks an owner keeps listing a UAV it adopted (its sender drops the outbox entry on reading it)
+ADOPTED_TICKS = 50
+#: ticks an adoption is remembered (a late copy of the handoff is then ignored)
+ADOPTED_MEMORY = 600
+
+
+@dataclass
+class Published:
+    """The lease boxes an owner published after one tick (cells, with each one's zone)."""
+
+    tick: int
+    lo: np.ndarray
+    hi: np.ndarray
+    zone: np.ndarray
+
+
+class ZoneLink:
+    """The boundary state of one owner (``frontier`` says which zones it ticks)."""
+
+    def __init__(self, frontier: Frontier):
+        self.frontier = frontier
+        self.tiling = frontier.tiling
+        #: the newest snapshot of each neighbouring zone
+        self.foreign: dict[int, ZoneSnapshot] = {}
+        #: UAVs handed to another zone, until it says it has them: id → record
+        self.outbox: dict[str, dict] = {}
+        #: UAVs taken over: id → (lease version taken at, tick)
+        self.adopted: dict[str, tuple[int, int]] = {}
+        #: what this owner published after its last tick
+        self.last: Published | None = None
+        #: lease versions: tick · 2³² + (zone base) · 2²⁰ + a count, unique across owners
+        self.version_base = min(frontier.owned)
+        if self.tiling.count > 1 << 12:
+            raise ValueError(f"at most 4096 zones, got {self.tiling.count}")
+        self.handoffs_total = 0
+        self.adoptions_total = 0
+        self._around = {z: set(self.tiling.neighbours(z)) for z in frontier.owned}
+
+    # --- reading the neighbours -------------------------------------------------------------
+
+    def receive(self, snapshot: ZoneSnapshot, known: set[str] | dict) -> list[dict]:
+        """Take in a neighbour's snapshot (older than the one held: ignored); returns the handoff
+        records this owner is to adopt (for its zones, of UAVs it does not hold)."""
+        held = self.foreign.get(snapshot.zone)
+        if held is not None and held.tick >= snapshot.tick:
+            return []
+        self.foreign[snapshot.zone] = snapshot
+        for uav, version in snapshot.adopted.items():
+            sent = self.outbox.get(uav)
+            if sent is not None and sent["version"] <= version:
+                del self.outbox[uav]
+        take = []
+        for record in snapshot.handoffs:
+            uav, version = record["id"], record["version"]
+            if uav in known or self.adopted.get(uav, (0, 0))[0] >= version:
+                continue
+            far = np.asarray(record["far"], dtype=np.int64)
+            if self.frontier.owns(far):
+                take.append(record)
+        return take
+
+    def adopted_now(self, uav: str, version: int, tick: int) -> None:
+        self.adopted[uav] = (version, tick)
+        self.outbox.pop(uav, None)  # (handed back before its first handoff was confirmed)
+        self.adoptions_total += 1
+
+    def unknown(self, tick: int) -> list[int]:
+        """Neighbouring zones without a snapshot of tick ``tick − 1``."""
+        seen = self.foreign
+        return [z for z in self.frontier.neighbours if z not in seen or seen[z].tick != tick - 1]
+
+    def foreign_boxes(self, tick: int, mine: set[str] | dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The neighbours' published lease boxes of tick ``tick − 1`` (cells) and their zones;
+        the boxes of UAVs this owner holds now (just adopted) are left out of the first two."""
+        los, his, zones, own = [], [], [], []
+        for s in self.foreign.values():
+            if s.tick != tick - 1 or not len(s.lo):
+                continue
+            los.append(s.lo)
+            his.append(s.hi)
+            zones.append(self.tiling.zone_of_cells(s.far))
+            own.append(np.array([u in mine for u in s.ids], dtype=bool))
+        if not los:
+            empty = np.zeros((0, 3), np.int64)
+            return empty, empty, np.zeros(0, np.int64), np.zeros(0, bool)
+        return np.concatenate(los), np.concatenate(his), np.concatenate(zones), np.concatenate(own)
+
+    def pending_boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lease boxes of UAVs handed over and not yet confirmed (held until they are)."""
+        if not self.outbox:
+            empty = np.zeros((0, 3), np.int64)
+            return empty, empty, empty
+        rec = list(self.outbox.values())
+        return (
+            np.array([r["lo"] for r in rec], dtype=np.int64),
+            np.array([r["hi"] for r in rec], dtype=np.int64),
+            np.array([r["far"] for r in rec], dtype=np.int64),
+        )
+
+    # --- publishing -------------------------------------------------------------------------
+
+    def snapshots(self, tick: int, ids: list[str | None], lo: np.ndarray, hi: np.ndarray,
+                  far: np.ndarray) -> list[ZoneSnapshot]:  # fmt: skip
+        """One snapshot per owned zone after tick ``tick``: the given leases (this tick's, of
+        this owner's UAVs and those it holds for others) that a neighbour needs, by the zone
+        of their far cell, with the UAVs handed over and not yet confirmed; in each, the
+        outbox entries bound for one of that zone's neighbours."""
+        if self.outbox:  # (their boxes stay held, and published, until the receiver has them)
+            plo, phi, pfar = self.pending_boxes()
+            ids = [*ids, *self.outbox]
+            lo, hi, far = np.concatenate([lo, plo]), np.concatenate([hi, phi]), np.concatenate([far, pfar])
+        zone = self.tiling.zone_of_cells(far) if len(far) else np.zeros(0, np.int64)
+        keep = self.frontier.published(lo, hi) if len(lo) else np.zeros(0, bool)
+        self.last = Published(tick, lo[keep], hi[keep], zone[keep])
+        recent = {u: v for u, (v, t) in self.adopted.items() if tick - t <= ADOPTED_TICKS}
+        self.adopted = {u: vt for u, vt in self.adopted.items() if tick - vt[1] <= ADOPTED_MEMORY}
+        out = []
+        for z in sorted(self.frontier.owned):
+            at = np.flatnonzero(keep & (zone == z))
+            out.append(
+                ZoneSnapshot(
+                    zone=z,
+                    tick=tick,
+                    ids=[ids[i] for i in at.tolist()],
+                    lo=lo[at],
+                    hi=hi[at],
+                    far=far[at],
+                    handoffs=[r for r in self.outbox.values() if r["zone"] in self._around[z]],
+                    adopted=recent,  # (in every zone's: the sender reads the one it borders)
+                )
+            )
+        return out
+
+    def hand_over(self, uav: str, fields: dict, lease_text: str, lo, hi, far) -> None:
+        """Put a UAV leaving this owner's zones in the outbox, with what the receiving owner
+        takes it back from: its lease (box, far cell, text) and ``fields`` (its registration,
+        telemetry and controls, as ``Engine.adopt`` reads them)."""
+        far = [int(v) for v in far]
+        self.outbox[uav] = {
+            "id": uav,
+            "version": int(json.loads(lease_text)["version"]),
+            "lease": lease_text,
+            "lo": [int(v) for v in lo],
+            "hi": [int(v) for v in hi],
+            "far": far,
+            "zone": int(self.tiling.zone_of_cells(np.array(far))),
+            **fields,
+        }
+        self.handoffs_total += 1
