@@ -66,14 +66,29 @@ def paper(
     controllers: Annotated[str, typer.Option(help="controllers to compare")] = "",
     model: Annotated[Path | None, typer.Option(help="ONNX model for pharos")] = None,
     steps: Annotated[int, typer.Option(help="steps per episode")] = 200,
+    scenario_seeds: Annotated[
+        str, typer.Option(help="other scenario seeds instead of the held-out ones (development)")
+    ] = "",
 ) -> None:
     """The paper's setting (30×30×10 m, 10 buildings, 10 humans; 10/20/30 UAVs) with every
     controller → a table in the shape of Table 2, as Markdown and CSV, and the plots."""
+    from airspace.scenario import EVAL_SEEDS
+
     from .paper import run_paper
 
     names = [c for c in controllers.split(",") if c] or None
+    other = [int(s) for s in scenario_seeds.split(",") if s] or None
+    if other and set(other) & set(EVAL_SEEDS):
+        raise typer.BadParameter("these are held-out seeds; leave --scenario-seeds out for them")
     table = run_paper(
-        out, [int(n) for n in fleets.split(",")], seeds, names, model=model, steps=steps, echo=typer.echo
+        out,
+        [int(n) for n in fleets.split(",")],
+        seeds,
+        names,
+        model=model,
+        steps=steps,
+        echo=typer.echo,
+        scenario_seeds=other,
     )
     typer.echo(table)
 

@@ -11,14 +11,16 @@ from __future__ import annotations
 import heapq
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
 from airspace import HOVER, VectorEnv
 from airspace.controllers import Controller, greedy, hover_all, policy_controller
+from airspace.fear import human_context
+from airspace.params import DEFAULT_PARAMS
 
-from .pibt import pibt_controller
+from .pibt import PibtOptions, pibt_controller
 
 DEFAULT_MODEL = "models/pharos-mappo.onnx"
 
@@ -108,28 +110,82 @@ def _ipopt() -> Controller:
     return ipopt_controller()
 
 
+def fear_weighted_policy(policy, weight: float) -> Controller:
+    """The policy's probabilities times exp(−weight · F_i[k]) (the observation's fear feature of
+    each move) as the shield's preferences: what a fear-averse deployment of the same model could
+    do (``pharos:fear=W``; the service does not)."""
+
+    def control(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
+        probs = policy(obs, mask).astype(np.float64)
+        fear = human_context(
+            env.positions, env.velocity, env.human_pos, env.human_vel, env.world.cell, env.params
+        ).fear_features
+        fear[..., HOVER] = 0.0
+        return np.where(mask, probs * np.exp(-weight * fear), 0.0)
+
+    return control
+
+
+def _options(text: str) -> dict[str, float]:
+    """ "key=value:key=value" → {key: value}."""
+    options = {}
+    for pair in filter(None, text.split(":")):
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"controller option {pair!r}: expected key=value")
+        options[key] = float(value)
+    return options
+
+
 def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> ControllerSpec:
-    """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy``, ``hover``, ``pibt`` or
-    ``pibt-fear``."""
-    if name == "pharos":
+    """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy``, ``hover``, ``pibt``,
+    ``pibt-fear`` or ``pibt-high``. ``pibt…:key=value:…`` sets ``PibtOptions`` fields on top of the
+    named one (``pibt:high=1:fear=1``); ``pharos:fear=W`` is ``fear_weighted_policy``."""
+    base, _, rest = name.partition(":")
+    options = _options(rest)
+    if base == "pharos":
         from airspace.policy import load_policy
 
         path = str(model or DEFAULT_MODEL)
         policy = load_policy(path)
-        return ControllerSpec(
-            name, policy_controller(policy), True, policy.spec, policy.fleet_size, model=path
-        )
+        control = policy_controller(policy)
+        if options:
+            unknown = options.keys() - {"fear"}
+            if unknown:
+                raise ValueError(f"pharos options: fear=W (got {', '.join(sorted(unknown))})")
+            control = fear_weighted_policy(policy, options["fear"])
+        return ControllerSpec(name, control, True, policy.spec, policy.fleet_size, model=path)
+    pibt_named = {
+        "pibt": PibtOptions(),
+        "pibt-fear": PibtOptions(fear=DEFAULT_PARAMS.beta_f / DEFAULT_PARAMS.alpha_g),
+        "pibt-high": PibtOptions(high=True),
+    }
+    if base in pibt_named:
+        known = {f.name for f in fields(PibtOptions)} - {"model"}
+        unknown = options.keys() - known
+        if unknown:
+            raise ValueError(f"{base} options: {', '.join(sorted(known))} (got {', '.join(sorted(unknown))})")
+        typed = {k: bool(v) if k == "high" else v for k, v in options.items()}
+        opts = replace(pibt_named[base], **typed, model=str(model) if model else None)
+        return ControllerSpec(name, pibt_controller(options=opts), False)
     builders: dict[str, Callable[[], Controller]] = {
         "greedy": lambda: greedy,
         "hover": lambda: hover_all,
         "astar": astar_controller,
         "ipopt": _ipopt,
-        "pibt": pibt_controller,
-        "pibt-fear": lambda: pibt_controller(fear=True),
     }
-    if name not in builders:
+    if base not in builders or options:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
-    return ControllerSpec(name, builders[name](), False)
+    return ControllerSpec(name, builders[base](), False)
 
 
-CONTROLLERS: tuple[str, ...] = ("pharos", "astar", "ipopt", "greedy", "hover", "pibt", "pibt-fear")
+CONTROLLERS: tuple[str, ...] = (
+    "pharos",
+    "astar",
+    "ipopt",
+    "greedy",
+    "hover",
+    "pibt",
+    "pibt-fear",
+    "pibt-high",
+)

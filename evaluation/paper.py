@@ -49,6 +49,7 @@ NAMES = {
     "hover": "hover",
     "pibt": "PIBT",
     "pibt-fear": "PIBT-fear",
+    "pibt-high": "PIBT-high",
 }
 
 
@@ -121,7 +122,8 @@ def markdown_table(summary: dict[str, dict[int, dict[str, float]]]) -> str:
 
 def plot(out: Path, summary: dict, series: dict[str, dict[int, np.ndarray]]) -> None:
     """reward.png: team reward over the steps (mean over seeds), one panel per fleet size (the
-    paper's Fig. 5 compares Pharos with Ipopt); fear_entropy.png: h.f. and s.e. bars."""
+    paper's Fig. 5 compares Pharos with Ipopt); fear_entropy.png: h.f. and s.e. bars;
+    hf_arrivals.png: h.f. against arrivals per controller and fleet size."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,13 +149,43 @@ def plot(out: Path, summary: dict, series: dict[str, dict[int, np.ndarray]]) -> 
     x = np.arange(len(fleets))
     for ax, key, label in ((axes[0], "hf", "h.f. (paper units)"), (axes[1], "spatial_entropy", "s.e.")):
         for i, method in enumerate(methods):
-            ax.bar(x + i * width, [summary[method][n][key] for n in fleets], width, label=NAMES[method])
+            ax.bar(
+                x + i * width,
+                [summary[method][n][key] for n in fleets],
+                width,
+                label=NAMES.get(method, method),
+            )
         ax.set_xticks(x + width * (len(methods) - 1) / 2, [f"{n} UAVs" for n in fleets])
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend()
     fig.tight_layout()
     fig.savefig(out / "fear_entropy.png", dpi=120)
+    plt.close(fig)
+
+    # the trade-off at a glance: one point per controller and fleet size, a controller's points
+    # joined from its smallest fleet to its largest; down and to the right is better
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    markers = "osD^v<>phX*"
+    for i, method in enumerate(methods):
+        xs = [summary[method][n]["arrivals"] for n in fleets]
+        ys = [summary[method][n]["hf"] for n in fleets]
+        ax.plot(
+            xs,
+            ys,
+            marker=markers[i % len(markers)],
+            lw=2.0 if method == "pharos" else 1.0,
+            label=NAMES.get(method, method),
+        )
+        for n, x_, y_ in zip(fleets, xs, ys, strict=True):
+            ax.annotate(str(n), (x_, y_), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("arrivals per episode")
+    ax.set_ylabel("h.f. (paper units)")
+    ax.set_title("human fear against arrivals (labels: UAVs)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "hf_arrivals.png", dpi=120)
     plt.close(fig)
 
 
@@ -165,9 +197,12 @@ def run_paper(
     model: str | os.PathLike[str] | None = None,
     steps: int = 200,
     echo: Callable[[str], None] = print,
+    scenario_seeds: Sequence[int] | None = None,
 ) -> str:
     """Every controller × fleet size × held-out scenario seed → out/{table.md, table.csv,
-    runs.json, reward.png, fear_entropy.png}; returns the Markdown table."""
+    runs.json, reward.png, fear_entropy.png, hf_arrivals.png}; returns the Markdown table.
+    ``scenario_seeds`` replaces the held-out seeds (development runs: compare candidates there,
+    not on the held-out seeds)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(controllers or CONTROLLERS)
@@ -179,7 +214,7 @@ def run_paper(
         summary[name], series[name] = {}, {}
         for n in fleets:
             results = []
-            for seed in EVAL_SEEDS[:seeds]:
+            for seed in EVAL_SEEDS[:seeds] if scenario_seeds is None else scenario_seeds:
                 r = run(paper_scenario(n, seed), spec, steps, scenario_name=f"paper_scenario({n}, {seed})")
                 results.append(r)
                 runs.append(r.metrics)

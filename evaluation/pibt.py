@@ -10,11 +10,15 @@ holder cannot come back before the pusher is let in. docs/evaluation/README.md h
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, replace
+
 import numpy as np
 
 from airspace import ACTIONS, HOVER, VectorEnv, World
 from airspace.controllers import Controller
 from airspace.fear import human_context
+from airspace.params import DEFAULT_PARAMS
 
 #: Worlds with at most this many padded cells get exact (BFS) distances to each destination;
 #: larger ones start from the Manhattan distance and learn around obstacles (LRTA*).
@@ -26,20 +30,55 @@ UNREACHABLE = 1 << 20
 #: straight-line distance, the greedy reference's choice, then at random (both stay below one
 #: cell of distance on worlds up to 10 km across)
 _STRAIGHT, _TIE_NOISE = 1e-4, 1e-6
+#: ``high``: among equally short moves, the one that ends highest first (climb first, descend
+#: last), above the straight-line tie-break and below one cell of distance on worlds up to 100 m high
+_HIGH = 1e-2
 _UNPLANNED, _PENDING = -1, -2
 
 
-def pibt_controller(fear: bool = False, seed: int = 0) -> Controller:
+@dataclass(frozen=True)
+class PibtOptions:
+    """How a UAV ranks its moves (all off: plain PIBT). ``make_controller`` takes them as
+    ``pibt:key=value:…``; docs/evaluation/README.md has what each bought on development seeds."""
+
+    fear: float = 0.0
+    """Add fear · P^f of each move (Eq. 2, against the humans' current positions) to its distance
+    to go; ``pibt-fear`` uses β^f/α^g = 2.5, the team reward's (Eq. 4) exchange rate."""
+    fear_cap: float = math.inf
+    """Cap that fear term; below 1 it only chooses among the equally short moves."""
+    high: bool = False
+    """Among equally short moves, the one that ends highest first: climb first, descend last
+    (``pibt-high``). Fear (Eq. 2) reaches r̄ = 5 m from a head at 1.7 m, so a horizontal leg
+    flown at the higher of its two ends scares fewer people at no cost in path length."""
+    fear_field: float = 0.0
+    """Distances to go by Dijkstra, entering a cell costing 1 + fear_field · Σ_h 1/d over the
+    humans within r̄ (recomputed every step; small worlds only): a path around people."""
+    policy: float = 0.0
+    """Add policy · (−log p) of the shipped policy's probability of each move (policy-guided)."""
+    model: str | None = None
+    """The ONNX policy for ``policy`` (default: the shipped model)."""
+
+
+def pibt_controller(fear: bool = False, seed: int = 0, options: PibtOptions | None = None) -> Controller:
     """PIBT, one step per call. With ``fear`` (``pibt-fear``) a candidate move is ranked by its
     distance to go plus β^f/α^g · P^f of the move (Eq. 2 against the humans' current positions):
     the exchange rate of the team reward (Eq. 4) between a metre of progress and fear.
+    ``options`` change the ranking further (``PibtOptions``).
     ``seed`` drives the tie-breaking, reseeded at every episode start, so runs repeat exactly."""
-    return _Pibt(fear, seed).control
+    options = options or PibtOptions()
+    if fear and not options.fear:
+        options = replace(options, fear=DEFAULT_PARAMS.beta_f / DEFAULT_PARAMS.alpha_g)
+    return _Pibt(options, seed).control
 
 
 class _Pibt:
-    def __init__(self, fear: bool, seed: int):
-        self.fear, self.seed = fear, seed
+    def __init__(self, options: PibtOptions, seed: int):
+        self.options, self.seed = options, seed
+        self.policy = None
+        if options.policy:
+            from airspace.policy import load_policy
+
+            self.policy = load_policy(options.model or "models/pharos-mappo.onnx")
         self.env: VectorEnv | None = None
 
     def _start_episode(self, env: VectorEnv) -> None:
@@ -56,12 +95,17 @@ class _Pibt:
         if env is not self.env or env.t == 0:
             self._start_episode(env)
         E, N = env.num_envs, env.num_uavs
-        fear = None
-        if self.fear and env.num_humans > 0:
-            fear = (env.params.beta_f / env.params.alpha_g) * human_context(
-                env.positions, env.velocity, env.human_pos, env.human_vel, env.world.cell, env.params
-            ).fear_features
+        opt, fear = self.options, None
+        if opt.fear and env.num_humans > 0:
+            fear = (
+                opt.fear
+                * human_context(
+                    env.positions, env.velocity, env.human_pos, env.human_vel, env.world.cell, env.params
+                ).fear_features
+            )
             fear[..., HOVER] = 0.0  # a hovering UAV causes no fear (Eq. 2); [0] is the current motion
+            fear = np.minimum(fear, opt.fear_cap)
+        probs = None if self.policy is None else self.policy(obs, mask)
         actions = np.zeros((E, N), dtype=np.int64)
         for e in range(E):
             world = env.world.worlds[e]
@@ -76,6 +120,10 @@ class _Pibt:
             priority = self.since[e] + self.tiebreak[e]
             if fear is not None:
                 score = score + fear[e]
+            if opt.high:
+                score = score - _HIGH * (env.cells[e][:, None, 2] + ACTIONS[:, 2])
+            if probs is not None:
+                score = score - opt.policy * np.log(np.maximum(probs[e], 1e-6))
             straight = np.linalg.norm(
                 env.destinations[e][:, None] - env.positions[e][:, None] - ACTIONS * world.cell, axis=-1
             )
@@ -91,7 +139,10 @@ class _Pibt:
         """(N, 7) distance to go from each action's cell: exact (BFS) on small worlds, else the
         Manhattan distance raised where LRTA* has learned better (the exact one never needs it)."""
         N = len(goals)
-        if world.npad <= EXACT_DISTANCE_LIMIT:
+        if self.options.fear_field and world.npad <= EXACT_DISTANCE_LIMIT:
+            env = self.env
+            h = _fear_fields(world, goals, targets, env.human_pos[e], self.options.fear_field, env.params)
+        elif world.npad <= EXACT_DISTANCE_LIMIT:
             fields = self.fields[e]
             for g in set(goals.tolist()) - fields.keys():
                 fields[g] = _bfs(world, g)
@@ -120,6 +171,36 @@ class _Pibt:
             self.learned.setdefault((e, u), (int(goals[u]), {}))[1][int(targets[u, HOVER])] = best[u]
             h[u, HOVER] = best[u]
         return h
+
+
+def _fear_fields(world: World, goals, targets, human_pos, weight, params) -> np.ndarray:
+    """(N, 7) cost to go from each action's cell when entering a cell costs 1 + weight · Σ_h 1/d
+    over the humans within r̄ of its centre (Dijkstra from each destination)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    free = np.flatnonzero(~world.blocked)
+    centre = world.cell_centre(world.key_to_index(free))
+    hc = np.concatenate([human_pos, np.full((len(human_pos), 1), params.human_height)], axis=1)
+    d = np.linalg.norm(centre[:, None, :] - hc[None], axis=-1)
+    near = d <= params.fear_radius
+    cost = 1.0 + weight * np.where(near, 1.0 / np.maximum(d, 0.5), 0.0).sum(1)
+    full_cost = np.zeros(world.npad)
+    full_cost[free] = cost
+    rows, cols = [], []
+    for off in world.action_offsets[1:].tolist():
+        n = free + off
+        ok = ~world.blocked[n]
+        rows.append(n[ok])
+        cols.append(free[ok])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    # transposed graph: edge n → u weighs the cost of entering n, so Dijkstra from the goal gives
+    # the cost of every path u → … → goal
+    graph = csr_matrix((full_cost[rows], (rows, cols)), shape=(world.npad, world.npad))
+    unique, inverse = np.unique(goals, return_inverse=True)
+    dist = dijkstra(graph, directed=True, indices=unique)
+    dist = np.where(np.isfinite(dist), dist, UNREACHABLE)
+    return dist[inverse[:, None], targets]
 
 
 def _bfs(world: World, goal: int) -> np.ndarray:

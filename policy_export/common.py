@@ -16,7 +16,7 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import dataclass, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from airspace import NUM_ACTIONS, EnvConfig, VectorEnv
+from airspace.params import DEFAULT_PARAMS
 
 # ---------------------------------------------------------------------------------------------
 # the setting trained on
@@ -56,6 +57,8 @@ class EnvArgs:
     """Train with the shield on (see the module docstring)."""
     intervention_penalty: float = 1.0
     """Subtracted from the team reward per UAV whose sampled action the shield overrode."""
+    beta_f: float = DEFAULT_PARAMS.beta_f
+    """β^f, the fear weight of the team reward (Eq. 4); Table 1's 2.5 unless set."""
 
 
 def env_config(a: EnvArgs, num_envs: int | None = None) -> EnvConfig:
@@ -70,6 +73,7 @@ def env_config(a: EnvArgs, num_envs: int | None = None) -> EnvConfig:
         shield=a.shield,
         obs_spec=a.spec,
         max_steps=a.max_steps,
+        params=replace(DEFAULT_PARAMS, beta_f=a.beta_f),
     )
 
 

@@ -188,8 +188,24 @@ def test_cli_single_run_and_paper(tiny, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert "| Pharos | h.f. |" in (tmp_path / "p" / "table.md").read_text()
-    for name in ("table.csv", "runs.json", "reward.png", "fear_entropy.png"):
+    for name in ("table.csv", "runs.json", "reward.png", "fear_entropy.png", "hf_arrivals.png"):
         assert (tmp_path / "p" / name).exists()
+    # development seeds instead of the held-out ones; the held-out ones are refused there
+    args = ["paper", "--fleets", "3", "--steps", "2", "--controllers", "greedy"]
+    r = CliRunner().invoke(evaluate_app, [*args, "--out", str(tmp_path / "d"), "--scenario-seeds", "17"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "d" / "runs.json").read_text())[0]["seed"] == 17
+    r = CliRunner().invoke(evaluate_app, [*args, "--out", str(tmp_path / "e"), "--scenario-seeds", "900001"])
+    assert r.exit_code != 0 and "held-out" in r.output
+
+
+def test_controller_options_parse_and_unknown_ones_are_refused():
+    spec = make_controller("pibt-high:fear=1:fear_cap=0.5")
+    assert spec.name == "pibt-high:fear=1:fear_cap=0.5" and not spec.shielded
+    assert make_controller("pharos:fear=3").shielded
+    for bad in ("pibt:nope=1", "pibt:high", "greedy:fear=1", "pharos:high=1"):
+        with pytest.raises(ValueError):
+            make_controller(bad)
 
 
 def test_ipopt_rounds_to_the_nearest_feasible_action():

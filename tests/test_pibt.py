@@ -124,3 +124,40 @@ def test_pibt_fear_flies_with_less_fear_beside_a_human():
         assert np.all(scare(chosen) <= scare(straight) + 1e-12)
         r = env.step(env.preferences_from_actions(chosen[None]))
         obs, mask = r.obs, r.action_mask
+
+
+@pytest.mark.parametrize(
+    ("start", "goal"), [((0.5, 0.5, 0.5), (6.5, 0.5, 3.5)), ((0.5, 0.5, 3.5), (6.5, 0.5, 0.5))]
+)
+def test_pibt_high_climbs_first_and_descends_last_at_no_cost(start, goal):
+    # 6 m along x and 3 m of height: pibt-high flies the horizontal leg at the higher end's
+    # height, in as many moves as pibt
+    scenario = _scenario((7, 1, 4), [], [(list(start), list(goal))], steps=12)
+    spec = make_controller("pibt-high")
+    env = make_env(scenario, spec, scenario.steps)
+    obs, _, mask = env.reset(scenario=scenario)
+    heights = []
+    for _ in range(9):
+        r = env.step(spec.control(obs, mask, env))
+        obs, mask = r.obs, r.action_mask
+        heights.append(int(env.cells[0, 0, 2]))
+        if r.arrivals[0, 0]:
+            break
+    assert heights == ([1, 2, 3] + [3] * 6 if start[2] < goal[2] else [3] * 6 + [2, 1, 0])
+    (t,) = _first_arrivals(scenario, "pibt")
+    assert t == len(heights) == 9
+
+
+def test_fear_field_routes_around_a_human():
+    # the straight way passes 1 m beside a human; with the fear field the UAV keeps further away
+    # (a weak field: as fast; a strong one: a detour of 6 moves for a third of the fear)
+    scenario = _scenario(
+        (12, 9, 3), [], [([0.5, 4.5, 1.5], [11.5, 4.5, 1.5])], humans=[([6.5, 5.5], [0.0, 0.0])], steps=30
+    )
+    names = ("pibt", "pibt:fear_field=1", "pibt:fear_field=5")
+    assert [_first_arrivals(scenario, n)[0] for n in names] == [11, 11, 17]
+    # each over its own trip
+    plain, around = (
+        run(scenario, make_controller(n), steps=t).metrics for n, t in ((names[0], 11), (names[2], 17))
+    )
+    assert around["hf"] < plain["hf"] / 2

@@ -123,3 +123,10 @@ def test_experiments_write_their_plots_and_csv(tmp_path):
     stamp = (runs / "fleet-3" / "metrics.jsonl").stat().st_mtime
     fleet_sizes(figures, runs, steps=80, fleets=[3], envs=4, seed=0)
     assert (runs / "fleet-3" / "metrics.jsonl").stat().st_mtime == stamp
+
+
+def test_the_fear_weight_reaches_the_training_env():
+    from policy_export.common import EnvArgs, env_config
+
+    assert env_config(EnvArgs()).params.beta_f == 2.5  # Table 1
+    assert env_config(EnvArgs(beta_f=5.0), num_envs=2).params.beta_f == 5.0
