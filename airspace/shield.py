@@ -24,6 +24,7 @@ import numpy as np
 
 from .fear import Pairs, human_centres, human_pairs
 from .geometry import dot3, exclusive_space
+from .grid import add_at, reset
 from .params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS, Params
 from .world import WorldBatch
 
@@ -167,8 +168,7 @@ def shield(
                 rank[p] = np.take_along_axis(rank[p], demoted, axis=1)
             chosen[rest] = _claim_rounds(rank, cand[rest], feasible[rest], effective[rest], claimed, taken)
     finally:
-        for keys in taken:
-            claimed[keys] = False
+        reset(claimed, taken, False)
     actions = chosen.reshape(E, N)
     lease_min, lease_max = exclusive_space(world.cell_centre(cells), actions, world.cell)
     overridden = actions != top.reshape(E, N)
@@ -275,8 +275,8 @@ def shared_cells(world: WorldBatch, cells: np.ndarray, moving: np.ndarray) -> np
     cover = world.cover  # scratch counts, cleared again below
     per = np.zeros(cells.shape, dtype=np.int64)
     try:
-        np.add.at(cover, flat, np.ones(len(flat), dtype=cover.dtype))  # same dtype: the fast path
+        add_at(cover, flat, np.ones(len(flat), dtype=cover.dtype))  # same dtype: the fast path
         per[use] = cover[flat] - 1
     finally:
-        cover[flat] = 0
+        reset(cover, [flat], 0)
     return per.sum(axis=-1)

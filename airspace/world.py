@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import point_cuboid_distance
+from .grid import DENSE_LIMIT, BitGrid, KeySet, SegmentGrid, scratch
 from .params import ACTIONS, DEFAULT_PARAMS, Params
 
 
@@ -32,7 +33,8 @@ class World:
     """One static airspace: bounds, cell size, buildings and the grids derived from them.
 
     buildings: (B, 2, 3) array of ``[min, max]`` corners, ENU metres. Cuboids whose ids agree up
-    to a ``#`` (``"way/7#0"``, ``"way/7#1"``) are parts of one building.
+    to a ``#`` (``"way/7#0"``, ``"way/7#1"``) are parts of one building. chunked: keep the grids
+    in ``airspace.grid``'s sparse forms (default: for worlds of more than ``DENSE_LIMIT`` cells).
     """
 
     def __init__(
@@ -44,6 +46,7 @@ class World:
         origin: GeoOrigin | None = None,
         building_ids: Sequence[str] | None = None,
         params: Params = DEFAULT_PARAMS,
+        chunked: bool | None = None,
     ):
         self.p_min = np.asarray(p_min, dtype=np.float64).reshape(3)
         self.p_max = np.asarray(p_max, dtype=np.float64).reshape(3)
@@ -76,16 +79,18 @@ class World:
             raise ValueError("building_ids must name every building")
         self.origin = origin
         self.params = params
-        self._derive_grids()
+        self._derive_grids(chunked)
 
     # --- grids ------------------------------------------------------------------------------
-    def _derive_grids(self) -> None:
+    def _derive_grids(self, chunked: bool | None) -> None:
         """Blocked cells, building hits at cell centres, destination-eligible cells, on a grid
         padded by ``pad`` cells of "outside" on every side so neighbour lookups need no bounds
         checks: the neighbour of key k along an axis is k ± stride.
 
-        One pass per building over the slice of cells it can affect, so the cost is proportional
-        to the buildings' (slightly enlarged) volume, not to cells × buildings.
+        Small worlds keep dense arrays; large ones (``chunked``, by default above
+        ``grid.DENSE_LIMIT`` cells) are derived in slabs of x and keep only what the slabs hold
+        (``airspace.grid``), so memory follows the buildings, not the volume. Both are made by
+        the same per-cell arithmetic in the same order, so they agree bit for bit.
         """
         p = self.params
         self.pad = pad = max(2, p.lookahead)
@@ -95,43 +100,18 @@ class World:
         self.npad = int(px * py * pz)
         #: key offset of each action's target cell
         self.action_offsets = ACTIONS @ self.strides
-        inner = tuple(slice(pad, pad + n) for n in self.shape)
-        outside = np.ones(self.padded_shape, dtype=bool)
-        outside[inner] = False
-        full = outside.copy()  # blocked: buildings and everything outside the world
-        hits = np.zeros(self.padded_shape, dtype=np.int16)  # buildings within μ/2 of the centre
-        potential = np.zeros(self.padded_shape)
-        blocked, hits_in, potential_in = full[inner], hits[inner], potential[inner]  # views
-        reach = max(p.mu / 2, p.destination_clearance)
-        near = np.full(self.shape, np.inf, dtype=np.float32)  # centre → nearest building, if < reach
-        eps = 1e-9
-        # a building may be several cuboids (an imported L-shape, ids "way/7#0", "way/7#1"): its
-        # distance is the nearest of them, and it counts once in the potential field and in A_{u,b}
-        groups: dict[str, list[int]] = {}
-        for i, name in enumerate(self.building_ids):
-            groups.setdefault(name.split("#", 1)[0], []).append(i)
-        for members in groups.values():
-            for lo, hi in self.buildings[members]:
-                # cells whose cube meets the building with positive volume
-                i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
-                i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
-                if np.all(i1 > i0):
-                    blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
-            box, d = self._near_group(members, p.apf_radius)
-            if box is not None:
-                potential_in[box] += np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + p.apf_radius), 0.0)
-            box, d = self._near_group(members, reach)
-            if box is not None:
-                near[box] = np.minimum(near[box], d)
-                hits_in[box] += d <= p.mu / 2
+        self.chunked = self.npad > DENSE_LIMIT if chunked is None else bool(chunked)
+        self._groups = self._building_groups()
+        key_type = np.int32 if self.npad < 2**31 else np.int64
+        if self.chunked:
+            self._derive_chunked(key_type)
+            return
+        outside, full, hits, potential, dest = self._slab(0, int(px))
         self.outside = outside.reshape(-1)
         #: a lease may not cover these cells (buildings and everything outside the world)
         self.blocked = full.reshape(-1)
         #: Σ_b A_{u,b} of Eq. 1 for a UAV at each cell centre
         self.centre_collisions = hits.reshape(-1)
-        dest = np.zeros(self.padded_shape, dtype=bool)
-        dest[inner] = (near >= p.destination_clearance) & ~blocked
-        key_type = np.int32 if self.npad < 2**31 else np.int64
         self.free_keys = np.flatnonzero(~self.blocked).astype(key_type)
         self.destination_keys = np.flatnonzero(dest).astype(key_type)
         #: building potential field at each cell centre (see ``apf_radius`` in Params)
@@ -155,12 +135,98 @@ class World:
                 pot[_shifted(self.outside, off)] = 0.0
                 self.move_potential[:, a - 1] = pot
 
-    def _near_group(self, members: list[int], reach: float):
+    def _derive_chunked(self, key_type) -> None:
+        """The grids of a large world, slab by slab (x planes, a multiple of 16 so that every
+        slab starts a whole byte of bits and a whole segment): the same grids as the dense ones,
+        read by the same keys; ``potential`` is the float32 field (the float64 one is not kept)
+        and ``centre_collisions`` int8."""
+        px, py, pz = (int(n) for n in self.padded_shape)
+        width = max(SLAB_CELLS // (py * pz) // 16, 1) * 16
+        outside, blocked, hits, potential, dest, free_n, dest_n = ([] for _ in range(7))
+        for x0 in range(0, px, width):  # (each slab packed at once: its dense grids are let go)
+            o, b, h, pot, d = self._slab(x0, min(x0 + width, px))
+            outside.append(BitGrid.pack(o))
+            blocked.append(BitGrid.pack(b))
+            hits.append(SegmentGrid.pack(h.astype(np.int8)))  # (a cell meets a few buildings at most)
+            potential.append(SegmentGrid.pack(pot.astype(np.float32)))
+            dest.append(BitGrid.pack(d))
+            free_n.append(np.count_nonzero(~b, axis=2).reshape(-1))
+            dest_n.append(np.count_nonzero(d, axis=2).reshape(-1))
+        n = self.npad
+        self.outside = BitGrid(n, np.concatenate(outside))
+        self.blocked = BitGrid(n, np.concatenate(blocked))
+        self.centre_collisions = SegmentGrid.join(n, hits)
+        self.potential32 = self.potential = SegmentGrid.join(n, potential)
+        self.free_keys = KeySet(self.blocked, pz, np.concatenate(free_n), key_type, invert=True)
+        dest_bits = BitGrid(n, np.concatenate(dest))
+        self.destination_keys = KeySet(dest_bits, pz, np.concatenate(dest_n), key_type)
+        self.move_mask = self.move_potential = None
+
+    def _building_groups(self) -> list[tuple[list[int], int, int]]:
+        """Buildings as groups of cuboids, with the range of x cells each can affect: a building
+        may be several cuboids (an imported L-shape, ids "way/7#0", "way/7#1"); its distance is
+        the nearest of them, and it counts once in the potential field and in A_{u,b}."""
+        p = self.params
+        groups: dict[str, list[int]] = {}
+        for i, name in enumerate(self.building_ids):
+            groups.setdefault(name.split("#", 1)[0], []).append(i)
+        reach = max(p.mu / 2, p.destination_clearance, p.apf_radius)
+        p0, e = float(self.p_min[0]), self.cell
+        out = []
+        for members in groups.values():
+            lo, hi = self.buildings[members, 0, 0].min(), self.buildings[members, 1, 0].max()
+            out.append((members, math.floor((lo - reach - p0) / e - 1), math.ceil((hi + reach - p0) / e + 1)))
+        return out
+
+    def _slab(self, x0: int, x1: int):
+        """Dense grids of padded x planes [x0, x1): outside, blocked, building hits, potential
+        (float64) and destination-eligible cells, each (x1 − x0, py, pz).
+
+        One pass per building over the slice of cells it can affect, so the cost is proportional
+        to the buildings' (slightly enlarged) volume, not to cells × buildings.
+        """
+        p, pad = self.params, self.pad
+        shape = (x1 - x0, *self.padded_shape[1:])
+        outside = np.ones(shape, dtype=bool)
+        hits = np.zeros(shape, dtype=np.int16)  # buildings within μ/2 of the centre
+        potential = np.zeros(shape)
+        dest = np.zeros(shape, dtype=bool)
+        xs = (max(x0 - pad, 0), min(x1 - pad, int(self.shape[0])))  # inner x cells of the slab
+        if xs[1] <= xs[0]:
+            return outside, outside.copy(), hits, potential, dest
+        inner = (slice(xs[0] + pad - x0, xs[1] + pad - x0), *(slice(pad, pad + n) for n in self.shape[1:]))
+        outside[inner] = False
+        full = outside.copy()  # blocked: buildings and everything outside the world
+        blocked, hits_in, potential_in = full[inner], hits[inner], potential[inner]  # views
+        reach = max(p.mu / 2, p.destination_clearance)
+        near = np.full(blocked.shape, np.inf, dtype=np.float32)  # centre → nearest building, if < reach
+        eps = 1e-9
+        for members, g0, g1 in self._groups:
+            if g1 <= xs[0] or g0 >= xs[1]:
+                continue
+            for lo, hi in self.buildings[members]:
+                # cells whose cube meets the building with positive volume
+                i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
+                i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
+                i0[0], i1[0] = max(i0[0], xs[0]) - xs[0], min(i1[0], xs[1]) - xs[0]
+                if np.all(i1 > i0):
+                    blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
+            box, d = self._near_group(members, p.apf_radius, xs)
+            if box is not None:
+                potential_in[box] += np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + p.apf_radius), 0.0)
+            box, d = self._near_group(members, reach, xs)
+            if box is not None:
+                near[box] = np.minimum(near[box], d)
+                hits_in[box] += d <= p.mu / 2
+        dest[inner] = (near >= p.destination_clearance) & ~blocked
+        return outside, full, hits, potential, dest
+
+    def _near_group(self, members: list[int], reach: float, xs: tuple[int, int]):
         """Like ``_near`` for a building made of several cuboids: distance to the nearest one."""
         if len(members) == 1:
             lo, hi = self.buildings[members[0]]
-            return self._near(lo, hi, reach)
-        parts = [(self._near(lo, hi, reach), lo, hi) for lo, hi in self.buildings[members]]
+            return self._near(lo, hi, reach, xs)
+        parts = [(self._near(lo, hi, reach, xs), lo, hi) for lo, hi in self.buildings[members]]
         parts = [(box, d) for (box, d), _, _ in parts if box is not None]
         if not parts:
             return None, None
@@ -172,19 +238,22 @@ class World:
             d_min[sub] = np.minimum(d_min[sub], d)
         return tuple(slice(j0[a], j1[a]) for a in range(3)), d_min
 
-    def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float):
-        """The grid slice of cell centres within ``reach`` of a building, and their distances."""
+    def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float, xs: tuple[int, int]):
+        """The slice of cell centres within ``reach`` of a building, and their distances, among
+        the inner x cells ``xs`` (the slice's x counts from ``xs[0]``)."""
         box, gap2 = [], []
         for a in range(3):  # (plain floats: this runs for every cuboid of a map)
             p0, e, n = float(self.p_min[a]), self.cell, int(self.shape[a])
             j0 = min(max(math.floor((float(lo[a]) - reach - p0) / e - 0.5), 0), n)
             j1 = min(max(math.ceil((float(hi[a]) + reach - p0) / e + 0.5), 0), n)
+            if a == 0:
+                j0, j1 = max(j0, xs[0]), min(j1, xs[1])
             if j1 <= j0:
                 return None, None
             # the distance to a box is separable: per-axis gaps, then one broadcast sum
             c = p0 + (np.arange(j0, j1) + 0.5) * e
             gap2.append(np.maximum(np.maximum(lo[a] - c, c - hi[a]), 0.0) ** 2)
-            box.append(slice(j0, j1))
+            box.append(slice(j0 - xs[0], j1 - xs[0]) if a == 0 else slice(j0, j1))
         d = np.sqrt(gap2[0][:, None, None] + gap2[1][None, :, None] + gap2[2][None, None, :])
         return tuple(box), d
 
@@ -230,7 +299,8 @@ class World:
         pool = self.destination_keys if destinations else self.free_keys
         if n > len(pool):
             raise ValueError(f"cannot place {n} UAVs: the world has only {len(pool)} eligible cells")
-        return self.key_to_index(rng.choice(pool, size=n, replace=False))
+        # (the same draws as ``rng.choice(pool, ...)``, which would list a ``KeySet`` first)
+        return self.key_to_index(pool[rng.choice(len(pool), size=n, replace=False)])
 
 
 def _shifted(a: np.ndarray, off: int, out: np.ndarray | None = None) -> np.ndarray:
@@ -249,6 +319,8 @@ def _shifted(a: np.ndarray, off: int, out: np.ndarray | None = None) -> np.ndarr
 _EMPTY = np.iinfo(np.int16).max  # an empty cell of the occupancy scratch grid
 #: Worlds with at most this many (padded) cells keep per-cell rows of move features.
 PRECOMPUTED_MOVES_LIMIT = 1_000_000
+#: Cells per slab when a chunked world's grids are derived (a dense float64 slab: 16 MB).
+SLAB_CELLS = 2_000_000
 
 
 class WorldBatch:
@@ -282,6 +354,20 @@ class WorldBatch:
         distinct = list({id(w): w for w in self.worlds}.values())
         layout = np.array([layouts[id(w)] for w in self.worlds], dtype=np.int64)
         self.static_shift = layout * self.npad - self.env_offset
+        self.chunked = w0.chunked
+        if self.chunked:
+            self._static_chunked(distinct)
+        else:
+            self._static_dense(distinct)
+        #: scratch occupancy grid (slot within its env per batch key, int16 max where empty); a
+        #: chunked batch finds occupants by sorting instead
+        self.occupancy = None if self.chunked else np.full(E * self.npad, _EMPTY, dtype=np.int16)
+        #: scratch flags of cells claimed in the shield's current round, reset after each use
+        self.claimed = scratch(E * self.npad, False, bool, dense=not self.chunked)
+        #: scratch count of leases covering each cell, reset after each use
+        self.cover = scratch(E * self.npad, 0, np.int32, dense=not self.chunked)
+
+    def _static_dense(self, distinct: list[World]) -> None:
         self.blocked = np.concatenate([w.blocked for w in distinct])
         self.outside = np.concatenate([w.outside for w in distinct])
         self.centre_collisions = np.concatenate([w.centre_collisions for w in distinct])
@@ -293,12 +379,18 @@ class WorldBatch:
         self._dest_count = counts
         self._dest_offset = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._dest_keys = np.concatenate([w.destination_keys for w in self.worlds])
-        #: scratch occupancy grid (slot within its env per batch key, int16 max where empty)
-        self.occupancy = np.full(E * self.npad, _EMPTY, dtype=np.int16)
-        #: scratch flags of cells claimed in the shield's current round, reset after each use
-        self.claimed = np.zeros(E * self.npad, dtype=bool)
-        #: scratch count of leases covering each cell, reset after each use
-        self.cover = np.zeros(E * self.npad, dtype=np.int32)
+
+    def _static_chunked(self, distinct: list[World]) -> None:
+        """A batch of one large world (the service's): its chunked grids, read directly."""
+        if len(distinct) > 1 or not all(w.chunked for w in self.worlds):
+            raise ValueError("a batch of chunked worlds holds copies of one world")
+        (w,) = distinct
+        self.blocked, self.outside = w.blocked, w.outside
+        self.centre_collisions, self.potential = w.centre_collisions, w.potential32
+        self.move_mask = self.move_potential = None
+        self._dest_count = np.full(self.num_envs, len(w.destination_keys))
+        self._dest_offset = np.zeros(self.num_envs, dtype=np.int64)
+        self._dest_keys = w.destination_keys
 
     @classmethod
     def of(cls, world: World, copies: int = 1) -> WorldBatch:
@@ -333,9 +425,11 @@ class WorldBatch:
         Where two UAVs share a cell the lower slot is reported. Uses a scratch grid, left clean.
         """
         E, N = own.shape
-        if N >= 2**15:  # local slots do not fit the compact scratch grid
+        if N >= 2**15 or self.occupancy is None:  # slots do not fit the compact scratch grid, or none
             flat_own = own.reshape(-1)
             found = np.full(query.shape, -1, dtype=np.int64)
+            if len(flat_own) == 0:
+                return found
             order = np.argsort(flat_own, kind="stable")
             pos = np.minimum(np.searchsorted(flat_own[order], query), len(order) - 1)
             return np.where(flat_own[order][pos] == query, order[pos], found)

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..geometry import point_cuboid_distance
+from ..grid import reset, scratch
 from ..params import HOVER
 
 if TYPE_CHECKING:
@@ -123,14 +124,15 @@ class Closures:
         self.keys = np.zeros(0, dtype=np.int64)
         #: (C, 2, 3) each active constraint's bounding box [min, max], metres
         self.boxes = np.zeros((0, 2, 3))
-        self.depth = np.zeros(world.npad, dtype=np.int32)
-        self._closed = np.zeros(world.npad, dtype=bool)
+        dense = not world.chunked  # (a large world's grids hold the closed cells only)
+        self.depth = scratch(world.npad, 0, np.int32, dense)
+        self._closed = scratch(world.npad, False, bool, dense)
 
     def update(self, volumes: dict[str, Volume], cells: dict[str, np.ndarray] | None = None) -> None:
         """``cells``: each volume's cell keys when the caller has them already (else found here)."""
         w = self.world
-        self._closed[self.keys] = False
-        self.depth[self.keys] = 0
+        reset(self._closed, [self.keys], False)
+        reset(self.depth, [self.keys], 0)
         found = cells if cells is not None else {c: w.key(volume_cells(w, v)) for c, v in volumes.items()}
         parts = [k for _, k in sorted(found.items()) if len(k)]
         keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
@@ -149,8 +151,8 @@ class Closures:
         return self._closed[keys]
 
     @property
-    def closed_grid(self) -> np.ndarray:
-        """(npad,) whether each cell is closed (read only)."""
+    def closed_grid(self):
+        """(npad,) whether each cell is closed, indexed by keys (read only)."""
         return self._closed
 
     def potential_differences(self, keys: np.ndarray, radius: float) -> np.ndarray:
@@ -176,21 +178,25 @@ class Closures:
         return ok
 
 
-def _depth_out(world: World, closed: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """Breadth-first distance of each closed cell ``keys`` to the nearest open free cell, moving
-    through free cells (``NO_WAY_OUT`` where there is none)."""
-    depth = np.full(world.npad, NO_WAY_OUT, dtype=np.int32)
+def _depth_out(world: World, closed, keys: np.ndarray) -> np.ndarray:
+    """Breadth-first distance of each closed cell ``keys`` (sorted, distinct) to the nearest open
+    free cell, moving through free cells (``NO_WAY_OUT`` where there is none); the search keeps to
+    the closed cells, found among ``keys`` by bisection, so it costs nothing per cell of the world."""
+    depth = np.full(len(keys), NO_WAY_OUT, dtype=np.int32)
+    if not len(keys):
+        return depth
     offsets = world.action_offsets[1:]
-    free_open = ~world.blocked & ~closed
     nbrs = keys[:, None] + offsets
-    frontier = keys[np.any(free_open[nbrs], axis=1)]
+    free_open = ~world.blocked[nbrs] & ~closed[nbrs]
+    frontier = np.flatnonzero(np.any(free_open, axis=1))  # (positions in keys)
     d = 1
-    todo = np.zeros(world.npad, dtype=bool)
-    todo[keys] = True
+    todo = np.ones(len(keys), dtype=bool)
     while len(frontier):
         depth[frontier] = d
         todo[frontier] = False
-        nxt = (frontier[:, None] + offsets).ravel()
-        frontier = np.unique(nxt[todo[nxt]])
+        nxt = (keys[frontier, None] + offsets).ravel()
+        at = np.minimum(np.searchsorted(keys, nxt), len(keys) - 1)
+        at = at[keys[at] == nxt]
+        frontier = np.unique(at[todo[at]])
         d += 1
-    return depth[keys]
+    return depth

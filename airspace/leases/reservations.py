@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..grid import reset, scratch
 from ..params import HOVER
 
 
 class Reservations:
     """Who holds each cell while the tick decides: a scratch grid over (batch) cell keys, holder
-    index per cell (−1: free), written for one decision and cleared after it."""
+    index per cell (−1: free), written for one decision and cleared after it (a ``ScratchGrid``
+    above ``grid.DENSE_LIMIT`` cells, or where ``dense`` is False: memory for the cells held)."""
 
     NOBODY = -2
     """Holder of cells no UAV of this decision may enter (e.g. a departed UAV's lease)."""
@@ -17,8 +19,8 @@ class Reservations:
     """Holder of the cells of active constraints (``closures``): no UAV may enter one, except a UAV
     inside, on its way out."""
 
-    def __init__(self, size: int):
-        self.owner = np.full(size, -1, dtype=np.int64)
+    def __init__(self, size: int, dense: bool | None = None):
+        self.owner = scratch(size, -1, np.int64, dense)
         self._written: list[np.ndarray] = []
 
     def hold(self, keys: np.ndarray, holder) -> None:
@@ -43,8 +45,7 @@ class Reservations:
         return taken
 
     def clear(self) -> None:
-        for keys in self._written:
-            self.owner[keys] = -1
+        reset(self.owner, self._written, -1)
         self._written.clear()
 
 

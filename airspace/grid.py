@@ -1,0 +1,244 @@
+"""Per-cell grids over flat keys whose memory follows what is there, not the world's volume.
+
+A world's static grids and the scratch grids of a decision are read and written by flat keys of
+the padded grid (see ``world.py``). As dense arrays they cost bytes per cell of the whole box:
+450 MB for a 500 m × 500 m district at 1 m cells, tens of GB for a city. Large worlds keep them
+here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]`` for one key):
+
+* ``BitGrid``: a read-only bool grid, one bit per cell (blocked, outside, destination-eligible).
+* ``SegmentGrid``: a read-only numeric grid cut into segments of ``SEGMENT`` consecutive keys (a
+  run along z, the fastest axis); a table maps each segment to a row of stored values, and every
+  segment that is all zero shares row 0, so free air far from buildings costs 4 bytes per
+  segment. A read is one gather more than a dense one: ``data[table[k >> SHIFT] << SHIFT | k & MASK]``.
+* ``ScratchGrid``: a writable grid with a fill value whose runs of keys are allocated on first
+  write and all given back by ``clear()``, so it holds only what one decision wrote.
+* ``KeySet``: the sorted keys of a ``BitGrid``'s set cells (free cells, destination cells) without
+  listing them: its length, and the i-th key, from per-column counts.
+
+Small worlds keep plain numpy arrays (faster, and the training's worlds are small); ``scratch``,
+``add_at``, ``minimum_at`` and ``reset`` work on both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SHIFT = 4
+SEGMENT = 1 << SHIFT
+MASK = SEGMENT - 1
+
+#: Worlds (and scratch grids) of at most this many cells stay dense numpy arrays.
+DENSE_LIMIT = 2_000_000
+#: A ``ScratchGrid`` allocates runs of 2**SCRATCH_SHIFT keys: a small table (4 bytes per 64
+#: cells); a UAV's cell and its neighbours along y and z mostly share a run.
+SCRATCH_SHIFT = 6
+
+
+class BitGrid:
+    """A read-only bool grid of ``size`` cells, packed 8 cells a byte (little-endian bit order)."""
+
+    def __init__(self, size: int, bits: np.ndarray):
+        self.size, self.bits = size, bits
+        self.dtype = np.dtype(bool)
+
+    @staticmethod
+    def pack(part: np.ndarray) -> np.ndarray:
+        """One run of consecutive cells (a multiple of 8 long, but for the last) as bits:
+        ``BitGrid(size, np.concatenate(packed runs))``."""
+        return np.packbits(part.reshape(-1), bitorder="little")
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def nbytes(self) -> int:
+        return self.bits.nbytes
+
+    def __getitem__(self, keys):
+        if isinstance(keys, (int, np.integer)):
+            k = int(keys)
+            return bool((self.bits[k >> 3] >> (k & 7)) & 1)
+        keys = np.asarray(keys)
+        shift = (keys & 7).astype(np.uint8)
+        return ((self.bits[keys >> 3] >> shift) & np.uint8(1)).view(bool)
+
+
+class SegmentGrid:
+    """A read-only numeric grid of ``size`` cells: ``table`` (segments) → rows of ``data``; row 0
+    (all zero) stands for every segment that is all zero."""
+
+    def __init__(self, size: int, table: np.ndarray, data: np.ndarray):
+        self.size, self.table, self.data = size, table, data
+        self.dtype = data.dtype
+
+    @staticmethod
+    def pack(part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One run of consecutive cells (a multiple of ``SEGMENT`` long, but for the last) as
+        (which of its segments are stored, their rows): ``SegmentGrid.join`` makes the grid."""
+        part = part.reshape(-1)
+        seg = np.zeros(-(-len(part) // SEGMENT) * SEGMENT, dtype=part.dtype)
+        seg[: len(part)] = part
+        seg = seg.reshape(-1, SEGMENT)
+        used = seg.any(axis=1)
+        return used, seg[used]
+
+    @classmethod
+    def join(cls, size: int, packed: list[tuple[np.ndarray, np.ndarray]]) -> SegmentGrid:
+        used = np.concatenate([u for u, _ in packed])
+        table = np.zeros(len(used), dtype=np.int32)
+        table[used] = np.arange(1, int(used.sum()) + 1, dtype=np.int32)
+        dtype = packed[0][1].dtype
+        return cls(
+            size, table, np.concatenate([np.zeros((1, SEGMENT), dtype), *(r for _, r in packed)]).reshape(-1)
+        )
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def nbytes(self) -> int:
+        return self.table.nbytes + self.data.nbytes
+
+    def __getitem__(self, keys):
+        if isinstance(keys, (int, np.integer)):
+            k = int(keys)
+            return self.data[(int(self.table[k >> SHIFT]) << SHIFT) | (k & MASK)]
+        keys = np.asarray(keys)
+        return self.data[(self.table[keys >> SHIFT].astype(np.int64) << SHIFT) | (keys & MASK)]
+
+
+class ScratchGrid:
+    """A writable grid of ``size`` cells, ``fill`` wherever nothing was written since the last
+    ``clear()``; memory for the segments written only (numpy-style reads and writes by keys)."""
+
+    def __init__(self, size: int, fill, dtype, shift: int = SCRATCH_SHIFT):
+        self.size, self.dtype, self.shift = size, np.dtype(dtype), shift
+        self.fill = self.dtype.type(fill)
+        self.table = np.zeros(-(-size // (1 << shift)), dtype=np.int32)
+        self.data = np.full(64 << shift, self.fill, dtype=self.dtype)
+        self.rows = 1  # row 0: the fill, never written
+        self._segments: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def nbytes(self) -> int:
+        return self.table.nbytes + self.data.nbytes
+
+    def _at(self, keys: np.ndarray, write: bool) -> np.ndarray:
+        shift = self.shift
+        seg = keys >> shift
+        row = self.table[seg]
+        if write:
+            new = row == 0
+            if new.any():
+                self._allocate(np.unique(seg[new]))
+                row = self.table[seg]
+        return (row.astype(np.int64) << shift) | (keys & ((1 << shift) - 1))
+
+    def _allocate(self, segments: np.ndarray) -> None:
+        used, need = self.rows << self.shift, (self.rows + len(segments)) << self.shift
+        if need > len(self.data):
+            grown = np.full(max(need, 2 * len(self.data)), self.fill, dtype=self.dtype)
+            grown[:used] = self.data[:used]
+            self.data = grown
+        self.table[segments] = np.arange(self.rows, self.rows + len(segments), dtype=np.int32)
+        self.rows += len(segments)
+        self._segments.append(segments)
+
+    def __getitem__(self, keys):
+        if isinstance(keys, (int, np.integer)):
+            k, shift = int(keys), self.shift
+            return self.data[(int(self.table[k >> shift]) << shift) | (k & ((1 << shift) - 1))]
+        return self.data[self._at(np.asarray(keys), False)]
+
+    def __setitem__(self, keys, values) -> None:
+        at = self._at(np.asarray(keys), True)  # (first: it may grow ``data``)
+        self.data[at] = values
+
+    def clear(self) -> None:
+        """Every cell back to the fill, and the written segments given back."""
+        for segments in self._segments:
+            self.table[segments] = 0
+        self._segments.clear()
+        self.data[1 << self.shift : self.rows << self.shift] = self.fill
+        self.rows = 1
+
+
+def scratch(size: int, fill, dtype, dense: bool | None = None):
+    """A scratch grid of ``size`` cells filled with ``fill``: a numpy array where ``dense`` (by
+    default: at most ``DENSE_LIMIT`` cells), else a ``ScratchGrid``."""
+    if dense if dense is not None else size <= DENSE_LIMIT:
+        return np.full(size, fill, dtype=dtype)
+    return ScratchGrid(size, fill, dtype)
+
+
+def add_at(grid, keys: np.ndarray, values) -> None:
+    """``np.add.at`` on a scratch grid of either kind."""
+    if isinstance(grid, ScratchGrid):
+        at = grid._at(np.asarray(keys), True)  # (first: it may grow ``data``)
+        np.add.at(grid.data, at, values)
+    else:
+        np.add.at(grid, keys, values)
+
+
+def minimum_at(grid, keys: np.ndarray, values) -> None:
+    """``np.minimum.at`` on a scratch grid of either kind."""
+    if isinstance(grid, ScratchGrid):
+        at = grid._at(np.asarray(keys), True)  # (first: it may grow ``data``)
+        np.minimum.at(grid.data, at, values)
+    else:
+        np.minimum.at(grid, keys, values)
+
+
+def reset(grid, written, fill) -> None:
+    """Every cell of a scratch grid back to ``fill``; ``written``: the key arrays written since it
+    was last clear (a dense grid resets those; a ``ScratchGrid`` gives all its segments back)."""
+    if isinstance(grid, ScratchGrid):
+        grid.clear()
+    else:
+        for keys in written:
+            grid[keys] = fill
+
+
+class KeySet:
+    """The sorted keys of the set cells of ``members`` (a ``BitGrid`` over columns of ``depth``
+    consecutive keys; of its clear cells where ``invert``), read like the array of them: ``len``,
+    ``keys[i]`` for integer arrays i, and ``np.asarray(keys)`` to list them all. ``counts``: the
+    keys in each column."""
+
+    def __init__(self, members: BitGrid, depth: int, counts: np.ndarray, dtype, invert: bool = False):
+        self.members, self.depth, self.dtype, self.invert = members, depth, np.dtype(dtype), invert
+        total = int(counts.sum())
+        self.start = np.zeros(len(counts) + 1, dtype=np.int32 if total < 2**31 else np.int64)
+        np.cumsum(counts, out=self.start[1:])
+
+    def __len__(self) -> int:
+        return int(self.start[-1])
+
+    @property
+    def nbytes(self) -> int:
+        return self.start.nbytes + (0 if self.invert else self.members.nbytes)
+
+    def _member(self, keys: np.ndarray) -> np.ndarray:
+        m = self.members[keys]
+        return ~m if self.invert else m
+
+    def __getitem__(self, i) -> np.ndarray:
+        i = np.asarray(i, dtype=np.int64)
+        if np.any((i < 0) | (i >= len(self))):
+            raise IndexError("key set index out of range")
+        column = np.searchsorted(self.start, i, side="right") - 1
+        nth = i - self.start[column]
+        cells = column[..., None] * self.depth + np.arange(self.depth)
+        upto = np.cumsum(self._member(cells), axis=-1)
+        return (column * self.depth + np.argmax(upto > nth[..., None], axis=-1)).astype(self.dtype)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        step, n = 1 << 22, len(self.members)
+        parts = [
+            start + np.flatnonzero(self._member(np.arange(start, min(start + step, n))))
+            for start in range(0, n, step)
+        ]
+        return np.concatenate(parts).astype(dtype or self.dtype)
