@@ -1,7 +1,10 @@
-"""`pharos bench core`: environment throughput and the per-tick decision path, as printed numbers."""
+"""`pharos bench core`: environment throughput and the per-tick decision path, as printed numbers;
+`pharos bench map`: what one world costs to load and to hold."""
 
 from __future__ import annotations
 
+import ctypes
+import os
 import platform
 import time
 from pathlib import Path
@@ -165,3 +168,67 @@ def run_core_benchmark(envs: int, uavs: int, steps: int, ticks: int, seed: int) 
     )
     console.print(table)
     return {"env": thr, "decision_30": small, "decision_1000": large, "decision_helsinki": real}
+
+
+def _resident_mb() -> float:
+    """This process's resident memory (Linux), after handing freed heap back to the OS."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except OSError:
+        pass
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _grid_bytes(world) -> dict[str, int]:
+    """Bytes held by each per-cell grid of a world (a ``KeySet`` of free cells shares the bits
+    of ``blocked``)."""
+    names = ("blocked", "outside", "centre_collisions", "potential", "potential32", "free_keys")
+    names += ("destination_keys", "move_mask", "move_potential")
+    seen, out = set(), {}
+    for name in names:
+        grid = getattr(world, name)
+        if grid is not None and id(grid) not in seen:
+            seen.add(id(grid))
+            out[name] = int(grid.nbytes)
+    return out
+
+
+def run_map_benchmark(path: str | None, city: tuple[int, int, int] | None, seed: int) -> dict:
+    """Load one world (a map file, or a generated street-grid city of ``city`` metres at 1 m
+    cells): seconds to load, the bytes of its grids, and the process's resident memory before
+    and after (with the service's per-decision scratch for it: reservations, closures, the
+    shield's claimed and cover grids)."""
+    from .generate import city_world
+    from .leases import Reservations
+    from .leases.closures import Closures
+    from .world import WorldBatch
+
+    load_map(HELSINKI_BLOCK)  # (imports and first allocations, outside the measurement)
+    before = _resident_mb()
+    start = time.perf_counter()
+    world = load_map(path) if city is None else city_world(seed, size=city)
+    seconds = time.perf_counter() - start
+    after_world = _resident_mb()
+    batch, reservations, closures = WorldBatch.of(world), Reservations(world.npad), Closures(world)
+    after = _resident_mb()
+    grids = _grid_bytes(world)
+    scratch = {"reservations": reservations.owner, "closures (closed)": closures.closed_grid}
+    scratch |= {
+        "closures (depth)": closures.depth,
+        "shield claimed": batch.claimed,
+        "shield cover": batch.cover,
+    }
+    name = path if city is None else f"generated city {city[0]}×{city[1]}×{city[2]} m (seed {seed})"
+    print(f"pharos bench map: {name}")
+    print(f"  cells {world.npad:,} (padded), buildings {len(world.buildings)}, chunked {world.chunked}")
+    print(f"  load {seconds:.2f} s")
+    for key, nbytes in grids.items():
+        print(f"  {key:22s} {nbytes / 2**20:8.1f} MB")
+    print(f"  grids in all           {sum(grids.values()) / 2**20:8.1f} MB")
+    for key, grid in scratch.items():
+        print(f"  {key:22s} {grid.nbytes / 2**20:8.1f} MB (scratch, empty)")
+    print(
+        f"  resident: +{after_world - before:.1f} MB for the world, +{after - before:.1f} MB with the scratch"
+    )
+    return {"seconds": seconds, "grids": grids, "resident_mb": after - before}

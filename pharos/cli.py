@@ -35,6 +35,19 @@ def bench_core(
     run_core_benchmark(envs=envs, uavs=uavs, steps=steps, ticks=ticks, seed=seed)
 
 
+@bench.command("map")
+def bench_map(
+    path: str = typer.Option("maps/helsinki-district.json", "--map", help="map file"),
+    city: str = typer.Option("", help="a generated street-grid city instead: x,y,z metres (1 m cells)"),
+    seed: int = typer.Option(0),
+) -> None:
+    """What one world costs: seconds to load, bytes of its grids, resident memory."""
+    from airspace.bench import run_map_benchmark
+
+    size = tuple(int(v) for v in city.split(",")) if city else None
+    run_map_benchmark(None if size else path, size, seed)
+
+
 @bench.command("decision")
 def bench_decision(
     model: str = typer.Option("models/pharos-mappo.onnx", help="ONNX policy with its model card"),
