@@ -12,6 +12,7 @@ here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]
   segment. A read is one gather more than a dense one: ``data[table[k >> SHIFT] << SHIFT | k & MASK]``.
 * ``ScratchGrid``: a writable grid with a fill value whose runs of keys are allocated on first
   write and all given back by ``clear()``, so it holds only what one decision wrote.
+* ``CountGrid``: small counts (building hits at cell centres) as a few bit layers.
 * ``KeySet``: the sorted keys of a ``BitGrid``'s set cells (free cells, destination cells) without
   listing them: its length, and the i-th key, from per-column counts.
 
@@ -20,6 +21,12 @@ Small worlds keep plain numpy arrays (faster, and the training's worlds are smal
 """
 
 from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
@@ -64,33 +71,31 @@ class BitGrid:
 
 
 class SegmentGrid:
-    """A read-only numeric grid of ``size`` cells: ``table`` (segments) → rows of ``data``; row 0
-    (all zero) stands for every segment that is all zero."""
+    """A read-only numeric grid of ``size`` cells: ``table`` (segments of 2**shift keys) → rows
+    of ``data``; row 0 (all zero) stands for every segment that is all zero."""
 
-    def __init__(self, size: int, table: np.ndarray, data: np.ndarray):
-        self.size, self.table, self.data = size, table, data
+    def __init__(self, size: int, table: np.ndarray, data: np.ndarray, shift: int = SHIFT):
+        self.size, self.table, self.data, self.shift = size, table, data, shift
         self.dtype = data.dtype
 
     @staticmethod
-    def pack(part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One run of consecutive cells (a multiple of ``SEGMENT`` long, but for the last) as
+    def pack(part: np.ndarray, shift: int = SHIFT) -> tuple[np.ndarray, np.ndarray]:
+        """One run of consecutive cells (a multiple of 2**shift long, but for the last) as
         (which of its segments are stored, their rows): ``SegmentGrid.join`` makes the grid."""
-        part = part.reshape(-1)
-        seg = np.zeros(-(-len(part) // SEGMENT) * SEGMENT, dtype=part.dtype)
+        part, n = part.reshape(-1), 1 << shift
+        seg = np.zeros(-(-len(part) // n) * n, dtype=part.dtype)
         seg[: len(part)] = part
-        seg = seg.reshape(-1, SEGMENT)
+        seg = seg.reshape(-1, n)
         used = seg.any(axis=1)
         return used, seg[used]
 
     @classmethod
-    def join(cls, size: int, packed: list[tuple[np.ndarray, np.ndarray]]) -> SegmentGrid:
+    def join(cls, size: int, packed: list[tuple[np.ndarray, np.ndarray]], shift: int = SHIFT) -> SegmentGrid:
         used = np.concatenate([u for u, _ in packed])
         table = np.zeros(len(used), dtype=np.int32)
         table[used] = np.arange(1, int(used.sum()) + 1, dtype=np.int32)
-        dtype = packed[0][1].dtype
-        return cls(
-            size, table, np.concatenate([np.zeros((1, SEGMENT), dtype), *(r for _, r in packed)]).reshape(-1)
-        )
+        zero = np.zeros((1, 1 << shift), dtype=packed[0][1].dtype)
+        return cls(size, table, np.concatenate([zero, *(r for _, r in packed)]).reshape(-1), shift)
 
     def __len__(self) -> int:
         return self.size
@@ -100,11 +105,35 @@ class SegmentGrid:
         return self.table.nbytes + self.data.nbytes
 
     def __getitem__(self, keys):
+        shift, mask = self.shift, (1 << self.shift) - 1
         if isinstance(keys, (int, np.integer)):
             k = int(keys)
-            return self.data[(int(self.table[k >> SHIFT]) << SHIFT) | (k & MASK)]
+            return self.data[(int(self.table[k >> shift]) << shift) | (k & mask)]
         keys = np.asarray(keys)
-        return self.data[(self.table[keys >> SHIFT].astype(np.int64) << SHIFT) | (keys & MASK)]
+        return self.data[(self.table[keys >> shift].astype(np.int64) << shift) | (keys & mask)]
+
+
+class CountGrid:
+    """A read-only grid of small counts (0 almost everywhere) as bit layers: the count at a cell
+    is how many layers have its bit set (layer j: count > j)."""
+
+    def __init__(self, size: int, layers: list[BitGrid], dtype):
+        self.size, self.layers, self.dtype = size, layers, np.dtype(dtype)
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def nbytes(self) -> int:
+        return sum(layer.nbytes for layer in self.layers)
+
+    def __getitem__(self, keys):
+        if isinstance(keys, (int, np.integer)):
+            return self.dtype.type(sum(layer[keys] for layer in self.layers))
+        out = np.zeros(np.shape(keys), dtype=self.dtype)
+        for layer in self.layers:
+            out += layer[keys]
+        return out
 
 
 class ScratchGrid:
@@ -205,14 +234,19 @@ def reset(grid, written, fill) -> None:
 class KeySet:
     """The sorted keys of the set cells of ``members`` (a ``BitGrid`` over columns of ``depth``
     consecutive keys; of its clear cells where ``invert``), read like the array of them: ``len``,
-    ``keys[i]`` for integer arrays i, and ``np.asarray(keys)`` to list them all. ``counts``: the
-    keys in each column."""
+    ``keys[i]`` for integer arrays i, and ``np.asarray(keys)`` to list them all. ``start``: where
+    each column's keys start (``KeySet.starts``)."""
 
-    def __init__(self, members: BitGrid, depth: int, counts: np.ndarray, dtype, invert: bool = False):
+    def __init__(self, members: BitGrid, depth: int, start: np.ndarray, dtype, invert: bool = False):
         self.members, self.depth, self.dtype, self.invert = members, depth, np.dtype(dtype), invert
-        total = int(counts.sum())
-        self.start = np.zeros(len(counts) + 1, dtype=np.int32 if total < 2**31 else np.int64)
-        np.cumsum(counts, out=self.start[1:])
+        self.start = start
+
+    @staticmethod
+    def starts(counts: np.ndarray) -> np.ndarray:
+        """Where each column's keys start in the set (and, last, its length) from their counts."""
+        start = np.zeros(len(counts) + 1, dtype=np.int32 if counts.sum() < 2**31 else np.int64)
+        np.cumsum(counts, out=start[1:])
+        return start
 
     def __len__(self) -> int:
         return int(self.start[-1])
@@ -242,3 +276,47 @@ class KeySet:
             for start in range(0, n, step)
         ]
         return np.concatenate(parts).astype(dtype or self.dtype)
+
+
+def cache_dir() -> Path | None:
+    """Where derived grids are kept between runs: ``$PHAROS_GRID_CACHE`` (empty: nowhere), by
+    default ``~/.cache/pharos/grids``."""
+    where = os.environ.get("PHAROS_GRID_CACHE")
+    if where is None:
+        return Path.home() / ".cache" / "pharos" / "grids"
+    return Path(where) if where else None
+
+
+def cache_key(*parts: bytes) -> str:
+    return hashlib.sha256(b"\0".join(hashlib.sha256(p).digest() for p in parts)).hexdigest()
+
+
+def load_cached(key: str) -> dict[str, np.ndarray] | None:
+    """The arrays stored under ``key``, memory-mapped read-only (pages are read, and shared by
+    every process of the machine that maps them, only where they are used), or None."""
+    root = cache_dir()
+    if root is None or not (root / key).is_dir():
+        return None
+    try:
+        return {f.stem: np.load(f, mmap_mode="r") for f in (root / key).glob("*.npy")}
+    except (OSError, ValueError):
+        return None
+
+
+def store_cached(key: str, arrays: dict[str, np.ndarray]) -> None:
+    """Keep ``arrays`` under ``key`` (written aside, then renamed: a reader sees all or nothing;
+    of two processes storing at once, one wins). Failing to store is no error: it is a cache."""
+    root = cache_dir()
+    if root is None:
+        return
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        aside = Path(tempfile.mkdtemp(dir=root, prefix=".part-"))
+        for name, a in arrays.items():
+            np.save(aside / f"{name}.npy", a)
+        try:
+            aside.rename(root / key)
+        except OSError:  # stored meanwhile by another process
+            shutil.rmtree(aside, ignore_errors=True)
+    except OSError:
+        pass

@@ -12,11 +12,22 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from .geometry import point_cuboid_distance
-from .grid import DENSE_LIMIT, BitGrid, KeySet, SegmentGrid, scratch
+from .grid import (
+    DENSE_LIMIT,
+    BitGrid,
+    CountGrid,
+    KeySet,
+    SegmentGrid,
+    cache_key,
+    load_cached,
+    scratch,
+    store_cached,
+)
 from .params import ACTIONS, DEFAULT_PARAMS, Params
 
 
@@ -136,31 +147,62 @@ class World:
                 self.move_potential[:, a - 1] = pot
 
     def _derive_chunked(self, key_type) -> None:
-        """The grids of a large world, slab by slab (x planes, a multiple of 16 so that every
-        slab starts a whole byte of bits and a whole segment): the same grids as the dense ones,
-        read by the same keys; ``potential`` is the float32 field (the float64 one is not kept)
-        and ``centre_collisions`` int8."""
+        """The grids of a large world, the same as the dense ones and read by the same keys;
+        ``potential`` is the float32 field (the float64 one is not kept). Derived once per map
+        and kept in ``grid.cache_dir()`` (keyed by the map, the parameters and this code), so a
+        later load maps them instead of deriving them again."""
+        key = self._cache_key()
+        arrays = load_cached(key)
+        if arrays is None:
+            arrays = self._chunked_arrays()
+            store_cached(key, arrays)
+        a = {name: np.asarray(v) for name, v in arrays.items()}
+        n, pz = self.npad, int(self.padded_shape[2])
+        self.outside = BitGrid(n, a["outside"])
+        self.blocked = BitGrid(n, a["blocked"])
+        layers = sorted(name for name in a if name.startswith("hits"))
+        self.centre_collisions = CountGrid(n, [BitGrid(n, a[name]) for name in layers], np.int16)
+        self.potential32 = self.potential = SegmentGrid(
+            n, a["potential_table"], a["potential"], POTENTIAL_SHIFT
+        )
+        self.free_keys = KeySet(self.blocked, pz, a["free_start"], key_type, invert=True)
+        self.destination_keys = KeySet(BitGrid(n, a["destination"]), pz, a["destination_start"], key_type)
+        self.move_mask = self.move_potential = None
+
+    def _chunked_arrays(self) -> dict[str, np.ndarray]:
+        """Derive a large world's grids slab by slab (x planes, a multiple of 16 so that every
+        slab starts a whole byte of bits and a whole segment; each slab packed at once and let
+        go), as the arrays ``_derive_chunked`` reads."""
         px, py, pz = (int(n) for n in self.padded_shape)
         width = max(SLAB_CELLS // (py * pz) // 16, 1) * 16
-        outside, blocked, hits, potential, dest, free_n, dest_n = ([] for _ in range(7))
-        for x0 in range(0, px, width):  # (each slab packed at once: its dense grids are let go)
+        bits: dict[str, list[np.ndarray]] = {"outside": [], "blocked": [], "destination": []}
+        potential, free_n, dest_n, hits = [], [], [], []
+        for x0 in range(0, px, width):
             o, b, h, pot, d = self._slab(x0, min(x0 + width, px))
-            outside.append(BitGrid.pack(o))
-            blocked.append(BitGrid.pack(b))
-            hits.append(SegmentGrid.pack(h.astype(np.int8)))  # (a cell meets a few buildings at most)
-            potential.append(SegmentGrid.pack(pot.astype(np.float32)))
-            dest.append(BitGrid.pack(d))
+            for name, grid in (("outside", o), ("blocked", b), ("destination", d)):
+                bits[name].append(BitGrid.pack(grid))
+            potential.append(SegmentGrid.pack(pot.astype(np.float32), POTENTIAL_SHIFT))
             free_n.append(np.count_nonzero(~b, axis=2).reshape(-1))
             dest_n.append(np.count_nonzero(d, axis=2).reshape(-1))
-        n = self.npad
-        self.outside = BitGrid(n, np.concatenate(outside))
-        self.blocked = BitGrid(n, np.concatenate(blocked))
-        self.centre_collisions = SegmentGrid.join(n, hits)
-        self.potential32 = self.potential = SegmentGrid.join(n, potential)
-        self.free_keys = KeySet(self.blocked, pz, np.concatenate(free_n), key_type, invert=True)
-        dest_bits = BitGrid(n, np.concatenate(dest))
-        self.destination_keys = KeySet(dest_bits, pz, np.concatenate(dest_n), key_type)
-        self.move_mask = self.move_potential = None
+            hits.append([BitGrid.pack(h > j) for j in range(int(h.max(initial=0)))])
+        out = {name: np.concatenate(parts) for name, parts in bits.items()}
+        pot = SegmentGrid.join(self.npad, potential, POTENTIAL_SHIFT)
+        out["potential_table"], out["potential"] = pot.table, pot.data
+        out["free_start"] = KeySet.starts(np.concatenate(free_n))
+        out["destination_start"] = KeySet.starts(np.concatenate(dest_n))
+        for j in range(max(map(len, hits), default=0)):  # layer j: more than j buildings hit
+            none = [np.zeros_like(o) for o in bits["outside"]]
+            out[f"hits{j:02d}"] = np.concatenate(
+                [h[j] if j < len(h) else z for h, z in zip(hits, none, strict=True)]
+            )
+        return out
+
+    def _cache_key(self) -> str:
+        """What the grids are a function of: the map, the parameters, and the code deriving them."""
+        code = [Path(__file__).read_bytes(), Path(__file__).with_name("grid.py").read_bytes()]
+        ids = "\0".join(self.building_ids).encode()
+        world = [self.p_min.tobytes(), self.p_max.tobytes(), np.float64(self.cell).tobytes()]
+        return cache_key(*code, *world, self.buildings.tobytes(), ids, repr(self.params).encode())
 
     def _building_groups(self) -> list[tuple[list[int], int, int]]:
         """Buildings as groups of cuboids, with the range of x cells each can affect: a building
@@ -321,6 +363,9 @@ _EMPTY = np.iinfo(np.int16).max  # an empty cell of the occupancy scratch grid
 PRECOMPUTED_MOVES_LIMIT = 1_000_000
 #: Cells per slab when a chunked world's grids are derived (a dense float64 slab: 16 MB).
 SLAB_CELLS = 2_000_000
+#: A chunked world's potential is stored in segments of 2**POTENTIAL_SHIFT keys (8: smaller
+#: than bits' 16, as its non-zero cells are many and each costs 4 bytes).
+POTENTIAL_SHIFT = 3
 
 
 class WorldBatch:

@@ -33,8 +33,9 @@ def _random_world(rng: np.random.Generator, chunked: bool) -> World:
 
 
 @pytest.fixture(autouse=True)
-def _thin_slabs(monkeypatch):
+def _thin_slabs(monkeypatch, tmp_path):
     monkeypatch.setattr(world_mod, "SLAB_CELLS", 1)  # slabs of 16 x planes: buildings span several
+    monkeypatch.setenv("PHAROS_GRID_CACHE", str(tmp_path / "grids"))
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -58,6 +59,21 @@ def test_chunked_world_has_the_dense_grids(seed):
         a = dense.sample_cells(np.random.default_rng(seed), 30, destinations=destinations)
         b = chunked.sample_cells(np.random.default_rng(seed), 30, destinations=destinations)
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_chunked_world_loads_its_grids_from_the_cache_as_derived(tmp_path):
+    rng = np.random.default_rng(11)
+    first = _random_world(rng, True)
+    assert len(list((tmp_path / "grids").iterdir())) == 1
+    again = _random_world(np.random.default_rng(11), True)
+    assert isinstance(np.load(next((tmp_path / "grids").iterdir()) / "blocked.npy", mmap_mode="r"), np.memmap)
+    keys = np.arange(first.npad)
+    for name in ("blocked", "outside", "centre_collisions", "potential32"):
+        np.testing.assert_array_equal(getattr(again, name)[keys], getattr(first, name)[keys])
+    np.testing.assert_array_equal(np.asarray(again.destination_keys), np.asarray(first.destination_keys))
+    other = World(first.p_min, first.p_max, first.cell, first.buildings[:-1], chunked=True)
+    assert len(list((tmp_path / "grids").iterdir())) == 2  # another map: another entry
+    assert other.blocked[keys].sum() <= first.blocked[keys].sum()
 
 
 def test_a_large_world_is_chunked_by_default_and_its_free_air_costs_nothing():
