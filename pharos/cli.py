@@ -75,6 +75,19 @@ def bench_tick(
     run_tick_benchmark(map, model, uavs, ticks, [float(v) for v in box.split(",")], seed)
 
 
+@bench.command("start")
+def bench_start(
+    runs: int = typer.Option(10, help="cold starts of `pharos serve`"),
+    restarts: int = typer.Option(3, help="kill -9 of the worker after each cold start"),
+    importtime: bool = typer.Option(True, help="one more start under python -X importtime"),
+) -> None:
+    """Cold start (exec of `pharos serve` → /readyz ready) and kill -9 of its worker → ready:
+    median and max, each step's time, the CPU used and the imports."""
+    from loadgen.start_bench import run_start_benchmark
+
+    run_start_benchmark(runs, restarts, importtime)
+
+
 @bench.command("service")
 def bench_service(
     uavs: str = typer.Option("100,1000", help="comma-separated fleet sizes"),

@@ -10,23 +10,23 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from airspace.world import World
 
 from . import __doc__ as _doc
+from . import startup
 from .api import airspace, constraints, dashboard, docs, pedestrians, tokens, uavs
+from .api.deps import ERRORS
 from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .logs import install_redaction
-from .metrics import registry_for
 from .runtime import Service, load_world
 from .schemas import Error
 from .settings import Settings
 from .store import StoreError
-from .supervisor import worker_starts
+from .supervisor import notify_ready, worker_starts
 
 log = logging.getLogger("pharos.service")
 VERSION = "1"
@@ -98,18 +98,11 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        svc = service or Service(settings, world() if world is not None else None)
+        svc = service or _service(settings, world)
         app.state.service = svc
-        app.state.registry = registry_for(svc)
+        app.state.registry = None  # (made at the first scrape of /metrics: prometheus_client loads then)
         await svc.start()
-        log.info(
-            "Pharos serving %s (%d buildings) with %s on the %s store, tick %g ms",
-            settings.map,
-            len(svc.world.buildings),
-            settings.model,
-            svc.store.name,
-            settings.tick_ms,
-        )
+        startup.step("start")
         try:
             yield
         finally:
@@ -123,13 +116,7 @@ def create_app(
         lifespan=lifespan,
         docs_url=None,  # served from the app's own files, below: /docs works offline
         redoc_url=None,
-        responses={
-            401: {"model": Error},
-            403: {"model": Error},
-            404: {"model": Error},
-            413: {"model": Error, "description": "The body is larger than max_body_bytes (refused unread)"},
-            422: {"model": Error},
-        },
+        responses=ERRORS,
     )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     for r in (
@@ -140,7 +127,10 @@ def create_app(
         tokens.router,
         dashboard.router,
     ):
-        app.include_router(r)
+        # their routes as they were built when their modules were imported (once per process, by
+        # the supervisor for every worker): ``include_router`` builds each again for every app,
+        # on its first request, which was 0.1–0.2 s of CPU before a worker's first answer
+        app.router.routes.extend(r.routes)
     docs.install(app)
 
     @app.exception_handler(RequestValidationError)
@@ -226,7 +216,14 @@ def create_app(
 
     @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=PlainTextResponse)
     async def prometheus(request: Request):
-        return PlainTextResponse(generate_latest(request.app.state.registry), media_type=CONTENT_TYPE_LATEST)
+        from prometheus_client import CONTENT_TYPE_LATEST, generate_latest  # (not needed to start)
+
+        from .metrics import registry_for
+
+        state = request.app.state
+        if state.registry is None:
+            state.registry = registry_for(state.service)
+        return PlainTextResponse(generate_latest(state.registry), media_type=CONTENT_TYPE_LATEST)
 
     app.add_middleware(UavSockets, fastapi_app=app)  # outermost: the busiest path skips the rest
     openapi = app.openapi
@@ -239,6 +236,34 @@ def create_app(
 
     app.openapi = served_openapi
     return app
+
+
+def _service(settings: Settings, world: Callable[[], World | None] | None) -> Service:
+    """The service on the map's world: ``world``'s, or loaded here (its answer None, or no ``world``)."""
+    loaded = world() if world is not None else None
+    if loaded is None:
+        loaded = load_world(settings.map)
+    startup.step("map")
+    svc = Service(settings, loaded)
+    startup.step("model and engine")
+    return svc
+
+
+def serving(app: FastAPI) -> None:
+    """(Called once the app's service started and its socket is served.) Say so in the log, with
+    how long the start took, and tell a supervisor."""
+    svc: Service = app.state.service
+    startup.step("serving")
+    log.info(
+        "Pharos serving %s (%d buildings) with %s on the %s store, tick %g ms; %s",
+        svc.settings.map,
+        len(svc.world.buildings),
+        svc.settings.model,
+        svc.store.name,
+        svc.settings.tick_ms,
+        startup.summary(),
+    )
+    notify_ready()
 
 
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")

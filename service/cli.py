@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import gc
 import json
 import logging
 import os
@@ -13,6 +14,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from . import startup
 from .settings import ROOT, Settings
 
 if TYPE_CHECKING:
@@ -89,6 +91,11 @@ def register(app: typer.Typer) -> None:
         log_level: Annotated[str | None, _opt("log_level", "debug, info, warning, error")] = None,
     ) -> None:
         """Run the airspace coordination server (REST + WebSocket, one lease per UAV per tick)."""
+        startup.begin("`pharos serve` began")
+        # no collections until it serves: what starting allocates all lives on, and the passes over
+        # it (pydantic-core's validators are traversed whole) cost ~20% of the start
+        # (``Service.start`` freezes it and turns collection on again)
+        gc.disable()
         settings = ensure_admin_token(
             settings_from(
                 map=map,
@@ -155,14 +162,23 @@ def run_server(settings: Settings, sock: socket.socket, world: Callable[[], Worl
     ``world``: asked for the map's world when the service starts (the supervisor's; None: load it)."""
     import uvicorn
 
-    from .app import create_app
+    from .app import create_app, serving
     from .connections import protocols
     from .supervisor import STARTUP_FAILED
 
+    startup.step("imports")
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets)
+            if self.started:  # (the service started, and the socket is served)
+                serving(app)
+
     http, ws = protocols(settings)
-    server = uvicorn.Server(
+    app = create_app(settings, world=world)
+    server = Server(
         uvicorn.Config(
-            create_app(settings, world=world),
+            app,
             host=settings.host,
             port=settings.port,
             log_level=settings.log_level,

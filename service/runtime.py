@@ -18,7 +18,7 @@ from airspace.geodesy import EnuFrame
 from airspace.policy import load_policy
 from airspace.world import World
 
-from . import actions, supervisor
+from . import actions, startup
 from .auth import Tokens
 from .committer import Committer
 from .constraints import ConstraintBook
@@ -153,15 +153,14 @@ class Service:
         # latency: what is loaded now (map grids, model, restored state) is never garbage; keep the
         # collector from rescanning it, and collect the young generation less often (each tick
         # allocates ~10^4 short-lived objects; a full pass over 10^5+ live ones costs 10–100 ms)
-        gc.collect()
-        gc.freeze()
+        startup.freeze_heap()
         gc.set_threshold(*self.settings.gc_threshold)
+        gc.enable()  # (``pharos serve`` turns it off while it starts)
         self.committer.start(renewed_at=asked)
         self._tasks.append(asyncio.create_task(self.ticker.run(), name="pharos-tick"))
         if self.settings.insecure_no_auth:
             self._tasks.append(asyncio.create_task(self._insecure_warning(), name="pharos-insecure"))
         self._started = True
-        supervisor.notify_ready()
 
     async def stop(self) -> None:
         self._started = False

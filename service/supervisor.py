@@ -35,12 +35,15 @@ import os
 import pickle
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
 from collections.abc import Callable
 from functools import partial
 from typing import TYPE_CHECKING
+
+from . import startup
 
 if TYPE_CHECKING:
     from airspace.world import World
@@ -127,7 +130,7 @@ def warm_up(settings: Settings) -> None:
     import pyproj  # noqa: F401
     import scipy.spatial  # noqa: F401  (the k-d tree of large fleets)
 
-    from . import app  # noqa: F401  (FastAPI, the routes, the engine, the stores)
+    from . import app, metrics  # noqa: F401  (FastAPI, the routes, the engine, the stores; prometheus_client)
 
     if settings.redis_url:
         import redis.asyncio  # noqa: F401
@@ -162,8 +165,7 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
         first = _starts == 0
         hand_over = os.pipe() if first else None
         ready_r, ready_w = os.pipe()
-        gc.collect()
-        gc.freeze()  # what is loaded now is shared with the worker: keep collections off its pages
+        startup.freeze_heap()  # what is loaded now is shared with the worker: keep collections off its pages
         _starts += 1
         # (signals wait while it forks: one that came between fork and the worker's own handlers
         # would run the supervisor's handler in the worker, and be lost)
@@ -173,9 +175,11 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
             os.close(ready_r)
             _ready_fd = ready_w
             if hand_over is not None:
+                startup.step("fork")
                 os.close(hand_over[1])
-                source = partial(_receive_world, hand_over[0])
+                source = _receive_world(hand_over[0])
             else:
+                startup.begin(f"worker {_starts} was forked")
                 source = partial(lambda w: w, world)
             os._exit(_worker_main(sock, source, run))
         worker = pid
@@ -190,6 +194,8 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
         served = _served_since(ready_r)  # (blocks until it serves, or dies first)
         if served is not None and first:
             warm_up(settings)  # (not before: on a busy machine that would slow its first start)
+            gc.enable()  # (off ``pharos serve`` since it began)
+            startup.freeze_heap()  # (a full pass now, off any worker's start)
         _, status = os.waitpid(pid, 0)
         died = time.monotonic()
         worker = 0
@@ -226,25 +232,68 @@ def after_death(first: bool, served_s: float | None, early: int) -> tuple[int, f
 
 
 def _send_world(fd: int, world: World | None) -> None:
-    """The world, pickled, down the pipe to the first worker (nothing: it loads the map itself)."""
+    """The world down the pipe to the first worker (nothing: it loads the map itself), pickled
+    with its arrays apart (out-of-band buffers), so that the worker unpickles it without copying
+    them: the sizes of the parts, the pickle, then each array's bytes."""
     try:
         with os.fdopen(fd, "wb") as out:
             if world is not None:
-                pickle.dump(world, out, protocol=pickle.HIGHEST_PROTOCOL)
+                arrays: list[pickle.PickleBuffer] = []
+                head = pickle.dumps(world, protocol=5, buffer_callback=arrays.append)
+                parts = [memoryview(head), *(a.raw() for a in arrays)]
+                out.write(struct.pack(f"<Q{len(parts)}Q", len(parts), *(p.nbytes for p in parts)))
+                for part in parts:
+                    out.write(part)
     except BrokenPipeError:  # (it died before it read it: waitpid says how)
         pass
 
 
-def _receive_world(fd: int) -> World | None:
-    with os.fdopen(fd, "rb") as f:
-        data = f.read()
-    return pickle.loads(data) if data else None
+def _receive_world(fd: int) -> WorldSource:
+    """(In the first worker, from its fork on.) Read the world's parts from ``fd`` on a thread
+    while the worker imports the service (reading a pipe releases the GIL); what it returns waits
+    for them and unpickles the world."""
+    parts: list[list[bytearray]] = []
+    reader = threading.Thread(target=lambda: parts.append(_read_parts(fd)), name="pharos-world", daemon=True)
+    reader.start()
+
+    def world() -> World | None:
+        reader.join()
+        if not parts:
+            raise RuntimeError("the map's world did not come from the supervisor (see the error above)")
+        got = parts[0]
+        return pickle.loads(got[0], buffers=got[1:]) if got else None
+
+    return world
+
+
+def _read_parts(fd: int) -> list[bytearray]:
+    """What ``_send_world`` wrote: the pickle and each array's bytes ([]: no world)."""
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        count = bytearray(8)
+        got = f.readinto(count)
+        if not got:
+            return []
+        (n,) = struct.unpack("<Q", _fill(f, count, got))
+        sizes = struct.unpack(f"<{n}Q", _fill(f, bytearray(8 * n)))
+        return [_fill(f, bytearray(size)) for size in sizes]
+
+
+def _fill(f, buf: bytearray, got: int = 0) -> bytearray:
+    """``buf`` filled from ``f``, whose first ``got`` bytes are read already."""
+    view = memoryview(buf)
+    while got < len(buf):
+        n = f.readinto(view[got:])
+        if not n:
+            raise EOFError(f"the supervisor's pipe ended {len(buf) - got} bytes early")
+        got += n
+    return buf
 
 
 def _worker_main(sock: socket.socket, world: WorldSource, run: Worker) -> int:
     """The forked worker: its own process group, default signal handlers, a parent-death signal."""
     try:
         os.setpgid(0, 0)
+        gc.disable()  # (until it serves, as ``pharos serve`` does: ``Service.start`` turns it on)
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_DFL)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)

@@ -16,9 +16,9 @@ from ..sockets import Mailbox
 from ..store.base import LOG_PAGE_BYTES
 from ..ticker import HISTORY_FIELDS
 from ..views import UavSnapshot, airspace_json, history_json
-from .deps import Svc, principal, refuse, require_operator, ws_principal
+from .deps import ERRORS, Svc, principal, refuse, require_operator, ws_principal
 
-router = APIRouter(prefix="/v1", tags=["airspace"])
+router = APIRouter(prefix="/v1", tags=["airspace"], responses=ERRORS)
 #: seconds an operator socket waits for its first tick before it gets the airspace as it is
 FIRST_FRAME_S = 1.0
 

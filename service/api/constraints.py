@@ -22,9 +22,9 @@ from ..schemas import (
     UavId,
 )
 from ..volume4d import constraint_volumes
-from .deps import Svc, Who, require_scope
+from .deps import ERRORS, Svc, Who, require_scope
 
-router = APIRouter(prefix="/v1", tags=["constraints"])
+router = APIRouter(prefix="/v1", tags=["constraints"], responses=ERRORS)
 Operator = Annotated[Principal, Depends(require_scope("operator", "admin", to="change constraints"))]
 Commander = Annotated[Principal, Depends(require_scope("operator", "admin", to="command UAVs"))]
 Reader = Annotated[Principal, Depends(require_scope("operator", "admin", to="read the audit log"))]

@@ -20,7 +20,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel
 from starlette.staticfiles import StaticFiles
 
-from .deps import Svc, require_operator
+from .deps import ERRORS, Svc, require_operator
 
 ASSETS = Path(__file__).resolve().parent.parent / "dashboard"
 # revalidate on every load (ETag / Last-Modified make that a 304): file names carry no version, and
@@ -46,7 +46,7 @@ class _Assets(StaticFiles):
 
 
 _assets = _Assets(directory=ASSETS)
-router = APIRouter(tags=["dashboard"])
+router = APIRouter(tags=["dashboard"], responses=ERRORS)
 
 
 @router.get("/", include_in_schema=False)

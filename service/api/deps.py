@@ -9,7 +9,17 @@ from fastapi import Depends, HTTPException, Request, WebSocket
 
 from ..auth import INSECURE, Principal
 from ..runtime import Service
-from ..schemas import UavId
+from ..schemas import Error, UavId
+
+#: the errors any operation may answer with, which the OpenAPI document lists for each (every
+#: router declares them itself: the app takes its routers' routes as they are, see ``create_app``)
+ERRORS = {
+    401: {"model": Error},
+    403: {"model": Error},
+    404: {"model": Error},
+    413: {"model": Error, "description": "The body is larger than max_body_bytes (refused unread)"},
+    422: {"model": Error},
+}
 
 
 def service(request: Request) -> Service:

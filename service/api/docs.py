@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse
 from starlette.staticfiles import StaticFiles
@@ -35,10 +35,9 @@ def install(app: FastAPI) -> None:
     """Serve ``/docs``, ``/docs/oauth2-redirect``, ``/redoc`` and their assets under ``/apidocs/``
     (create the app with ``docs_url=None, redoc_url=None``)."""
     app.mount(PREFIX, StaticFiles(directory=ASSETS), name="apidocs")
-    router = APIRouter(include_in_schema=False)
     redirect = "/docs/oauth2-redirect"
 
-    @router.get("/docs")
+    @app.get("/docs", include_in_schema=False)
     async def swagger_ui(request: Request) -> HTMLResponse:
         root = request.scope.get("root_path", "")
         return _page(
@@ -52,11 +51,11 @@ def install(app: FastAPI) -> None:
             )
         )
 
-    @router.get(redirect)
+    @app.get(redirect, include_in_schema=False)
     async def swagger_ui_redirect() -> HTMLResponse:
         return get_swagger_ui_oauth2_redirect_html()
 
-    @router.get("/redoc")
+    @app.get("/redoc", include_in_schema=False)
     async def redoc(request: Request) -> HTMLResponse:
         root = request.scope.get("root_path", "")
         return _page(
@@ -68,5 +67,3 @@ def install(app: FastAPI) -> None:
                 with_google_fonts=False,  # the fonts would come from Google: the system's sans-serif instead
             )
         )
-
-    app.include_router(router)

@@ -10,9 +10,9 @@ from fastapi import APIRouter, Depends
 from .. import actions
 from ..auth import Principal
 from ..schemas import Human, PedestrianBatch, PedestriansAccepted
-from .deps import Svc, require_feed, require_operator
+from .deps import ERRORS, Svc, require_feed, require_operator
 
-router = APIRouter(prefix="/v1/pedestrians", tags=["pedestrians"])
+router = APIRouter(prefix="/v1/pedestrians", tags=["pedestrians"], responses=ERRORS)
 
 
 @router.post("", response_model=PedestriansAccepted, summary="Post a batch of pedestrians (feed token)")

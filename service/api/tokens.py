@@ -6,9 +6,11 @@ from fastapi import APIRouter, Depends
 
 from .. import actions
 from ..schemas import TokenCreate, TokenCreated, TokenView
-from .deps import Svc, require_admin
+from .deps import ERRORS, Svc, require_admin
 
-router = APIRouter(prefix="/v1/tokens", tags=["tokens"], dependencies=[Depends(require_admin)])
+router = APIRouter(
+    prefix="/v1/tokens", tags=["tokens"], dependencies=[Depends(require_admin)], responses=ERRORS
+)
 
 
 def _view(rec: dict) -> dict:

@@ -25,9 +25,9 @@ from ..schemas import (
 )
 from ..views import UavSnapshot, uavs_json
 from ..volume4d import Volume4D, lease_volume4d
-from .deps import Svc, require_admin, require_operator, require_scope, uav_access, uav_read_access
+from .deps import ERRORS, Svc, require_admin, require_operator, require_scope, uav_access, uav_read_access
 
-router = APIRouter(prefix="/v1/uavs", tags=["uavs"])
+router = APIRouter(prefix="/v1/uavs", tags=["uavs"], responses=ERRORS)
 
 
 # what a client does next with the UAV it registered (OpenAPI links: also how a fuzzer reaches
