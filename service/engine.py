@@ -63,6 +63,7 @@ from airspace.shield import shield
 from airspace.world import World, WorldBatch
 
 from .zoning import ZoneLink
+from .zoning import record as zone_record
 
 log = logging.getLogger("pharos.engine")
 
@@ -900,6 +901,8 @@ class Engine:
         this owner's zones; returns their ids."""
         if self.zones is None:
             raise RuntimeError("the engine ticks the whole map: it has no neighbours")
+        if snapshot.tick > self.tick:  # (its handoffs are planned in its tick: not ours yet)
+            raise ValueError(f"a snapshot of tick {snapshot.tick}, after this engine's last ({self.tick})")
         taken = []
         for record in self.zones.receive(snapshot, self.slot_of):
             self.adopt(record)
@@ -959,11 +962,17 @@ class Engine:
         for i in np.flatnonzero(leaving).tolist():
             slot = int(ids[i])
             uav = self.ids[slot]
-            zl.hand_over(uav, self._handoff_fields(slot), texts[i], lo[i], hi[i], far[i])
+            zl.hand_over(uav, self._handoff_fields(slot), texts[i], lo[i], hi[i], far[i], cells[i])
             self._forget(uav)
         stay = ~leaving
         names = [self.ids[s] for s in ids[stay].tolist()]
         return zl.snapshots(tick, names, lo[stay], hi[stay], far[stay])
+
+    def zone_record(self, slot: int, text: str) -> dict:
+        """The UAV in ``slot`` with its lease ``text``, as a zone's stored state keeps it."""
+        L = self.leases
+        return zone_record(self.zones.tiling, self.ids[slot], self._handoff_fields(slot), text,
+                           L.lo[slot], L.hi[slot], L.far[slot])  # fmt: skip
 
     def _handoff_fields(self, slot: int) -> dict:
         has_tel = not math.isnan(self.tel_rx[slot])

@@ -62,6 +62,14 @@ class ZoneLink:
         self.adoptions_total = 0
         self._around = {z: set(self.tiling.neighbours(z)) for z in frontier.owned}
 
+    def retarget(self, frontier: Frontier) -> None:
+        """The owner took or gave up zones: the same boundary state, a new frontier."""
+        self.frontier = frontier
+        self.version_base = min(frontier.owned)
+        self._around = {z: set(self.tiling.neighbours(z)) for z in frontier.owned}
+        for z in frontier.owned:
+            self.foreign.pop(z, None)
+
     # --- reading the neighbours -------------------------------------------------------------
 
     def receive(self, snapshot: ZoneSnapshot, known: set[str] | dict) -> list[dict]:
@@ -157,19 +165,29 @@ class ZoneLink:
             )
         return out
 
-    def hand_over(self, uav: str, fields: dict, lease_text: str, lo, hi, far) -> None:
+    def hand_over(self, uav: str, fields: dict, lease_text: str, lo, hi, far, origin) -> None:
         """Put a UAV leaving this owner's zones in the outbox, with what the receiving owner
-        takes it back from: its lease (box, far cell, text) and ``fields`` (its registration,
-        telemetry and controls, as ``Engine.adopt`` reads them)."""
-        far = [int(v) for v in far]
-        self.outbox[uav] = {
-            "id": uav,
-            "version": int(json.loads(lease_text)["version"]),
-            "lease": lease_text,
-            "lo": [int(v) for v in lo],
-            "hi": [int(v) for v in hi],
-            "far": far,
-            "zone": int(self.tiling.zone_of_cells(np.array(far))),
-            **fields,
-        }
+        takes it back from (``record``) and the zone it left (of ``origin``, its cell)."""
+        rec = record(self.tiling, uav, fields, lease_text, lo, hi, far)
+        left = int(self.tiling.zone_of_cells(np.asarray(origin)))
+        rec["from"] = left if left in self.frontier.owned else min(self.frontier.owned)
+        rec["tick"] = int(json.loads(lease_text)["tick"])
+        self.outbox[uav] = rec
         self.handoffs_total += 1
+
+
+def record(tiling, uav: str, fields: dict, lease_text: str, lo, hi, far) -> dict:
+    """A UAV as an owner hands it over and as a zone's stored state keeps it: its lease (text,
+    cell box, far cell, version), the zone of its far cell, and ``fields`` (registration,
+    telemetry and controls, as ``Engine.adopt`` reads them)."""
+    far = [int(v) for v in far]
+    return {
+        "id": uav,
+        "version": int(json.loads(lease_text)["version"]),
+        "lease": lease_text,
+        "lo": [int(v) for v in lo],
+        "hi": [int(v) for v in hi],
+        "far": far,
+        "zone": int(tiling.zone_of_cells(np.array(far))),
+        **fields,
+    }

@@ -13,6 +13,7 @@ to the cell it enters. The rule in words is in ``docs/protocol.md`` ("Zones").
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -134,6 +135,28 @@ class ZoneSnapshot:
     far: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
     handoffs: list[dict] = field(default_factory=list)
     adopted: dict[str, int] = field(default_factory=dict)
+
+    def text(self, tiling: Tiling) -> str:
+        """As the store keeps it (JSON; the zone by name)."""
+        return json.dumps(
+            {
+                "zone": tiling.name(self.zone), "tick": self.tick, "ids": self.ids,
+                "lo": self.lo.tolist(), "hi": self.hi.tolist(), "far": self.far.tolist(),
+                "handoffs": self.handoffs, "adopted": self.adopted,
+            },
+            separators=(",", ":"),
+        )  # fmt: skip
+
+    @classmethod
+    def parse(cls, text: str, tiling: Tiling) -> ZoneSnapshot:
+        return cls.of(json.loads(text), tiling)
+
+    @classmethod
+    def of(cls, d: dict, tiling: Tiling) -> ZoneSnapshot:
+        """From its JSON, parsed."""
+        boxes = [np.array(d[k], dtype=np.int64).reshape(-1, 3) for k in ("lo", "hi", "far")]
+        zone, tick = tiling.index(d["zone"]), int(d["tick"])
+        return cls(zone, tick, list(d["ids"]), *boxes, d["handoffs"], d["adopted"])
 
 
 class Frontier:

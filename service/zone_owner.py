@@ -1,0 +1,230 @@
+"""One instance's share of a zoned airspace, tick by tick, over a ``ZoneStore``.
+
+Each tick an owner (1) takes zones nobody holds, up to its share, and takes back their UAVs from
+the zone's stored state; (2) reads its neighbours' edge snapshots of the tick before; (3) ticks its
+engine; (4) commits each zone it holds, fenced by the zone's token. A zone whose commit is
+refused is given up at once (another instance took it while this one was paused or cut off):
+its UAVs are forgotten and the leases this tick made for them are **not sent**. Only leases of
+zones whose commit was written go out, so an owner that wakes up after losing a zone cannot give
+anyone a lease there, whatever it believed when it ticked.
+
+A zone's stored state is one record per UAV (``ZoneLink.hand_over``'s form: its registration,
+controls, telemetry and last lease), its edge snapshot (``ZoneSnapshot.text``) and its lease log.
+A new owner takes the UAVs back from those records, and the handoffs still in flight from the
+snapshot; until its first commit, its neighbours keep clear of the zone's edges (the snapshot is
+missing), and the UAVs inside hold in their last leases.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from airspace.leases import Frontier, Tiling, ZoneSnapshot
+from airspace.policy import Policy
+from airspace.world import World
+
+from .engine import Engine, TickResult
+from .store.zones import FENCED, ZoneStore
+from .zoning import ADOPTED_TICKS
+
+#: ticks between two look-ups of old outbox entries in the stored state (``ZoneOwner._sweep``)
+SWEEP_TICKS = 10
+
+
+@dataclass
+class OwnerTick:
+    """What one tick of an owner gave: the engine's result, the leases it may send (those of
+    zones whose commit was written), and the zones taken and given up in it."""
+
+    result: TickResult | None
+    sent: list[tuple[str, str]] = field(default_factory=list)
+    taken: list[int] = field(default_factory=list)
+    lost: list[int] = field(default_factory=list)
+
+
+class ZoneOwner:
+    """An instance (``instance``: its name in the store) ticking some of ``tiling``'s zones.
+
+    ``share``: how many zones it holds at most (it takes unowned ones up to that, lowest first,
+    after its ``prefer`` list); ``ttl_ms``: how long a zone stays its without a commit (the
+    failover time: another instance may take it that long after the last one)."""
+
+    def __init__(
+        self,
+        instance: str,
+        world: World,
+        policy: Policy,
+        tiling: Tiling,
+        store: ZoneStore,
+        *,
+        ttl_ms: int = 500,
+        share: int | None = None,
+        prefer: Iterable[int] = (),
+        **engine_options,
+    ):
+        self.instance, self.tiling, self.store, self.ttl_ms = instance, tiling, store, ttl_ms
+        self.share = tiling.count if share is None else share
+        self.prefer = list(prefer)
+        self.engine = Engine(world, policy, **engine_options)
+        self.tokens: dict[int, int] = {}
+        #: the UAVs each held zone's stored state has (so a commit removes those that left)
+        self.stored: dict[int, set[str]] = {}
+        #: each held zone's last snapshot text (its edge carries it with the next one)
+        self._edges: dict[int, str] = {}
+        self._next_sweep = 0
+        self.takeovers = 0
+        self.given_up = 0
+
+    # --- zones --------------------------------------------------------------------------------
+
+    def _take(self) -> list[int]:
+        """Zones nobody holds, up to the share: taken, with their UAVs."""
+        room = self.share - len(self.tokens)
+        if room <= 0:
+            return []
+        rest = [z for z in range(self.tiling.count) if z not in self.prefer]
+        candidates = [z for z in [*self.prefer, *rest] if z not in self.tokens]
+        owners = self.store.owners([self.tiling.name(z) for z in candidates])
+        taken = []
+        for z in candidates:
+            if len(taken) >= room:
+                break
+            if owners[self.tiling.name(z)] is not None:
+                continue
+            token = self.store.acquire(self.tiling.name(z), self.instance, self.ttl_ms)
+            if token:
+                self.tokens[z] = token
+                taken.append(z)
+        if taken:
+            self._retarget()
+            for z in taken:
+                self._restore(z)
+        return taken
+
+    def _retarget(self) -> None:
+        e = self.engine
+        if not self.tokens:
+            return
+        frontier = Frontier(self.tiling, self.tokens)
+        if e.zones is None:
+            e.join_zones(frontier)
+        else:
+            e.zones.retarget(frontier)
+
+    def _restore(self, zone: int) -> None:
+        """Take back a zone's UAVs from its stored records, and its handoffs in flight."""
+        name, e = self.tiling.name(zone), self.engine
+        records = self.store.zone_leases(name)
+        for uav, text in records.items():
+            if uav not in e.slot_of:
+                e.adopt(json.loads(text))
+        self.stored[zone] = set(records)
+        edge = self.store.edges([name])[name]
+        if edge is not None:
+            for record in self._snapshots(edge.text)[-1].handoffs:
+                e.zones.outbox.setdefault(record["id"], record)
+            self._sweep(force=True)  # (the previous owner may have had their confirmation)
+        self.takeovers += 1
+
+    def _sweep(self, tick: int = 0, force: bool = False) -> None:
+        """Drop the outbox entries whose UAV a zone's stored state has by now: taken over,
+        whatever happened to the confirmation (it is listed for ``ADOPTED_TICKS`` only, and a
+        new owner of the sending zone never saw it). Looked up for entries older than that, at
+        most every ``SWEEP_TICKS``."""
+        outbox = self.engine.zones.outbox
+        old = [u for u, r in outbox.items() if force or tick - r["tick"] > ADOPTED_TICKS]
+        if not old or (not force and tick < self._next_sweep):
+            return
+        self._next_sweep = tick + SWEEP_TICKS
+        stored = set().union(*(self.store.zone_leases(self.tiling.name(z)) for z in range(self.tiling.count)))
+        for uav in old:
+            if uav in stored:
+                del outbox[uav]
+
+    def _give_up(self, zone: int) -> None:
+        """Another instance holds the zone now: forget its UAVs (their leases of this tick are
+        not sent)."""
+        e = self.engine
+        del self.tokens[zone]
+        self.stored.pop(zone, None)
+        self._edges.pop(zone, None)
+        self.given_up += 1
+        for uav, slot in list(e.slot_of.items()):
+            if int(self.tiling.zone_of_cells(e.leases.far[slot])) == zone:
+                e._forget(uav)
+        for uav, record in list(e.zones.outbox.items()):
+            if record["zone"] == zone:
+                del e.zones.outbox[uav]
+        if self.tokens:
+            self._retarget()
+        else:
+            e.zones = None
+
+    def _snapshots(self, text: str) -> list[ZoneSnapshot]:
+        """An edge's snapshots, oldest first: the zone's last two ticks' (so a neighbour that
+        runs ahead still leaves the one of the tick before to read)."""
+        if text.startswith("["):
+            return [ZoneSnapshot.of(d, self.tiling) for d in json.loads(text)]
+        return [ZoneSnapshot.parse(text, self.tiling)]
+
+    # --- the tick -----------------------------------------------------------------------------
+
+    def tick(self, now: float, tick: int) -> OwnerTick:
+        """Tick ``tick`` (the airspace's: every owner numbers ticks alike) at time ``now``."""
+        taken = self._take()
+        e = self.engine
+        if not self.tokens:
+            return OwnerTick(None, taken=taken)
+        zl = e.zones
+        e.resume_at(tick - 1)
+        self._sweep(tick)
+        names = [self.tiling.name(z) for z in zl.frontier.neighbours]
+        for edge in self.store.edges(names).values():
+            if edge is not None:  # (the newest before this tick: a neighbour may be ahead)
+                before = [s for s in self._snapshots(edge.text) if s.tick < tick]
+                if before:
+                    e.receive(before[-1])
+        result = e.step(now)
+        return self._commit(result, tick, taken)
+
+    def _commit(self, result: TickResult, tick: int, taken: list[int]) -> OwnerTick:
+        e = self.engine
+        by_zone: dict[int, dict[str, str]] = {z: {} for z in self.tokens}
+        texts: dict[int, list[str]] = {z: [] for z in self.tokens}
+        zone_of_uav: dict[str, int] = {}
+        for uav, text in zip(result.uav_ids, result.texts, strict=True):
+            slot = e.slot_of.get(uav)
+            if slot is None:  # handed over in this tick: its lease goes in the zone it left
+                z = e.zones.outbox[uav]["from"]
+            else:
+                z = int(self.tiling.zone_of_cells(e.leases.far[slot]))
+                by_zone[z][uav] = json.dumps(e.zone_record(slot, text), separators=(",", ":"))
+            zone_of_uav[uav] = z
+            if z in texts:
+                texts[z].append(text)
+        snaps = {s.zone: s.text(self.tiling) for s in result.snapshots}
+        lost = []
+        for z, token in list(self.tokens.items()):
+            stored = self.stored.get(z, set())
+            before = self._edges.get(z)
+            edge = snaps[z] if before is None else f"[{before},{snaps[z]}]"
+            written = self.store.commit(
+                self.tiling.name(z), self.instance, token, self.ttl_ms, tick,
+                leases=by_zone[z], removed=stored - set(by_zone[z]), edge=edge,
+                log="[" + ",".join(texts[z]) + "]",
+            )  # fmt: skip
+            if written == FENCED:
+                lost.append(z)
+            else:
+                self.stored[z] = set(by_zone[z])
+                self._edges[z] = snaps[z]
+        for z in lost:
+            self._give_up(z)
+        sent = [
+            (uav, text)
+            for uav, text in zip(result.uav_ids, result.texts, strict=True)
+            if zone_of_uav[uav] not in lost
+        ]
+        return OwnerTick(result, sent, taken, lost)

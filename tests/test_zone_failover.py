@@ -1,0 +1,219 @@
+"""Owners of zones failing: one killed, one paused past its TTL and woken up. A deterministic
+simulation (simulated time: the zone store's clock is the simulation's) of ``ZoneOwner``s on one
+``MemoryZones``, flying a fleet that keeps to its leases. Another owner ticks a dead owner's
+zones within 10 ticks; a woken owner's commits are refused, it sends nothing for the zones it
+lost and steps down; no two leases valid at one time overlap; no UAV is lost; every zone's lease
+log is written once per tick, never twice."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from airspace.leases import Tiling, cuboid_keys
+from airspace.osm import load_map
+from airspace.policy import load_policy
+from service.settings import DEFAULT_MAP, DEFAULT_MODEL
+from service.store.zones import MemoryZones
+from service.zone_owner import ZoneOwner
+
+WORLD = load_map(DEFAULT_MAP)
+POLICY = load_policy(DEFAULT_MODEL)
+TILING = Tiling(WORLD, 40.0)  # 4 × 4 zones on the block
+DT = 0.1
+TTL_MS = 500
+
+
+def checkerboard(tiling: Tiling) -> list[list[int]]:
+    owners: list[list[int]] = [[], [], [], []]
+    for z in range(tiling.count):
+        i, j = divmod(z, tiling.ny)
+        owners[2 * (i % 2) + (j % 2)].append(z)
+    return owners
+
+
+class Cluster:
+    """Four owners on one store, a fleet of ``n`` UAVs that report to whoever holds them and fly
+    to the target of the newest lease they were sent; ``down`` owners do not tick."""
+
+    def __init__(self, n: int, seed: int = 1, ttl_ms: int = TTL_MS):
+        self.now, self.tick = 1_000.0, 0
+        self.store = MemoryZones(clock=lambda: self.now)
+        shares = checkerboard(TILING)
+        self.owners = [
+            ZoneOwner(
+                f"i{k}",
+                WORLD,
+                POLICY,
+                TILING,
+                self.store,
+                ttl_ms=ttl_ms,
+                share=len(shares[k]),
+                prefer=shares[k],
+            )  # fmt: skip
+            for k in range(4)
+        ]
+        self.down: set[int] = set()
+        rng = np.random.default_rng(seed)
+        c = WORLD.cell_centre(WORLD.key_to_index(WORLD.destination_keys))
+        pool = WORLD.destination_keys[(c[:, 2] > 18) & (c[:, 2] < 30)]
+        picks = WORLD.key_to_index(rng.choice(pool, 4 * n, replace=False))
+        self.spare = [WORLD.cell_centre(p).tolist() for p in picks[2 * n :]]
+        self.pos, self.flying, self.leases = {}, {}, {}
+        self.overlaps, self.missed = [], {}
+        self.log_ticks: dict[str, list[int]] = {}
+        self.step()  # every owner takes its zones
+        for i in range(n):
+            uav, start = f"u{i}", picks[i]
+            e = self.holder_of_cell(start)
+            e.register(uav)
+            e.set_destination(uav, WORLD.cell_centre(picks[n + i]).tolist())
+            self.pos[uav], self.leases[uav] = WORLD.cell_centre(start).tolist(), []
+
+    def holder_of_cell(self, cell):
+        z = int(TILING.zone_of_cells(np.asarray(cell)))
+        return next(o.engine for o in self.owners if z in o.tokens)
+
+    def holder(self, uav):
+        """The engine a report of ``uav`` reaches: the one that holds it, or where two do (one
+        woke up after losing its zones, and does not know yet), the owner the store names for
+        the zone whose state has it."""
+        held = [o for k, o in enumerate(self.owners) if k not in self.down and uav in o.engine.slot_of]
+        if len(held) > 1:
+            where = next(z for z in range(TILING.count) if uav in self.store.zone_leases(TILING.name(z)))
+            owner = self.store.owners([TILING.name(where)])[TILING.name(where)]
+            held = [o for o in held if owner is not None and o.instance == owner.instance]
+        return held[0].engine if held else None
+
+    @staticmethod
+    def held_once(uav: str, owners) -> bool:
+        """One owner holds ``uav``; or none does yet and one hands it over (its outbox keeps the
+        UAV's box until the receiver's confirmation arrives, a tick or two after it took it)."""
+        holding = sum(uav in o.engine.slot_of for o in owners)
+        sending = sum(o.engine.zones is not None and uav in o.engine.zones.outbox for o in owners)
+        return holding == 1 or (holding == 0 and sending >= 1)
+
+    def step(self) -> dict[int, object]:
+        self.tick += 1
+        for uav, p in self.pos.items():
+            e = self.holder(uav)
+            if e is not None:
+                e.ingest(uav, p, [0.0, 0.0, 0.0], self.now, now=self.now, lease_version=self.flying.get(uav))
+        outs, got = {}, {}
+        for k, o in enumerate(self.owners):
+            if k in self.down:
+                continue
+            outs[k] = out = o.tick(self.now, self.tick)
+            for uav, text in out.sent:
+                assert uav not in got, f"two owners sent {uav} a lease in tick {self.tick}"
+                got[uav] = json.loads(text)
+        for uav, lease in got.items():
+            self.leases[uav] = [*self.leases[uav][-1:], lease]
+            self.flying[uav] = lease["version"]
+            self.pos[uav] = lease["target"]
+        for uav in self.pos:
+            if uav not in got and self.leases[uav]:
+                self.missed[uav] = self.missed.get(uav, 0) + 1
+        self._check()
+        for uav in got:
+            e = self.holder(uav)
+            if e is not None and e.uav_view(e.slot_of[uav], self.now)["state"] == "arrived":
+                e.set_destination(uav, self.spare.pop())
+        self.now = round(self.now + DT, 3)
+        return outs
+
+    def _check(self) -> None:
+        held: dict[int, str] = {}
+        for uav, leases in self.leases.items():
+            cells = set()
+            for lease in leases:
+                if lease["valid_until"] > self.now + 1e-9:
+                    lo = WORLD.cell_index(np.array(lease["min"]) + 1e-6)
+                    hi = WORLD.cell_index(np.array(lease["max"]) - 1e-6) + 1
+                    cells.update(cuboid_keys(WORLD, lo, hi).tolist())
+            for c in cells:
+                if held.setdefault(c, uav) != uav:
+                    self.overlaps.append((self.tick, held[c], uav))
+
+    def zone_logs_once_per_tick(self) -> None:
+        for z in range(TILING.count):
+            ticks = [t for t, _ in self.store.zone_log(TILING.name(z), count=10_000)]
+            assert ticks == sorted(set(ticks)), (TILING.name(z), ticks)
+
+
+def test_a_killed_owners_zones_are_ticked_again_within_10_ticks():
+    c = Cluster(80)
+    for _ in range(60):
+        c.step()
+    victim = 3
+    zones = sorted(c.owners[victim].tokens)
+    inside = [u for u in c.pos if u in c.owners[victim].engine.slot_of]
+    c.down.add(victim)  # kill -9: it never ticks again
+    killed_at = c.tick
+    for o in c.owners[:victim]:
+        o.share = TILING.count  # the survivors may take what nobody holds
+    back = {}
+    for _ in range(60):
+        outs = c.step()
+        for out in outs.values():
+            for z in out.taken:
+                back.setdefault(z, c.tick)
+    assert set(back) == set(zones), (back, zones)
+    took = max(back.values()) - killed_at
+    print(f"takeover after {took} ticks; {len(inside)} UAVs inside; missed leases: {sum(c.missed.values())}")
+    assert took <= 10
+    assert not c.overlaps, c.overlaps[:5]
+    # no UAV lost: each got a lease in the last tick, and one owner holds it
+    for uav in c.pos:
+        assert c.leases[uav][-1]["tick"] == c.tick, (uav, c.leases[uav][-1]["tick"], c.tick)
+        assert c.held_once(uav, c.owners[:victim]), uav
+    # those inside missed the leases of the takeover only
+    assert max(c.missed.get(u, 0) for u in inside) <= took + 2
+    c.zone_logs_once_per_tick()
+
+
+def test_a_paused_owner_that_wakes_up_is_refused_and_steps_down():
+    c = Cluster(80, seed=2)
+    for _ in range(40):
+        c.step()
+    victim = 1
+    zones = sorted(c.owners[victim].tokens)
+    c.down.add(victim)  # SIGSTOP, right after a commit
+    for o in c.owners:
+        o.share = TILING.count
+    for _ in range(20):  # 2 s: four times its TTL
+        c.step()
+    taken_by = {z: k for k, o in enumerate(c.owners) if k != victim for z in o.tokens if z in zones}
+    assert set(taken_by) == set(zones)
+    c.down.discard(victim)  # SIGCONT: it ticks on as if it still held them
+    o = c.owners[victim]
+    outs = c.step()
+    out = outs[victim]
+    assert set(out.lost) == set(zones) and not out.sent, (out.lost, len(out.sent))
+    assert not o.tokens and o.engine.zones is None and not o.engine.slot_of
+    for _ in range(30):
+        c.step()
+    assert not c.overlaps, c.overlaps[:5]
+    for uav in c.pos:
+        assert c.held_once(uav, c.owners), uav
+    c.zone_logs_once_per_tick()
+
+
+@pytest.mark.parametrize("ttl_ms", [300, 500, 1000])
+def test_the_takeover_time_follows_the_ttl(ttl_ms):
+    """A zone is taken once the TTL since its owner's last commit has run out, never before."""
+    c = Cluster(10, ttl_ms=ttl_ms)
+    for _ in range(5):
+        c.step()
+    c.down.add(0)
+    killed_at = c.tick  # (it committed in this tick)
+    for o in c.owners[1:]:
+        o.share = TILING.count
+    first = None
+    for _ in range(ttl_ms // 100 + 5):
+        outs = c.step()
+        if first is None and any(out.taken for out in outs.values()):
+            first = c.tick
+    assert first is not None and ttl_ms // 100 <= first - killed_at <= ttl_ms // 100 + 1, (first, killed_at)
