@@ -163,28 +163,29 @@ def plot(out: Path, summary: dict, series: dict[str, dict[int, np.ndarray]]) -> 
     fig.savefig(out / "fear_entropy.png", dpi=120)
     plt.close(fig)
 
-    # the trade-off at a glance: one point per controller and fleet size, a controller's points
-    # joined from its smallest fleet to its largest; down and to the right is better
-    fig, ax = plt.subplots(figsize=(7.5, 5))
-    markers = "osD^v<>phX*"
-    for i, method in enumerate(methods):
-        xs = [summary[method][n]["arrivals"] for n in fleets]
-        ys = [summary[method][n]["hf"] for n in fleets]
-        ax.plot(
-            xs,
-            ys,
-            marker=markers[i % len(markers)],
-            lw=2.0 if method == "pharos" else 1.0,
-            label=NAMES.get(method, method),
-        )
-        for n, x_, y_ in zip(fleets, xs, ys, strict=True):
-            ax.annotate(str(n), (x_, y_), textcoords="offset points", xytext=(4, 4), fontsize=7)
-    ax.set_xlabel("arrivals per episode")
-    ax.set_ylabel("h.f. (paper units)")
-    ax.set_title("human fear against arrivals (labels: UAVs)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
+    # the trade-off at a glance: one panel per fleet size, one point per controller; down and to
+    # the right is better
+    fig, axes = plt.subplots(1, len(fleets), figsize=(5.2 * len(fleets), 4.4), squeeze=False)
+    markers = "osD^v<>phX*P"
+    for ax, n in zip(axes[0], fleets, strict=True):
+        for i, method in enumerate(methods):
+            s = summary[method][n]
+            ax.scatter(
+                s["arrivals"],
+                s["hf"],
+                marker=markers[i % len(markers)],
+                s=60 if method == "pharos" else 36,
+                color=f"C{i % 10}",
+                label=NAMES.get(method, method),
+                zorder=3,
+            )
+        ax.set_title(f"{n} UAVs")
+        ax.set_xlabel("arrivals per episode")
+        ax.set_ylabel("h.f. (paper units)")
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06 * ((len(labels) + 5) // 6), 1, 1))
     fig.savefig(out / "hf_arrivals.png", dpi=120)
     plt.close(fig)
 
