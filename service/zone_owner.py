@@ -25,12 +25,14 @@ from airspace.leases import Frontier, Tiling, ZoneSnapshot
 from airspace.policy import Policy
 from airspace.world import World
 
-from .engine import Engine, TickResult
+from .engine import Engine, EngineError, TickResult
 from .store.zones import FENCED, ZoneStore
 from .zoning import ADOPTED_TICKS
 
 #: ticks between two look-ups of old outbox entries in the stored state (``ZoneOwner._sweep``)
 SWEEP_TICKS = 10
+#: ticks an inbox message for a UAV not held (yet) waits before it is dropped
+WAIT_TICKS = 5
 
 
 @dataclass
@@ -73,6 +75,13 @@ class ZoneOwner:
         self.stored: dict[int, set[str]] = {}
         #: each held zone's last snapshot text (its edge carries it with the next one)
         self._edges: dict[int, str] = {}
+        #: each held zone's inbox position read up to (committed with its edge)
+        self.inbox_at: dict[int, str] = {}
+        #: inbox messages for UAVs not held yet (a handoff on its way): (tick posted, message)
+        self._waiting: list[tuple[int, dict]] = []
+        self.messages_total = 0
+        self.messages_rejected = 0
+        self.messages_dropped = 0
         self._next_sweep = 0
         self.takeovers = 0
         self.given_up = 0
@@ -122,8 +131,10 @@ class ZoneOwner:
                 e.adopt(json.loads(text))
         self.stored[zone] = set(records)
         edge = self.store.edges([name])[name]
+        self.inbox_at[zone] = "0"
         if edge is not None:
-            for record in self._snapshots(edge.text)[-1].handoffs:
+            self.inbox_at[zone], snaps = self._edge(edge.text)
+            for record in snaps[-1].handoffs:
                 e.zones.outbox.setdefault(record["id"], record)
             self._sweep(force=True)  # (the previous owner may have had their confirmation)
         self.takeovers += 1
@@ -150,6 +161,7 @@ class ZoneOwner:
         del self.tokens[zone]
         self.stored.pop(zone, None)
         self._edges.pop(zone, None)
+        self.inbox_at.pop(zone, None)
         self.given_up += 1
         for uav, slot in list(e.slot_of.items()):
             if int(self.tiling.zone_of_cells(e.leases.far[slot])) == zone:
@@ -162,12 +174,12 @@ class ZoneOwner:
         else:
             e.zones = None
 
-    def _snapshots(self, text: str) -> list[ZoneSnapshot]:
-        """An edge's snapshots, oldest first: the zone's last two ticks' (so a neighbour that
-        runs ahead still leaves the one of the tick before to read)."""
-        if text.startswith("["):
-            return [ZoneSnapshot.of(d, self.tiling) for d in json.loads(text)]
-        return [ZoneSnapshot.parse(text, self.tiling)]
+    def _edge(self, text: str) -> tuple[str, list[ZoneSnapshot]]:
+        """A zone's edge as its owner commits it: the inbox position read up to, and the
+        snapshots of its last two ticks, oldest first (a neighbour that runs ahead still leaves
+        the one of the tick before to read)."""
+        d = json.loads(text)
+        return d["inbox"], [ZoneSnapshot.of(s, self.tiling) for s in d["snapshots"]]
 
     # --- the tick -----------------------------------------------------------------------------
 
@@ -183,11 +195,56 @@ class ZoneOwner:
         names = [self.tiling.name(z) for z in zl.frontier.neighbours]
         for edge in self.store.edges(names).values():
             if edge is not None:  # (the newest before this tick: a neighbour may be ahead)
-                before = [s for s in self._snapshots(edge.text) if s.tick < tick]
+                before = [s for s in self._edge(edge.text)[1] if s.tick < tick]
                 if before:
                     e.receive(before[-1])
+        self._read_inbox(now, tick)
         result = e.step(now)
         return self._commit(result, tick, taken)
+
+    def _read_inbox(self, now: float, tick: int) -> None:
+        """What instances posted for the held zones' UAVs since the last read: registrations,
+        destinations and telemetry, into the engine. A message for a UAV this owner does not
+        hold goes on to the zone it was handed to, or, if none, waits a few ticks (its handoff
+        may be on the way), then is dropped."""
+        names = {self.tiling.name(z): z for z in self.tokens}
+        got = self.store.inbox({n: self.inbox_at[z] for n, z in names.items()})
+        fresh = []
+        for name, messages in got.items():
+            if messages:
+                self.inbox_at[names[name]] = messages[-1][0]
+                fresh += [json.loads(text) for _, text in messages]
+        self.messages_total += len(fresh)
+        waiting, self._waiting = self._waiting, []
+        for posted, message in [*waiting, *((tick, m) for m in fresh)]:
+            self._apply(message, now, tick, posted)
+
+    def _apply(self, m: dict, now: float, tick: int, posted: int) -> None:
+        e, uav = self.engine, m["id"]
+        try:
+            if m["type"] == "register" and uav not in e.slot_of:
+                e.register(uav)
+                if m.get("destination") is not None:
+                    e.set_destination(uav, m["destination"])
+                if m.get("position") is not None:
+                    e.ingest(uav, m["position"], [0.0, 0.0, 0.0], None, now=now, registration=True)
+                return
+            if uav not in e.slot_of:
+                sent = e.zones.outbox.get(uav)
+                if sent is not None:  # handed over: on to its zone's inbox
+                    self.store.post(self.tiling.name(sent["zone"]), [json.dumps(m)])
+                elif tick - posted < WAIT_TICKS:
+                    self._waiting.append((posted, m))
+                else:
+                    self.messages_dropped += 1
+                return
+            if m["type"] == "telemetry":
+                e.ingest(uav, m["position"], m["velocity"], m.get("t"), now=now,
+                         lease_version=m.get("lease_version"))  # fmt: skip
+            elif m["type"] == "destination":
+                e.set_destination(uav, m["position"])
+        except EngineError:
+            self.messages_rejected += 1
 
     def _commit(self, result: TickResult, tick: int, taken: list[int]) -> OwnerTick:
         e = self.engine
@@ -209,7 +266,8 @@ class ZoneOwner:
         for z, token in list(self.tokens.items()):
             stored = self.stored.get(z, set())
             before = self._edges.get(z)
-            edge = snaps[z] if before is None else f"[{before},{snaps[z]}]"
+            shots = snaps[z] if before is None else f"{before},{snaps[z]}"
+            edge = '{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}"
             written = self.store.commit(
                 self.tiling.name(z), self.instance, token, self.ttl_ms, tick,
                 leases=by_zone[z], removed=stored - set(by_zone[z]), edge=edge,

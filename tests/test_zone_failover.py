@@ -64,28 +64,23 @@ class Cluster:
         self.pos, self.flying, self.leases = {}, {}, {}
         self.overlaps, self.missed = [], {}
         self.log_ticks: dict[str, list[int]] = {}
-        self.step()  # every owner takes its zones
-        for i in range(n):
-            uav, start = f"u{i}", picks[i]
-            e = self.holder_of_cell(start)
-            e.register(uav)
-            e.set_destination(uav, WORLD.cell_centre(picks[n + i]).tolist())
-            self.pos[uav], self.leases[uav] = WORLD.cell_centre(start).tolist(), []
+        for i in range(n):  # registered through the inbox of the zone each starts in
+            uav, start = f"u{i}", WORLD.cell_centre(picks[i]).tolist()
+            self.post(start, {"type": "register", "id": uav, "position": start,
+                              "destination": WORLD.cell_centre(picks[n + i]).tolist()})  # fmt: skip
+            self.pos[uav], self.leases[uav] = start, []
 
-    def holder_of_cell(self, cell):
-        z = int(TILING.zone_of_cells(np.asarray(cell)))
-        return next(o.engine for o in self.owners if z in o.tokens)
+    def post(self, position, message: dict) -> None:
+        """As any instance does with what it receives for a UAV: into the inbox of the zone of
+        the UAV's position."""
+        zone = TILING.zone_of_cells(WORLD.cell_index(np.asarray(position)))
+        self.store.post(TILING.name(int(zone)), [json.dumps(message)])
 
     def holder(self, uav):
-        """The engine a report of ``uav`` reaches: the one that holds it, or where two do (one
-        woke up after losing its zones, and does not know yet), the owner the store names for
-        the zone whose state has it."""
-        held = [o for k, o in enumerate(self.owners) if k not in self.down and uav in o.engine.slot_of]
-        if len(held) > 1:
-            where = next(z for z in range(TILING.count) if uav in self.store.zone_leases(TILING.name(z)))
-            owner = self.store.owners([TILING.name(where)])[TILING.name(where)]
-            held = [o for o in held if owner is not None and o.instance == owner.instance]
-        return held[0].engine if held else None
+        return next(
+            (o.engine for k, o in enumerate(self.owners) if k not in self.down and uav in o.engine.slot_of),
+            None,
+        )
 
     @staticmethod
     def held_once(uav: str, owners) -> bool:
@@ -98,9 +93,9 @@ class Cluster:
     def step(self) -> dict[int, object]:
         self.tick += 1
         for uav, p in self.pos.items():
-            e = self.holder(uav)
-            if e is not None:
-                e.ingest(uav, p, [0.0, 0.0, 0.0], self.now, now=self.now, lease_version=self.flying.get(uav))
+            if self.leases[uav]:  # (from its first lease on: it reports the lease it flies)
+                self.post(p, {"type": "telemetry", "id": uav, "position": p, "velocity": [0.0, 0.0, 0.0],
+                              "t": self.now, "lease_version": self.flying[uav]})  # fmt: skip
         outs, got = {}, {}
         for k, o in enumerate(self.owners):
             if k in self.down:
@@ -120,7 +115,7 @@ class Cluster:
         for uav in got:
             e = self.holder(uav)
             if e is not None and e.uav_view(e.slot_of[uav], self.now)["state"] == "arrived":
-                e.set_destination(uav, self.spare.pop())
+                self.post(self.pos[uav], {"type": "destination", "id": uav, "position": self.spare.pop()})
         self.now = round(self.now + DT, 3)
         return outs
 

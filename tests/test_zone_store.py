@@ -342,6 +342,19 @@ def test_zones_lists_every_zone_that_had_state(backend: Backend) -> None:
     )
 
 
+def test_the_inbox_keeps_order_and_reads_on_from_a_position(backend: Backend) -> None:
+    store = backend.store
+    store.post("0.0", [json.dumps({"n": n}) for n in range(5)])
+    store.post("0.1", ['{"n":"x"}'])
+    got = store.inbox({"0.0": "0", "0.1": "0", "9.9": "0"})
+    assert [json.loads(t)["n"] for _, t in got["0.0"]] == [0, 1, 2, 3, 4]
+    assert [t for _, t in got["0.1"]] == ['{"n":"x"}'] and got["9.9"] == []
+    at = got["0.0"][2][0]  # read up to the third: a new owner reads on from there
+    store.post("0.0", ['{"n":5}'])
+    assert [json.loads(t)["n"] for _, t in store.inbox({"0.0": at})["0.0"]] == [3, 4, 5]
+    assert store.inbox({"0.0": got["0.0"][-1][0]})["0.0"][0][1] == '{"n":5}'
+
+
 @pytest.mark.parametrize("zone", ["", "a{b", "a}b", "a b", "x\n"])
 def test_zone_ids_that_would_break_the_keys_are_refused(backend: Backend, zone: str) -> None:
     with pytest.raises(ValueError, match="invalid zone id"):

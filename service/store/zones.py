@@ -51,6 +51,10 @@ FENCED = -1
 
 #: lease-log entries a zone keeps by default (at 10 Hz: about 83 minutes)
 LOG_MAX = 50_000
+#: inbox messages a zone keeps (at 1,000 UAVs reporting at 10 Hz in one zone: 10 s)
+INBOX_MAX = 100_000
+#: inbox messages one read returns per zone at most
+INBOX_BATCH = 10_000
 
 
 class Owner(NamedTuple):
@@ -153,6 +157,17 @@ class ZoneStore(Protocol):
     def zones(self) -> list[str]:
         """Every zone that ever committed state, sorted."""
 
+    def post(self, zone: str, messages: Sequence[str]) -> None:
+        """Append messages (JSON text) to the zone's inbox, in order: what any instance receives
+        for a UAV in the zone (its telemetry, its registration) on its way to the zone's owner.
+        The newest ``INBOX_MAX`` are kept."""
+
+    def inbox(self, after: Mapping[str, str]) -> dict[str, list[tuple[str, str]]]:
+        """Per zone, the inbox messages after the position ``after[zone]`` (``"0"``: from the
+        start), oldest first, as ``(position, text)``, at most ``INBOX_BATCH`` each (one round
+        trip). The owner keeps the position it has read up to in the zone's committed state, so a
+        new owner reads on from there: a message is never lost, and may be read twice."""
+
     def close(self) -> None: ...
 
 
@@ -171,6 +186,8 @@ class _Zone:
     telemetry: dict[str, str] = field(default_factory=dict)
     edge: Edge | None = None
     log: deque[tuple[int, str]] = field(default_factory=deque)
+    inbox: deque[tuple[int, str]] = field(default_factory=lambda: deque(maxlen=INBOX_MAX))
+    posted: int = 0
 
 
 class MemoryZones:
@@ -310,6 +327,23 @@ class MemoryZones:
         with self._lock:
             return sorted(zone for zone, z in self._zones.items() if z.committed)
 
+    def post(self, zone: str, messages: Sequence[str]) -> None:
+        with self._lock:
+            z = self._zone(zone)
+            for text in messages:
+                z.posted += 1
+                z.inbox.append((z.posted, text))
+
+    def inbox(self, after: Mapping[str, str]) -> dict[str, list[tuple[str, str]]]:
+        with self._lock:
+            out = {}
+            for zone, at in after.items():
+                z = self._zones.get(check_zone(zone))
+                n = int(at.split("-", 1)[0])
+                found = [] if z is None else [(f"{i}-0", t) for i, t in z.inbox if i > n]
+                out[zone] = found[:INBOX_BATCH]
+            return out
+
     def close(self) -> None:
         return None
 
@@ -395,7 +429,7 @@ redis.call('SET', KEYS[2], ARGV[3])
 return 1
 """
 
-_KEY_NAMES = ("owner", "token", "tick", "leases", "telemetry", "edge", "log")
+_KEY_NAMES = ("owner", "token", "tick", "leases", "telemetry", "edge", "log", "inbox")
 
 
 def _describe(client: Any) -> str:
@@ -515,7 +549,7 @@ class RedisZones:
         return self._client
 
     def key(self, zone: str, name: str) -> str:
-        """The key ``name`` (one of owner, token, tick, leases, telemetry, edge, log) of ``zone``."""
+        """The key ``name`` (one of owner, token, tick, leases, telemetry, edge, log, inbox) of ``zone``."""
         return self._zone_keys(zone)[_KEY_NAMES.index(name)]
 
     def _zone_keys(self, zone: str) -> tuple[str, ...]:
@@ -690,6 +724,32 @@ class RedisZones:
         with self._errors(f"reading the lease log of zone {zone}"):
             raw = self._client.xrevrange(self._zone_keys(zone)[6], max=top, min="-", count=count)
         return [(int(_field(fields, "tick")), _text(_field(fields, "leases"))) for _, fields in reversed(raw)]
+
+    def post(self, zone: str, messages: Sequence[str]) -> None:
+        if not messages:
+            return
+        key = self._zone_keys(zone)[7]
+        with self._errors(f"posting to the inbox of zone {zone}"):
+            pipe = self._client.pipeline(transaction=False)
+            for text in messages:
+                pipe.xadd(key, {"m": text}, maxlen=INBOX_MAX, approximate=True)
+            pipe.execute()
+
+    def inbox(self, after: Mapping[str, str]) -> dict[str, list[tuple[str, str]]]:
+        zones = list(after)
+        if not zones:
+            return {}
+        with self._errors(
+            f"reading the inboxes of zones {', '.join(zones[:4])}{' …' if len(zones) > 4 else ''}"
+        ):
+            pipe = self._client.pipeline(transaction=False)
+            for zone in zones:
+                pipe.xrange(self._zone_keys(zone)[7], min=f"({after[zone]}", max="+", count=INBOX_BATCH)
+            replies = pipe.execute()
+        return {
+            zone: [(_text(i), _text(_field(fields, "m"))) for i, fields in raw]
+            for zone, raw in zip(zones, replies, strict=True)
+        }
 
     def zones(self) -> list[str]:
         pattern = _GLOB.sub(r"\\\1", self._prefix) + "{z:*}:tick"
