@@ -6,10 +6,10 @@ the padded grid (see ``world.py``). As dense arrays they cost bytes per cell of 
 here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]`` for one key):
 
 * ``BitGrid``: a read-only bool grid, one bit per cell (blocked, outside, destination-eligible).
-* ``SegmentGrid``: a read-only numeric grid cut into segments of ``SEGMENT`` consecutive keys (a
+* ``SegmentGrid``: a read-only numeric grid cut into segments of 2**shift consecutive keys (a
   run along z, the fastest axis); a table maps each segment to a row of stored values, and every
   segment that is all zero shares row 0, so free air far from buildings costs 4 bytes per
-  segment. A read is one gather more than a dense one: ``data[table[k >> SHIFT] << SHIFT | k & MASK]``.
+  segment. A read is one gather more than a dense one: ``data[table[k >> s] + (k & mask)]``.
 * ``ScratchGrid``: a writable grid with a fill value whose runs of keys are allocated on first
   write and all given back by ``clear()``, so it holds only what one decision wrote.
 * ``CountGrid``: small counts (building hits at cell centres) as a few bit layers.
@@ -17,7 +17,8 @@ here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]
   listing them: its length, and the i-th key, from per-column counts.
 
 Small worlds keep plain numpy arrays (faster, and the training's worlds are small); ``scratch``,
-``add_at``, ``minimum_at`` and ``reset`` work on both.
+``add_at``, ``minimum_at`` and ``reset`` work on both. A large world's derived grids are kept on
+disk between runs (``cache_dir``) and memory-mapped when it is loaded again.
 """
 
 from __future__ import annotations
@@ -30,14 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+#: Segments of 2**SHIFT keys, unless a grid says otherwise.
 SHIFT = 4
-SEGMENT = 1 << SHIFT
-MASK = SEGMENT - 1
 
 #: Worlds (and scratch grids) of at most this many cells stay dense numpy arrays.
 DENSE_LIMIT = 2_000_000
 #: A ``ScratchGrid`` allocates runs of 2**SCRATCH_SHIFT keys: a small table (4 bytes per 64
-#: cells); a UAV's cell and its neighbours along y and z mostly share a run.
+#: cells); a UAV's cell and its neighbours along z mostly share a run.
 SCRATCH_SHIFT = 6
 
 
@@ -71,8 +71,9 @@ class BitGrid:
 
 
 class SegmentGrid:
-    """A read-only numeric grid of ``size`` cells: ``table`` (segments of 2**shift keys) → rows
-    of ``data``; row 0 (all zero) stands for every segment that is all zero."""
+    """A read-only numeric grid of ``size`` cells: ``table`` (segments of 2**shift keys) → where
+    the segment's row starts in ``data`` (so a read adds, and shifts nothing); row 0 (all zero)
+    stands for every segment that is all zero."""
 
     def __init__(self, size: int, table: np.ndarray, data: np.ndarray, shift: int = SHIFT):
         self.size, self.table, self.data, self.shift = size, table, data, shift
@@ -92,8 +93,9 @@ class SegmentGrid:
     @classmethod
     def join(cls, size: int, packed: list[tuple[np.ndarray, np.ndarray]], shift: int = SHIFT) -> SegmentGrid:
         used = np.concatenate([u for u, _ in packed])
-        table = np.zeros(len(used), dtype=np.int32)
-        table[used] = np.arange(1, int(used.sum()) + 1, dtype=np.int32)
+        rows = int(used.sum()) + 1
+        table = np.zeros(len(used), dtype=np.int32 if rows << shift < 2**31 else np.int64)
+        table[used] = np.arange(1, rows, dtype=table.dtype) << shift
         zero = np.zeros((1, 1 << shift), dtype=packed[0][1].dtype)
         return cls(size, table, np.concatenate([zero, *(r for _, r in packed)]).reshape(-1), shift)
 
@@ -108,9 +110,9 @@ class SegmentGrid:
         shift, mask = self.shift, (1 << self.shift) - 1
         if isinstance(keys, (int, np.integer)):
             k = int(keys)
-            return self.data[(int(self.table[k >> shift]) << shift) | (k & mask)]
+            return self.data[int(self.table[k >> shift]) + (k & mask)]
         keys = np.asarray(keys)
-        return self.data[(self.table[keys >> shift].astype(np.int64) << shift) | (keys & mask)]
+        return self.data[self.table[keys >> shift] + (keys & mask)]
 
 
 class CountGrid:
@@ -143,7 +145,8 @@ class ScratchGrid:
     def __init__(self, size: int, fill, dtype, shift: int = SCRATCH_SHIFT):
         self.size, self.dtype, self.shift = size, np.dtype(dtype), shift
         self.fill = self.dtype.type(fill)
-        self.table = np.zeros(-(-size // (1 << shift)), dtype=np.int32)
+        #: where each run's row starts in ``data`` (0: the fill row, not written)
+        self.table = np.zeros(-(-size // (1 << shift)), dtype=np.int32 if size < 2**31 else np.int64)
         self.data = np.full(64 << shift, self.fill, dtype=self.dtype)
         self.rows = 1  # row 0: the fill, never written
         self._segments: list[np.ndarray] = []
@@ -162,24 +165,31 @@ class ScratchGrid:
         if write:
             new = row == 0
             if new.any():
-                self._allocate(np.unique(seg[new]))
+                self._allocate(seg[new])
                 row = self.table[seg]
-        return (row.astype(np.int64) << shift) | (keys & ((1 << shift) - 1))
+        return row + (keys & ((1 << shift) - 1))
 
     def _allocate(self, segments: np.ndarray) -> None:
+        """Rows for ``segments`` (repeats allowed): each distinct one is found as the last of its
+        repeats to mark the table, a scatter and a gather instead of a sort."""
+        mark = -1 - np.arange(len(segments), dtype=self.table.dtype)
+        self.table[segments] = mark
+        segments = segments[self.table[segments] == mark]
         used, need = self.rows << self.shift, (self.rows + len(segments)) << self.shift
         if need > len(self.data):
             grown = np.full(max(need, 2 * len(self.data)), self.fill, dtype=self.dtype)
             grown[:used] = self.data[:used]
             self.data = grown
-        self.table[segments] = np.arange(self.rows, self.rows + len(segments), dtype=np.int32)
+        self.table[segments] = (
+            np.arange(self.rows, self.rows + len(segments), dtype=self.table.dtype) << self.shift
+        )
         self.rows += len(segments)
         self._segments.append(segments)
 
     def __getitem__(self, keys):
         if isinstance(keys, (int, np.integer)):
             k, shift = int(keys), self.shift
-            return self.data[(int(self.table[k >> shift]) << shift) | (k & ((1 << shift) - 1))]
+            return self.data[int(self.table[k >> shift]) + (k & ((1 << shift) - 1))]
         return self.data[self._at(np.asarray(keys), False)]
 
     def __setitem__(self, keys, values) -> None:

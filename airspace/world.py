@@ -25,6 +25,8 @@ from .grid import (
     SegmentGrid,
     cache_key,
     load_cached,
+    minimum_at,
+    reset,
     scratch,
     store_cached,
 )
@@ -404,9 +406,8 @@ class WorldBatch:
             self._static_chunked(distinct)
         else:
             self._static_dense(distinct)
-        #: scratch occupancy grid (slot within its env per batch key, int16 max where empty); a
-        #: chunked batch finds occupants by sorting instead
-        self.occupancy = None if self.chunked else np.full(E * self.npad, _EMPTY, dtype=np.int16)
+        #: scratch occupancy grid (slot within its env per batch key, int16 max where empty)
+        self.occupancy = scratch(E * self.npad, _EMPTY, np.int16, dense=not self.chunked)
         #: scratch flags of cells claimed in the shield's current round, reset after each use
         self.claimed = scratch(E * self.npad, False, bool, dense=not self.chunked)
         #: scratch count of leases covering each cell, reset after each use
@@ -470,11 +471,9 @@ class WorldBatch:
         Where two UAVs share a cell the lower slot is reported. Uses a scratch grid, left clean.
         """
         E, N = own.shape
-        if N >= 2**15 or self.occupancy is None:  # slots do not fit the compact scratch grid, or none
+        if N >= 2**15:  # local slots do not fit the compact scratch grid
             flat_own = own.reshape(-1)
             found = np.full(query.shape, -1, dtype=np.int64)
-            if len(flat_own) == 0:
-                return found
             order = np.argsort(flat_own, kind="stable")
             pos = np.minimum(np.searchsorted(flat_own[order], query), len(order) - 1)
             return np.where(flat_own[order][pos] == query, order[pos], found)
@@ -482,10 +481,10 @@ class WorldBatch:
         try:
             # ufunc.at is unbuffered: where UAVs share a cell, the lowest slot stays, whatever
             # order numpy writes in
-            np.minimum.at(self.occupancy, own.reshape(-1), (np.arange(E * N) % N).astype(np.int16))
+            minimum_at(self.occupancy, own.reshape(-1), (np.arange(E * N) % N).astype(np.int16))
             found = self.occupancy[query].astype(np.int64)
         finally:
-            self.occupancy[own] = empty
+            reset(self.occupancy, [own], empty)
         env = (np.arange(E) * N).reshape((-1,) + (1,) * (query.ndim - 1))
         return np.where(found < empty, found + env, -1)
 
