@@ -104,6 +104,51 @@ def bench_service(
     run_service_benchmark(sizes, seconds, flood_seconds, procs, tick_ms, redis_url)
 
 
+@bench.command("failover")
+def bench_failover(
+    nodes: int = typer.Option(3, help="zone-node instances"),
+    uavs: int = typer.Option(60, help="UAVs flying"),
+    seconds: float = typer.Option(15.0, help="how long the fleet flies after every UAV has a lease"),
+    fault_at: float = typer.Option(5.0, help="when the owner of the most zones is killed (or paused)"),
+    fault: str = typer.Option("kill", help="kill (SIGKILL) or pause (SIGSTOP for --pause-s, then SIGCONT)"),
+    pause_s: float = typer.Option(2.0, help="how long a paused owner stays stopped"),
+    cluster: bool = typer.Option(False, help="on a local 3-master Redis Cluster instead of one Redis"),
+    ttl_ms: int = typer.Option(500, help="zone ownership TTL (the failover time)"),
+    zone_size: float = typer.Option(40.0, help="zone edge in metres"),
+    seed: int = typer.Option(1, help="starts and destinations"),
+) -> None:
+    """Zone-node instances on their own Redis (or Cluster) and a fleet; one instance fails:
+    takeover time, overlapping leases, UAVs lost, leases missed per UAV, the zones' lease logs."""
+    from loadgen.failover_bench import run_failover_benchmark
+
+    report = run_failover_benchmark(
+        nodes=nodes, uavs=uavs, seconds=seconds, fault_at=fault_at, fault=fault, pause_s=pause_s,
+        cluster=cluster, ttl_ms=ttl_ms, zone_size=zone_size, seed=seed, echo=typer.echo,
+    )  # fmt: skip
+    if report.failures():
+        raise typer.Exit(1)
+
+
+@app.command("zone-node")
+def zone_node(
+    redis_url: str = typer.Option(..., help="redis://host:port/db of a Redis or of a Cluster node"),
+    instance: str = typer.Option(..., help="this instance's name in the store"),
+    zone_size: float = typer.Option(40.0, help="zone edge in metres (every instance the same)"),
+    ttl_ms: int = typer.Option(500, help="zone ownership TTL: the failover time"),
+    share: int | None = typer.Option(None, help="zones to hold at most (default: a fair share)"),
+    prefix: str = typer.Option("pharos:", help="key prefix in Redis"),
+    map: Path = typer.Option(Path("maps/helsinki-block.json"), help="pharos.map/1 file"),  # noqa: B008
+    model: Path = typer.Option(Path("models/pharos-mappo.onnx"), help="ONNX policy"),  # noqa: B008
+    tick_ms: float = typer.Option(100.0, help="tick period (every instance the same)"),
+) -> None:
+    """One instance ticking its share of a zoned airspace on Redis, no HTTP: UAV messages come
+    through the zones' inboxes, leases go out on <prefix>leases (see service/zone_node.py)."""
+    from service.zone_node import run_node
+
+    run_node(redis_url, instance, map_path=map, model=model, zone_size=zone_size, ttl_ms=ttl_ms,
+             share=share, prefix=prefix, tick_ms=tick_ms, echo=typer.echo)  # fmt: skip
+
+
 sim = typer.Typer(
     help="Deterministic simulations in simulated time that print numbers.", no_args_is_help=True
 )

@@ -50,8 +50,11 @@ class ZoneOwner:
     """An instance (``instance``: its name in the store) ticking some of ``tiling``'s zones.
 
     ``share``: how many zones it holds at most (it takes unowned ones up to that, lowest first,
-    after its ``prefer`` list); ``ttl_ms``: how long a zone stays its without a commit (the
-    failover time: another instance may take it that long after the last one)."""
+    after its ``prefer`` list); None: a fair share, the zones divided by the instances alive
+    (``ZoneStore.announce``), so the survivors of one that died take its zones; such an owner
+    waits one TTL before it first takes any, for the others starting with it to announce
+    themselves. ``ttl_ms``: how long a zone stays its without a commit (the failover time:
+    another instance may take it that long after the last one)."""
 
     def __init__(
         self,
@@ -67,7 +70,8 @@ class ZoneOwner:
         **engine_options,
     ):
         self.instance, self.tiling, self.store, self.ttl_ms = instance, tiling, store, ttl_ms
-        self.share = tiling.count if share is None else share
+        self.fair = share is None
+        self.share = share or 0
         self.prefer = list(prefer)
         self.engine = Engine(world, policy, **engine_options)
         self.tokens: dict[int, int] = {}
@@ -83,13 +87,27 @@ class ZoneOwner:
         self.messages_rejected = 0
         self.messages_dropped = 0
         self._next_sweep = 0
+        self._first_tick: int | None = None
+        self._alive: list[str] = []
         self.takeovers = 0
         self.given_up = 0
+        self.released = 0
 
     # --- zones --------------------------------------------------------------------------------
 
-    def _take(self) -> list[int]:
+    def _take(self, tick: int) -> list[int]:
         """Zones nobody holds, up to the share: taken, with their UAVs."""
+        if self.fair:
+            if self._first_tick is None:
+                self._first_tick = tick
+            # (alive as long as it could hold a zone: one that died leaves the count with its zones)
+            self._alive = self.store.announce(self.instance, self.ttl_ms)
+            if (tick - self._first_tick) * self.engine.period * 1000 < self.ttl_ms:
+                return []
+            self.share = -(-self.tiling.count // max(len(self._alive), 1))
+            if len(self.tokens) > self.share:  # (it started alone): one zone back per tick
+                self._release(max(z for z in self.tokens if z not in self.prefer[: self.share]))
+                return []
         room = self.share - len(self.tokens)
         if room <= 0:
             return []
@@ -154,6 +172,15 @@ class ZoneOwner:
             if uav in stored:
                 del outbox[uav]
 
+    def _release(self, zone: int) -> None:
+        """Hand a zone back (more than a fair share): its state is committed, another instance
+        takes it at its next tick and its UAVs from the stored records."""
+        token = self.tokens[zone]
+        self._give_up(zone)
+        self.given_up -= 1
+        self.released += 1
+        self.store.release(self.tiling.name(zone), self.instance, token)
+
     def _give_up(self, zone: int) -> None:
         """Another instance holds the zone now: forget its UAVs (their leases of this tick are
         not sent)."""
@@ -185,7 +212,7 @@ class ZoneOwner:
 
     def tick(self, now: float, tick: int) -> OwnerTick:
         """Tick ``tick`` (the airspace's: every owner numbers ticks alike) at time ``now``."""
-        taken = self._take()
+        taken = self._take(tick)
         e = self.engine
         if not self.tokens:
             return OwnerTick(None, taken=taken)

@@ -168,6 +168,10 @@ class ZoneStore(Protocol):
         trip). The owner keeps the position it has read up to in the zone's committed state, so a
         new owner reads on from there: a message is never lost, and may be read twice."""
 
+    def announce(self, instance: str, ttl_ms: int) -> list[str]:
+        """Say this instance is alive for ``ttl_ms``; returns the instances alive now (itself
+        included), so each can take its fair share of the zones."""
+
     def close(self) -> None: ...
 
 
@@ -202,6 +206,7 @@ class MemoryZones:
         self._clock = clock
         self._log_max = log_max
         self._zones: dict[str, _Zone] = {}
+        self._alive: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def _zone(self, zone: str) -> _Zone:
@@ -343,6 +348,13 @@ class MemoryZones:
                 found = [] if z is None else [(f"{i}-0", t) for i, t in z.inbox if i > n]
                 out[zone] = found[:INBOX_BATCH]
             return out
+
+    def announce(self, instance: str, ttl_ms: int) -> list[str]:
+        with self._lock:
+            now = self._clock()
+            self._alive[instance] = now + ttl_ms / 1000
+            self._alive = {k: t for k, t in self._alive.items() if t > now}
+            return sorted(self._alive)
 
     def close(self) -> None:
         return None
@@ -750,6 +762,19 @@ class RedisZones:
             zone: [(_text(i), _text(_field(fields, "m"))) for i, fields in raw]
             for zone, raw in zip(zones, replies, strict=True)
         }
+
+    def announce(self, instance: str, ttl_ms: int) -> list[str]:
+        key = self._prefix + "instances"
+        with self._errors("announcing this instance"):
+            now_ms = int(time.time() * 1000)
+            pipe = self._client.pipeline(transaction=False)
+            pipe.hset(key, instance, now_ms + int(ttl_ms))
+            pipe.hgetall(key)
+            _, alive = pipe.execute()
+            gone = [k for k, until in alive.items() if int(until) < now_ms]
+            if gone:
+                self._client.hdel(key, *gone)
+        return sorted(_text(k) for k, until in alive.items() if int(until) >= now_ms)
 
     def zones(self) -> list[str]:
         pattern = _GLOB.sub(r"\\\1", self._prefix) + "{z:*}:tick"
