@@ -4,10 +4,9 @@ worker until the next worker is ready; and where a cold start's time goes.
 
 Each run execs ``pharos serve`` on a free loopback port and asks ``/readyz`` on a connection made
 at once: it waits in the listening socket's backlog, so the answer comes as soon as a worker
-serves. The steps come from the line the worker logs when it serves (``service/startup.py``);
-the CPU seconds each process had used by then from ``/proc`` (Linux), which a busy machine
-inflates less than the wall-clock times; the imports from one more start under
-``python -X importtime``."""
+serves. The steps, and the CPU seconds spent on the way (which a busy machine inflates less than
+the times), come from the line the worker logs when it serves (``service/startup.py``); the
+imports from one more start under ``python -X importtime``."""
 
 from __future__ import annotations
 
@@ -25,10 +24,17 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from service.supervisor import RAN_S
+
 from .processes import ROOT, free_port
 
-#: the worker's line once it serves: "…; ready 0.62 s after `pharos serve` began: fork 0.12 s, …"
-READY_LINE = re.compile(r"; ready ([\d.]+) s after (.+?): (.*)$", re.M)
+#: the worker's line once it serves: "…; ready 0.62 s after `pharos serve` began, 0.71 s of CPU on
+#: the way (0.30 s before the fork): fork 0.12 s, …"
+READY_LINE = re.compile(
+    r"; ready ([\d.]+) s after (.+?), ([\d.]+) s of CPU on the way(?: \(([\d.]+) s before the fork\))?: "
+    r"(.*)$",
+    re.M,
+)
 STEP = re.compile(r"([\w ]+?) ([\d.]+) s(?:, |$)")
 #: import lines of ``python -X importtime``: self µs | cumulative µs | indented name
 IMPORT_LINE = re.compile(r"^import time:\s+(\d+) \|\s+\d+ \|( *)(\S+)", re.M)
@@ -36,13 +42,16 @@ IMPORT_LINE = re.compile(r"^import time:\s+(\d+) \|\s+\d+ \|( *)(\S+)", re.M)
 
 @dataclass
 class Start:
-    """One cold start and the worker kills after it."""
+    """One cold start and the worker kills after it; the steps and CPU seconds from the log."""
 
     ready_s: float
-    steps: dict[str, float]
-    cpu_s: dict[str, float] = field(default_factory=dict)
+    steps: dict[str, float] = field(default_factory=dict)
+    cpu_s: float | None = None
     restarts_s: list[float] = field(default_factory=list)
     restart_steps: list[dict[str, float]] = field(default_factory=list)
+    restart_cpu_s: list[float] = field(default_factory=list)
+    cpu_before_fork_s: float = 0.0
+    forked_to_ready_s: list[float] = field(default_factory=list)
 
 
 def _command() -> list[str]:
@@ -108,12 +117,17 @@ def _settled(pid: int, quiet_s: float = 0.5, timeout: float = 60.0) -> None:
             return
 
 
-def _steps(log: str, nth: int) -> dict[str, float]:
-    """The steps of the ``nth`` ready line in ``log`` (0: the first worker's)."""
-    lines = READY_LINE.findall(log)
-    if len(lines) <= nth:
-        return {}
-    return {name: float(s) for name, s in STEP.findall(lines[nth][2])}
+def _read_log(start: Start, log: str) -> None:
+    """The steps and CPU seconds of each worker's ready line: the first worker's, then those
+    after each kill."""
+    for i, (ready, _, cpu, before, steps) in enumerate(READY_LINE.findall(log)):
+        took = {name: float(s) for name, s in STEP.findall(steps)}
+        if i == 0:
+            start.steps, start.cpu_s, start.cpu_before_fork_s = took, float(cpu), float(before or 0)
+        else:
+            start.restart_steps.append(took)
+            start.restart_cpu_s.append(float(cpu))
+            start.forked_to_ready_s.append(float(ready))
 
 
 def _env() -> dict[str, str]:
@@ -130,22 +144,21 @@ def one_start(restarts: int, workdir: Path) -> Start:
         proc = subprocess.Popen([*_command(), "--port", str(port)], cwd=workdir, env=_env(),
                                 stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
     try:
-        ready = _wait_ready(port, proc, log) - began
-        worker = _worker_pid(port)
-        cpu = {"supervisor": _cpu_s(proc.pid), "worker": _cpu_s(worker)}
-        start = Start(ready, {}, {k: v for k, v in cpu.items() if v is not None})
+        ready = _wait_ready(port, proc, log)
+        start, worker = Start(ready - began), _worker_pid(port)
         for _ in range(restarts):
+            # (one that had served less than RAN_S would be replaced only after a back-off)
+            time.sleep(max(0.0, ready + 1.5 * RAN_S - time.monotonic()))
             _settled(proc.pid)
             os.kill(worker, signal.SIGKILL)
             killed = time.monotonic()
             while (pid := _worker_pid(port)) == worker:  # (a request the dying worker took)
                 time.sleep(0.005)
-            start.restarts_s.append(_wait_ready(port, proc, log) - killed)
+            ready = _wait_ready(port, proc, log)
+            start.restarts_s.append(ready - killed)
             worker = pid
         time.sleep(0.2)  # (the last line is flushed)
-        text = log.read_text(errors="replace")
-        start.steps = _steps(text, 0)
-        start.restart_steps = [_steps(text, i + 1) for i in range(restarts)]
+        _read_log(start, log.read_text(errors="replace"))
         return start
     finally:
         proc.terminate()
@@ -211,27 +224,42 @@ def run_start_benchmark(runs: int, restarts: int, importtime: bool) -> None:
           f"its worker after each; load average {_load()} (1, 5, 15 min)")  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="pharos-bench-start-") as tmp:
         starts = [one_start(restarts, Path(tmp)) for _ in range(runs)]
-        kills = [r for s in starts for r in s.restarts_s]
-        print(f"  cold start, exec → /readyz ready:       {_spread([s.ready_s for s in starts])}")
-        print(f"  kill -9 of the worker → /readyz ready:  {_spread(kills)}")
-        print("  a cold start's steps (medians; the worker's log line, its answer to /readyz after it):")
-        before = statistics.median(s.ready_s - sum(s.steps.values()) for s in starts if s.steps)
-        steps = {"exec → `pharos serve` began": before, **_medians([s.steps for s in starts])}
-        for name, took in steps.items():
-            print(f"    {name:30s} {took:5.2f} s")
-        if restart_steps := _medians([row for s in starts for row in s.restart_steps]):
-            print("  a restart's steps (medians): " + _listed(restart_steps, " s"))
-        if cpu := _medians([s.cpu_s for s in starts]):
-            print("  CPU seconds used by then (medians): " + _listed(cpu, " s"))
+        _report(starts)
         if importtime:
-            total, by_package, uncached = import_times(Path(tmp))
-            top = dict(sorted(by_package.items(), key=lambda kv: -kv[1])[:12])
-            print(f"  imports of one unsupervised start (-X importtime): {total:.2f} s; " + _listed(top))
-            if uncached:
-                flag = os.environ.get("PYTHONDONTWRITEBYTECODE", "")
-                print(f"  {uncached} of this project's modules have no cached bytecode: they are compiled "
-                      f"at every start (PYTHONDONTWRITEBYTECODE={flag!r})")  # fmt: skip
+            _report_imports(Path(tmp))
     print(f"  load average at the end {_load()}")
+
+
+def _report(starts: list[Start]) -> None:
+    cpu = [s.cpu_s for s in starts if s.cpu_s is not None]
+    before_fork = statistics.median(s.cpu_before_fork_s for s in starts)
+    _row("cold start, exec → /readyz ready", _spread([s.ready_s for s in starts]))
+    _row("kill -9 of the worker → /readyz ready", _spread([r for s in starts for r in s.restarts_s]))
+    _row("  of which its fork → ready", _spread([f for s in starts for f in s.forked_to_ready_s]))
+    # (what a busy machine inflates less than the times)
+    _row("CPU on a cold start's way", f"{_spread(cpu)}  (before the fork: {before_fork:.2f} s)")
+    _row("CPU on a restart's way", _spread([c for s in starts for c in s.restart_cpu_s]))
+    print("  a cold start's steps (medians; the worker's log line, its answer to /readyz after it):")
+    before = statistics.median(s.ready_s - sum(s.steps.values()) for s in starts if s.steps)
+    _row("  exec → `pharos serve` began", f"{before:5.2f} s")
+    for name, took in _medians([s.steps for s in starts]).items():
+        _row(f"  {name}", f"{took:5.2f} s")
+    if restart_steps := _medians([row for s in starts for row in s.restart_steps]):
+        print("  a restart's steps (medians): " + _listed(restart_steps, " s"))
+
+
+def _report_imports(workdir: Path) -> None:
+    total, by_package, uncached = import_times(workdir)
+    top = dict(sorted(by_package.items(), key=lambda kv: -kv[1])[:12])
+    print(f"  imports of one unsupervised start (-X importtime): {total:.2f} s; " + _listed(top))
+    if uncached:
+        flag = os.environ.get("PYTHONDONTWRITEBYTECODE", "")
+        print(f"  {uncached} of this project's modules have no cached bytecode: they are compiled at every "
+              f"start (PYTHONDONTWRITEBYTECODE={flag!r})")  # fmt: skip
+
+
+def _row(label: str, value: str) -> None:
+    print(f"  {label:40s} {value}")
 
 
 def _listed(seconds: dict[str, float], unit: str = "") -> str:

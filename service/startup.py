@@ -10,12 +10,15 @@ import time
 _began: tuple[str, float] = ("the process started", time.monotonic())
 #: (step, when it ended), in order
 _steps: list[tuple[str, float]] = []
+#: CPU seconds that the process this one was forked from spent on the way (0: none, or not counted)
+_cpu_before = 0.0
 
 
 def begin(what: str) -> None:
-    """Start the clock again: ``what`` happened just now ("`pharos serve` began")."""
-    global _began
-    _began = (what, time.monotonic())
+    """Start the clock again: ``what`` happened just now ("`pharos serve` began", "worker 2 was
+    forked": a forked process's own CPU count starts at 0)."""
+    global _began, _cpu_before
+    _began, _cpu_before = (what, time.monotonic()), 0.0
     _steps.clear()
 
 
@@ -24,14 +27,25 @@ def step(name: str) -> None:
     _steps.append((name, time.monotonic()))
 
 
+def forked(cpu_before: float) -> None:
+    """(In the first worker.) Its fork was the last step, and its supervisor had spent
+    ``cpu_before`` CPU seconds until then, since its exec."""
+    global _cpu_before
+    _cpu_before = cpu_before
+    step("fork")
+
+
 def summary() -> str:
-    """``ready 0.62 s after `pharos serve` began: fork 0.12 s, imports 0.35 s, …``"""
+    """``ready 0.62 s after `pharos serve` began, 0.71 s of CPU on the way (0.30 s before the
+    fork): fork 0.12 s, …`` (the CPU counts a first worker's supervisor since its exec)."""
     what, t = _began
     took = []
     for name, end in _steps:
         took.append(f"{name} {end - t:.2f} s")
         t = end
-    return f"ready {time.monotonic() - _began[1]:.2f} s after {what}: " + ", ".join(took)
+    ready, cpu = time.monotonic() - _began[1], _cpu_before + time.process_time()
+    before = f" ({_cpu_before:.2f} s before the fork)" if _cpu_before else ""
+    return f"ready {ready:.2f} s after {what}, {cpu:.2f} s of CPU on the way{before}: " + ", ".join(took)
 
 
 def freeze_heap() -> None:

@@ -170,12 +170,13 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
         # (signals wait while it forks: one that came between fork and the worker's own handlers
         # would run the supervisor's handler in the worker, and be lost)
         signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        cpu = time.process_time()
         pid = os.fork()
         if pid == 0:
             os.close(ready_r)
             _ready_fd = ready_w
             if hand_over is not None:
-                startup.step("fork")
+                startup.forked(cpu)
                 os.close(hand_over[1])
                 source = _receive_world(hand_over[0])
             else:
