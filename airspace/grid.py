@@ -11,7 +11,8 @@ here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]
   segment that is all zero shares row 0, so free air far from buildings costs 4 bytes per
   segment. A read is one gather more than a dense one: ``data[table[k >> s] + (k & mask)]``.
 * ``ScratchGrid``: a writable grid with a fill value whose runs of keys are allocated on first
-  write and all given back by ``clear()``, so it holds only what one decision wrote.
+  write, kept for the next decision up to a bound, and given back beyond it: it holds what
+  recent decisions wrote, not the volume.
 * ``CountGrid``: small counts (building hits at cell centres) as a few bit layers.
 * ``KeySet``: the sorted keys of a ``BitGrid``'s set cells (free cells, destination cells) without
   listing them: its length, and the i-th key, from per-column counts.
@@ -39,6 +40,9 @@ DENSE_LIMIT = 2_000_000
 #: A ``ScratchGrid`` allocates runs of 2**SCRATCH_SHIFT keys: a small table (4 bytes per 64
 #: cells); a UAV's cell and its neighbours along z mostly share a run.
 SCRATCH_SHIFT = 6
+#: A ``ScratchGrid`` keeps its runs allocated from one decision to the next up to this many
+#: cells (4 MB of int64), and gives them all back beyond.
+SCRATCH_KEEP = 1 << 19
 
 
 class BitGrid:
@@ -140,16 +144,17 @@ class CountGrid:
 
 class ScratchGrid:
     """A writable grid of ``size`` cells, ``fill`` wherever nothing was written since the last
-    ``clear()``; memory for the segments written only (numpy-style reads and writes by keys)."""
+    ``reset``; memory for the runs written only (numpy-style reads and writes by keys)."""
 
-    def __init__(self, size: int, fill, dtype, shift: int = SCRATCH_SHIFT):
-        self.size, self.dtype, self.shift = size, np.dtype(dtype), shift
+    def __init__(self, size: int, fill, dtype, shift: int = SCRATCH_SHIFT, keep: int = SCRATCH_KEEP):
+        self.size, self.dtype, self.shift, self.keep = size, np.dtype(dtype), shift, keep
         self.fill = self.dtype.type(fill)
         #: where each run's row starts in ``data`` (0: the fill row, not written)
         self.table = np.zeros(-(-size // (1 << shift)), dtype=np.int32 if size < 2**31 else np.int64)
         self.data = np.full(64 << shift, self.fill, dtype=self.dtype)
         self.rows = 1  # row 0: the fill, never written
-        self._segments: list[np.ndarray] = []
+        self._segments: list[np.ndarray] = []  # the runs allocated
+        self._written: list[np.ndarray] = []  # where in ``data`` cells were written
 
     def __len__(self) -> int:
         return self.size
@@ -167,7 +172,10 @@ class ScratchGrid:
             if new.any():
                 self._allocate(seg[new])
                 row = self.table[seg]
-        return row + (keys & ((1 << shift) - 1))
+        at = row + (keys & ((1 << shift) - 1))
+        if write:
+            self._written.append(at)
+        return at
 
     def _allocate(self, segments: np.ndarray) -> None:
         """Rows for ``segments`` (repeats allowed): each distinct one is found as the last of its
@@ -196,11 +204,24 @@ class ScratchGrid:
         at = self._at(np.asarray(keys), True)  # (first: it may grow ``data``)
         self.data[at] = values
 
-    def clear(self) -> None:
-        """Every cell back to the fill, and the written segments given back."""
+    def reset(self) -> None:
+        """Every cell back to the fill: the cells written since the last reset are written over
+        and their runs stay allocated (the next decision mostly writes the same runs: the UAVs
+        moved a cell, a constraint's cells are held again), unless more than ``keep`` cells are
+        allocated: then all are given back."""
+        if self.rows << self.shift > self.keep:
+            self.release()
+            return
+        for at in self._written:
+            self.data[at] = self.fill
+        self._written.clear()
+
+    def release(self) -> None:
+        """Every cell back to the fill, and every run given back."""
         for segments in self._segments:
             self.table[segments] = 0
         self._segments.clear()
+        self._written.clear()
         self.data[1 << self.shift : self.rows << self.shift] = self.fill
         self.rows = 1
 
@@ -233,9 +254,9 @@ def minimum_at(grid, keys: np.ndarray, values) -> None:
 
 def reset(grid, written, fill) -> None:
     """Every cell of a scratch grid back to ``fill``; ``written``: the key arrays written since it
-    was last clear (a dense grid resets those; a ``ScratchGrid`` gives all its segments back)."""
+    was last reset."""
     if isinstance(grid, ScratchGrid):
-        grid.clear()
+        grid.reset()  # (it knows where it was written)
     else:
         for keys in written:
             grid[keys] = fill

@@ -118,7 +118,6 @@ def test_observations_and_shield_agree(seed):
         else:
             for f in ("actions", "lease_min", "lease_max", "overridden", "pushed"):
                 np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-    assert not WorldBatch.of(chunked).claimed.rows > 1  # the shield gave its scratch back
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -173,8 +172,9 @@ def test_closures_agree():
 def test_scratch_grid_is_the_array_it_replaces():
     rng = np.random.default_rng(7)
     size = 100_000  # (writes of up to 600 keys: the grid grows its rows more than once)
-    for fill, dtype in ((-1, np.int64), (0, np.int32), (False, bool), (np.iinfo(np.int16).max, np.int16)):
-        ref, grid = np.full(size, fill, dtype=dtype), ScratchGrid(size, fill, dtype)
+    kinds = ((-1, np.int64), (0, np.int32), (False, bool), (np.iinfo(np.int16).max, np.int16))
+    for (fill, dtype), keep in zip(kinds, (0, 1 << 19, 1 << 12, 0), strict=True):
+        ref, grid = np.full(size, fill, dtype=dtype), ScratchGrid(size, fill, dtype, keep=keep)
         for _ in range(4):
             written = []
             for _ in range(10):
@@ -197,7 +197,7 @@ def test_scratch_grid_is_the_array_it_replaces():
             reset(ref, written, fill)
             reset(grid, written, fill)
             np.testing.assert_array_equal(grid[np.arange(size)], ref)
-            assert grid.rows == 1
+            assert grid.rows == 1 or grid.rows << grid.shift <= keep  # (runs kept up to ``keep``)
 
 
 def test_packed_grids_read_like_arrays():
