@@ -58,5 +58,32 @@ services:
     healthcheck:
       disable: true
 
+  # zones (docs/protocol.md, "Zones"): two instances ticking their fair shares of the map on the
+  # same Redis, without HTTP; kill one and the other takes its zones after the TTL:
+  #   docker compose --profile zones up -d zone-a zone-b
+  zone-a:
+    profiles: ["zones"]
+    build: .
+    image: pharos:local
+    command: ["pharos", "zone-node", "--redis-url", "redis://redis:6379/1", "--instance", "zone-a"]
+    depends_on:
+      redis:
+        condition: service_healthy
+    restart: unless-stopped
+    healthcheck:
+      disable: true
+
+  zone-b:
+    profiles: ["zones"]
+    build: .
+    image: pharos:local
+    command: ["pharos", "zone-node", "--redis-url", "redis://redis:6379/1", "--instance", "zone-b"]
+    depends_on:
+      redis:
+        condition: service_healthy
+    restart: unless-stopped
+    healthcheck:
+      disable: true
+
 volumes:
   redis-data:

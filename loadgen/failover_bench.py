@@ -54,6 +54,7 @@ class FailoverReport:
     leases: int = 0
     gave_up: bool = False
     log: list[str] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)
 
     def failures(self) -> list[str]:
         out = []
@@ -184,8 +185,11 @@ def run_failover_benchmark(
     ttl_ms: int = 500,
     zone_size: float = 40.0,
     seed: int = 1,
+    lost_after_s: float = 1.0,
     echo=print,
 ) -> FailoverReport:
+    """Run it (see the module docstring); a UAV is lost if no lease reached it in the run's last
+    ``lost_after_s`` seconds."""
     if fault not in ("kill", "pause"):
         raise ValueError(f"fault is kill or pause, got {fault!r}")
     if nodes < 2:
@@ -210,7 +214,7 @@ def run_failover_benchmark(
             target=_listen, args=(store, leases_channel(prefix), fleet, stop), daemon=True
         )
         listener.start()
-        stack.callback(stop.set)
+        stack.callback(lambda: (stop.set(), listener.join(5)))
         procs = _start_nodes(url, nodes, prefix, ttl_ms, zone_size, workdir)
 
         def stop_nodes() -> None:
@@ -289,10 +293,11 @@ def run_failover_benchmark(
         report.fault = "pause" if fault.startswith("pause") else fault
         report.overlaps = fleet.overlaps
         report.leases = fleet.count
-        report.lost = sorted(u for u in fleet.pos if end - fleet.last_at.get(u, 0.0) > 1.0)
+        report.lost = sorted(u for u in fleet.pos if end - fleet.last_at.get(u, 0.0) > lost_after_s)
         for u in report.lost[:5]:  # where it is, and which zone's state has it
             zone = tiling.name(int(tiling.zone_of_cells(world.cell_index(np.asarray(fleet.pos[u])))))
-            stored = [z for z in names if u in store.zone_leases(z)]
+            stored = [(z, json.loads(store.zone_leases(z)[u])["version"], store.owners([z])[z])
+                      for z in names if u in store.zone_leases(z)]  # fmt: skip
             echo(f"  lost: {u} at {fleet.pos[u]} (zone {zone}), stored in {stored or 'no zone'}, "
                  f"last lease {fleet.leases[u][-1] if fleet.leases[u] else None}")  # fmt: skip
         for u in victim_uavs:  # the wait for a lease over the failure, in ticks
@@ -303,14 +308,17 @@ def run_failover_benchmark(
             if len(ticks) != len(set(ticks)) or ticks != sorted(ticks):
                 report.twice_logged.append(z)
         stop_nodes()
-        stack.pop_all()
         stop.set()
-        if not cluster:
-            redis.stop()
-        report.log = (
-            (workdir / f"node{int(report.victim[1:])}.log").read_text().splitlines() if report.victim else []
-        )
+        listener.join(5)
+        if report.victim:
+            report.log = (workdir / f"node{int(report.victim[1:])}.log").read_text().splitlines()
         report.gave_up = any("gave up zones" in line for line in report.log)
+        for k in range(nodes):
+            for line in (workdir / f"node{k}.log").read_text().splitlines():
+                if line.startswith("zone-node") and (
+                    "took" in line or "gave up" in line or "stopped" in line
+                ):
+                    report.events.append(line)
         _print(report, echo)
         return report
 
@@ -325,7 +333,7 @@ def _print(r: FailoverReport, echo) -> None:
     echo(f"  takeover            {r.takeover_s * 1000:7.0f} ms (from the fault to every zone of {r.victim} "
          "held by another)")  # fmt: skip
     echo(f"  overlapping leases  {r.overlaps:7d}")
-    echo(f"  UAVs lost           {len(r.lost):7d}   (no lease in the last second: {', '.join(r.lost[:5])})")
+    echo(f"  UAVs lost           {len(r.lost):7d}   {', '.join(r.lost[:5])}")
     if missed:
         echo(f"  leases missed       {np.median(missed):7.0f} median, {missed[-1]} max, per UAV in the "
              f"failed zones ({len(missed)})")  # fmt: skip
@@ -335,3 +343,7 @@ def _print(r: FailoverReport, echo) -> None:
         echo(f"  woken instance      {'gave its zones up' if r.gave_up else 'did NOT give its zones up'}")
     for f in r.failures():
         echo(f"  FAILED: {f}")
+    if r.failures():
+        echo("  the instances said:")
+        for line in r.events:
+            echo(f"    {line}")

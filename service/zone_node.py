@@ -69,12 +69,15 @@ def run_node(
     period = tick_ms / 1000.0
     echo(f"zone-node {instance}: {tiling.count} zones of {tiling.metres:g} m, TTL {ttl_ms} ms, ticking")
     failing = None
+    ticks = late = 0
+    worst = 0.0
     while not stop:
         now = time.time()
         tick = airspace_tick(now, period)
         time.sleep(max(0.0, TICK_EPOCH + (tick + 1) * period - now))
         now = time.time()
         tick = airspace_tick(now, period)
+        ticks += 1
         try:
             out = owner.tick(now, tick)
             if out.sent:
@@ -89,6 +92,10 @@ def run_node(
         if failing is not None:
             echo(f"zone-node {instance}: the store answers again after {now - failing:.1f} s")
             failing = None
+        took = time.time() - now
+        worst = max(worst, took)
+        if took > period:
+            late += 1
         names = [tiling.name(z) for z in out.taken]
         if names:
             echo(f"zone-node {instance}: took zones {', '.join(names)} (tick {tick})")
@@ -101,4 +108,5 @@ def run_node(
             store.release(tiling.name(z), instance, token)
         except StoreError:
             break
-    echo(f"zone-node {instance}: stopped, its zones released")
+    echo(f"zone-node {instance}: stopped after {ticks} ticks ({late} longer than a period, the longest "
+         f"{worst * 1000:.0f} ms), its zones released")  # fmt: skip

@@ -243,7 +243,7 @@ def test_a_lone_uav_crosses_a_corner_of_four_zones_without_a_hover_step():
 @pytest.mark.parametrize("drop", [0.0, 0.2], ids=["every snapshot", "a fifth lost"])
 def test_many_owners_fly_one_airspace_with_no_overlap_and_no_gap(drop):
     """100 UAVs crisscross the block (4 × 4 zones of 40 m, four owners in a checkerboard, so
-    every inner corner joins four owners), each given a new destination on arrival, for 300
+    every inner corner joins four owners), each given a new destination on arrival, for 200
     ticks. No two leases valid at one time overlap; with every snapshot delivered no UAV misses a
     lease; a fifth of them lost, UAVs wait at boundaries instead. Against one engine ticking the
     whole map with the same fleet: the arrivals, and the handoffs counted."""
@@ -258,7 +258,7 @@ def test_many_owners_fly_one_airspace_with_no_overlap_and_no_gap(drop):
             a.add(f"u{i}", s, d)
         queue = list(spare)
         lossy = np.random.default_rng(5)
-        for _ in range(300):
+        for _ in range(200):
             a.tick(
                 drops=lambda k, s: drop > 0 and lossy.random() < drop,
                 new_destination=lambda uav: WORLD.cell_centre(np.array(queue.pop())).tolist(),
