@@ -86,22 +86,13 @@ class SegmentGrid:
     @staticmethod
     def pack(part: np.ndarray, shift: int = SHIFT) -> tuple[np.ndarray, np.ndarray]:
         """One run of consecutive cells (a multiple of 2**shift long, but for the last) as
-        (which of its segments are stored, their rows): ``SegmentGrid.join`` makes the grid."""
+        (which of its segments are stored, their rows)."""
         part, n = part.reshape(-1), 1 << shift
         seg = np.zeros(-(-len(part) // n) * n, dtype=part.dtype)
         seg[: len(part)] = part
         seg = seg.reshape(-1, n)
         used = seg.any(axis=1)
         return used, seg[used]
-
-    @classmethod
-    def join(cls, size: int, packed: list[tuple[np.ndarray, np.ndarray]], shift: int = SHIFT) -> SegmentGrid:
-        used = np.concatenate([u for u, _ in packed])
-        rows = int(used.sum()) + 1
-        table = np.zeros(len(used), dtype=np.int32 if rows << shift < 2**31 else np.int64)
-        table[used] = np.arange(1, rows, dtype=table.dtype) << shift
-        zero = np.zeros((1, 1 << shift), dtype=packed[0][1].dtype)
-        return cls(size, table, np.concatenate([zero, *(r for _, r in packed)]).reshape(-1), shift)
 
     def __len__(self) -> int:
         return self.size
@@ -117,6 +108,33 @@ class SegmentGrid:
             return self.data[int(self.table[k >> shift]) + (k & mask)]
         keys = np.asarray(keys)
         return self.data[self.table[keys >> shift] + (keys & mask)]
+
+
+class SegmentBuilder:
+    """Makes a ``SegmentGrid`` from consecutive runs of its cells, holding only what is stored
+    (its rows grow in place, so making it costs about what it holds)."""
+
+    def __init__(self, size: int, dtype, shift: int = SHIFT):
+        self.size, self.shift = size, shift
+        nseg = -(-size // (1 << shift))
+        self.table = np.zeros(nseg, dtype=np.int32 if (nseg + 1) << shift < 2**31 else np.int64)
+        self.data = np.zeros(64 << shift, dtype=dtype)
+        self.used = 1 << shift  # row 0: all zero
+
+    def add(self, start: int, part: np.ndarray) -> None:
+        """The run of cells from key ``start`` (a multiple of 2**shift)."""
+        stored, rows = SegmentGrid.pack(part, self.shift)
+        at = np.flatnonzero(stored)
+        self.table[(start >> self.shift) + at] = self.used + (np.arange(len(at)) << self.shift)
+        end = self.used + rows.size
+        if end > len(self.data):
+            self.data.resize(max(end, 2 * len(self.data)), refcheck=False)
+        self.data[self.used : end] = rows.reshape(-1)
+        self.used = end
+
+    def done(self) -> SegmentGrid:
+        self.data.resize(self.used, refcheck=False)
+        return SegmentGrid(self.size, self.table, self.data, self.shift)
 
 
 class CountGrid:

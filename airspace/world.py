@@ -22,6 +22,7 @@ from .grid import (
     BitGrid,
     CountGrid,
     KeySet,
+    SegmentBuilder,
     SegmentGrid,
     cache_key,
     load_cached,
@@ -173,30 +174,29 @@ class World:
 
     def _chunked_arrays(self) -> dict[str, np.ndarray]:
         """Derive a large world's grids slab by slab (x planes, a multiple of 16 so that every
-        slab starts a whole byte of bits and a whole segment; each slab packed at once and let
-        go), as the arrays ``_derive_chunked`` reads."""
+        slab starts a whole byte of bits and a whole segment; each slab packed into the grids at
+        once and let go), as the arrays ``_derive_chunked`` reads."""
         px, py, pz = (int(n) for n in self.padded_shape)
         width = max(SLAB_CELLS // (py * pz) // 16, 1) * 16
-        bits: dict[str, list[np.ndarray]] = {"outside": [], "blocked": [], "destination": []}
-        potential, free_n, dest_n, hits = [], [], [], []
+        nbytes = -(-self.npad // 8)
+        out = {name: np.zeros(nbytes, dtype=np.uint8) for name in ("outside", "blocked", "destination")}
+        potential = SegmentBuilder(self.npad, np.float32, POTENTIAL_SHIFT)
+        free_n, dest_n = [], []
         for x0 in range(0, px, width):
             o, b, h, pot, d = self._slab(x0, min(x0 + width, px))
-            for name, grid in (("outside", o), ("blocked", b), ("destination", d)):
-                bits[name].append(BitGrid.pack(grid))
-            potential.append(SegmentGrid.pack(pot.astype(np.float32), POTENTIAL_SHIFT))
+            start = x0 * py * pz // 8
+            layers = [(f"hits{j:02d}", h > j) for j in range(int(h.max(initial=0)))]  # j: > j buildings
+            for name, grid in [("outside", o), ("blocked", b), ("destination", d), *layers]:
+                bits = out.setdefault(name, np.zeros(nbytes, dtype=np.uint8))
+                packed = BitGrid.pack(grid)
+                bits[start : start + len(packed)] = packed
+            potential.add(x0 * py * pz, pot.astype(np.float32))
             free_n.append(np.count_nonzero(~b, axis=2).reshape(-1))
             dest_n.append(np.count_nonzero(d, axis=2).reshape(-1))
-            hits.append([BitGrid.pack(h > j) for j in range(int(h.max(initial=0)))])
-        out = {name: np.concatenate(parts) for name, parts in bits.items()}
-        pot = SegmentGrid.join(self.npad, potential, POTENTIAL_SHIFT)
+        pot = potential.done()
         out["potential_table"], out["potential"] = pot.table, pot.data
         out["free_start"] = KeySet.starts(np.concatenate(free_n))
         out["destination_start"] = KeySet.starts(np.concatenate(dest_n))
-        for j in range(max(map(len, hits), default=0)):  # layer j: more than j buildings hit
-            none = [np.zeros_like(o) for o in bits["outside"]]
-            out[f"hits{j:02d}"] = np.concatenate(
-                [h[j] if j < len(h) else z for h, z in zip(hits, none, strict=True)]
-            )
         return out
 
     def _cache_key(self) -> str:

@@ -9,7 +9,7 @@ import pytest
 
 import airspace.world as world_mod
 from airspace.generate import city_world
-from airspace.grid import BitGrid, ScratchGrid, SegmentGrid, add_at, minimum_at, reset
+from airspace.grid import BitGrid, ScratchGrid, SegmentBuilder, add_at, minimum_at, reset
 from airspace.leases import Reservations
 from airspace.leases.closures import Closures, Volume
 from airspace.observation import observe
@@ -205,7 +205,10 @@ def test_packed_grids_read_like_arrays():
     a = rng.random(1000) < 0.3
     v = np.where(rng.random(1000) < 0.2, rng.random(1000), 0).astype(np.float32)
     bits = BitGrid(1000, np.concatenate([BitGrid.pack(a[:504]), BitGrid.pack(a[504:])]))
-    seg = SegmentGrid.join(1000, [SegmentGrid.pack(v[:512]), SegmentGrid.pack(v[512:])])
+    build = SegmentBuilder(1000, np.float32)
+    build.add(0, v[:512])
+    build.add(512, v[512:])
+    seg = build.done()
     keys = rng.integers(0, 1000, (4, 9))
     np.testing.assert_array_equal(bits[keys], a[keys])
     np.testing.assert_array_equal(seg[keys], v[keys])
