@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # benchmarks and the tick run on one core
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+if sys.argv[1:2] == ["serve"] and not {"--help", "--no-supervise"} & set(sys.argv):
+    from service.supervisor import prefork
+
+    prefork()  # its first worker imports the service while this process loads the CLI and the options
 
 from pathlib import Path  # noqa: E402
 

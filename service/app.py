@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 from collections.abc import Callable
 from contextlib import asynccontextmanager
 
@@ -18,7 +19,7 @@ from airspace.world import World
 from . import __doc__ as _doc
 from . import startup
 from .api import airspace, constraints, dashboard, docs, pedestrians, tokens, uavs
-from .api.deps import ERRORS
+from .api.deps import ERROR_CODES
 from .api.uav_socket import UavSockets
 from .engine import EngineError
 from .logs import install_redaction
@@ -26,7 +27,7 @@ from .runtime import Service, load_world
 from .schemas import Error
 from .settings import Settings
 from .store import StoreError
-from .supervisor import notify_ready, worker_starts
+from .supervisor import STARTUP_FAILED, notify_ready, worker_starts
 
 log = logging.getLogger("pharos.service")
 VERSION = "1"
@@ -116,7 +117,8 @@ def create_app(
         lifespan=lifespan,
         docs_url=None,  # served from the app's own files, below: /docs works offline
         redoc_url=None,
-        responses=ERRORS,
+        # (its own few routes' errors by model, as FastAPI documents them: in each route's media type)
+        responses={code: {"model": Error, "description": said} for code, said in ERROR_CODES.items()},
     )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     for r in (
@@ -264,6 +266,43 @@ def serving(app: FastAPI) -> None:
         startup.summary(),
     )
     notify_ready()
+
+
+def run_server(settings: Settings, sock: socket.socket, world: Callable[[], World | None] | None) -> int:
+    """The service on ``sock`` until it is stopped: 0, or ``STARTUP_FAILED`` when it did not start.
+    ``world``: asked for the map's world when the service starts (the supervisor's; None: load it)."""
+    import uvicorn
+
+    from .connections import protocols
+
+    startup.log_to_stderr(settings.log_level)  # (a worker forked before the options were parsed)
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets)
+            if self.started:  # (the service started, and the socket is served)
+                serving(app)
+
+    http, ws = protocols(settings)
+    app = create_app(settings, world=world)
+    startup.step("app")
+    server = Server(
+        uvicorn.Config(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            http=http,
+            ws=ws or "none",
+            ws_max_size=settings.max_body_bytes,
+            ws_ping_interval=settings.ws_ping_interval,
+            ws_ping_timeout=settings.ws_ping_interval,
+            timeout_keep_alive=settings.idle_timeout,
+            timeout_graceful_shutdown=5,
+        )
+    )
+    server.run(sockets=[sock])
+    return 0 if server.started else STARTUP_FAILED
 
 
 METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")

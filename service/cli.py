@@ -7,18 +7,13 @@ import gc
 import json
 import logging
 import os
-import socket
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
 from . import startup
 from .settings import ROOT, Settings
-
-if TYPE_CHECKING:
-    from airspace.world import World
 
 log = logging.getLogger("pharos.service")
 Opt = typer.Option
@@ -112,9 +107,7 @@ def register(app: typer.Typer) -> None:
                 replay=replay or None,
             )  # fmt: skip
         )
-        logging.basicConfig(
-            level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-        )
+        startup.log_to_stderr(settings.log_level)
         from . import supervisor
 
         try:
@@ -131,8 +124,12 @@ def register(app: typer.Typer) -> None:
         settings = settings.model_copy(update={"port": sock.getsockname()[1]})
         if settings.supervise and supervisor.can_supervise():
             _serving(settings, "supervised: a worker that dies is replaced at once")
-            raise typer.Exit(supervisor.supervise(settings, sock, lambda s, w: run_server(settings, s, w)))
+            raise typer.Exit(supervisor.supervise(settings, sock))
+        supervisor.release()
         _serving(settings, "one process")
+        from .app import run_server
+
+        startup.step("imports")
         raise typer.Exit(run_server(settings, sock, None))
 
     @app.command("openapi")
@@ -155,44 +152,6 @@ def register(app: typer.Typer) -> None:
 def _serving(settings: Settings, how: str) -> None:
     typer.echo(f"pharos: serving on http://{settings.host}:{settings.port}  (API docs at /docs; {how})",
                err=True)  # fmt: skip
-
-
-def run_server(settings: Settings, sock: socket.socket, world: Callable[[], World | None] | None) -> int:
-    """The service on ``sock`` until it is stopped: 0, or ``STARTUP_FAILED`` when it did not start.
-    ``world``: asked for the map's world when the service starts (the supervisor's; None: load it)."""
-    import uvicorn
-
-    from .app import create_app, serving
-    from .connections import protocols
-    from .supervisor import STARTUP_FAILED
-
-    startup.step("imports")
-
-    class Server(uvicorn.Server):
-        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
-            await super().startup(sockets)
-            if self.started:  # (the service started, and the socket is served)
-                serving(app)
-
-    http, ws = protocols(settings)
-    app = create_app(settings, world=world)
-    server = Server(
-        uvicorn.Config(
-            app,
-            host=settings.host,
-            port=settings.port,
-            log_level=settings.log_level,
-            http=http,
-            ws=ws or "none",
-            ws_max_size=settings.max_body_bytes,
-            ws_ping_interval=settings.ws_ping_interval,
-            ws_ping_timeout=settings.ws_ping_interval,
-            timeout_keep_alive=settings.idle_timeout,
-            timeout_graceful_shutdown=5,
-        )
-    )
-    server.run(sockets=[sock])
-    return 0 if server.started else STARTUP_FAILED
 
 
 def openapi_text() -> str:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import gc
+import logging
 import time
 
 #: what the clock started at, and when (monotonic)
@@ -56,3 +57,9 @@ def freeze_heap() -> None:
     if gc.isenabled():
         gc.collect()
     gc.freeze()
+
+
+def log_to_stderr(level: str) -> None:
+    """``pharos serve``'s log: its lines from ``level`` up, with their time and logger, to stderr
+    (nothing if this process has a log already)."""
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")

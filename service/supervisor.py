@@ -40,7 +40,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from functools import partial
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from . import startup
@@ -126,25 +126,164 @@ def preload(settings: Settings) -> World | None:
 
 def warm_up(settings: Settings) -> None:
     """Import what a worker needs, so that a forked one starts without importing."""
-    import onnxruntime  # noqa: F401
     import pyproj  # noqa: F401
     import scipy.spatial  # noqa: F401  (the k-d tree of large fleets)
 
-    from . import app, metrics  # noqa: F401  (FastAPI, the routes, the engine, the stores; prometheus_client)
+    from . import metrics  # noqa: F401  (prometheus_client)
 
+    _import_service(settings.ws)
     if settings.redis_url:
         import redis.asyncio  # noqa: F401
 
 
+def _import_service(ws: str) -> None:
+    """What a worker imports before it serves (``ws``: the setting, uvicorn's WebSocket protocol)."""
+    import onnxruntime  # noqa: F401
+    import uvicorn.lifespan.on  # noqa: F401
+    import uvicorn.loops.auto  # noqa: F401  (uvloop, where installed)
+    import uvicorn.protocols.http.auto  # noqa: F401
+    from uvicorn.config import WS_PROTOCOLS
+    from uvicorn.importer import import_from_string
+
+    from . import app  # noqa: F401  (FastAPI, the routes, the engine, the stores)
+
+    if protocol := WS_PROTOCOLS.get(ws, ws):
+        import_from_string(protocol)
+
+
 WorldSource = Callable[[], "World | None"]
 """What a worker asks for the map's world: the supervisor's (None: load it yourself)."""
-Worker = Callable[[socket.socket, WorldSource], int]
 
 
-def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
-    """Fork ``run(sock, world)`` as the worker and replace it whenever it dies; returns the exit
-    status for the supervisor's process."""
+@dataclass
+class _Preforked:
+    """The first worker, forked before the options were parsed (``prefork``)."""
+
+    pid: int
+    orders: socket.socket
+    """Where its settings and the listening socket go."""
+    hand_over: int
+    """Where the world goes (``_send_world``)."""
+    ready: int
+    """Where it says that it serves (``_served_since``)."""
+
+
+_preforked: _Preforked | None = None
+
+
+def prefork() -> None:
+    """(As ``pharos serve`` begins, before its options are parsed.) Fork the first worker now: it
+    imports the service (FastAPI, NumPy, onnxruntime, …) on another core while this process loads
+    the CLI and the settings and binds the socket, then waits for them from ``supervise``. If this
+    process does not supervise after all (``--help``, a bad option, a taken port: it exits, and
+    the worker's parent-death signal ends it; or ``release``), the worker is never told anything."""
+    global _preforked
+    if not can_supervise():
+        return
+    orders, theirs = socket.socketpair()
+    hand_over, ready = os.pipe(), os.pipe()
+    cpu = time.process_time()
+
+    def child() -> int:
+        orders.close()
+        os.close(hand_over[1])
+        os.close(ready[0])
+        startup.forked(cpu)
+        return _preforked_worker(theirs, hand_over[0], ready[1])
+
+    pid = _fork(child)
+    theirs.close()
+    os.close(hand_over[0])
+    os.close(ready[1])
+    _preforked = _Preforked(pid, orders, hand_over[1], ready[0])
+
+
+def release() -> None:
+    """(This process serves by itself after all.) End the preforked worker, if any."""
+    global _preforked
+    if _preforked is not None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(_preforked.pid, signal.SIGKILL)
+        os.waitpid(_preforked.pid, 0)
+        _preforked.orders.close()
+        os.close(_preforked.hand_over)
+        os.close(_preforked.ready)
+        _preforked = None
+
+
+def _preforked_worker(orders: socket.socket, world_fd: int, ready_fd: int) -> int:
+    """The preforked worker: import, then serve with the settings and socket that come (0 if none)."""
     global _starts, _ready_fd
+    from .settings import Settings
+
+    _starts, _ready_fd = 1, ready_fd
+    world = _receive_world(world_fd)
+    _import_service(Settings.model_fields["ws"].default)
+    startup.step("imports")
+    got = _receive_orders(orders)
+    if got is None:  # (the supervisor went another way)
+        return 0
+    settings, sock = got
+    startup.step("the options")  # (waiting for them: the supervisor parsed them meanwhile)
+    return _serve(settings, sock, world)
+
+
+def _fork_worker(settings: Settings, sock: socket.socket, world: World | None) -> tuple[int, int]:
+    """A worker forked now from this supervisor, which has imported the service and keeps the
+    world: (its pid, where it says that it serves)."""
+    ready_r, ready_w = os.pipe()
+
+    def child() -> int:
+        global _ready_fd
+        os.close(ready_r)
+        _ready_fd = ready_w
+        startup.begin(f"worker {_starts} was forked")
+        return _serve(settings, sock, lambda: world)
+
+    pid = _fork(child)
+    os.close(ready_w)
+    return pid, ready_r
+
+
+def _serve(settings: Settings, sock: socket.socket, world: WorldSource) -> int:
+    from .app import run_server
+
+    return run_server(settings, sock, world)
+
+
+def _fork(child: Callable[[], int]) -> int:
+    """Fork a worker that runs ``child()`` (its exit status); returns its pid."""
+    startup.freeze_heap()  # what is loaded now is shared with the worker: keep collections off its pages
+    # (signals wait while it forks: one that came between fork and the worker's own handlers
+    # would run the supervisor's handler in the worker, and be lost)
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    pid = os.fork()
+    if pid == 0:
+        os._exit(_worker_main(child))
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # (a pending one is handled now)
+    return pid
+
+
+def _send_orders(orders: socket.socket, settings: Settings, sock: socket.socket) -> None:
+    with contextlib.suppress(OSError), orders:  # (it died first: waitpid says how)
+        socket.send_fds(orders, [pickle.dumps(settings)], [sock.fileno()])
+
+
+def _receive_orders(orders: socket.socket) -> tuple[Settings, socket.socket] | None:
+    """The settings and listening socket that ``_send_orders`` sent (None: the other end closed)."""
+    with orders:
+        data, fds, _, _ = socket.recv_fds(orders, 1 << 16, 1)
+        if not fds:
+            return None
+        while more := orders.recv(1 << 16):
+            data += more
+    return pickle.loads(data), socket.socket(fileno=fds[0])
+
+
+def supervise(settings: Settings, sock: socket.socket) -> int:
+    """Run the service in a worker (``prefork``'s, else one forked now) and replace it whenever it
+    dies; returns the exit status for the supervisor's process."""
+    global _starts, _preforked
     stopping: list[int] = []
     worker = 0
 
@@ -163,35 +302,21 @@ def supervise(settings: Settings, sock: socket.socket, run: Worker) -> int:
         if threading.active_count() > 1:  # (a fork copies only the forking thread)
             raise RuntimeError("the supervisor must not run threads when it forks its worker")
         first = _starts == 0
-        hand_over = os.pipe() if first else None
-        ready_r, ready_w = os.pipe()
-        startup.freeze_heap()  # what is loaded now is shared with the worker: keep collections off its pages
         _starts += 1
-        # (signals wait while it forks: one that came between fork and the worker's own handlers
-        # would run the supervisor's handler in the worker, and be lost)
-        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-        cpu = time.process_time()
-        pid = os.fork()
-        if pid == 0:
-            os.close(ready_r)
-            _ready_fd = ready_w
-            if hand_over is not None:
-                startup.forked(cpu)
-                os.close(hand_over[1])
-                source = _receive_world(hand_over[0])
-            else:
-                startup.begin(f"worker {_starts} was forked")
-                source = partial(lambda w: w, world)
-            os._exit(_worker_main(sock, source, run))
+        if first:
+            if _preforked is None:
+                prefork()
+            pid, hand_over, ready_r = _preforked.pid, _preforked.hand_over, _preforked.ready
+            _send_orders(_preforked.orders, settings, sock)
+            _preforked = None
+        else:
+            (pid, ready_r), hand_over = _fork_worker(settings, sock, world), None
         worker = pid
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # (a pending one is handled now)
-        os.close(ready_w)
         if stopping:  # a signal came before the fork
             os.kill(pid, signal.SIGTERM)
         if hand_over is not None:
-            os.close(hand_over[0])
             world = preload(settings)
-            _send_world(hand_over[1], world)
+            _send_world(hand_over, world)
         served = _served_since(ready_r)  # (blocks until it serves, or dies first)
         if served is not None and first:
             warm_up(settings)  # (not before: on a busy machine that would slow its first start)
@@ -290,8 +415,9 @@ def _fill(f, buf: bytearray, got: int = 0) -> bytearray:
     return buf
 
 
-def _worker_main(sock: socket.socket, world: WorldSource, run: Worker) -> int:
-    """The forked worker: its own process group, default signal handlers, a parent-death signal."""
+def _worker_main(run: Callable[[], int]) -> int:
+    """The forked worker: its own process group, default signal handlers, a parent-death signal;
+    then ``run()``, its exit status."""
     try:
         os.setpgid(0, 0)
         gc.disable()  # (until it serves, as ``pharos serve`` does: ``Service.start`` turns it on)
@@ -299,7 +425,7 @@ def _worker_main(sock: socket.socket, world: WorldSource, run: Worker) -> int:
             signal.signal(s, signal.SIG_DFL)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         _exit_with_parent()  # (the supervisor's frozen objects stay frozen: shared pages stay shared)
-        return run(sock, world)
+        return run()
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except BaseException:

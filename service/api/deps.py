@@ -9,16 +9,25 @@ from fastapi import Depends, HTTPException, Request, WebSocket
 
 from ..auth import INSECURE, Principal
 from ..runtime import Service
-from ..schemas import Error, UavId
+from ..schemas import UavId
 
-#: the errors any operation may answer with, which the OpenAPI document lists for each (every
-#: router declares them itself: the app takes its routers' routes as they are, see ``create_app``)
+#: the errors any operation may answer with, an ``Error`` body each, which the OpenAPI document
+#: lists for every operation
+ERROR_CODES = {
+    401: "Unauthorized",
+    403: "Forbidden",
+    404: "Not Found",
+    413: "The body is larger than max_body_bytes (refused unread)",
+    422: "Unprocessable Entity",
+}
+_ERROR_SCHEMA = "#/components/schemas/Error"
+#: ``ERROR_CODES`` as a router's ``responses`` (each router declares them: the app takes its
+#: routers' routes as they are, see ``create_app``). The body's schema goes by reference, not
+#: ``{"model": Error}``, with which FastAPI would build a serializer for each error of each route
+#: (half the time of building the routes), only to document them.
 ERRORS = {
-    401: {"model": Error},
-    403: {"model": Error},
-    404: {"model": Error},
-    413: {"model": Error, "description": "The body is larger than max_body_bytes (refused unread)"},
-    422: {"model": Error},
+    code: {"description": said, "content": {"application/json": {"schema": {"$ref": _ERROR_SCHEMA}}}}
+    for code, said in ERROR_CODES.items()
 }
 
 
