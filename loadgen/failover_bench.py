@@ -85,7 +85,9 @@ class Fleet:
         self.pos = {f"u{i}": world.cell_centre(picks[i]).tolist() for i in range(n)}
         self.leases: dict[str, list[dict]] = {u: [] for u in self.pos}
         self.last_at: dict[str, float] = {}
-        self.inbox: list[str] = []
+        self.inbox: list[tuple[float, str]] = []  # (when it arrived, a tick's leases message)
+        #: called with each lease taken and when it arrived (the cluster bench's delivery times)
+        self.on_lease = lambda lease, at: None
         self.lock = threading.Lock()
         self.overlaps = 0
         self.count = 0
@@ -110,7 +112,7 @@ class Fleet:
         with self.lock:
             got, self.inbox = self.inbox, []
         arrived = []
-        for payload in got:
+        for at, payload in got:
             for lease in json.loads(payload)["leases"]:
                 uav = lease["uav_id"]
                 held = self.leases[uav]
@@ -120,6 +122,7 @@ class Fleet:
                 self.pos[uav] = lease["target"]
                 self.last_at[uav] = now
                 self.count += 1
+                self.on_lease(lease, at)
                 if self.fault_at is not None and lease["issued_at"] > self.fault_at:
                     self.first_after.setdefault(uav, now)
                 if np.allclose(lease["target"], self.dest[uav]):
@@ -156,8 +159,9 @@ def _listen(store: RedisZones, channel: str, fleet: Fleet, stop: threading.Event
         while not stop.is_set():
             m = pubsub.get_message(timeout=0.05)
             if m is not None and m["type"] == "message":
+                data = m["data"].decode() if isinstance(m["data"], bytes) else m["data"]
                 with fleet.lock:
-                    fleet.inbox.append(m["data"].decode() if isinstance(m["data"], bytes) else m["data"])
+                    fleet.inbox.append((time.time(), data))
     finally:
         with contextlib.suppress(Exception):
             pubsub.close()
@@ -172,6 +176,82 @@ def _start_nodes(url: str, n: int, prefix: str, ttl_ms: int, zone_size: float, w
                "--map", str(MAP), "--model", str(MODEL)]  # fmt: skip
         nodes.append((subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, text=True), out))
     return nodes
+
+
+@dataclass
+class Airspace:
+    """Zone-node instances on a store of their own, with a fleet flying (``zoned_airspace``)."""
+
+    world: object
+    tiling: Tiling
+    store: RedisZones
+    fleet: Fleet
+    procs: list
+    workdir: Path
+    names: list[str]
+
+    def stop_nodes(self) -> None:
+        """SIGTERM every instance (SIGCONT first: a paused one must run to stop), and wait."""
+        for p, _ in self.procs:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGCONT)
+                p.terminate()
+        for p, out in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+            out.close()
+
+    def log(self, k: int) -> list[str]:
+        return (self.workdir / f"node{k}.log").read_text().splitlines()
+
+
+@contextlib.contextmanager
+def zoned_airspace(nodes: int, uavs: int, cluster: bool, ttl_ms: int, zone_size: float, seed: int):
+    """Start a Redis (or a local 3-master Cluster), ``nodes`` zone-node instances on it and a
+    fleet of ``uavs``; yield once every zone is held and every UAV has a lease; stop it all."""
+    world = load_world(MAP)
+    tiling = Tiling(world, zone_size)
+    prefix = f"bench-{uuid4().hex[:8]}:"
+    with tempfile.TemporaryDirectory(prefix="pharos-zones-") as tmp, contextlib.ExitStack() as stack:
+        workdir = Path(tmp)
+        if cluster:
+            url = stack.enter_context(local_cluster(3)).url
+        else:
+            redis = RedisProcess(workdir)
+            redis.start()
+            stack.callback(redis.stop)
+            url = redis.url
+        store = RedisZones.from_url(url, prefix)
+        fleet = Fleet(world, tiling, store, uavs, seed)
+        stop = threading.Event()
+        listener = threading.Thread(
+            target=_listen, args=(store, leases_channel(prefix), fleet, stop), daemon=True
+        )
+        listener.start()
+        stack.callback(lambda: (stop.set(), listener.join(5)))
+        names = [tiling.name(z) for z in range(tiling.count)]
+        procs = _start_nodes(url, nodes, prefix, ttl_ms, zone_size, workdir)
+        air = Airspace(world, tiling, store, fleet, procs, workdir, names)
+        stack.callback(air.stop_nodes)
+        deadline = time.monotonic() + 60
+        while not all(store.owners(names).values()):
+            if time.monotonic() > deadline:
+                raise RuntimeError(
+                    "the zone-nodes did not take every zone within 60 s:\n" + _tails(workdir, nodes)
+                )
+            time.sleep(0.1)
+        fleet.register()
+        t0 = time.time()
+        while len(fleet.last_at) < uavs:
+            if time.time() - t0 > 30:
+                raise RuntimeError(f"only {len(fleet.last_at)} of {uavs} UAVs got a lease in 30 s")
+            fleet.take(time.time())
+            fleet.report(time.time())
+            time.sleep(0.1)
+        yield air
 
 
 def run_failover_benchmark(
@@ -194,61 +274,18 @@ def run_failover_benchmark(
         raise ValueError(f"fault is kill or pause, got {fault!r}")
     if nodes < 2:
         raise ValueError("a failover needs at least 2 instances")
-    world = load_world(MAP)
-    tiling = Tiling(world, zone_size)
     report = FailoverReport(nodes, uavs, fault, "Redis Cluster (3 masters)" if cluster else "Redis")
-    prefix = f"bench-{uuid4().hex[:8]}:"
-    with tempfile.TemporaryDirectory(prefix="pharos-failover-") as tmp, contextlib.ExitStack() as stack:
-        workdir = Path(tmp)
-        if cluster:
-            url = stack.enter_context(local_cluster(3)).url
-        else:
-            redis = RedisProcess(workdir)
-            redis.start()
-            stack.callback(redis.stop)
-            url = redis.url
-        store = RedisZones.from_url(url, prefix)
-        fleet = Fleet(world, tiling, store, uavs, seed)
-        stop = threading.Event()
-        listener = threading.Thread(
-            target=_listen, args=(store, leases_channel(prefix), fleet, stop), daemon=True
+    echo(f"failover: {nodes} zone-nodes on {report.store}, {uavs} UAVs, zones of {zone_size:g} m, "
+         f"TTL {ttl_ms} ms, fault: {fault}")  # fmt: skip
+    with zoned_airspace(nodes, uavs, cluster, ttl_ms, zone_size, seed) as air:
+        world, tiling, store, fleet, procs, names = (
+            air.world,
+            air.tiling,
+            air.store,
+            air.fleet,
+            air.procs,
+            air.names,
         )
-        listener.start()
-        stack.callback(lambda: (stop.set(), listener.join(5)))
-        procs = _start_nodes(url, nodes, prefix, ttl_ms, zone_size, workdir)
-
-        def stop_nodes() -> None:
-            for p, _ in procs:
-                with contextlib.suppress(ProcessLookupError):
-                    p.send_signal(signal.SIGCONT)
-                    p.terminate()
-            for p, out in procs:
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
-                out.close()
-
-        stack.callback(stop_nodes)
-        names = [tiling.name(z) for z in range(tiling.count)]
-        echo(f"failover: {nodes} zone-nodes on {report.store}, {tiling.count} zones of {zone_size:g} m, "
-             f"{uavs} UAVs, TTL {ttl_ms} ms, fault: {fault}")  # fmt: skip
-        deadline = time.monotonic() + 60
-        while not all(store.owners(names).values()):
-            if time.monotonic() > deadline:
-                raise RuntimeError(
-                    "the zone-nodes did not take every zone within 60 s:\n" + _tails(workdir, nodes)
-                )
-            time.sleep(0.1)
-        fleet.register()
-        t0 = time.time()
-        while len(fleet.last_at) < uavs:
-            if time.time() - t0 > 30:
-                raise RuntimeError(f"only {len(fleet.last_at)} of {uavs} UAVs got a lease in 30 s")
-            fleet.take(time.time())
-            fleet.report(time.time())
-            time.sleep(0.1)
         start = time.time()
         faulted = taken = None
         victim_uavs: set[str] = set()
@@ -307,14 +344,12 @@ def run_failover_benchmark(
             ticks = [t for t, _ in store.zone_log(z, count=100_000)]
             if len(ticks) != len(set(ticks)) or ticks != sorted(ticks):
                 report.twice_logged.append(z)
-        stop_nodes()
-        stop.set()
-        listener.join(5)
+        air.stop_nodes()
         if report.victim:
-            report.log = (workdir / f"node{int(report.victim[1:])}.log").read_text().splitlines()
+            report.log = air.log(int(report.victim[1:]))
         report.gave_up = any("gave up zones" in line for line in report.log)
         for k in range(nodes):
-            for line in (workdir / f"node{k}.log").read_text().splitlines():
+            for line in air.log(k):
                 if line.startswith("zone-node") and (
                     "took" in line or "gave up" in line or "stopped" in line
                 ):

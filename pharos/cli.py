@@ -135,6 +135,27 @@ def bench_failover(
         raise typer.Exit(1)
 
 
+@bench.command("cluster")
+def bench_cluster(
+    runs: str = typer.Option(
+        "", help="instances:uavs:zone_m,... (default: a sweep of UAVs, zone sizes and instances)"
+    ),
+    seconds: float = typer.Option(10.0, help="flying time per run"),
+    cluster: bool = typer.Option(False, help="on a local 3-master Redis Cluster instead of one Redis"),
+    seed: int = typer.Option(1, help="starts and destinations"),
+    plot: Path | None = typer.Option(None, help="draw the sweep here (PNG, with a CSV beside it)"),  # noqa: B008
+) -> None:
+    """Zone-node instances × zones × UAVs crossing the map: per instance tick p50/p99, handoffs per
+    second, lease delivery latency, overlaps."""
+    from loadgen.cluster_bench import DEFAULT_RUNS, run_cluster_benchmark
+
+    parsed = [tuple(t(v) for t, v in zip((int, int, float), r.split(":"), strict=True))
+              for r in runs.split(",") if r.strip()] or DEFAULT_RUNS  # fmt: skip
+    rows = run_cluster_benchmark(parsed, seconds, cluster, seed, plot, typer.echo)
+    if any(r.overlaps for r in rows):
+        raise typer.Exit(1)
+
+
 @app.command("zone-node")
 def zone_node(
     redis_url: str = typer.Option(..., help="redis://host:port/db of a Redis or of a Cluster node"),

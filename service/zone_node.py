@@ -40,6 +40,14 @@ def airspace_tick(now: float, period: float) -> int:
     return int(math.floor((now - TICK_EPOCH) / period + 1e-6))
 
 
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    ordered = sorted(values)
+    p50, p99 = (ordered[min(len(ordered) - 1, int(q * len(ordered)))] for q in (0.5, 0.99))
+    return {"p50": round(p50, 3), "p99": round(p99, 3), "max": round(ordered[-1], 3)}
+
+
 def leases_channel(prefix: str) -> str:
     return f"{prefix}leases"
 
@@ -71,6 +79,9 @@ def run_node(
     failing = None
     ticks = late = 0
     worst = 0.0
+    took_ms: list[float] = []  # each tick's work (its sleep not counted), and the engine's part
+    step_ms: list[float] = []
+    held: list[int] = []
     while not stop:
         now = time.time()
         tick = airspace_tick(now, period)
@@ -96,6 +107,10 @@ def run_node(
         worst = max(worst, took)
         if took > period:
             late += 1
+        if out.result is not None:
+            took_ms.append(took * 1000)
+            step_ms.append(out.result.compute_ms)
+            held.append(len(out.result.uav_ids))
         names = [tiling.name(z) for z in out.taken]
         if names:
             echo(f"zone-node {instance}: took zones {', '.join(names)} (tick {tick})")
@@ -110,3 +125,11 @@ def run_node(
             break
     echo(f"zone-node {instance}: stopped after {ticks} ticks ({late} longer than a period, the longest "
          f"{worst * 1000:.0f} ms), its zones released")  # fmt: skip
+    stats = {
+        "instance": instance, "ticks": ticks, "late": late, "zones": len(owner.tokens),
+        "tick_ms": _percentiles(took_ms), "step_ms": _percentiles(step_ms), "uavs": _percentiles(held),
+        "handoffs": owner.engine.zones.handoffs_total if owner.engine.zones else 0,
+        "messages": owner.messages_total, "rejected": owner.messages_rejected,
+        "dropped": owner.messages_dropped,
+    }  # fmt: skip
+    echo("zone-node-stats " + json.dumps(stats))
