@@ -51,6 +51,8 @@ class Start:
     restart_steps: list[dict[str, float]] = field(default_factory=list)
     restart_cpu_s: list[float] = field(default_factory=list)
     cpu_before_fork_s: float = 0.0
+    began: str = "`pharos serve` began"
+    """What the first worker's clock started at."""
     forked_to_ready_s: list[float] = field(default_factory=list)
 
 
@@ -120,10 +122,11 @@ def _settled(pid: int, quiet_s: float = 0.5, timeout: float = 60.0) -> None:
 def _read_log(start: Start, log: str) -> None:
     """The steps and CPU seconds of each worker's ready line: the first worker's, then those
     after each kill."""
-    for i, (ready, _, cpu, before, steps) in enumerate(READY_LINE.findall(log)):
+    for i, (ready, what, cpu, before, steps) in enumerate(READY_LINE.findall(log)):
         took = {name: float(s) for name, s in STEP.findall(steps)}
         if i == 0:
             start.steps, start.cpu_s, start.cpu_before_fork_s = took, float(cpu), float(before or 0)
+            start.began = what
         else:
             start.restart_steps.append(took)
             start.restart_cpu_s.append(float(cpu))
@@ -241,7 +244,7 @@ def _report(starts: list[Start]) -> None:
     _row("CPU on a restart's way", _spread([c for s in starts for c in s.restart_cpu_s]))
     print("  a cold start's steps (medians; the worker's log line, its answer to /readyz after it):")
     before = statistics.median(s.ready_s - sum(s.steps.values()) for s in starts if s.steps)
-    _row("  exec → `pharos serve` began", f"{before:5.2f} s")
+    _row(f"  exec → {starts[0].began}", f"{before:5.2f} s")
     for name, took in _medians([s.steps for s in starts]).items():
         _row(f"  {name}", f"{took:5.2f} s")
     if restart_steps := _medians([row for s in starts for row in s.restart_steps]):

@@ -1,10 +1,11 @@
 """``pharos serve`` as two processes: a supervisor, and the worker it forks to run the airspace.
 
-The supervisor binds the listening socket and forks the first worker at once. While that worker
-imports the service (FastAPI, onnxruntime, ...), the supervisor derives the map's grids on the
-other core and hands them over a pipe, so the first start does not wait for them. Once the worker
-serves, the supervisor imports everything a worker needs (the service's modules, SciPy, PROJ, the
-Redis client) and keeps it. When the worker dies — a crash, an out-of-memory kill, ``kill -9`` —
+``pharos serve`` forks the first worker as it begins, before it even loads its CLI (``prefork``).
+While that worker imports the service (FastAPI, NumPy, onnxruntime, ...), the supervisor parses
+the options, binds the listening socket and sends both to it, then derives the map's grids and
+hands them over a pipe, so the first start waits for none of that. Once the worker serves, the
+supervisor imports everything a worker needs (the service's modules, SciPy, PROJ, the Redis
+client) and keeps it. When the worker dies — a crash, an out-of-memory kill, ``kill -9`` —
 the supervisor forks another from that: it takes its own leader key over, restores from the store
 and is ready in a fraction of a second, and clients that connect meanwhile wait in the socket's
 backlog instead of being refused. A forked worker shares the supervisor's grids page by page (copy on write).
@@ -360,14 +361,18 @@ def after_death(first: bool, served_s: float | None, early: int) -> tuple[int, f
 def _send_world(fd: int, world: World | None) -> None:
     """The world down the pipe to the first worker (nothing: it loads the map itself), pickled
     with its arrays apart (out-of-band buffers), so that the worker unpickles it without copying
-    them: the sizes of the parts, the pickle, then each array's bytes."""
+    them: how many parts, their sizes and whether each is read-only, then the pickle and each
+    array's bytes."""
     try:
         with os.fdopen(fd, "wb") as out:
             if world is not None:
                 arrays: list[pickle.PickleBuffer] = []
                 head = pickle.dumps(world, protocol=5, buffer_callback=arrays.append)
                 parts = [memoryview(head), *(a.raw() for a in arrays)]
-                out.write(struct.pack(f"<Q{len(parts)}Q", len(parts), *(p.nbytes for p in parts)))
+                n = len(parts)
+                out.write(
+                    struct.pack(f"<Q{n}Q{n}?", n, *(p.nbytes for p in parts), *(p.readonly for p in parts))
+                )
                 for part in parts:
                     out.write(part)
     except BrokenPipeError:  # (it died before it read it: waitpid says how)
@@ -378,7 +383,7 @@ def _receive_world(fd: int) -> WorldSource:
     """(In the first worker, from its fork on.) Read the world's parts from ``fd`` on a thread
     while the worker imports the service (reading a pipe releases the GIL); what it returns waits
     for them and unpickles the world."""
-    parts: list[list[bytearray]] = []
+    parts: list[list[memoryview]] = []
     reader = threading.Thread(target=lambda: parts.append(_read_parts(fd)), name="pharos-world", daemon=True)
     reader.start()
 
@@ -392,8 +397,9 @@ def _receive_world(fd: int) -> WorldSource:
     return world
 
 
-def _read_parts(fd: int) -> list[bytearray]:
-    """What ``_send_world`` wrote: the pickle and each array's bytes ([]: no world)."""
+def _read_parts(fd: int) -> list[memoryview]:
+    """What ``_send_world`` wrote: the pickle and each array's bytes, read-only where the
+    supervisor's array was ([]: no world)."""
     with os.fdopen(fd, "rb", buffering=0) as f:
         count = bytearray(8)
         got = f.readinto(count)
@@ -401,7 +407,9 @@ def _read_parts(fd: int) -> list[bytearray]:
             return []
         (n,) = struct.unpack("<Q", _fill(f, count, got))
         sizes = struct.unpack(f"<{n}Q", _fill(f, bytearray(8 * n)))
-        return [_fill(f, bytearray(size)) for size in sizes]
+        readonly = struct.unpack(f"<{n}?", _fill(f, bytearray(n)))
+        parts = [memoryview(_fill(f, bytearray(size))) for size in sizes]
+        return [part.toreadonly() if ro else part for part, ro in zip(parts, readonly, strict=True)]
 
 
 def _fill(f, buf: bytearray, got: int = 0) -> bytearray:

@@ -9,16 +9,27 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 
 import httpx
+import numpy as np
 import pytest
 from service_server import ROOT, Server
 
 from loadgen.processes import free_port
-from service.supervisor import BACKOFF_MAX_S, BACKOFF_S, MAX_EARLY_DEATHS, RAN_S, after_death
+from service.supervisor import (
+    BACKOFF_MAX_S,
+    BACKOFF_S,
+    MAX_EARLY_DEATHS,
+    RAN_S,
+    _receive_world,
+    _send_world,
+    after_death,
+)
 
 
 def _until(what, timeout: float = 30.0):
@@ -112,6 +123,56 @@ def test_a_worker_that_cannot_start_stops_the_supervisor_once(tmp_path):
     assert "missing.onnx" in r.stderr
     assert r.stderr.count("before it served; stopping") == 1, r.stderr
     assert "starting another" not in r.stderr
+
+
+def test_the_world_comes_over_the_pipe_as_it_was():
+    """What the first worker unpickles is the supervisor's world: its arrays equal, of the same
+    dtypes, read-only where they were (the arrays go apart from the pickle, not copied into it)."""
+    frozen = np.arange(12, dtype=np.int16).reshape(3, 4)
+    frozen.flags.writeable = False
+    world = {"grid": np.ones((64, 64, 8), np.float32), "frozen": frozen, "strided": np.arange(10.0)[::3],
+             "ids": ["b1", "b2"]}  # fmt: skip
+    r, w = os.pipe()
+    got = _receive_world(r)
+    sender = threading.Thread(target=_send_world, args=(w, world))
+    sender.start()
+    came = got()
+    sender.join()
+    assert came.keys() == world.keys() and came["ids"] == world["ids"]
+    for name in ("grid", "frozen", "strided"):
+        assert came[name].dtype == world[name].dtype and np.array_equal(came[name], world[name])
+        assert came[name].flags.writeable == world[name].flags.writeable, name
+    r, w = os.pipe()
+    got = _receive_world(r)
+    _send_world(w, None)  # (it could not load the map: the worker loads it itself)
+    assert got() is None
+
+
+def _children(pid: int) -> list[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(p) for p in f.read().split()]
+
+
+@pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task"), reason="Linux's /proc")
+def test_unsupervised_by_the_environment_it_serves_alone(tmp_path):
+    """The first worker is forked before the options are read; told not to supervise after all,
+    the server ends that one and serves in its own process."""
+    with Server(tmp_path, supervise="false") as server:
+        health = _health(server)
+        assert health == {"status": "ok", "pid": server.proc.pid, "worker_starts": 0}
+        assert _children(server.proc.pid) == []
+
+
+def test_a_taken_port_ends_the_server_and_its_early_worker_quietly(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        serve = [sys.executable, "-m", "pharos.cli", "serve", "--port", str(port), "--insecure-no-auth"]
+        r = subprocess.run(serve, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    said = f"pharos serve: port {port} on 127.0.0.1 is taken (another server?); try --port"
+    assert r.stderr.strip() == said  # (and nothing from the worker forked before)
 
 
 @pytest.mark.parametrize(
