@@ -289,17 +289,19 @@ class ZoneOwner:
             if z in texts:
                 texts[z].append(text)
         snaps = {s.zone: s.text(self.tiling) for s in result.snapshots}
-        lost = []
-        for z, token in list(self.tokens.items()):
-            stored = self.stored.get(z, set())
+        held = list(self.tokens.items())
+        commits = []
+        for z, token in held:
             before = self._edges.get(z)
             shots = snaps[z] if before is None else f"{before},{snaps[z]}"
-            edge = '{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}"
-            written = self.store.commit(
-                self.tiling.name(z), self.instance, token, self.ttl_ms, tick,
-                leases=by_zone[z], removed=stored - set(by_zone[z]), edge=edge,
+            commits.append(dict(
+                zone=self.tiling.name(z), instance=self.instance, token=token, ttl_ms=self.ttl_ms, tick=tick,
+                leases=by_zone[z], removed=self.stored.get(z, set()) - set(by_zone[z]),
+                edge='{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}",
                 log="[" + ",".join(texts[z]) + "]",
-            )  # fmt: skip
+            ))  # fmt: skip
+        lost = []
+        for (z, _), written in zip(held, self.store.commit_many(commits), strict=True):
             if written == FENCED:
                 lost.append(z)
             else:

@@ -342,6 +342,27 @@ def test_zones_lists_every_zone_that_had_state(backend: Backend) -> None:
     )
 
 
+def test_commits_of_many_zones_together_are_each_fenced_and_atomic(backend: Backend) -> None:
+    store = backend.store
+    zones = [f"{i}.{j}" for i in range(3) for j in range(3)]
+    tokens = {z: store.acquire(z, "a", 10_000) for z in zones}
+    stolen = zones[4]  # (another instance holds it now)
+    store.release(stolen, "a", tokens[stolen])
+    assert store.acquire(stolen, "b", 10_000)
+    commits = [
+        dict(zone=z, instance="a", token=tokens[z], ttl_ms=10_000, tick=7,
+             leases={f"u-{z}": lease(f"u-{z}", 7)}, edge=f"edge {z}", log="[]")
+        for z in zones
+    ]  # fmt: skip
+    got = store.commit_many(commits)
+    assert got == [FENCED if z == stolen else WRITTEN for z in zones]
+    for z in zones:
+        assert (f"u-{z}" in store.zone_leases(z)) == (z != stolen)
+        assert store.zone_tick(z) == (0 if z == stolen else 7)
+    assert store.commit_many(commits) == got  # (sent again: idempotent)
+    assert store.commit_many([]) == []
+
+
 def test_the_inbox_keeps_order_and_reads_on_from_a_position(backend: Backend) -> None:
     store = backend.store
     store.post("0.0", [json.dumps({"n": n}) for n in range(5)])

@@ -138,6 +138,10 @@ class ZoneStore(Protocol):
         ``removed`` UAVs (handed to another zone) deleted from both, the edge snapshot set to
         ``(tick, edge)`` (None: unchanged), the lease-log entries appended and the tick stored."""
 
+    def commit_many(self, commits: Sequence[Mapping[str, Any]]) -> list[int]:
+        """Several zones' ``commit``s (each the keyword arguments of one), sent together (one
+        round trip per Redis node); each is atomic and fenced on its own, as ``commit``."""
+
     def edges(self, zones: Iterable[str]) -> dict[str, Edge | None]:
         """The zones' edge snapshots (None: the zone never committed one), in one round trip."""
 
@@ -300,6 +304,9 @@ class MemoryZones:
                 z.edge = Edge(tick, edge)
             z.tick, z.committed = tick, True
             return WRITTEN
+
+    def commit_many(self, commits: Sequence[Mapping[str, Any]]) -> list[int]:
+        return [self.commit(**c) for c in commits]
 
     def edges(self, zones: Iterable[str]) -> dict[str, Edge | None]:
         with self._lock:
@@ -620,6 +627,41 @@ class RedisZones:
         edge: str | None = None,
         log: LogArg = (),
     ) -> int:
+        keys, args = self._commit_call(zone, instance, token, ttl_ms, tick, leases=leases, removed=removed,
+                                       telemetry=telemetry, edge=edge, log=log)  # fmt: skip
+        with self._errors(f"committing tick {tick} of zone {zone}"):
+            reply = self._fast(self._commit, keys, args)
+        return WRITTEN if reply == 1 else FENCED
+
+    def commit_many(self, commits: Sequence[Mapping[str, Any]]) -> list[int]:
+        calls = [self._commit_call(**c) for c in commits]
+        if not calls:
+            return []
+        with self._errors(f"committing zones {', '.join(c['zone'] for c in commits[:4])}"):
+            try:
+                packed = [pack_command((b"EVALSHA", self._commit.sha, len(k), *k, *a)) for k, a in calls]
+                replies = self._batch(packed, [k[0] for k, _ in calls])
+            except (RedisError, RedisClusterException):
+                # (a script the server lost, a moved slot, a broken connection: one by one, through
+                # the path that recovers; a commit sent twice is idempotent)
+                replies = [self._commit(keys=k, args=a) for k, a in calls]
+        return [WRITTEN if r == 1 else FENCED for r in replies]
+
+    def _commit_call(
+        self,
+        zone: str,
+        instance: str,
+        token: int,
+        ttl_ms: int,
+        tick: int,
+        *,
+        leases: Mapping[str, Record | str],
+        removed: Iterable[str] = (),
+        telemetry: Mapping[str, Record | str] | None = None,
+        edge: str | None = None,
+        log: LogArg = (),
+    ) -> tuple[list[str], list[Any]]:
+        """The commit script's keys and arguments."""
         entries = _log_entries(tick, log)
         removed = list(removed)
         telemetry = telemetry or {}
@@ -633,9 +675,7 @@ class RedisZones:
             args += chain.from_iterable((k, to_json(v)) for k, v in mapping.items())
         args += removed
         args += chain.from_iterable(entries)
-        with self._errors(f"committing tick {tick} of zone {zone}"):
-            reply = self._fast(self._commit, [keys[0], keys[2], keys[3], keys[4], keys[5], keys[6]], args)
-        return WRITTEN if reply == 1 else FENCED
+        return [keys[0], keys[2], keys[3], keys[4], keys[5], keys[6]], args
 
     def _fast(self, script: Any, keys: list[str], args: list[Any]) -> Any:
         """``script`` run by EVALSHA packed by hiredis and sent in one write on a connection to the
@@ -676,24 +716,53 @@ class RedisZones:
                 raw = self._client.mget(names)
         return {zone: _edge(value) for zone, value in zip(zones, raw, strict=True)}
 
+    def _batch(self, commands: list[bytes], keys: list[str]) -> list[Any]:
+        """Packed commands, each on the node of its key, all sent before any reply is read (one
+        round trip per node); raises on any error, for the caller to fall back."""
+        if not self._cluster:
+            pool = self._client.connection_pool
+            conn = pool.get_connection()
+            try:
+                conn.send_packed_command([b"".join(commands)])
+                replies, failed = [], None
+                for _ in commands:
+                    try:
+                        replies.append(conn.read_response())
+                    except ResponseError as exc:  # (the rest is still read: the connection stays in step)
+                        failed = exc
+                if failed is not None:
+                    raise failed
+                return replies
+            except BaseException as exc:
+                if not isinstance(exc, ResponseError):
+                    conn.disconnect()
+                raise
+            finally:
+                pool.release(conn)
+        return self._by_node(commands, keys)
+
     def _gets_by_node(self, names: list[str]) -> list[Any]:
         """GET of each key, in a cluster: one batch to each node holding some, all sent (packed by
         hiredis) before any is read, so the round trips overlap (redis-py's pipeline spends ~0.7 ms
         of Python on 8 keys). Raises on any error or redirection, for the caller to fall back."""
+        return self._by_node([pack_command((b"GET", name)) for name in names], names)
+
+    def _by_node(self, commands: list[bytes], keys: list[str]) -> list[Any]:
+        """Packed commands in a cluster, each to the node of its key, in one batch per node."""
         batches: dict[str, tuple[Any, list[int]]] = {}
-        for i, name in enumerate(names):
+        for i, name in enumerate(keys):
             node = self._client.get_node_from_key(name)
             batch = batches.get(node.name)
             if batch is None:
                 batch = batches[node.name] = (self._client.get_redis_connection(node).connection_pool, [])
             batch[1].append(i)
-        raw: list[Any] = [None] * len(names)
+        raw: list[Any] = [None] * len(keys)
         taken: list[tuple[Any, Any, list[int]]] = []
         try:
             for pool, indices in batches.values():
                 conn = pool.get_connection()
                 taken.append((pool, conn, indices))
-                conn.send_packed_command([b"".join(pack_command((b"GET", names[i])) for i in indices)])
+                conn.send_packed_command([b"".join(commands[i] for i in indices)])
             failed: BaseException | None = None
             for _, conn, indices in taken:
                 for i in indices:
