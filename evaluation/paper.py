@@ -164,12 +164,14 @@ def plot(out: Path, summary: dict, series: dict[str, dict[int, np.ndarray]]) -> 
     plt.close(fig)
 
     # the trade-off at a glance: one panel per fleet size, one point per controller; down and to
-    # the right is better
+    # the right is better (hover, which never arrives, would only stretch the axis)
     fig, axes = plt.subplots(1, len(fleets), figsize=(5.2 * len(fleets), 4.4), squeeze=False)
     markers = "osD^v<>phX*P"
     for ax, n in zip(axes[0], fleets, strict=True):
         for i, method in enumerate(methods):
             s = summary[method][n]
+            if method == "hover":
+                continue
             ax.scatter(
                 s["arrivals"],
                 s["hf"],
