@@ -289,3 +289,12 @@ def test_cli_compare_runs_two_models_on_the_same_scenarios(tmp_path):
     assert "worse" not in (tmp_path / "compare.md").read_text()
     r = CliRunner().invoke(evaluate_app, ["compare", "--models", str(DEFAULT_MODEL), "--out", str(tmp_path)])
     assert r.exit_code != 0 and "at least two models" in r.output
+
+
+def test_altitude_profile_shares_sum_to_one():
+    from evaluation.altitude import altitude_profile
+
+    p = altitude_profile("pibt-high", uavs=3, seeds=(17,), steps=20)
+    assert len(p["fear"]) == len(p["steps"]) == 10
+    assert abs(p["steps"].sum() - 1) < 1e-9 and abs(p["fear"].sum() - 1) < 1e-9
+    assert 0 <= float(p["horizontal"]) <= 1
