@@ -62,8 +62,7 @@ from airspace.policy import Policy
 from airspace.shield import shield
 from airspace.world import World, WorldBatch
 
-from .zoning import ZoneLink
-from .zoning import record as zone_record
+from .zoning import FIELDS_EVERY, ZoneLink
 
 log = logging.getLogger("pharos.engine")
 
@@ -315,6 +314,8 @@ class Engine:
         self.intrusions_total = 0
         #: with zones (``join_zones``): the boundary with the other owners; None: the whole map
         self.zones: ZoneLink | None = None
+        #: with zones: slots whose fields changed since the last ``zone_fields``
+        self._changed: set[int] = set()
 
     # --- slots -------------------------------------------------------------------------------
 
@@ -358,6 +359,7 @@ class Engine:
         if not self._free:
             self._alloc(self.capacity * 2)
         slot = self._free.pop()
+        self._touch(slot)
         self.ids[slot] = uav_id
         self._id_json[slot] = json.dumps(uav_id)
         self.slot_of[uav_id] = slot
@@ -436,15 +438,24 @@ class Engine:
 
     def set_command(self, uav_ids: list[str], command: Command) -> None:
         """An operator's hold, land or (``Command.NONE``) resume, from the next tick."""
-        self.command[[self.slot(u) for u in uav_ids]] = command
+        slots = [self.slot(u) for u in uav_ids]
+        self.command[slots] = command
+        self._touch(*slots)
 
     def set_priority(self, uav_id: str, priority: int) -> None:
         if not 0 <= priority <= MAX_PRIORITY:
             raise EngineError(422, "priority", f"must lie in [0, {MAX_PRIORITY}], got {priority}")
         self.priority[self.slot(uav_id)] = priority
+        self._touch(self.slot_of[uav_id])
 
     def set_emergency(self, uav_id: str, emergency: bool) -> None:
         self.emergency[self.slot(uav_id)] = emergency
+        self._touch(self.slot_of[uav_id])
+
+    def _touch(self, *slots: int) -> None:
+        """With zones: these slots' fields go to the store with the next commit."""
+        if self.zones is not None:
+            self._changed.update(slots)
 
     def uavs_in(self, lo: np.ndarray, hi: np.ndarray) -> list[str]:
         """The UAVs whose last position lies in the box [lo, hi] (ENU metres)."""
@@ -540,6 +551,7 @@ class Engine:
 
     def set_destination(self, uav_id: str, position: list[float] | None) -> None:
         slot = self.slot(uav_id)
+        self._touch(slot)
         if position is None:
             self.has_dest[slot] = False
             self.dest[slot] = np.nan
@@ -929,6 +941,7 @@ class Engine:
         self.violations[slot] = record["violations"]
         self.flown[slot] = record["flown"]
         self.zones.adopted_now(uav, record["version"], self.tick)
+        self._touch(slot)
         return slot
 
     def _hold_boundary(self, zl: ZoneLink, tick: int, res: Reservations) -> None:
@@ -962,17 +975,22 @@ class Engine:
         for i in np.flatnonzero(leaving).tolist():
             slot = int(ids[i])
             uav = self.ids[slot]
-            zl.hand_over(uav, self._handoff_fields(slot), texts[i], lo[i], hi[i], far[i], cells[i])
+            zl.hand_over(uav, self._handoff_fields(slot), texts[i], int(self.leases.version[slot]), tick,
+                         lo[i], hi[i], far[i], cells[i])  # fmt: skip
             self._forget(uav)
         stay = ~leaving
         names = [self.ids[s] for s in ids[stay].tolist()]
         return zl.snapshots(tick, names, lo[stay], hi[stay], far[stay])
 
-    def zone_record(self, slot: int, text: str) -> dict:
-        """The UAV in ``slot`` with its lease ``text``, as a zone's stored state keeps it."""
-        L = self.leases
-        return zone_record(self.zones.tiling, self.ids[slot], self._handoff_fields(slot), text,
-                           L.lo[slot], L.hi[slot], L.far[slot])  # fmt: skip
+    def zone_fields(self, slots: np.ndarray, tick: int) -> dict[str, str]:
+        """The fields (``_handoff_fields``, JSON) of those of ``slots`` due in a zone's stored
+        state at ``tick``: changed since (``_changed``), or their turn (every ``FIELDS_EVERY``)."""
+        due = set(slots[slots % FIELDS_EVERY == tick % FIELDS_EVERY].tolist())
+        here = set(slots.tolist())
+        changed = {s for s in self._changed if self.ids[s] is not None}
+        self._changed = changed - here  # (not leased in this tick: written with its first lease)
+        fields = self._handoff_fields
+        return {self.ids[s]: json.dumps(fields(s), separators=(",", ":")) for s in due | (changed & here)}
 
     def _handoff_fields(self, slot: int) -> dict:
         has_tel = not math.isnan(self.tel_rx[slot])

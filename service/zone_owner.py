@@ -21,13 +21,15 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from airspace.leases import Frontier, Tiling, ZoneSnapshot
 from airspace.policy import Policy
 from airspace.world import World
 
 from .engine import Engine, EngineError, TickResult
 from .store.zones import FENCED, ZoneStore
-from .zoning import ADOPTED_TICKS
+from .zoning import ADOPTED_TICKS, stored_record
 
 #: ticks between two look-ups of old outbox entries in the stored state (``ZoneOwner._sweep``)
 SWEEP_TICKS = 10
@@ -143,11 +145,11 @@ class ZoneOwner:
     def _restore(self, zone: int) -> None:
         """Take back a zone's UAVs from its stored records, and its handoffs in flight."""
         name, e = self.tiling.name(zone), self.engine
-        records = self.store.zone_leases(name)
-        for uav, text in records.items():
-            if uav not in e.slot_of:
-                e.adopt(json.loads(text))
-        self.stored[zone] = set(records)
+        leases, fields = self.store.zone_leases(name), self.store.zone_telemetry(name)
+        for uav, text in leases.items():
+            if uav not in e.slot_of and uav in fields:
+                e.adopt(stored_record(self.tiling, uav, text, fields[uav]))
+        self.stored[zone] = set(leases)
         edge = self.store.edges([name])[name]
         self.inbox_at[zone] = "0"
         if edge is not None:
@@ -276,15 +278,21 @@ class ZoneOwner:
     def _commit(self, result: TickResult, tick: int, taken: list[int]) -> OwnerTick:
         e = self.engine
         by_zone: dict[int, dict[str, str]] = {z: {} for z in self.tokens}
+        fields_by_zone: dict[int, dict[str, str]] = {z: {} for z in self.tokens}
         texts: dict[int, list[str]] = {z: [] for z in self.tokens}
+        held = np.array([e.slot_of.get(u, -1) for u in result.uav_ids], dtype=np.int64)
+        zone = self.tiling.zone_of_cells(e.leases.far[np.maximum(held, 0)]) if len(held) else held
+        fields = e.zone_fields(held[held >= 0], tick)
         zone_of_uav: dict[str, int] = {}
-        for uav, text in zip(result.uav_ids, result.texts, strict=True):
-            slot = e.slot_of.get(uav)
-            if slot is None:  # handed over in this tick: its lease goes in the zone it left
+        for uav, text, slot, z in zip(
+            result.uav_ids, result.texts, held.tolist(), zone.tolist(), strict=True
+        ):
+            if slot < 0:  # handed over in this tick: its lease goes in the zone it left
                 z = e.zones.outbox[uav]["from"]
             else:
-                z = int(self.tiling.zone_of_cells(e.leases.far[slot]))
-                by_zone[z][uav] = json.dumps(e.zone_record(slot, text), separators=(",", ":"))
+                by_zone[z][uav] = text
+                if uav in fields:
+                    fields_by_zone[z][uav] = fields[uav]
             zone_of_uav[uav] = z
             if z in texts:
                 texts[z].append(text)
@@ -296,7 +304,8 @@ class ZoneOwner:
             shots = snaps[z] if before is None else f"{before},{snaps[z]}"
             commits.append(dict(
                 zone=self.tiling.name(z), instance=self.instance, token=token, ttl_ms=self.ttl_ms, tick=tick,
-                leases=by_zone[z], removed=self.stored.get(z, set()) - set(by_zone[z]),
+                leases=by_zone[z], telemetry=fields_by_zone[z],
+                removed=self.stored.get(z, set()) - set(by_zone[z]),
                 edge='{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}",
                 log="[" + ",".join(texts[z]) + "]",
             ))  # fmt: skip

@@ -22,12 +22,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from airspace.leases import box_cells
 from airspace.leases.zones import Frontier, ZoneSnapshot
 
 #: ticks an owner keeps listing a UAV it adopted (its sender drops the outbox entry on reading it)
 ADOPTED_TICKS = 50
 #: ticks an adoption is remembered (a late copy of the handoff is then ignored)
 ADOPTED_MEMORY = 600
+#: a UAV's fields (registration, telemetry, controls) go to its zone's state when they change,
+#: and at least every this many ticks (its lease goes every tick)
+FIELDS_EVERY = 10
 
 
 @dataclass
@@ -165,29 +169,42 @@ class ZoneLink:
             )
         return out
 
-    def hand_over(self, uav: str, fields: dict, lease_text: str, lo, hi, far, origin) -> None:
+    def hand_over(self, uav: str, fields: dict, lease_text: str, version: int, tick: int, lo, hi, far,
+                  origin) -> None:  # fmt: skip
         """Put a UAV leaving this owner's zones in the outbox, with what the receiving owner
-        takes it back from (``record``) and the zone it left (of ``origin``, its cell)."""
-        rec = record(self.tiling, uav, fields, lease_text, lo, hi, far)
+        takes it back from (``record``), the tick of its lease and the zone it left (of
+        ``origin``, its cell)."""
+        far = [int(v) for v in far]
+        zone = int(self.tiling.zone_of_cells(np.array(far)))
+        rec = record(uav, fields, lease_text, version, zone, lo, hi, far)
         left = int(self.tiling.zone_of_cells(np.asarray(origin)))
         rec["from"] = left if left in self.frontier.owned else min(self.frontier.owned)
-        rec["tick"] = int(json.loads(lease_text)["tick"])
+        rec["tick"] = int(tick)
         self.outbox[uav] = rec
         self.handoffs_total += 1
 
 
-def record(tiling, uav: str, fields: dict, lease_text: str, lo, hi, far) -> dict:
-    """A UAV as an owner hands it over and as a zone's stored state keeps it: its lease (text,
-    cell box, far cell, version), the zone of its far cell, and ``fields`` (registration,
-    telemetry and controls, as ``Engine.adopt`` reads them)."""
-    far = [int(v) for v in far]
+def record(uav: str, fields: dict, lease_text: str, version: int, zone: int, lo, hi, far) -> dict:
+    """A UAV as an owner hands it over, and as a new owner takes it back: its lease (text, cell
+    box, far cell, version), the zone of its far cell, and ``fields`` (registration, telemetry
+    and controls, as ``Engine.adopt`` reads them)."""
     return {
         "id": uav,
-        "version": int(json.loads(lease_text)["version"]),
+        "version": int(version),
         "lease": lease_text,
         "lo": [int(v) for v in lo],
         "hi": [int(v) for v in hi],
-        "far": far,
-        "zone": int(tiling.zone_of_cells(np.array(far))),
+        "far": [int(v) for v in far],
+        "zone": int(zone),
         **fields,
     }
+
+
+def stored_record(tiling, uav: str, lease_text: str, fields_text: str) -> dict:
+    """A UAV back from a zone's stored state: its lease (the ``leases`` hash) and its fields (the
+    ``telemetry`` hash, written when they change and every ``FIELDS_EVERY`` ticks)."""
+    lease = json.loads(lease_text)
+    lo, hi = box_cells(tiling.world.p_min, tiling.world.cell, lease["min"], lease["max"])
+    far = tiling.world.cell_index(np.asarray(lease["target"], dtype=np.float64))
+    zone = int(tiling.zone_of_cells(far))
+    return record(uav, json.loads(fields_text), lease_text, lease["version"], zone, lo, hi, far)

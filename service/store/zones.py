@@ -34,7 +34,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from itertools import chain
+from itertools import chain, islice
 from typing import Any, NamedTuple, Protocol
 
 import redis
@@ -352,8 +352,11 @@ class MemoryZones:
             for zone, at in after.items():
                 z = self._zones.get(check_zone(zone))
                 n = int(at.split("-", 1)[0])
-                found = [] if z is None else [(f"{i}-0", t) for i, t in z.inbox if i > n]
-                out[zone] = found[:INBOX_BATCH]
+                found = []
+                if z is not None and z.inbox:  # (positions are consecutive: start where n + 1 is)
+                    first = max(0, n + 1 - z.inbox[0][0])
+                    found = [(f"{i}-0", t) for i, t in islice(z.inbox, first, first + INBOX_BATCH)]
+                out[zone] = found
             return out
 
     def announce(self, instance: str, ttl_ms: int) -> list[str]:
