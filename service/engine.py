@@ -982,10 +982,11 @@ class Engine:
         names = [self.ids[s] for s in ids[stay].tolist()]
         return zl.snapshots(tick, names, lo[stay], hi[stay], far[stay])
 
-    def zone_fields(self, slots: np.ndarray, tick: int) -> dict[str, str]:
+    def zone_fields(self, slots: np.ndarray, tick: int, also=()) -> dict[str, str]:
         """The fields (``_handoff_fields``, JSON) of those of ``slots`` due in a zone's stored
-        state at ``tick``: changed since (``_changed``), or their turn (every ``FIELDS_EVERY``)."""
-        due = set(slots[slots % FIELDS_EVERY == tick % FIELDS_EVERY].tolist())
+        state at ``tick``: changed since (``_changed``), their turn (every ``FIELDS_EVERY``), or
+        in ``also``."""
+        due = set(slots[slots % FIELDS_EVERY == tick % FIELDS_EVERY].tolist()) | set(also)
         here = set(slots.tolist())
         changed = {s for s in self._changed if self.ids[s] is not None}
         self._changed = changed - here  # (not leased in this tick: written with its first lease)

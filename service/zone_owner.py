@@ -147,8 +147,8 @@ class ZoneOwner:
         name, e = self.tiling.name(zone), self.engine
         leases, fields = self.store.zone_leases(name), self.store.zone_telemetry(name)
         for uav, text in leases.items():
-            if uav not in e.slot_of and uav in fields:
-                e.adopt(stored_record(self.tiling, uav, text, fields[uav]))
+            if uav not in e.slot_of:
+                e.adopt(stored_record(self.tiling, uav, text, fields.get(uav)))
         self.stored[zone] = set(leases)
         edge = self.store.edges([name])[name]
         self.inbox_at[zone] = "0"
@@ -282,7 +282,12 @@ class ZoneOwner:
         texts: dict[int, list[str]] = {z: [] for z in self.tokens}
         held = np.array([e.slot_of.get(u, -1) for u in result.uav_ids], dtype=np.int64)
         zone = self.tiling.zone_of_cells(e.leases.far[np.maximum(held, 0)]) if len(held) else held
-        fields = e.zone_fields(held[held >= 0], tick)
+        # (a UAV new in a zone's state, from another of this owner's zones too: its fields with it)
+        arrived = [
+            s for u, s, z in zip(result.uav_ids, held.tolist(), zone.tolist(), strict=True)
+            if s >= 0 and u not in self.stored.get(z, ())
+        ]  # fmt: skip
+        fields = e.zone_fields(held[held >= 0], tick, arrived)
         zone_of_uav: dict[str, int] = {}
         for uav, text, slot, z in zip(
             result.uav_ids, result.texts, held.tolist(), zone.tolist(), strict=True

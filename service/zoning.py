@@ -200,11 +200,21 @@ def record(uav: str, fields: dict, lease_text: str, version: int, zone: int, lo,
     }
 
 
-def stored_record(tiling, uav: str, lease_text: str, fields_text: str) -> dict:
+#: a UAV's fields when a zone's state has its lease only (they are written with its first lease
+#: there, so this should not happen): it is taken back without a destination rather than lost
+NO_FIELDS = {
+    "destination": None, "mission_tick": 0, "priority": 0, "emergency": False, "command": 0, "ack": -1,
+    "violations": 0, "flown": True, "telemetry": None,
+}  # fmt: skip
+
+
+def stored_record(tiling, uav: str, lease_text: str, fields_text: str | None) -> dict:
     """A UAV back from a zone's stored state: its lease (the ``leases`` hash) and its fields (the
-    ``telemetry`` hash, written when they change and every ``FIELDS_EVERY`` ticks)."""
+    ``telemetry`` hash, written with its first lease in the zone, when they change, and every
+    ``FIELDS_EVERY`` ticks)."""
     lease = json.loads(lease_text)
     lo, hi = box_cells(tiling.world.p_min, tiling.world.cell, lease["min"], lease["max"])
     far = tiling.world.cell_index(np.asarray(lease["target"], dtype=np.float64))
     zone = int(tiling.zone_of_cells(far))
-    return record(uav, json.loads(fields_text), lease_text, lease["version"], zone, lo, hi, far)
+    fields = NO_FIELDS if fields_text is None else json.loads(fields_text)
+    return record(uav, fields, lease_text, lease["version"], zone, lo, hi, far)

@@ -196,6 +196,26 @@ def test_a_paused_owner_that_wakes_up_is_refused_and_steps_down():
     c.zone_logs_once_per_tick()
 
 
+def test_every_owner_stalled_past_its_ttl_at_once_loses_no_uav():
+    """All lose their zones together (a machine that stalls) and take them back: UAVs that had
+    moved between two zones of one owner come back too (their state went with them)."""
+    c = Cluster(40, seed=3)
+    for o in c.owners:
+        o.share = TILING.count
+    for _ in range(20):
+        c.step()
+    c.down = {0, 1, 2, 3}
+    for _ in range(8):  # 0.8 s
+        c.step()
+    c.down = set()
+    for _ in range(30):
+        c.step()
+    assert not c.overlaps
+    for uav in c.pos:
+        assert c.leases[uav][-1]["tick"] == c.tick, uav
+        assert c.held_once(uav, c.owners), uav
+
+
 @pytest.mark.parametrize("ttl_ms", [300, 500, 1000])
 def test_the_takeover_time_follows_the_ttl(ttl_ms):
     """A zone is taken once the TTL since its owner's last commit has run out, never before."""
