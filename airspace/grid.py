@@ -14,6 +14,7 @@ here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]
   write, kept for the next decision up to a bound, and given back beyond it: it holds what
   recent decisions wrote, not the volume.
 * ``CountGrid``: small counts (building hits at cell centres) as a few bit layers.
+* ``KeyCounts``: counts for the few keys counted (sorted keys and their counts).
 * ``KeySet``: the sorted keys of a ``BitGrid``'s set cells (free cells, destination cells) without
   listing them: its length, and the i-th key, from per-column counts.
 
@@ -235,13 +236,57 @@ class ScratchGrid:
         self._written.clear()
 
     def release(self) -> None:
-        """Every cell back to the fill, and every run given back."""
+        """Every cell back to the fill, and every run given back (the runs not written since the
+        last reset hold the fill already)."""
+        for at in self._written:
+            self.data[at] = self.fill
+        self._written.clear()
         for segments in self._segments:
             self.table[segments] = 0
         self._segments.clear()
-        self._written.clear()
-        self.data[1 << self.shift : self.rows << self.shift] = self.fill
         self.rows = 1
+
+
+class KeyCounts:
+    """Counts per key for the keys counted only (e.g. UAV-steps per cell over a window of ticks):
+    their keys sorted, and their counts; reads and writes by arrays of distinct keys, as a zeroed
+    dense array would take them, and a key whose count falls to 0 is forgotten."""
+
+    def __init__(self) -> None:
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.counts = np.zeros(0, dtype=np.int64)
+
+    def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not len(self.keys):
+            return np.zeros(keys.shape, dtype=np.int64), np.zeros(keys.shape, dtype=bool)
+        at = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        return at, self.keys[at] == keys
+
+    def __getitem__(self, keys: np.ndarray) -> np.ndarray:
+        at, found = self._find(np.asarray(keys))
+        return np.where(found, self.counts[at], 0) if len(self.keys) else np.zeros(found.shape, np.int64)
+
+    def __setitem__(self, keys: np.ndarray, values) -> None:
+        keys = np.asarray(keys)
+        values = np.broadcast_to(np.asarray(values, dtype=np.int64), keys.shape)
+        at, found = self._find(keys)
+        self.counts[at[found]] = values[found]
+        new = ~found & (values != 0)
+        if new.any():
+            order = np.argsort(keys[new])
+            added, value = keys[new][order], values[new][order]
+            where = np.searchsorted(self.keys, added)
+            self.keys, self.counts = np.insert(self.keys, where, added), np.insert(self.counts, where, value)
+        if np.any(values[found] == 0):
+            keep = self.counts != 0
+            self.keys, self.counts = self.keys[keep], self.counts[keep]
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @property
+    def nbytes(self) -> int:
+        return self.keys.nbytes + self.counts.nbytes
 
 
 def scratch(size: int, fill, dtype, dense: bool | None = None):

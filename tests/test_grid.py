@@ -9,7 +9,7 @@ import pytest
 
 import airspace.world as world_mod
 from airspace.generate import city_world
-from airspace.grid import BitGrid, ScratchGrid, SegmentBuilder, add_at, minimum_at, reset
+from airspace.grid import BitGrid, KeyCounts, ScratchGrid, SegmentBuilder, add_at, minimum_at, reset
 from airspace.leases import Reservations
 from airspace.leases.closures import Closures, Volume
 from airspace.observation import observe
@@ -215,3 +215,21 @@ def test_packed_grids_read_like_arrays():
     assert bits[keys].dtype == bool and seg[keys].dtype == np.float32
     assert bits[5] == a[5] and seg[7] == v[7]
     assert seg.data.size < 1000  # the zero runs share one row
+
+
+def test_key_counts_are_the_dense_counts():
+    rng = np.random.default_rng(5)
+    ref, counts = np.zeros(5000, dtype=np.int64), KeyCounts()
+    window = []
+    for _ in range(200):  # a sliding window of ticks, as the engine's entropy keeps it
+        keys = rng.integers(0, 5000, rng.integers(0, 40))
+        window.append(keys)
+        changes = [(keys, 1)] + ([(window.pop(0), -1)] if len(window) > 10 else [])
+        for add, sign in changes:
+            u, k = np.unique(add, return_counts=True)
+            old = counts[u]
+            np.testing.assert_array_equal(old, ref[u])
+            ref[u] = old + sign * k
+            counts[u] = old + sign * k
+        np.testing.assert_array_equal(counts[np.arange(5000)], ref)
+        assert len(counts) == np.count_nonzero(ref)  # (only the keys counted are held)
