@@ -12,7 +12,6 @@ import logging
 import secrets
 import socket
 import time
-from pathlib import Path
 
 from airspace.geodesy import EnuFrame
 from airspace.policy import load_policy
@@ -26,22 +25,11 @@ from .engine import Engine, TickResult
 from .operator_stream import OperatorStream
 from .settings import Settings
 from .sockets import Sockets
+from .startup import load_world
 from .store import Commit, Fence, LeaderLost, Store, open_store
 from .ticker import Ticker
 
 log = logging.getLogger("pharos.service")
-
-
-def load_world(path: Path) -> World:
-    """A ``pharos.map/1`` or ``pharos.scenario/1`` file's world."""
-    from airspace.osm import load_map  # (pydantic models a supervised worker does not need)
-    from airspace.scenario import load_scenario
-
-    head = json.loads(Path(path).read_text())
-    fmt = head.get("format") if isinstance(head, dict) else None
-    if fmt == "pharos.scenario/1":
-        return load_scenario(path).to_world()
-    return load_map(path)
 
 
 class Service:

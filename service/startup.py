@@ -1,11 +1,18 @@
-"""Starting the service: how long each step took, said in the log line of a worker that serves
-(``pharos bench start`` reads it to say where a cold start's time goes), and the collector then."""
+"""Starting the service: the map's world, how long each step took (said in the log line of a
+worker that serves; ``pharos bench start`` reads it to say where a cold start's time goes), and
+the collector meanwhile."""
 
 from __future__ import annotations
 
 import gc
+import json
 import logging
 import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from airspace.world import World
 
 #: what the clock started at, and when (monotonic)
 _began: tuple[str, float] = ("the process started", time.monotonic())
@@ -63,3 +70,17 @@ def log_to_stderr(level: str) -> None:
     """``pharos serve``'s log: its lines from ``level`` up, with their time and logger, to stderr
     (nothing if this process has a log already)."""
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def load_world(path: Path) -> World:
+    """A ``pharos.map/1`` or ``pharos.scenario/1`` file's world. (Here, not with the service: the
+    supervisor loads it while its first worker imports the service, and does not wait for the
+    service's own modules first.)"""
+    from airspace.osm import load_map  # (pydantic models a supervised worker does not need)
+    from airspace.scenario import load_scenario
+
+    head = json.loads(Path(path).read_text())
+    fmt = head.get("format") if isinstance(head, dict) else None
+    if fmt == "pharos.scenario/1":
+        return load_scenario(path).to_world()
+    return load_map(path)

@@ -117,7 +117,7 @@ def bind(host: str, port: int, backlog: int = 2048) -> socket.socket:
 
 def preload(settings: Settings) -> World | None:
     """The map's world (None if it does not load: the worker then says why, loading it itself)."""
-    from .runtime import load_world
+    from .startup import load_world
 
     try:
         return load_world(settings.map)
