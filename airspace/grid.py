@@ -52,6 +52,13 @@ class BitGrid:
     def __init__(self, size: int, bits: np.ndarray):
         self.size, self.bits = size, bits
         self.dtype = np.dtype(bool)
+        self._bytes = memoryview(bits)  # (one key at a time: Python ints, no numpy scalars)
+
+    def __getstate__(self) -> dict:
+        return {"size": self.size, "bits": self.bits}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["size"], state["bits"])
 
     @staticmethod
     def pack(part: np.ndarray) -> np.ndarray:
@@ -69,7 +76,7 @@ class BitGrid:
     def __getitem__(self, keys):
         if isinstance(keys, (int, np.integer)):
             k = int(keys)
-            return bool((self.bits[k >> 3] >> (k & 7)) & 1)
+            return bool((self._bytes[k >> 3] >> (k & 7)) & 1)
         keys = np.asarray(keys)
         shift = (keys & 7).astype(np.uint8)
         return ((self.bits[keys >> 3] >> shift) & np.uint8(1)).view(bool)
@@ -202,11 +209,11 @@ class ScratchGrid:
         mark = -1 - np.arange(len(segments), dtype=self.table.dtype)
         self.table[segments] = mark
         segments = segments[self.table[segments] == mark]
-        used, need = self.rows << self.shift, (self.rows + len(segments)) << self.shift
-        if need > len(self.data):
-            grown = np.full(max(need, 2 * len(self.data)), self.fill, dtype=self.dtype)
-            grown[:used] = self.data[:used]
-            self.data = grown
+        need = (self.rows + len(segments)) << self.shift
+        if need > len(self.data):  # (in place: nothing keeps a view of ``data``)
+            old = len(self.data)
+            self.data.resize(max(need, 2 * old), refcheck=False)
+            self.data[old:] = self.fill
         self.table[segments] = (
             np.arange(self.rows, self.rows + len(segments), dtype=self.table.dtype) << self.shift
         )

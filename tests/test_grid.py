@@ -4,6 +4,8 @@ on random inputs; the scratch grid behaves as the numpy array it replaces."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -214,6 +216,9 @@ def test_packed_grids_read_like_arrays():
     np.testing.assert_array_equal(seg[keys], v[keys])
     assert bits[keys].dtype == bool and seg[keys].dtype == np.float32
     assert bits[5] == a[5] and seg[7] == v[7]
+    again = pickle.loads(pickle.dumps(bits))  # (a world goes to its worker pickled)
+    np.testing.assert_array_equal(again[keys], a[keys])
+    assert again[int(keys[0, 0])] == a[keys[0, 0]]
     assert seg.data.size < 1000  # the zero runs share one row
 
 
