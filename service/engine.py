@@ -917,7 +917,11 @@ class Engine:
             raise ValueError(f"a snapshot of tick {snapshot.tick}, after this engine's last ({self.tick})")
         taken = []
         for record in self.zones.receive(snapshot, self.slot_of):
-            self.adopt(record)
+            try:
+                self.adopt(record)
+            except EngineError as exc:  # (e.g. max_uavs: its sender keeps it, and its box held)
+                log.error("cannot take over UAV %s from zone %d: %s", record["id"], snapshot.zone, exc)
+                continue
             taken.append(record["id"])
         return taken
 

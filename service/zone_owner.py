@@ -18,6 +18,7 @@ missing), and the UAVs inside hold in their last leases.
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -28,8 +29,11 @@ from airspace.policy import Policy
 from airspace.world import World
 
 from .engine import Engine, EngineError, TickResult
+from .store.base import StoreError
 from .store.zones import FENCED, ZoneStore
 from .zoning import ADOPTED_TICKS, stored_record
+
+log = logging.getLogger("pharos.zones")
 
 #: ticks between two look-ups of old outbox entries in the stored state (``ZoneOwner._sweep``)
 SWEEP_TICKS = 10
@@ -89,6 +93,10 @@ class ZoneOwner:
         self.messages_rejected = 0
         self.messages_dropped = 0
         self._next_sweep = 0
+        #: when the last commit of every held zone went through (its keys last a TTL from there)
+        self._renewed_at: float | None = None
+        #: per zone taken over: the last tick its previous owner stored (not to be written again)
+        self._floor: dict[int, int] = {}
         self._first_tick: int | None = None
         self._alive: list[str] = []
         self.takeovers = 0
@@ -103,7 +111,10 @@ class ZoneOwner:
             if self._first_tick is None:
                 self._first_tick = tick
             # (alive as long as it could hold a zone: one that died leaves the count with its zones)
-            self._alive = self.store.announce(self.instance, self.ttl_ms)
+            try:
+                self._alive = self.store.announce(self.instance, self.ttl_ms)
+            except StoreError:  # (the node with the list is away: go on with the last one)
+                pass
             if (tick - self._first_tick) * self.engine.period * 1000 < self.ttl_ms:
                 return []
             self.share = -(-self.tiling.count // max(len(self._alive), 1))
@@ -120,7 +131,8 @@ class ZoneOwner:
         for z in candidates:
             if len(taken) >= room:
                 break
-            if owners[self.tiling.name(z)] is not None:
+            held = owners[self.tiling.name(z)]
+            if held is not None and held.instance != self.instance:  # (its own earlier run's: at once)
                 continue
             token = self.store.acquire(self.tiling.name(z), self.instance, self.ttl_ms)
             if token:
@@ -130,7 +142,22 @@ class ZoneOwner:
             self._retarget()
             for z in taken:
                 self._restore(z)
+            self._adopt_own()
         return taken
+
+    def _adopt_own(self) -> None:
+        """Handoffs this owner sent (or took over from a zone's edge) that are bound for a zone
+        it now holds itself: it takes those UAVs over (nobody else will)."""
+        e = self.engine
+        for uav, record in list(e.zones.outbox.items()):
+            if uav not in e.slot_of and e.zones.frontier.owns(np.asarray(record["far"])):
+                self._adopt(record)
+
+    def _adopt(self, record: dict) -> None:
+        try:
+            self.engine.adopt(record)
+        except EngineError as exc:  # (e.g. max_uavs: its sender keeps it, and its box held)
+            log.error("zone owner %s: cannot take over UAV %s: %s", self.instance, record["id"], exc)
 
     def _retarget(self) -> None:
         e = self.engine
@@ -148,8 +175,10 @@ class ZoneOwner:
         leases, fields = self.store.zone_leases(name), self.store.zone_telemetry(name)
         for uav, text in leases.items():
             if uav not in e.slot_of:
-                e.adopt(stored_record(self.tiling, uav, text, fields.get(uav)))
+                self._adopt(stored_record(self.tiling, uav, text, fields.get(uav)))
         self.stored[zone] = set(leases)
+        # (ticks it stored are not written again: a clock behind the last owner's must catch up)
+        self._floor[zone] = self.store.zone_tick(name)
         edge = self.store.edges([name])[name]
         self.inbox_at[zone] = "0"
         if edge is not None:
@@ -191,17 +220,19 @@ class ZoneOwner:
         self.stored.pop(zone, None)
         self._edges.pop(zone, None)
         self.inbox_at.pop(zone, None)
+        self._floor.pop(zone, None)
         self.given_up += 1
         for uav, slot in list(e.slot_of.items()):
             if int(self.tiling.zone_of_cells(e.leases.far[slot])) == zone:
                 e._forget(uav)
         for uav, record in list(e.zones.outbox.items()):
-            if record["zone"] == zone:
+            if record["from"] == zone:  # (the zone's edge has it: its new owner sends it on)
                 del e.zones.outbox[uav]
         if self.tokens:
             self._retarget()
         else:
             e.zones = None
+            self._renewed_at = None
 
     def _edge(self, text: str) -> tuple[str, list[ZoneSnapshot]]:
         """A zone's edge as its owner commits it: the inbox position read up to, and the
@@ -214,12 +245,19 @@ class ZoneOwner:
 
     def tick(self, now: float, tick: int) -> OwnerTick:
         """Tick ``tick`` (the airspace's: every owner numbers ticks alike) at time ``now``."""
-        taken = self._take(tick)
         e = self.engine
-        if not self.tokens:
-            return OwnerTick(None, taken=taken)
-        zl = e.zones
         e.resume_at(tick - 1)
+        lapsed = []
+        if self.tokens and self._renewed_at is not None and now - self._renewed_at >= self.ttl_ms / 1000:
+            lapsed = list(self.tokens)  # (no commit for a TTL: each may be another's by now)
+            for z in lapsed:
+                self._give_up(z)
+        taken = self._take(tick)
+        if not self.tokens:
+            return OwnerTick(None, taken=taken, lost=lapsed)
+        if self._renewed_at is None:  # (taken just now: they last a TTL from here at least)
+            self._renewed_at = now
+        zl = e.zones
         self._sweep(tick)
         names = [self.tiling.name(z) for z in zl.frontier.neighbours]
         for edge in self.store.edges(names).values():
@@ -229,7 +267,9 @@ class ZoneOwner:
                     e.receive(before[-1])
         self._read_inbox(now, tick)
         result = e.step(now)
-        return self._commit(result, tick, taken)
+        out = self._commit(result, tick, taken, now)
+        out.lost = lapsed + out.lost
+        return out
 
     def _read_inbox(self, now: float, tick: int) -> None:
         """What instances posted for the held zones' UAVs since the last read: registrations,
@@ -249,8 +289,9 @@ class ZoneOwner:
             self._apply(message, now, tick, posted)
 
     def _apply(self, m: dict, now: float, tick: int, posted: int) -> None:
-        e, uav = self.engine, m["id"]
+        e = self.engine
         try:
+            uav = m["id"]
             if m["type"] == "register" and uav not in e.slot_of:
                 e.register(uav)
                 if m.get("destination") is not None:
@@ -274,8 +315,12 @@ class ZoneOwner:
                 e.set_destination(uav, m["position"])
         except EngineError:
             self.messages_rejected += 1
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:  # (not ours to crash on)
+            self.messages_rejected += 1
+            log.warning("zone owner %s: a malformed inbox message (%s: %s) skipped", self.instance,
+                        type(exc).__name__, exc)  # fmt: skip
 
-    def _commit(self, result: TickResult, tick: int, taken: list[int]) -> OwnerTick:
+    def _commit(self, result: TickResult, tick: int, taken: list[int], now: float) -> OwnerTick:
         e = self.engine
         by_zone: dict[int, dict[str, str]] = {z: {} for z in self.tokens}
         fields_by_zone: dict[int, dict[str, str]] = {z: {} for z in self.tokens}
@@ -314,18 +359,24 @@ class ZoneOwner:
                 edge='{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}",
                 log="[" + ",".join(texts[z]) + "]",
             ))  # fmt: skip
-        lost = []
-        for (z, _), written in zip(held, self.store.commit_many(commits), strict=True):
-            if written == FENCED:
-                lost.append(z)
-            else:
-                self.stored[z] = set(by_zone[z])
-                self._edges[z] = snaps[z]
-        for z in lost:
-            self._give_up(z)
+        renewing = now  # (before the commits are sent: the keys last at least a TTL from here)
+        written = self.store.commit_many(commits)
+        if FENCED in written:
+            # another instance holds one of its zones: it sends nothing of this tick, and steps
+            # down from all of them (a UAV may have moved between a lost zone and a kept one);
+            # those still its own it takes back at once, from what it just stored
+            lost = list(self.tokens)
+            for z in lost:
+                self._give_up(z)
+            return OwnerTick(result, [], taken, lost)
+        self._renewed_at = renewing
+        for z, _ in held:
+            self.stored[z] = set(by_zone[z])
+            self._edges[z] = snaps[z]
+        behind = {z for z, _ in held if tick <= self._floor.get(z, 0)}  # (stored already: not written)
         sent = [
             (uav, text)
             for uav, text in zip(result.uav_ids, result.texts, strict=True)
-            if zone_of_uav[uav] not in lost
+            if zone_of_uav[uav] not in behind
         ]
-        return OwnerTick(result, sent, taken, lost)
+        return OwnerTick(result, sent, taken, [])

@@ -140,13 +140,16 @@ class ZoneLink:
     def snapshots(self, tick: int, ids: list[str | None], lo: np.ndarray, hi: np.ndarray,
                   far: np.ndarray) -> list[ZoneSnapshot]:  # fmt: skip
         """One snapshot per owned zone after tick ``tick``: the given leases (this tick's, of
-        this owner's UAVs and those it holds for others) that a neighbour needs, by the zone
-        of their far cell, with the UAVs handed over and not yet confirmed; in each, the
-        outbox entries bound for one of that zone's neighbours."""
+        this owner's UAVs) that a neighbour needs, in the snapshot of the zone of their far
+        cell, and the boxes of the UAVs handed over and not yet confirmed, in that of the zone
+        they left (each lease's zone, for the permissions, stays that of its far cell); in
+        each, the outbox entries bound for one of that zone's neighbours."""
+        where = self.tiling.zone_of_cells(far) if len(far) else np.zeros(0, np.int64)
         if self.outbox:  # (their boxes stay held, and published, until the receiver has them)
             plo, phi, pfar = self.pending_boxes()
             ids = [*ids, *self.outbox]
             lo, hi, far = np.concatenate([lo, plo]), np.concatenate([hi, phi]), np.concatenate([far, pfar])
+            where = np.concatenate([where, [r["from"] for r in self.outbox.values()]])
         zone = self.tiling.zone_of_cells(far) if len(far) else np.zeros(0, np.int64)
         keep = self.frontier.published(lo, hi) if len(lo) else np.zeros(0, bool)
         self.last = Published(tick, lo[keep], hi[keep], zone[keep])
@@ -154,7 +157,7 @@ class ZoneLink:
         self.adopted = {u: vt for u, vt in self.adopted.items() if tick - vt[1] <= ADOPTED_MEMORY}
         out = []
         for z in sorted(self.frontier.owned):
-            at = np.flatnonzero(keep & (zone == z))
+            at = np.flatnonzero(keep & (where == z))
             out.append(
                 ZoneSnapshot(
                     zone=z,
