@@ -23,7 +23,10 @@ def evaluate(
     ctx: typer.Context,
     scenario: Annotated[Path | None, typer.Option(help="a pharos.scenario/1 file")] = None,
     controller: Annotated[
-        str, typer.Option(help="pharos, astar, ipopt, greedy, hover, pibt or pibt-fear")
+        str,
+        typer.Option(
+            help="pharos, astar, ipopt, greedy, hover, pibt, pibt-fear, pibt-high (+ :key=value options)"
+        ),
     ] = "pharos",
     model: Annotated[Path | None, typer.Option(help="ONNX model (pharos) (default: the shipped one)")] = None,
     steps: Annotated[int | None, typer.Option(help="steps to simulate (default: the scenario's)")] = None,
