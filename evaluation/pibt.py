@@ -1,5 +1,6 @@
 """PIBT (Okumura et al., priority inheritance with backtracking) as an evaluation controller,
-adapted to exclusive-space leases, and its fear-aware variant ``pibt-fear``.
+adapted to exclusive-space leases, its fear-aware variant ``pibt-fear``, ``pibt-high`` (climb
+first, descend last among equally short moves) and further ranking options (``PibtOptions``).
 
 One call plans one step. A UAV's lease covers its cell and its next cell, so a move may enter
 only a cell that no other UAV holds (its cell or its last lease: the action mask) and nobody has
