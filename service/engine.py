@@ -907,6 +907,13 @@ class Engine:
         """Tick only the zones of ``frontier`` (other owners tick the rest): from now on the
         engine reads their snapshots (``receive``) and publishes its own (``TickResult.snapshots``)."""
         self.zones = ZoneLink(frontier)
+        world = self.world
+        self.contingencies.allowed = lambda keys: self.zones.frontier.owns(world.key_to_index(keys))
+
+    def leave_zones(self) -> None:
+        """It ticks no zone any more (every UAV forgotten first): back to no boundary at all."""
+        self.zones = None
+        self.contingencies.allowed = None
 
     def receive(self, snapshot: ZoneSnapshot) -> list[str]:
         """A neighbouring zone's snapshot, before the next tick: takes over the UAVs handed to

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Iterable
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,13 +74,18 @@ class ZoneOwner:
         ttl_ms: int = 500,
         share: int | None = None,
         prefer: Iterable[int] = (),
+        clock: Callable[[], float] = time.time,
         **engine_options,
     ):
         self.instance, self.tiling, self.store, self.ttl_ms = instance, tiling, store, ttl_ms
+        self.clock = clock
         self.fair = share is None
         self.share = share or 0
         self.prefer = list(prefer)
         self.engine = Engine(world, policy, **engine_options)
+        #: it stops counting on its zones this long before their keys could lapse (the tick's
+        #: work and the commit's way to the store must fit in it)
+        self.margin_s = min(0.4 * ttl_ms / 1000, 2 * self.engine.period)
         self.tokens: dict[int, int] = {}
         #: the UAVs each held zone's stored state has (so a commit removes those that left)
         self.stored: dict[int, set[str]] = {}
@@ -231,7 +237,7 @@ class ZoneOwner:
         if self.tokens:
             self._retarget()
         else:
-            e.zones = None
+            e.leave_zones()
             self._renewed_at = None
 
     def _edge(self, text: str) -> tuple[str, list[ZoneSnapshot]]:
@@ -248,15 +254,15 @@ class ZoneOwner:
         e = self.engine
         e.resume_at(tick - 1)
         lapsed = []
-        if self.tokens and self._renewed_at is not None and now - self._renewed_at >= self.ttl_ms / 1000:
-            lapsed = list(self.tokens)  # (no commit for a TTL: each may be another's by now)
+        if self.tokens and self._lapsing():
+            lapsed = list(self.tokens)  # (no commit for about a TTL: each may be another's by now)
             for z in lapsed:
                 self._give_up(z)
         taken = self._take(tick)
         if not self.tokens:
             return OwnerTick(None, taken=taken, lost=lapsed)
         if self._renewed_at is None:  # (taken just now: they last a TTL from here at least)
-            self._renewed_at = now
+            self._renewed_at = self.clock()
         zl = e.zones
         self._sweep(tick)
         names = [self.tiling.name(z) for z in zl.frontier.neighbours]
@@ -270,6 +276,16 @@ class ZoneOwner:
         out = self._commit(result, tick, taken, now)
         out.lost = lapsed + out.lost
         return out
+
+    def _lapsing(self) -> bool:
+        """Whether its zones' keys may lapse before a commit sent now arrives: a TTL since the
+        last commit that renewed them all, less ``margin_s``. It then gives every zone up rather
+        than write some and be refused others (a UAV moving between two of its zones would end up
+        in both zones' states)."""
+        return (
+            self._renewed_at is not None
+            and self.clock() - self._renewed_at >= self.ttl_ms / 1000 - self.margin_s
+        )
 
     def _read_inbox(self, now: float, tick: int) -> None:
         """What instances posted for the held zones' UAVs since the last read: registrations,
@@ -359,7 +375,12 @@ class ZoneOwner:
                 edge='{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}",
                 log="[" + ",".join(texts[z]) + "]",
             ))  # fmt: skip
-        renewing = now  # (before the commits are sent: the keys last at least a TTL from here)
+        if self._lapsing():  # (the tick took too long: its commits might come after the keys lapse)
+            lost = list(self.tokens)
+            for z in lost:
+                self._give_up(z)
+            return OwnerTick(result, [], taken, lost)
+        renewing = self.clock()  # (before the commits are sent: the keys last a TTL from here at least)
         written = self.store.commit_many(commits)
         if FENCED in written:
             # another instance holds one of its zones: it sends nothing of this tick, and steps

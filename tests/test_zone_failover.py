@@ -52,6 +52,7 @@ class Cluster:
                 ttl_ms=ttl_ms,
                 share=len(shares[k]),
                 prefer=shares[k],
+                clock=lambda: self.now,
             )  # fmt: skip
             for k in range(4)
         ]

@@ -59,6 +59,9 @@ class Contingencies:
         self.hi = np.zeros((capacity, 3), dtype=np.int64)
         self.cells: dict[int, np.ndarray] = {}
         self.todo: set[int] = set()
+        #: with zones: which cells (keys → bool) a volume may grow into, those of the owner's
+        #: zones (a neighbour decides its own cells in the same tick); None: every free cell
+        self.allowed = None
 
     def grow(self, capacity: int) -> None:
         old = len(self.lo)
@@ -120,7 +123,8 @@ class Contingencies:
         def free_cells(keys: np.ndarray) -> np.ndarray:  # no building, nobody else's lease or UAV
             held, there = owner[keys], here[keys]
             mine = ((held == -1) | (held == holder)) & ((there < 0) | (there == holder))
-            return mine & ~world.blocked[keys]
+            mine &= ~world.blocked[keys]
+            return mine if self.allowed is None else mine & self.allowed(keys)
 
         self.lo[slot], self.hi[slot] = grow_box(
             world, self.lo[slot], self.hi[slot], self.margin_cells, free_cells
