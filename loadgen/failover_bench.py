@@ -4,8 +4,8 @@ past its TTL and woken up (SIGCONT).
 
 The fleet keeps to its leases (each UAV is at the target of the newest lease it got by the end of
 the step), reports every tick into the inbox of the zone it is in, and is given a new destination
-on arrival. It prints the takeover time (from the fault until every zone of the failed instance
-is held and committed by another), the overlapping leases (an independent check of every lease
+on arrival. It prints the takeover time (from the fault until the owner key of every zone of the
+failed instance names another, polled every tick), the overlapping leases (an independent check of every lease
 received, pairwise among those valid at the same time), the UAVs lost (no lease in the last second),
 the leases missed per UAV over the failure, and whether every zone's lease log holds each tick once.
 """
