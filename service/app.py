@@ -1,4 +1,5 @@
-"""The app factory: ``create_app(settings)`` → a FastAPI app with the service inside."""
+"""The app factory: ``create_app(settings)`` → a FastAPI app with the service inside; and
+``run_server``: that app on a listening socket, under uvicorn."""
 
 from __future__ import annotations
 
@@ -129,9 +130,9 @@ def create_app(
         tokens.router,
         dashboard.router,
     ):
-        # their routes as they were built when their modules were imported (once per process, by
-        # the supervisor for every worker): ``include_router`` builds each again for every app,
-        # on its first request, which was 0.1–0.2 s of CPU before a worker's first answer
+        # their routes as they were built when their modules were imported (once per process, and
+        # a later worker inherits them from the supervisor): ``include_router`` builds each again
+        # for every app, on its first request, which was 0.1–0.2 s of CPU before a worker's first answer
         app.router.routes.extend(r.routes)
     docs.install(app)
 
