@@ -192,8 +192,8 @@ def test_a_paused_owner_that_wakes_up_is_refused_and_steps_down():
     for _ in range(30):
         c.step()
     assert not c.overlaps, c.overlaps[:5]
-    for uav in c.pos:
-        assert c.held_once(uav, c.owners), uav
+    for uav in c.pos:  # (a lease in the last tick: not left in an outbox for good)
+        assert c.held_once(uav, c.owners) and c.leases[uav][-1]["tick"] == c.tick, uav
     c.zone_logs_once_per_tick()
 
 

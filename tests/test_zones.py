@@ -152,7 +152,8 @@ class Airspace:
         self.pos[uav] = self.world.cell_centre(start).tolist()
         self.leases[uav] = []
 
-    def tick(self, drops=lambda owner, snapshot: False, new_destination=None) -> None:
+    def tick(self, drops=lambda owner, snapshot: False, new_destination=None, quiet=()) -> None:
+        """One tick; UAVs in ``quiet`` send nothing and stay where they are (they go stale)."""
         for k, e in enumerate(self.engines):
             if e.zones is None:
                 continue
@@ -161,7 +162,7 @@ class Airspace:
                     e.receive(s)
         for uav, p in self.pos.items():
             e = self.holder(uav)
-            if e is not None:
+            if e is not None and uav not in quiet:
                 e.ingest(uav, p, [0.0, 0.0, 0.0], self.now, now=self.now, lease_version=self.flying.get(uav))
         got: dict[str, dict] = {}
         self.snapshots = []
@@ -175,7 +176,8 @@ class Airspace:
             self.leases[uav].append(lease)
             self.flying[uav] = lease["version"]
             self.moves += lease["action"] != "hover"
-            self.pos[uav] = lease["target"]  # the fleet's contract: at its target by the step's end
+            if uav not in quiet:
+                self.pos[uav] = lease["target"]  # the fleet's contract: at its target by the step's end
         for uav in self.pos:
             if uav not in got and self.leases[uav]:
                 self.gaps[uav] = self.gaps.get(uav, 0) + 1
@@ -238,6 +240,35 @@ def test_a_lone_uav_crosses_a_corner_of_four_zones_without_a_hover_step():
     assert "hover" not in actions[1 : arrived_at + 1], actions  # (its first lease holds it: no report yet)
     owners_seen = {id(e) for e in a.engines if e.zones.adoptions_total}
     assert len(owners_seen) >= 2 and not a.gaps and not a.overlaps
+
+
+def test_a_third_zone_keeps_clear_of_a_uav_crossing_at_a_corner():
+    """u crosses from zone 0.0 into 1.0 along the row next to 0.1 while w flies from 0.1 down into
+    0.0 along the column next to 1.0: 0.1's owner must hold the box of u's crossing lease (it is
+    published by the zone u left)."""
+    tiling = Tiling(WORLD, 40.0)
+    s, z = 40, 31
+    for du, dw in itertools.product(range(1, 6), range(1, 6)):
+        a = Airspace(WORLD, checkerboard(tiling), tiling)
+        a.add("u", np.array([s - du, s - 1, z]), np.array([s + 8, s - 1, z]))
+        a.add("w", np.array([s - 1, s - 1 + dw, z]), np.array([s - 1, s - 10, z]))
+        for _ in range(25):
+            a.tick()
+        assert not a.overlaps, (du, dw, a.overlaps[:3])
+
+
+@pytest.mark.parametrize("quiet_at", [3, 4, 5, 6])
+def test_a_stale_uav_on_an_edge_grows_its_volume_in_its_own_zone_only(quiet_at):
+    """w hovers just across the edge of zone 1.0 (x = 41) and goes silent while u flies in from
+    zone 0.0 towards it: w's contingency volume may not grow into 0.0, which u's owner decides."""
+    tiling = Tiling(WORLD, 40.0)
+    a = Airspace(WORLD, checkerboard(tiling), tiling)
+    a.add("u", np.array([31 - quiet_at + 3, 20, 31]), np.array([46, 20, 31]))
+    a.add("w", np.array([41, 20, 31]), np.array([40, 20, 31]))
+    for t in range(30):
+        a.tick(quiet={"w"} if t >= quiet_at else ())
+    assert any(lease["kind"] == "contingency" for lease in a.leases["w"])
+    assert not a.overlaps, a.overlaps[:3]
 
 
 @pytest.mark.parametrize("drop", [0.0, 0.2], ids=["every snapshot", "a fifth lost"])
