@@ -16,6 +16,9 @@ COPY . /app
 # Editable, so the installed `service` package lives in /app: its ROOT (the parent of the package)
 # is /app, where maps/, models/ and any non-Python files next to the code are, with no package-data.
 RUN pip install --no-cache-dir -e "/app[service]"
+# Our modules' bytecode, compiled once here (PYTHONDONTWRITEBYTECODE keeps Python from writing it
+# at run time, and compiling 70 modules at every start is a fifth of a cold start)
+RUN python -m compileall -q /app/airspace /app/service /app/clients /app/pharos
 
 USER 10001:10001
 # A writable working directory; a generated admin token (when none is given) lands here, not in /app.

@@ -14,6 +14,7 @@ $(RUN): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[service,clients]'
+	$(BIN)/python -m compileall -q airspace service clients pharos  # (cold starts: see the Dockerfile)
 	touch $(RUN)
 
 ## Everything: training, evaluation, maps, and the test tools.
@@ -21,6 +22,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/python -m compileall -q airspace service clients pharos
 	touch $(STAMP) $(RUN)
 
 ## The main job: the airspace server on the shipped map and model, in-process store.
