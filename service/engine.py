@@ -38,6 +38,7 @@ from enum import IntEnum
 import numpy as np
 
 from airspace.fear import human_fear
+from airspace.grid import DENSE_LIMIT, KeyCounts, reset, scratch
 from airspace.leases import (
     CONTESTED,
     KIND_LABELS,
@@ -197,7 +198,8 @@ class Window:
     _since_exact: int = 0
 
     def __post_init__(self) -> None:
-        self.counts = np.zeros(self.num_keys, dtype=np.int64)
+        # (a large world's counts: for the cells counted only)
+        self.counts = np.zeros(self.num_keys, dtype=np.int64) if self.num_keys <= DENSE_LIMIT else KeyCounts()
 
     def _change(self, keys: np.ndarray, sign: int) -> None:
         u, k = np.unique(keys, return_counts=True)
@@ -218,7 +220,8 @@ class Window:
             self.uav_steps -= len(old)
         self._since_exact += 1
         if self._since_exact >= max(self.size, 100):  # keep rounding from piling up
-            c = self.counts[self.counts > 0].astype(np.float64)
+            # (the counts of the window's keys, in key order: no pass over the grid)
+            c = np.unique(np.concatenate(self.keys), return_counts=True)[1].astype(np.float64)
             self.s = float(np.sum(c * np.log(c)))
             self._since_exact = 0
 
@@ -273,10 +276,10 @@ class Engine:
         self._hi_t = tuple(float(v) for v in world.p_max)
         self._shape = tuple(int(v) for v in world.shape)
         self._strides = tuple(int(v) for v in world.strides)
-        self._blocked = world.blocked.tobytes()  # one byte per padded cell: fast scalar lookups
+        self._blocked = world.blocked  # (a large world's is a BitGrid: a bit per cell)
         self.reservations = Reservations(world.npad)  # who holds each cell while the tick decides
-        self._occ = np.full(world.npad, -1, dtype=np.int64)  # scratch: who is in each cell now
-        self._cover = np.zeros(world.npad, dtype=np.int32)  # scratch: leases per cell
+        self._occ = scratch(world.npad, -1, np.int64)  # scratch: who is in each cell now
+        self._cover = scratch(world.npad, 0, np.int32)  # scratch: leases per cell
         self.leases = LeaseTable(world, 64)
         margin_cells = int(math.ceil(contingency_margin / world.cell - 1e-9))
         #: (at most ``contingencies.budget`` volumes grow per tick; the rest hold their last lease meanwhile)
@@ -704,7 +707,7 @@ class Engine:
                         just = k != LeaseKind.CONTINGENCY
                         cont.volume(slot, i, cells[i], just, bool(self.flown[slot]), res, occ, budget)
                 finally:
-                    occ[keys] = -1
+                    reset(occ, [keys], -1)
             # the conflicting UAVs' cells are nobody else's to enter either
             for i in np.flatnonzero(conflict & fresh):
                 res.hold(keys[i : i + 1], i)
@@ -758,7 +761,7 @@ class Engine:
                         res.hold(ahead[(holder == -1) & (there < 0)], i)
                         clearing[there[(there >= 0) & (there != i)]] = True
                 finally:
-                    self._occ[keys] = -1
+                    reset(self._occ, [keys], -1)
             # moves into cells reserved for another UAV are off the table, for policy and shield
             reserved = res.moves_into_others(keys, world.action_offsets, me)
             if len(closures.keys):  # no move into a closed cell, not even one of its own lease

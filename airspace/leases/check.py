@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .. import grid
 from .boxes import cuboid_keys
 from .reservations import small_box
 
@@ -46,12 +47,12 @@ def check_cover(world: World, lo: np.ndarray, hi: np.ndarray, keys_of=None, scra
     bad = bool(world.blocked[allk].any() or world.outside[allk].any())
     who = np.zeros(0, dtype=np.int64)
     if overlaps:  # whose leases they are (the rare path: counted per cell)
-        cover = np.zeros(world.npad, dtype=np.int32) if scratch is None else scratch
+        cover = grid.scratch(world.npad, 0, np.int32, not world.chunked) if scratch is None else scratch
         at = np.flatnonzero(small)
         whose = [np.full(len(p), j) for p, j in zip(parts[: len(big)], big, strict=True)]
         whose += [at, at[b != a]]
-        np.add.at(cover, allk, 1)
+        grid.add_at(cover, allk, 1)
         twice = np.flatnonzero(cover[allk] > 1)
-        cover[allk] = 0
+        grid.reset(cover, [allk], 0)
         who = np.unique(np.concatenate(whose)[twice])
     return Cover(overlaps, bad, who)
