@@ -21,11 +21,11 @@ import numpy as np
 from .failover_bench import zoned_airspace
 
 #: the default sweep: one instance, more UAVs (40 m zones: 16 of them); one instance, smaller
-#: zones (100 UAVs); and 2 and 3 instances sharing 16 zones
+#: zones (200 UAVs); and 2 and 3 instances sharing 16 zones (400 UAVs)
 DEFAULT_RUNS = (
-    (1, 25, 40.0), (1, 50, 40.0), (1, 100, 40.0), (1, 200, 40.0),
-    (1, 100, 80.0), (1, 100, 20.0), (1, 100, 10.0),
-    (2, 100, 40.0), (3, 100, 40.0),
+    (1, 50, 40.0), (1, 100, 40.0), (1, 200, 40.0), (1, 400, 40.0), (1, 800, 40.0),
+    (1, 200, 80.0), (1, 200, 20.0), (1, 200, 10.0),
+    (2, 400, 40.0), (3, 400, 40.0),
 )  # fmt: skip
 
 
@@ -119,15 +119,26 @@ def _plot(rows: list[ClusterRow], path: Path) -> None:
     a.set_ylabel("work per tick (ms)")
     a.legend()
     a.grid(True, which="both", alpha=0.3)
-    sweep = sorted((r for r in rows if r.uavs == 100), key=lambda r: r.zones_per_instance)
-    for n in sorted({r.instances for r in sweep}):
-        pts = [r for r in sweep if r.instances == n]
-        b.loglog([r.zones_per_instance for r in pts], [r.tick_p50_ms for r in pts], "o-",
-                 label=f"{n} instance{'s' if n > 1 else ''}, 100 UAVs")  # fmt: skip
+    sweep = sorted(
+        (r for r in rows if r.instances == 1 and r.uavs == 200), key=lambda r: r.zones_per_instance
+    )
+    b.loglog([r.zones_per_instance for r in sweep], [r.tick_p50_ms for r in sweep], "o-",
+             label="1 instance, 200 UAVs")  # fmt: skip
+    for r in (r for r in rows if r.instances > 1):
+        b.loglog(
+            [r.zones_per_instance], [r.tick_p50_ms], "s", label=f"{r.instances} instances, {r.uavs} UAVs"
+        )
     b.set_xlabel("zones per instance")
     b.set_ylabel("work per tick, busiest instance (ms)")
     b.legend()
     b.grid(True, which="both", alpha=0.3)
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    for ax in (a, b):  # (plain numbers at 1, 2, 5 × 10ⁿ on the log axes)
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+            axis.set_major_formatter(ScalarFormatter())
+            axis.set_minor_formatter(NullFormatter())
     fig.suptitle("pharos bench cluster: a zoned airspace's tick cost")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
