@@ -1,17 +1,19 @@
 """One instance's share of a zoned airspace, tick by tick, over a ``ZoneStore``.
 
 Each tick an owner (1) takes zones nobody holds, up to its share, and takes back their UAVs from
-the zone's stored state; (2) reads its neighbours' edge snapshots of the tick before; (3) ticks its
-engine; (4) commits each zone it holds, fenced by the zone's token. A zone whose commit is
-refused is given up at once (another instance took it while this one was paused or cut off):
-its UAVs are forgotten and the leases this tick made for them are **not sent**. Only leases of
-zones whose commit was written go out, so an owner that wakes up after losing a zone cannot give
-anyone a lease there, whatever it believed when it ticked.
+the zone's stored state; (2) reads its neighbours' edge snapshots of the tick before, and its
+zones' inboxes; (3) ticks its engine; (4) commits all the zones it holds together, each fenced by
+its token. Its leases go out only once those commits were written, so an owner that wakes up
+after losing a zone cannot give anyone a lease there, whatever it believed when it ticked. If
+any commit is refused, or the keys may lapse before the commits arrive (no commit for a TTL less
+``margin_s``), it sends nothing of the tick and gives every zone up: its UAVs are forgotten, and
+it takes back at once those zones still free.
 
-A zone's stored state is one record per UAV (``ZoneLink.hand_over``'s form: its registration,
-controls, telemetry and last lease), its edge snapshot (``ZoneSnapshot.text``) and its lease log.
-A new owner takes the UAVs back from those records, and the handoffs still in flight from the
-snapshot; until its first commit, its neighbours keep clear of the zone's edges (the snapshot is
+A zone's stored state holds, per UAV, its lease text (``leases``) and its fields (``telemetry``:
+registration, controls, telemetry, as ``Engine.adopt`` reads them), plus the zone's edge (the
+inbox position read up to and the last two snapshots) and its lease log. A new owner takes the
+UAVs back from those, the handoffs still in flight from the edge, and reads the inbox on from the
+position. Until its first commit, its neighbours keep clear of the zone's edges (the snapshot is
 missing), and the UAVs inside hold in their last leases.
 """
 

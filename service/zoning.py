@@ -12,7 +12,8 @@ A UAV crosses from zone A to zone B in three steps:
 3. B's snapshots list the UAV as adopted; when A reads that, the outbox entry goes.
 
 So a UAV always has exactly one planner or is held in place, and its space is reserved
-throughout, whatever the delay between the two owners.
+throughout, whatever the delay between the two owners (``docs/protocol.md``, "Zones", says what
+a failover in the middle of it does, and the one case not covered yet).
 """
 
 from __future__ import annotations
