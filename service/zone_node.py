@@ -13,6 +13,7 @@ instances' clocks must agree, as they must for the leases' times anyway).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -52,6 +53,23 @@ def leases_channel(prefix: str) -> str:
     return f"{prefix}leases"
 
 
+def agree(store, map_path: Path, world, tiling: Tiling, tick_ms: float) -> None:
+    """Every instance of one airspace must tick the same map, zones and period (the boundary
+    rule reads the tick before only: ``lease_ticks`` 2). The first one to start records its
+    settings in the store; a later one that differs refuses to start, naming what differs."""
+    ours = {
+        "map": hashlib.sha256(Path(map_path).read_bytes()).hexdigest()[:16], "cell": world.cell,
+        "zone_size": tiling.metres, "tick_ms": float(tick_ms), "lease_ticks": 2,
+    }  # fmt: skip
+    theirs = json.loads(store.settle("airspace", json.dumps(ours, sort_keys=True)))
+    differ = [f"{k} {theirs.get(k)!r} there, {v!r} here" for k, v in ours.items() if theirs.get(k) != v]
+    if differ:
+        raise SystemExit(
+            "zone-node: this airspace's instances run other settings (" + "; ".join(differ) + "): "
+            "start it with theirs, or use another --prefix"
+        )
+
+
 def run_node(
     redis_url: str,
     instance: str,
@@ -69,6 +87,7 @@ def run_node(
     world = load_world(map_path)
     tiling = Tiling(world, zone_size)
     store = RedisZones.from_url(redis_url, prefix, timeout=min(0.5, ttl_ms / 2000))
+    agree(store, map_path, world, tiling, tick_ms)
     owner = ZoneOwner(instance, world, load_policy(model), tiling, store, ttl_ms=ttl_ms, share=share)
     channel = leases_channel(prefix)
     stop = []

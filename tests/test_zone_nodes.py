@@ -9,8 +9,14 @@ benchmark's to print (``pharos bench failover``), not asserted here: it depends 
 from __future__ import annotations
 
 import pytest
+from redis_server import redis_url  # noqa: F401  (fixture)
 
+from airspace.leases import Tiling
 from loadgen.failover_bench import run_failover_benchmark
+from service.runtime import load_world
+from service.settings import DEFAULT_MAP
+from service.store.zones import RedisZones
+from service.zone_node import agree
 
 # (a TTL well above a stall of a busy machine: an instance that misses it loses its zones, which
 # is safe, but makes the run about something else)
@@ -31,3 +37,14 @@ def test_an_instance_fails_and_the_others_take_its_zones(fault, cluster):
     print("\n".join(lines))
     assert not report.failures(), "\n".join(lines)
     assert report.victim_zones and report.takeover_s > 0
+
+
+def test_an_instance_with_other_settings_than_the_airspace_refuses_to_start(redis_url):  # noqa: F811
+    world = load_world(DEFAULT_MAP)
+    store = RedisZones.from_url(redis_url, "settings-test:")
+    agree(store, DEFAULT_MAP, world, Tiling(world, 40.0), 100.0)  # the first one
+    agree(store, DEFAULT_MAP, world, Tiling(world, 40.0), 100.0)  # the same: fine
+    with pytest.raises(SystemExit, match=r"zone_size 40\.0 there, 20\.0 here.*--prefix"):
+        agree(store, DEFAULT_MAP, world, Tiling(world, 20.0), 100.0)
+    with pytest.raises(SystemExit, match="tick_ms"):
+        agree(store, DEFAULT_MAP, world, Tiling(world, 40.0), 50.0)

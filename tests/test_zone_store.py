@@ -363,6 +363,12 @@ def test_commits_of_many_zones_together_are_each_fenced_and_atomic(backend: Back
     assert store.commit_many([]) == []
 
 
+def test_the_first_settings_stay(backend: Backend) -> None:
+    store = backend.store
+    assert store.settle("airspace", '{"zone_size": 40}') == '{"zone_size": 40}'
+    assert store.settle("airspace", '{"zone_size": 80}') == '{"zone_size": 40}'
+
+
 def test_the_inbox_keeps_order_and_reads_on_from_a_position(backend: Backend) -> None:
     store = backend.store
     store.post("0.0", [json.dumps({"n": n}) for n in range(5)])

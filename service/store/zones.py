@@ -176,6 +176,10 @@ class ZoneStore(Protocol):
         """Say this instance is alive for ``ttl_ms``; returns the instances alive now (itself
         included), so each can take its fair share of the zones."""
 
+    def settle(self, name: str, value: str) -> str:
+        """Store ``value`` under ``name`` unless a value is there already; return the stored one
+        (the first instance's settings, which every later one must match)."""
+
     def close(self) -> None: ...
 
 
@@ -211,6 +215,7 @@ class MemoryZones:
         self._log_max = log_max
         self._zones: dict[str, _Zone] = {}
         self._alive: dict[str, float] = {}
+        self._settled: dict[str, str] = {}
         self._lock = threading.Lock()
 
     def _zone(self, zone: str) -> _Zone:
@@ -365,6 +370,10 @@ class MemoryZones:
             self._alive[instance] = now + ttl_ms / 1000
             self._alive = {k: t for k, t in self._alive.items() if t > now}
             return sorted(self._alive)
+
+    def settle(self, name: str, value: str) -> str:
+        with self._lock:
+            return self._settled.setdefault(name, value)
 
     def close(self) -> None:
         return None
@@ -847,6 +856,13 @@ class RedisZones:
             if gone:
                 self._client.hdel(key, *gone)
         return sorted(_text(k) for k, until in alive.items() if int(until) >= now_ms)
+
+    def settle(self, name: str, value: str) -> str:
+        key = self._prefix + name
+        with self._errors(f"settling {name}"):
+            self._client.set(key, value, nx=True)
+            stored = self._client.get(key)
+        return value if stored is None else _text(stored)
 
     def zones(self) -> list[str]:
         pattern = _GLOB.sub(r"\\\1", self._prefix) + "{z:*}:tick"
