@@ -149,11 +149,12 @@ def test_the_world_comes_over_the_pipe_as_it_was():
 
 
 def _children(pid: int) -> list[int]:
-    with open(f"/proc/{pid}/task/{pid}/children") as f:
-        return [int(p) for p in f.read().split()]
+    """The live child processes of ``pid`` (pgrep: procps on Linux, the BSDs' and macOS's own)."""
+    r = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True, timeout=10)
+    assert r.returncode in (0, 1), r.stderr  # (1: none)
+    return [int(p) for p in r.stdout.split()]
 
 
-@pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task"), reason="Linux's /proc")
 def test_unsupervised_by_the_environment_it_serves_alone(tmp_path):
     """The first worker is forked before the options are read; told not to supervise after all,
     the server ends that one and serves in its own process."""
