@@ -27,7 +27,8 @@ from uuid import uuid4
 
 import numpy as np
 
-from airspace.leases import Tiling, cuboid_keys
+from airspace.leases import Tiling
+from airspace.leases.check import shared_cells
 from service.runtime import load_world
 from service.store.zones import RedisZones
 from service.zone_node import leases_channel
@@ -139,17 +140,8 @@ class Fleet:
                    for u, p in self.pos.items() if self.leases[u]])  # fmt: skip
 
     def check(self, now: float) -> None:
-        held: dict[int, str] = {}
-        for uav, leases in self.leases.items():
-            cells = set()
-            for lease in leases:
-                if lease["valid_until"] > now:
-                    lo = self.world.cell_index(np.array(lease["min"]) + 1e-6)
-                    hi = self.world.cell_index(np.array(lease["max"]) - 1e-6) + 1
-                    cells.update(cuboid_keys(self.world, lo, hi).tolist())
-            for c in cells:
-                if held.setdefault(c, uav) != uav:
-                    self.overlaps += 1
+        """Counts the cells that leases of two UAVs valid now both cover."""
+        self.overlaps += len(shared_cells(self.world, self.leases, now))
 
 
 def _listen(store: RedisZones, channel: str, fleet: Fleet, stop: threading.Event) -> None:

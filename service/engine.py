@@ -382,13 +382,7 @@ class Engine:
         L = self.leases
         if L.kind[slot] != LeaseKind.NONE:  # the aircraft is still there until its lease lapses
             self._ghosts.append((L.lo[slot].copy(), L.hi[slot].copy(), int(L.tick[slot])))
-        del self.slot_of[uav_id]
-        self.contingencies.forget([slot])
-        self.ids[slot] = None
-        self.lease_texts[slot] = None
-        L.kind[slot] = LeaseKind.NONE
-        self.tel_rx[slot] = np.nan
-        self._free.append(slot)
+        self.forget(uav_id)
 
     def release_silent(self, now: float, after: float) -> list[str]:
         """Free the space of every UAV that has sent nothing for more than ``after`` seconds (one
@@ -991,7 +985,7 @@ class Engine:
             uav = self.ids[slot]
             zl.hand_over(uav, self._handoff_fields(slot), texts[i], int(self.leases.version[slot]), tick,
                          lo[i], hi[i], far[i], cells[i])  # fmt: skip
-            self._forget(uav)
+            self.forget(uav)
         stay = ~leaving
         names = [self.ids[s] for s in ids[stay].tolist()]
         return zl.snapshots(tick, names, lo[stay], hi[stay], far[stay])
@@ -1029,8 +1023,10 @@ class Engine:
             else None,
         }
 
-    def _forget(self, uav_id: str) -> None:
-        """Drop a UAV handed to another owner (its lease box stays held in the outbox)."""
+    def forget(self, uav_id: str) -> None:
+        """Free the UAV's slot, keeping nothing of it: ``deregister`` (which keeps its lease as a
+        ghost first), a handoff (its box stays held in the outbox) and an owner giving up a zone
+        (its new owner has it)."""
         slot = self.slot_of.pop(uav_id)
         self.contingencies.forget([slot])
         self.ids[slot] = None

@@ -107,9 +107,6 @@ class ZoneOwner:
         self._floor: dict[int, int] = {}
         self._first_tick: int | None = None
         self._alive: list[str] = []
-        self.takeovers = 0
-        self.given_up = 0
-        self.released = 0
 
     # --- zones --------------------------------------------------------------------------------
 
@@ -194,7 +191,6 @@ class ZoneOwner:
             for record in snaps[-1].handoffs:
                 e.zones.outbox.setdefault(record["id"], record)
             self._sweep(force=True)  # (the previous owner may have had their confirmation)
-        self.takeovers += 1
 
     def _sweep(self, tick: int = 0, force: bool = False) -> None:
         """Drop the outbox entries whose UAV a zone's stored state has by now: taken over,
@@ -216,8 +212,6 @@ class ZoneOwner:
         takes it at its next tick and its UAVs from the stored records."""
         token = self.tokens[zone]
         self._give_up(zone)
-        self.given_up -= 1
-        self.released += 1
         self.store.release(self.tiling.name(zone), self.instance, token)
 
     def _give_up(self, zone: int) -> None:
@@ -229,10 +223,9 @@ class ZoneOwner:
         self._edges.pop(zone, None)
         self.inbox_at.pop(zone, None)
         self._floor.pop(zone, None)
-        self.given_up += 1
         for uav, slot in list(e.slot_of.items()):
             if int(self.tiling.zone_of_cells(e.leases.far[slot])) == zone:
-                e._forget(uav)
+                e.forget(uav)
         for uav, record in list(e.zones.outbox.items()):
             if record["from"] == zone:  # (the zone's edge has it: its new owner sends it on)
                 del e.zones.outbox[uav]

@@ -11,8 +11,10 @@ import json
 
 import numpy as np
 import pytest
+from test_zones import checkerboard
 
-from airspace.leases import Tiling, cuboid_keys
+from airspace.leases import Tiling
+from airspace.leases.check import shared_cells
 from airspace.osm import load_map
 from airspace.policy import load_policy
 from service.settings import DEFAULT_MAP, DEFAULT_MODEL
@@ -24,14 +26,6 @@ POLICY = load_policy(DEFAULT_MODEL)
 TILING = Tiling(WORLD, 40.0)  # 4 × 4 zones on the block
 DT = 0.1
 TTL_MS = 500
-
-
-def checkerboard(tiling: Tiling) -> list[list[int]]:
-    owners: list[list[int]] = [[], [], [], []]
-    for z in range(tiling.count):
-        i, j = divmod(z, tiling.ny)
-        owners[2 * (i % 2) + (j % 2)].append(z)
-    return owners
 
 
 class Cluster:
@@ -121,17 +115,7 @@ class Cluster:
         return outs
 
     def _check(self) -> None:
-        held: dict[int, str] = {}
-        for uav, leases in self.leases.items():
-            cells = set()
-            for lease in leases:
-                if lease["valid_until"] > self.now + 1e-9:
-                    lo = WORLD.cell_index(np.array(lease["min"]) + 1e-6)
-                    hi = WORLD.cell_index(np.array(lease["max"]) - 1e-6) + 1
-                    cells.update(cuboid_keys(WORLD, lo, hi).tolist())
-            for c in cells:
-                if held.setdefault(c, uav) != uav:
-                    self.overlaps.append((self.tick, held[c], uav))
+        self.overlaps += [(self.tick, a, b) for _, a, b in shared_cells(WORLD, self.leases, self.now)]
 
     def zone_logs_once_per_tick(self) -> None:
         for z in range(TILING.count):

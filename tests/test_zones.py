@@ -11,7 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from airspace.leases import Frontier, Tiling, ZoneSnapshot, cuboid_keys
+from airspace.leases import Frontier, Tiling, ZoneSnapshot
+from airspace.leases.check import shared_cells
 from airspace.osm import load_map
 from airspace.policy import load_policy
 from airspace.world import World
@@ -73,6 +74,23 @@ def test_contested_cells_follow_the_rule(seed):
     unknown = [z for z in f.neighbours if rng.random() < 0.2]
     got = set(f.contested(lo, hi, zone, unknown).tolist())
     assert got == contested_slow(f, lo, hi, zone, unknown)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_leases_a_snapshot_carries(seed):
+    """Boxes meeting a column within PUBLISH_REACH of another zone, or another zone's: against
+    a box-by-box look at the columns."""
+    rng = np.random.default_rng(seed)
+    tiling = Tiling(SMALL, 4.0)
+    f = Frontier(tiling, rng.choice(tiling.count, int(rng.integers(1, 6)), replace=False).tolist())
+    lo = rng.integers(-2, [17, 13, 4], (60, 3))
+    hi = lo + rng.integers(0, 4, (60, 3))
+    near = f.publish_columns | ~f.owned_mask[tiling.column_zone]
+    slow = [
+        bool(near[max(a[0], 0) : max(min(b[0], 16), 0), max(a[1], 0) : max(min(b[1], 12), 0)].any())
+        for a, b in zip(lo, hi, strict=True)
+    ]
+    assert f.published(lo, hi).tolist() == slow
 
 
 def test_one_cell_has_one_permission_whoever_asks():
@@ -192,18 +210,8 @@ class Airspace:
 
     def _check(self) -> None:
         """Slow reference: any two leases of different UAVs valid now share no cell."""
-        held: dict[int, str] = {}
-        for uav, leases in self.leases.items():
-            cells = set()
-            for lease in leases[-2:]:
-                if lease["valid_until"] > self.now + 1e-9:
-                    lo = self.world.cell_index(np.array(lease["min"]) + 1e-6)
-                    hi = self.world.cell_index(np.array(lease["max"]) - 1e-6) + 1
-                    cells.update(cuboid_keys(self.world, lo, hi).tolist())
-            for c in cells:
-                other = held.setdefault(c, uav)
-                if other != uav:
-                    self.overlaps.append((self.now, other, uav, c))
+        recent = {uav: leases[-2:] for uav, leases in self.leases.items()}
+        self.overlaps += [(self.now, a, b, c) for c, a, b in shared_cells(self.world, recent, self.now)]
 
 
 def _fleet(world: World, rng, n: int, z=(18, 30)):

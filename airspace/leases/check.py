@@ -56,3 +56,22 @@ def check_cover(world: World, lo: np.ndarray, hi: np.ndarray, keys_of=None, scra
         grid.reset(cover, [allk], 0)
         who = np.unique(np.concatenate(whose)[twice])
     return Cover(overlaps, bad, who)
+
+
+def shared_cells(world: World, leases: dict[str, list[dict]], now: float) -> list[tuple[int, str, str]]:
+    """A slow reference for tests and benchmarks, on lease messages as clients receive them:
+    ``(cell key, one UAV, another)`` for every cell that leases of two UAVs valid at ``now``
+    both cover (``leases``: each UAV's recent leases, any number)."""
+    held: dict[int, str] = {}
+    found = []
+    for uav, mine in leases.items():
+        cells = set()
+        for lease in mine:
+            if lease["valid_until"] > now + 1e-9:
+                lo = world.cell_index(np.array(lease["min"]) + 1e-6)
+                hi = world.cell_index(np.array(lease["max"]) - 1e-6) + 1
+                cells.update(cuboid_keys(world, lo, hi).tolist())
+        for c in cells:
+            if held.setdefault(c, uav) != uav:
+                found.append((c, held[c], uav))
+    return found

@@ -87,14 +87,6 @@ class Tiling:
             if (a, b) != (i, j)
         ]
 
-    def box(self, zone: int) -> tuple[np.ndarray, np.ndarray]:
-        """The zone's box in metres (every height)."""
-        w = self.world
-        i, j = divmod(zone, self.ny)
-        lo = np.array([i * self.size, j * self.size, 0])
-        hi = np.minimum(lo + [self.size, self.size, int(w.shape[2])], w.shape)
-        return w.p_min + lo * w.cell, w.p_min + hi * w.cell
-
 
 def _shift_or(mask: np.ndarray) -> np.ndarray:
     """Columns with a 4-neighbour (in x or y) where ``mask`` holds."""
@@ -198,6 +190,10 @@ class Frontier:
             self.near[y] = np.flatnonzero(close)
         #: columns whose leases the owner publishes: within ``PUBLISH_REACH`` of another zone
         self.publish_columns = own & _dilate_chebyshev(~own, PUBLISH_REACH)
+        # (summed-area table of those columns and the other zones', a row and column of 0 first)
+        pc = (self.publish_columns | ~own).astype(np.int64)
+        self._publish_sums = np.zeros((pc.shape[0] + 1, pc.shape[1] + 1), dtype=np.int64)
+        self._publish_sums[1:, 1:] = pc.cumsum(0).cumsum(1)
 
     def owns(self, cells: np.ndarray) -> np.ndarray:
         """(..., 3) cell indices → (...) whether an owned zone holds them."""
@@ -212,15 +208,13 @@ class Frontier:
 
     def published(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Which lease boxes [lo, hi) (cells) a snapshot carries: those that meet a column
-        within ``PUBLISH_REACH`` of another zone, or another zone's column."""
-        w = self.tiling.world
-        pc = self.publish_columns | ~self.owned_mask[self.tiling.column_zone]
-        out = np.zeros(len(lo), dtype=bool)
-        for m, (a, b) in enumerate(zip(lo.tolist(), hi.tolist(), strict=True)):
-            i0, j0 = max(a[0], 0), max(a[1], 0)
-            i1, j1 = min(b[0], int(w.shape[0])), min(b[1], int(w.shape[1]))
-            out[m] = i1 > i0 and j1 > j0 and bool(pc[i0:i1, j0:j1].any())
-        return out
+        within ``PUBLISH_REACH`` of another zone, or another zone's column (a box's count of
+        such columns from a summed-area table: no loop over the leases)."""
+        nx, ny = (int(v) for v in self.tiling.world.shape[:2])
+        i0, j0 = np.clip(lo[:, 0], 0, nx), np.clip(lo[:, 1], 0, ny)
+        i1, j1 = np.clip(hi[:, 0], 0, nx), np.clip(hi[:, 1], 0, ny)
+        t = self._publish_sums
+        return (t[i1, j1] - t[i0, j1] - t[i1, j0] + t[i0, j0]) > 0
 
     def contested(
         self, lo: np.ndarray, hi: np.ndarray, zone: np.ndarray, unknown: Sequence[int] = ()
