@@ -97,13 +97,25 @@ class RedisProcess:
 class ServerProcess:
     """``pharos serve`` on a free loopback port, its log in a file."""
 
-    def __init__(self, workdir: Path, redis_url: str, tick_ms: float, admin_token: str) -> None:
+    def __init__(
+        self,
+        workdir: Path,
+        redis_url: str,
+        tick_ms: float,
+        admin_token: str,
+        *,
+        name: str = "server",
+        **settings,
+    ) -> None:
+        """``settings``: more of its settings (``PHAROS_<NAME>``), e.g. a zoned airspace's."""
         self.port = free_port()
+        self.name = name
         self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = workdir / "server.log"
+        self.log_path = workdir / f"{name}.log"
         self.env = {**os.environ, "PHAROS_ADMIN_TOKEN": admin_token, "PHAROS_REDIS_URL": redis_url,
                     "PHAROS_REDIS_PREFIX": f"chaos-{secrets.token_hex(4)}:", "PHAROS_TICK_MS": str(tick_ms),
                     "PHAROS_LOG_LEVEL": "info"}  # fmt: skip
+        self.env.update({f"PHAROS_{k.upper()}": str(v) for k, v in settings.items()})
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> float:

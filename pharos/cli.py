@@ -135,6 +135,33 @@ def bench_failover(
         raise typer.Exit(1)
 
 
+@bench.command("zoned-serve")
+def bench_zoned_serve(
+    instances: int = typer.Option(2, help="pharos serve --zone-size instances"),
+    uavs: int = typer.Option(20, help="UAVs, each on a WebSocket to one of them (round robin)"),
+    seconds: float = typer.Option(12.0, help="how long the fleet flies"),
+    kill_at: float = typer.Option(
+        -1.0, help="kill -9 the last instance this many seconds in (negative: never)"
+    ),
+    ttl_ms: int = typer.Option(1000, help="zone ownership TTL (the failover time)"),
+    zone_size: float = typer.Option(40.0, help="zone edge in metres"),
+    seed: int = typer.Option(1, help="starts and destinations"),
+) -> None:
+    """Zoned pharos serve instances, UAVs on sockets to any of them, an operator: lease delivery
+    by whether the socket is on the zone's owner, takeover after a kill, overlaps, lost UAVs."""
+    import asyncio
+
+    from loadgen.zoned_serve import run_zoned_serve
+
+    run = run_zoned_serve(
+        instances=instances, uavs=uavs, seconds=seconds, kill_at=kill_at if kill_at >= 0 else None,
+        ttl_ms=ttl_ms, zone_size=zone_size, seed=seed, echo=typer.echo,
+    )  # fmt: skip
+    report = asyncio.run(run)
+    if report.failures():
+        raise typer.Exit(1)
+
+
 @bench.command("cluster")
 def bench_cluster(
     runs: str = typer.Option(

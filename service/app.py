@@ -122,14 +122,15 @@ def create_app(
         responses={code: {"model": Error, "description": said} for code, said in ERROR_CODES.items()},
     )
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    for r in (
-        uavs.router,
-        pedestrians.router,
-        airspace.router,
-        constraints.router,
-        tokens.router,
-        dashboard.router,
-    ):
+    if settings.zone_size is not None:  # one of the instances of a zoned airspace
+        from .api import zoned
+
+        routers = [zoned.router, dashboard.router]
+        app.router.routes.extend(zoned.SHARED)
+    else:
+        routers = [uavs.router, pedestrians.router, airspace.router, constraints.router, tokens.router,
+                   dashboard.router]  # fmt: skip
+    for r in routers:
         # their routes as they were built when their modules were imported (once per process, and
         # a later worker inherits them from the supervisor): ``include_router`` builds each again
         # for every app, on its first request, which was 0.1–0.2 s of CPU before a worker's first answer
@@ -215,7 +216,7 @@ def create_app(
             raise HTTPException(503, "not ready: starting")
         if not svc.ready:
             raise HTTPException(503, svc.not_ready())
-        return {"status": "ready", "tick": svc.engine.tick, "store": svc.store.name}
+        return svc.readiness()
 
     @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=PlainTextResponse)
     async def prometheus(request: Request):
@@ -247,6 +248,10 @@ def _service(settings: Settings, world: Callable[[], World | None] | None) -> Se
     if loaded is None:
         loaded = load_world(settings.map)
     startup.step("map")
+    if settings.zone_size is not None:
+        from .zoned import ZonedService
+
+        return ZonedService(settings, loaded)
     svc = Service(settings, loaded)
     startup.step("model and engine")
     return svc

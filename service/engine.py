@@ -502,19 +502,7 @@ class Engine:
         now = time.time() if now is None else now
         try:
             slot = self.slot(uav_id)
-            vx, vy, vz = velocity
-            if vx * vx + vy * vy + vz * vz > self.max_speed**2:
-                raise EngineError(
-                    422,
-                    "velocity",
-                    f"speed {math.sqrt(vx * vx + vy * vy + vz * vz):.3g} m/s exceeds "
-                    f"max_speed {self.max_speed:g} m/s",
-                )
-            self.check_position(position, "position")
-            if t is None:
-                t = now
-            elif t > now + 5.0:
-                raise EngineError(422, "t", f"t = {t} is {t - now:.1f} s in the future (clock skew?)")
+            t = self.check_report(position, velocity, t, now)
             last = self.tel_t[slot]
             if t < last:
                 raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
@@ -545,6 +533,25 @@ class Engine:
                     "reports so far", uav_id, list(position), lease_version or "not named",
                     int(self.leases.tick[slot]), self.violations[slot],
                 )  # fmt: skip
+
+    def check_report(self, position: list[float], velocity: list[float], t: float | None, now: float):
+        """What a telemetry report must be whatever the UAV's state: its speed within
+        ``max_speed``, its position in the world and out of buildings, its fix not from the
+        future. Returns its time (``now`` when it gives none); raises EngineError."""
+        vx, vy, vz = velocity
+        if vx * vx + vy * vy + vz * vz > self.max_speed**2:
+            raise EngineError(
+                422,
+                "velocity",
+                f"speed {math.sqrt(vx * vx + vy * vy + vz * vz):.3g} m/s exceeds "
+                f"max_speed {self.max_speed:g} m/s",
+            )
+        self.check_position(position, "position")
+        if t is None:
+            return now
+        if t > now + 5.0:
+            raise EngineError(422, "t", f"t = {t} is {t - now:.1f} s in the future (clock skew?)")
+        return t
 
     def set_destination(self, uav_id: str, position: list[float] | None) -> None:
         slot = self.slot(uav_id)

@@ -67,7 +67,56 @@ class ServiceCollector(Collector):
         yield gauge("pharos_uav_streams", "Connected UAV sockets", uav_sockets)
 
 
+class ZonedCollector(Collector):
+    """A zoned airspace's instance: the airspace's counts (summed over the instances heard), the
+    zones with and without an owner, and this instance's own tick and posts."""
+
+    def __init__(self, service) -> None:
+        self.service = service
+
+    def collect(self):
+        svc = self.service
+        m = svc.metrics()
+        uav_sockets, operator_sockets = svc.sockets.count()
+        z = m["zones"]
+        C, G = CounterMetricFamily, GaugeMetricFamily
+        for kind, name, doc, value in (
+            (C, "pharos_ticks", "Ticks this instance ran", svc.node.ticks),
+            (C, "pharos_ticks_overrun", "Ticks of this instance longer than a period", m["ticks_overrun"]),
+            (G, "pharos_tick_ms", "Duration of this instance's last tick (ms)", m["tick_ms"]),
+            (G, "pharos_tick_ms_p99", "p99 of this instance's ticks, last minute (ms)", m["tick_ms_p99"]),
+            (G, "pharos_zones_held", "Zones this instance ticks", len(z["here"])),
+            (G, "pharos_instances", "Instances heard in the last 2 s", len(m["instances"])),
+            (C, "pharos_telemetry", "Telemetry reports accepted (all instances)", m["telemetry_total"]),
+            (C, "pharos_lease_conflicts", "Cells covered by two leases, summed over ticks (all instances)",
+             m["conflicts_total"]),
+            (C, "pharos_inbox_posted", "UAV messages this instance put in zone inboxes", svc.posted_total),
+            (C, "pharos_inbox_post_failures", "Batches of UAV messages the store refused", svc.post_failures),
+            (G, "pharos_store_reachable", "1 while the store answers here", float(m["store_reachable"])),
+            (G, "pharos_operator_streams", "Connected operator sockets", operator_sockets),
+            (G, "pharos_uav_streams", "Connected UAV sockets", uav_sockets),
+        ):  # fmt: skip
+            family = kind(name, doc)
+            family.add_metric([], value)
+            yield family
+        g = G("pharos_zones", "Zones of the airspace by whether an instance ticks them", labels=["state"])
+        g.add_metric(["owned"], z["count"] - len(z["unowned"]))
+        g.add_metric(["unowned"], len(z["unowned"]))
+        g.add_metric(["silent"], len(z["silent"]))  # (owned, by an instance not heard for 5 ticks)
+        yield g
+        g = GaugeMetricFamily("pharos_uavs", "UAVs by state (all instances)", labels=["state"])
+        for state, n in m["by_state"].items():
+            g.add_metric([state], n)
+        yield g
+
+
+def _one(kind, name: str, doc: str, value: float):
+    family = kind(name, doc)
+    family.add_metric([], value)
+    return family
+
+
 def registry_for(service) -> CollectorRegistry:
     registry = CollectorRegistry(auto_describe=False)
-    registry.register(ServiceCollector(service))
+    registry.register(ZonedCollector(service) if service.zoned else ServiceCollector(service))
     return registry

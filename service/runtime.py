@@ -73,6 +73,12 @@ class Service:
         self._tasks: list[asyncio.Task] = []
         self._started = False
 
+    zoned = False
+
+    def readiness(self) -> dict:
+        """``/readyz``'s answer while ``ready``."""
+        return {"status": "ready", "tick": self.engine.tick, "store": self.store.name}
+
     @property
     def ready(self) -> bool:
         """Started, its last tick ran (as this airspace's leader), and the store answers."""

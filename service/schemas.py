@@ -3,7 +3,7 @@ and ``Infinity`` are refused with the offending field named."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     AwareDatetime,
@@ -265,6 +265,30 @@ class Metrics(BaseModel):
     """Ticks in which nothing was issued: the store was away for longer than the issue window."""
     commits_not_durable: int
     """Ticks whose leases went out before their commit was durable (a slow store)."""
+    # a zoned airspace's (``pharos serve --zone-size``): the counts above are summed over its
+    # instances, tick_ms and the percentiles are this instance's
+    step_ms: float | None = None
+    """(Zoned) this instance's last tick: its decision part."""
+    zones: ZonesSummary | None = None
+    """(Zoned) the zones and who ticks them."""
+    instances: dict[str, dict[str, Any]] | None = None
+    """(Zoned) each instance heard in the last 2 s: its last tick, zones held and counters."""
+    instance: str | None = None
+    """(Zoned) the instance that answered."""
+
+
+class ZonesSummary(BaseModel):
+    count: int
+    metres: float
+    """A zone's edge."""
+    unowned: list[str]
+    """Zones no instance ticks now: their UAVs hold in their last leases until one takes them."""
+    silent: dict[str, str]
+    """Zones whose owner has published nothing for 5 ticks (it may be dead: the zone is taken
+    over a TTL after its last commit), with that owner."""
+    owners: dict[str, str | None]
+    here: list[str]
+    """The zones the answering instance ticks."""
 
 
 class MetricsHistory(BaseModel):

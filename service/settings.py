@@ -38,6 +38,21 @@ class Settings(BaseSettings):
         "restarted instance takes its own key over at once (a new fencing epoch: a predecessor still "
         "alive is fenced off); another instance waits until the key lapses",
     )
+    zone_size: float | None = Field(
+        None,
+        gt=0,
+        description="zone edge in metres: the airspace is shared by every pharos serve on the same Redis "
+        "(--redis-url) with the same map, zone size and tick, each ticking a fair share of the zones "
+        "and serving any UAV and operator; unset = this instance ticks the whole map",
+    )
+    zone_ttl_ms: int = Field(
+        500,
+        ge=100,
+        le=60_000,
+        description="how long a zone stays an instance's without a commit: the failover time (another "
+        "instance takes the zone this long after the owner's last tick), and the longest store blip an "
+        "owner rides out without losing its zones",
+    )
     supervise: bool = Field(
         True,
         description="run the airspace in a worker process that a supervisor replaces at once when it dies "

@@ -20,7 +20,11 @@ import math
 import signal
 import sys
 import time
+from collections import deque
 from pathlib import Path
+
+import numpy as np
+from redis.exceptions import RedisError
 
 from airspace.leases import Tiling
 from airspace.policy import load_policy
@@ -70,6 +74,146 @@ def agree(store, map_path: Path, world, tiling: Tiling, tick_ms: float) -> None:
         )
 
 
+def airspace_channel(prefix: str) -> str:
+    """Where each instance publishes, per tick, the operator rows of its UAVs (``ZoneNode``)."""
+    return f"{prefix}airspace"
+
+
+class ZoneNode:
+    """One instance's tick loop on a zoned airspace: ``pharos zone-node`` runs it in its main
+    thread, ``pharos serve --zone-size`` in a thread of its own beside the HTTP service. Each tick
+    it runs the ``ZoneOwner`` and publishes the leases it may send on ``<prefix>leases``; with
+    ``rows``, also its UAVs' operator rows (``Engine.uav_columns``) on ``<prefix>airspace``, from
+    which every instance serves the whole airspace to operators."""
+
+    def __init__(
+        self,
+        owner: ZoneOwner,
+        store: RedisZones,
+        *,
+        prefix: str,
+        tick_ms: float,
+        rows: bool = False,
+        echo=print,
+    ):
+        self.owner, self.store, self.echo, self.rows = owner, store, echo, rows
+        self.instance, self.tiling = owner.instance, owner.tiling
+        self.channel, self.rows_channel = leases_channel(prefix), airspace_channel(prefix)
+        self.period = tick_ms / 1000.0
+        #: since when the store fails (unix s; None: it answers), and how
+        self.failing: float | None = None
+        self.error = ""
+        self.ticks = self.late = 0
+        self.worst = 0.0
+        self.last_tick = -1
+        self.last_tick_at = 0.0
+        self.last_tick_ms = self.last_step_ms = 0.0
+        #: the last minute's tick durations (ms), for the live percentiles
+        self.recent_ms: deque[float] = deque(maxlen=int(60_000 / tick_ms))
+        self.took_ms: list[float] = []  # each tick's work (its sleep not counted), and the engine's part
+        self.step_ms: list[float] = []
+        self.held: list[int] = []
+
+    def run(self, stopped) -> None:
+        """Tick until ``stopped()``, then give the zones up (so others take them at once)."""
+        while not stopped():
+            self.step()
+        self.release()
+
+    def step(self) -> None:
+        """Sleep to the next tick, run it and publish what it may send."""
+        owner, tiling, echo, period = self.owner, self.tiling, self.echo, self.period
+        now = time.time()
+        tick = airspace_tick(now, period)
+        time.sleep(max(0.0, TICK_EPOCH + (tick + 1) * period - now))
+        now = time.time()
+        tick = airspace_tick(now, period)
+        self.ticks += 1
+        try:
+            out = owner.tick(now, tick)
+            head = '{"instance":' + json.dumps(self.instance) + ',"tick":' + str(tick)
+            pipe = self.store.client.pipeline(transaction=False)
+            if out.sent:
+                texts = ",".join(text for _, text in out.sent)
+                pipe.publish(self.channel, head + ',"leases":[' + texts + "]}")
+            if self.rows and out.result is not None and not out.lost:  # (its commits went through)
+                pipe.publish(self.rows_channel, self._rows(head, now))
+            if len(pipe):
+                pipe.execute()
+        except StoreError as exc:
+            if self.failing is None:
+                echo(f"zone-node {self.instance}: the store fails ({exc}); trying on every tick")
+                self.failing, self.error = now, str(exc)
+            return
+        except RedisError as exc:  # (the publish, which is not fenced: the leases are stored)
+            if self.failing is None:
+                echo(f"zone-node {self.instance}: publishing the leases failed ({exc}); trying on every tick")
+                self.failing, self.error = now, str(exc)
+            return
+        if self.failing is not None:
+            echo(f"zone-node {self.instance}: the store answers again after {now - self.failing:.1f} s")
+            self.failing = None
+        took = time.time() - now
+        self.worst = max(self.worst, took)
+        if took > period:
+            self.late += 1
+        self.last_tick, self.last_tick_at, self.last_tick_ms = tick, now, took * 1000
+        if out.result is not None:
+            self.last_step_ms = out.result.compute_ms
+            self.recent_ms.append(took * 1000)
+            self.took_ms.append(took * 1000)
+            self.step_ms.append(out.result.compute_ms)
+            self.held.append(len(out.result.uav_ids))
+            if len(self.took_ms) > 100_000:  # (a long run: the newest half)
+                for kept in (self.took_ms, self.step_ms, self.held):
+                    del kept[:50_000]
+        names = [tiling.name(z) for z in out.taken]
+        if names:
+            echo(f"zone-node {self.instance}: took zones {', '.join(names)} (tick {tick})")
+        if out.lost:
+            lost = ", ".join(tiling.name(z) for z in out.lost)
+            echo(f"zone-node {self.instance}: gave up zones {lost}: another holds them (tick {tick})")
+        sys.stdout.flush()
+
+    def _rows(self, head: str, now: float) -> str:
+        """The operator rows of every UAV this instance holds, as the stream's columns."""
+        e = self.owner.engine
+        ids = list(e.slot_of)
+        slots = np.fromiter(e.slot_of.values(), dtype=np.int64, count=len(ids))
+        m, state, kind = e.uav_columns(slots, now)
+        zones = [self.tiling.name(z) for z in sorted(self.owner.tokens)]
+        rows = json.dumps(m.tolist(), separators=(",", ":")).replace("NaN", "null")
+        metrics = {
+            "uavs": len(ids), "conflicts": e.conflicts, "conflicts_total": e.conflicts_total,
+            "violations_total": e.violations_total, "telemetry_total": e.telemetry_total,
+            "telemetry_rejected": e.telemetry_rejected, "tick_ms": round(self.last_tick_ms, 3),
+            "handoffs": e.zones.handoffs_total if e.zones else 0,
+            "inbox_dropped": self.owner.messages_dropped,
+        }  # fmt: skip
+        head_rest = {"time": round(now, 3), "zones": zones, "metrics": metrics}
+        rest = json.dumps(head_rest | {"ids": ids, "state": state, "kind": kind}, separators=(",", ":"))
+        return head + "," + rest[1:-1] + ',"rows":' + rows + "}"
+
+    def release(self) -> None:
+        """Give every zone up (the others take them at their next tick)."""
+        for z, token in list(self.owner.tokens.items()):
+            try:
+                self.store.release(self.tiling.name(z), self.instance, token)
+            except StoreError:
+                break
+
+    def stats(self) -> dict:
+        owner = self.owner
+        return {
+            "instance": self.instance, "ticks": self.ticks, "late": self.late, "zones": len(owner.tokens),
+            "tick_ms": _percentiles(self.took_ms), "step_ms": _percentiles(self.step_ms),
+            "uavs": _percentiles(self.held),
+            "handoffs": owner.engine.zones.handoffs_total if owner.engine.zones else 0,
+            "messages": owner.messages_total, "rejected": owner.messages_rejected,
+            "dropped": owner.messages_dropped,
+        }  # fmt: skip
+
+
 def run_node(
     redis_url: str,
     instance: str,
@@ -89,66 +233,12 @@ def run_node(
     store = RedisZones.from_url(redis_url, prefix, timeout=min(0.5, ttl_ms / 2000))
     agree(store, map_path, world, tiling, tick_ms)
     owner = ZoneOwner(instance, world, load_policy(model), tiling, store, ttl_ms=ttl_ms, share=share)
-    channel = leases_channel(prefix)
+    node = ZoneNode(owner, store, prefix=prefix, tick_ms=tick_ms, echo=echo)
     stop = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.append(True))
-    period = tick_ms / 1000.0
     echo(f"zone-node {instance}: {tiling.count} zones of {tiling.metres:g} m, TTL {ttl_ms} ms, ticking")
-    failing = None
-    ticks = late = 0
-    worst = 0.0
-    took_ms: list[float] = []  # each tick's work (its sleep not counted), and the engine's part
-    step_ms: list[float] = []
-    held: list[int] = []
-    while not stop:
-        now = time.time()
-        tick = airspace_tick(now, period)
-        time.sleep(max(0.0, TICK_EPOCH + (tick + 1) * period - now))
-        now = time.time()
-        tick = airspace_tick(now, period)
-        ticks += 1
-        try:
-            out = owner.tick(now, tick)
-            if out.sent:
-                texts = ",".join(text for _, text in out.sent)
-                head = '{"instance":' + json.dumps(instance) + ',"tick":' + str(tick)
-                store.client.publish(channel, head + ',"leases":[' + texts + "]}")
-        except StoreError as exc:
-            if failing is None:
-                echo(f"zone-node {instance}: the store fails ({exc}); trying on every tick")
-                failing = now
-            continue
-        if failing is not None:
-            echo(f"zone-node {instance}: the store answers again after {now - failing:.1f} s")
-            failing = None
-        took = time.time() - now
-        worst = max(worst, took)
-        if took > period:
-            late += 1
-        if out.result is not None:
-            took_ms.append(took * 1000)
-            step_ms.append(out.result.compute_ms)
-            held.append(len(out.result.uav_ids))
-        names = [tiling.name(z) for z in out.taken]
-        if names:
-            echo(f"zone-node {instance}: took zones {', '.join(names)} (tick {tick})")
-        if out.lost:
-            lost = ", ".join(tiling.name(z) for z in out.lost)
-            echo(f"zone-node {instance}: gave up zones {lost}: another instance holds them (tick {tick})")
-        sys.stdout.flush()
-    for z, token in list(owner.tokens.items()):
-        try:
-            store.release(tiling.name(z), instance, token)
-        except StoreError:
-            break
-    echo(f"zone-node {instance}: stopped after {ticks} ticks ({late} longer than a period, the longest "
-         f"{worst * 1000:.0f} ms), its zones released")  # fmt: skip
-    stats = {
-        "instance": instance, "ticks": ticks, "late": late, "zones": len(owner.tokens),
-        "tick_ms": _percentiles(took_ms), "step_ms": _percentiles(step_ms), "uavs": _percentiles(held),
-        "handoffs": owner.engine.zones.handoffs_total if owner.engine.zones else 0,
-        "messages": owner.messages_total, "rejected": owner.messages_rejected,
-        "dropped": owner.messages_dropped,
-    }  # fmt: skip
-    echo("zone-node-stats " + json.dumps(stats))
+    node.run(lambda: bool(stop))
+    echo(f"zone-node {instance}: stopped after {node.ticks} ticks ({node.late} longer than a period, the "
+         f"longest {node.worst * 1000:.0f} ms), its zones released")  # fmt: skip
+    echo("zone-node-stats " + json.dumps(node.stats()))

@@ -284,7 +284,7 @@ class ZoneOwner:
 
     def _read_inbox(self, now: float, tick: int) -> None:
         """What instances posted for the held zones' UAVs since the last read: registrations,
-        destinations and telemetry, into the engine. A message for a UAV this owner does not
+        destinations, telemetry and deregistrations, into the engine. A message for a UAV this owner does not
         hold goes on to the zone it was handed to, or, if none, waits a few ticks (its handoff
         may be on the way), then is dropped."""
         names = {self.tiling.name(z): z for z in self.tokens}
@@ -305,6 +305,8 @@ class ZoneOwner:
             uav = m["id"]
             if m["type"] == "register" and uav not in e.slot_of:
                 e.register(uav)
+                if m.get("priority"):
+                    e.set_priority(uav, m["priority"])
                 if m.get("destination") is not None:
                     e.set_destination(uav, m["destination"])
                 if m.get("position") is not None:
@@ -319,7 +321,9 @@ class ZoneOwner:
                 else:
                     self.messages_dropped += 1
                 return
-            if m["type"] == "telemetry":
+            if m["type"] == "deregister":  # (its last lease stays reserved until it lapses)
+                e.deregister(uav)
+            elif m["type"] == "telemetry":
                 e.ingest(uav, m["position"], m["velocity"], m.get("t"), now=now,
                          lease_version=m.get("lease_version"))  # fmt: skip
             elif m["type"] == "destination":

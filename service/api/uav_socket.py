@@ -62,6 +62,10 @@ async def serve(svc: Service, uav_id: str, scope, receive, send) -> None:
     try:
         token = (query.get("access_token") or [None])[0]
         who = uav_access(uav_id, authenticate(svc, headers.get("authorization"), token))
+        if svc.zoned:
+            from ..zoned import serve_socket
+
+            return await serve_socket(svc, uav_id, who, scope, receive, send)
         slot = svc.engine.slot(uav_id)
     except HTTPException as e:
         return await _close(send, 4000 + e.status_code, str(e.detail))

@@ -166,6 +166,9 @@ class ZoneStore(Protocol):
         for a UAV in the zone (its telemetry, its registration) on its way to the zone's owner.
         The newest ``INBOX_MAX`` are kept."""
 
+    def post_many(self, by_zone: Mapping[str, Sequence[str]]) -> None:
+        """``post`` for several zones at once (one round trip per store node)."""
+
     def inbox(self, after: Mapping[str, str]) -> dict[str, list[tuple[str, str]]]:
         """Per zone, the inbox messages after the position ``after[zone]`` (``"0"``: from the
         start), oldest first, as ``(position, text)``, at most ``INBOX_BATCH`` each (one round
@@ -350,6 +353,10 @@ class MemoryZones:
             for text in messages:
                 z.posted += 1
                 z.inbox.append((z.posted, text))
+
+    def post_many(self, by_zone: Mapping[str, Sequence[str]]) -> None:
+        for zone, messages in by_zone.items():
+            self.post(zone, messages)
 
     def inbox(self, after: Mapping[str, str]) -> dict[str, list[tuple[str, str]]]:
         with self._lock:
@@ -574,6 +581,11 @@ class RedisZones:
         except (RedisError, RedisClusterException) as exc:
             raise StoreError(f"Redis at {_safe_url(url)}: connecting failed: {exc}") from exc
         return cls(client, prefix, log_max)
+
+    @property
+    def where(self) -> str:
+        """Which Redis, in words (its address, and whether a cluster)."""
+        return self._where
 
     @property
     def client(self) -> redis.Redis | redis.cluster.RedisCluster:
@@ -819,13 +831,19 @@ class RedisZones:
         return [(int(_field(fields, "tick")), _text(_field(fields, "leases"))) for _, fields in reversed(raw)]
 
     def post(self, zone: str, messages: Sequence[str]) -> None:
-        if not messages:
+        self.post_many({zone: messages})
+
+    def post_many(self, by_zone: Mapping[str, Sequence[str]]) -> None:
+        by_zone = {zone: messages for zone, messages in by_zone.items() if messages}
+        if not by_zone:
             return
-        key = self._zone_keys(zone)[7]
-        with self._errors(f"posting to the inbox of zone {zone}"):
+        names = ", ".join(list(by_zone)[:4]) + (" …" if len(by_zone) > 4 else "")
+        with self._errors(f"posting to the inboxes of zones {names}"):
             pipe = self._client.pipeline(transaction=False)
-            for text in messages:
-                pipe.xadd(key, {"m": text}, maxlen=INBOX_MAX, approximate=True)
+            for zone, messages in by_zone.items():
+                key = self._zone_keys(zone)[7]
+                for text in messages:
+                    pipe.xadd(key, {"m": text}, maxlen=INBOX_MAX, approximate=True)
             pipe.execute()
 
     def inbox(self, after: Mapping[str, str]) -> dict[str, list[tuple[str, str]]]:

@@ -152,6 +152,25 @@ function showStats(m) {
   set("stat-humans", String(m.humans));
   const states = Object.entries(m.by_state).filter(([, n]) => n > 0);
   set("stat-states", states.map(([s, n]) => `${s} ${n}`).join(" · ") || "—", states.length);
+  showZones(m.zones, m.instances);
+}
+
+// a zoned airspace (pharos serve --zone-size): its instances, and the zones nobody ticks now
+function showZones(zones, instances) {
+  for (const el of document.querySelectorAll(".zoned")) el.hidden = !zones;
+  if (!zones) return;
+  const held = Object.keys(instances ?? {}).length;
+  const silent = Object.entries(zones.silent);
+  const down = [
+    ...zones.unowned.map((z) => `${z} (no owner)`),
+    ...silent.map(([z, who]) => `${z} (${who} silent)`),
+  ];
+  const el = $("stat-zones");
+  el.textContent =
+    `${zones.count} of ${zones.metres} m on ${held} instance${held === 1 ? "" : "s"}` +
+    (down.length ? ` · not ticking: ${down.join(", ")} (their UAVs hold their last leases)` : " · all ticking");
+  el.dataset.value = String(down.length);
+  el.classList.toggle("alarm", down.length > 0);
 }
 
 function drawPlot() {

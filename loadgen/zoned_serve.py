@@ -1,0 +1,304 @@
+"""``pharos bench zoned-serve``: ``pharos serve --zone-size`` instances on a Redis of their own, a
+fleet of UAVs on WebSockets and an operator, over loopback.
+
+Each UAV registers through one instance and keeps its socket on another one (round robin), so
+most of its leases reach it from an instance that does not tick its zone: through its zone's
+inbox, the owner's tick and ``<prefix>leases``. It flies every lease it gets, reports each with
+its version, and takes a new destination on arrival. Optionally one instance is killed (SIGKILL):
+the UAVs on its sockets connect to the next instance, the others take its zones over.
+
+Printed: lease delivery (issue → received) p50/p99, split by whether the UAV's socket is on the
+instance that ticks its zone; the takeover (kill → first lease issued in a zone the victim held);
+overlapping leases (an independent check, ``shared_cells``); UAVs lost (no lease in the last
+``lost_after_s``); leases missed per UAV (ticks without one, after its first)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import secrets
+import statistics
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+import websockets
+
+from airspace.leases.check import shared_cells
+from airspace.world import World
+from service.runtime import load_world
+
+from .processes import MAP, RedisProcess, ServerProcess
+
+ADMIN = "bench-admin-" + secrets.token_hex(8)
+
+
+@dataclass
+class ZonedServeReport:
+    instances: int
+    uavs: int
+    seconds: float
+    leases: int = 0
+    same_ms: list[float] = field(default_factory=list)
+    """Delivery of leases to sockets on the instance that ticks the UAV's zone."""
+    other_ms: list[float] = field(default_factory=list)
+    """Delivery to sockets on another instance (inbox → owner → lease channel → this one)."""
+    overlaps: int = 0
+    lost: list[str] = field(default_factory=list)
+    missed: dict[str, int] = field(default_factory=dict)
+    killed: str | None = None
+    victim_zones: list[str] = field(default_factory=list)
+    takeover_s: float | None = None
+    operator_frames: int = 0
+    operator_uavs: int = 0
+    unowned_seen: list[str] = field(default_factory=list)
+    silent_seen: list[str] = field(default_factory=list)
+    log: list[str] = field(default_factory=list)
+
+    def failures(self) -> list[str]:
+        bad = []
+        if self.overlaps:
+            bad.append(f"{self.overlaps} cells covered by the valid leases of two UAVs")
+        if self.lost:
+            bad.append(f"UAVs without a lease at the end: {', '.join(self.lost)}")
+        if self.killed and self.takeover_s is None:
+            bad.append(f"nobody took over the zones of {self.killed}")
+        if self.operator_uavs < self.uavs:
+            bad.append(f"the operator stream showed {self.operator_uavs} of {self.uavs} UAVs")
+        return bad
+
+
+class SocketUav:
+    """One UAV on a socket to one of the instances (the next one, should its instance go)."""
+
+    def __init__(self, uid: str, token: str, start: list[float], urls: list[str], first: int) -> None:
+        self.id, self.token, self.urls, self.at = uid, token, urls, first
+        self.pos = start
+        self.leases: list[dict] = []
+        self.received: list[tuple[float, dict, str]] = []  # (when, lease, the socket's instance)
+        self.dest: list[float] | None = None
+        self.dead: set[str] = set()
+
+    async def fly(self, stop: asyncio.Event, on_lease) -> None:
+        while not stop.is_set():
+            url = self.urls[self.at % len(self.urls)]
+            if url in self.dead:
+                self.at += 1
+                continue
+            ws_url = url.replace("http://", "ws://") + f"/v1/uavs/{self.id}/ws?access_token={self.token}"
+            try:
+                async with websockets.connect(ws_url, open_timeout=5) as ws:
+                    await ws.send(json.dumps({"position": self.pos, "velocity": [0, 0, 0]}))
+                    while not stop.is_set():
+                        try:
+                            text = await asyncio.wait_for(ws.recv(), 0.5)
+                        except TimeoutError:
+                            continue
+                        msg = json.loads(text)
+                        if msg.get("type") != "lease":
+                            continue
+                        if self.leases and msg["version"] <= self.leases[-1]["version"]:
+                            continue
+                        self.leases = [*self.leases[-1:], msg]
+                        self.pos = msg["target"]
+                        self.received.append((time.time(), msg, url))
+                        await on_lease(self, msg)
+                        await ws.send(json.dumps({"position": self.pos, "velocity": [0, 0, 0],
+                                                  "lease_version": msg["version"]}))  # fmt: skip
+            except (TimeoutError, OSError, websockets.WebSocketException):
+                self.at += 1  # (its instance went: the next one)
+                await asyncio.sleep(0.2)
+
+
+def _cells_at(world: World, rng: np.random.Generator, n: int) -> list[list[float]]:
+    c = world.cell_centre(world.key_to_index(world.destination_keys))
+    pool = world.destination_keys[(c[:, 2] > 18) & (c[:, 2] < 30)]
+    return [world.cell_centre(p).tolist() for p in world.key_to_index(rng.choice(pool, n, replace=False))]
+
+
+async def _zones(client: httpx.AsyncClient, url: str) -> dict[str, str | None]:
+    r = await client.get(url + "/v1/zones", timeout=5)
+    r.raise_for_status()
+    return {z["zone"]: z["owner"] for z in r.json()}
+
+
+async def _operator(url: str, report: ZonedServeReport, stop: asyncio.Event) -> None:
+    """An operator socket: counts frames and the UAVs of the view they build."""
+    ws_url = url.replace("http://", "ws://") + f"/v1/airspace/ws?access_token={ADMIN}"
+    ids: set[str] = set()
+    with contextlib.suppress(OSError, websockets.WebSocketException):
+        async with websockets.connect(ws_url, open_timeout=5, max_size=2**24) as ws:
+            while not stop.is_set():
+                try:
+                    frame = json.loads(await asyncio.wait_for(ws.recv(), 0.5))
+                except TimeoutError:
+                    continue
+                if frame["type"] == "snapshot":
+                    ids = set(frame["uavs"]["id"])
+                else:
+                    ids = (ids | set(frame["uavs"]["id"])) - set(frame["removed"])
+                report.operator_frames += 1
+                report.operator_uavs = max(report.operator_uavs, len(ids))
+                zones = frame["metrics"].get("zones") or {}
+                report.unowned_seen = sorted(set(report.unowned_seen) | set(zones.get("unowned", [])))
+                report.silent_seen = sorted(set(report.silent_seen) | set(zones.get("silent", {})))
+
+
+async def run_zoned_serve(
+    instances: int = 2,
+    uavs: int = 20,
+    seconds: float = 12.0,
+    kill_at: float | None = None,
+    ttl_ms: int = 1000,
+    zone_size: float = 40.0,
+    seed: int = 1,
+    lost_after_s: float = 3.0,
+    echo=print,
+) -> ZonedServeReport:
+    """Run it (see the module's docstring); ``kill_at``: seconds in, kill -9 the last instance."""
+    report = ZonedServeReport(instances, uavs, seconds)
+
+    def say(line: str) -> None:
+        report.log.append(line)
+        echo(line)
+
+    world = load_world(MAP)
+    rng = np.random.default_rng(seed)
+    with tempfile.TemporaryDirectory(prefix="pharos-zoned-serve-") as tmp, contextlib.ExitStack() as stack:
+        work = Path(tmp)
+        redis = RedisProcess(work)
+        redis.start()
+        stack.callback(redis.stop)
+        prefix = f"zs-{secrets.token_hex(4)}:"
+        zoned = {"zone_size": zone_size, "zone_ttl_ms": ttl_ms, "redis_prefix": prefix, "supervise": "false",
+                 "log_level": "warning"}  # fmt: skip
+        servers = [
+            ServerProcess(work, redis.url, 100.0, ADMIN, name=f"i{k}", instance_id=f"i{k}", **zoned)
+            for k in range(instances)
+        ]
+        for s in servers:
+            s.start()
+            stack.callback(s.stop)
+        urls = [s.url for s in servers]
+        headers = {"authorization": f"Bearer {ADMIN}"}
+        async with httpx.AsyncClient(headers=headers, timeout=10) as client:
+            for s in servers:
+                await s.ready(client)
+            deadline = time.monotonic() + 30
+            while not all((owners := await _zones(client, urls[0])).values()):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the instances did not take every zone in 30 s: {owners}")
+                await asyncio.sleep(0.2)
+            say(f"{instances} instances hold {len(owners)} zones of {zone_size:g} m")
+            starts, dests = _cells_at(world, rng, uavs), _cells_at(world, rng, 4 * uavs)
+            fleet = []
+            for k in range(uavs):
+                body = {"id": f"u{k}", "position": {"position": starts[k]},
+                        "destination": {"position": dests.pop()}}  # fmt: skip
+                r = await client.post(urls[k % instances] + "/v1/uavs", json=body)
+                r.raise_for_status()
+                uav = SocketUav(f"u{k}", r.json()["token"], starts[k], urls, first=k + 1)
+                uav.dest = body["destination"]["position"]
+                fleet.append(uav)
+            stop = asyncio.Event()
+            owner_of_zone: dict[str, str | None] = dict(owners)
+            url_of = {s.name: s.url for s in servers}
+
+            async def on_lease(uav: SocketUav, lease: dict) -> None:
+                at = time.time()
+                report.leases += 1
+                far = world.cell_index(np.asarray(lease["target"]))
+                zone = _zone_name(world, zone_size, far)
+                owner = owner_of_zone.get(zone)
+                ms = (at - lease["issued_at"]) * 1000
+                (report.same_ms if owner is not None and url_of.get(owner) == uav.received[-1][2]
+                 else report.other_ms).append(ms)  # fmt: skip
+                if np.allclose(lease["target"], uav.dest) and dests:
+                    uav.dest = dests.pop()
+                    live = next(u for u in urls if u not in uav.dead)
+                    with contextlib.suppress(httpx.HTTPError):
+                        await client.put(f"{live}/v1/uavs/{uav.id}/destination", json={"position": uav.dest})
+
+            tasks = [asyncio.create_task(u.fly(stop, on_lease)) for u in fleet]
+            tasks.append(asyncio.create_task(_operator(urls[0], report, stop)))  # (never the one killed)
+
+            async def check_overlaps() -> None:
+                while not stop.is_set():
+                    report.overlaps += len(shared_cells(world, {u.id: u.leases for u in fleet}, time.time()))
+                    await asyncio.sleep(0.05)
+
+            async def watch_owners() -> None:
+                while not stop.is_set():
+                    with contextlib.suppress(httpx.HTTPError):
+                        live = [u for u in urls if u not in fleet[0].dead]
+                        owner_of_zone.update(await _zones(client, live[0]))
+                    await asyncio.sleep(0.25)
+
+            tasks += [asyncio.create_task(check_overlaps()), asyncio.create_task(watch_owners())]
+            t0 = time.time()
+            killed_at = None
+            while time.time() - t0 < seconds:
+                await asyncio.sleep(0.1)
+                if kill_at is not None and killed_at is None and time.time() - t0 >= kill_at:
+                    victim = servers[-1]
+                    report.killed = victim.name
+                    report.victim_zones = sorted(z for z, o in owner_of_zone.items() if o == victim.name)
+                    for u in fleet:
+                        u.dead.add(victim.url)
+                    victim.kill()
+                    killed_at = time.time()
+                    say(
+                        f"killed {victim.name} (SIGKILL), which ticked zones {', '.join(report.victim_zones)}"
+                    )
+            stop.set()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            end = time.time()
+        for u in fleet:
+            if not u.received or end - u.received[-1][0] > lost_after_s:
+                report.lost.append(u.id)
+            ticks = [lease["tick"] for _, lease, _ in u.received]
+            report.missed[u.id] = sum(max(0, b - a - 1) for a, b in zip(ticks, ticks[1:], strict=False))
+            if killed_at is not None:
+                after = [lease["issued_at"] for _, lease, _ in u.received if lease["issued_at"] > killed_at
+                         and _zone_name(world, zone_size, world.cell_index(np.asarray(lease["target"])))
+                         in report.victim_zones]  # fmt: skip
+                if after:
+                    took = min(after) - killed_at
+                    report.takeover_s = took if report.takeover_s is None else min(report.takeover_s, took)
+    _print(report, say)
+    return report
+
+
+def _zone_name(world: World, zone_size: float, cell: np.ndarray) -> str:
+    size = int(round(zone_size / world.cell))
+    return f"{int(cell[0]) // size}.{int(cell[1]) // size}"
+
+
+def _pct(values: list[float]) -> str:
+    if not values:
+        return "—"
+    v = sorted(values)
+    return (
+        f"p50 {statistics.median(v):.1f} ms, p99 {v[min(len(v) - 1, int(0.99 * len(v)))]:.1f} ms ({len(v)})"
+    )
+
+
+def _print(r: ZonedServeReport, say) -> None:
+    missed = sorted(r.missed.values()) or [0]
+    say(f"leases received: {r.leases}")
+    say(f"delivery, socket on the zone's owner: {_pct(r.same_ms)}")
+    say(f"delivery, socket on another instance: {_pct(r.other_ms)}")
+    if r.killed:
+        took = "none" if r.takeover_s is None else f"{r.takeover_s * 1000:.0f} ms"
+        say(f"takeover of {r.killed}'s zones: {took}")
+        say(f"zones seen without a ticking owner on the operator stream: unowned {r.unowned_seen or '—'}, "
+            f"silent {r.silent_seen or '—'}")  # fmt: skip
+    say(f"overlapping leases: {r.overlaps}; UAVs lost: {len(r.lost)}; leases missed per UAV: median "
+        f"{statistics.median(missed):.0f}, max {missed[-1]}")  # fmt: skip
+    say(f"operator stream: {r.operator_frames} frames, {r.operator_uavs} of {r.uavs} UAVs")
+    for line in r.failures():
+        say("FAIL: " + line)

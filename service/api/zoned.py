@@ -1,0 +1,264 @@
+"""The routes of a zoned airspace's instance (``ZonedService``): the UAVs' (registration,
+telemetry, destination, lease, deregistration), the operators' whole-airspace reads and the zones
+with their owners. The UAV socket and the operator stream are the single instance's
+(``uav_socket``, ``airspace.operator_socket``); what a zoned airspace does not do yet answers 501."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from pydantic import BaseModel
+
+from ..schemas import (
+    Destination,
+    Error,
+    Metrics,
+    MetricsHistory,
+    Telemetry,
+    UavCreate,
+    UavCreated,
+    UavId,
+    UavView,
+)
+from ..ticker import HISTORY_FIELDS
+from ..views import _dumps, history_json
+from ..zoned import ZonedService
+from . import airspace
+from .deps import ERRORS, require_admin, require_operator, service, uav_access, uav_read_access
+
+router = APIRouter(prefix="/v1", responses=ERRORS)
+ZSvc = Annotated[ZonedService, Depends(service)]
+
+
+class ZoneView(BaseModel):
+    zone: str
+    """``i.j``: the i-th tile east, j-th north of the world's south-west corner."""
+    min: list[float]
+    max: list[float]
+    owner: str | None
+    """The instance ticking it (None: nobody now; its UAVs hold their last leases)."""
+    uavs: int
+    """UAVs whose newest lease is in it."""
+
+
+@router.post(
+    "/uavs",
+    status_code=201,
+    response_model=UavCreated,
+    tags=["uavs"],
+    summary="Register a UAV (admin)",
+    dependencies=[Depends(require_admin)],
+    responses={409: {"model": Error, "description": "The id is taken, or the airspace has max_uavs UAVs"}},
+)
+async def register(body: UavCreate, svc: ZSvc):
+    view, token, token_id = await svc.register(body)
+    return {"uav": view, "token": token, "token_id": token_id}
+
+
+@router.get(
+    "/uavs",
+    response_model=list[UavView],
+    tags=["uavs"],
+    summary="Every registered UAV (operator)",
+    dependencies=[Depends(require_operator)],
+)
+async def list_uavs(svc: ZSvc):
+    now = time.time()
+    return Response(_dumps([svc.mirror.uav_view(u, r, now) for u, r in (await _records(svc)).items()]),
+                    media_type="application/json")  # fmt: skip
+
+
+async def _records(svc: ZonedService) -> dict[str, dict]:
+    """Every registry record (those registered through other instances too)."""
+    import json
+
+    from redis.exceptions import RedisError
+
+    from ..store.base import StoreError
+
+    try:
+        raw = await asyncio.to_thread(svc.client.hgetall, svc.registry_key)
+    except RedisError as exc:
+        raise StoreError(f"reading the UAV registry: {exc}") from exc
+    records = {(k.decode() if isinstance(k, bytes) else k): json.loads(v) for k, v in raw.items()}
+    svc.registry.update(records)
+    return dict(sorted(records.items()))
+
+
+@router.get(
+    "/uavs/{uav_id}",
+    response_model=UavView,
+    tags=["uavs"],
+    summary="One UAV (its own token, or operator)",
+    dependencies=[Depends(uav_read_access)],
+    operation_id="get_uav",
+)
+async def get_uav(uav_id: UavId, svc: ZSvc):
+    return svc.mirror.uav_view(uav_id, await svc.record(uav_id), time.time())
+
+
+@router.delete(
+    "/uavs/{uav_id}",
+    status_code=204,
+    tags=["uavs"],
+    summary="Deregister a UAV and revoke its tokens (admin)",
+    dependencies=[Depends(require_admin)],
+    operation_id="deregister",
+)
+async def deregister(uav_id: UavId, svc: ZSvc):
+    await svc.deregister(uav_id)
+
+
+@router.post(
+    "/uavs/{uav_id}/telemetry",
+    status_code=204,
+    tags=["uavs"],
+    summary="Report position and velocity (own token): into the inbox of the zone that holds the UAV",
+    dependencies=[Depends(uav_access)],
+    operation_id="telemetry",
+    responses={409: {"model": Error, "description": "Older (t) than the last report through this instance"}},
+)
+async def telemetry(uav_id: UavId, body: Telemetry, svc: ZSvc):
+    await svc.ingest(uav_id, body)
+
+
+@router.put(
+    "/uavs/{uav_id}/destination",
+    response_model=UavView,
+    tags=["uavs"],
+    summary="Set the UAV's destination",
+    dependencies=[Depends(uav_access)],
+    operation_id="set_destination",
+)
+async def set_destination(uav_id: UavId, body: Destination, svc: ZSvc):
+    return await svc.set_destination(uav_id, body)
+
+
+@router.delete(
+    "/uavs/{uav_id}/destination",
+    response_model=UavView,
+    tags=["uavs"],
+    summary="Clear the destination (hold)",
+    dependencies=[Depends(uav_access)],
+    operation_id="clear_destination",
+)
+async def clear_destination(uav_id: UavId, svc: ZSvc):
+    return await svc.set_destination(uav_id, None)
+
+
+@router.get(
+    "/uavs/{uav_id}/lease",
+    tags=["uavs"],
+    summary="The UAV's current lease",
+    dependencies=[Depends(uav_read_access)],
+    operation_id="get_lease",
+)
+async def get_lease(uav_id: UavId, svc: ZSvc):
+    await svc.record(uav_id)
+    lease = svc.mirror.leases.get(uav_id)
+    if lease is None:
+        message = f"UAV {uav_id!r} has no lease yet (one comes with the tick after its first report)"
+        raise HTTPException(404, [{"field": "uav_id", "message": message}])
+    return {k: v for k, v in lease.items() if k != "type"}
+
+
+@router.get(
+    "/airspace",
+    tags=["airspace"],
+    summary="Snapshot: every UAV of every zone, with its lease, and the metrics",
+    dependencies=[Depends(require_operator)],
+)
+async def whole_airspace(svc: ZSvc):
+    now, w = time.time(), svc.world
+    uavs = [svc.mirror.uav_view(u, r, now) for u, r in (await _records(svc)).items()]
+    body = {
+        "tick": svc.mirror.tick, "time": now, "bounds": {"min": w.p_min.tolist(), "max": w.p_max.tolist()},
+        "cell": w.cell, "constraints": [], "uavs": uavs, "humans": [], "metrics": svc.metrics(),
+    }  # fmt: skip
+    return Response(_dumps(body), media_type="application/json")
+
+
+@router.get(
+    "/metrics",
+    response_model=Metrics,
+    response_model_exclude_none=True,
+    tags=["airspace"],
+    summary="Live metrics of the whole airspace, the zones' owners and each instance's last tick",
+    dependencies=[Depends(require_operator)],
+)
+async def live_metrics(svc: ZSvc):
+    return svc.metrics()
+
+
+@router.get(
+    "/metrics/history",
+    response_model=MetricsHistory,
+    tags=["airspace"],
+    summary="Per-tick metrics as this instance saw them, last 10 minutes",
+    dependencies=[Depends(require_operator)],
+)
+async def metrics_history(svc: ZSvc):
+    text = await asyncio.to_thread(history_json, HISTORY_FIELDS, list(svc.history))
+    return Response(text, media_type="application/json")
+
+
+@router.get(
+    "/zones",
+    response_model=list[ZoneView],
+    tags=["airspace"],
+    summary="The zones: where each lies, which instance ticks it (none: its UAVs hold), its UAVs",
+    dependencies=[Depends(require_operator)],
+)
+async def zones(svc: ZSvc):
+    t, w, m = svc.tiling, svc.world, svc.mirror
+    counts: dict[str, int] = {}
+    for zone in m.zone_of.values():
+        counts[zone] = counts.get(zone, 0) + 1
+    out = []
+    for z in range(t.count):
+        i, j = divmod(z, t.ny)
+        lo = [float(w.p_min[0] + i * t.metres), float(w.p_min[1] + j * t.metres), float(w.p_min[2])]
+        hi = [min(lo[0] + t.metres, float(w.p_max[0])), min(lo[1] + t.metres, float(w.p_max[1])),
+              float(w.p_max[2])]  # fmt: skip
+        name = t.name(z)
+        out.append(
+            {"zone": name, "min": lo, "max": hi, "owner": m.owners.get(name), "uavs": counts.get(name, 0)}
+        )
+    return out
+
+
+#: what one instance alone serves and a zoned airspace does not yet (each path: its methods)
+NOT_ZONED = {
+    "/v1/constraints": ["GET", "POST"],
+    "/v1/constraints/{rest:path}": ["GET", "DELETE", "POST"],
+    "/v1/commands": ["POST"],
+    "/v1/audit": ["GET"],
+    "/v1/pedestrians": ["GET", "POST"],
+    "/v1/tokens": ["GET", "POST"],
+    "/v1/tokens/{rest:path}": ["DELETE"],
+    "/v1/leases/log": ["GET"],
+    "/v1/uavs/{uav_id}/priority": ["PUT"],
+    "/v1/uavs/{uav_id}/emergency": ["POST", "DELETE"],
+    "/v1/uavs/{uav_id}/lease/volume4d": ["GET"],
+}
+
+
+async def not_zoned(request: Request):
+    raise HTTPException(
+        501,
+        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, commands, "
+        "pedestrian feeds, tokens, priorities, emergencies, the lease log and Volume4D views need one "
+        "instance ticking the whole map: run pharos serve without --zone-size for them)",
+    )
+
+
+for path, methods in NOT_ZONED.items():
+    router.add_api_route(path.removeprefix("/v1"), not_zoned, methods=methods, include_in_schema=False)
+
+#: the single instance's routes a zoned instance serves as they are
+SHARED = [
+    r for r in airspace.router.routes if getattr(r, "path", "") in ("/v1/airspace/map", "/v1/airspace/ws")
+]

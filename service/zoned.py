@@ -1,0 +1,710 @@
+"""``pharos serve --zone-size M``: one of any number of instances sharing a zoned airspace on a
+Redis (single or Cluster). Each instance
+
+- ticks its share of the zones (``ZoneNode`` in a thread of its own: fenced commits, failover);
+- serves any UAV, whichever zone it is in and whichever instance ticks it: what a UAV sends
+  (registration, telemetry, destination, deregistration) goes into the inbox of the zone that
+  holds it, and every tick's leases come back to every instance on ``<prefix>leases``, from where
+  each instance hands them to the UAV sockets connected to it (``ZonedService``);
+- serves operators the whole airspace: each owner publishes its UAVs' rows on
+  ``<prefix>airspace`` every tick, and every instance keeps the newest of them (``Mirror``),
+  with who owns each zone, so any instance answers ``/v1/airspace``, the metrics, the operator
+  stream and the dashboard, and shows a zone nobody ticks.
+
+Tokens and the UAV registry live in the store (``SharedTokens``, ``<prefix>uavs``), so a token
+made by one instance opens every other. What one instance alone still does (constraints,
+commands, pedestrian feeds, priorities and emergencies, the Volume4D views) answers 501 here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+from redis.exceptions import RedisError
+
+from airspace.geodesy import EnuFrame
+from airspace.leases import Tiling
+from airspace.policy import load_policy
+from airspace.world import World
+
+from . import actions
+from .auth import Principal, Tokens, token_hash
+from .engine import UAV_COLUMNS, EngineError
+from .operator_stream import OperatorStream
+from .schemas import Destination, Telemetry, UavCreate
+from .settings import Settings
+from .sockets import Mailbox, Sockets
+from .startup import load_world
+from .store.base import StoreError
+from .store.zones import RedisZones
+from .zone_node import TICK_EPOCH, ZoneNode, agree, airspace_channel, airspace_tick, leases_channel
+from .zone_owner import ZoneOwner
+
+log = logging.getLogger("pharos.service")
+
+#: a UAV row is dropped once the instance that reported it has ticked this many more times
+#: without it (it left, or was handed to another instance, which reports it from then on); the
+#: rows of an instance that stopped reporting stay: their zone has no owner, its UAVs hold
+ROW_TICKS = 10
+#: an instance is counted live while its last rows are at most this old (s)
+LIVE_S = 2.0
+#: a zone's owner is "silent" once it has published nothing for this many ticks
+SILENT_TICKS = 5
+#: how often the zones' owners are read (s)
+OWNERS_EVERY_S = 0.5
+#: how long a token unknown to the store is not looked up again (s)
+UNKNOWN_TOKEN_S = 1.0
+#: UAV messages that wait for the store at most (a store away longer drops the oldest)
+OUTBOX_MAX = 100_000
+
+_COL = {name: i for i, name in enumerate(UAV_COLUMNS)}
+
+
+class SharedTokens(Tokens):
+    """The token registry of a zoned airspace: every record in the store's ``<prefix>tokens``
+    hash (by the token's hash), so a token made by one instance opens every other. A token not
+    known here yet is looked up there once (a miss is remembered for ``UNKNOWN_TOKEN_S``);
+    revocations reach every instance on the control channel at once."""
+
+    def __init__(self, bootstrap_admin: str | None, client, prefix: str, control: str) -> None:
+        super().__init__(bootstrap_admin)
+        self.client, self.key, self.control = client, prefix + "tokens", control
+        self._unknown: dict[str, float] = {}
+
+    def load_all(self) -> None:
+        self.load({r["id"]: r for r in (json.loads(t) for t in self.client.hvals(self.key))})
+
+    def put(self, rec: dict[str, Any]) -> None:
+        self.client.hset(self.key, rec["hash"], json.dumps(rec))
+
+    def drop(self, token_id: str) -> None:
+        """Revoke a token here, in the store and on every other instance."""
+        rec = self.revoke(token_id)
+        if rec is not None:
+            self.client.hdel(self.key, rec["hash"])
+            self.client.publish(self.control, json.dumps({"type": "revoked", "hash": rec["hash"]}))
+
+    def forget_hash(self, h: str) -> dict[str, Any] | None:
+        rec = self._by_hash.pop(h, None)
+        if rec is not None:
+            self._by_id.pop(rec["id"], None)
+        return rec
+
+    def authenticate(self, token: str) -> Principal | None:
+        who = super().authenticate(token)
+        if who is not None:
+            return who
+        h, now = token_hash(token), time.monotonic()
+        if self._unknown.get(h, 0.0) > now:
+            return None
+        try:
+            text = self.client.hget(self.key, h)
+        except RedisError:
+            return None
+        if text is None:
+            if len(self._unknown) > 10_000:
+                self._unknown = {k: t for k, t in self._unknown.items() if t > now}
+            self._unknown[h] = now + UNKNOWN_TOKEN_S
+            return None
+        rec = json.loads(text)
+        self.load({rec["id"]: rec})
+        return super().authenticate(token)
+
+
+class Mirror:
+    """The whole airspace as this instance hears it: each UAV's newest lease (``<prefix>leases``)
+    and operator row (``<prefix>airspace``), each instance's last report, each zone's owner.
+    Read by the operator stream as it reads an engine (``slot_of``, ``uav_columns``)."""
+
+    humans: dict = {}
+    constraint_book = None
+    constraints_tick = 0
+
+    def __init__(self, tiling: Tiling) -> None:
+        self.tiling = tiling
+        self.tick = 0
+        #: uav → its newest lease (dict) and the zone that holds it (by the lease's target)
+        self.leases: dict[str, dict] = {}
+        self.zone_of: dict[str, str] = {}
+        #: uav → (tick, instance, row, state, kind, time of the row)
+        self.rows: dict[str, tuple[int, str, list, str, str, float]] = {}
+        #: instance → (tick, unix time heard, zones, its metrics)
+        self.instances: dict[str, tuple[int, float, list[str], dict]] = {}
+        #: zone → instance holding it (None: nobody), read every ``OWNERS_EVERY_S``
+        self.owners: dict[str, str | None] = {}
+        self._order: list[str] = []
+
+    def heard_leases(self, leases: list[dict]) -> list[dict]:
+        """A tick's leases from one instance: those newer than what is known, which it returns."""
+        fresh = []
+        for lease in leases:
+            uav = lease["uav_id"]
+            held = self.leases.get(uav)
+            if held is not None and held["tick"] > lease["tick"]:
+                continue  # (an instance late with a tick another has sent a newer lease since)
+            self.leases[uav] = lease
+            far = self.tiling.world.cell_index(np.asarray(lease["target"], dtype=np.float64))
+            self.zone_of[uav] = self.tiling.name(int(self.tiling.zone_of_cells(far)))
+            self.tick = max(self.tick, int(lease["tick"]))
+            fresh.append(lease)
+        return fresh
+
+    def heard_rows(self, m: dict) -> None:
+        instance, tick, at = m["instance"], int(m["tick"]), float(m["time"])
+        for uav, row, state, kind in zip(m["ids"], m["rows"], m["state"], m["kind"], strict=True):
+            held = self.rows.get(uav)
+            if held is None or held[0] <= tick:
+                self.rows[uav] = (tick, instance, row, state, kind, at)
+        gone = [u for u, r in self.rows.items() if r[1] == instance and r[0] <= tick - ROW_TICKS]
+        for uav in gone:
+            self.drop(uav)
+        self.instances[instance] = (tick, time.time(), list(m["zones"]), m.get("metrics", {}))
+        self.tick = max(self.tick, tick)
+
+    def drop(self, uav: str) -> None:
+        self.rows.pop(uav, None)
+        self.leases.pop(uav, None)
+        self.zone_of.pop(uav, None)
+
+    def live(self, now: float) -> dict[str, tuple[int, float, list[str], dict]]:
+        return {k: v for k, v in self.instances.items() if now - v[1] <= LIVE_S}
+
+    def unowned(self) -> list[str]:
+        """Zones nobody holds now (the instance that held them let go, or its key lapsed)."""
+        return sorted(z for z, who in self.owners.items() if who is None)
+
+    def silent(self, now: float, after: float) -> dict[str, str]:
+        """Zones whose owner has published nothing for ``after`` seconds (it may have died: its
+        key lapses a TTL after its last commit), with that owner."""
+        heard = {name: v[1] for name, v in self.instances.items()}
+        return {z: who for z, who in sorted(self.owners.items())
+                if who is not None and now - heard.get(who, 0.0) > after}  # fmt: skip
+
+    # --- what the operator stream reads -------------------------------------------------------
+
+    @property
+    def slot_of(self) -> dict[str, int]:
+        self._order = list(self.rows)
+        return {u: i for i, u in enumerate(self._order)}
+
+    def uav_columns(self, slots: np.ndarray, now: float) -> tuple[np.ndarray, list[str], list[str]]:
+        picked = [self.rows[self._order[i]] for i in slots.tolist()]
+        m = np.array([[np.nan if v is None else v for v in r[2]] for r in picked], dtype=np.float64)
+        m = m.reshape(len(picked), len(UAV_COLUMNS))
+        if len(picked):  # (the ages as of now: the rows were made when their tick ran)
+            m[:, _COL["telemetry_age"]] += np.round([now - r[5] for r in picked], 2)
+        return m, [r[3] for r in picked], [r[4] for r in picked]
+
+    def uav_view(self, uav: str, record: dict, now: float) -> dict:
+        """``UavView`` of one UAV from its row, its lease and its registry record."""
+        r = self.rows.get(uav)
+        row = r[2] if r is not None else [None] * len(UAV_COLUMNS)
+
+        def vec(name: str) -> list[float] | None:
+            i = _COL[name]
+            return None if row[i] is None else [float(v) for v in row[i : i + 3]]
+
+        lease = self.leases.get(uav)
+        age = row[_COL["telemetry_age"]]
+        return {
+            "id": uav,
+            "state": r[3] if r is not None else "pending",
+            "position": vec("x"),
+            "velocity": vec("vx"),
+            "destination": vec("dest_x") if r is not None else record.get("destination"),
+            "telemetry_age": None if age is None or row[0] is None else round(age + now - r[5], 3),
+            "lease": None if lease is None else {k: v for k, v in lease.items() if k != "type"},
+            "violations": int(row[_COL["violations"]] or 0),
+            "priority": int(record.get("priority", 0)),
+            "emergency": False,
+            "command": None,
+        }
+
+
+class ZonedService:
+    """The running instance of a zoned airspace (see the module's docstring)."""
+
+    zoned = True
+
+    def __init__(self, settings: Settings, world: World | None = None) -> None:
+        if settings.redis_url is None:
+            raise SystemExit("--zone-size needs --redis-url: the instances of a zoned airspace share a Redis")
+        self.settings = s = settings
+        self.world = world if world is not None else load_world(s.map)
+        self.frame = EnuFrame(self.world.origin) if self.world.origin is not None else None
+        self.tiling = Tiling(self.world, s.zone_size)
+        self.instance = s.instance_id or f"{socket.gethostname()}:{s.port}"
+        self.prefix = s.redis_prefix
+        self.period = s.tick_ms / 1000.0
+        ttl = s.zone_ttl_ms
+        # the tick thread's store answers within a fraction of the TTL (a store blip must not
+        # hold a tick past its zones' lapse); the requests' waits as long as a commit may
+        self.node_store = RedisZones.from_url(s.redis_url, self.prefix, timeout=min(0.5, ttl / 2000))
+        self.store = RedisZones.from_url(s.redis_url, self.prefix, timeout=s.redis_commit_timeout)
+        self.client = self.store.client
+        self.owner = ZoneOwner(
+            self.instance, self.world, load_policy(s.model, threads=s.intra_op_threads), self.tiling,
+            self.node_store, ttl_ms=ttl, tick_ms=s.tick_ms, lease_ticks=s.lease_ticks,
+            stale_ticks=s.stale_ticks, contingency_margin=s.contingency_margin, max_speed=s.max_speed,
+            max_uavs=s.max_uavs,
+        )  # fmt: skip
+        #: position checks only (world and buildings): its state is the tick thread's
+        self.engine = self.owner.engine
+        self.node = ZoneNode(self.owner, self.node_store, prefix=self.prefix, tick_ms=s.tick_ms, rows=True,
+                             echo=log.info)  # fmt: skip
+        self.control = self.prefix + "control"
+        self.tokens = SharedTokens(s.admin_token, self.client, self.prefix, self.control)
+        self.registry_key, self.placed_key = self.prefix + "uavs", self.prefix + "placed"
+        #: uav → its registry record (id, priority, destination, created_at), as far as known here
+        self.registry: dict[str, dict] = {}
+        #: uav → the zone its first message went to (until a lease names the zone that holds it)
+        self.placed: dict[str, str] = {}
+        #: uav → the newest report time posted through this instance
+        self.last_t: dict[str, float] = {}
+        self.mirror = Mirror(self.tiling)
+        self.sockets = Sockets()
+        self.operators = OperatorStream(self.mirror, self.metrics)
+        self.history: deque[tuple] = deque(maxlen=int(600_000 / s.tick_ms))
+        self._outbox: dict[str, list[str]] = {}
+        self._waiters: list[asyncio.Future] = []
+        self._posting: asyncio.Event | None = None  # (made on the loop, in start)
+        self.posted_total = self.post_failures = self.dropped_total = 0
+        self.bus_error: str | None = None
+        self.owners_error: str | None = None
+        self._stopping = False
+        self._threads: list[threading.Thread] = []
+        self._tasks: list[asyncio.Task] = []
+        self._started = False
+
+    # --- life cycle ---------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        s = self.settings
+        await asyncio.to_thread(agree, self.store, s.map, self.world, self.tiling, s.tick_ms)
+        await asyncio.to_thread(self._load)
+        self._loop = asyncio.get_running_loop()
+        self._posting = asyncio.Event()
+        for name, target in (("pharos-zones", self._tick_thread), ("pharos-bus", self._bus_thread)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        for coro, name in ((self._flush(), "pharos-post"), (self._frames(), "pharos-frames"),
+                           (self._read_owners(), "pharos-owners")):  # fmt: skip
+            self._tasks.append(asyncio.create_task(coro, name=name))
+        self._started = True
+        log.info("zoned airspace: instance %s, %d zones of %g m, TTL %d ms", self.instance, self.tiling.count,
+                 self.tiling.metres, s.zone_ttl_ms)  # fmt: skip
+
+    def _load(self) -> None:
+        self.tokens.load_all()
+        self.registry = {_text(k): json.loads(v) for k, v in self.client.hgetall(self.registry_key).items()}
+        self.placed = {_text(k): _text(v) for k, v in self.client.hgetall(self.placed_key).items()}
+
+    async def stop(self) -> None:
+        self._started = False
+        self._stopping = True
+        for task in self._tasks:
+            task.cancel()
+        with contextlib.suppress(BaseException):
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        for t in self._threads:
+            await asyncio.to_thread(t.join, 3.0)
+        log.info("zoned airspace: instance %s stopped, its zones released: %s", self.instance,
+                 json.dumps(self.node.stats()))  # fmt: skip
+        self.node_store.close()
+        self.store.close()
+
+    def _tick_thread(self) -> None:
+        try:
+            self.node.run(lambda: self._stopping)
+        except Exception:  # (a bug: nothing ticks here any more; /readyz says so)
+            log.exception("the zone tick thread ended")
+
+    def _bus_thread(self) -> None:
+        """Hears the lease, airspace and control channels and hands each message to the loop."""
+        channels = (leases_channel(self.prefix), airspace_channel(self.prefix), self.control)
+        heard = (self._heard_leases, self._heard_rows, self._heard_control)
+        handlers = dict(zip(channels, heard, strict=True))
+        while not self._stopping:
+            pubsub = None
+            try:
+                pubsub = self.client.pubsub(ignore_subscribe_messages=True)
+                pubsub.subscribe(*channels)
+                self.bus_error = None
+                while not self._stopping:
+                    m = pubsub.get_message(timeout=0.05)
+                    if m is None or m["type"] != "message":
+                        continue
+                    handler = handlers[_text(m["channel"])]
+                    self._loop.call_soon_threadsafe(handler, json.loads(m["data"]))
+            except (RedisError, OSError) as exc:
+                if self.bus_error is None:
+                    log.warning("the store's channels are unreachable (%s); trying again", exc)
+                self.bus_error = f"{type(exc).__name__}: {exc}"
+                time.sleep(0.5)
+            finally:
+                if pubsub is not None:
+                    with contextlib.suppress(Exception):
+                        pubsub.close()
+
+    # --- what is heard ------------------------------------------------------------------------
+
+    def _heard_leases(self, m: dict) -> None:
+        boxes = self.sockets.uavs
+        for lease in self.mirror.heard_leases(m["leases"]):
+            sockets = boxes.get(lease["uav_id"])
+            if sockets:
+                text = json.dumps(lease, separators=(",", ":"))
+                for box in sockets:
+                    if box.send is None or box.busy or not box.try_send(text):
+                        box.put(text)
+
+    def _heard_rows(self, m: dict) -> None:
+        self.mirror.heard_rows(m)
+
+    def _heard_control(self, m: dict) -> None:
+        if m["type"] == "revoked":
+            rec = self.tokens.forget_hash(m["hash"])
+            if rec is not None:
+                self.sockets.close_token(rec["id"], code=4401, reason="token revoked")
+        elif m["type"] == "deregistered":
+            uav = m["id"]
+            self.registry.pop(uav, None)
+            self.placed.pop(uav, None)
+            self.last_t.pop(uav, None)
+            self.mirror.drop(uav)
+            self.sockets.close_uav(uav, code=4410, reason=f"UAV {uav} deregistered")
+
+    async def _read_owners(self) -> None:
+        names = [self.tiling.name(z) for z in range(self.tiling.count)]
+        while True:
+            try:
+                owners = await asyncio.to_thread(self.store.owners, names)
+                self.mirror.owners = {z: (o.instance if o is not None else None) for z, o in owners.items()}
+                self.owners_error = None
+            except StoreError as exc:
+                self.owners_error = str(exc)
+            await asyncio.sleep(OWNERS_EVERY_S)
+
+    async def _frames(self) -> None:
+        """The operator frames, once a tick, a little after the tick's leases came in."""
+        while True:
+            now = time.time()
+            tick = airspace_tick(now, self.period)
+            await asyncio.sleep(max(0.0, TICK_EPOCH + (tick + 1.6) * self.period - now))
+            m = self.metrics()
+            self.history.append((m["tick"], round(time.time(), 3), m["tick_ms"], m["step_ms"], m["uavs"], 0.0,
+                                 0.0, m["conflicts"], m["telemetry_total"], 0.0, 0.0))  # fmt: skip
+            self.operators.publish(self.mirror.tick, self.sockets.operators)
+
+    # --- what UAVs send -----------------------------------------------------------------------
+
+    def _post(self, zone: str, message: dict) -> asyncio.Future:
+        """Queue a message for a zone's inbox; the future is done once it is there."""
+        self._outbox.setdefault(zone, []).append(json.dumps(message, separators=(",", ":")))
+        done = self._loop.create_future()
+        self._waiters.append(done)
+        self._posting.set()
+        return done
+
+    async def _flush(self) -> None:
+        """The queued messages to their inboxes, a batch at a time (one round trip per store node)."""
+        while True:
+            await self._posting.wait()
+            self._posting.clear()
+            batch, self._outbox = self._outbox, {}
+            waiters, self._waiters = self._waiters, []
+            try:
+                await asyncio.to_thread(self.store.post_many, batch)
+            except StoreError as exc:
+                self.post_failures += 1
+                for w in waiters:
+                    if not w.done():
+                        w.set_exception(exc)
+                await asyncio.sleep(0.1)
+                continue
+            self.posted_total += sum(map(len, batch.values()))
+            for w in waiters:
+                if not w.done():
+                    w.set_result(None)
+
+    async def _zone_for(self, uav: str, position: list[float] | None) -> tuple[str | None, bool]:
+        """The zone a UAV's messages go to: the one whose leases hold it, else the one its first
+        message went to; else, with ``position``, that position's, claimed in the store (one
+        instance wins, the others use its zone). Second: whether this call placed it."""
+        zone = self.mirror.zone_of.get(uav) or self.placed.get(uav)
+        if zone is not None or position is None:
+            return zone, False
+        here = self.tiling.name(int(self.tiling.zone_of_cells(self.world.cell_index(np.asarray(position)))))
+
+        def claim() -> tuple[str, bool]:
+            if self.client.hsetnx(self.placed_key, uav, here):
+                return here, True
+            return _text(self.client.hget(self.placed_key, uav) or here), False
+
+        try:
+            zone, won = await asyncio.to_thread(claim)
+        except RedisError as exc:
+            raise StoreError(f"placing UAV {uav}: {exc}") from exc
+        self.placed[uav] = zone
+        return zone, won
+
+    async def record(self, uav: str) -> dict:
+        """The UAV's registry record (404 if it is not registered)."""
+        rec = self.registry.get(uav)
+        if rec is None:
+            try:
+                text = await asyncio.to_thread(self.client.hget, self.registry_key, uav)
+            except RedisError as exc:
+                raise StoreError(f"reading UAV {uav}: {exc}") from exc
+            if text is None:
+                raise EngineError(404, "uav_id", f"unknown UAV {uav!r}")
+            rec = self.registry[uav] = json.loads(text)
+        return rec
+
+    async def register(self, request: UavCreate) -> tuple[dict, str, str]:
+        """A new UAV and its token; with ``position`` its zone's owner holds that cell from now on."""
+        e = self.engine
+        dest = here = None
+        if request.destination is not None:
+            where = request.destination
+            dest = actions._enu(self, where.position, where.geodetic, "destination")
+            e.check_position(dest, "destination.position")
+        if request.position is not None:
+            here = actions._enu(self, request.position.position, request.position.geodetic, "position")
+            e.check_position(here, "position.position")
+        rec = {"id": request.id, "priority": request.priority, "destination": dest,
+               "created_at": round(time.time(), 3)}  # fmt: skip
+        limit = self.settings.max_uavs
+
+        def claim() -> int:
+            if self.client.hlen(self.registry_key) >= limit:
+                return -1
+            return int(self.client.hsetnx(self.registry_key, request.id, json.dumps(rec)))
+
+        try:
+            got = await asyncio.to_thread(claim)
+        except RedisError as exc:
+            raise StoreError(f"registering UAV {request.id}: {exc}") from exc
+        if got < 0:
+            raise EngineError(409, "id", f"the airspace already has max_uavs = {limit} UAVs")
+        if got == 0:
+            raise EngineError(409, "id", f"UAV {request.id!r} is already registered")
+        token, trec = self.tokens.create("uav", request.id, name=f"uav {request.id}")
+        try:
+            await asyncio.to_thread(self.tokens.put, trec)
+        except RedisError as exc:
+            self.tokens.revoke(trec["id"])
+            with contextlib.suppress(RedisError):
+                await asyncio.to_thread(self.client.hdel, self.registry_key, request.id)
+            raise StoreError(f"registering UAV {request.id}: {exc}") from exc
+        self.registry[request.id] = rec
+        if here is not None:
+            zone, _ = await self._zone_for(request.id, here)
+            await self._post(zone, self._registration(request.id, here, rec))
+        log.info("registered UAV %s (token %s)", request.id, trec["id"])
+        return self.mirror.uav_view(request.id, rec, time.time()), token, trec["id"]
+
+    @staticmethod
+    def _registration(uav: str, position: list[float], rec: dict) -> dict:
+        return {"type": "register", "id": uav, "position": position, "destination": rec.get("destination"),
+                "priority": rec.get("priority", 0)}  # fmt: skip
+
+    async def ingest(self, uav: str, report: Telemetry, wait: bool = True) -> None:
+        """One telemetry report into the inbox of the UAV's zone (its first one registers it
+        there); ``wait``: until the store has it (REST), or not (the UAV's socket)."""
+        position = report.position
+        if position is None:
+            position = actions._enu(self, None, report.geodetic, "geodetic")
+        now = time.time()
+        t = self.engine.check_report(position, report.velocity, report.t, now)
+        last = self.last_t.get(uav)
+        if last is not None and t < last:
+            raise EngineError(409, "t", f"t = {t} is older than the last accepted report ({last})")
+        zone = self.mirror.zone_of.get(uav) or self.placed.get(uav)
+        if zone is None:  # (its first report: registered, and not placed by another instance?)
+            rec = await self.record(uav)
+            zone, placed = await self._zone_for(uav, position)
+            if placed:
+                self._post(zone, self._registration(uav, position, rec))
+        self.last_t[uav] = t
+        report_m = {"type": "telemetry", "id": uav, "position": position, "velocity": report.velocity, "t": t,
+                    "lease_version": report.lease_version}  # fmt: skip
+        done = self._post(zone, report_m)
+        if wait:
+            await done
+
+    async def set_destination(self, uav: str, destination: Destination | None) -> dict:
+        rec = await self.record(uav)
+        point = None
+        if destination is not None:
+            point = actions._enu(self, destination.position, destination.geodetic, "geodetic")
+            self.engine.check_position(point, "position")
+        new = {**rec, "destination": point}
+        try:
+            await asyncio.to_thread(self.client.hset, self.registry_key, uav, json.dumps(new))
+        except RedisError as exc:
+            raise StoreError(f"setting the destination of UAV {uav}: {exc}") from exc
+        self.registry[uav] = new
+        zone, _ = await self._zone_for(uav, None)
+        if zone is not None:  # (else its registration, with its first report, carries it)
+            await self._post(zone, {"type": "destination", "id": uav, "position": point})
+        return self.mirror.uav_view(uav, new, time.time())
+
+    async def deregister(self, uav: str) -> None:
+        await self.record(uav)
+        zone, _ = await self._zone_for(uav, None)
+        if zone is not None:
+            await self._post(zone, {"type": "deregister", "id": uav})
+        for token_id in self.tokens.of_uav(uav):
+            await asyncio.to_thread(self.tokens.drop, token_id)
+
+        def forget() -> None:
+            for rec in [json.loads(t) for t in self.client.hvals(self.tokens.key)]:
+                if rec.get("uav_id") == uav:  # (tokens made on another instance, not loaded here)
+                    self.client.hdel(self.tokens.key, rec["hash"])
+                    self.client.publish(self.control, json.dumps({"type": "revoked", "hash": rec["hash"]}))
+            self.client.hdel(self.registry_key, uav)
+            self.client.hdel(self.placed_key, uav)
+            self.client.publish(self.control, json.dumps({"type": "deregistered", "id": uav}))
+
+        try:
+            await asyncio.to_thread(forget)
+        except RedisError as exc:
+            raise StoreError(f"deregistering UAV {uav}: {exc}") from exc
+        self._heard_control({"type": "deregistered", "id": uav})
+        log.info("deregistered UAV %s", uav)
+
+    # --- what operators read ------------------------------------------------------------------
+
+    def metrics(self) -> dict[str, Any]:
+        """The airspace's metrics (``Metrics``), summed over the instances heard in the last
+        ``LIVE_S``, with each zone's owner and this instance's own tick."""
+        now = time.time()
+        mirror, node = self.mirror, self.node
+        live = mirror.live(now)
+        part = [v[3] for v in live.values()]
+
+        def total(name: str) -> int:
+            return int(sum(p.get(name, 0) for p in part))
+
+        states: dict[str, int] = {}
+        for r in mirror.rows.values():
+            states[r[3]] = states.get(r[3], 0) + 1
+        recent = list(node.recent_ms) or [0.0]
+        owners = mirror.owners
+        return {
+            "tick": mirror.tick, "uavs": len(mirror.rows), "by_state": states, "humans": 0,
+            "human_fear": 0.0, "human_fear_avg": 0.0, "spatial_entropy": 0.0,
+            "spatial_entropy_normalised": 0.0, "window_ticks": 0, "conflicts": total("conflicts"),
+            "conflicts_total": total("conflicts_total"), "violations_total": total("violations_total"),
+            "tick_ms": round(node.last_tick_ms, 3), "tick_ms_p50": round(float(np.percentile(recent, 50)), 3),
+            "tick_ms_p99": round(float(np.percentile(recent, 99)), 3), "step_ms": round(node.last_step_ms, 3),
+            "fanout_ms": 0.0, "prepare_ms": 0.0, "ticks_overrun": node.late, "ticks_late": 0,
+            "telemetry_total": total("telemetry_total"), "telemetry_rejected": total("telemetry_rejected"),
+            "store_reachable": node.failing is None and self.bus_error is None,
+            "store_outages_total": 0, "store_queued_ticks": 0, "ticks_held": 0, "commits_not_durable": 0,
+            "zones": {
+                "count": self.tiling.count, "metres": self.tiling.metres, "unowned": mirror.unowned(),
+                "silent": mirror.silent(now, SILENT_TICKS * self.period),
+                "owners": owners, "here": [self.tiling.name(z) for z in sorted(self.owner.tokens)],
+            },
+            "instances": {
+                name: {"tick": v[0], "zones": len(v[2]), "age_s": round(now - v[1], 3), **v[3]}
+                for name, v in sorted(live.items())
+            },
+            "instance": self.instance,
+        }  # fmt: skip
+
+    @property
+    def ready(self) -> bool:
+        return self._started and not self._reasons()
+
+    def _reasons(self) -> list[str]:
+        node, why = self.node, []
+        if not self._threads or not self._threads[0].is_alive():
+            why.append("the zone tick thread ended (see the log)")
+        elif time.time() - node.last_tick_at > max(2.0, 5 * self.period):
+            why.append("no tick for %.1f s" % (time.time() - node.last_tick_at))
+        if node.failing is not None:
+            since = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(node.failing))
+            why.append(f"store unreachable since {since} ({node.error}): UAVs in its zones hold their leases")
+        if self.bus_error is not None:
+            why.append(f"the store's channels are unreachable ({self.bus_error}): no leases reach this "
+                       "instance's sockets")  # fmt: skip
+        return why
+
+    def not_ready(self) -> str:
+        if not self._started:
+            return "not ready: starting"
+        return "not ready: " + "; ".join(self._reasons())
+
+    def readiness(self) -> dict[str, Any]:
+        return {
+            "status": "ready", "tick": self.mirror.tick, "store": self.store.where,
+            "zones": [self.tiling.name(z) for z in sorted(self.owner.tokens)],
+            "unowned": self.mirror.unowned(), "instance": self.instance,
+        }  # fmt: skip
+
+
+def _text(v) -> str:
+    return v.decode() if isinstance(v, bytes) else v
+
+
+async def serve_socket(svc: ZonedService, uav_id: str, who: Principal, scope, receive, send) -> None:
+    """The UAV socket on a zoned airspace: its telemetry into its zone's inbox, its leases out as
+    every instance hears them (``/v1/uavs/{id}/ws``; the caller has authenticated it)."""
+    from .api.uav_socket import _close, _error, _send_leases
+
+    try:
+        await svc.record(uav_id)
+    except EngineError as e:
+        return await _close(send, 4404, e.message)
+    except StoreError as e:
+        return await _close(send, 1013, str(e))
+    box = Mailbox(who.token_id, send if svc.settings.ws == "websockets-sansio" else None)
+    svc.sockets.add_uav(uav_id, box)
+    if (lease := svc.mirror.leases.get(uav_id)) is not None:
+        box.put(json.dumps(lease, separators=(",", ":")))
+    sender = asyncio.create_task(_send_leases(send, box))
+    validate = Telemetry.model_validate_json
+    from pydantic import ValidationError
+
+    try:
+        while True:
+            message = await receive()
+            if message["type"] != "websocket.receive":
+                break
+            text = message.get("text")
+            if text is None:
+                text = (message.get("bytes") or b"").decode("utf-8", "replace")
+            try:
+                await svc.ingest(uav_id, validate(text), wait=False)
+            except ValidationError as e:
+                errors = [(".".join(map(str, x["loc"])), x["msg"]) for x in e.errors()]
+                await send({"type": "websocket.send", "text": _error(422, errors)})
+            except EngineError as e:
+                await send({"type": "websocket.send", "text": _error(e.status, [(e.field, e.message)])})
+            except StoreError as e:
+                await send({"type": "websocket.send", "text": _error(503, [("store", str(e))])})
+            if box.closing is not None:
+                break
+    except OSError:
+        pass
+    finally:
+        if box.closing is not None and not sender.done():
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(sender, 1.0)
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await sender
+        svc.sockets.remove_uav(uav_id, box)
