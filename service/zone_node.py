@@ -24,7 +24,7 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-from redis.exceptions import RedisError
+from redis.exceptions import RedisClusterException, RedisError
 
 from airspace.leases import Tiling
 from airspace.policy import load_policy
@@ -132,20 +132,18 @@ class ZoneNode:
         try:
             out = owner.tick(now, tick)
             head = '{"instance":' + json.dumps(self.instance) + ',"tick":' + str(tick)
-            pipe = self.store.client.pipeline(transaction=False)
+            # (two publishes, not a pipeline: a cluster's pipeline routes by key, and these have none)
             if out.sent:
                 texts = ",".join(text for _, text in out.sent)
-                pipe.publish(self.channel, head + ',"leases":[' + texts + "]}")
+                self.store.client.publish(self.channel, head + ',"leases":[' + texts + "]}")
             if self.rows and out.result is not None and not out.lost:  # (its commits went through)
-                pipe.publish(self.rows_channel, self._rows(head, now))
-            if len(pipe):
-                pipe.execute()
+                self.store.client.publish(self.rows_channel, self._rows(head, now))
         except StoreError as exc:
             if self.failing is None:
                 echo(f"zone-node {self.instance}: the store fails ({exc}); trying on every tick")
                 self.failing, self.error = now, str(exc)
             return
-        except RedisError as exc:  # (the publish, which is not fenced: the leases are stored)
+        except (RedisError, RedisClusterException) as exc:  # (a publish: not fenced, the leases are stored)
             if self.failing is None:
                 echo(f"zone-node {self.instance}: publishing the leases failed ({exc}); trying on every tick")
                 self.failing, self.error = now, str(exc)

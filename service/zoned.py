@@ -29,7 +29,7 @@ from collections import deque
 from typing import Any
 
 import numpy as np
-from redis.exceptions import RedisError
+from redis.exceptions import RedisClusterException, RedisError
 
 from airspace.geodesy import EnuFrame
 from airspace.leases import Tiling
@@ -346,7 +346,7 @@ class ZonedService:
                         continue
                     handler = handlers[_text(m["channel"])]
                     self._loop.call_soon_threadsafe(handler, json.loads(m["data"]))
-            except (RedisError, OSError) as exc:
+            except (RedisError, RedisClusterException, OSError) as exc:
                 if self.bus_error is None:
                     log.warning("the store's channels are unreachable (%s); trying again", exc)
                 self.bus_error = f"{type(exc).__name__}: {exc}"
@@ -561,27 +561,31 @@ class ZonedService:
         return self.mirror.uav_view(uav, new, time.time())
 
     async def deregister(self, uav: str) -> None:
+        """Forget a UAV everywhere: its zone's owner frees its slot (its last lease stays
+        reserved until it lapses), every instance closes its sockets (4410), its tokens go."""
         await self.record(uav)
         zone, _ = await self._zone_for(uav, None)
         if zone is not None:
             await self._post(zone, {"type": "deregister", "id": uav})
-        for token_id in self.tokens.of_uav(uav):
-            await asyncio.to_thread(self.tokens.drop, token_id)
+        mine = self.tokens.of_uav(uav)
 
         def forget() -> None:
+            # (the sockets first, as deregistered: the revocations then find none of them open)
+            self.client.hdel(self.registry_key, uav)
+            self.client.hdel(self.placed_key, uav)
+            self.client.publish(self.control, json.dumps({"type": "deregistered", "id": uav}))
+            for token_id in mine:
+                self.tokens.drop(token_id)
             for rec in [json.loads(t) for t in self.client.hvals(self.tokens.key)]:
                 if rec.get("uav_id") == uav:  # (tokens made on another instance, not loaded here)
                     self.client.hdel(self.tokens.key, rec["hash"])
                     self.client.publish(self.control, json.dumps({"type": "revoked", "hash": rec["hash"]}))
-            self.client.hdel(self.registry_key, uav)
-            self.client.hdel(self.placed_key, uav)
-            self.client.publish(self.control, json.dumps({"type": "deregistered", "id": uav}))
 
+        self._heard_control({"type": "deregistered", "id": uav})
         try:
             await asyncio.to_thread(forget)
         except RedisError as exc:
             raise StoreError(f"deregistering UAV {uav}: {exc}") from exc
-        self._heard_control({"type": "deregistered", "id": uav})
         log.info("deregistered UAV %s", uav)
 
     # --- what operators read ------------------------------------------------------------------

@@ -1,0 +1,216 @@
+"""``pharos serve --zone-size``: instances of one zoned airspace as real processes on a Redis of
+their own, and the parts of ``service.zoned`` that need none.
+
+What only real processes show: a UAV registered through one instance, its socket on another and
+its zone ticked by a third party's thread gets its leases; tokens and the registry reach every
+instance; an instance killed with -9 has its zones taken over while the UAVs on its sockets move
+to the survivor, with no overlapping leases and no UAV lost. How fast is the benchmark's to print
+(``pharos bench zoned-serve``), never asserted here."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+import uuid
+
+import httpx
+import numpy as np
+import pytest
+import websockets
+from redis_server import redis_url  # noqa: F401  (fixture)
+from websockets.sync.client import connect
+
+from airspace.leases import Tiling
+from loadgen.zoned_serve import run_zoned_serve
+from service.runtime import load_world
+from service.settings import DEFAULT_MAP
+from service.zoned import ROW_TICKS, Mirror, SharedTokens
+
+TTL_MS = 1500  # (well above a stall of a busy machine; see test_zone_nodes)
+ZONE_M = 40.0
+
+
+def test_an_instance_killed_has_its_zones_and_sockets_taken_over():
+    lines: list[str] = []
+    run = run_zoned_serve(instances=2, uavs=12, seconds=11.0, kill_at=4.0, ttl_ms=TTL_MS, zone_size=ZONE_M,
+                          seed=5, lost_after_s=3.0, echo=lines.append)  # fmt: skip
+    report = asyncio.run(run)
+    print("\n".join(lines))
+    assert not report.failures(), "\n".join(lines)
+    assert report.victim_zones, "the killed instance ticked no zone: the test tested nothing"
+    assert report.takeover_s is not None and report.takeover_s > 0
+
+
+@pytest.fixture
+def two_instances(tmp_path, redis_url):  # noqa: F811
+    from service_server import Server
+
+    prefix = f"zoned-{uuid.uuid4().hex[:8]}:"
+    zoned = {"redis_url": redis_url, "redis_prefix": prefix, "zone_size": ZONE_M, "zone_ttl_ms": TTL_MS,
+             "supervise": "false"}  # fmt: skip
+    servers = [Server(tmp_path, instance_id=f"i{k}", **zoned) for k in range(2)]
+    try:
+        for s in servers:
+            s.start()
+        with servers[0].client() as c:  # every zone held (the first instance waits a TTL to start)
+            deadline = time.monotonic() + 30
+            while not all(z["owner"] for z in c.get("/v1/zones").json()):
+                assert time.monotonic() < deadline, f"not every zone held in 30 s: {c.get('/v1/zones').text}"
+                time.sleep(0.1)
+        yield servers
+    finally:
+        for s in servers:
+            s.stop()
+
+
+def _cell_in(world, tiling: Tiling, zone: str, rng) -> list[float]:
+    """A free cell's centre at flying height in ``zone``."""
+    c = world.cell_centre(world.key_to_index(world.destination_keys))
+    keys = world.destination_keys[(c[:, 2] > 18) & (c[:, 2] < 30)]
+    cells = world.key_to_index(keys)
+    mine = [
+        k
+        for k, cell in zip(keys.tolist(), cells, strict=True)
+        if tiling.name(int(tiling.zone_of_cells(cell))) == zone
+    ]
+    return world.cell_centre(world.key_to_index(np.array([rng.choice(mine)]))[0]).tolist()
+
+
+def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
+    a, b = two_instances
+    world = load_world(DEFAULT_MAP)
+    tiling = Tiling(world, ZONE_M)
+    rng = np.random.default_rng(2)
+    with a.client() as ca, b.client() as cb:
+        owners = {z["zone"]: z["owner"] for z in ca.get("/v1/zones").json()}
+        assert set(owners.values()) == {"i0", "i1"}, owners
+        a_zone = next(z for z, o in owners.items() if o == "i0")
+        b_zone = next(z for z, o in owners.items() if o == "i1")
+        start, goal = _cell_in(world, tiling, a_zone, rng), _cell_in(world, tiling, b_zone, rng)
+        # registered through B, in a zone A ticks, bound for one B ticks
+        r = cb.post(
+            "/v1/uavs", json={"id": "far", "position": {"position": start}, "destination": {"position": goal}}
+        )
+        assert r.status_code == 201, r.text
+        token = r.json()["token"]
+        with connect(b.url.replace("http", "ws") + f"/v1/uavs/far/ws?access_token={token}") as ws:
+            ws.send(json.dumps({"position": start, "velocity": [0, 0, 0]}))
+            leases = []
+            deadline = time.monotonic() + 20
+            while len(leases) < 30 and time.monotonic() < deadline:
+                msg = json.loads(ws.recv(timeout=5))
+                assert msg["type"] == "lease", msg
+                leases.append(msg)
+                ws.send(
+                    json.dumps(
+                        {"position": msg["target"], "velocity": [0, 0, 0], "lease_version": msg["version"]}
+                    )
+                )
+            assert len(leases) >= 30, f"{len(leases)} leases in 20 s"
+            assert all(x["tick"] < y["tick"] for x, y in zip(leases, leases[1:], strict=False))
+            # its token (made by B) opens A, which knows the UAV, its lease and where it is
+            with a.client(token) as own:
+                lease = own.get("/v1/uavs/far/lease")
+                assert lease.status_code == 200, lease.text
+                assert lease.json()["tick"] >= leases[0]["tick"]
+            deadline = time.monotonic() + 5
+            while (view := ca.get("/v1/uavs/far").json())["state"] == "pending":
+                assert time.monotonic() < deadline, view
+                time.sleep(0.1)
+            assert view["lease"] is not None and view["destination"] is not None
+            air = ca.get("/v1/airspace").json()
+            assert [u["id"] for u in air["uavs"]] == ["far"] and air["metrics"]["zones"][
+                "count"
+            ] == tiling.count
+            assert air["metrics"]["zones"]["unowned"] == []
+            # bad input gets a 4xx naming the problem, on a zoned instance too
+            with b.client(token) as own:
+                nan = own.post("/v1/uavs/far/telemetry", content='{"position": [NaN, 0, 20]}',
+                               headers={"content-type": "application/json"})  # fmt: skip
+                assert nan.status_code == 422, nan.text
+                out = own.post("/v1/uavs/far/telemetry", json={"position": [1e6, 0, 20]})
+                assert out.status_code == 422 and "outside the world" in out.text
+                old = own.post("/v1/uavs/far/telemetry", json={"position": start, "t": 1.0})
+                assert old.status_code == 409 and "older" in old.text, old.text
+                other = own.get("/v1/uavs/someone/lease")
+                assert other.status_code == 403
+                assert own.get("/v1/constraints").status_code in (403, 501)
+            assert cb.get("/v1/uavs/nobody").status_code == 404
+            assert cb.get("/v1/constraints").status_code == 501 and "zoned" in cb.get("/v1/constraints").text
+            assert (
+                httpx.get(a.url + "/v1/uavs/far", headers={"authorization": "Bearer wrong"}).status_code
+                == 401
+            )
+            assert ca.post("/v1/uavs", json={"id": "far"}).status_code == 409
+            # deregistered through A: its socket on B closes, its token opens nothing
+            assert ca.delete("/v1/uavs/far").status_code == 204
+            with pytest.raises(websockets.ConnectionClosed) as closed:
+                for _ in range(100):
+                    ws.recv(timeout=5)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 4410
+        deadline = time.monotonic() + 5
+        while (
+            r := httpx.get(b.url + "/v1/uavs/far/lease", headers={"authorization": f"Bearer {token}"})
+        ).status_code != 401:
+            assert time.monotonic() < deadline, r.text
+            time.sleep(0.1)
+        assert cb.get("/v1/uavs/far").status_code == 404
+        prom = ca.get("/metrics").text
+        assert 'pharos_zones{state="unowned"} 0.0' in prom and "pharos_zones_held" in prom
+
+
+def _rows(instance: str, tick: int, ids: list[str], at: float, zones=("0.0",)) -> dict:
+    row = [1.0, 2.0, 3.0, 0, 0, 0, 0.5, 1.5, 2.5, 1.5, 2.5, 3.5, 7, math.nan, math.nan, math.nan, 0.1, 0]
+    row = [None if isinstance(v, float) and math.isnan(v) else v for v in row]
+    n = len(ids)
+    return {"instance": instance, "tick": tick, "time": at, "zones": list(zones), "metrics": {"conflicts": 0},
+            "ids": ids, "state": ["active"] * n, "kind": ["normal"] * n, "rows": [row] * n}  # fmt: skip
+
+
+def test_the_mirror_keeps_a_silent_instances_uavs_and_drops_those_that_left():
+    world = load_world(DEFAULT_MAP)
+    m = Mirror(Tiling(world, ZONE_M))
+    m.heard_rows(_rows("i0", 100, ["a", "b"], 10.0))
+    m.heard_rows(_rows("i1", 100, ["c"], 10.0, zones=("1.0",)))
+    # i0 goes on without b (handed to i1 at 101): b stays until i0 has ticked ROW_TICKS without it
+    m.heard_rows(_rows("i1", 101, ["c", "b"], 10.1, zones=("1.0",)))
+    for t in range(101, 100 + ROW_TICKS + 1):
+        m.heard_rows(_rows("i0", t, ["a"], 10.0 + (t - 100) / 10))
+    assert set(m.rows) == {"a", "b", "c"} and m.rows["b"][1] == "i1"  # (i1 reports it now)
+    # i1 falls silent: its UAVs stay (their zone has no owner ticking: they hold), and show it
+    m.owners = {"0.0": "i0", "1.0": "i1", "2.0": None}
+    heard_i0 = m.instances["i0"][1]
+    m.instances["i1"] = (*m.instances["i1"][:1], heard_i0 - 3.0, *m.instances["i1"][2:])
+    assert m.silent(heard_i0, after=0.5) == {"1.0": "i1"}
+    assert m.unowned() == ["2.0"]
+    for t in range(100 + ROW_TICKS + 1, 130):
+        m.heard_rows(_rows("i0", t, ["a"], 10.0 + (t - 100) / 10))
+    assert set(m.rows) == {"a", "b", "c"}
+    ids = list(m.slot_of)
+    cols, state, kind = m.uav_columns(np.arange(len(ids)), now=20.0)
+    assert cols.shape == (3, 18) and np.isnan(cols[0, 13]) and state == ["active"] * 3
+    # a lease older than the one held (an instance late with a tick) does not replace it
+    lease = {"uav_id": "a", "tick": 50, "target": [0.0, 0.0, 20.5], "version": 9}
+    assert m.heard_leases([lease]) == [lease]
+    assert m.heard_leases([{**lease, "tick": 49}]) == [] and m.leases["a"]["tick"] == 50
+    m.drop("a")
+    assert "a" not in m.rows and "a" not in m.leases
+
+
+def test_a_token_made_by_one_instance_opens_another_until_revoked(redis_url):  # noqa: F811
+    import redis
+
+    client = redis.Redis.from_url(redis_url)
+    prefix = f"tokens-{uuid.uuid4().hex[:8]}:"
+    one, two = (SharedTokens(None, client, prefix, prefix + "control") for _ in range(2))
+    token, rec = one.create("uav", "u1", name="uav u1")
+    one.put(rec)
+    assert one.authenticate(token).uav_id == "u1"
+    assert two.authenticate(token) is not None  # (looked up in the store once, then known)
+    assert two.authenticate("pharos_unknown") is None
+    one.drop(rec["id"])
+    assert one.authenticate(token) is None
+    assert two.forget_hash(rec["hash"]) is not None  # (what the control message does there)
+    assert two.authenticate(token) is None
