@@ -58,32 +58,69 @@ services:
     healthcheck:
       disable: true
 
-  # zones (docs/protocol.md, "Zones"): two instances ticking their fair shares of the map on the
-  # same Redis, without HTTP; kill one and the other takes its zones after the TTL:
+  # zones (docs/protocol.md, "Zones"): two `pharos serve` instances sharing one zoned airspace on
+  # the same Redis (its db 1), each ticking half the zones; a UAV or an operator may use either
+  # (ports 8001 and 8002). Kill one and the other takes its zones a TTL (0.5 s) later:
   #   docker compose --profile zones up -d zone-a zone-b
   zone-a:
     profiles: ["zones"]
     build: .
     image: pharos:local
-    command: ["pharos", "zone-node", "--redis-url", "redis://redis:6379/1", "--instance", "zone-a"]
+    ports:
+      - "8001:8000"
+    environment:
+      PHAROS_REDIS_URL: redis://redis:6379/1
+      PHAROS_ZONE_SIZE: "40"
+      PHAROS_INSTANCE_ID: zone-a
+      # (unset: zone-a writes a new one to the shared volume, and zone-b, started after it, reads it)
+      PHAROS_ADMIN_TOKEN: ${PHAROS_ADMIN_TOKEN:-}
+    volumes:
+      - zones-admin:/var/lib/pharos
     depends_on:
       redis:
         condition: service_healthy
     restart: unless-stopped
     healthcheck:
-      disable: true
+      test:
+        - CMD
+        - python
+        - -c
+        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
 
   zone-b:
     profiles: ["zones"]
     build: .
     image: pharos:local
-    command: ["pharos", "zone-node", "--redis-url", "redis://redis:6379/1", "--instance", "zone-b"]
+    ports:
+      - "8002:8000"
+    environment:
+      PHAROS_REDIS_URL: redis://redis:6379/1
+      PHAROS_ZONE_SIZE: "40"
+      PHAROS_INSTANCE_ID: zone-b
+      PHAROS_ADMIN_TOKEN: ${PHAROS_ADMIN_TOKEN:-}
+    volumes:
+      - zones-admin:/var/lib/pharos
     depends_on:
       redis:
         condition: service_healthy
+      zone-a:
+        condition: service_healthy
     restart: unless-stopped
     healthcheck:
-      disable: true
+      test:
+        - CMD
+        - python
+        - -c
+        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
 
 volumes:
   redis-data:
+  zones-admin:

@@ -10,7 +10,8 @@ the UAVs on its sockets connect to the next instance, the others take its zones 
 Printed: lease delivery (issue → received) p50/p99, split by whether the UAV's socket is on the
 instance that ticks its zone; the takeover (kill → first lease issued in a zone the victim held);
 overlapping leases (an independent check, ``shared_cells``); UAVs lost (no lease in the last
-``lost_after_s``); leases missed per UAV (ticks without one, after its first)."""
+``lost_after_s``); leases missed per UAV (ticks without one, after its first), before and after
+the kill (the first ``WARMUP_S`` left out)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,8 @@ from service.runtime import load_world
 from .processes import MAP, RedisProcess, ServerProcess
 
 ADMIN = "bench-admin-" + secrets.token_hex(8)
+#: the first seconds of flight are left out of the delivery and missed-lease figures
+WARMUP_S = 2.0
 
 
 @dataclass
@@ -44,12 +47,19 @@ class ZonedServeReport:
     seconds: float
     leases: int = 0
     same_ms: list[float] = field(default_factory=list)
-    """Delivery of leases to sockets on the instance that ticks the UAV's zone."""
+    """Delivery of leases to sockets on the instance that ticks the UAV's zone (before any kill)."""
     other_ms: list[float] = field(default_factory=list)
     """Delivery to sockets on another instance (inbox → owner → lease channel → this one)."""
+    after_ms: list[float] = field(default_factory=list)
+    """Delivery after the kill (every socket on a survivor)."""
     overlaps: int = 0
     lost: list[str] = field(default_factory=list)
     missed: dict[str, int] = field(default_factory=dict)
+    """Per UAV: ticks without a lease, after ``WARMUP_S`` and before the kill."""
+    missed_after: dict[str, int] = field(default_factory=dict)
+    """The same from the kill on, for the UAVs in the zones of the instance killed."""
+    missed_after_elsewhere: dict[str, int] = field(default_factory=dict)
+    """The same for the others (their socket may have been on the instance killed)."""
     killed: str | None = None
     victim_zones: list[str] = field(default_factory=list)
     takeover_s: float | None = None
@@ -215,14 +225,21 @@ async def run_zoned_serve(
                 zone = _zone_name(world, zone_size, far)
                 owner = owner_of_zone.get(zone)
                 ms = (at - lease["issued_at"]) * 1000
-                (report.same_ms if owner is not None and url_of.get(owner) == uav.received[-1][2]
-                 else report.other_ms).append(ms)  # fmt: skip
+                if at - t0 < WARMUP_S:
+                    pass  # (the first leases: registrations and first reports all at once)
+                elif report.killed:
+                    report.after_ms.append(ms)
+                elif owner is not None and url_of.get(owner) == uav.received[-1][2]:
+                    report.same_ms.append(ms)
+                else:
+                    report.other_ms.append(ms)
                 if np.allclose(lease["target"], uav.dest) and dests:
                     uav.dest = dests.pop()
                     live = next(u for u in urls if u not in uav.dead)
                     with contextlib.suppress(httpx.HTTPError):
                         await client.put(f"{live}/v1/uavs/{uav.id}/destination", json={"position": uav.dest})
 
+            t0 = time.time()
             tasks = [asyncio.create_task(u.fly(stop, on_lease)) for u in fleet]
             tasks.append(asyncio.create_task(_operator(urls[0], report, stop)))  # (never the one killed)
 
@@ -239,7 +256,6 @@ async def run_zoned_serve(
                     await asyncio.sleep(0.25)
 
             tasks += [asyncio.create_task(check_overlaps()), asyncio.create_task(watch_owners())]
-            t0 = time.time()
             killed_at = None
             while time.time() - t0 < seconds:
                 await asyncio.sleep(0.1)
@@ -260,8 +276,18 @@ async def run_zoned_serve(
         for u in fleet:
             if not u.received or end - u.received[-1][0] > lost_after_s:
                 report.lost.append(u.id)
-            ticks = [lease["tick"] for _, lease, _ in u.received]
-            report.missed[u.id] = sum(max(0, b - a - 1) for a, b in zip(ticks, ticks[1:], strict=False))
+            before = [(lease["tick"], lease["target"]) for at, lease, _ in u.received
+                      if at - t0 >= WARMUP_S and (killed_at is None or at < killed_at)]  # fmt: skip
+            report.missed[u.id] = _gaps([t for t, _ in before])
+            if killed_at is not None:
+                after = [lease["tick"] for at, lease, _ in u.received if at >= killed_at]
+                where = (
+                    _zone_name(world, zone_size, world.cell_index(np.asarray(before[-1][1])))
+                    if before
+                    else None
+                )
+                into = report.missed_after if where in report.victim_zones else report.missed_after_elsewhere
+                into[u.id] = _gaps([t for t, _ in before[-1:]] + after)
             if killed_at is not None:
                 after = [lease["issued_at"] for _, lease, _ in u.received if lease["issued_at"] > killed_at
                          and _zone_name(world, zone_size, world.cell_index(np.asarray(lease["target"])))
@@ -271,6 +297,10 @@ async def run_zoned_serve(
                     report.takeover_s = took if report.takeover_s is None else min(report.takeover_s, took)
     _print(report, say)
     return report
+
+
+def _gaps(ticks: list[int]) -> int:
+    return sum(max(0, b - a - 1) for a, b in zip(ticks, ticks[1:], strict=False))
 
 
 def _zone_name(world: World, zone_size: float, cell: np.ndarray) -> str:
@@ -287,18 +317,25 @@ def _pct(values: list[float]) -> str:
     )
 
 
+def _spread(missed: dict[str, int]) -> str:
+    v = sorted(missed.values()) or [0]
+    return f"median {statistics.median(v):.0f}, max {v[-1]}"
+
+
 def _print(r: ZonedServeReport, say) -> None:
-    missed = sorted(r.missed.values()) or [0]
     say(f"leases received: {r.leases}")
     say(f"delivery, socket on the zone's owner: {_pct(r.same_ms)}")
     say(f"delivery, socket on another instance: {_pct(r.other_ms)}")
+    say(f"leases missed per UAV{' before the kill' if r.killed else ''}: {_spread(r.missed)}")
     if r.killed:
         took = "none" if r.takeover_s is None else f"{r.takeover_s * 1000:.0f} ms"
         say(f"takeover of {r.killed}'s zones: {took}")
         say(f"zones seen without a ticking owner on the operator stream: unowned {r.unowned_seen or '—'}, "
             f"silent {r.silent_seen or '—'}")  # fmt: skip
-    say(f"overlapping leases: {r.overlaps}; UAVs lost: {len(r.lost)}; leases missed per UAV: median "
-        f"{statistics.median(missed):.0f}, max {missed[-1]}")  # fmt: skip
+        say(f"after the kill: delivery {_pct(r.after_ms)}")
+        say(f"after the kill, leases missed per UAV in its zones: {_spread(r.missed_after)} "
+            f"({len(r.missed_after)} UAVs); elsewhere: {_spread(r.missed_after_elsewhere)}")  # fmt: skip
+    say(f"overlapping leases: {r.overlaps}; UAVs lost: {len(r.lost)}")
     say(f"operator stream: {r.operator_frames} frames, {r.operator_uavs} of {r.uavs} UAVs")
     for line in r.failures():
         say("FAIL: " + line)
