@@ -2,7 +2,8 @@
 ``pharos serve`` with a small simulated fleet that follows its leases over REST.
 
 Screenshots go to ``test-artifacts/dashboard/``; with ``PHAROS_UPDATE_SCREENSHOT=1`` the live view
-also becomes ``docs/figures/dashboard.png``.
+also becomes ``docs/figures/dashboard.png``, and a zoned instance's with a silent zone
+``docs/figures/dashboard_zones.png``.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 from PIL import Image
 from playwright import sync_api
+from redis_server import redis_url  # noqa: F401  (fixture)
 from service_server import ROOT, Server
 
 from evaluation.trajectory import HumanState, Step, TrajectoryWriter, UavState
@@ -808,3 +810,52 @@ def test_hold_resume_land_all_priority_and_emergency_from_the_page_and_audited(t
         admin.post("/v1/commands", json={"command": "resume", "all": True})
         admin.delete(f"/v1/uavs/{uid}/emergency")
         admin.put(f"/v1/uavs/{uid}/priority", json={"priority": 0})
+
+
+# --- a zoned airspace ----------------------------------------------------------------------------
+
+
+def test_a_zone_without_a_ticking_owner_shows_on_a_zoned_instances_dashboard(browser, tmp_path, redis_url):  # noqa: F811
+    """One zone held by an instance that never ticks (a key taken in the store, as a dead
+    instance's is until its TTL runs out): the dashboard names it, in red, until it is let go
+    and the live instance takes it. No constraint or control panels: a zoned airspace has none."""
+    from service.store.zones import RedisZones
+
+    prefix = f"zoned-dash-{os.getpid()}-{time.monotonic_ns()}:"
+    store = RedisZones.from_url(redis_url, prefix)
+    ghost = store.acquire("1.1", "ghost", 600_000)
+    assert ghost
+    zoned = Server(tmp_path, redis_url=redis_url, redis_prefix=prefix, zone_size=40, zone_ttl_ms=1500,
+                   supervise="false", instance_id="live")  # fmt: skip
+    with zoned:
+        admin = zoned.client()
+        until(lambda: sum(z["owner"] == "live" for z in admin.get("/v1/zones").json()) == 15,
+              "the live instance holding the 15 free zones")  # fmt: skip
+        for k, at in enumerate(([-60.5, -50.5, 25.5], [30.5, 20.5, 25.5])):
+            assert (
+                admin.post("/v1/uavs", json={"id": f"z{k}", "position": {"position": at}}).status_code == 201
+            )
+            assert admin.post(f"/v1/uavs/z{k}/telemetry", json={"position": at}).status_code == 204
+        page = Page(browser, zoned)
+        try:
+            page.login(zoned.admin_token)
+            page.wait("document.getElementById('stat-zones').textContent.includes('1.1 (ghost silent)')")
+            zones = page.page.locator("#stat-zones")
+            assert zones.is_visible() and "alarm" in (zones.get_attribute("class") or "")
+            assert "16 zones of 40 m on 1 instance" in zones.text_content()
+            page.wait("window.pharos.fleet.view().ids.length === 2")
+            shot = snap(page.page, "zoned-silent-zone")
+            if os.environ.get("PHAROS_UPDATE_SCREENSHOT") == "1":
+                shutil.copyfile(shot, ROOT / "docs" / "figures" / "dashboard_zones.png")
+            assert store.release("1.1", "ghost", ghost)
+            page.wait("document.getElementById('stat-zones').textContent.includes('all ticking')")
+            assert "alarm" not in (zones.get_attribute("class") or "")
+            assert page.page.is_hidden("#constraints") and page.page.is_hidden("#audit")
+            assert page.page.is_hidden("#controls")
+            asked = [
+                u for u, _ in page.api if "/v1/constraints" in u or "/v1/audit" in u or "/v1/commands" in u
+            ]
+            assert not asked, f"the page asked a zoned airspace for what it does not serve: {asked}"
+        finally:
+            page.close()
+        store.close()

@@ -176,7 +176,7 @@ async def whole_airspace(svc: ZSvc):
     uavs = [svc.mirror.uav_view(u, r, now) for u, r in (await _records(svc)).items()]
     body = {
         "tick": svc.mirror.tick, "time": now, "bounds": {"min": w.p_min.tolist(), "max": w.p_max.tolist()},
-        "cell": w.cell, "constraints": [], "uavs": uavs, "humans": [], "metrics": svc.metrics(),
+        "cell": w.cell, "uavs": uavs, "humans": [], "metrics": svc.metrics(),  # (no constraints: none kept)
     }  # fmt: skip
     return Response(_dumps(body), media_type="application/json")
 

@@ -91,7 +91,9 @@ async function connect() {
   constraints.load(airspace.constraints); // absent: a server that knows none (no panels then)
   if (constraints.supported) audit.start();
   else audit.hide();
-  controls.start(); // (hides itself on a server whose UAVs take no commands)
+  // (a zoned airspace takes no commands yet; other servers' panel hides itself if their UAVs take none)
+  if (airspace.metrics?.zones) controls.hide();
+  else controls.start();
   if (replay) scene.fit(replay.min, replay.max);
   listReplays();
   socket = new OperatorSocket(onFrame, (state, text) => {
@@ -167,7 +169,7 @@ function showZones(zones, instances) {
   ];
   const el = $("stat-zones");
   el.textContent =
-    `${zones.count} of ${zones.metres} m on ${held} instance${held === 1 ? "" : "s"}` +
+    `${zones.count} zones of ${zones.metres} m on ${held} instance${held === 1 ? "" : "s"}` +
     (down.length ? ` · not ticking: ${down.join(", ")} (their UAVs hold their last leases)` : " · all ticking");
   el.dataset.value = String(down.length);
   el.classList.toggle("alarm", down.length > 0);
