@@ -52,6 +52,9 @@ class FailoverReport:
     lost: list[str] = field(default_factory=list)
     missed: dict[str, int] = field(default_factory=dict)
     twice_logged: list[str] = field(default_factory=list)
+    #: zones whose lease log misses a tick between its first and last (a takeover logs the ticks
+    #: nobody ticked as empty entries)
+    gaps_logged: list[str] = field(default_factory=list)
     leases: int = 0
     gave_up: bool = False
     log: list[str] = field(default_factory=list)
@@ -67,6 +70,8 @@ class FailoverReport:
             out.append(f"{len(self.lost)} UAVs lost")
         if self.twice_logged:
             out.append(f"zones with a tick logged twice: {self.twice_logged}")
+        if self.gaps_logged:
+            out.append(f"zones whose lease log misses ticks: {self.gaps_logged}")
         if self.fault == "pause" and not self.gave_up:
             out.append("the woken instance did not give its zones up")
         return out
@@ -336,6 +341,8 @@ def run_failover_benchmark(
             ticks = [t for t, _ in store.zone_log(z, count=100_000)]
             if len(ticks) != len(set(ticks)) or ticks != sorted(ticks):
                 report.twice_logged.append(z)
+            elif ticks and ticks != list(range(ticks[0], ticks[-1] + 1)):
+                report.gaps_logged.append(z)
         air.stop_nodes()
         if report.victim:
             report.log = air.log(int(report.victim[1:]))
@@ -356,7 +363,9 @@ def _tails(workdir: Path, n: int) -> str:
 
 def _print(r: FailoverReport, echo) -> None:
     missed = sorted(r.missed.values())
-    logs = "each tick once" if not r.twice_logged else f"ticks twice in {r.twice_logged}"
+    logs = "each tick once, none missing"
+    if r.twice_logged or r.gaps_logged:
+        logs = f"ticks twice in {r.twice_logged or '—'}, ticks missing in {r.gaps_logged or '—'}"
     echo(f"  takeover            {r.takeover_s * 1000:7.0f} ms (from the fault to every zone of {r.victim} "
          "held by another)")  # fmt: skip
     echo(f"  overlapping leases  {r.overlaps:7d}")

@@ -42,6 +42,9 @@ log = logging.getLogger("pharos.zones")
 SWEEP_TICKS = 10
 #: ticks an inbox message for a UAV not held (yet) waits before it is dropped
 WAIT_TICKS = 5
+#: the most ticks nobody ticked a zone that its new owner's first commit writes into the zone's
+#: lease log, as empty entries (no lease was issued in them), so the log holds every tick
+GAP_LOG_MAX = 600
 
 
 @dataclass
@@ -105,6 +108,8 @@ class ZoneOwner:
         self._renewed_at: float | None = None
         #: per zone taken over: the last tick its previous owner stored (not to be written again)
         self._floor: dict[int, int] = {}
+        #: zones taken over and not committed yet: their first commit logs the ticks nobody ticked
+        self._gap: set[int] = set()
         self._first_tick: int | None = None
         self._alive: list[str] = []
 
@@ -184,6 +189,7 @@ class ZoneOwner:
         self.stored[zone] = set(leases)
         # (ticks it stored are not written again: a clock behind the last owner's must catch up)
         self._floor[zone] = self.store.zone_tick(name)
+        self._gap.add(zone)
         edge = self.store.edges([name])[name]
         self.inbox_at[zone] = "0"
         if edge is not None:
@@ -223,6 +229,7 @@ class ZoneOwner:
         self._edges.pop(zone, None)
         self.inbox_at.pop(zone, None)
         self._floor.pop(zone, None)
+        self._gap.discard(zone)
         for uav, slot in list(e.slot_of.items()):
             if int(self.tiling.zone_of_cells(e.leases.far[slot])) == zone:
                 e.forget(uav)
@@ -271,6 +278,14 @@ class ZoneOwner:
         out = self._commit(result, tick, taken, now)
         out.lost = lapsed + out.lost
         return out
+
+    def _log(self, zone: int, tick: int, text: str) -> str | list[tuple[int, str]]:
+        """A commit's lease-log entries: the tick's leases; after a takeover, first an empty entry
+        for each tick since the previous owner's last (nobody issued a lease in them)."""
+        floor = self._floor.get(zone, 0)
+        if zone not in self._gap or floor <= 0 or floor >= tick - 1:
+            return text
+        return [*((t, "[]") for t in range(max(floor + 1, tick - GAP_LOG_MAX), tick)), (tick, text)]
 
     def _lapsing(self) -> bool:
         """Whether its zones' keys may lapse before a commit sent now arrives: a TTL since the
@@ -372,7 +387,7 @@ class ZoneOwner:
                 leases=by_zone[z], telemetry=fields_by_zone[z],
                 removed=self.stored.get(z, set()) - set(by_zone[z]),
                 edge='{"inbox":' + json.dumps(self.inbox_at[z]) + ',"snapshots":[' + shots + "]}",
-                log="[" + ",".join(texts[z]) + "]",
+                log=self._log(z, tick, "[" + ",".join(texts[z]) + "]"),
             ))  # fmt: skip
         if self._lapsing():  # (the tick took too long: its commits might come after the keys lapse)
             lost = list(self.tokens)
@@ -390,6 +405,7 @@ class ZoneOwner:
                 self._give_up(z)
             return OwnerTick(result, [], taken, lost)
         self._renewed_at = renewing
+        self._gap.clear()
         for z, _ in held:
             self.stored[z] = set(by_zone[z])
             self._edges[z] = snaps[z]

@@ -118,9 +118,13 @@ class Cluster:
         self.overlaps += [(self.tick, a, b) for _, a, b in shared_cells(WORLD, self.leases, self.now)]
 
     def zone_logs_once_per_tick(self) -> None:
+        """Every zone's lease log holds each tick once, from its first to its last, with no gap:
+        a takeover logs the ticks nobody ticked the zone as empty entries."""
         for z in range(TILING.count):
-            ticks = [t for t, _ in self.store.zone_log(TILING.name(z), count=10_000)]
-            assert ticks == sorted(set(ticks)), (TILING.name(z), ticks)
+            log = self.store.zone_log(TILING.name(z), count=10_000)
+            ticks = [t for t, _ in log]
+            assert ticks == list(range(ticks[0], ticks[-1] + 1)), (TILING.name(z), ticks)
+            assert ticks[-1] == self.tick
 
 
 def test_a_killed_owners_zones_are_ticked_again_within_10_ticks():
