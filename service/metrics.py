@@ -92,6 +92,7 @@ class ZonedCollector(Collector):
              m["conflicts_total"]),
             (C, "pharos_inbox_posted", "UAV messages this instance put in zone inboxes", svc.posted_total),
             (C, "pharos_inbox_post_failures", "Batches of UAV messages the store refused", svc.post_failures),
+            (C, "pharos_inbox_dropped", "UAV messages dropped: the store away too long", svc.dropped_total),
             (G, "pharos_store_reachable", "1 while the store answers here", float(m["store_reachable"])),
             (G, "pharos_operator_streams", "Connected operator sockets", operator_sockets),
             (G, "pharos_uav_streams", "Connected UAV sockets", uav_sockets),

@@ -276,6 +276,7 @@ class ZonedService:
         self.history: deque[tuple] = deque(maxlen=int(600_000 / s.tick_ms))
         self._outbox: dict[str, list[str]] = {}
         self._waiters: list[asyncio.Future] = []
+        self._queued = 0
         self._posting: asyncio.Event | None = None  # (made on the loop, in start)
         self.posted_total = self.post_failures = self.dropped_total = 0
         self.bus_error: str | None = None
@@ -409,15 +410,20 @@ class ZonedService:
     # --- what UAVs send -----------------------------------------------------------------------
 
     def _post(self, zone: str, message: dict) -> asyncio.Future:
-        """Queue a message for a zone's inbox; the future is done once it is there."""
+        """Queue a message for a zone's inbox; the future is done once it is there (it fails if
+        the store refused the batch: the message is kept and sent again with the next one)."""
         self._outbox.setdefault(zone, []).append(json.dumps(message, separators=(",", ":")))
+        self._queued += 1
         done = self._loop.create_future()
         self._waiters.append(done)
         self._posting.set()
         return done
 
     async def _flush(self) -> None:
-        """The queued messages to their inboxes, a batch at a time (one round trip per store node)."""
+        """The queued messages to their inboxes, a batch at a time (one round trip per store node).
+        A batch the store refuses goes back to the head of the queue, in order (a registration
+        must not be lost: its UAV is placed in its zone already); past ``OUTBOX_MAX`` messages the
+        oldest are dropped, and counted."""
         while True:
             await self._posting.wait()
             self._posting.clear()
@@ -430,9 +436,21 @@ class ZonedService:
                 for w in waiters:
                     if not w.done():
                         w.set_exception(exc)
+                        w.exception()  # (read: a socket's report does not wait for its future)
+                for zone, messages in self._outbox.items():
+                    batch.setdefault(zone, []).extend(messages)
+                self._outbox = batch
+                while self._queued > OUTBOX_MAX:
+                    longest = max(self._outbox, key=lambda z: len(self._outbox[z]))
+                    self._outbox[longest].pop(0)
+                    self._queued -= 1
+                    self.dropped_total += 1
                 await asyncio.sleep(0.1)
+                self._posting.set()
                 continue
-            self.posted_total += sum(map(len, batch.values()))
+            sent = sum(map(len, batch.values()))
+            self._queued -= sent
+            self.posted_total += sent
             for w in waiters:
                 if not w.done():
                     w.set_result(None)

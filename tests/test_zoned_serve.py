@@ -26,7 +26,7 @@ from airspace.leases import Tiling
 from loadgen.zoned_serve import run_zoned_serve
 from service.runtime import load_world
 from service.settings import DEFAULT_MAP
-from service.zoned import ROW_TICKS, Mirror, SharedTokens
+from service.zoned import ROW_TICKS, Mirror, SharedTokens, ZonedService
 
 TTL_MS = 1500  # (well above a stall of a busy machine; see test_zone_nodes)
 ZONE_M = 40.0
@@ -214,3 +214,76 @@ def test_a_token_made_by_one_instance_opens_another_until_revoked(redis_url):  #
     assert one.authenticate(token) is None
     assert two.forget_hash(rec["hash"]) is not None  # (what the control message does there)
     assert two.authenticate(token) is None
+
+
+class FlakyStore:
+    """The store's one call the posting queue makes, on a network that fails ``fails`` times."""
+
+    def __init__(self, fails: int):
+        self.fails, self.got = fails, []
+
+    def post_many(self, batch):
+        if self.fails:
+            self.fails -= 1
+            from service.store.base import StoreError
+
+            raise StoreError("connection refused")
+        self.got.append({z: list(m) for z, m in batch.items()})
+
+
+def _queue(store: FlakyStore) -> ZonedService:
+    """A zoned instance's posting queue alone (no Redis, no tick), on the running loop."""
+    svc = ZonedService.__new__(ZonedService)
+    svc.store, svc._loop = store, asyncio.get_running_loop()
+    svc._outbox, svc._waiters, svc._queued, svc._posting = {}, [], 0, asyncio.Event()
+    svc.posted_total = svc.post_failures = svc.dropped_total = 0
+    return svc
+
+
+def test_messages_the_store_refused_are_sent_again_in_order_and_past_the_cap_the_oldest_dropped(monkeypatch):
+    """The posting queue on a store that fails twice, then answers: nothing is lost (a
+    registration placed its UAV already), order is kept, a waiting request is told."""
+    import service.zoned as zoned
+    from service.store.base import StoreError
+
+    async def run() -> ZonedService:
+        svc = _queue(FlakyStore(2))
+        flusher = asyncio.create_task(svc._flush())
+        first = svc._post("0.0", {"type": "register", "id": "a"})
+        svc._post("0.0", {"type": "telemetry", "id": "a", "t": 1})
+        with pytest.raises(StoreError):
+            await first
+        svc._post("1.0", {"type": "telemetry", "id": "b", "t": 1})
+        last = svc._post("0.0", {"type": "telemetry", "id": "a", "t": 2})
+        with pytest.raises(StoreError):  # (the second failure: its request is told too)
+            await last
+        after = svc._post("0.0", {"type": "telemetry", "id": "a", "t": 3})
+        await asyncio.wait_for(after, 5)  # (the third try: everything queued goes)
+        flusher.cancel()
+        return svc
+
+    svc = asyncio.run(run())
+    got = svc.store.got
+    sent = {z: [json.loads(m) for b in got for m in b.get(z, [])] for z in ("0.0", "1.0")}
+    assert [(m["type"], m.get("t")) for m in sent["0.0"]] == [
+        ("register", None),
+        ("telemetry", 1),
+        ("telemetry", 2),
+        ("telemetry", 3),
+    ]
+    assert [m["id"] for m in sent["1.0"]] == ["b"]
+    assert svc.post_failures == 2 and svc.posted_total == 5 and svc._queued == 0 and svc.dropped_total == 0
+    monkeypatch.setattr(zoned, "OUTBOX_MAX", 2)
+
+    async def capped() -> ZonedService:
+        svc = _queue(FlakyStore(10**9))
+        flusher = asyncio.create_task(svc._flush())
+        for t in range(5):
+            svc._post("0.0", {"type": "telemetry", "id": "a", "t": t})
+        while svc.post_failures < 2:
+            await asyncio.sleep(0.01)
+        flusher.cancel()
+        return svc
+
+    svc = asyncio.run(capped())
+    assert svc.dropped_total == 3 and [json.loads(m)["t"] for m in svc._outbox["0.0"]] == [3, 4]
