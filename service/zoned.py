@@ -655,6 +655,8 @@ class ZonedService:
         node, why = self.node, []
         if not self._threads or not self._threads[0].is_alive():
             why.append("the zone tick thread ended (see the log)")
+        elif not node.last_tick_at:
+            why.append("starting: no tick yet")
         elif time.time() - node.last_tick_at > max(2.0, 5 * self.period):
             why.append("no tick for %.1f s" % (time.time() - node.last_tick_at))
         if node.failing is not None:
@@ -672,7 +674,7 @@ class ZonedService:
 
     def readiness(self) -> dict[str, Any]:
         return {
-            "status": "ready", "tick": self.mirror.tick, "store": self.store.where,
+            "status": "ready", "tick": self.node.last_tick, "store": self.store.where,
             "zones": [self.tiling.name(z) for z in sorted(self.owner.tokens)],
             "unowned": self.mirror.unowned(), "instance": self.instance,
         }  # fmt: skip
