@@ -287,3 +287,47 @@ def test_messages_the_store_refused_are_sent_again_in_order_and_past_the_cap_the
 
     svc = asyncio.run(capped())
     assert svc.dropped_total == 3 and [json.loads(m)["t"] for m in svc._outbox["0.0"]] == [3, 4]
+
+
+def test_an_instance_whose_redis_stops_answering_says_why_and_takes_its_zones_back(tmp_path):
+    """Redis frozen (SIGSTOP) under one zoned instance: /readyz answers 503 naming the store and
+    that its zones' UAVs hold; once Redis answers again, the instance holds every zone again."""
+    import os
+    import signal
+
+    from redis_server import redis_server
+    from service_server import Server
+
+    with redis_server() as redis:
+        zoned = Server(tmp_path, redis_url=redis.url, zone_size=ZONE_M, zone_ttl_ms=TTL_MS, supervise="false",
+                       instance_id="alone", redis_commit_timeout=0.5)  # fmt: skip
+        with zoned:
+            count = Tiling(load_world(DEFAULT_MAP), ZONE_M).count
+
+            def held() -> bool:
+                r = httpx.get(zoned.url + "/readyz", timeout=5)
+                return r.status_code == 200 and len(r.json()["zones"]) == count
+
+            _until(held, 30, "the instance holding every zone")
+            os.kill(redis.process.pid, signal.SIGSTOP)
+            try:
+                said = []
+
+                def degraded() -> bool:
+                    r = httpx.get(zoned.url + "/readyz", timeout=5)
+                    said.append(r.text)
+                    return r.status_code == 503 and "store unreachable" in r.text
+
+                _until(degraded, 30, lambda: f"/readyz saying the store is away (it said {said[-1:]})")
+                assert "hold" in said[-1], said[-1]
+            finally:
+                os.kill(redis.process.pid, signal.SIGCONT)
+            _until(held, 30, "the instance holding every zone again")
+
+
+def _until(check, seconds: float, what) -> None:
+    """Poll ``check`` (``seconds`` bound a hang, never how fast it must be)."""
+    deadline = time.monotonic() + seconds
+    while not check():
+        assert time.monotonic() < deadline, f"{seconds:g} s without {what() if callable(what) else what}"
+        time.sleep(0.1)
