@@ -429,6 +429,32 @@ components:
         commits_not_durable:
           title: Commits Not Durable
           type: integer
+        step_ms:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          title: Step Ms
+        zones:
+          anyOf:
+          - $ref: '#/components/schemas/ZonesSummary'
+          - type: 'null'
+          default: null
+        instances:
+          anyOf:
+          - additionalProperties:
+              additionalProperties: true
+              type: object
+            type: object
+          - type: 'null'
+          default: null
+          title: Instances
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Instance
       required:
       - tick
       - uavs
@@ -501,6 +527,45 @@ components:
           default: null
           title: Lease Version
       title: Telemetry
+      type: object
+    ZonesSummary:
+      properties:
+        count:
+          title: Count
+          type: integer
+        metres:
+          title: Metres
+          type: number
+        unowned:
+          items:
+            type: string
+          title: Unowned
+          type: array
+        silent:
+          additionalProperties:
+            type: string
+          title: Silent
+          type: object
+        owners:
+          additionalProperties:
+            anyOf:
+            - type: string
+            - type: 'null'
+          title: Owners
+          type: object
+        here:
+          items:
+            type: string
+          title: Here
+          type: array
+      required:
+      - count
+      - metres
+      - unowned
+      - silent
+      - owners
+      - here
+      title: ZonesSummary
       type: object
     LeaseFrame:
       description: 'A lease as the UAV socket sends it: the Lease and its frame `type`.'
@@ -629,7 +694,6 @@ components:
       - metrics
       - uav_fields
       - human_fields
-      - constraints
       - uavs
       - humans
       properties:
@@ -675,15 +739,16 @@ components:
           - y
           - vx
           - vy
-        constraints:
-          type: array
-          items:
-            $ref: '#/components/schemas/Constraint'
-          description: Every constraint in force or to come, as GET /v1/constraints lists them.
         uavs:
           $ref: '#/components/schemas/UavColumns'
         humans:
           $ref: '#/components/schemas/HumanRows'
+        constraints:
+          type: array
+          items:
+            $ref: '#/components/schemas/Constraint'
+          description: Every constraint in force or to come, as GET /v1/constraints lists them (absent
+            on a zoned airspace).
     DiffFrame:
       type: object
       description: 'One tick''s changes against the frame of tick `after`: the UAVs whose row, state or
