@@ -282,6 +282,12 @@ def registry_record(svc: Service, slot: int, mission_tick: int) -> dict[str, Any
 def add_pedestrians(svc: Service, feed: str, batch: PedestrianBatch) -> tuple[int, int]:
     """A feed's batch of pedestrians (ENU or WGS84), each kept for ``ttl`` seconds under the
     feed's own key; returns (accepted, live pedestrians in all)."""
+    rows = pedestrian_rows(svc, batch)
+    return len(rows), svc.engine.add_pedestrians(feed, rows, batch.ttl)
+
+
+def pedestrian_rows(svc, batch: PedestrianBatch) -> list[tuple[str, float, float, float, float]]:
+    """A batch's pedestrians as (id, x, y, vx, vy) in ENU metres."""
     rows = []
     for i, p in enumerate(batch.pedestrians):
         if p.position is not None:
@@ -289,7 +295,7 @@ def add_pedestrians(svc: Service, feed: str, batch: PedestrianBatch) -> tuple[in
         else:
             x, y, _ = _enu(svc, None, p.geodetic, f"pedestrians.{i}.geodetic")
         rows.append((p.id, x, y, p.velocity[0], p.velocity[1]))
-    return len(rows), svc.engine.add_pedestrians(feed, rows, batch.ttl)
+    return rows
 
 
 async def create_token(svc: Service, request: TokenCreate) -> tuple[str, dict[str, Any]]:

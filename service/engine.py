@@ -570,18 +570,7 @@ class Engine:
                         now: float | None = None) -> int:  # fmt: skip
         """batch: (id, x, y, vx, vy) in ENU; returns the number of live pedestrians."""
         now = time.time() if now is None else now
-        if ttl > self.pedestrian_ttl_max:
-            raise EngineError(
-                422, "ttl", f"ttl {ttl:g} s exceeds pedestrian_ttl_max {self.pedestrian_ttl_max:g}"
-            )
-        lo, hi = self._lo_t, self._hi_t
-        for i, (_, x, y, vx, vy) in enumerate(batch):
-            if not (lo[0] <= x < hi[0] and lo[1] <= y < hi[1]):
-                raise EngineError(
-                    422, f"pedestrians.{i}.position", f"({x:g}, {y:g}) is outside the world's footprint"
-                )
-            if vx * vx + vy * vy > 100.0:
-                raise EngineError(422, f"pedestrians.{i}.velocity", "a pedestrian faster than 10 m/s")
+        self.check_pedestrians(batch, ttl)
         keys = [f"{feed}/{pid}" for pid, *_ in batch]
         new = len(set(keys) - self.humans.keys())
         if len(self.humans) + new > self.max_pedestrians:
@@ -595,6 +584,22 @@ class Engine:
             self.humans[key] = (x, y, vx, vy, expires)
         self.humans_version += 1
         return len(self.humans)
+
+    def check_pedestrians(self, batch: list[tuple[str, float, float, float, float]], ttl: float) -> None:
+        """What a pedestrian batch must be whatever is live: its TTL within ``pedestrian_ttl_max``,
+        each on the world's footprint and slower than 10 m/s; raises EngineError."""
+        if ttl > self.pedestrian_ttl_max:
+            raise EngineError(
+                422, "ttl", f"ttl {ttl:g} s exceeds pedestrian_ttl_max {self.pedestrian_ttl_max:g}"
+            )
+        lo, hi = self._lo_t, self._hi_t
+        for i, (_, x, y, vx, vy) in enumerate(batch):
+            if not (lo[0] <= x < hi[0] and lo[1] <= y < hi[1]):
+                raise EngineError(
+                    422, f"pedestrians.{i}.position", f"({x:g}, {y:g}) is outside the world's footprint"
+                )
+            if vx * vx + vy * vy > 100.0:
+                raise EngineError(422, f"pedestrians.{i}.velocity", "a pedestrian faster than 10 m/s")
 
     # --- the tick ------------------------------------------------------------------------------
 

@@ -21,6 +21,7 @@ import signal
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from redis.exceptions import RedisClusterException, RedisError
 from airspace.leases import Tiling
 from airspace.policy import load_policy
 
+from .engine import Engine, EngineError
 from .runtime import load_world
 from .store.base import StoreError
 from .store.zones import RedisZones
@@ -113,6 +115,9 @@ class ZoneNode:
         self.took_ms: list[float] = []  # each tick's work (its sleep not counted), and the engine's part
         self.step_ms: list[float] = []
         self.held: list[int] = []
+        #: work for the engine handed over by other threads (pedestrians heard by the service):
+        #: each ``job(engine)`` runs at the start of the next tick, in this thread
+        self.jobs: deque[Callable[[Engine], None]] = deque()
 
     def run(self, stopped) -> None:
         """Tick until ``stopped()``, then give the zones up (so others take them at once)."""
@@ -129,6 +134,11 @@ class ZoneNode:
         now = time.time()
         tick = airspace_tick(now, period)
         self.ticks += 1
+        while self.jobs:
+            try:
+                self.jobs.popleft()(owner.engine)
+            except EngineError as exc:
+                log.warning("zone-node %s: %s", self.instance, exc.message)
         try:
             out = owner.tick(now, tick)
             head = '{"instance":' + json.dumps(self.instance) + ',"tick":' + str(tick)
@@ -186,7 +196,8 @@ class ZoneNode:
             "violations_total": e.violations_total, "telemetry_total": e.telemetry_total,
             "telemetry_rejected": e.telemetry_rejected, "tick_ms": round(self.last_tick_ms, 3),
             "handoffs": e.zones.handoffs_total if e.zones else 0,
-            "inbox_dropped": self.owner.messages_dropped,
+            "inbox_dropped": self.owner.messages_dropped, "humans": len(e.humans),
+            "human_fear": round(e.hf, 6), "human_fear_avg": round(e.window.mean_fear(), 6),
         }  # fmt: skip
         head_rest = {"time": round(now, 3), "zones": zones, "metrics": metrics}
         rest = json.dumps(head_rest | {"ids": ids, "state": state, "kind": kind}, separators=(",", ":"))

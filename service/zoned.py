@@ -40,7 +40,7 @@ from . import actions
 from .auth import Principal, Tokens, token_hash
 from .engine import UAV_COLUMNS, EngineError
 from .operator_stream import OperatorStream
-from .schemas import Destination, Telemetry, UavCreate
+from .schemas import Destination, PedestrianBatch, Telemetry, TokenCreate, UavCreate
 from .settings import Settings
 from .sockets import Mailbox, Sockets
 from .startup import load_world
@@ -86,12 +86,16 @@ class SharedTokens(Tokens):
     def put(self, rec: dict[str, Any]) -> None:
         self.client.hset(self.key, rec["hash"], json.dumps(rec))
 
-    def drop(self, token_id: str) -> None:
-        """Revoke a token here, in the store and on every other instance."""
-        rec = self.revoke(token_id)
-        if rec is not None:
-            self.client.hdel(self.key, rec["hash"])
-            self.client.publish(self.control, json.dumps({"type": "revoked", "hash": rec["hash"]}))
+    def stored(self) -> list[dict[str, Any]]:
+        """Every token's record, those made by other instances too."""
+        return [json.loads(t) for t in self.client.hvals(self.key)]
+
+    def drop(self, rec: dict[str, Any]) -> None:
+        """Revoke a token here, in the store and on every other instance (each closes the
+        sockets opened with it)."""
+        self.forget_hash(rec["hash"])
+        self.client.hdel(self.key, rec["hash"])
+        self.client.publish(self.control, json.dumps({"type": "revoked", "hash": rec["hash"]}))
 
     def forget_hash(self, h: str) -> dict[str, Any] | None:
         rec = self._by_hash.pop(h, None)
@@ -125,13 +129,14 @@ class Mirror:
     and operator row (``<prefix>airspace``), each instance's last report, each zone's owner.
     Read by the operator stream as it reads an engine (``slot_of``, ``uav_columns``)."""
 
-    humans: dict = {}
     constraint_book = None
     constraints_tick = 0
 
     def __init__(self, tiling: Tiling) -> None:
         self.tiling = tiling
         self.tick = 0
+        #: the pedestrians every feed posted, through any instance: "feed/id" → (x, y, vx, vy, expires)
+        self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         #: uav → its newest lease (dict) and the zone that holds it (by the lease's target)
         self.leases: dict[str, dict] = {}
         self.zone_of: dict[str, str] = {}
@@ -174,6 +179,14 @@ class Mirror:
         self.rows.pop(uav, None)
         self.leases.pop(uav, None)
         self.zone_of.pop(uav, None)
+
+    def heard_pedestrians(self, feed: str, rows: list, ttl: float, at: float) -> None:
+        for pid, x, y, vx, vy in rows:
+            self.humans[f"{feed}/{pid}"] = (x, y, vx, vy, at + ttl)
+
+    def expire_humans(self, now: float) -> None:
+        for key in [k for k, h in self.humans.items() if h[4] <= now]:
+            del self.humans[key]
 
     def live(self, now: float) -> dict[str, tuple[int, float, list[str], dict]]:
         return {k: v for k, v in self.instances.items() if now - v[1] <= LIVE_S}
@@ -255,7 +268,7 @@ class ZonedService:
             self.instance, self.world, load_policy(s.model, threads=s.intra_op_threads), self.tiling,
             self.node_store, ttl_ms=ttl, tick_ms=s.tick_ms, lease_ticks=s.lease_ticks,
             stale_ticks=s.stale_ticks, contingency_margin=s.contingency_margin, max_speed=s.max_speed,
-            max_uavs=s.max_uavs,
+            max_uavs=s.max_uavs, max_pedestrians=s.max_pedestrians, pedestrian_ttl_max=s.pedestrian_ttl_max,
         )  # fmt: skip
         #: position checks only (world and buildings): its state is the tick thread's
         self.engine = self.owner.engine
@@ -264,6 +277,9 @@ class ZonedService:
         self.control = self.prefix + "control"
         self.tokens = SharedTokens(s.admin_token, self.client, self.prefix, self.control)
         self.registry_key, self.placed_key = self.prefix + "uavs", self.prefix + "placed"
+        #: every live pedestrian ("feed/id" → [x, y, vx, vy, expires]: a new instance starts from
+        #: it), and the channel each batch goes out on to every instance
+        self.humans_key, self.pedestrians = self.prefix + "humans", self.prefix + "pedestrians"
         #: uav → its registry record (id, priority, destination, created_at), as far as known here
         self.registry: dict[str, dict] = {}
         #: uav → the zone its first message went to (until a lease names the zone that holds it)
@@ -298,8 +314,12 @@ class ZonedService:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        for coro, name in ((self._flush(), "pharos-post"), (self._frames(), "pharos-frames"),
-                           (self._read_owners(), "pharos-owners")):  # fmt: skip
+        for coro, name in (
+            (self._flush(), "pharos-post"),
+            (self._frames(), "pharos-frames"),
+            (self._read_owners(), "pharos-owners"),
+            (self._sweep_humans(), "pharos-humans"),
+        ):
             self._tasks.append(asyncio.create_task(coro, name=name))
         self._started = True
         log.info("zoned airspace: instance %s, %d zones of %g m, TTL %d ms", self.instance, self.tiling.count,
@@ -309,6 +329,12 @@ class ZonedService:
         self.tokens.load_all()
         self.registry = {_text(k): json.loads(v) for k, v in self.client.hgetall(self.registry_key).items()}
         self.placed = {_text(k): _text(v) for k, v in self.client.hgetall(self.placed_key).items()}
+        now = time.time()
+        for key, text in self.client.hgetall(self.humans_key).items():
+            h = tuple(json.loads(text))
+            if h[4] > now:  # (the tick thread has not started: its engine is this thread's now)
+                self.mirror.humans[_text(key)] = self.engine.humans[_text(key)] = h
+        self.engine.humans_version += 1
 
     async def stop(self) -> None:
         self._started = False
@@ -332,8 +358,13 @@ class ZonedService:
 
     def _bus_thread(self) -> None:
         """Hears the lease, airspace and control channels and hands each message to the loop."""
-        channels = (leases_channel(self.prefix), airspace_channel(self.prefix), self.control)
-        heard = (self._heard_leases, self._heard_rows, self._heard_control)
+        channels = (
+            leases_channel(self.prefix),
+            airspace_channel(self.prefix),
+            self.control,
+            self.pedestrians,
+        )
+        heard = (self._heard_leases, self._heard_rows, self._heard_control, self._heard_pedestrians)
         handlers = dict(zip(channels, heard, strict=True))
         while not self._stopping:
             pubsub = None
@@ -385,6 +416,54 @@ class ZonedService:
             self.mirror.drop(uav)
             self.sockets.close_uav(uav, code=4410, reason=f"UAV {uav} deregistered")
 
+    def _heard_pedestrians(self, m: dict) -> None:
+        """A batch some instance accepted: into the view, and into the engine at its next tick."""
+        feed, rows, ttl, at = m["feed"], m["rows"], m["ttl"], m["at"]
+        self.mirror.heard_pedestrians(feed, rows, ttl, at)
+        self.node.jobs.append(lambda e: e.add_pedestrians(feed, [tuple(r) for r in rows], ttl, now=at))
+
+    async def add_pedestrians(self, feed: str, batch: PedestrianBatch) -> tuple[int, int]:
+        """A feed's batch, checked here, then to every instance (and kept for those to come);
+        returns (accepted, live pedestrians in all)."""
+        rows = actions.pedestrian_rows(self, batch)
+        self.engine.check_pedestrians(rows, batch.ttl)
+        now = time.time()
+        self.mirror.expire_humans(now)
+        new = len({f"{feed}/{r[0]}" for r in rows} - self.mirror.humans.keys())
+        most = self.settings.max_pedestrians
+        if len(self.mirror.humans) + new > most:
+            raise EngineError(
+                422, "pedestrians", f"{new} new pedestrians would exceed max_pedestrians {most}"
+            )
+        kept = {f"{feed}/{pid}": json.dumps([x, y, vx, vy, now + batch.ttl]) for pid, x, y, vx, vy in rows}
+        message = json.dumps({"feed": feed, "rows": rows, "ttl": batch.ttl, "at": now})
+
+        def send() -> None:
+            if kept:
+                self.client.hset(self.humans_key, mapping=kept)
+            self.client.publish(self.pedestrians, message)
+
+        try:
+            await asyncio.to_thread(send)
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"posting pedestrians: {exc}") from exc
+        self.mirror.heard_pedestrians(feed, rows, batch.ttl, now)
+        return len(rows), len(self.mirror.humans)
+
+    async def _sweep_humans(self) -> None:
+        """Every 10 s, the expired pedestrians out of the store's list (any instance may)."""
+
+        def sweep() -> None:
+            now = time.time()
+            gone = [k for k, v in self.client.hgetall(self.humans_key).items() if json.loads(v)[4] <= now]
+            if gone:
+                self.client.hdel(self.humans_key, *gone)
+
+        while True:
+            await asyncio.sleep(10.0)
+            with contextlib.suppress(RedisError, RedisClusterException):
+                await asyncio.to_thread(sweep)
+
     async def _read_owners(self) -> None:
         names = [self.tiling.name(z) for z in range(self.tiling.count)]
         while True:
@@ -402,6 +481,7 @@ class ZonedService:
             now = time.time()
             tick = airspace_tick(now, self.period)
             await asyncio.sleep(max(0.0, TICK_EPOCH + (tick + 1.6) * self.period - now))
+            self.mirror.expire_humans(time.time())
             m = self.metrics()
             self.history.append((m["tick"], round(time.time(), 3), m["tick_ms"], m["step_ms"], m["uavs"], 0.0,
                                  0.0, m["conflicts"], m["telemetry_total"], 0.0, 0.0))  # fmt: skip
@@ -585,19 +665,15 @@ class ZonedService:
         zone, _ = await self._zone_for(uav, None)
         if zone is not None:
             await self._post(zone, {"type": "deregister", "id": uav})
-        mine = self.tokens.of_uav(uav)
 
         def forget() -> None:
             # (the sockets first, as deregistered: the revocations then find none of them open)
             self.client.hdel(self.registry_key, uav)
             self.client.hdel(self.placed_key, uav)
             self.client.publish(self.control, json.dumps({"type": "deregistered", "id": uav}))
-            for token_id in mine:
-                self.tokens.drop(token_id)
-            for rec in [json.loads(t) for t in self.client.hvals(self.tokens.key)]:
-                if rec.get("uav_id") == uav:  # (tokens made on another instance, not loaded here)
-                    self.client.hdel(self.tokens.key, rec["hash"])
-                    self.client.publish(self.control, json.dumps({"type": "revoked", "hash": rec["hash"]}))
+            for rec in self.tokens.stored():
+                if rec.get("uav_id") == uav:
+                    self.tokens.drop(rec)
 
         self._heard_control({"type": "deregistered", "id": uav})
         try:
@@ -605,6 +681,37 @@ class ZonedService:
         except RedisError as exc:
             raise StoreError(f"deregistering UAV {uav}: {exc}") from exc
         log.info("deregistered UAV %s", uav)
+
+    # --- tokens ---------------------------------------------------------------------------------
+
+    async def create_token(self, request: TokenCreate) -> tuple[str, dict[str, Any]]:
+        """A new token (shown this once), in the store for every instance; a UAV token names a
+        registered UAV (404 otherwise)."""
+        if request.uav_id is not None:
+            await self.record(request.uav_id)
+        token, rec = self.tokens.create(request.scope, request.uav_id, request.name)
+        try:
+            await asyncio.to_thread(self.tokens.put, rec)
+        except (RedisError, RedisClusterException) as exc:
+            self.tokens.revoke(rec["id"])
+            raise StoreError(f"storing the token: {exc}") from exc
+        return token, rec
+
+    async def token_records(self) -> list[dict[str, Any]]:
+        try:
+            return sorted(await asyncio.to_thread(self.tokens.stored), key=lambda r: r["created_at"])
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"reading the tokens: {exc}") from exc
+
+    async def revoke_token(self, token_id: str) -> None:
+        rec = next((r for r in await self.token_records() if r["id"] == token_id), None)
+        if rec is None:
+            raise EngineError(404, "token_id", f"unknown token {token_id!r}")
+        try:
+            await asyncio.to_thread(self.tokens.drop, rec)
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"revoking the token: {exc}") from exc
+        self.sockets.close_token(token_id, code=4401, reason="token revoked")
 
     # --- what operators read ------------------------------------------------------------------
 
@@ -625,10 +732,12 @@ class ZonedService:
         recent = list(node.recent_ms) or [0.0]
         owners = mirror.owners
         return {
-            "tick": mirror.tick, "uavs": len(mirror.rows), "by_state": states, "humans": 0,
-            "human_fear": 0.0, "human_fear_avg": 0.0, "spatial_entropy": 0.0,
-            "spatial_entropy_normalised": 0.0, "window_ticks": 0, "conflicts": total("conflicts"),
-            "conflicts_total": total("conflicts_total"), "violations_total": total("violations_total"),
+            "tick": mirror.tick, "uavs": len(mirror.rows), "by_state": states, "humans": len(mirror.humans),
+            "human_fear": round(sum(p.get("human_fear", 0.0) for p in part), 6),
+            "human_fear_avg": round(sum(p.get("human_fear_avg", 0.0) for p in part), 6),
+            "spatial_entropy": 0.0, "spatial_entropy_normalised": 0.0, "window_ticks": 0,
+            "conflicts": total("conflicts"), "conflicts_total": total("conflicts_total"),
+            "violations_total": total("violations_total"),
             "tick_ms": round(node.last_tick_ms, 3), "tick_ms_p50": round(float(np.percentile(recent, 50)), 3),
             "tick_ms_p99": round(float(np.percentile(recent, 99)), 3), "step_ms": round(node.last_step_ms, 3),
             "fanout_ms": 0.0, "prepare_ms": 0.0, "ticks_overrun": node.late, "ticks_late": 0,

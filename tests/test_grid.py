@@ -4,6 +4,7 @@ on random inputs; the scratch grid behaves as the numpy array it replaces."""
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 
 import numpy as np
@@ -15,7 +16,7 @@ from airspace.grid import BitGrid, KeyCounts, ScratchGrid, SegmentBuilder, add_a
 from airspace.leases import Reservations
 from airspace.leases.closures import Closures, Volume
 from airspace.observation import observe
-from airspace.params import NUM_ACTIONS
+from airspace.params import DEFAULT_PARAMS, NUM_ACTIONS
 from airspace.shield import shared_cells, shield
 from airspace.world import World, WorldBatch
 
@@ -61,6 +62,62 @@ def test_chunked_world_has_the_dense_grids(seed):
         a = dense.sample_cells(np.random.default_rng(seed), 30, destinations=destinations)
         b = chunked.sample_cells(np.random.default_rng(seed), 30, destinations=destinations)
         np.testing.assert_array_equal(a, b)
+
+
+def _reference_grids(world: World) -> dict[str, np.ndarray]:
+    """A world's inner grids straight from their definitions: every cuboid's distance at every
+    cell centre (no boxes, no slabs), a building's the nearest of its cuboids'."""
+    p = world.params
+    k = np.indices(world.shape).reshape(3, -1).T
+    c = world.cell_centre(k)  # (N, 3)
+    lo, hi = world.buildings[:, None, 0], world.buildings[:, None, 1]  # (B, 1, 3)
+    gap2 = np.maximum(np.maximum(lo - c, c - hi), 0.0) ** 2
+    d = np.sqrt(gap2[..., 0] + gap2[..., 1] + gap2[..., 2])  # (B, N)
+    eps = 1e-9  # (blocked: the cube meets the building with positive volume, as world.py rounds)
+    i0 = np.floor((world.buildings[:, 0] - world.p_min) / world.cell + eps)
+    i1 = np.ceil((world.buildings[:, 1] - world.p_min) / world.cell - eps)
+    blocked = np.any(np.all((k >= i0[:, None]) & (k < i1[:, None]), axis=-1), axis=0)
+    names = [name.split("#", 1)[0] for name in world.building_ids]
+    potential, hits, near = np.zeros(len(c)), np.zeros(len(c), dtype=np.int16), np.full(len(c), np.inf)
+    for name in dict.fromkeys(names):  # buildings in the order of their first cuboid
+        d_b = d[[i for i, n in enumerate(names) if n == name]].min(axis=0)
+        potential += np.maximum(1.0 / (1.0 + d_b) - 1.0 / (1.0 + p.apf_radius), 0.0)
+        hits += d_b <= p.mu / 2
+        near = np.minimum(near, d_b)
+    destination = (near.astype(np.float32) >= np.float32(p.destination_clearance)) & ~blocked
+    out = {"blocked": blocked, "centre_collisions": hits, "potential": potential, "destination": destination}
+    return {name: v.reshape(world.shape) for name, v in out.items()}
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_grids_are_their_definitions(seed):
+    rng = np.random.default_rng(seed)
+    world = _random_world(rng, chunked=False)
+    if seed % 2:  # other reaches: the potential's radius below μ/2 or the clearance, or above
+        params = dataclasses.replace(
+            DEFAULT_PARAMS,
+            apf_radius=float(rng.uniform(0.2, 6)),
+            mu=float(rng.uniform(0.2, 3)),
+            destination_clearance=float(rng.uniform(0, 3)),
+        )
+        world = World(
+            world.p_min,
+            world.p_max,
+            world.cell,
+            world.buildings,
+            building_ids=world.building_ids,
+            params=params,
+        )
+    inner = tuple(slice(world.pad, world.pad + n) for n in world.shape)
+    got = {
+        "blocked": world.blocked,
+        "centre_collisions": world.centre_collisions,
+        "potential": world.potential,
+        "destination": np.isin(np.arange(world.npad), world.destination_keys),
+    }
+    for name, want in _reference_grids(world).items():
+        np.testing.assert_array_equal(got[name].reshape(world.padded_shape)[inner], want, err_msg=name)
+    assert world.potential.any() and world.centre_collisions.any() and world.destination_keys.size
 
 
 def test_a_chunked_world_loads_its_grids_from_the_cache_as_derived(tmp_path):

@@ -144,6 +144,31 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 == 401
             )
             assert ca.post("/v1/uavs", json={"id": "far"}).status_code == 409
+            # a feed token made on A posts pedestrians through B: both list them, A's owner counts them
+            feed = ca.post("/v1/tokens", json={"scope": "feed", "name": "street"}).json()
+            assert feed["id"] in [t["id"] for t in cb.get("/v1/tokens").json()]
+            walkers = {"pedestrians": [{"id": "w1", "position": start[:2], "velocity": [0.5, 0]}], "ttl": 30}
+            with b.client(feed["token"]) as street:
+                posted = street.post("/v1/pedestrians", json=walkers)
+                assert posted.status_code == 200 and posted.json()["accepted"] == 1, posted.text
+                assert street.post("/v1/pedestrians", json={**walkers, "ttl": 1e6}).status_code == 422
+                assert street.get("/v1/uavs/far").status_code == 403
+            deadline = time.monotonic() + 10
+            while [h["id"] for h in ca.get("/v1/pedestrians").json()] != [f"{feed['id']}/w1"]:
+                assert time.monotonic() < deadline, ca.get("/v1/pedestrians").text
+                time.sleep(0.1)
+            assert ca.get("/v1/airspace").json()["metrics"]["humans"] == 1
+            deadline = time.monotonic() + 10  # (and each instance's engine has it: their UAVs fear it)
+            while [i["humans"] for i in ca.get("/v1/metrics").json()["instances"].values()] != [1, 1]:
+                assert time.monotonic() < deadline, ca.get("/v1/metrics").json()["instances"]
+                time.sleep(0.1)
+            assert cb.delete(f"/v1/tokens/{feed['id']}").status_code == 204  # (revoked through B)
+            deadline = time.monotonic() + 5
+            revoked = {"authorization": f"Bearer {feed['token']}"}
+            while httpx.post(a.url + "/v1/pedestrians", json=walkers, headers=revoked).status_code != 401:
+                assert time.monotonic() < deadline, "the revoked feed token still opens A"
+                time.sleep(0.1)
+            assert cb.delete(f"/v1/tokens/{feed['id']}").status_code == 404
             # deregistered through A: its socket on B closes, its token opens nothing
             assert ca.delete("/v1/uavs/far").status_code == 204
             with pytest.raises(websockets.ConnectionClosed) as closed:
@@ -210,7 +235,7 @@ def test_a_token_made_by_one_instance_opens_another_until_revoked(redis_url):  #
     assert one.authenticate(token).uav_id == "u1"
     assert two.authenticate(token) is not None  # (looked up in the store once, then known)
     assert two.authenticate("pharos_unknown") is None
-    one.drop(rec["id"])
+    one.drop(rec)
     assert one.authenticate(token) is None
     assert two.forget_hash(rec["hash"]) is not None  # (what the control message does there)
     assert two.authenticate(token) is None

@@ -13,19 +13,20 @@ router = APIRouter(
 )
 
 
-def _view(rec: dict) -> dict:
+def view(rec: dict) -> dict:
+    """A token's record as ``TokenView`` (no hash)."""
     return {k: rec[k] for k in ("id", "scope", "uav_id", "name", "created_at")}
 
 
 @router.post("", status_code=201, response_model=TokenCreated, summary="Create a token (shown once)")
 async def create_token(body: TokenCreate, svc: Svc):
     token, rec = await actions.create_token(svc, body)
-    return {**_view(rec), "token": token}
+    return {**view(rec), "token": token}
 
 
 @router.get("", response_model=list[TokenView], summary="Every token (without secrets)")
 async def list_tokens(svc: Svc):
-    return [_view(r) for r in svc.tokens.records()]
+    return [view(r) for r in svc.tokens.records()]
 
 
 @router.delete("/{token_id}", status_code=204, summary="Revoke a token")

@@ -12,12 +12,19 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Request, Response
 from pydantic import BaseModel
 
+from ..auth import Principal
 from ..schemas import (
     Destination,
     Error,
+    Human,
     Metrics,
     MetricsHistory,
+    PedestrianBatch,
+    PedestriansAccepted,
     Telemetry,
+    TokenCreate,
+    TokenCreated,
+    TokenView,
     UavCreate,
     UavCreated,
     UavId,
@@ -26,8 +33,8 @@ from ..schemas import (
 from ..ticker import HISTORY_FIELDS
 from ..views import _dumps, history_json
 from ..zoned import ZonedService
-from . import airspace
-from .deps import ERRORS, require_admin, require_operator, service, uav_access, uav_read_access
+from . import airspace, tokens
+from .deps import ERRORS, require_admin, require_feed, require_operator, service, uav_access, uav_read_access
 
 router = APIRouter(prefix="/v1", responses=ERRORS)
 ZSvc = Annotated[ZonedService, Depends(service)]
@@ -176,9 +183,38 @@ async def whole_airspace(svc: ZSvc):
     uavs = [svc.mirror.uav_view(u, r, now) for u, r in (await _records(svc)).items()]
     body = {
         "tick": svc.mirror.tick, "time": now, "bounds": {"min": w.p_min.tolist(), "max": w.p_max.tolist()},
-        "cell": w.cell, "uavs": uavs, "humans": [], "metrics": svc.metrics(),  # (no constraints: none kept)
+        "cell": w.cell, "uavs": uavs, "humans": _humans(svc, now), "metrics": svc.metrics(),
     }  # fmt: skip
     return Response(_dumps(body), media_type="application/json")
+
+
+@router.post(
+    "/pedestrians",
+    response_model=PedestriansAccepted,
+    tags=["pedestrians"],
+    summary="Post a batch of pedestrians (feed token): every instance's UAVs fear them",
+)
+async def post_pedestrians(
+    body: PedestrianBatch, svc: ZSvc, feed: Annotated[Principal, Depends(require_feed)]
+):
+    accepted, total = await svc.add_pedestrians(feed.token_id, body)
+    return {"accepted": accepted, "total": total}
+
+
+@router.get(
+    "/pedestrians",
+    response_model=list[Human],
+    tags=["pedestrians"],
+    summary="Live pedestrians, posted through any instance (operator)",
+    dependencies=[Depends(require_operator)],
+)
+async def list_pedestrians(svc: ZSvc):
+    return _humans(svc, time.time())
+
+
+def _humans(svc: ZonedService, now: float) -> list[dict]:
+    return [{"id": k, "position": [h[0], h[1]], "velocity": [h[2], h[3]], "expires_at": h[4]}
+            for k, h in svc.mirror.humans.items() if h[4] > now]  # fmt: skip
 
 
 @router.get(
@@ -230,15 +266,34 @@ async def zones(svc: ZSvc):
     return out
 
 
+ADMIN = [Depends(require_admin)]
+
+
+@router.post("/tokens", status_code=201, response_model=TokenCreated, tags=["tokens"],
+             summary="Create a token (shown once), valid on every instance", dependencies=ADMIN)  # fmt: skip
+async def create_token(body: TokenCreate, svc: ZSvc):
+    token, rec = await svc.create_token(body)
+    return {**tokens.view(rec), "token": token}
+
+
+@router.get("/tokens", response_model=list[TokenView], tags=["tokens"], summary="Every token (no secrets)",
+            dependencies=ADMIN)  # fmt: skip
+async def list_tokens(svc: ZSvc):
+    return [tokens.view(r) for r in await svc.token_records()]
+
+
+@router.delete("/tokens/{token_id}", status_code=204, tags=["tokens"], summary="Revoke a token everywhere",
+               dependencies=ADMIN)  # fmt: skip
+async def revoke_token(token_id: str, svc: ZSvc):
+    await svc.revoke_token(token_id)
+
+
 #: what one instance alone serves and a zoned airspace does not yet (each path: its methods)
 NOT_ZONED = {
     "/v1/constraints": ["GET", "POST"],
     "/v1/constraints/{rest:path}": ["GET", "DELETE", "POST"],
     "/v1/commands": ["POST"],
     "/v1/audit": ["GET"],
-    "/v1/pedestrians": ["GET", "POST"],
-    "/v1/tokens": ["GET", "POST"],
-    "/v1/tokens/{rest:path}": ["DELETE"],
     "/v1/leases/log": ["GET"],
     "/v1/uavs/{uav_id}/priority": ["PUT"],
     "/v1/uavs/{uav_id}/emergency": ["POST", "DELETE"],
@@ -250,8 +305,8 @@ async def not_zoned(request: Request):
     raise HTTPException(
         501,
         f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, commands, "
-        "pedestrian feeds, tokens, priorities, emergencies, the lease log and Volume4D views need one "
-        "instance ticking the whole map: run pharos serve without --zone-size for them)",
+        "priorities, emergencies, the lease log and Volume4D views need one instance ticking the whole "
+        "map: run pharos serve without --zone-size for them)",
     )
 
 
