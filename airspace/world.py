@@ -206,28 +206,41 @@ class World:
         world = [self.p_min.tobytes(), self.p_max.tobytes(), np.float64(self.cell).tobytes()]
         return cache_key(*code, *world, self.buildings.tobytes(), ids, repr(self.params).encode())
 
-    def _building_groups(self) -> list[tuple[list[int], int, int]]:
+    def _building_groups(self) -> list[tuple[np.ndarray, int, int]]:
         """Buildings as groups of cuboids, with the range of x cells each can affect: a building
         may be several cuboids (an imported L-shape, ids "way/7#0", "way/7#1"); its distance is
         the nearest of them, and it counts once in the potential field and in A_{u,b}."""
-        p = self.params
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(self.building_ids):
             groups.setdefault(name.split("#", 1)[0], []).append(i)
-        reach = max(p.mu / 2, p.destination_clearance, p.apf_radius)
-        p0, e = float(self.p_min[0]), self.cell
+        p0, e, reach = float(self.p_min[0]), self.cell, self._reach()
         out = []
-        for members in groups.values():
+        for members in map(np.array, groups.values()):
             lo, hi = self.buildings[members, 0, 0].min(), self.buildings[members, 1, 0].max()
             out.append((members, math.floor((lo - reach - p0) / e - 1), math.ceil((hi + reach - p0) / e + 1)))
         return out
+
+    def _reach(self) -> float:
+        """How far from a building its cells are derived: the potential field's radius, μ/2 of
+        A_{u,b} and the destinations' clearance."""
+        p = self.params
+        return max(p.mu / 2, p.destination_clearance, p.apf_radius)
+
+    def _near_boxes(self, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """(B, 3) first and (B, 3) end inner cell indices of the box of cell centres within
+        ``reach`` of each building (per axis, clipped to the world; it holds every such centre,
+        and the centres beyond it are further than reach + cell)."""
+        b = self.buildings
+        j0 = np.floor((b[:, 0] - reach - self.p_min) / self.cell - 0.5)
+        j1 = np.ceil((b[:, 1] + reach - self.p_min) / self.cell + 0.5)
+        return np.clip(j0, 0, self.shape).astype(np.int64), np.clip(j1, 0, self.shape).astype(np.int64)
 
     def _slab(self, x0: int, x1: int):
         """Dense grids of padded x planes [x0, x1): outside, blocked, building hits, potential
         (float64) and destination-eligible cells, each (x1 − x0, py, pz).
 
-        One pass per building over the slice of cells it can affect, so the cost is proportional
-        to the buildings' (slightly enlarged) volume, not to cells × buildings.
+        One pass per building over the box of cells it can affect, so the cost is proportional
+        to the buildings' (enlarged) volume, not to cells × buildings.
         """
         p, pad = self.params, self.pad
         shape = (x1 - x0, *self.padded_shape[1:])
@@ -242,64 +255,80 @@ class World:
         outside[inner] = False
         full = outside.copy()  # blocked: buildings and everything outside the world
         blocked, hits_in, potential_in = full[inner], hits[inner], potential[inner]  # views
-        reach = max(p.mu / 2, p.destination_clearance)
         near = np.full(blocked.shape, np.inf, dtype=np.float32)  # centre → nearest building, if < reach
-        eps = 1e-9
+        # the slab's inner cells (its views count x from xs[0])
+        first, end = np.array([xs[0], 0, 0]), np.array([xs[1], *self.shape[1:]])
+        eps = 1e-9  # cells whose cube meets a building with positive volume
+        i0 = (
+            np.clip(np.floor((self.buildings[:, 0] - self.p_min) / self.cell + eps), first, end) - first
+        ).astype(int)
+        i1 = (
+            np.clip(np.ceil((self.buildings[:, 1] - self.p_min) / self.cell - eps), first, end) - first
+        ).astype(int)
+        some = np.all(i1 > i0, axis=1)
+        for a, b in zip(i0[some].tolist(), i1[some].tolist(), strict=True):
+            blocked[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = True
+        far = [np.clip(j, first, end) for j in self._near_boxes(self._reach())]
+        close = [np.clip(j, first, end) for j in self._near_boxes(max(p.mu / 2, p.destination_clearance))]
+        floor = 1.0 / (1.0 + p.apf_radius)
         for members, g0, g1 in self._groups:
             if g1 <= xs[0] or g0 >= xs[1]:
                 continue
-            for lo, hi in self.buildings[members]:
-                # cells whose cube meets the building with positive volume
-                i0 = np.clip(np.floor((lo - self.p_min) / self.cell + eps).astype(int), 0, self.shape)
-                i1 = np.clip(np.ceil((hi - self.p_min) / self.cell - eps).astype(int), 0, self.shape)
-                i0[0], i1[0] = max(i0[0], xs[0]) - xs[0], min(i1[0], xs[1]) - xs[0]
-                if np.all(i1 > i0):
-                    blocked[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]] = True
-            box, d = self._near_group(members, p.apf_radius, xs)
-            if box is not None:
-                potential_in[box] += np.maximum(1.0 / (1.0 + d) - 1.0 / (1.0 + p.apf_radius), 0.0)
-            box, d = self._near_group(members, reach, xs)
-            if box is not None:
-                near[box] = np.minimum(near[box], d)
-                hits_in[box] += d <= p.mu / 2
+            u0, d = self._group_distance(members, *far)
+            if d is None:
+                continue
+            box = tuple(slice(u - f, u - f + n) for u, f, n in zip(u0, first, d.shape, strict=True))
+            # (cells beyond a cuboid's close box are further than reach + cell from it: what
+            # they read of d, the nearest of the group, passes neither test below)
+            c0, c1 = (j[members] for j in close)
+            some = np.all(c1 > c0, axis=1)
+            if some.any():
+                v0, v1 = c0[some].min(axis=0), c1[some].max(axis=0)
+                here = tuple(slice(v - f, w - f) for v, w, f in zip(v0, v1, first, strict=True))
+                dd = d[tuple(slice(v - u, w - u) for v, w, u in zip(v0, v1, u0, strict=True))]
+                near[here] = np.minimum(near[here], dd)
+                hits_in[here] += dd <= p.mu / 2
+            # the potential 1/(1 + d) − 1/(1 + R), 0 beyond R, in place of d
+            d += 1.0
+            np.divide(1.0, d, out=d)
+            d -= floor
+            potential_in[box] += np.maximum(d, 0.0, out=d)
         dest[inner] = (near >= p.destination_clearance) & ~blocked
         return outside, full, hits, potential, dest
 
-    def _near_group(self, members: list[int], reach: float, xs: tuple[int, int]):
-        """Like ``_near`` for a building made of several cuboids: distance to the nearest one."""
-        if len(members) == 1:
-            lo, hi = self.buildings[members[0]]
-            return self._near(lo, hi, reach, xs)
-        parts = [(self._near(lo, hi, reach, xs), lo, hi) for lo, hi in self.buildings[members]]
-        parts = [(box, d) for (box, d), _, _ in parts if box is not None]
-        if not parts:
-            return None, None
-        j0 = np.min([[s.start for s in box] for box, _ in parts], axis=0)
-        j1 = np.max([[s.stop for s in box] for box, _ in parts], axis=0)
-        d_min = np.full(j1 - j0, np.inf)
-        for box, d in parts:
-            sub = tuple(slice(s.start - j0[a], s.stop - j0[a]) for a, s in enumerate(box))
-            d_min[sub] = np.minimum(d_min[sub], d)
-        return tuple(slice(j0[a], j1[a]) for a in range(3)), d_min
+    def _group_distance(self, members: np.ndarray, j0: np.ndarray, j1: np.ndarray):
+        """The first cell (3,) of the box of cells within reach of a building made of the cuboids
+        ``members``, and (X, Y, Z) the distance from each cell centre of the box to the nearest
+        of them (inf where none is); j0, j1: (B, 3) every cuboid's box of cells within reach
+        (None, None where all are empty).
 
-    def _near(self, lo: np.ndarray, hi: np.ndarray, reach: float, xs: tuple[int, int]):
-        """The slice of cell centres within ``reach`` of a building, and their distances, among
-        the inner x cells ``xs`` (the slice's x counts from ``xs[0]``)."""
-        box, gap2 = [], []
-        for a in range(3):  # (plain floats: this runs for every cuboid of a map)
-            p0, e, n = float(self.p_min[a]), self.cell, int(self.shape[a])
-            j0 = min(max(math.floor((float(lo[a]) - reach - p0) / e - 0.5), 0), n)
-            j1 = min(max(math.ceil((float(hi[a]) + reach - p0) / e + 0.5), 0), n)
-            if a == 0:
-                j0, j1 = max(j0, xs[0]), min(j1, xs[1])
-            if j1 <= j0:
-                return None, None
-            # the distance to a box is separable: per-axis gaps, then one broadcast sum
-            c = p0 + (np.arange(j0, j1) + 0.5) * e
-            gap2.append(np.maximum(np.maximum(lo[a] - c, c - hi[a]), 0.0) ** 2)
-            box.append(slice(j0 - xs[0], j1 - xs[0]) if a == 0 else slice(j0, j1))
-        d = np.sqrt(gap2[0][:, None, None] + gap2[1][None, :, None] + gap2[2][None, None, :])
-        return tuple(box), d
+        The distance to a cuboid is separable: per-axis gaps, squared and summed. Cuboids with
+        the same gaps along z (the same floor and roof) share one sum over x and y, and the
+        nearest is the one with the least sum (sqrt and rounded addition keep the order).
+        """
+        j0, j1 = j0[members], j1[members]
+        keep = np.all(j1 > j0, axis=1)
+        if not keep.any():
+            return None, None
+        members, j0, j1 = members[keep], j0[keep], j1[keep]
+        u0, u1 = j0.min(axis=0), j1.max(axis=0)
+        lo, hi = self.buildings[members, 0], self.buildings[members, 1]
+        gap2 = []
+        for a in range(3):
+            k = np.arange(u0[a], u1[a])
+            c = self.p_min[a] + (k + 0.5) * self.cell
+            g = np.maximum(np.maximum(lo[:, a, None] - c, c - hi[:, a, None]), 0.0) ** 2
+            g[(k < j0[:, a, None]) | (k >= j1[:, a, None])] = np.inf  # (m, n): beyond its box
+            gap2.append(g)
+        gx, gy, gz = gap2
+        profiles, which = np.unique(gz, axis=0, return_inverse=True)
+        which = which.reshape(-1)
+        d = None
+        for k, gz_k in enumerate(profiles):
+            h = np.min(gx[which == k, :, None] + gy[which == k, None, :], axis=0)  # (X, Y)
+            s = h[:, :, None] + gz_k
+            d = s if d is None else np.minimum(d, s, out=d)
+        return u0, np.sqrt(d, out=d)
 
     # --- cells ------------------------------------------------------------------------------
     def cell_index(self, positions: np.ndarray) -> np.ndarray:
