@@ -31,7 +31,7 @@ from airspace.leases import Frontier, Tiling, ZoneSnapshot
 from airspace.policy import Policy
 from airspace.world import World
 
-from .engine import Engine, EngineError, TickResult
+from .engine import Command, Engine, EngineError, TickResult
 from .store.base import StoreError
 from .store.zones import FENCED, ZoneStore
 from .zoning import ADOPTED_TICKS, stored_record
@@ -299,9 +299,9 @@ class ZoneOwner:
 
     def _read_inbox(self, now: float, tick: int) -> None:
         """What instances posted for the held zones' UAVs since the last read: registrations,
-        destinations, telemetry and deregistrations, into the engine. A message for a UAV this owner does not
-        hold goes on to the zone it was handed to, or, if none, waits a few ticks (its handoff
-        may be on the way), then is dropped."""
+        destinations, telemetry, operators' controls and deregistrations, into the engine. A
+        message for a UAV this owner does not hold goes on to the zone it was handed to, or, if
+        none, waits a few ticks (its handoff may be on the way), then is dropped."""
         names = {self.tiling.name(z): z for z in self.tokens}
         got = self.store.inbox({n: self.inbox_at[z] for n, z in names.items()})
         fresh = []
@@ -322,6 +322,10 @@ class ZoneOwner:
                 e.register(uav)
                 if m.get("priority"):
                     e.set_priority(uav, m["priority"])
+                if m.get("emergency"):
+                    e.set_emergency(uav, True)
+                if m.get("command"):
+                    e.set_command([uav], Command(m["command"]))
                 if m.get("destination") is not None:
                     e.set_destination(uav, m["destination"])
                 if m.get("position") is not None:
@@ -338,6 +342,12 @@ class ZoneOwner:
                 return
             if m["type"] == "deregister":  # (its last lease stays reserved until it lapses)
                 e.deregister(uav)
+            elif m["type"] == "priority":
+                e.set_priority(uav, m["priority"])
+            elif m["type"] == "emergency":
+                e.set_emergency(uav, bool(m["on"]))
+            elif m["type"] == "command":
+                e.set_command([uav], Command(m["command"]))
             elif m["type"] == "telemetry":
                 e.ingest(uav, m["position"], m["velocity"], m.get("t"), now=now,
                          lease_version=m.get("lease_version"))  # fmt: skip

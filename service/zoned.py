@@ -38,9 +38,9 @@ from airspace.world import World
 
 from . import actions
 from .auth import Principal, Tokens, token_hash
-from .engine import UAV_COLUMNS, EngineError
+from .engine import COMMAND_LABELS, UAV_COLUMNS, Command, EngineError
 from .operator_stream import OperatorStream
-from .schemas import Destination, PedestrianBatch, Telemetry, TokenCreate, UavCreate
+from .schemas import CommandIn, Destination, PedestrianBatch, Telemetry, TokenCreate, UavCreate
 from .settings import Settings
 from .sockets import Mailbox, Sockets
 from .startup import load_world
@@ -238,8 +238,8 @@ class Mirror:
             "lease": None if lease is None else {k: v for k, v in lease.items() if k != "type"},
             "violations": int(row[_COL["violations"]] or 0),
             "priority": int(record.get("priority", 0)),
-            "emergency": False,
-            "command": None,
+            "emergency": bool(record.get("emergency", False)),
+            "command": COMMAND_LABELS[record.get("command", 0)],
         }
 
 
@@ -408,6 +408,9 @@ class ZonedService:
             rec = self.tokens.forget_hash(m["hash"])
             if rec is not None:
                 self.sockets.close_token(rec["id"], code=4401, reason="token revoked")
+        elif m["type"] == "changed":  # (another instance changed these records: read them again)
+            for uav in m["ids"]:
+                self.registry.pop(uav, None)
         elif m["type"] == "deregistered":
             uav = m["id"]
             self.registry.pop(uav, None)
@@ -614,8 +617,10 @@ class ZonedService:
 
     @staticmethod
     def _registration(uav: str, position: list[float], rec: dict) -> dict:
+        """A UAV's first message to its zone: its record (the controls set before it flew too)."""
         return {"type": "register", "id": uav, "position": position, "destination": rec.get("destination"),
-                "priority": rec.get("priority", 0)}  # fmt: skip
+                "priority": rec.get("priority", 0), "emergency": rec.get("emergency", False),
+                "command": rec.get("command", 0)}  # fmt: skip
 
     async def ingest(self, uav: str, report: Telemetry, wait: bool = True) -> None:
         """One telemetry report into the inbox of the UAV's zone (its first one registers it
@@ -648,11 +653,7 @@ class ZonedService:
             point = actions._enu(self, destination.position, destination.geodetic, "geodetic")
             self.engine.check_position(point, "position")
         new = {**rec, "destination": point}
-        try:
-            await asyncio.to_thread(self.client.hset, self.registry_key, uav, json.dumps(new))
-        except RedisError as exc:
-            raise StoreError(f"setting the destination of UAV {uav}: {exc}") from exc
-        self.registry[uav] = new
+        await self._store_records({uav: new})
         zone, _ = await self._zone_for(uav, None)
         if zone is not None:  # (else its registration, with its first report, carries it)
             await self._post(zone, {"type": "destination", "id": uav, "position": point})
@@ -681,6 +682,71 @@ class ZonedService:
         except RedisError as exc:
             raise StoreError(f"deregistering UAV {uav}: {exc}") from exc
         log.info("deregistered UAV %s", uav)
+
+    # --- operators' controls -------------------------------------------------------------------
+
+    async def _store_records(self, records: dict[str, dict]) -> None:
+        """Registry records changed here: into the store, and out of every other instance's cache."""
+        changed = json.dumps({"type": "changed", "ids": list(records)})
+
+        def store() -> None:
+            self.client.hset(self.registry_key, mapping={u: json.dumps(r) for u, r in records.items()})
+            self.client.publish(self.control, changed)
+
+        try:
+            await asyncio.to_thread(store)
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"storing the UAVs' records: {exc}") from exc
+        self.registry.update(records)
+
+    async def _control(self, updates: dict[str, dict], messages: dict[str, dict]) -> None:
+        """New registry records (uav → fields to change), then each placed UAV's message to its
+        zone (an unplaced one's registration carries its record)."""
+        records = {u: {**await self.record(u), **change} for u, change in updates.items()}
+        await self._store_records(records)
+        posted = []
+        for uav, message in messages.items():
+            zone, _ = await self._zone_for(uav, None)
+            if zone is not None:
+                posted.append(self._post(zone, message))
+        await asyncio.gather(*posted)
+
+    async def set_priority(self, uav: str, priority: int) -> dict:
+        await self._control(
+            {uav: {"priority": priority}}, {uav: {"type": "priority", "id": uav, "priority": priority}}
+        )
+        return self.mirror.uav_view(uav, self.registry[uav], time.time())
+
+    async def set_emergency(self, uav: str, reason: str | None) -> dict:
+        on = reason is not None
+        await self._control({uav: {"emergency": on}}, {uav: {"type": "emergency", "id": uav, "on": on}})
+        if on:
+            log.warning("UAV %s declared an emergency: %s", uav, reason)
+        return self.mirror.uav_view(uav, self.registry[uav], time.time())
+
+    async def command(self, request: CommandIn) -> list[str]:
+        """Hold, land or resume for the UAVs listed, every UAV whose last position is in ``box``
+        (as the owners last reported it), or all; returns the UAVs it applies to."""
+        if request.all:
+            uavs = sorted({*self.registry, *self.mirror.rows})
+        elif request.box is not None:
+            lo, hi = np.asarray(request.box.min), np.asarray(request.box.max)
+
+            def inside(row: list) -> bool:  # (no position yet: not inside)
+                return row[0] is not None and bool(
+                    np.all((np.asarray(row[:3]) >= lo) & (np.asarray(row[:3]) <= hi))
+                )
+
+            uavs = sorted(u for u, r in self.mirror.rows.items() if inside(r[2]))
+        else:
+            uavs = list(dict.fromkeys(request.uavs))
+            for uav in uavs:
+                await self.record(uav)  # (404 for an unknown one, before anything changes)
+        code = int({"hold": Command.HOLD, "land": Command.LAND, "resume": Command.NONE}[request.command])
+        await self._control({u: {"command": code} for u in uavs},
+                            {u: {"type": "command", "id": u, "command": code} for u in uavs})  # fmt: skip
+        log.info("%s for %d UAV(s) through instance %s", request.command, len(uavs), self.instance)
+        return uavs
 
     # --- tokens ---------------------------------------------------------------------------------
 

@@ -110,6 +110,32 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 )
             assert len(leases) >= 30, f"{len(leases)} leases in 20 s"
             assert all(x["tick"] < y["tick"] for x, y in zip(leases, leases[1:], strict=False))
+
+            def fly(n: int) -> list[dict]:  # (the next n leases, each flown and acknowledged)
+                got = []
+                for _ in range(n):
+                    msg = json.loads(ws.recv(timeout=5))
+                    got.append(msg)
+                    ws.send(json.dumps({"position": msg["target"], "velocity": [0, 0, 0],
+                                        "lease_version": msg["version"]}))  # fmt: skip
+                return got
+
+            # an operator's controls through A reach the owner, whichever instance it is
+            assert ca.put("/v1/uavs/far/priority", json={"priority": 7}).json()["priority"] == 7
+            held = ca.post("/v1/commands", json={"command": "hold", "uavs": ["far"]})
+            assert held.status_code == 200 and held.json()["uavs"] == ["far"], held.text
+            deadline = time.monotonic() + 10
+            while (view := cb.get("/v1/uavs/far").json())["state"] != "held":
+                assert time.monotonic() < deadline, view
+                fly(1)
+            assert view["command"] == "hold" and view["priority"] == 7
+            assert {x["action"] for x in fly(5)} == {"hover"}
+            assert cb.post("/v1/commands", json={"command": "resume", "all": True}).json()["uavs"] == ["far"]
+            deadline = time.monotonic() + 10
+            while (view := ca.get("/v1/uavs/far").json())["state"] == "held":
+                assert time.monotonic() < deadline, view
+                fly(1)
+            assert view["command"] is None
             # its token (made by B) opens A, which knows the UAV, its lease and where it is
             with a.client(token) as own:
                 lease = own.get("/v1/uavs/far/lease")

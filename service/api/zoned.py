@@ -14,13 +14,17 @@ from pydantic import BaseModel
 
 from ..auth import Principal
 from ..schemas import (
+    CommandDone,
+    CommandIn,
     Destination,
+    EmergencyIn,
     Error,
     Human,
     Metrics,
     MetricsHistory,
     PedestrianBatch,
     PedestriansAccepted,
+    PriorityIn,
     Telemetry,
     TokenCreate,
     TokenCreated,
@@ -34,7 +38,16 @@ from ..ticker import HISTORY_FIELDS
 from ..views import _dumps, history_json
 from ..zoned import ZonedService
 from . import airspace, tokens
-from .deps import ERRORS, require_admin, require_feed, require_operator, service, uav_access, uav_read_access
+from .deps import (
+    ERRORS,
+    require_admin,
+    require_feed,
+    require_operator,
+    require_scope,
+    service,
+    uav_access,
+    uav_read_access,
+)
 
 router = APIRouter(prefix="/v1", responses=ERRORS)
 ZSvc = Annotated[ZonedService, Depends(service)]
@@ -267,6 +280,33 @@ async def zones(svc: ZSvc):
 
 
 ADMIN = [Depends(require_admin)]
+Controller = Annotated[Principal, Depends(require_scope("operator", "admin", to="change a UAV's priority"))]
+
+
+@router.put("/uavs/{uav_id}/priority", response_model=UavView, tags=["uavs"],
+            summary="Set the UAV's right of way (operator token)", operation_id="set_priority")  # fmt: skip
+async def set_priority(uav_id: UavId, body: PriorityIn, svc: ZSvc, who: Controller):
+    return await svc.set_priority(uav_id, body.priority)
+
+
+@router.post("/uavs/{uav_id}/emergency", response_model=UavView, tags=["uavs"],
+             summary="Declare an emergency (own or operator token)", operation_id="declare_emergency",
+             dependencies=[Depends(uav_read_access)])  # fmt: skip
+async def declare_emergency(uav_id: UavId, body: EmergencyIn, svc: ZSvc):
+    return await svc.set_emergency(uav_id, body.reason)
+
+
+@router.delete("/uavs/{uav_id}/emergency", response_model=UavView, tags=["uavs"],
+               summary="End the UAV's emergency (own or operator token)", operation_id="end_emergency",
+               dependencies=[Depends(uav_read_access)])  # fmt: skip
+async def end_emergency(uav_id: UavId, svc: ZSvc):
+    return await svc.set_emergency(uav_id, None)
+
+
+@router.post("/commands", response_model=CommandDone, tags=["constraints"],
+             summary="Hold, land or resume UAVs: listed, in a box, or all (operator token)")  # fmt: skip
+async def command(body: CommandIn, svc: ZSvc, who: Annotated[Principal, Depends(require_operator)]):
+    return {"command": body.command, "uavs": await svc.command(body)}
 
 
 @router.post("/tokens", status_code=201, response_model=TokenCreated, tags=["tokens"],
@@ -292,11 +332,8 @@ async def revoke_token(token_id: str, svc: ZSvc):
 NOT_ZONED = {
     "/v1/constraints": ["GET", "POST"],
     "/v1/constraints/{rest:path}": ["GET", "DELETE", "POST"],
-    "/v1/commands": ["POST"],
     "/v1/audit": ["GET"],
     "/v1/leases/log": ["GET"],
-    "/v1/uavs/{uav_id}/priority": ["PUT"],
-    "/v1/uavs/{uav_id}/emergency": ["POST", "DELETE"],
     "/v1/uavs/{uav_id}/lease/volume4d": ["GET"],
 }
 
@@ -304,9 +341,9 @@ NOT_ZONED = {
 async def not_zoned(request: Request):
     raise HTTPException(
         501,
-        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, commands, "
-        "priorities, emergencies, the lease log and Volume4D views need one instance ticking the whole "
-        "map: run pharos serve without --zone-size for them)",
+        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, the audit "
+        "log, the lease log and Volume4D views need one instance ticking the whole map: run pharos serve "
+        "without --zone-size for them)",
     )
 
 
