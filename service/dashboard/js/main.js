@@ -91,9 +91,7 @@ async function connect() {
   constraints.load(airspace.constraints); // absent: a server that knows none (no panels then)
   if (constraints.supported) audit.start();
   else audit.hide();
-  // (a zoned airspace takes no commands yet; other servers' panel hides itself if their UAVs take none)
-  if (airspace.metrics?.zones) controls.hide();
-  else controls.start();
+  controls.start(); // (hides itself on a server whose UAVs take no commands)
   if (replay) scene.fit(replay.min, replay.max);
   listReplays();
   socket = new OperatorSocket(onFrame, (state, text) => {
