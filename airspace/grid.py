@@ -26,6 +26,7 @@ disk between runs (``cache_dir``) and memory-mapped when it is loaded again.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import shutil
 import tempfile
@@ -96,10 +97,13 @@ class SegmentGrid:
         """One run of consecutive cells (a multiple of 2**shift long, but for the last) as
         (which of its segments are stored, their rows)."""
         part, n = part.reshape(-1), 1 << shift
-        seg = np.zeros(-(-len(part) // n) * n, dtype=part.dtype)
-        seg[: len(part)] = part
-        seg = seg.reshape(-1, n)
-        used = seg.any(axis=1)
+        if len(part) % n:
+            part = np.concatenate([part, np.zeros(-len(part) % n, dtype=part.dtype)])
+        seg = part.reshape(-1, n)
+        words = _words(seg)
+        used = words[:, 0] != 0
+        for j in range(1, words.shape[1]):  # (by columns: a reduction along rows this short is slow)
+            used |= words[:, j] != 0
         return used, seg[used]
 
     def __len__(self) -> int:
@@ -120,7 +124,9 @@ class SegmentGrid:
 
 class SegmentBuilder:
     """Makes a ``SegmentGrid`` from consecutive runs of its cells, holding only what is stored
-    (its rows grow in place, so making it costs about what it holds)."""
+    (its rows grow in place, so making it costs about what it holds). The segments of a run
+    that hold the same values (beside a wall, a building's field repeats along it) share one
+    row."""
 
     def __init__(self, size: int, dtype, shift: int = SHIFT):
         self.size, self.shift = size, shift
@@ -132,8 +138,12 @@ class SegmentBuilder:
     def add(self, start: int, part: np.ndarray) -> None:
         """The run of cells from key ``start`` (a multiple of 2**shift)."""
         stored, rows = SegmentGrid.pack(part, self.shift)
-        at = np.flatnonzero(stored)
-        self.table[(start >> self.shift) + at] = self.used + (np.arange(len(at)) << self.shift)
+        first = _first_equal(rows)
+        kept = first == np.arange(len(rows))
+        row = np.cumsum(kept) - 1  # where each kept row goes, from ``used`` on
+        at = (start >> self.shift) + np.flatnonzero(stored)
+        self.table[at] = self.used + (row[first] << self.shift)
+        rows = rows[kept]
         end = self.used + rows.size
         if end > len(self.data):
             self.data.resize(max(end, 2 * len(self.data)), refcheck=False)
@@ -143,6 +153,43 @@ class SegmentBuilder:
     def done(self) -> SegmentGrid:
         self.data.resize(self.used, refcheck=False)
         return SegmentGrid(self.size, self.table, self.data, self.shift)
+
+
+def _words(rows: np.ndarray) -> np.ndarray:
+    """(R, w) the bits of each row of ``rows`` (R, n) as unsigned integers (a view)."""
+    width = math.gcd(rows.shape[1] * rows.itemsize, 8)
+    return np.ascontiguousarray(rows).view(f"u{width}")
+
+
+def _first_equal(rows: np.ndarray) -> np.ndarray:
+    """(R,) for each row of ``rows`` (R, n), the first row with the same bits (or itself): rows
+    whose bits hash alike are grouped by a sort, and each is checked against the first of its
+    group, so a hash collision costs a row stored twice, never a wrong value."""
+    r, words = len(rows), _words(rows).astype(np.uint64, copy=False)
+    if r == 0:
+        return np.zeros(0, dtype=np.intp)
+    low = np.uint64((1 << r.bit_length()) - 1)  # the row, under the hash's top bits
+    key = np.sort((_hash(words) & ~low) | np.arange(r, dtype=np.uint64))  # by hash, then by row
+    h = key & ~low
+    start = np.flatnonzero(np.concatenate([[True], h[1:] != h[:-1]]))
+    first = np.empty(r, dtype=np.intp)
+    first[(key & low).astype(np.intp)] = np.repeat(
+        (key[start] & low).astype(np.intp), np.diff(start, append=r)
+    )
+    same, theirs = np.ones(r, dtype=bool), np.take(words, first, axis=0)  # (mostly recent rows)
+    for j in range(words.shape[1]):
+        same &= theirs[:, j] == words[:, j]
+    first[~same] = np.flatnonzero(~same)
+    return first
+
+
+def _hash(words: np.ndarray) -> np.ndarray:
+    """(R,) uint64 a hash of each row of ``words`` (R, w) uint64, in its top bits most."""
+    h = np.zeros(len(words), dtype=np.uint64)
+    for j in range(words.shape[1]):  # (a multiply after each word: its bits reach the top ones)
+        h ^= words[:, j]
+        h *= np.uint64(0x9E3779B97F4A7C15)
+    return h
 
 
 class CountGrid:

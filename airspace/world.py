@@ -206,18 +206,24 @@ class World:
         world = [self.p_min.tobytes(), self.p_max.tobytes(), np.float64(self.cell).tobytes()]
         return cache_key(*code, *world, self.buildings.tobytes(), ids, repr(self.params).encode())
 
-    def _building_groups(self) -> list[tuple[np.ndarray, int, int]]:
-        """Buildings as groups of cuboids, with the range of x cells each can affect: a building
-        may be several cuboids (an imported L-shape, ids "way/7#0", "way/7#1"); its distance is
-        the nearest of them, and it counts once in the potential field and in A_{u,b}."""
+    def _building_groups(self) -> list[tuple[np.ndarray, list[np.ndarray], int, int]]:
+        """Buildings as groups of cuboids (and the same cuboids by floor and roof), with the
+        range of x cells each can affect: a building may be several cuboids (an imported
+        L-shape, ids "way/7#0", "way/7#1"); its distance is the nearest of them, and it counts
+        once in the potential field and in A_{u,b}."""
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(self.building_ids):
             groups.setdefault(name.split("#", 1)[0], []).append(i)
         p0, e, reach = float(self.p_min[0]), self.cell, self._reach()
         out = []
         for members in map(np.array, groups.values()):
+            parts = [members]
+            if len(members) > 1:
+                _, which = np.unique(self.buildings[members, :, 2], axis=0, return_inverse=True)
+                parts = [members[which.reshape(-1) == k] for k in range(which.max() + 1)]
             lo, hi = self.buildings[members, 0, 0].min(), self.buildings[members, 1, 0].max()
-            out.append((members, math.floor((lo - reach - p0) / e - 1), math.ceil((hi + reach - p0) / e + 1)))
+            x = math.floor((lo - reach - p0) / e - 1), math.ceil((hi + reach - p0) / e + 1)
+            out.append((members, parts, *x))
         return out
 
     def _reach(self) -> float:
@@ -270,23 +276,22 @@ class World:
             blocked[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = True
         far = [np.clip(j, first, end) for j in self._near_boxes(self._reach())]
         close = [np.clip(j, first, end) for j in self._near_boxes(max(p.mu / 2, p.destination_clearance))]
+        reached, touched = (np.all(j1 > j0, axis=1) for j0, j1 in (far, close))  # (B,) in the slab
         floor = 1.0 / (1.0 + p.apf_radius)
-        for members, g0, g1 in self._groups:
-            if g1 <= xs[0] or g0 >= xs[1]:
+        for members, parts, g0, g1 in self._groups:
+            if g1 <= xs[0] or g0 >= xs[1] or not reached[members].any():
                 continue
-            u0, d = self._group_distance(members, *far)
-            if d is None:
-                continue
+            u0, d = self._group_distance([m[reached[m]] for m in parts], *far)
             box = tuple(slice(u - f, u - f + n) for u, f, n in zip(u0, first, d.shape, strict=True))
             # (cells beyond a cuboid's close box are further than reach + cell from it: what
             # they read of d, the nearest of the group, passes neither test below)
-            c0, c1 = (j[members] for j in close)
-            some = np.all(c1 > c0, axis=1)
-            if some.any():
-                v0, v1 = c0[some].min(axis=0), c1[some].max(axis=0)
+            some = members[touched[members]]
+            if len(some):
+                v0, v1 = close[0][some].min(axis=0), close[1][some].max(axis=0)
                 here = tuple(slice(v - f, w - f) for v, w, f in zip(v0, v1, first, strict=True))
                 dd = d[tuple(slice(v - u, w - u) for v, w, u in zip(v0, v1, u0, strict=True))]
-                near[here] = np.minimum(near[here], dd)
+                view = near[here]
+                np.minimum(view, dd, out=view)
                 hits_in[here] += dd <= p.mu / 2
             # the potential 1/(1 + d) − 1/(1 + R), 0 beyond R, in place of d
             d += 1.0
@@ -296,37 +301,36 @@ class World:
         dest[inner] = (near >= p.destination_clearance) & ~blocked
         return outside, full, hits, potential, dest
 
-    def _group_distance(self, members: np.ndarray, j0: np.ndarray, j1: np.ndarray):
-        """The first cell (3,) of the box of cells within reach of a building made of the cuboids
-        ``members``, and (X, Y, Z) the distance from each cell centre of the box to the nearest
-        of them (inf where none is); j0, j1: (B, 3) every cuboid's box of cells within reach
-        (None, None where all are empty).
+    def _group_distance(self, parts: list[np.ndarray], j0: np.ndarray, j1: np.ndarray):
+        """The first cell (3,) of the box of cells within reach of a building, and (X, Y, Z) the
+        distance from each cell centre of the box to the nearest of its cuboids (inf where none
+        is within reach). parts: the building's cuboids (some) by floor and roof; j0, j1: (B, 3)
+        every cuboid's box of cells within reach.
 
         The distance to a cuboid is separable: per-axis gaps, squared and summed. Cuboids with
-        the same gaps along z (the same floor and roof) share one sum over x and y, and the
-        nearest is the one with the least sum (sqrt and rounded addition keep the order).
+        the same floor and roof have the same gaps along z, so they share one sum over x and y,
+        the least of theirs (sqrt and rounded addition keep the order).
         """
-        j0, j1 = j0[members], j1[members]
-        keep = np.all(j1 > j0, axis=1)
-        if not keep.any():
-            return None, None
-        members, j0, j1 = members[keep], j0[keep], j1[keep]
-        u0, u1 = j0.min(axis=0), j1.max(axis=0)
-        lo, hi = self.buildings[members, 0], self.buildings[members, 1]
-        gap2 = []
-        for a in range(3):
-            k = np.arange(u0[a], u1[a])
-            c = self.p_min[a] + (k + 0.5) * self.cell
-            g = np.maximum(np.maximum(lo[:, a, None] - c, c - hi[:, a, None]), 0.0) ** 2
-            g[(k < j0[:, a, None]) | (k >= j1[:, a, None])] = np.inf  # (m, n): beyond its box
-            gap2.append(g)
-        gx, gy, gz = gap2
-        profiles, which = np.unique(gz, axis=0, return_inverse=True)
-        which = which.reshape(-1)
+        parts = [m for m in parts if len(m)]
+        members = np.concatenate(parts)
+        u0, u1 = j0[members].min(axis=0), j1[members].max(axis=0)
+        k = [np.arange(u, v) for u, v in zip(u0, u1, strict=True)]
+        c = [self.p_min[a] + (k[a] + 0.5) * self.cell for a in range(3)]
         d = None
-        for k, gz_k in enumerate(profiles):
-            h = np.min(gx[which == k, :, None] + gy[which == k, None, :], axis=0)  # (X, Y)
-            s = h[:, :, None] + gz_k
+        for m in parts:
+            lo, hi = self.buildings[m, 0], self.buildings[m, 1]
+            gap2 = []
+            for a in range(3):
+                g = np.maximum(np.maximum(lo[:, a, None] - c[a], c[a] - hi[:, a, None]), 0.0) ** 2
+                g[(k[a] < j0[m, a, None]) | (k[a] >= j1[m, a, None])] = np.inf  # (m, n): beyond its box
+                gap2.append(g)
+            gx, gy, gz = gap2
+            h = (
+                gx[0, :, None] + gy[0, None, :]
+                if len(m) == 1
+                else np.min(gx[:, :, None] + gy[:, None, :], axis=0)
+            )
+            s = h[:, :, None] + gz[0]  # (gz: the same for all of m)
             d = s if d is None else np.minimum(d, s, out=d)
         return u0, np.sqrt(d, out=d)
 

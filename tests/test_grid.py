@@ -10,6 +10,7 @@ import pickle
 import numpy as np
 import pytest
 
+import airspace.grid as grid_mod
 import airspace.world as world_mod
 from airspace.generate import city_world
 from airspace.grid import BitGrid, KeyCounts, ScratchGrid, SegmentBuilder, add_at, minimum_at, reset
@@ -277,6 +278,25 @@ def test_packed_grids_read_like_arrays():
     np.testing.assert_array_equal(again[keys], a[keys])
     assert again[int(keys[0, 0])] == a[keys[0, 0]]
     assert seg.data.size < 1000  # the zero runs share one row
+
+
+@pytest.mark.parametrize("collide", [False, True])
+def test_segments_with_the_same_values_share_a_row(monkeypatch, collide):
+    if collide:  # every row hashes alike: more rows are stored, and they read the same
+        monkeypatch.setattr(grid_mod, "_hash", lambda words: np.zeros(len(words), dtype=np.uint64))
+    rng = np.random.default_rng(4)
+    pool = np.where(rng.random((6, 8)) < 0.5, rng.random((6, 8)), 0).astype(np.float32)
+    pool[0] = 0  # (not stored)
+    pool[1, 0], pool[2] = -0.0, pool[3]  # (-0.0 is stored, its own bits)
+    pool[2, 5] = np.nextafter(pool[3, 5], 1, dtype=np.float32)  # (one bit apart)
+    v = pool[rng.integers(0, 6, 200)].reshape(-1)  # segments of 8: rows of the pool
+    build = SegmentBuilder(len(v) - 5, np.float32, 3)
+    build.add(0, v[:800])
+    build.add(800, v[800:-5])
+    seg = build.done()
+    np.testing.assert_array_equal(seg[np.arange(len(v) - 5)].view(np.uint32), v[:-5].view(np.uint32))
+    rows = len(seg.data) // 8  # (row 0: the zeros)
+    assert rows > 1 + 2 * 5 if collide else rows <= 1 + 2 * 5 + 1  # (+ 1: the last, cut short)
 
 
 def test_key_counts_are_the_dense_counts():
