@@ -281,15 +281,19 @@ class World:
         for members, parts, g0, g1 in self._groups:
             if g1 <= xs[0] or g0 >= xs[1] or not reached[members].any():
                 continue
-            u0, d = self._group_distance([m[reached[m]] for m in parts], *far)
-            box = tuple(slice(u - f, u - f + n) for u, f, n in zip(u0, first, d.shape, strict=True))
+            u0, d, (za, zb) = self._group_distance([m[reached[m]] for m in parts], *far)
+            size = (*d.shape[:2], d.shape[2] + zb - za - 1)
+            box = tuple(slice(u - f, u - f + n) for u, f, n in zip(u0, first, size, strict=True))
             # (cells beyond a cuboid's close box are further than reach + cell from it: what
             # they read of d, the nearest of the group, passes neither test below)
             some = members[touched[members]]
             if len(some):
-                v0, v1 = close[0][some].min(axis=0), close[1][some].max(axis=0)
-                here = tuple(slice(v - f, w - f) for v, w, f in zip(v0, v1, first, strict=True))
-                dd = d[tuple(slice(v - u, w - u) for v, w, u in zip(v0, v1, u0, strict=True))]
+                v0, v1 = close[0][some].min(axis=0) - u0, close[1][some].max(axis=0) - u0
+                here = tuple(
+                    slice(v + u - f, w + u - f) for v, w, u, f in zip(v0, v1, u0, first, strict=True)
+                )
+                z = np.arange(v0[2], v1[2])
+                dd = d[v0[0] : v1[0], v0[1] : v1[1], np.where(z < za, z, za + np.maximum(z - zb + 1, 0))]
                 view = near[here]
                 np.minimum(view, dd, out=view)
                 hits_in[here] += dd <= p.mu / 2
@@ -297,15 +301,21 @@ class World:
             d += 1.0
             np.divide(1.0, d, out=d)
             d -= floor
-            potential_in[box] += np.maximum(d, 0.0, out=d)
+            np.maximum(d, 0.0, out=d)
+            pot = potential_in[box]
+            pot[:, :, :za] += d[:, :, :za]
+            pot[:, :, za:zb] += d[:, :, za, None]
+            pot[:, :, zb:] += d[:, :, za + 1 :]
         dest[inner] = (near >= p.destination_clearance) & ~blocked
         return outside, full, hits, potential, dest
 
     def _group_distance(self, parts: list[np.ndarray], j0: np.ndarray, j1: np.ndarray):
-        """The first cell (3,) of the box of cells within reach of a building, and (X, Y, Z) the
-        distance from each cell centre of the box to the nearest of its cuboids (inf where none
-        is within reach). parts: the building's cuboids (some) by floor and roof; j0, j1: (B, 3)
-        every cuboid's box of cells within reach.
+        """The first cell (3,) of the box of cells within reach of a building, the distance from
+        each cell centre of the box to the nearest of its cuboids (inf where none is within
+        reach), and (za, zb): the z planes [za, zb) of the box, where every cuboid is as far as
+        it is along x and y (between floor and roof), are one plane za of the distances
+        (X, Y, Z − (zb − za) + 1). parts: the building's cuboids (some) by floor and roof; j0,
+        j1: (B, 3) every cuboid's box of cells within reach.
 
         The distance to a cuboid is separable: per-axis gaps, squared and summed. Cuboids with
         the same floor and roof have the same gaps along z, so they share one sum over x and y,
@@ -316,7 +326,7 @@ class World:
         u0, u1 = j0[members].min(axis=0), j1[members].max(axis=0)
         k = [np.arange(u, v) for u, v in zip(u0, u1, strict=True)]
         c = [self.p_min[a] + (k[a] + 0.5) * self.cell for a in range(3)]
-        d = None
+        sums = []  # per part: (X, Y) gaps² along x and y, the least of its cuboids; (Z,) along z
         for m in parts:
             lo, hi = self.buildings[m, 0], self.buildings[m, 1]
             gap2 = []
@@ -325,14 +335,20 @@ class World:
                 g[(k[a] < j0[m, a, None]) | (k[a] >= j1[m, a, None])] = np.inf  # (m, n): beyond its box
                 gap2.append(g)
             gx, gy, gz = gap2
-            h = (
+            xy = (
                 gx[0, :, None] + gy[0, None, :]
                 if len(m) == 1
                 else np.min(gx[:, :, None] + gy[:, None, :], axis=0)
             )
-            s = h[:, :, None] + gz[0]  # (gz: the same for all of m)
+            sums.append((xy, gz[0]))  # (gz: the same for all of m)
+        flat = np.flatnonzero(np.all([gz == 0 for _, gz in sums], axis=0))  # (a run of planes)
+        za, zb = (int(flat[0]), int(flat[-1]) + 1) if len(flat) else (0, 1)
+        planes = np.r_[0 : za + 1, zb : len(k[2])]
+        d = None
+        for xy, gz in sums:
+            s = xy[:, :, None] + gz[planes]
             d = s if d is None else np.minimum(d, s, out=d)
-        return u0, np.sqrt(d, out=d)
+        return u0, np.sqrt(d, out=d), (za, zb)
 
     # --- cells ------------------------------------------------------------------------------
     def cell_index(self, positions: np.ndarray) -> np.ndarray:
