@@ -104,7 +104,7 @@ class SegmentGrid:
         used = words[:, 0] != 0
         for j in range(1, words.shape[1]):  # (by columns: a reduction along rows this short is slow)
             used |= words[:, j] != 0
-        return used, seg[used]
+        return used, np.take(seg, np.flatnonzero(used), axis=0)  # (faster than seg[used])
 
     def __len__(self) -> int:
         return self.size
@@ -124,35 +124,30 @@ class SegmentGrid:
 
 class SegmentBuilder:
     """Makes a ``SegmentGrid`` from consecutive runs of its cells, holding only what is stored
-    (its rows grow in place, so making it costs about what it holds). The segments of a run
-    that hold the same values (beside a wall, a building's field repeats along it) share one
-    row."""
+    (the rows of each run, joined once done). The segments of a run that hold the same values
+    (beside a wall, a building's field repeats along it) share one row."""
 
     def __init__(self, size: int, dtype, shift: int = SHIFT):
         self.size, self.shift = size, shift
         nseg = -(-size // (1 << shift))
         self.table = np.zeros(nseg, dtype=np.int32 if (nseg + 1) << shift < 2**31 else np.int64)
-        self.data = np.zeros(64 << shift, dtype=dtype)
-        self.used = 1 << shift  # row 0: all zero
+        self.rows = [np.zeros((1, 1 << shift), dtype=dtype)]  # row 0: all zero
+        self.used = 1 << shift
 
     def add(self, start: int, part: np.ndarray) -> None:
         """The run of cells from key ``start`` (a multiple of 2**shift)."""
         stored, rows = SegmentGrid.pack(part, self.shift)
         first = _first_equal(rows)
-        kept = first == np.arange(len(rows))
-        row = np.cumsum(kept) - 1  # where each kept row goes, from ``used`` on
-        at = (start >> self.shift) + np.flatnonzero(stored)
-        self.table[at] = self.used + (row[first] << self.shift)
-        rows = rows[kept]
-        end = self.used + rows.size
-        if end > len(self.data):
-            self.data.resize(max(end, 2 * len(self.data)), refcheck=False)
-        self.data[self.used : end] = rows.reshape(-1)
-        self.used = end
+        kept = np.flatnonzero(first == np.arange(len(rows)))
+        row = np.zeros(len(rows), dtype=np.int64)  # where each kept row goes, from ``used`` on
+        row[kept] = np.arange(len(kept)) << self.shift
+        self.table[(start >> self.shift) + np.flatnonzero(stored)] = self.used + row[first]
+        self.rows.append(np.take(rows, kept, axis=0))
+        self.used += len(kept) << self.shift
 
     def done(self) -> SegmentGrid:
-        self.data.resize(self.used, refcheck=False)
-        return SegmentGrid(self.size, self.table, self.data, self.shift)
+        data, self.rows = np.concatenate(self.rows).reshape(-1), []
+        return SegmentGrid(self.size, self.table, data, self.shift)
 
 
 def _words(rows: np.ndarray) -> np.ndarray:
