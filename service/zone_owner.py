@@ -137,22 +137,34 @@ class ZoneOwner:
         rest = [z for z in range(self.tiling.count) if z not in self.prefer]
         candidates = [z for z in [*self.prefer, *rest] if z not in self.tokens]
         owners = self.store.owners([self.tiling.name(z) for z in candidates])
-        taken = []
-        for z in candidates:
-            if len(taken) >= room:
-                break
-            held = owners[self.tiling.name(z)]
-            if held is not None and held.instance != self.instance:  # (its own earlier run's: at once)
-                continue
-            token = self.store.acquire(self.tiling.name(z), self.instance, self.ttl_ms)
-            if token:
-                self.tokens[z] = token
-                taken.append(z)
-        if taken:
-            self._retarget()
+        taken: list[int] = []
+        restoring = False
+        try:
+            for z in candidates:
+                if len(taken) >= room:
+                    break
+                held = owners[self.tiling.name(z)]
+                if held is not None and held.instance != self.instance:  # (its own earlier run's: at once)
+                    continue
+                token = self.store.acquire(self.tiling.name(z), self.instance, self.ttl_ms)
+                if token:
+                    self.tokens[z] = token
+                    taken.append(z)
+            if taken:
+                restoring = True
+                self._retarget()
+                for z in taken:
+                    self._restore(z)
+                self._adopt_own()
+        except StoreError:
+            # the store went away halfway: no zone stays half taken (held without its UAVs or its
+            # inbox position); their keys lapse, or it takes them again once the store answers
             for z in taken:
-                self._restore(z)
-            self._adopt_own()
+                if restoring:
+                    self._give_up(z)
+                else:
+                    del self.tokens[z]
+            raise
         return taken
 
     def _adopt_own(self) -> None:

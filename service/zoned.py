@@ -38,13 +38,14 @@ from airspace.world import World
 
 from . import actions
 from .auth import Principal, Tokens, token_hash
+from .constraints import audit_entry
 from .engine import COMMAND_LABELS, UAV_COLUMNS, Command, EngineError
 from .operator_stream import OperatorStream
 from .schemas import CommandIn, Destination, PedestrianBatch, Telemetry, TokenCreate, UavCreate
 from .settings import Settings
 from .sockets import Mailbox, Sockets
 from .startup import load_world
-from .store.base import StoreError
+from .store.base import AUDIT_MAX, StoreError
 from .store.zones import RedisZones
 from .zone_node import TICK_EPOCH, ZoneNode, agree, airspace_channel, airspace_tick, leases_channel
 from .zone_owner import ZoneOwner
@@ -277,6 +278,7 @@ class ZonedService:
         self.control = self.prefix + "control"
         self.tokens = SharedTokens(s.admin_token, self.client, self.prefix, self.control)
         self.registry_key, self.placed_key = self.prefix + "uavs", self.prefix + "placed"
+        self.audit_key = self.prefix + "audit"
         #: every live pedestrian ("feed/id" → [x, y, vx, vy, expires]: a new instance starts from
         #: it), and the channel each batch goes out on to every instance
         self.humans_key, self.pedestrians = self.prefix + "humans", self.prefix + "pedestrians"
@@ -685,12 +687,17 @@ class ZonedService:
 
     # --- operators' controls -------------------------------------------------------------------
 
-    async def _store_records(self, records: dict[str, dict]) -> None:
-        """Registry records changed here: into the store, and out of every other instance's cache."""
+    async def _store_records(self, records: dict[str, dict], audit: dict | None = None) -> None:
+        """Registry records changed here: into the store (with the ``audit`` entry, if any: the
+        same log as one instance keeps), and out of every other instance's cache."""
         changed = json.dumps({"type": "changed", "ids": list(records)})
 
         def store() -> None:
-            self.client.hset(self.registry_key, mapping={u: json.dumps(r) for u, r in records.items()})
+            if records:
+                self.client.hset(self.registry_key, mapping={u: json.dumps(r) for u, r in records.items()})
+            if audit is not None:
+                self.client.lpush(self.audit_key, json.dumps(audit))
+                self.client.ltrim(self.audit_key, 0, AUDIT_MAX - 1)
             self.client.publish(self.control, changed)
 
         try:
@@ -699,36 +706,45 @@ class ZonedService:
             raise StoreError(f"storing the UAVs' records: {exc}") from exc
         self.registry.update(records)
 
-    async def _control(self, updates: dict[str, dict], messages: dict[str, dict]) -> None:
-        """New registry records (uav → fields to change), then each placed UAV's message to its
-        zone (an unplaced one's registration carries its record)."""
+    async def _control(
+        self, updates: dict[str, dict], messages: dict[str, dict], audit: dict
+    ) -> dict[str, dict]:
+        """New registry records (uav → fields to change) and the ``audit`` entry, then each
+        placed UAV's message to its zone (an unplaced one's registration carries its record)."""
         records = {u: {**await self.record(u), **change} for u, change in updates.items()}
-        await self._store_records(records)
+        await self._store_records(records, audit)
         posted = []
         for uav, message in messages.items():
             zone, _ = await self._zone_for(uav, None)
             if zone is not None:
                 posted.append(self._post(zone, message))
         await asyncio.gather(*posted)
+        return records  # (not the cache: the changed records' notice may have emptied it already)
 
-    async def set_priority(self, uav: str, priority: int) -> dict:
-        await self._control(
-            {uav: {"priority": priority}}, {uav: {"type": "priority", "id": uav, "priority": priority}}
-        )
-        return self.mirror.uav_view(uav, self.registry[uav], time.time())
+    async def set_priority(self, uav: str, priority: int, who: Principal) -> dict:
+        was = (await self.record(uav)).get("priority", 0)
+        entry = audit_entry(who, "uav.priority", uav, time.time(), priority=priority, was=was)
+        message = {"type": "priority", "id": uav, "priority": priority}
+        records = await self._control({uav: {"priority": priority}}, {uav: message}, entry)
+        return self.mirror.uav_view(uav, records[uav], time.time())
 
-    async def set_emergency(self, uav: str, reason: str | None) -> dict:
+    async def set_emergency(self, uav: str, reason: str | None, who: Principal) -> dict:
         on = reason is not None
-        await self._control({uav: {"emergency": on}}, {uav: {"type": "emergency", "id": uav, "on": on}})
+        entry = audit_entry(
+            who, "uav.emergency" if on else "uav.emergency_end", uav, time.time(), reason=reason
+        )
+        records = await self._control(
+            {uav: {"emergency": on}}, {uav: {"type": "emergency", "id": uav, "on": on}}, entry
+        )
         if on:
             log.warning("UAV %s declared an emergency: %s", uav, reason)
-        return self.mirror.uav_view(uav, self.registry[uav], time.time())
+        return self.mirror.uav_view(uav, records[uav], time.time())
 
-    async def command(self, request: CommandIn) -> list[str]:
+    async def command(self, request: CommandIn, who: Principal) -> list[str]:
         """Hold, land or resume for the UAVs listed, every UAV whose last position is in ``box``
         (as the owners last reported it), or all; returns the UAVs it applies to."""
         if request.all:
-            uavs = sorted({*self.registry, *self.mirror.rows})
+            uavs, target = sorted({*self.registry, *self.mirror.rows}), "all"
         elif request.box is not None:
             lo, hi = np.asarray(request.box.min), np.asarray(request.box.max)
 
@@ -738,15 +754,28 @@ class ZonedService:
                 )
 
             uavs = sorted(u for u, r in self.mirror.rows.items() if inside(r[2]))
+            target = f"box {request.box.min}–{request.box.max}"
         else:
-            uavs = list(dict.fromkeys(request.uavs))
+            uavs, target = list(dict.fromkeys(request.uavs)), ",".join(request.uavs[:10])
             for uav in uavs:
                 await self.record(uav)  # (404 for an unknown one, before anything changes)
         code = int({"hold": Command.HOLD, "land": Command.LAND, "resume": Command.NONE}[request.command])
-        await self._control({u: {"command": code} for u in uavs},
-                            {u: {"type": "command", "id": u, "command": code} for u in uavs})  # fmt: skip
+        entry = audit_entry(who, f"command.{request.command}", target, time.time(), uavs=uavs[:1000],
+                            reason=request.reason)  # fmt: skip
+        await self._control(
+            {u: {"command": code} for u in uavs},
+            {u: {"type": "command", "id": u, "command": code} for u in uavs},
+            entry,
+        )
         log.info("%s for %d UAV(s) through instance %s", request.command, len(uavs), self.instance)
         return uavs
+
+    async def audit(self, count: int) -> list[dict]:
+        try:
+            raw = await asyncio.to_thread(self.client.lrange, self.audit_key, 0, count - 1)
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"reading the audit log: {exc}") from exc
+        return [json.loads(x) for x in raw]
 
     # --- tokens ---------------------------------------------------------------------------------
 

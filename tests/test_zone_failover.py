@@ -18,6 +18,7 @@ from airspace.leases.check import shared_cells
 from airspace.osm import load_map
 from airspace.policy import load_policy
 from service.settings import DEFAULT_MAP, DEFAULT_MODEL
+from service.store.base import StoreError
 from service.store.zones import MemoryZones
 from service.zone_owner import ZoneOwner
 
@@ -221,3 +222,41 @@ def test_the_takeover_time_follows_the_ttl(ttl_ms):
         if first is None and any(out.taken for out in outs.values()):
             first = c.tick
     assert first is not None and ttl_ms // 100 <= first - killed_at <= ttl_ms // 100 + 1, (first, killed_at)
+
+
+class FailingZones(MemoryZones):
+    """The zone store, on a network that drops the reads of a zone's leases numbered in ``fail``."""
+
+    fail: set[int] = set()
+    reads = 0
+
+    def zone_leases(self, zone: str) -> dict[str, str]:
+        self.reads += 1
+        if self.reads in self.fail:
+            raise StoreError(f"reading zone {zone}: connection reset")
+        return super().zone_leases(zone)
+
+
+def test_a_store_failing_halfway_through_a_takeover_leaves_no_zone_half_taken():
+    """The store fails while an owner takes zones (after the keys, before their UAVs and inbox
+    positions are read): it holds none of them after, ticks on, and takes them all at the next
+    tick the store answers (found by a zoned ``pharos serve`` whose tick thread died on it)."""
+    now = [1_000.0]
+    store = FailingZones(clock=lambda: now[0])
+    owner = ZoneOwner("solo", WORLD, POLICY, TILING, store, ttl_ms=TTL_MS, share=TILING.count,
+                      clock=lambda: now[0])  # fmt: skip
+    start = WORLD.cell_centre(WORLD.key_to_index(WORLD.destination_keys[:1]))[0].tolist()
+    zone = TILING.name(int(TILING.zone_of_cells(WORLD.cell_index(np.asarray(start)))))
+    store.post(zone, [json.dumps({"type": "register", "id": "u", "position": start})])
+    store.fail = {3, 5}  # (the third zone's restore fails, then the next tick's second)
+    for tick in (1, 2):
+        with pytest.raises(StoreError):
+            owner.tick(now[0], tick)
+        assert not owner.tokens and not owner.inbox_at and not owner.engine.slot_of
+        now[0] += DT
+    out = owner.tick(now[0], 3)
+    assert len(owner.tokens) == TILING.count and set(owner.inbox_at) == set(owner.tokens)
+    assert [u for u, _ in out.sent] == ["u"]
+    for tick in range(4, 10):
+        now[0] += DT
+        assert [u for u, _ in owner.tick(now[0], tick).sent] == ["u"]

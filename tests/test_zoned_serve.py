@@ -54,10 +54,14 @@ def two_instances(tmp_path, redis_url):  # noqa: F811
     try:
         for s in servers:
             s.start()
-        with servers[0].client() as c:  # every zone held (the first instance waits a TTL to start)
-            deadline = time.monotonic() + 30
-            while not all(z["owner"] for z in c.get("/v1/zones").json()):
-                assert time.monotonic() < deadline, f"not every zone held in 30 s: {c.get('/v1/zones').text}"
+        with servers[0].client() as c:  # the zones split in two fair shares (the first to start
+            deadline = time.monotonic() + 30  # takes them all, then hands half back, one a tick)
+
+            def shares() -> list[str | None]:
+                return sorted((z["owner"] for z in c.get("/v1/zones").json()), key=str)
+
+            while shares() != ["i0"] * 8 + ["i1"] * 8:
+                assert time.monotonic() < deadline, f"the zones not split in 30 s: {shares()}"
                 time.sleep(0.1)
         yield servers
     finally:
@@ -136,6 +140,8 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 assert time.monotonic() < deadline, view
                 fly(1)
             assert view["command"] is None
+            audit = [e["action"] for e in cb.get("/v1/audit").json()["entries"]]
+            assert audit[:3] == ["command.resume", "command.hold", "uav.priority"], audit
             # its token (made by B) opens A, which knows the UAV, its lease and where it is
             with a.client(token) as own:
                 lease = own.get("/v1/uavs/far/lease")

@@ -9,11 +9,12 @@ import asyncio
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from pydantic import BaseModel
 
 from ..auth import Principal
 from ..schemas import (
+    AuditLog,
     CommandDone,
     CommandIn,
     Destination,
@@ -281,49 +282,94 @@ async def zones(svc: ZSvc):
 
 ADMIN = [Depends(require_admin)]
 Controller = Annotated[Principal, Depends(require_scope("operator", "admin", to="change a UAV's priority"))]
+Reader = Annotated[Principal, Depends(uav_read_access)]
 
 
-@router.put("/uavs/{uav_id}/priority", response_model=UavView, tags=["uavs"],
-            summary="Set the UAV's right of way (operator token)", operation_id="set_priority")  # fmt: skip
+@router.put(
+    "/uavs/{uav_id}/priority",
+    response_model=UavView,
+    tags=["uavs"],
+    summary="Set the UAV's right of way (operator token)",
+    operation_id="set_priority",
+)
 async def set_priority(uav_id: UavId, body: PriorityIn, svc: ZSvc, who: Controller):
-    return await svc.set_priority(uav_id, body.priority)
+    return await svc.set_priority(uav_id, body.priority, who)
 
 
-@router.post("/uavs/{uav_id}/emergency", response_model=UavView, tags=["uavs"],
-             summary="Declare an emergency (own or operator token)", operation_id="declare_emergency",
-             dependencies=[Depends(uav_read_access)])  # fmt: skip
-async def declare_emergency(uav_id: UavId, body: EmergencyIn, svc: ZSvc):
-    return await svc.set_emergency(uav_id, body.reason)
+@router.post(
+    "/uavs/{uav_id}/emergency",
+    response_model=UavView,
+    tags=["uavs"],
+    summary="Declare an emergency (own or operator token)",
+    operation_id="declare_emergency",
+)
+async def declare_emergency(uav_id: UavId, body: EmergencyIn, svc: ZSvc, who: Reader):
+    return await svc.set_emergency(uav_id, body.reason, who)
 
 
-@router.delete("/uavs/{uav_id}/emergency", response_model=UavView, tags=["uavs"],
-               summary="End the UAV's emergency (own or operator token)", operation_id="end_emergency",
-               dependencies=[Depends(uav_read_access)])  # fmt: skip
-async def end_emergency(uav_id: UavId, svc: ZSvc):
-    return await svc.set_emergency(uav_id, None)
+@router.delete(
+    "/uavs/{uav_id}/emergency",
+    response_model=UavView,
+    tags=["uavs"],
+    summary="End the UAV's emergency (own or operator token)",
+    operation_id="end_emergency",
+)
+async def end_emergency(uav_id: UavId, svc: ZSvc, who: Reader):
+    return await svc.set_emergency(uav_id, None, who)
 
 
-@router.post("/commands", response_model=CommandDone, tags=["constraints"],
-             summary="Hold, land or resume UAVs: listed, in a box, or all (operator token)")  # fmt: skip
+@router.post(
+    "/commands",
+    response_model=CommandDone,
+    tags=["constraints"],
+    summary="Hold, land or resume UAVs: listed, in a box, or all (operator token)",
+)
 async def command(body: CommandIn, svc: ZSvc, who: Annotated[Principal, Depends(require_operator)]):
-    return {"command": body.command, "uavs": await svc.command(body)}
+    return {"command": body.command, "uavs": await svc.command(body, who)}
 
 
-@router.post("/tokens", status_code=201, response_model=TokenCreated, tags=["tokens"],
-             summary="Create a token (shown once), valid on every instance", dependencies=ADMIN)  # fmt: skip
+@router.get(
+    "/audit",
+    response_model=AuditLog,
+    tags=["constraints"],
+    summary="Who changed what, newest first (operator token)",
+    dependencies=[Depends(require_operator)],
+)
+async def audit(svc: ZSvc, count: Annotated[int, Query(ge=1, le=1000)] = 100):
+    return {"entries": await svc.audit(count)}
+
+
+@router.post(
+    "/tokens",
+    status_code=201,
+    response_model=TokenCreated,
+    tags=["tokens"],
+    summary="Create a token (shown once), valid on every instance",
+    dependencies=ADMIN,
+)
 async def create_token(body: TokenCreate, svc: ZSvc):
     token, rec = await svc.create_token(body)
     return {**tokens.view(rec), "token": token}
 
 
-@router.get("/tokens", response_model=list[TokenView], tags=["tokens"], summary="Every token (no secrets)",
-            dependencies=ADMIN)  # fmt: skip
+@router.get(
+    "/tokens",
+    response_model=list[TokenView],
+    tags=["tokens"],
+    summary="Every token (no secrets)",
+    dependencies=ADMIN,
+)
 async def list_tokens(svc: ZSvc):
     return [tokens.view(r) for r in await svc.token_records()]
 
 
-@router.delete("/tokens/{token_id}", status_code=204, tags=["tokens"], summary="Revoke a token everywhere",
-               dependencies=ADMIN)  # fmt: skip
+@router.delete(
+    "/tokens/{token_id}",
+    status_code=204,
+    tags=["tokens"],
+    summary="Revoke a token everywhere",
+    dependencies=ADMIN,
+)
 async def revoke_token(token_id: str, svc: ZSvc):
     await svc.revoke_token(token_id)
 
@@ -332,7 +378,6 @@ async def revoke_token(token_id: str, svc: ZSvc):
 NOT_ZONED = {
     "/v1/constraints": ["GET", "POST"],
     "/v1/constraints/{rest:path}": ["GET", "DELETE", "POST"],
-    "/v1/audit": ["GET"],
     "/v1/leases/log": ["GET"],
     "/v1/uavs/{uav_id}/lease/volume4d": ["GET"],
 }
@@ -341,9 +386,9 @@ NOT_ZONED = {
 async def not_zoned(request: Request):
     raise HTTPException(
         501,
-        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, the audit "
-        "log, the lease log and Volume4D views need one instance ticking the whole map: run pharos serve "
-        "without --zone-size for them)",
+        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, the lease "
+        "log and Volume4D views need one instance ticking the whole map: run pharos serve without "
+        "--zone-size for them)",
     )
 
 
