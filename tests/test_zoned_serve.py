@@ -140,6 +140,16 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 assert time.monotonic() < deadline, view
                 fly(1)
             assert view["command"] is None
+            # the lease log of every zone, merged by tick, paged; the lease as a Volume4D
+            log = ca.get("/v1/leases/log", params={"count": 5})
+            ticks = [e["tick"] for e in log.json()]
+            assert ticks == list(range(ticks[0], ticks[0] + 5)), ticks
+            assert all([x["uav_id"] for x in e["leases"]] == ["far"] for e in log.json()), log.text
+            older = ca.get(log.headers["link"].split(">")[0].lstrip("<"))
+            assert [e["tick"] for e in older.json()] == list(range(ticks[0] - 5, ticks[0]))
+            with b.client(token) as own:
+                v4d = own.get("/v1/uavs/far/lease/volume4d")
+                assert v4d.status_code == 200 and v4d.json()["volume"]["outline_polygon"], v4d.text
             audit = [e["action"] for e in cb.get("/v1/audit").json()["entries"]]
             assert audit[:3] == ["command.resume", "command.hold", "uav.priority"], audit
             # its token (made by B) opens A, which knows the UAV, its lease and where it is

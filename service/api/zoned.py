@@ -37,6 +37,7 @@ from ..schemas import (
 )
 from ..ticker import HISTORY_FIELDS
 from ..views import _dumps, history_json
+from ..volume4d import Volume4D, lease_volume4d
 from ..zoned import ZonedService
 from . import airspace, tokens
 from .deps import (
@@ -184,6 +185,71 @@ async def get_lease(uav_id: UavId, svc: ZSvc):
         message = f"UAV {uav_id!r} has no lease yet (one comes with the tick after its first report)"
         raise HTTPException(404, [{"field": "uav_id", "message": message}])
     return {k: v for k, v in lease.items() if k != "type"}
+
+
+@router.get(
+    "/uavs/{uav_id}/lease/volume4d",
+    response_model=Volume4D,
+    tags=["uavs"],
+    summary="The current lease as an ASTM F3548 Volume4D (maps with a geodetic origin)",
+    dependencies=[Depends(uav_read_access)],
+    operation_id="get_lease_volume4d",
+    responses={409: {"model": Error, "description": "This map has no geodetic origin"}},
+)
+async def get_lease_volume4d(uav_id: UavId, svc: ZSvc):
+    lease = await get_lease(uav_id, svc)
+    if svc.frame is None:
+        raise HTTPException(409, "this map has no geodetic origin, so leases have no WGS84 form")
+    return lease_volume4d(lease["min"], lease["max"], svc.frame, lease["valid_from"], lease["valid_until"])
+
+
+@router.get(
+    "/leases/log",
+    tags=["airspace"],
+    summary="The lease log of every zone, merged by tick, newest page first (operator)",
+    dependencies=[Depends(require_operator)],
+    responses={
+        200: {
+            "description": 'Up to ``count`` ticks, oldest first; ``Link: <…>; rel="next"`` names '
+            "the page of older ticks"
+        }
+    },  # fmt: skip
+)
+async def lease_log(
+    svc: ZSvc,
+    count: Annotated[int, Query(ge=1, le=1000, description="ticks in the page, at most")] = 10,
+    before: Annotated[
+        str | None,
+        Query(
+            max_length=64,
+            pattern=r"^[0-9]{1,20}-[0-9]{1,20}$",
+            description="the cursor of a page's next link",
+        ),
+    ] = None,  # fmt: skip
+):
+    """Each zone's log holds the leases its owners issued in it, one entry per tick (a takeover's
+    ticks empty); a page reads every zone's and joins the leases of each tick, in a thread."""
+    t = svc.tiling
+    names = [t.name(z) for z in range(t.count)]
+    upto = None if before is None else int(before.partition("-")[0])
+
+    def page() -> tuple[str, list[int]]:
+        merged: dict[int, list[str]] = {}
+        for name in names:
+            for tick, text in svc.store.zone_log(name, count, upto):
+                if text.strip() not in ("[]", ""):
+                    merged.setdefault(tick, []).append(text.strip()[1:-1])
+                else:
+                    merged.setdefault(tick, [])
+        ticks = sorted(merged)[-count:]
+        entries = ",".join(f'{{"tick":{tick},"leases":[{",".join(merged[tick])}]}}' for tick in ticks)
+        return "[" + entries + "]", ticks
+
+    body, ticks = await asyncio.to_thread(page)
+    headers = {}
+    if len(ticks) == count:
+        headers["Link"] = f'</v1/leases/log?count={count}&before={ticks[0]}-0>; rel="next"'
+    return Response(body, media_type="application/json", headers=headers)
 
 
 @router.get(
@@ -378,17 +444,15 @@ async def revoke_token(token_id: str, svc: ZSvc):
 NOT_ZONED = {
     "/v1/constraints": ["GET", "POST"],
     "/v1/constraints/{rest:path}": ["GET", "DELETE", "POST"],
-    "/v1/leases/log": ["GET"],
-    "/v1/uavs/{uav_id}/lease/volume4d": ["GET"],
 }
 
 
 async def not_zoned(request: Request):
     raise HTTPException(
         501,
-        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints, the lease "
-        "log and Volume4D views need one instance ticking the whole map: run pharos serve without "
-        "--zone-size for them)",
+        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints need every "
+        "instance to close the same cells from the same tick: run pharos serve without --zone-size for "
+        "them)",
     )
 
 
