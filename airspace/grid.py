@@ -5,11 +5,13 @@ the padded grid (see ``world.py``). As dense arrays they cost bytes per cell of 
 450 MB for a 500 m × 500 m district at 1 m cells, tens of GB for a city. Large worlds keep them
 here instead, behind the same indexing (``grid[keys]`` of any shape, ``grid[key]`` for one key):
 
-* ``BitGrid``: a read-only bool grid, one bit per cell (blocked, outside, destination-eligible).
+* ``BitGrid``: a read-only bool grid, one bit per cell (blocked, outside, destination-eligible),
+  its runs of bytes that repeat stored once in a large world.
 * ``SegmentGrid``: a read-only numeric grid cut into segments of 2**shift consecutive keys (a
   run along z, the fastest axis); a table maps each segment to a row of stored values, and every
   segment that is all zero shares row 0, so free air far from buildings costs 4 bytes per
-  segment. A read is one gather more than a dense one: ``data[table[k >> s] + (k & mask)]``.
+  segment, and segments that hold the same values share a row. A read is one gather more than
+  a dense one: ``data[table[k >> s] + (k & mask)]``.
 * ``ScratchGrid``: a writable grid with a fill value whose runs of keys are allocated on first
   write, kept for the next decision up to a bound, and given back beyond it: it holds what
   recent decisions wrote, not the volume.
@@ -37,6 +39,9 @@ import numpy as np
 #: Segments of 2**SHIFT keys, unless a grid says otherwise.
 SHIFT = 4
 
+#: A compact ``BitGrid`` keeps its bytes in rows of 2**BYTES_SHIFT (512 cells).
+BYTES_SHIFT = 6
+
 #: Worlds (and scratch grids) of at most this many cells stay dense numpy arrays.
 DENSE_LIMIT = 2_000_000
 #: A ``ScratchGrid`` allocates runs of 2**SCRATCH_SHIFT keys: a small table (4 bytes per 64
@@ -48,12 +53,18 @@ SCRATCH_KEEP = 1 << 19
 
 
 class BitGrid:
-    """A read-only bool grid of ``size`` cells, packed 8 cells a byte (little-endian bit order)."""
+    """A read-only bool grid of ``size`` cells, packed 8 cells a byte (little-endian bit order):
+    its bytes a numpy array, or a ``SegmentGrid`` of them (``BitGrid.compact``), where the runs
+    of bytes that repeat (free air, the padding, the inside of a building) are stored once."""
 
-    def __init__(self, size: int, bits: np.ndarray):
+    def __init__(self, size: int, bits: np.ndarray | SegmentGrid):
         self.size, self.bits = size, bits
         self.dtype = np.dtype(bool)
-        self._bytes = memoryview(bits)  # (one key at a time: Python ints, no numpy scalars)
+        # (one key at a time: Python ints, no numpy scalars)
+        if isinstance(bits, SegmentGrid):
+            self._table, self._bytes, self._shift = memoryview(bits.table), memoryview(bits.data), bits.shift
+        else:
+            self._table, self._bytes = None, memoryview(bits)
 
     def __getstate__(self) -> dict:
         return {"size": self.size, "bits": self.bits}
@@ -67,6 +78,14 @@ class BitGrid:
         ``BitGrid(size, np.concatenate(packed runs))``."""
         return np.packbits(part.reshape(-1), bitorder="little")
 
+    @staticmethod
+    def compact(bits: np.ndarray) -> SegmentGrid:
+        """The bytes of a bit grid as rows of 2**BYTES_SHIFT, each distinct row stored once:
+        ``BitGrid(size, BitGrid.compact(bits))`` reads as ``BitGrid(size, bits)``."""
+        build = SegmentBuilder(len(bits), np.uint8, BYTES_SHIFT)
+        build.add(0, bits)
+        return build.done()
+
     def __len__(self) -> int:
         return self.size
 
@@ -77,10 +96,15 @@ class BitGrid:
     def __getitem__(self, keys):
         if isinstance(keys, (int, np.integer)):
             k = int(keys)
-            return bool((self._bytes[k >> 3] >> (k & 7)) & 1)
+            at = k >> 3
+            if self._table is not None:
+                at = self._table[at >> self._shift] + (at & ((1 << self._shift) - 1))
+            return bool((self._bytes[at] >> (k & 7)) & 1)
         keys = np.asarray(keys)
-        shift = (keys & 7).astype(np.uint8)
-        return ((self.bits[keys >> 3] >> shift) & np.uint8(1)).view(bool)
+        at, data = keys >> 3, self.bits
+        if self._table is not None:
+            at, data = data.table[at >> self._shift] + (at & ((1 << self._shift) - 1)), data.data
+        return ((data[at] >> (keys & 7).astype(np.uint8)) & np.uint8(1)).view(bool)
 
 
 class SegmentGrid:

@@ -18,6 +18,7 @@ import numpy as np
 
 from .geometry import point_cuboid_distance
 from .grid import (
+    BYTES_SHIFT,
     DENSE_LIMIT,
     BitGrid,
     CountGrid,
@@ -161,15 +162,18 @@ class World:
             store_cached(key, arrays)
         a = {name: np.asarray(v) for name, v in arrays.items()}
         n, pz = self.npad, int(self.padded_shape[2])
-        self.outside = BitGrid(n, a["outside"])
-        self.blocked = BitGrid(n, a["blocked"])
-        layers = sorted(name for name in a if name.startswith("hits"))
-        self.centre_collisions = CountGrid(n, [BitGrid(n, a[name]) for name in layers], np.int16)
+
+        def bits(name: str) -> BitGrid:
+            return BitGrid(n, SegmentGrid(-(-n // 8), a[f"{name}_table"], a[name], BYTES_SHIFT))
+
+        self.outside, self.blocked = bits("outside"), bits("blocked")
+        layers = sorted(name for name in a if name.startswith("hits") and f"{name}_table" in a)
+        self.centre_collisions = CountGrid(n, [bits(name) for name in layers], np.int16)
         self.potential32 = self.potential = SegmentGrid(
             n, a["potential_table"], a["potential"], POTENTIAL_SHIFT
         )
         self.free_keys = KeySet(self.blocked, pz, a["free_start"], key_type, invert=True)
-        self.destination_keys = KeySet(BitGrid(n, a["destination"]), pz, a["destination_start"], key_type)
+        self.destination_keys = KeySet(bits("destination"), pz, a["destination_start"], key_type)
         self.move_mask = self.move_potential = None
 
     def _chunked_arrays(self) -> dict[str, np.ndarray]:
@@ -193,6 +197,9 @@ class World:
             potential.add(x0 * py * pz, pot.astype(np.float32))
             free_n.append(np.count_nonzero(~b, axis=2).reshape(-1))
             dest_n.append(np.count_nonzero(d, axis=2).reshape(-1))
+        for name in list(out):
+            grid = BitGrid.compact(out[name])
+            out[f"{name}_table"], out[name] = grid.table, grid.data
         pot = potential.done()
         out["potential_table"], out["potential"] = pot.table, pot.data
         out["free_start"] = KeySet.starts(np.concatenate(free_n))

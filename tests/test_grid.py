@@ -280,6 +280,25 @@ def test_packed_grids_read_like_arrays():
     assert seg.data.size < 1000  # the zero runs share one row
 
 
+def test_compact_bit_grids_read_as_their_bits():
+    rng = np.random.default_rng(8)
+    a = np.zeros(20_000, dtype=bool)  # runs that repeat (free air, a wall), and some noise
+    a[4096:12288] = np.tile(rng.random(512) < 0.5, 16)  # (rows of 512 cells)
+    a[15_000:15_100] = rng.random(100) < 0.5
+    plain = BitGrid(len(a), BitGrid.pack(a))
+    compact = BitGrid(len(a), BitGrid.compact(BitGrid.pack(a)))
+    assert compact.nbytes < plain.nbytes / 3
+    keys = rng.integers(0, len(a), (50, 3))
+    np.testing.assert_array_equal(compact[keys], a[keys])
+    np.testing.assert_array_equal(compact[np.arange(len(a))], a)
+    assert compact[keys].dtype == bool
+    for k in rng.integers(0, len(a), 200).tolist():  # one key at a time
+        assert compact[k] is bool(a[k])
+    again = pickle.loads(pickle.dumps(compact))
+    np.testing.assert_array_equal(again[np.arange(len(a))], a)
+    assert again[int(keys[0, 0])] == a[keys[0, 0]]
+
+
 @pytest.mark.parametrize("collide", [False, True])
 def test_segments_with_the_same_values_share_a_row(monkeypatch, collide):
     if collide:  # every row hashes alike: more rows are stored, and they read the same
