@@ -350,10 +350,9 @@ class World:
             sums.append((xy, gz[0]))  # (gz: the same for all of m)
         flat = np.flatnonzero(np.all([gz == 0 for _, gz in sums], axis=0))  # (a run of planes)
         za, zb = (int(flat[0]), int(flat[-1]) + 1) if len(flat) else (0, 1)
-        planes = np.r_[0 : za + 1, zb : len(k[2])]
         d = None
         for xy, gz in sums:
-            s = xy[:, :, None] + gz[planes]
+            s = xy[:, :, None] + np.concatenate([gz[: za + 1], gz[zb:]])
             d = s if d is None else np.minimum(d, s, out=d)
         return u0, np.sqrt(d, out=d), (za, zb)
 
