@@ -153,13 +153,7 @@ async def create_constraint(svc: Service, request: ConstraintCreate, who: Princi
     """A new constraint: checked (off the loop: a large polygon takes a while), stored with its
     audit entry, then in force from the next tick. An id whose constraint is over may be reused."""
     book, now = svc.constraints, time.time()
-    old = book.entries.get(request.id)
-    if (old is not None and old.end > now) or request.id in book.pending:
-        raise EngineError(409, "id", f"constraint {request.id!r} exists already")
-    if sum(e.end > now for e in book.entries.values()) >= MAX_CONSTRAINTS:
-        raise EngineError(
-            409, "id", f"the airspace has {MAX_CONSTRAINTS} constraints already: delete some first"
-        )
+    check_new_constraint(book, request.id, now)
     book.pending.add(request.id)  # (a second request for the id while this one is checked or stored: 409)
     try:
         record = await asyncio.to_thread(constraints.check, request, svc.world, svc.frame, who, now)
@@ -173,11 +167,29 @@ async def create_constraint(svc: Service, request: ConstraintCreate, who: Princi
     return book.view(entry, now)
 
 
-async def delete_constraint(svc: Service, constraint_id: str, who: Principal) -> dict[str, Any]:
-    book, now = svc.constraints, time.time()
+def check_new_constraint(book: constraints.ConstraintBook, constraint_id: str, now: float) -> None:
+    """Refuse (409) an id in use (by a constraint not over, or one being stored) and a new
+    constraint past ``MAX_CONSTRAINTS``."""
+    old = book.entries.get(constraint_id)
+    if (old is not None and old.end > now) or constraint_id in book.pending:
+        raise EngineError(409, "id", f"constraint {constraint_id!r} exists already")
+    if sum(e.end > now for e in book.entries.values()) >= MAX_CONSTRAINTS:
+        raise EngineError(
+            409, "id", f"the airspace has {MAX_CONSTRAINTS} constraints already: delete some first"
+        )
+
+
+def live_constraint(book: constraints.ConstraintBook, constraint_id: str, now: float):
+    """The constraint's entry, if it is not over and not being deleted (else 404)."""
     entry = book.entries.get(constraint_id)
     if entry is None or entry.end <= now or constraint_id in book.pending:
         raise EngineError(404, "constraint_id", f"unknown constraint {constraint_id!r}")
+    return entry
+
+
+async def delete_constraint(svc: Service, constraint_id: str, who: Principal) -> dict[str, Any]:
+    book, now = svc.constraints, time.time()
+    entry = live_constraint(book, constraint_id, now)
     reason = entry.record["reason"]
     audit = constraints.audit_entry(who, "constraint.delete", constraint_id, now, reason=reason)
     book.pending.add(constraint_id)  # (a second delete meanwhile: 404)

@@ -463,11 +463,13 @@ class Engine:
         inside = np.all((p >= lo) & (p <= hi), axis=1)  # (NaN: no position yet: not inside)
         return [self.ids[s] for s in slots[inside].tolist()]
 
-    def check_open(self, cell: tuple[int, int, int], field: str) -> None:
-        """Refuse (409) a cell an active constraint closes, naming the constraint."""
-        if self.constraint_book is None:
+    def check_open(self, cell: tuple[int, int, int], field: str, book=None) -> None:
+        """Refuse (409) a cell an active constraint closes, naming the constraint (of ``book``:
+        by default the engine's own)."""
+        book = self.constraint_book if book is None else book
+        if book is None:
             return
-        entry = self.constraint_book.closing(int(self.world.key(np.array(cell))), time.time())
+        entry = book.closing(int(self.world.key(np.array(cell))), time.time())
         if entry is not None:
             said = entry.record
             raise EngineError(409, field, f"inside constraint {said['id']!r} ({said['reason']})")

@@ -197,6 +197,7 @@ class ZoneNode:
             "telemetry_rejected": e.telemetry_rejected, "tick_ms": round(self.last_tick_ms, 3),
             "handoffs": e.zones.handoffs_total if e.zones else 0,
             "inbox_dropped": self.owner.messages_dropped, "humans": len(e.humans),
+            "constraints": len(e.constraint_book.active(now)) if e.constraint_book is not None else 0,
             "human_fear": round(e.hf, 6), "human_fear_avg": round(e.window.mean_fear(), 6),
         }  # fmt: skip
         head_rest = {"time": round(now, 3), "zones": zones, "metrics": metrics}

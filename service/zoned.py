@@ -12,8 +12,10 @@ Redis (single or Cluster). Each instance
   stream and the dashboard, and shows a zone nobody ticks.
 
 Tokens and the UAV registry live in the store (``SharedTokens``, ``<prefix>uavs``), so a token
-made by one instance opens every other. What one instance alone still does (constraints,
-commands, pedestrian feeds, priorities and emergencies, the Volume4D views) answers 501 here.
+made by one instance opens every other. Pedestrian batches and constraints go to every instance
+on channels, and each puts them into its engine at its next tick (``ZoneNode.jobs``); operators'
+controls go to each UAV's zone, as its other messages do. docs/protocol.md, "Any instance serves
+anyone", has the whole design.
 """
 
 from __future__ import annotations
@@ -36,12 +38,20 @@ from airspace.leases import Tiling
 from airspace.policy import load_policy
 from airspace.world import World
 
-from . import actions
+from . import actions, constraints
 from .auth import Principal, Tokens, token_hash
-from .constraints import audit_entry
+from .constraints import ConstraintBook, audit_entry
 from .engine import COMMAND_LABELS, UAV_COLUMNS, Command, EngineError
 from .operator_stream import OperatorStream
-from .schemas import CommandIn, Destination, PedestrianBatch, Telemetry, TokenCreate, UavCreate
+from .schemas import (
+    CommandIn,
+    ConstraintCreate,
+    Destination,
+    PedestrianBatch,
+    Telemetry,
+    TokenCreate,
+    UavCreate,
+)
 from .settings import Settings
 from .sockets import Mailbox, Sockets
 from .startup import load_world
@@ -130,12 +140,13 @@ class Mirror:
     and operator row (``<prefix>airspace``), each instance's last report, each zone's owner.
     Read by the operator stream as it reads an engine (``slot_of``, ``uav_columns``)."""
 
-    constraint_book = None
-    constraints_tick = 0
-
     def __init__(self, tiling: Tiling) -> None:
         self.tiling = tiling
         self.tick = 0
+        #: the constraints every instance closes (the operator stream's), and the tick they last
+        #: changed (a diff after it carries the list)
+        self.constraint_book: ConstraintBook | None = None
+        self.constraints_tick = 0
         #: the pedestrians every feed posted, through any instance: "feed/id" → (x, y, vx, vy, expires)
         self.humans: dict[str, tuple[float, float, float, float, float]] = {}
         #: uav → its newest lease (dict) and the zone that holds it (by the lease's target)
@@ -278,7 +289,10 @@ class ZonedService:
         self.control = self.prefix + "control"
         self.tokens = SharedTokens(s.admin_token, self.client, self.prefix, self.control)
         self.registry_key, self.placed_key = self.prefix + "uavs", self.prefix + "placed"
-        self.audit_key = self.prefix + "audit"
+        self.audit_key, self.constraints_key = self.prefix + "audit", self.prefix + "constraints"
+        #: the constraints as requests see them; the tick thread's engine has a book of its own
+        self.constraints = ConstraintBook(self.world)
+        self.engine.constraint_book = ConstraintBook(self.world)
         #: every live pedestrian ("feed/id" → [x, y, vx, vy, expires]: a new instance starts from
         #: it), and the channel each batch goes out on to every instance
         self.humans_key, self.pedestrians = self.prefix + "humans", self.prefix + "pedestrians"
@@ -289,6 +303,7 @@ class ZonedService:
         #: uav → the newest report time posted through this instance
         self.last_t: dict[str, float] = {}
         self.mirror = Mirror(self.tiling)
+        self.mirror.constraint_book = self.constraints
         self.sockets = Sockets()
         self.operators = OperatorStream(self.mirror, self.metrics)
         self.history: deque[tuple] = deque(maxlen=int(600_000 / s.tick_ms))
@@ -331,6 +346,10 @@ class ZonedService:
         self.tokens.load_all()
         self.registry = {_text(k): json.loads(v) for k, v in self.client.hgetall(self.registry_key).items()}
         self.placed = {_text(k): _text(v) for k, v in self.client.hgetall(self.placed_key).items()}
+        for text in self.client.hvals(self.constraints_key):  # (both books: no tick runs yet)
+            record = json.loads(text)
+            self.constraints.add(record)
+            self.engine.constraint_book.add(record)
         now = time.time()
         for key, text in self.client.hgetall(self.humans_key).items():
             h = tuple(json.loads(text))
@@ -410,6 +429,10 @@ class ZonedService:
             rec = self.tokens.forget_hash(m["hash"])
             if rec is not None:
                 self.sockets.close_token(rec["id"], code=4401, reason="token revoked")
+        elif m["type"] == "constraint":  # (created through some instance: every owner closes it)
+            self._constraint_changed(m["record"], None)
+        elif m["type"] == "constraint_deleted":
+            self._constraint_changed(None, m["id"])
         elif m["type"] == "changed":  # (another instance changed these records: read them again)
             for uav in m["ids"]:
                 self.registry.pop(uav, None)
@@ -581,7 +604,7 @@ class ZonedService:
         if request.destination is not None:
             where = request.destination
             dest = actions._enu(self, where.position, where.geodetic, "destination")
-            e.check_position(dest, "destination.position")
+            e.check_open(e.check_position(dest, "destination.position"), "destination", self.constraints)
         if request.position is not None:
             here = actions._enu(self, request.position.position, request.position.geodetic, "position")
             e.check_position(here, "position.position")
@@ -653,7 +676,9 @@ class ZonedService:
         point = None
         if destination is not None:
             point = actions._enu(self, destination.position, destination.geodetic, "geodetic")
-            self.engine.check_position(point, "position")
+            self.engine.check_open(
+                self.engine.check_position(point, "position"), "destination", self.constraints
+            )
         new = {**rec, "destination": point}
         await self._store_records({uav: new})
         zone, _ = await self._zone_for(uav, None)
@@ -776,6 +801,68 @@ class ZonedService:
         except (RedisError, RedisClusterException) as exc:
             raise StoreError(f"reading the audit log: {exc}") from exc
         return [json.loads(x) for x in raw]
+
+    # --- constraints ----------------------------------------------------------------------------
+
+    def _constraint_changed(self, record: dict | None, gone: str | None) -> None:
+        """A constraint created (``record``) or deleted (``gone``): into the requests' book now,
+        into the engine's at its next tick (so every owner closes it from its next tick on)."""
+        if record is not None:
+            self.constraints.add(record)
+            self.node.jobs.append(lambda e: e.constraint_book.add(record))
+        else:
+            self.constraints.remove(gone)
+            self.node.jobs.append(lambda e: e.constraint_book.remove(gone))
+        self.mirror.constraints_tick = self.mirror.tick + 1
+
+    async def create_constraint(self, request: ConstraintCreate, who: Principal) -> dict[str, Any]:
+        """As one instance does (``actions.create_constraint``), and then to every instance."""
+        book, now = self.constraints, time.time()
+        actions.check_new_constraint(book, request.id, now)
+        book.pending.add(request.id)
+        try:
+            record = await asyncio.to_thread(constraints.check, request, self.world, self.frame, who, now)
+            entry = audit_entry(who, "constraint.create", request.id, now, reason=request.reason)
+            notice = json.dumps({"type": "constraint", "record": record})
+            text = json.dumps(record)
+            await self._write_constraint(
+                lambda pipe: pipe.hset(self.constraints_key, request.id, text), entry, notice
+            )
+        finally:
+            book.pending.discard(request.id)
+        self._constraint_changed(record, None)
+        log.info("constraint %s created by %s: %d cells", request.id, who.token_id, record["cells"])
+        return book.view(book.entries[request.id], now)
+
+    async def delete_constraint(self, constraint_id: str, who: Principal) -> dict[str, Any]:
+        book, now = self.constraints, time.time()
+        entry = actions.live_constraint(book, constraint_id, now)
+        audit = audit_entry(who, "constraint.delete", constraint_id, now, reason=entry.record["reason"])
+        notice = json.dumps({"type": "constraint_deleted", "id": constraint_id})
+        book.pending.add(constraint_id)
+        try:
+            await self._write_constraint(
+                lambda pipe: pipe.hdel(self.constraints_key, constraint_id), audit, notice
+            )
+        finally:
+            book.pending.discard(constraint_id)
+        self._constraint_changed(None, constraint_id)
+        log.info("constraint %s deleted by %s", constraint_id, who.token_id)
+        return book.view(entry, now)
+
+    async def _write_constraint(self, change, audit: dict, notice: str) -> None:
+        def write() -> None:
+            pipe = self.client.pipeline(transaction=False)
+            change(pipe)
+            pipe.lpush(self.audit_key, json.dumps(audit))
+            pipe.ltrim(self.audit_key, 0, AUDIT_MAX - 1)
+            pipe.execute()
+            self.client.publish(self.control, notice)
+
+        try:
+            await asyncio.to_thread(write)
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"storing the constraint: {exc}") from exc
 
     # --- tokens ---------------------------------------------------------------------------------
 

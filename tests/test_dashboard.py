@@ -818,8 +818,8 @@ def test_hold_resume_land_all_priority_and_emergency_from_the_page_and_audited(t
 def test_a_zone_without_a_ticking_owner_shows_on_a_zoned_instances_dashboard(browser, tmp_path, redis_url):  # noqa: F811
     """One zone held by an instance that never ticks (a key taken in the store, as a dead
     instance's is until its TTL runs out): the dashboard names it, in red, until it is let go
-    and the live instance takes it. No constraint panels (a zoned airspace keeps none); the
-    operators' controls are there."""
+    and the live instance takes it. The constraint, audit and control panels are there, as on one
+    instance."""
     from service.store.zones import RedisZones
 
     prefix = f"zoned-dash-{os.getpid()}-{time.monotonic_ns()}:"
@@ -851,10 +851,8 @@ def test_a_zone_without_a_ticking_owner_shows_on_a_zoned_instances_dashboard(bro
             assert store.release("1.1", "ghost", ghost)
             page.wait("document.getElementById('stat-zones').textContent.includes('all ticking')")
             assert "alarm" not in (zones.get_attribute("class") or "")
-            assert page.page.is_hidden("#constraints") and page.page.is_hidden("#audit")
-            page.wait("!document.getElementById('controls').hidden")  # (its UAVs take commands)
-            asked = [u for u, _ in page.api if "/v1/constraints" in u or "/v1/audit" in u]
-            assert not asked, f"the page asked a zoned airspace for what it does not serve: {asked}"
+            for panel in ("constraints", "audit", "controls"):  # (a zoned airspace has them all)
+                page.wait(f"!document.getElementById('{panel}').hidden")
         finally:
             page.close()
         store.close()

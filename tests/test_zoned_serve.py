@@ -140,6 +140,32 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 assert time.monotonic() < deadline, view
                 fly(1)
             assert view["command"] is None
+            # a constraint made through A around the UAV: B lists it, the owner makes the UAV leave
+            here = fly(1)[-1]["target"]
+            box = {"box": {"min": [here[0] - 2.5, here[1] - 2.5, here[2] - 1.5],
+                           "max": [here[0] + 2.5, here[1] + 2.5, here[2] + 1.5]}}  # fmt: skip
+            made = ca.post("/v1/constraints", json={"id": "crane", "volume": box, "reason": "crane lift"})
+            assert made.status_code == 201 and made.json()["active"], made.text
+            lo, hi = np.array(box["box"]["min"]), np.array(box["box"]["max"])
+            deadline = time.monotonic() + 10
+            while np.all((lo <= fly(1)[-1]["target"]) & (np.array(fly(1)[-1]["target"]) <= hi)):
+                assert time.monotonic() < deadline, "the UAV did not leave the constraint in 10 s"
+            assert not any(np.all((lo <= x["target"]) & (np.array(x["target"]) <= hi)) for x in fly(10))
+            assert [c["id"] for c in cb.get("/v1/constraints").json()["constraints"]] == ["crane"]
+            deadline = time.monotonic() + 10  # (each instance's engine closes it)
+            while (
+                closing := [i["constraints"] for i in ca.get("/v1/metrics").json()["instances"].values()]
+            ) != [1, 1]:
+                assert time.monotonic() < deadline, closing
+                fly(1)
+            inside = cb.put("/v1/uavs/far/destination", json={"position": here})
+            assert inside.status_code == 409 and "crane" in inside.text, inside.text
+            assert cb.delete("/v1/constraints/crane").status_code == 200
+            deadline = time.monotonic() + 5
+            while ca.get("/v1/constraints").json()["constraints"]:
+                assert time.monotonic() < deadline, "A still lists the constraint deleted through B"
+                time.sleep(0.1)
+            assert cb.put("/v1/uavs/far/destination", json={"position": goal}).status_code == 200
             # the lease log of every zone, merged by tick, paged; the lease as a Volume4D
             log = ca.get("/v1/leases/log", params={"count": 5})
             ticks = [e["tick"] for e in log.json()]
@@ -151,7 +177,8 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 v4d = own.get("/v1/uavs/far/lease/volume4d")
                 assert v4d.status_code == 200 and v4d.json()["volume"]["outline_polygon"], v4d.text
             audit = [e["action"] for e in cb.get("/v1/audit").json()["entries"]]
-            assert audit[:3] == ["command.resume", "command.hold", "uav.priority"], audit
+            assert audit[:5] == ["constraint.delete", "constraint.create", "command.resume", "command.hold",
+                                 "uav.priority"], audit  # fmt: skip
             # its token (made by B) opens A, which knows the UAV, its lease and where it is
             with a.client(token) as own:
                 lease = own.get("/v1/uavs/far/lease")
@@ -178,9 +205,8 @@ def test_any_instance_serves_a_uav_whose_zone_another_ticks(two_instances):
                 assert old.status_code == 409 and "older" in old.text, old.text
                 other = own.get("/v1/uavs/someone/lease")
                 assert other.status_code == 403
-                assert own.get("/v1/constraints").status_code in (403, 501)
+                assert own.get("/v1/constraints").status_code == 200  # (any token reads them)
             assert cb.get("/v1/uavs/nobody").status_code == 404
-            assert cb.get("/v1/constraints").status_code == 501 and "zoned" in cb.get("/v1/constraints").text
             assert (
                 httpx.get(a.url + "/v1/uavs/far", headers={"authorization": "Bearer wrong"}).status_code
                 == 401

@@ -1,7 +1,8 @@
 """The routes of a zoned airspace's instance (``ZonedService``): the UAVs' (registration,
-telemetry, destination, lease, deregistration), the operators' whole-airspace reads and the zones
-with their owners. The UAV socket and the operator stream are the single instance's
-(``uav_socket``, ``airspace.operator_socket``); what a zoned airspace does not do yet answers 501."""
+telemetry, destination, lease, deregistration), pedestrian feeds, tokens, the operators' controls
+and constraints, their whole-airspace reads and the zones with their owners. The UAV socket, the
+operator stream, the map and the constraints' reads are the single instance's routes as they are
+(``SHARED``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import asyncio
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Query, Response
 from pydantic import BaseModel
 
 from ..auth import Principal
@@ -17,6 +18,8 @@ from ..schemas import (
     AuditLog,
     CommandDone,
     CommandIn,
+    Constraint,
+    ConstraintCreate,
     Destination,
     EmergencyIn,
     Error,
@@ -39,7 +42,7 @@ from ..ticker import HISTORY_FIELDS
 from ..views import _dumps, history_json
 from ..volume4d import Volume4D, lease_volume4d
 from ..zoned import ZonedService
-from . import airspace, tokens
+from . import airspace, constraints, tokens
 from .deps import (
     ERRORS,
     require_admin,
@@ -263,7 +266,8 @@ async def whole_airspace(svc: ZSvc):
     uavs = [svc.mirror.uav_view(u, r, now) for u, r in (await _records(svc)).items()]
     body = {
         "tick": svc.mirror.tick, "time": now, "bounds": {"min": w.p_min.tolist(), "max": w.p_max.tolist()},
-        "cell": w.cell, "uavs": uavs, "humans": _humans(svc, now), "metrics": svc.metrics(),
+        "cell": w.cell, "constraints": svc.constraints.views(now), "uavs": uavs, "humans": _humans(svc, now),
+        "metrics": svc.metrics(),
     }  # fmt: skip
     return Response(_dumps(body), media_type="application/json")
 
@@ -440,26 +444,26 @@ async def revoke_token(token_id: str, svc: ZSvc):
     await svc.revoke_token(token_id)
 
 
-#: what one instance alone serves and a zoned airspace does not yet (each path: its methods)
-NOT_ZONED = {
-    "/v1/constraints": ["GET", "POST"],
-    "/v1/constraints/{rest:path}": ["GET", "DELETE", "POST"],
-}
-
-
-async def not_zoned(request: Request):
-    raise HTTPException(
-        501,
-        f"{request.method} {request.url.path} is not served by a zoned airspace yet (constraints need every "
-        "instance to close the same cells from the same tick: run pharos serve without --zone-size for "
-        "them)",
-    )
-
-
-for path, methods in NOT_ZONED.items():
-    router.add_api_route(path.removeprefix("/v1"), not_zoned, methods=methods, include_in_schema=False)
-
 #: the single instance's routes a zoned instance serves as they are
 SHARED = [
     r for r in airspace.router.routes if getattr(r, "path", "") in ("/v1/airspace/map", "/v1/airspace/ws")
-]
+] + [  # (the constraints' reads: they read ``svc.constraints``, as the zoned service keeps it)
+    r for r in constraints.router.routes
+    if getattr(r, "path", "").startswith("/v1/constraints") and getattr(r, "methods", set()) == {"GET"}
+]  # fmt: skip
+
+Operator = Annotated[Principal, Depends(require_scope("operator", "admin", to="change constraints"))]
+
+
+@router.post("/constraints", status_code=201, response_model=Constraint, tags=["constraints"],
+             summary="Close a volume of airspace, in every zone (operator)", operation_id="create_constraint",
+             responses={409: {"model": Error, "description": "The id is taken"}})  # fmt: skip
+async def create_constraint(body: ConstraintCreate, svc: ZSvc, who: Operator):
+    return await svc.create_constraint(body, who)
+
+
+@router.delete("/constraints/{constraint_id}", response_model=Constraint, tags=["constraints"],
+               summary="Open a closed volume again (operator token)", operation_id="delete_constraint",
+               responses={404: {"model": Error, "description": "No such constraint"}})  # fmt: skip
+async def delete_constraint(constraint_id: UavId, svc: ZSvc, who: Operator):
+    return await svc.delete_constraint(constraint_id, who)
