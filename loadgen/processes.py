@@ -105,10 +105,12 @@ class ServerProcess:
         admin_token: str,
         *,
         name: str = "server",
+        map_path: Path = MAP,
         **settings,
     ) -> None:
         """``settings``: more of its settings (``PHAROS_<NAME>``), e.g. a zoned airspace's."""
         self.port = free_port()
+        self.map_path = map_path
         self.name = name
         self.url = f"http://127.0.0.1:{self.port}"
         self.log_path = workdir / f"{name}.log"
@@ -121,10 +123,17 @@ class ServerProcess:
     def start(self) -> float:
         """Start it; returns when (monotonic) it started."""
         with open(self.log_path, "ab") as out:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "pharos.cli", "serve", "--port", str(self.port), "--map", str(MAP)],
-                cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT,
-            )  # fmt: skip
+            argv = [
+                sys.executable,
+                "-m",
+                "pharos.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--map",
+                str(self.map_path),
+            ]
+            self.proc = subprocess.Popen(argv, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT)
         return time.monotonic()
 
     async def ready(self, client, timeout: float = 60.0) -> float:

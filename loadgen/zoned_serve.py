@@ -66,6 +66,9 @@ class ZonedServeReport:
     operator_frames: int = 0
     operator_uavs: int = 0
     unowned_seen: list[str] = field(default_factory=list)
+    #: per instance alive at the end: (resident MB, proportional set MB: shared pages divided
+    #: among the processes that map them, so the instances' sum is what they take together)
+    memory: dict[str, tuple[float, float]] = field(default_factory=dict)
     silent_seen: list[str] = field(default_factory=list)
     log: list[str] = field(default_factory=list)
 
@@ -167,19 +170,26 @@ async def run_zoned_serve(
     zone_size: float = 40.0,
     seed: int = 1,
     lost_after_s: float = 3.0,
+    city: tuple[int, int, int] | None = None,
     echo=print,
 ) -> ZonedServeReport:
-    """Run it (see the module's docstring); ``kill_at``: seconds in, kill -9 the last instance."""
+    """Run it (see the module's docstring); ``kill_at``: seconds in, kill -9 the last instance;
+    ``city``: on a generated street-grid city of that many metres (1 m cells) instead of the
+    Helsinki block, the first instance started alone (it builds the grid cache the others map)."""
     report = ZonedServeReport(instances, uavs, seconds)
 
     def say(line: str) -> None:
         report.log.append(line)
         echo(line)
 
-    world = load_world(MAP)
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory(prefix="pharos-zoned-serve-") as tmp, contextlib.ExitStack() as stack:
         work = Path(tmp)
+        map_path = MAP if city is None else write_city_map(work / "city.json", city, seed)
+        world = load_world(map_path)
+        if city is not None:
+            say(f"generated a {city[0]}×{city[1]}×{city[2]} m city: {len(world.buildings)} buildings, "
+                f"{world.npad:,} cells")  # fmt: skip
         redis = RedisProcess(work)
         redis.start()
         stack.callback(redis.stop)
@@ -187,17 +197,22 @@ async def run_zoned_serve(
         zoned = {"zone_size": zone_size, "zone_ttl_ms": ttl_ms, "redis_prefix": prefix, "supervise": "false",
                  "log_level": "warning"}  # fmt: skip
         servers = [
-            ServerProcess(work, redis.url, 100.0, ADMIN, name=f"i{k}", instance_id=f"i{k}", **zoned)
+            ServerProcess(
+                work, redis.url, 100.0, ADMIN, name=f"i{k}", instance_id=f"i{k}", map_path=map_path, **zoned
+            )  # fmt: skip
             for k in range(instances)
         ]
-        for s in servers:
-            s.start()
-            stack.callback(s.stop)
         urls = [s.url for s in servers]
         headers = {"authorization": f"Bearer {ADMIN}"}
         async with httpx.AsyncClient(headers=headers, timeout=10) as client:
+            for k, s in enumerate(servers):
+                started = s.start()
+                stack.callback(s.stop)
+                if city is not None and k == 0:  # (it builds the grids' cache: the others map it)
+                    took = await s.ready(client, timeout=600) - started
+                    say(f"i0 ready in {took:.1f} s")
             for s in servers:
-                await s.ready(client)
+                await s.ready(client, timeout=600 if city else 60)
             deadline = time.monotonic() + 30
             while not all((owners := await _zones(client, urls[0])).values()):
                 if time.monotonic() > deadline:
@@ -270,6 +285,7 @@ async def run_zoned_serve(
                     say(
                         f"killed {victim.name} (SIGKILL), which ticked zones {', '.join(report.victim_zones)}"
                     )
+            report.memory = {s.name: _memory(s.proc.pid) for s in servers if s.proc.poll() is None}
             stop.set()
             await asyncio.gather(*tasks, return_exceptions=True)
             end = time.time()
@@ -297,6 +313,43 @@ async def run_zoned_serve(
                     report.takeover_s = took if report.takeover_s is None else min(report.takeover_s, took)
     _print(report, say)
     return report
+
+
+def write_city_map(path: Path, size: tuple[int, int, int], seed: int) -> Path:
+    """A generated street-grid city (``airspace.generate.city_world``) as a ``pharos.map/1``
+    file (its origin is Helsinki's: any will do), for instances to load by path."""
+    from airspace.generate import city_world
+
+    w = city_world(seed, size=size)
+    doc = {
+        "format": "pharos.map/1",
+        "world": {
+            "min": w.p_min.tolist(),
+            "max": w.p_max.tolist(),
+            "cell": w.cell,
+            "origin": {"lat": 60.1706, "lon": 24.9476, "alt": 0.0},
+        },  # fmt: skip
+        "buildings": [
+            {"id": f"b{i}", "min": b[0].tolist(), "max": b[1].tolist()} for i, b in enumerate(w.buildings)
+        ],
+        "source": {
+            "command": f"pharos bench zoned-serve --city {','.join(map(str, size))} --seed {seed}",
+            "generator": "airspace.generate.city_world",
+        },  # fmt: skip
+    }
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _memory(pid: int) -> tuple[float, float]:
+    """(resident, proportional set) MB of a process (Linux ``smaps_rollup``; 0 where unknown)."""
+    found = {"Rss": 0.0, "Pss": 0.0}
+    with contextlib.suppress(OSError):
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            key, _, rest = line.partition(":")
+            if key in found:
+                found[key] = int(rest.split()[0]) / 1024
+    return round(found["Rss"], 1), round(found["Pss"], 1)
 
 
 def _gaps(ticks: list[int]) -> int:
@@ -337,5 +390,9 @@ def _print(r: ZonedServeReport, say) -> None:
             f"({len(r.missed_after)} UAVs); elsewhere: {_spread(r.missed_after_elsewhere)}")  # fmt: skip
     say(f"overlapping leases: {r.overlaps}; UAVs lost: {len(r.lost)}")
     say(f"operator stream: {r.operator_frames} frames, {r.operator_uavs} of {r.uavs} UAVs")
+    for name, (rss, pss) in r.memory.items():
+        say(f"memory of {name}: resident {rss:.0f} MB, proportional {pss:.0f} MB")
+    if r.memory:
+        say(f"memory of the instances together (proportional): {sum(p for _, p in r.memory.values()):.0f} MB")
     for line in r.failures():
         say("FAIL: " + line)

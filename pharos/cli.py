@@ -146,6 +146,7 @@ def bench_zoned_serve(
     ttl_ms: int = typer.Option(1000, help="zone ownership TTL (the failover time)"),
     zone_size: float = typer.Option(40.0, help="zone edge in metres"),
     seed: int = typer.Option(1, help="starts and destinations"),
+    city: str = typer.Option("", help="on a generated street-grid city of x,y,z metres (e.g. 2000,2000,120)"),
 ) -> None:
     """Zoned pharos serve instances, UAVs on sockets to any of them, an operator: lease delivery
     by whether the socket is on the zone's owner, takeover after a kill, overlaps, lost UAVs."""
@@ -156,6 +157,7 @@ def bench_zoned_serve(
     run = run_zoned_serve(
         instances=instances, uavs=uavs, seconds=seconds, kill_at=kill_at if kill_at >= 0 else None,
         ttl_ms=ttl_ms, zone_size=zone_size, seed=seed, echo=typer.echo,
+        city=tuple(int(v) for v in city.split(",")) if city else None,
     )  # fmt: skip
     report = asyncio.run(run)
     if report.failures():
