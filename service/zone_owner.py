@@ -128,8 +128,9 @@ class ZoneOwner:
             if (tick - self._first_tick) * self.engine.period * 1000 < self.ttl_ms:
                 return []
             self.share = -(-self.tiling.count // max(len(self._alive), 1))
-            if len(self.tokens) > self.share:  # (it started alone): one zone back per tick
-                self._release(max(z for z in self.tokens if z not in self.prefer[: self.share]))
+            if len(self.tokens) > self.share:  # (it started alone): what is over its share, at once
+                keep = sorted(self.tokens, key=lambda z: (z not in self.prefer[: self.share], z))
+                self._release(*keep[self.share :])
                 return []
         room = self.share - len(self.tokens)
         if room <= 0:
@@ -153,16 +154,16 @@ class ZoneOwner:
             if taken:
                 restoring = True
                 self._retarget()
-                for z in taken:
-                    self._restore(z)
+                if any([self._restore(z) for z in taken]):
+                    self._sweep(force=True)  # (a previous owner may have had their confirmation)
                 self._adopt_own()
         except StoreError:
             # the store went away halfway: no zone stays half taken (held without its UAVs or its
             # inbox position); their keys lapse, or it takes them again once the store answers
-            for z in taken:
-                if restoring:
-                    self._give_up(z)
-                else:
+            if restoring:
+                self._give_up(*(z for z in taken if z in self.tokens))
+            else:
+                for z in taken:
                     del self.tokens[z]
             raise
         return taken
@@ -191,8 +192,9 @@ class ZoneOwner:
         else:
             e.zones.retarget(frontier)
 
-    def _restore(self, zone: int) -> None:
-        """Take back a zone's UAVs from its stored records, and its handoffs in flight."""
+    def _restore(self, zone: int) -> bool:
+        """Take back a zone's UAVs from its stored records, and its handoffs in flight; whether
+        the zone had an edge (an owner before)."""
         name, e = self.tiling.name(zone), self.engine
         leases, fields = self.store.zone_leases(name), self.store.zone_telemetry(name)
         for uav, text in leases.items():
@@ -208,7 +210,7 @@ class ZoneOwner:
             self.inbox_at[zone], snaps = self._edge(edge.text)
             for record in snaps[-1].handoffs:
                 e.zones.outbox.setdefault(record["id"], record)
-            self._sweep(force=True)  # (the previous owner may have had their confirmation)
+        return edge is not None
 
     def _sweep(self, tick: int = 0, force: bool = False) -> None:
         """Drop the outbox entries whose UAV a zone's stored state has by now: taken over,
@@ -225,28 +227,31 @@ class ZoneOwner:
             if uav in stored:
                 del outbox[uav]
 
-    def _release(self, zone: int) -> None:
-        """Hand a zone back (more than a fair share): its state is committed, another instance
-        takes it at its next tick and its UAVs from the stored records."""
-        token = self.tokens[zone]
-        self._give_up(zone)
-        self.store.release(self.tiling.name(zone), self.instance, token)
+    def _release(self, *zones: int) -> None:
+        """Hand zones back (more than a fair share): their state is committed, other instances
+        take them at their next tick and their UAVs from the stored records."""
+        tokens = {z: self.tokens[z] for z in zones}
+        self._give_up(*zones)
+        for z, token in tokens.items():
+            self.store.release(self.tiling.name(z), self.instance, token)
 
-    def _give_up(self, zone: int) -> None:
-        """Another instance holds the zone now: forget its UAVs (their leases of this tick are
-        not sent)."""
+    def _give_up(self, *zones: int) -> None:
+        """Another instance holds these zones now (or may): forget their UAVs (their leases of
+        this tick are not sent). One retarget for all of them: a large world's frontier costs."""
         e = self.engine
-        del self.tokens[zone]
-        self.stored.pop(zone, None)
-        self._edges.pop(zone, None)
-        self.inbox_at.pop(zone, None)
-        self._floor.pop(zone, None)
-        self._gap.discard(zone)
+        gone = set(zones)
+        for zone in gone:
+            del self.tokens[zone]
+            self.stored.pop(zone, None)
+            self._edges.pop(zone, None)
+            self.inbox_at.pop(zone, None)
+            self._floor.pop(zone, None)
+            self._gap.discard(zone)
         for uav, slot in list(e.slot_of.items()):
-            if int(self.tiling.zone_of_cells(e.leases.far[slot])) == zone:
+            if int(self.tiling.zone_of_cells(e.leases.far[slot])) in gone:
                 e.forget(uav)
         for uav, record in list(e.zones.outbox.items()):
-            if record["from"] == zone:  # (the zone's edge has it: its new owner sends it on)
+            if record["from"] in gone:  # (the zone's edge has it: its new owner sends it on)
                 del e.zones.outbox[uav]
         if self.tokens:
             self._retarget()
@@ -270,8 +275,7 @@ class ZoneOwner:
         lapsed = []
         if self.tokens and self._lapsing():
             lapsed = list(self.tokens)  # (no commit for about a TTL: each may be another's by now)
-            for z in lapsed:
-                self._give_up(z)
+            self._give_up(*lapsed)
         taken = self._take(tick)
         if not self.tokens:
             return OwnerTick(None, taken=taken, lost=lapsed)
@@ -413,8 +417,7 @@ class ZoneOwner:
             ))  # fmt: skip
         if self._lapsing():  # (the tick took too long: its commits might come after the keys lapse)
             lost = list(self.tokens)
-            for z in lost:
-                self._give_up(z)
+            self._give_up(*lost)
             return OwnerTick(result, [], taken, lost)
         renewing = self.clock()  # (before the commits are sent: the keys last a TTL from here at least)
         written = self.store.commit_many(commits)
@@ -423,8 +426,7 @@ class ZoneOwner:
             # down from all of them (a UAV may have moved between a lost zone and a kept one);
             # those still its own it takes back at once, from what it just stored
             lost = list(self.tokens)
-            for z in lost:
-                self._give_up(z)
+            self._give_up(*lost)
             return OwnerTick(result, [], taken, lost)
         self._renewed_at = renewing
         self._gap.clear()

@@ -13,6 +13,7 @@ import pytest
 
 from airspace.leases import Frontier, Tiling, ZoneSnapshot
 from airspace.leases.check import shared_cells
+from airspace.leases.zones import PUBLISH_REACH
 from airspace.osm import load_map
 from airspace.policy import load_policy
 from airspace.world import World
@@ -76,16 +77,20 @@ def test_contested_cells_follow_the_rule(seed):
     assert got == contested_slow(f, lo, hi, zone, unknown)
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(8))
 def test_the_leases_a_snapshot_carries(seed):
     """Boxes meeting a column within PUBLISH_REACH of another zone, or another zone's: against
-    a box-by-box look at the columns."""
+    a box-by-box look at the columns, which come from the definition column by column (an owner
+    of few zones works out its masks on a window of the map: the look covers all of it)."""
     rng = np.random.default_rng(seed)
     tiling = Tiling(SMALL, 4.0)
     f = Frontier(tiling, rng.choice(tiling.count, int(rng.integers(1, 6)), replace=False).tolist())
     lo = rng.integers(-2, [17, 13, 4], (60, 3))
     hi = lo + rng.integers(0, 4, (60, 3))
-    near = f.publish_columns | ~f.owned_mask[tiling.column_zone]
+    own, r = f.owned_mask[tiling.column_zone], PUBLISH_REACH
+    near = np.array([[not own[i, j] or not own[max(i - r, 0) : i + r + 1, max(j - r, 0) : j + r + 1].all()
+                      for j in range(own.shape[1])] for i in range(own.shape[0])])  # fmt: skip
+    assert (near == (f.publish_columns | ~own)).all()
     slow = [
         bool(near[max(a[0], 0) : max(min(b[0], 16), 0), max(a[1], 0) : max(min(b[1], 12), 0)].any())
         for a, b in zip(lo, hi, strict=True)

@@ -167,9 +167,18 @@ class Frontier:
         self.owned_mask = np.zeros(tiling.count, dtype=bool)
         self.owned_mask[list(self.owned)] = True
         cz = tiling.column_zone
-        own = self.owned_mask[cz]
+        nx, ny = cz.shape
+        # the masks are worked out on the owned zones' columns and a margin around them (every
+        # column beyond is another zone's): a city has 10^6–10^7 columns, an owner's share less
+        tiles = np.array([divmod(z, tiling.ny) for z in self.owned])
+        margin = PUBLISH_REACH + 2
+        x0, y0 = (max(0, int(v) * tiling.size - margin) for v in tiles.min(axis=0))
+        x1 = min(nx, (int(tiles[:, 0].max()) + 1) * tiling.size + margin)
+        y1 = min(ny, (int(tiles[:, 1].max()) + 1) * tiling.size + margin)
+        self._window = (x0, y0, x1, y1)
+        own = self.owned_mask[cz[x0:x1, y0:y1]]
         band, outer = own & _shift_or(~own), ~own & _shift_or(own)
-        cols = np.argwhere(band | outer)
+        cols = np.argwhere(band | outer) + np.array([x0, y0])
         nz = int(w.shape[2])
         cells = np.concatenate(
             [np.repeat(cols, nz, axis=0), np.tile(np.arange(nz), len(cols))[:, None]], axis=1
@@ -179,21 +188,29 @@ class Frontier:
         #: the ring's cells (sorted keys), the zone of each, and the zone's column neighbours
         self.ring_keys = keys[order]
         self.ring_zone = cz[cells[order, 0], cells[order, 1]].astype(np.int64)
-        ring_cells = cells[order]
         #: per zone bordering the owner's: the ring cells in it or next to one of its columns
-        #: (what an owner must keep clear of while that zone's snapshot is missing)
+        #: (what an owner must keep clear of while that zone's snapshot is missing). Worked out
+        #: on the ring's columns (the zone of each and of its 4 neighbours), not on the map's:
+        #: a city's map has 10^6–10^7 columns, its ring 10^4
         self.near: dict[int, np.ndarray] = {}
         self.neighbours = sorted({n for z in self.owned for n in tiling.neighbours(z)} - self.owned)
+        around = np.full((len(cols), 5), -1, dtype=np.int64)
+        for k, (di, dj) in enumerate(((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))):
+            i, j = cols[:, 0] + di, cols[:, 1] + dj
+            inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+            around[inside, k] = cz[i[inside], j[inside]]
+        column_of = np.repeat(np.arange(len(cols)), nz)[order]  # (each ring cell's column)
         for y in self.neighbours:
-            cols_y = cz == y
-            close = (cols_y | _shift_or(cols_y))[ring_cells[:, 0], ring_cells[:, 1]]
-            self.near[y] = np.flatnonzero(close)
+            self.near[y] = np.flatnonzero((around == y).any(axis=1)[column_of])
         #: columns whose leases the owner publishes: within ``PUBLISH_REACH`` of another zone
-        self.publish_columns = own & _dilate_chebyshev(~own, PUBLISH_REACH)
-        # (summed-area table of those columns and the other zones', a row and column of 0 first)
-        pc = (self.publish_columns | ~own).astype(np.int64)
-        self._publish_sums = np.zeros((pc.shape[0] + 1, pc.shape[1] + 1), dtype=np.int64)
-        self._publish_sums[1:, 1:] = pc.cumsum(0).cumsum(1)
+        publish = own & _dilate_chebyshev(~own, PUBLISH_REACH)
+        self.publish_columns = np.zeros(cz.shape, dtype=bool)
+        self.publish_columns[x0:x1, y0:y1] = publish
+        # (summed-area table, over the window, of those columns and the other zones', a row and
+        # column of 0 first; int32: a window has fewer than 2^31 columns)
+        pc = (publish | ~own).astype(np.int32)
+        self._publish_sums = np.zeros((pc.shape[0] + 1, pc.shape[1] + 1), dtype=np.int32)
+        self._publish_sums[1:, 1:] = pc.cumsum(0, dtype=np.int32).cumsum(1, dtype=np.int32)
 
     def owns(self, cells: np.ndarray) -> np.ndarray:
         """(..., 3) cell indices → (...) whether an owned zone holds them."""
@@ -213,8 +230,13 @@ class Frontier:
         nx, ny = (int(v) for v in self.tiling.world.shape[:2])
         i0, j0 = np.clip(lo[:, 0], 0, nx), np.clip(lo[:, 1], 0, ny)
         i1, j1 = np.clip(hi[:, 0], 0, nx), np.clip(hi[:, 1], 0, ny)
+        x0, y0, x1, y1 = self._window
+        # (a box reaching out of the window meets a column of another zone there)
+        out = (i1 > i0) & (j1 > j0) & ((i0 < x0) | (i1 > x1) | (j0 < y0) | (j1 > y1))
+        i0, i1 = np.clip(i0, x0, x1) - x0, np.clip(i1, x0, x1) - x0
+        j0, j1 = np.clip(j0, y0, y1) - y0, np.clip(j1, y0, y1) - y0
         t = self._publish_sums
-        return (t[i1, j1] - t[i0, j1] - t[i1, j0] + t[i0, j0]) > 0
+        return out | ((t[i1, j1] - t[i0, j1] - t[i1, j0] + t[i0, j0]) > 0)
 
     def contested(
         self, lo: np.ndarray, hi: np.ndarray, zone: np.ndarray, unknown: Sequence[int] = ()
