@@ -24,8 +24,10 @@ from .world import GeoOrigin, World
 
 FORMAT = "pharos.scenario/1"
 
-#: Larger worlds are refused: the cell grids of ``World`` would not fit in memory.
-MAX_CELLS = 50_000_000
+#: Larger worlds are refused. Above ``world.DENSE_LIMIT`` cells a ``World``'s grids are chunked,
+#: so memory follows the buildings rather than the volume: a 2 × 2 km × 120 m city at 1 m cells
+#: (0.48 G cells) takes ~0.9 GB of grids; this bound keeps a load within minutes and gigabytes.
+MAX_CELLS = 2_000_000_000
 
 #: A finite float; a JSON integer is accepted, a string or a bool is not.
 Real = Annotated[float, Field(strict=True, allow_inf_nan=False)]
