@@ -69,6 +69,9 @@ class ZonedServeReport:
     #: per instance alive at the end: (resident MB, proportional set MB: shared pages divided
     #: among the processes that map them, so the instances' sum is what they take together)
     memory: dict[str, tuple[float, float]] = field(default_factory=dict)
+    #: per instance alive at the end: its ticks' p50 and p99 (ms), ticks longer than a period,
+    #: zones held
+    ticks: dict[str, tuple[float, float, int, int]] = field(default_factory=dict)
     silent_seen: list[str] = field(default_factory=list)
     log: list[str] = field(default_factory=list)
 
@@ -128,9 +131,16 @@ class SocketUav:
 
 
 def _cells_at(world: World, rng: np.random.Generator, n: int) -> list[list[float]]:
-    c = world.cell_centre(world.key_to_index(world.destination_keys))
-    pool = world.destination_keys[(c[:, 2] > 18) & (c[:, 2] < 30)]
-    return [world.cell_centre(p).tolist() for p in world.key_to_index(rng.choice(pool, n, replace=False))]
+    """``n`` different free cells' centres between 18 and 30 m up (drawn in samples: a city has
+    10^8 free cells, too many to take the centres of all)."""
+    keys, picked = world.destination_keys, {}
+    while len(picked) < n:
+        sample = keys[rng.integers(0, len(keys), 16 * n)]
+        c = world.cell_centre(world.key_to_index(sample))
+        for key, centre in zip(sample.tolist(), c.tolist(), strict=True):
+            if 18 < centre[2] < 30 and len(picked) < n:
+                picked.setdefault(key, centre)
+    return list(picked.values())
 
 
 async def _zones(client: httpx.AsyncClient, url: str) -> dict[str, str | None]:
@@ -286,6 +296,12 @@ async def run_zoned_serve(
                         f"killed {victim.name} (SIGKILL), which ticked zones {', '.join(report.victim_zones)}"
                     )
             report.memory = {s.name: _memory(s.proc.pid) for s in servers if s.proc.poll() is None}
+            for s in servers:  # (each instance's own ticks, the last minute)
+                with contextlib.suppress(httpx.HTTPError, ValueError):
+                    if s.proc.poll() is None:
+                        m = (await client.get(s.url + "/v1/metrics")).json()
+                        report.ticks[s.name] = (m["tick_ms_p50"], m["tick_ms_p99"], m["ticks_overrun"],
+                                                len(m["zones"]["here"]))  # fmt: skip
             stop.set()
             await asyncio.gather(*tasks, return_exceptions=True)
             end = time.time()
@@ -390,6 +406,8 @@ def _print(r: ZonedServeReport, say) -> None:
             f"({len(r.missed_after)} UAVs); elsewhere: {_spread(r.missed_after_elsewhere)}")  # fmt: skip
     say(f"overlapping leases: {r.overlaps}; UAVs lost: {len(r.lost)}")
     say(f"operator stream: {r.operator_frames} frames, {r.operator_uavs} of {r.uavs} UAVs")
+    for name, (p50, p99, over, zones) in r.ticks.items():
+        say(f"ticks of {name} ({zones} zones): p50 {p50:.1f} ms, p99 {p99:.1f} ms, {over} over a period")
     for name, (rss, pss) in r.memory.items():
         say(f"memory of {name}: resident {rss:.0f} MB, proportional {pss:.0f} MB")
     if r.memory:

@@ -151,8 +151,12 @@ def bench_zoned_serve(
     """Zoned pharos serve instances, UAVs on sockets to any of them, an operator: lease delivery
     by whether the socket is on the zone's owner, takeover after a kill, overlaps, lost UAVs."""
     import asyncio
+    import signal
+    import sys
 
     from loadgen.zoned_serve import run_zoned_serve
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # (so its instances and Redis are stopped)
 
     run = run_zoned_serve(
         instances=instances, uavs=uavs, seconds=seconds, kill_at=kill_at if kill_at >= 0 else None,
