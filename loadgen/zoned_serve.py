@@ -34,6 +34,7 @@ from airspace.world import World
 from service.runtime import load_world
 
 from .processes import MAP, RedisProcess, ServerProcess
+from .redis_cluster import local_cluster
 
 ADMIN = "bench-admin-" + secrets.token_hex(8)
 #: the first seconds of flight are left out of the delivery and missed-lease figures
@@ -181,11 +182,13 @@ async def run_zoned_serve(
     seed: int = 1,
     lost_after_s: float = 3.0,
     city: tuple[int, int, int] | None = None,
+    cluster: bool = False,
     echo=print,
 ) -> ZonedServeReport:
     """Run it (see the module's docstring); ``kill_at``: seconds in, kill -9 the last instance;
     ``city``: on a generated street-grid city of that many metres (1 m cells) instead of the
-    Helsinki block, the first instance started alone (it builds the grid cache the others map)."""
+    Helsinki block, the first instance started alone (it builds the grid cache the others map);
+    ``cluster``: on a local 3-master Redis Cluster instead of one Redis."""
     report = ZonedServeReport(instances, uavs, seconds)
 
     def say(line: str) -> None:
@@ -200,15 +203,19 @@ async def run_zoned_serve(
         if city is not None:
             say(f"generated a {city[0]}×{city[1]}×{city[2]} m city: {len(world.buildings)} buildings, "
                 f"{world.npad:,} cells")  # fmt: skip
-        redis = RedisProcess(work)
-        redis.start()
-        stack.callback(redis.stop)
+        if cluster:
+            url = stack.enter_context(local_cluster(3)).url
+        else:
+            redis = RedisProcess(work)
+            redis.start()
+            stack.callback(redis.stop)
+            url = redis.url
         prefix = f"zs-{secrets.token_hex(4)}:"
         zoned = {"zone_size": zone_size, "zone_ttl_ms": ttl_ms, "redis_prefix": prefix, "supervise": "false",
                  "log_level": "warning"}  # fmt: skip
         servers = [
             ServerProcess(
-                work, redis.url, 100.0, ADMIN, name=f"i{k}", instance_id=f"i{k}", map_path=map_path, **zoned
+                work, url, 100.0, ADMIN, name=f"i{k}", instance_id=f"i{k}", map_path=map_path, **zoned
             )  # fmt: skip
             for k in range(instances)
         ]

@@ -147,6 +147,7 @@ def bench_zoned_serve(
     zone_size: float = typer.Option(40.0, help="zone edge in metres"),
     seed: int = typer.Option(1, help="starts and destinations"),
     city: str = typer.Option("", help="on a generated street-grid city of x,y,z metres (e.g. 2000,2000,120)"),
+    cluster: bool = typer.Option(False, help="on a local 3-master Redis Cluster instead of one Redis"),
 ) -> None:
     """Zoned pharos serve instances, UAVs on sockets to any of them, an operator: lease delivery
     by whether the socket is on the zone's owner, takeover after a kill, overlaps, lost UAVs."""
@@ -161,7 +162,7 @@ def bench_zoned_serve(
     run = run_zoned_serve(
         instances=instances, uavs=uavs, seconds=seconds, kill_at=kill_at if kill_at >= 0 else None,
         ttl_ms=ttl_ms, zone_size=zone_size, seed=seed, echo=typer.echo,
-        city=tuple(int(v) for v in city.split(",")) if city else None,
+        city=tuple(int(v) for v in city.split(",")) if city else None, cluster=cluster,
     )  # fmt: skip
     report = asyncio.run(run)
     if report.failures():

@@ -108,8 +108,8 @@ class ZoneOwner:
         self._renewed_at: float | None = None
         #: per zone taken over: the last tick its previous owner stored (not to be written again)
         self._floor: dict[int, int] = {}
-        #: zones taken over and not committed yet: their first commit logs the ticks nobody ticked
-        self._gap: set[int] = set()
+        #: per held zone: the last tick its lease log has (from this owner's commits)
+        self._logged: dict[int, int] = {}
         self._first_tick: int | None = None
         self._alive: list[str] = []
 
@@ -203,7 +203,6 @@ class ZoneOwner:
         self.stored[zone] = set(leases)
         # (ticks it stored are not written again: a clock behind the last owner's must catch up)
         self._floor[zone] = self.store.zone_tick(name)
-        self._gap.add(zone)
         edge = self.store.edges([name])[name]
         self.inbox_at[zone] = "0"
         if edge is not None:
@@ -246,7 +245,7 @@ class ZoneOwner:
             self._edges.pop(zone, None)
             self.inbox_at.pop(zone, None)
             self._floor.pop(zone, None)
-            self._gap.discard(zone)
+            self._logged.pop(zone, None)
         for uav, slot in list(e.slot_of.items()):
             if int(self.tiling.zone_of_cells(e.leases.far[slot])) in gone:
                 e.forget(uav)
@@ -296,10 +295,11 @@ class ZoneOwner:
         return out
 
     def _log(self, zone: int, tick: int, text: str) -> str | list[tuple[int, str]]:
-        """A commit's lease-log entries: the tick's leases; after a takeover, first an empty entry
-        for each tick since the previous owner's last (nobody issued a lease in them)."""
-        floor = self._floor.get(zone, 0)
-        if zone not in self._gap or floor <= 0 or floor >= tick - 1:
+        """A commit's lease-log entries: the tick's leases, after an empty entry for each tick
+        since the log's last (nobody issued a lease in them): the ticks of a takeover, and those
+        this owner skipped (a tick that ran over its period is followed by the next one due)."""
+        floor = self._logged.get(zone) or self._floor.get(zone, 0)
+        if floor <= 0 or floor >= tick - 1:
             return text
         return [*((t, "[]") for t in range(max(floor + 1, tick - GAP_LOG_MAX), tick)), (tick, text)]
 
@@ -429,8 +429,8 @@ class ZoneOwner:
             self._give_up(*lost)
             return OwnerTick(result, [], taken, lost)
         self._renewed_at = renewing
-        self._gap.clear()
         for z, _ in held:
+            self._logged[z] = tick
             self.stored[z] = set(by_zone[z])
             self._edges[z] = snaps[z]
         behind = {z for z, _ in held if tick <= self._floor.get(z, 0)}  # (stored already: not written)

@@ -380,7 +380,7 @@ def test_the_block_loads_as_a_world():
             "--max-height: 0.5 m is less than one",
         ),
         (["--center", "60,25", "--size", "40x30", "--cell", "-1"], "--cell: must be a positive"),
-        (["--center", "60,25", "--size", "9000x9000"], "at most 50000000 are supported"),
+        (["--center", "60,25", "--size", "9000x9000"], "at most 2000000000 are supported"),
         (["--center", "61,25", "--size", "40x30"], "lies outside the data of"),
         (["--center", "25,60", "--size", "40x30"], "(latitude and longitude swapped?)"),
     ],

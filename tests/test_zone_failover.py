@@ -260,3 +260,22 @@ def test_a_store_failing_halfway_through_a_takeover_leaves_no_zone_half_taken():
     for tick in range(4, 10):
         now[0] += DT
         assert [u for u, _ in owner.tick(now[0], tick).sent] == ["u"]
+
+
+def test_ticks_an_owner_skipped_are_in_its_zones_lease_logs_as_empty_entries():
+    """A tick that ran over its period is followed by the next one due, not the one after it:
+    the skipped ticks go into each zone's log as empty (no lease was issued in them), so the log
+    holds every tick once (found by the failover benchmark on a loaded machine)."""
+    now = [1_000.0]
+    store = MemoryZones(clock=lambda: now[0])
+    owner = ZoneOwner("solo", WORLD, POLICY, TILING, store, ttl_ms=TTL_MS, share=TILING.count,
+                      clock=lambda: now[0])  # fmt: skip
+    start = WORLD.cell_centre(WORLD.key_to_index(WORLD.destination_keys[:1]))[0].tolist()
+    zone = TILING.name(int(TILING.zone_of_cells(WORLD.cell_index(np.asarray(start)))))
+    store.post(zone, [json.dumps({"type": "register", "id": "u", "position": start})])
+    for tick in (1, 2, 3, 7, 8):  # (4, 5 and 6 skipped)
+        owner.tick(now[0], tick)
+        now[0] += DT
+    log = dict(store.zone_log(zone, count=100))
+    assert sorted(log) == list(range(1, 9))
+    assert [log[t] for t in (4, 5, 6)] == ["[]"] * 3 and "u" in log[8]
