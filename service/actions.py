@@ -202,6 +202,10 @@ async def delete_constraint(svc: Service, constraint_id: str, who: Principal) ->
     return book.view(entry, now)
 
 
+#: an operator's command, as the engine's
+COMMAND_CODES = {"hold": Command.HOLD, "land": Command.LAND, "resume": Command.NONE}
+
+
 async def command(svc: Service, request: CommandIn, who: Principal) -> list[str]:
     """An operator's hold, land or resume for some UAVs, a zone's or all; returns the UAVs it
     applies to. The engine has it at once; each UAV's registry record and the audit entry are
@@ -216,7 +220,7 @@ async def command(svc: Service, request: CommandIn, who: Principal) -> list[str]
         for uav_id in request.uavs:
             e.slot(uav_id)  # 404 for an unknown one, before anything changes
         uavs, target = list(dict.fromkeys(request.uavs)), ",".join(request.uavs[:10])
-    code = {"hold": Command.HOLD, "land": Command.LAND, "resume": Command.NONE}[request.command]
+    code = COMMAND_CODES[request.command]
     before = {u: int(e.command[e.slot(u)]) for u in uavs}
     e.set_command(uavs, code)
     try:

@@ -117,6 +117,11 @@ UAV_COLUMNS = (
 """The columns of ``Engine.uav_columns`` (the operator stream's ``uav_fields``)."""
 
 
+def in_box(positions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(n, 3) positions → (n,) whether each lies in the box [lo, hi] (NaN, no position: not)."""
+    return np.all((positions >= lo) & (positions <= hi), axis=1)
+
+
 class EngineError(ValueError):
     """A request the live state refuses; ``status`` is the HTTP status, ``field`` the input."""
 
@@ -459,9 +464,7 @@ class Engine:
         slots = np.array(list(self.slot_of.values()), dtype=np.int64)
         if not len(slots):
             return []
-        p = self.pos[slots]
-        inside = np.all((p >= lo) & (p <= hi), axis=1)  # (NaN: no position yet: not inside)
-        return [self.ids[s] for s in slots[inside].tolist()]
+        return [self.ids[s] for s in slots[in_box(self.pos[slots], lo, hi)].tolist()]
 
     def check_open(self, cell: tuple[int, int, int], field: str, book=None) -> None:
         """Refuse (409) a cell an active constraint closes, naming the constraint (of ``book``:

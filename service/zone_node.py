@@ -134,11 +134,13 @@ class ZoneNode:
         now = time.time()
         tick = airspace_tick(now, period)
         self.ticks += 1
-        while self.jobs:
+        while self.jobs:  # (one that fails is logged: it must not end the ticks of every instance)
             try:
                 self.jobs.popleft()(owner.engine)
             except EngineError as exc:
                 log.warning("zone-node %s: %s", self.instance, exc.message)
+            except Exception:
+                log.exception("zone-node %s: a change for the engine failed", self.instance)
         try:
             out = owner.tick(now, tick)
             head = '{"instance":' + json.dumps(self.instance) + ',"tick":' + str(tick)

@@ -41,7 +41,7 @@ from airspace.world import World
 from . import actions, constraints
 from .auth import Principal, Tokens, token_hash
 from .constraints import ConstraintBook, audit_entry
-from .engine import COMMAND_LABELS, UAV_COLUMNS, Command, EngineError
+from .engine import COMMAND_LABELS, UAV_COLUMNS, EngineError, in_box
 from .operator_stream import OperatorStream
 from .schemas import (
     CommandIn,
@@ -76,8 +76,36 @@ OWNERS_EVERY_S = 0.5
 UNKNOWN_TOKEN_S = 1.0
 #: UAV messages that wait for the store at most (a store away longer drops the oldest)
 OUTBOX_MAX = 100_000
+#: how often an instance reads again what the channels tell it (tokens, constraints, the
+#: registry, pedestrians), and does at once after it subscribed again: pub/sub delivers a
+#: message at most once, and not to a subscriber that was away (s)
+RESYNC_S = 30.0
+#: how long a REST report waits for the store to take it (s), then 503
+REPORT_WAIT_S = 5.0
 
 _COL = {name: i for i, name in enumerate(UAV_COLUMNS)}
+
+#: register a UAV: its record under its id unless taken (0) or the airspace is full (-1)
+_REGISTER = """
+if redis.call('HLEN', KEYS[1]) >= tonumber(ARGV[3]) then return -1 end
+return redis.call('HSETNX', KEYS[1], ARGV[1], ARGV[2])
+"""
+#: change fields of registry records in one step (no instance's stale copy overwrites another's
+#: change): ARGV[1] is {uav: {field: value}}; returns the records changed (a UAV gone: left out)
+_MERGE = """
+local changes, out = cjson.decode(ARGV[1]), {}
+for uav, fields in pairs(changes) do
+  local text = redis.call('HGET', KEYS[1], uav)
+  if text then
+    local rec = cjson.decode(text)
+    for k, v in pairs(fields) do rec[k] = v end
+    text = cjson.encode(rec)
+    redis.call('HSET', KEYS[1], uav, text)
+    out[#out + 1] = text
+  end
+end
+return out
+"""
 
 
 class SharedTokens(Tokens):
@@ -91,8 +119,15 @@ class SharedTokens(Tokens):
         self.client, self.key, self.control = client, prefix + "tokens", control
         self._unknown: dict[str, float] = {}
 
-    def load_all(self) -> None:
-        self.load({r["id"]: r for r in (json.loads(t) for t in self.client.hvals(self.key))})
+    def replace(self, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The store's records, in place of those known here; returns those no longer there
+        (revoked while this instance did not hear it)."""
+        kept = {r["hash"] for r in records}
+        gone = [r for h, r in list(self._by_hash.items()) if h not in kept]
+        for rec in gone:
+            self.forget_hash(rec["hash"])
+        self.load({r["id"]: r for r in records})
+        return gone
 
     def put(self, rec: dict[str, Any]) -> None:
         self.client.hset(self.key, rec["hash"], json.dumps(rec))
@@ -123,8 +158,8 @@ class SharedTokens(Tokens):
             return None
         try:
             text = self.client.hget(self.key, h)
-        except RedisError:
-            return None
+        except (RedisError, RedisClusterException) as exc:  # (503: it may well be a good token)
+            raise StoreError(f"looking the token up: {exc}") from exc
         if text is None:
             if len(self._unknown) > 10_000:
                 self._unknown = {k: t for k, t in self._unknown.items() if t > now}
@@ -289,6 +324,8 @@ class ZonedService:
         self.control = self.prefix + "control"
         self.tokens = SharedTokens(s.admin_token, self.client, self.prefix, self.control)
         self.registry_key, self.placed_key = self.prefix + "uavs", self.prefix + "placed"
+        self._register_script = self.client.register_script(_REGISTER)
+        self._merge_script = self.client.register_script(_MERGE)
         self.audit_key, self.constraints_key = self.prefix + "audit", self.prefix + "constraints"
         #: the constraints as requests see them; the tick thread's engine has a book of its own
         self.constraints = ConstraintBook(self.world)
@@ -322,40 +359,80 @@ class ZonedService:
     # --- life cycle ---------------------------------------------------------------------------
 
     async def start(self) -> None:
+        """Subscribe to the channels first, then read the state they change (so nothing said in
+        between is missed), then tick."""
         s = self.settings
         await asyncio.to_thread(agree, self.store, s.map, self.world, self.tiling, s.tick_ms)
-        await asyncio.to_thread(self._load)
         self._loop = asyncio.get_running_loop()
         self._posting = asyncio.Event()
-        for name, target in (("pharos-zones", self._tick_thread), ("pharos-bus", self._bus_thread)):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        self._subscribed = asyncio.Event()
+        bus = threading.Thread(target=self._bus_thread, name="pharos-bus", daemon=True)
+        bus.start()
+        try:
+            await asyncio.wait_for(self._subscribed.wait(), 10.0)
+        except TimeoutError:
+            self._stopping = True
+            raise StoreError(f"the store's channels: not subscribed in 10 s ({self.bus_error})") from None
+        await self._resync()  # (the tick thread has not started: its engine's books fill at its first tick)
+        tick = threading.Thread(target=self._tick_thread, name="pharos-zones", daemon=True)
+        tick.start()
+        self._threads += [tick, bus]
         for coro, name in (
             (self._flush(), "pharos-post"),
             (self._frames(), "pharos-frames"),
             (self._read_owners(), "pharos-owners"),
             (self._sweep_humans(), "pharos-humans"),
+            (self._resync_every(), "pharos-resync"),
         ):
             self._tasks.append(asyncio.create_task(coro, name=name))
         self._started = True
         log.info("zoned airspace: instance %s, %d zones of %g m, TTL %d ms", self.instance, self.tiling.count,
                  self.tiling.metres, s.zone_ttl_ms)  # fmt: skip
 
-    def _load(self) -> None:
-        self.tokens.load_all()
-        self.registry = {_text(k): json.loads(v) for k, v in self.client.hgetall(self.registry_key).items()}
-        self.placed = {_text(k): _text(v) for k, v in self.client.hgetall(self.placed_key).items()}
-        for text in self.client.hvals(self.constraints_key):  # (both books: no tick runs yet)
-            record = json.loads(text)
-            self.constraints.add(record)
-            self.engine.constraint_book.add(record)
+    def _read_state(self) -> dict[str, Any]:
+        """(In a thread.) What the channels' messages change, as the store has it now."""
+        c = self.client
+        return {
+            "tokens": self.tokens.stored(),
+            "registry": {_text(k): json.loads(v) for k, v in c.hgetall(self.registry_key).items()},
+            "placed": {_text(k): _text(v) for k, v in c.hgetall(self.placed_key).items()},
+            "constraints": [json.loads(t) for t in c.hvals(self.constraints_key)],
+            "humans": {_text(k): tuple(json.loads(v)) for k, v in c.hgetall(self.humans_key).items()},
+        }
+
+    async def _resync(self) -> None:
+        """Read again what the channels tell (at start, after every new subscription, and every
+        ``RESYNC_S``): what a lost message would have changed is changed now. A token revoked
+        meanwhile closes its sockets, a UAV deregistered meanwhile its own."""
+        try:
+            state = await asyncio.to_thread(self._read_state)
+        except (RedisError, RedisClusterException) as exc:
+            raise StoreError(f"reading the airspace's state: {exc}") from exc
+        for rec in self.tokens.replace(state["tokens"]):
+            self.sockets.close_token(rec["id"], code=4401, reason="token revoked")
+        self.registry, self.placed = state["registry"], state["placed"]
+        for uav in [u for u in self.sockets.uavs if u not in self.registry]:
+            self._heard_control({"type": "deregistered", "id": uav})
+        stored = {r["id"]: r for r in state["constraints"]}
+        for cid in [c for c in self.constraints.entries if c not in stored]:
+            self._constraint_changed(None, cid)
+        for cid, record in stored.items():
+            if cid not in self.constraints.entries or self.constraints.entries[cid].record != record:
+                self._constraint_changed(record, None)
         now = time.time()
-        for key, text in self.client.hgetall(self.humans_key).items():
-            h = tuple(json.loads(text))
-            if h[4] > now:  # (the tick thread has not started: its engine is this thread's now)
-                self.mirror.humans[_text(key)] = self.engine.humans[_text(key)] = h
-        self.engine.humans_version += 1
+        live = {k: h for k, h in state["humans"].items() if h[4] > now}
+        self.mirror.humans.update(live)
+        self.node.jobs.append(
+            lambda e: (e.humans.update(live), setattr(e, "humans_version", e.humans_version + 1))
+        )
+
+    async def _resync_every(self) -> None:
+        while True:
+            await asyncio.sleep(RESYNC_S)
+            try:
+                await self._resync()
+            except StoreError as exc:
+                log.warning("reading the airspace's state again failed (%s); next in %g s", exc, RESYNC_S)
 
     async def stop(self) -> None:
         self._started = False
@@ -387,18 +464,28 @@ class ZonedService:
         )
         heard = (self._heard_leases, self._heard_rows, self._heard_control, self._heard_pedestrians)
         handlers = dict(zip(channels, heard, strict=True))
+        again = False
         while not self._stopping:
             pubsub = None
             try:
                 pubsub = self.client.pubsub(ignore_subscribe_messages=True)
                 pubsub.subscribe(*channels)
+                pubsub.get_message(timeout=1.0)  # (the subscription's confirmation: subscribed now)
                 self.bus_error = None
+                if again:  # (what was said while it was away is lost: read it from the store)
+                    asyncio.run_coroutine_threadsafe(self._resync(), self._loop)
+                again = True
+                self._loop.call_soon_threadsafe(self._subscribed.set)
                 while not self._stopping:
                     m = pubsub.get_message(timeout=0.05)
                     if m is None or m["type"] != "message":
                         continue
-                    handler = handlers[_text(m["channel"])]
-                    self._loop.call_soon_threadsafe(handler, json.loads(m["data"]))
+                    try:
+                        message = json.loads(m["data"])
+                    except ValueError:
+                        log.error("a message that is not JSON on %s, skipped", _text(m["channel"]))
+                        continue
+                    self._loop.call_soon_threadsafe(self._heard, handlers[_text(m["channel"])], message)
             except (RedisError, RedisClusterException, OSError) as exc:
                 if self.bus_error is None:
                     log.warning("the store's channels are unreachable (%s); trying again", exc)
@@ -410,6 +497,14 @@ class ZonedService:
                         pubsub.close()
 
     # --- what is heard ------------------------------------------------------------------------
+
+    @staticmethod
+    def _heard(handler, message: dict) -> None:
+        """A channel's message to its handler; one it cannot take is logged, not fatal."""
+        try:
+            handler(message)
+        except Exception:
+            log.exception("a message on the store's channels could not be taken: %.200s", message)
 
     def _heard_leases(self, m: dict) -> None:
         boxes = self.sockets.uavs
@@ -509,11 +604,15 @@ class ZonedService:
             now = time.time()
             tick = airspace_tick(now, self.period)
             await asyncio.sleep(max(0.0, TICK_EPOCH + (tick + 1.6) * self.period - now))
-            self.mirror.expire_humans(time.time())
-            m = self.metrics()
-            self.history.append((m["tick"], round(time.time(), 3), m["tick_ms"], m["step_ms"], m["uavs"], 0.0,
-                                 0.0, m["conflicts"], m["telemetry_total"], 0.0, 0.0))  # fmt: skip
-            self.operators.publish(self.mirror.tick, self.sockets.operators)
+            try:
+                self.mirror.expire_humans(time.time())
+                m = self.metrics()
+                row = (m["tick"], round(time.time(), 3), m["tick_ms"], m["step_ms"], m["uavs"],
+                       m["human_fear"], 0.0, m["conflicts"], m["telemetry_total"], 0.0, 0.0)  # fmt: skip
+                self.history.append(row)
+                self.operators.publish(self.mirror.tick, self.sockets.operators)
+            except Exception:  # (a bad row from some instance: the next frame tries again)
+                log.exception("the operator frame of tick %d failed", tick)
 
     # --- what UAVs send -----------------------------------------------------------------------
 
@@ -539,7 +638,10 @@ class ZonedService:
             waiters, self._waiters = self._waiters, []
             try:
                 await asyncio.to_thread(self.store.post_many, batch)
-            except StoreError as exc:
+            except Exception as exc:  # (the store's errors, and a bug: neither may end the queue)
+                if not isinstance(exc, StoreError):
+                    log.exception("posting UAV messages failed")
+                    exc = StoreError(f"posting UAV messages: {type(exc).__name__}: {exc}")
                 self.post_failures += 1
                 for w in waiters:
                     if not w.done():
@@ -568,6 +670,12 @@ class ZonedService:
         message went to; else, with ``position``, that position's, claimed in the store (one
         instance wins, the others use its zone). Second: whether this call placed it."""
         zone = self.mirror.zone_of.get(uav) or self.placed.get(uav)
+        if zone is None and position is None:  # (placed through another instance, no lease yet?)
+            try:
+                found = await asyncio.to_thread(self.client.hget, self.placed_key, uav)
+            except (RedisError, RedisClusterException) as exc:
+                raise StoreError(f"finding UAV {uav}'s zone: {exc}") from exc
+            zone = None if found is None else _text(found)
         if zone is not None or position is None:
             return zone, False
         here = self.tiling.name(int(self.tiling.zone_of_cells(self.world.cell_index(np.asarray(position)))))
@@ -579,7 +687,7 @@ class ZonedService:
 
         try:
             zone, won = await asyncio.to_thread(claim)
-        except RedisError as exc:
+        except (RedisError, RedisClusterException) as exc:
             raise StoreError(f"placing UAV {uav}: {exc}") from exc
         self.placed[uav] = zone
         return zone, won
@@ -590,7 +698,7 @@ class ZonedService:
         if rec is None:
             try:
                 text = await asyncio.to_thread(self.client.hget, self.registry_key, uav)
-            except RedisError as exc:
+            except (RedisError, RedisClusterException) as exc:
                 raise StoreError(f"reading UAV {uav}: {exc}") from exc
             if text is None:
                 raise EngineError(404, "uav_id", f"unknown UAV {uav!r}")
@@ -613,13 +721,13 @@ class ZonedService:
         limit = self.settings.max_uavs
 
         def claim() -> int:
-            if self.client.hlen(self.registry_key) >= limit:
-                return -1
-            return int(self.client.hsetnx(self.registry_key, request.id, json.dumps(rec)))
+            return int(
+                self._register_script(keys=[self.registry_key], args=[request.id, json.dumps(rec), limit])
+            )
 
         try:
             got = await asyncio.to_thread(claim)
-        except RedisError as exc:
+        except (RedisError, RedisClusterException) as exc:
             raise StoreError(f"registering UAV {request.id}: {exc}") from exc
         if got < 0:
             raise EngineError(409, "id", f"the airspace already has max_uavs = {limit} UAVs")
@@ -628,15 +736,15 @@ class ZonedService:
         token, trec = self.tokens.create("uav", request.id, name=f"uav {request.id}")
         try:
             await asyncio.to_thread(self.tokens.put, trec)
-        except RedisError as exc:
+        except (RedisError, RedisClusterException) as exc:
             self.tokens.revoke(trec["id"])
-            with contextlib.suppress(RedisError):
+            with contextlib.suppress(RedisError, RedisClusterException):
                 await asyncio.to_thread(self.client.hdel, self.registry_key, request.id)
             raise StoreError(f"registering UAV {request.id}: {exc}") from exc
         self.registry[request.id] = rec
-        if here is not None:
+        if here is not None:  # (queued: the store has the registration already, a refused post is sent again)
             zone, _ = await self._zone_for(request.id, here)
-            await self._post(zone, self._registration(request.id, here, rec))
+            self._post(zone, self._registration(request.id, here, rec))
         log.info("registered UAV %s (token %s)", request.id, trec["id"])
         return self.mirror.uav_view(request.id, rec, time.time()), token, trec["id"]
 
@@ -669,30 +777,32 @@ class ZonedService:
                     "lease_version": report.lease_version}  # fmt: skip
         done = self._post(zone, report_m)
         if wait:
-            await done
+            try:
+                await asyncio.wait_for(asyncio.shield(done), REPORT_WAIT_S)
+            except TimeoutError:
+                raise StoreError(f"the store did not take the report in {REPORT_WAIT_S:g} s") from None
 
     async def set_destination(self, uav: str, destination: Destination | None) -> dict:
-        rec = await self.record(uav)
+        await self.record(uav)  # (404 before anything changes)
         point = None
         if destination is not None:
             point = actions._enu(self, destination.position, destination.geodetic, "geodetic")
             self.engine.check_open(
                 self.engine.check_position(point, "position"), "destination", self.constraints
             )
-        new = {**rec, "destination": point}
-        await self._store_records({uav: new})
+        records = await self._store_records({uav: {"destination": point}})
+        if uav not in records:
+            raise EngineError(404, "uav_id", f"unknown UAV {uav!r}")
         zone, _ = await self._zone_for(uav, None)
-        if zone is not None:  # (else its registration, with its first report, carries it)
-            await self._post(zone, {"type": "destination", "id": uav, "position": point})
-        return self.mirror.uav_view(uav, new, time.time())
+        if zone is not None:  # (else its registration, with its first report, carries it; queued)
+            self._post(zone, {"type": "destination", "id": uav, "position": point})
+        return self.mirror.uav_view(uav, records[uav], time.time())
 
     async def deregister(self, uav: str) -> None:
         """Forget a UAV everywhere: its zone's owner frees its slot (its last lease stays
         reserved until it lapses), every instance closes its sockets (4410), its tokens go."""
         await self.record(uav)
         zone, _ = await self._zone_for(uav, None)
-        if zone is not None:
-            await self._post(zone, {"type": "deregister", "id": uav})
 
         def forget() -> None:
             # (the sockets first, as deregistered: the revocations then find none of them open)
@@ -703,47 +813,52 @@ class ZonedService:
                 if rec.get("uav_id") == uav:
                     self.tokens.drop(rec)
 
-        self._heard_control({"type": "deregistered", "id": uav})
         try:
             await asyncio.to_thread(forget)
-        except RedisError as exc:
+        except (RedisError, RedisClusterException) as exc:
             raise StoreError(f"deregistering UAV {uav}: {exc}") from exc
+        self._heard_control({"type": "deregistered", "id": uav})
+        if zone is not None:  # (the store has forgotten it: its owner frees its slot; queued)
+            self._post(zone, {"type": "deregister", "id": uav})
         log.info("deregistered UAV %s", uav)
 
     # --- operators' controls -------------------------------------------------------------------
 
-    async def _store_records(self, records: dict[str, dict], audit: dict | None = None) -> None:
-        """Registry records changed here: into the store (with the ``audit`` entry, if any: the
-        same log as one instance keeps), and out of every other instance's cache."""
-        changed = json.dumps({"type": "changed", "ids": list(records)})
+    async def _store_records(self, changes: dict[str, dict], audit: dict | None = None) -> dict[str, dict]:
+        """Fields of registry records changed here (uav → {field: value}), merged in the store in
+        one step, with the ``audit`` entry if any (the same log as one instance keeps), and out
+        of every other instance's cache; returns the records as the store has them now (a UAV
+        deregistered meanwhile is not among them)."""
+        changed = json.dumps({"type": "changed", "ids": list(changes)})
 
-        def store() -> None:
-            if records:
-                self.client.hset(self.registry_key, mapping={u: json.dumps(r) for u, r in records.items()})
+        def store() -> list:
+            merged = (
+                self._merge_script(keys=[self.registry_key], args=[json.dumps(changes)]) if changes else []
+            )
             if audit is not None:
                 self.client.lpush(self.audit_key, json.dumps(audit))
                 self.client.ltrim(self.audit_key, 0, AUDIT_MAX - 1)
             self.client.publish(self.control, changed)
+            return merged
 
         try:
-            await asyncio.to_thread(store)
+            merged = await asyncio.to_thread(store)
         except (RedisError, RedisClusterException) as exc:
             raise StoreError(f"storing the UAVs' records: {exc}") from exc
+        records = {r["id"]: r for r in (json.loads(t) for t in merged)}
         self.registry.update(records)
+        return records
 
     async def _control(
         self, updates: dict[str, dict], messages: dict[str, dict], audit: dict
     ) -> dict[str, dict]:
         """New registry records (uav → fields to change) and the ``audit`` entry, then each
         placed UAV's message to its zone (an unplaced one's registration carries its record)."""
-        records = {u: {**await self.record(u), **change} for u, change in updates.items()}
-        await self._store_records(records, audit)
-        posted = []
+        records = await self._store_records(updates, audit)
         for uav, message in messages.items():
             zone, _ = await self._zone_for(uav, None)
-            if zone is not None:
-                posted.append(self._post(zone, message))
-        await asyncio.gather(*posted)
+            if zone is not None and uav in records:  # (queued: sent again if the store refuses)
+                self._post(zone, message)
         return records  # (not the cache: the changed records' notice may have emptied it already)
 
     async def set_priority(self, uav: str, priority: int, who: Principal) -> dict:
@@ -751,7 +866,7 @@ class ZonedService:
         entry = audit_entry(who, "uav.priority", uav, time.time(), priority=priority, was=was)
         message = {"type": "priority", "id": uav, "priority": priority}
         records = await self._control({uav: {"priority": priority}}, {uav: message}, entry)
-        return self.mirror.uav_view(uav, records[uav], time.time())
+        return self._view_of(uav, records)
 
     async def set_emergency(self, uav: str, reason: str | None, who: Principal) -> dict:
         on = reason is not None
@@ -763,37 +878,45 @@ class ZonedService:
         )
         if on:
             log.warning("UAV %s declared an emergency: %s", uav, reason)
+        return self._view_of(uav, records)
+
+    def _view_of(self, uav: str, records: dict[str, dict]) -> dict:
+        if uav not in records:  # (deregistered meanwhile)
+            raise EngineError(404, "uav_id", f"unknown UAV {uav!r}")
         return self.mirror.uav_view(uav, records[uav], time.time())
 
     async def command(self, request: CommandIn, who: Principal) -> list[str]:
         """Hold, land or resume for the UAVs listed, every UAV whose last position is in ``box``
         (as the owners last reported it), or all; returns the UAVs it applies to."""
+        if request.all or request.box is not None:
+            try:  # (every UAV registered, through any instance)
+                registered = {_text(k) for k in await asyncio.to_thread(self.client.hkeys, self.registry_key)}
+            except (RedisError, RedisClusterException) as exc:
+                raise StoreError(f"reading the UAV registry: {exc}") from exc
         if request.all:
-            uavs, target = sorted({*self.registry, *self.mirror.rows}), "all"
+            uavs, target = sorted(registered), "all"
         elif request.box is not None:
+            ids = [u for u in self.mirror.rows if u in registered]
+            at = np.array([[np.nan if v is None else v for v in self.mirror.rows[u][2][:3]] for u in ids])
             lo, hi = np.asarray(request.box.min), np.asarray(request.box.max)
-
-            def inside(row: list) -> bool:  # (no position yet: not inside)
-                return row[0] is not None and bool(
-                    np.all((np.asarray(row[:3]) >= lo) & (np.asarray(row[:3]) <= hi))
-                )
-
-            uavs = sorted(u for u, r in self.mirror.rows.items() if inside(r[2]))
+            uavs = sorted(
+                u for u, inside in zip(ids, in_box(at.reshape(-1, 3), lo, hi), strict=True) if inside
+            )
             target = f"box {request.box.min}–{request.box.max}"
         else:
             uavs, target = list(dict.fromkeys(request.uavs)), ",".join(request.uavs[:10])
             for uav in uavs:
                 await self.record(uav)  # (404 for an unknown one, before anything changes)
-        code = int({"hold": Command.HOLD, "land": Command.LAND, "resume": Command.NONE}[request.command])
+        code = int(actions.COMMAND_CODES[request.command])
         entry = audit_entry(who, f"command.{request.command}", target, time.time(), uavs=uavs[:1000],
                             reason=request.reason)  # fmt: skip
-        await self._control(
+        records = await self._control(
             {u: {"command": code} for u in uavs},
             {u: {"type": "command", "id": u, "command": code} for u in uavs},
             entry,
         )
-        log.info("%s for %d UAV(s) through instance %s", request.command, len(uavs), self.instance)
-        return uavs
+        log.info("%s for %d UAV(s) through instance %s", request.command, len(records), self.instance)
+        return [u for u in uavs if u in records]  # (not one deregistered meanwhile)
 
     async def audit(self, count: int) -> list[dict]:
         try:
@@ -946,6 +1069,11 @@ class ZonedService:
         node, why = self.node, []
         if not self._threads or not self._threads[0].is_alive():
             why.append("the zone tick thread ended (see the log)")
+        if len(self._threads) > 1 and not self._threads[1].is_alive():
+            why.append("the thread hearing the store's channels ended (see the log)")
+        ended = [t.get_name() for t in self._tasks if t.done()]
+        if ended:
+            why.append(f"{', '.join(ended)} ended (see the log)")
         elif not node.last_tick_at:
             why.append("starting: no tick yet")
         elif time.time() - node.last_tick_at > max(2.0, 5 * self.period):
