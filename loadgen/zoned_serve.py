@@ -235,6 +235,14 @@ async def run_zoned_serve(
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the instances did not take every zone in 30 s: {owners}")
                 await asyncio.sleep(0.2)
+            while True:  # (and in fair shares: the first to start holds them all for a moment)
+                held = [list(owners.values()).count(s.name) for s in servers]
+                if max(held) - min(held) <= 1:
+                    break
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the zones not split into fair shares in 30 s: {held}")
+                await asyncio.sleep(0.2)
+                owners = await _zones(client, urls[0])
             say(f"{instances} instances hold {len(owners)} zones of {zone_size:g} m")
             starts, dests = _cells_at(world, rng, uavs), _cells_at(world, rng, 4 * uavs)
             fleet = []

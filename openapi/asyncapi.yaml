@@ -694,6 +694,7 @@ components:
       - metrics
       - uav_fields
       - human_fields
+      - constraints
       - uavs
       - humans
       properties:
@@ -739,16 +740,15 @@ components:
           - y
           - vx
           - vy
-        uavs:
-          $ref: '#/components/schemas/UavColumns'
-        humans:
-          $ref: '#/components/schemas/HumanRows'
         constraints:
           type: array
           items:
             $ref: '#/components/schemas/Constraint'
-          description: Every constraint in force or to come, as GET /v1/constraints lists them (absent
-            on a zoned airspace).
+          description: Every constraint in force or to come, as GET /v1/constraints lists them.
+        uavs:
+          $ref: '#/components/schemas/UavColumns'
+        humans:
+          $ref: '#/components/schemas/HumanRows'
     DiffFrame:
       type: object
       description: 'One tick''s changes against the frame of tick `after`: the UAVs whose row, state or

@@ -210,15 +210,8 @@ def _schemas() -> dict[str, Any]:
                 "removed": {"description": "Always empty in a snapshot."},
                 "uav_fields": {"const": list(UAV_FIELDS)},
                 "human_fields": {"const": list(HUMAN_FIELDS)},
+                "constraints": constraints,
             },
-            # (a zoned airspace, pharos serve --zone-size, keeps no constraints: its frames have none)
-            {
-                "constraints": constraints
-                | {
-                    "description": "Every constraint in force or to come, as GET "
-                    "/v1/constraints lists them (absent on a zoned airspace)."
-                }
-            },  # fmt: skip
         ),
         "DiffFrame": operator_frame(
             DIFF,

@@ -87,9 +87,7 @@ class ZonedCollector(Collector):
             (G, "pharos_tick_ms_p99", "p99 of this instance's ticks, last minute (ms)", m["tick_ms_p99"]),
             (G, "pharos_zones_held", "Zones this instance ticks", len(z["here"])),
             (G, "pharos_instances", "Instances heard in the last 2 s", len(m["instances"])),
-            (C, "pharos_telemetry", "Telemetry reports accepted (all instances)", m["telemetry_total"]),
-            (C, "pharos_lease_conflicts", "Cells covered by two leases, summed over ticks (all instances)",
-             m["conflicts_total"]),
+
             (C, "pharos_inbox_posted", "UAV messages this instance put in zone inboxes", svc.posted_total),
             (C, "pharos_inbox_post_failures", "Batches of UAV messages the store refused", svc.post_failures),
             (C, "pharos_inbox_dropped", "UAV messages dropped: the store away too long", svc.dropped_total),
@@ -100,6 +98,15 @@ class ZonedCollector(Collector):
             family = kind(name, doc)
             family.add_metric([], value)
             yield family
+        # (counters per instance: a sum over the instances alive would go down when one dies)
+        for name, doc, key in (
+            ("pharos_telemetry", "Telemetry reports accepted, per instance heard", "telemetry_total"),
+            ("pharos_lease_conflicts", "Cells covered twice, over ticks, per instance", "conflicts_total"),
+        ):  # fmt: skip
+            c = C(name, doc, labels=["instance"])
+            for instance, counts in m["instances"].items():
+                c.add_metric([instance], counts.get(key, 0))
+            yield c
         g = G("pharos_zones", "Zones of the airspace by whether an instance ticks them", labels=["state"])
         g.add_metric(["owned"], z["count"] - len(z["unowned"]))
         g.add_metric(["unowned"], len(z["unowned"]))
@@ -109,12 +116,6 @@ class ZonedCollector(Collector):
         for state, n in m["by_state"].items():
             g.add_metric([state], n)
         yield g
-
-
-def _one(kind, name: str, doc: str, value: float):
-    family = kind(name, doc)
-    family.add_metric([], value)
-    return family
 
 
 def registry_for(service) -> CollectorRegistry:

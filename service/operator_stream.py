@@ -77,9 +77,7 @@ class OperatorStream:
         return ids, *e.uav_columns(slots, now)
 
     def _snapshot(self, tick: int, now: float, ids, m, state, kind) -> str:
-        head = {"type": "snapshot", "tick": tick}
-        if self.engine.constraint_book is not None:  # (a zoned airspace keeps none: no panels for it)
-            head["constraints"] = self._constraints(now)
+        head = {"type": "snapshot", "tick": tick, "constraints": self._constraints(now)}
         fields = {"uav_fields": UAV_FIELDS, "human_fields": HUMAN_FIELDS}
         return self._text(head, now, ids, m, state, kind, range(len(ids)), [], fields)
 

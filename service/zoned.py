@@ -1106,25 +1106,36 @@ def _text(v) -> str:
 async def serve_socket(svc: ZonedService, uav_id: str, who: Principal, scope, receive, send) -> None:
     """The UAV socket on a zoned airspace: its telemetry into its zone's inbox, its leases out as
     every instance hears them (``/v1/uavs/{id}/ws``; the caller has authenticated it)."""
-    from .api.uav_socket import _close, _error, _send_leases
+    from .api.uav_socket import BURST, _close, _error, _send_leases
 
-    try:
-        await svc.record(uav_id)
-    except EngineError as e:
-        return await _close(send, 4404, e.message)
-    except StoreError as e:
-        return await _close(send, 1013, str(e))
+    # (its mailbox first: a deregistration or revocation heard while the record is read closes it)
     box = Mailbox(who.token_id, send if svc.settings.ws == "websockets-sansio" else None)
     svc.sockets.add_uav(uav_id, box)
+    try:
+        await svc.record(uav_id)
+    except (EngineError, StoreError) as e:
+        svc.sockets.remove_uav(uav_id, box)
+        if isinstance(e, EngineError):
+            return await _close(send, 4404, e.message)
+        return await _close(send, 1013, str(e))
+    if box.closing is not None:
+        svc.sockets.remove_uav(uav_id, box)
+        return await _close(send, *box.closing)
     if (lease := svc.mirror.leases.get(uav_id)) is not None:
         box.put(json.dumps(lease, separators=(",", ":")))
     sender = asyncio.create_task(_send_leases(send, box))
     validate = Telemetry.model_validate_json
     from pydantic import ValidationError
 
+    tick, count = -1, 0
     try:
         while True:
             message = await receive()
+            if svc.mirror.tick != tick:
+                tick, count = svc.mirror.tick, 0
+            count += 1
+            if count > BURST and count % 4 == 0:  # (a flood takes turns with the other sockets)
+                await asyncio.sleep(0)
             if message["type"] != "websocket.receive":
                 break
             text = message.get("text")

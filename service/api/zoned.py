@@ -1,8 +1,9 @@
 """The routes of a zoned airspace's instance (``ZonedService``): the UAVs' (registration,
 telemetry, destination, lease, deregistration), pedestrian feeds, tokens, the operators' controls
-and constraints, their whole-airspace reads and the zones with their owners. The UAV socket, the
-operator stream, the map and the constraints' reads are the single instance's routes as they are
-(``SHARED``)."""
+and constraints, their whole-airspace reads and the zones with their owners. The operator stream,
+the map and the constraints' reads are the single instance's routes as they are (``SHARED``); the
+UAV socket is the single instance's ASGI path, which hands a zoned instance's sockets to
+``zoned.serve_socket``."""
 
 from __future__ import annotations
 
@@ -238,13 +239,20 @@ async def lease_log(
 
     def page() -> tuple[str, list[int]]:
         merged: dict[int, list[str]] = {}
+        newest: list[int] = []
         for name in names:
-            for tick, text in svc.store.zone_log(name, count, upto):
+            entries = svc.store.zone_log(name, count, upto)
+            for tick, text in entries:
                 if text.strip() not in ("[]", ""):
                     merged.setdefault(tick, []).append(text.strip()[1:-1])
                 else:
                     merged.setdefault(tick, [])
-        ticks = sorted(merged)[-count:]
+            if entries:
+                newest.append(entries[-1][0])
+        # (up to the newest tick every zone's log has: the zones are read one after another
+        # while their owners commit, so a later tick may lack some zones' leases yet)
+        complete = min(newest, default=0)
+        ticks = [t for t in sorted(merged) if t <= complete][-count:]
         entries = ",".join(f'{{"tick":{tick},"leases":[{",".join(merged[tick])}]}}' for tick in ticks)
         return "[" + entries + "]", ticks
 
