@@ -237,7 +237,7 @@ async def run_zoned_serve(
                 await asyncio.sleep(0.2)
             while True:  # (and in fair shares: the first to start holds them all for a moment)
                 held = [list(owners.values()).count(s.name) for s in servers]
-                if max(held) - min(held) <= 1:
+                if all(owners.values()) and max(held) <= -(-len(owners) // instances):
                     break
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the zones not split into fair shares in 30 s: {held}")
