@@ -424,3 +424,40 @@ def _until(check, seconds: float, what) -> None:
     while not check():
         assert time.monotonic() < deadline, f"{seconds:g} s without {what() if callable(what) else what}"
         time.sleep(0.1)
+
+
+def test_a_revocation_whose_notice_was_lost_is_made_good_by_reading_the_tokens_again(redis_url):  # noqa: F811
+    """Pub/sub delivers at most once: an instance that missed a revocation still knows the token
+    until it reads the store's tokens again (``SharedTokens.replace``, at every resync)."""
+    import redis
+
+    client = redis.Redis.from_url(redis_url)
+    prefix = f"resync-{uuid.uuid4().hex[:8]}:"
+    here, there = (SharedTokens(None, client, prefix, prefix + "control") for _ in range(2))
+    token, rec = here.create("feed", None, name="street")
+    here.put(rec)
+    assert there.authenticate(token) is not None
+    here.drop(rec)  # (its notice never reaches ``there``)
+    assert there.authenticate(token) is not None
+    gone = there.replace(there.stored())
+    assert [r["id"] for r in gone] == [rec["id"]] and there.authenticate(token) is None
+
+
+def test_two_instances_changing_one_uav_keep_both_changes(redis_url):  # noqa: F811
+    """A registry record's fields change in one step in the store (``_MERGE``): a priority set
+    through one instance and a destination through another, from stale copies, are both kept;
+    a UAV gone meanwhile is not written back."""
+    import redis
+
+    from service.zoned import _MERGE
+
+    client = redis.Redis.from_url(redis_url)
+    key = f"merge-{uuid.uuid4().hex[:8]}:uavs"
+    client.hset(key, "u1", json.dumps({"id": "u1", "priority": 0, "destination": None}))
+    merge = client.register_script(_MERGE)
+    merge(keys=[key], args=[json.dumps({"u1": {"priority": 7}})])
+    got = merge(
+        keys=[key], args=[json.dumps({"u1": {"destination": [1.5, 2.5, 20.5]}, "gone": {"priority": 1}})]
+    )
+    assert [json.loads(t)["id"] for t in got] == ["u1"] and not client.hexists(key, "gone")
+    assert json.loads(client.hget(key, "u1")) == {"id": "u1", "priority": 7, "destination": [1.5, 2.5, 20.5]}
