@@ -224,6 +224,17 @@ def test_the_takeover_time_follows_the_ttl(ttl_ms):
     assert first is not None and ttl_ms // 100 <= first - killed_at <= ttl_ms // 100 + 1, (first, killed_at)
 
 
+def _alone(store: MemoryZones, now: list[float]) -> tuple[ZoneOwner, str]:
+    """One owner of every zone on ``store`` (its clock ``now[0]``), and the zone of the one UAV,
+    ``u``, registered through its inbox."""
+    owner = ZoneOwner("solo", WORLD, POLICY, TILING, store, ttl_ms=TTL_MS, share=TILING.count,
+                      clock=lambda: now[0])  # fmt: skip
+    start = WORLD.cell_centre(WORLD.key_to_index(WORLD.destination_keys[:1]))[0].tolist()
+    zone = TILING.name(int(TILING.zone_of_cells(WORLD.cell_index(np.asarray(start)))))
+    store.post(zone, [json.dumps({"type": "register", "id": "u", "position": start})])
+    return owner, zone
+
+
 class FailingZones(MemoryZones):
     """The zone store, on a network that drops the reads of a zone's leases numbered in ``fail``."""
 
@@ -243,11 +254,7 @@ def test_a_store_failing_halfway_through_a_takeover_leaves_no_zone_half_taken():
     tick the store answers (found by a zoned ``pharos serve`` whose tick thread died on it)."""
     now = [1_000.0]
     store = FailingZones(clock=lambda: now[0])
-    owner = ZoneOwner("solo", WORLD, POLICY, TILING, store, ttl_ms=TTL_MS, share=TILING.count,
-                      clock=lambda: now[0])  # fmt: skip
-    start = WORLD.cell_centre(WORLD.key_to_index(WORLD.destination_keys[:1]))[0].tolist()
-    zone = TILING.name(int(TILING.zone_of_cells(WORLD.cell_index(np.asarray(start)))))
-    store.post(zone, [json.dumps({"type": "register", "id": "u", "position": start})])
+    owner, zone = _alone(store, now)
     store.fail = {3, 5}  # (the third zone's restore fails, then the next tick's second)
     for tick in (1, 2):
         with pytest.raises(StoreError):
@@ -268,11 +275,7 @@ def test_ticks_an_owner_skipped_are_in_its_zones_lease_logs_as_empty_entries():
     holds every tick once (found by the failover benchmark on a loaded machine)."""
     now = [1_000.0]
     store = MemoryZones(clock=lambda: now[0])
-    owner = ZoneOwner("solo", WORLD, POLICY, TILING, store, ttl_ms=TTL_MS, share=TILING.count,
-                      clock=lambda: now[0])  # fmt: skip
-    start = WORLD.cell_centre(WORLD.key_to_index(WORLD.destination_keys[:1]))[0].tolist()
-    zone = TILING.name(int(TILING.zone_of_cells(WORLD.cell_index(np.asarray(start)))))
-    store.post(zone, [json.dumps({"type": "register", "id": "u", "position": start})])
+    owner, zone = _alone(store, now)
     for tick in (1, 2, 3, 7, 8):  # (4, 5 and 6 skipped)
         owner.tick(now[0], tick)
         now[0] += DT

@@ -19,6 +19,13 @@ from ..views import UavSnapshot, airspace_json, history_json
 from .deps import ERRORS, Svc, principal, refuse, require_operator, ws_principal
 
 router = APIRouter(prefix="/v1", tags=["airspace"], responses=ERRORS)
+#: a lease-log page's cursor, as its ``next`` link names it
+LogCursor = Annotated[
+    str | None,
+    Query(
+        max_length=64, pattern=r"^[0-9]{1,20}-[0-9]{1,20}$", description="the cursor of a page's next link"
+    ),
+]
 #: seconds an operator socket waits for its first tick before it gets the airspace as it is
 FIRST_FRAME_S = 1.0
 
@@ -102,14 +109,7 @@ async def metrics_history(svc: Svc):
 async def lease_log(
     svc: Svc,
     count: Annotated[int, Query(ge=1, le=1000, description="entries in the page, at most")] = 10,
-    before: Annotated[
-        str | None,
-        Query(
-            max_length=64,
-            pattern=r"^[0-9]{1,20}-[0-9]{1,20}$",
-            description="the cursor of a page's next link",
-        ),
-    ] = None,
+    before: LogCursor = None,
 ):
     """Read and joined off the event loop (the Redis store's pages on its blocking connection, in
     a thread): a page may hold 10^4 leases, and the ticks run meanwhile. The stored leases are

@@ -222,14 +222,7 @@ async def get_lease_volume4d(uav_id: UavId, svc: ZSvc):
 async def lease_log(
     svc: ZSvc,
     count: Annotated[int, Query(ge=1, le=1000, description="ticks in the page, at most")] = 10,
-    before: Annotated[
-        str | None,
-        Query(
-            max_length=64,
-            pattern=r"^[0-9]{1,20}-[0-9]{1,20}$",
-            description="the cursor of a page's next link",
-        ),
-    ] = None,  # fmt: skip
+    before: airspace.LogCursor = None,
 ):
     """Each zone's log holds the leases its owners issued in it, one entry per tick (a takeover's
     ticks empty); a page reads every zone's and joins the leases of each tick, in a thread."""
