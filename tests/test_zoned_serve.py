@@ -26,7 +26,8 @@ from airspace.leases import Tiling
 from loadgen.zoned_serve import run_zoned_serve
 from service.runtime import load_world
 from service.settings import DEFAULT_MAP
-from service.zoned import ROW_TICKS, Mirror, SharedTokens, ZonedService
+from service.zone_mirror import ROW_TICKS, Mirror, SharedTokens
+from service.zoned import ZonedService
 
 TTL_MS = 1500  # (well above a stall of a busy machine; see test_zone_nodes)
 ZONE_M = 40.0
