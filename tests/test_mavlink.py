@@ -497,13 +497,19 @@ def test_fence_mode_end_to_end(server, frame, tmp_path, route):
         wait_for(lambda: admin.get(f"/v1/uavs/{uav}").json()["lease"], WAIT, "a first lease", 0.1)
         assert_fence_is_lease(admin, uav, sim, bridge, sysid, frame)
         assert_position_matches(admin, uav, sim, frame)
-        np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [0, y, 28.5], atol=0.01)  # the cell centre
+        at = [0, y, 28.5]  # (the cell centre: it flies there after its first lease, at --speed)
+        wait_for(
+            lambda: np.allclose(frame.to_enu(sim.geodetic()), at, atol=0.01), WAIT, "the cell centre", 0.1
+        )
 
         began, log = fly(admin, uav, [5.0, y + 1.0, 29.5])
         assert_within_leases(sim, began, frame, log.leases(uav, began))
         assert_fence_is_lease(admin, uav, sim, bridge, sysid, frame)
         assert_position_matches(admin, uav, sim, frame)
-        np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [5, y + 1, 29.5], atol=0.01)
+        at = [5, y + 1, 29.5]  # (arrived is the lease's word: the vehicle flies on to it)
+        wait_for(
+            lambda: np.allclose(frame.to_enu(sim.geodetic()), at, atol=0.01), WAIT, "the destination", 0.1
+        )
         assert admin.get(f"/v1/uavs/{uav}").json()["violations"] == 0
     assert admin.delete(f"/v1/uavs/{uav}").status_code == 204
 
@@ -543,10 +549,16 @@ def test_guided_mode_moves_only_within_leases(server, frame):
 
         for s in rows:
             wait_for(lambda s=s: arrived(s), 2 * WAIT, "arrivals", 0.1)
-        for s, y in rows.items():
+        for s, y in rows.items():  # (the server calls it arrived from its lease: the vehicle flies on to it)
+
+            def there(s=s, y=y) -> bool:
+                log.poll()
+                return np.allclose(frame.to_enu(sims[s].geodetic()), [3, y, 27.5], atol=0.01)
+
+            wait_for(there, WAIT, f"mav-{s} at its destination", 0.1)
+        for s in rows:
             uav, sim = f"mav-{s}", sims[s]
             assert_within_leases(sim, began, frame, log.leases(uav, began))
-            np.testing.assert_allclose(frame.to_enu(sim.geodetic()), [3, y, 27.5], atol=0.01)
             assert_position_matches(admin, uav, sim, frame)
             assert admin.get(f"/v1/uavs/{uav}").json()["violations"] == 0
             assert sim.fence is None  # guided: targets only
