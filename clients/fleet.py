@@ -242,6 +242,8 @@ class SimUav:
         self.lapsed = False
         """The lease flown lapsed without a newer one (counted once in ``holds``)."""
         self.mission: asyncio.Task | None = None  # the destination being sent
+        #: the last destination sent failed on a server that went away: sent again once it is back
+        self.resend = False
 
     async def run(self, client: AsyncPharosClient) -> None:
         try:
@@ -287,6 +289,11 @@ class SimUav:
                 if socket.reconnections != reconnections:
                     reconnections = socket.reconnections
                     self.reconnected(client)
+                if self.resend and (self.mission is None or self.mission.done()):
+                    # (a PUT that was on its way when the server went, and failed after the socket
+                    # was back: else the UAV hovers at its old destination, leased the same lease)
+                    self.resend = False
+                    self.send_destination(client)
                 try:
                     lease = await socket.next_lease(timeout=max(0.0, due - loop.time()))
                 except TimeoutError:
@@ -347,6 +354,7 @@ class SimUav:
                 self.fleet.report.refused.append(f"{self.id}: destination {sent}: the server has another")
         elif server_unavailable(e):
             self.fleet.server_gone(e)
+            self.resend = True
         elif not isinstance(e, NotFound) or isinstance(e, Gone):  # (unknown: registered again with it)
             self.fleet.report.refused.append(f"{self.id}: destination {sent}: {e}")
 
