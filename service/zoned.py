@@ -56,7 +56,7 @@ from .settings import Settings
 from .sockets import Mailbox, Sockets
 from .startup import load_world
 from .store.base import AUDIT_MAX, StoreError
-from .store.zones import RedisZones
+from .store.zones import RedisZones, _text
 from .zone_mirror import Mirror, SharedTokens
 from .zone_node import TICK_EPOCH, ZoneNode, agree, airspace_channel, airspace_tick, leases_channel
 from .zone_owner import ZoneOwner
@@ -160,7 +160,6 @@ class ZonedService:
         self._posting: asyncio.Event | None = None  # (made on the loop, in start)
         self.posted_total = self.post_failures = self.dropped_total = 0
         self.bus_error: str | None = None
-        self.owners_error: str | None = None
         self._stopping = False
         self._threads: list[threading.Thread] = []
         self._tasks: list[asyncio.Task] = []
@@ -232,9 +231,12 @@ class ZonedService:
         now = time.time()
         live = {k: h for k, h in state["humans"].items() if h[4] > now}
         self.mirror.humans.update(live)
-        self.node.jobs.append(
-            lambda e: (e.humans.update(live), setattr(e, "humans_version", e.humans_version + 1))
-        )
+
+        def into_engine(e) -> None:
+            e.humans.update(live)
+            e.humans_version += 1
+
+        self.node.jobs.append(into_engine)
 
     async def _resync_every(self) -> None:
         while True:
@@ -403,9 +405,8 @@ class ZonedService:
             try:
                 owners = await asyncio.to_thread(self.store.owners, names)
                 self.mirror.owners = {z: (o.instance if o is not None else None) for z, o in owners.items()}
-                self.owners_error = None
-            except StoreError as exc:
-                self.owners_error = str(exc)
+            except StoreError:  # (the store is away: /readyz says so through the tick thread)
+                pass
             await asyncio.sleep(OWNERS_EVERY_S)
 
     async def _frames(self) -> None:
@@ -907,10 +908,6 @@ class ZonedService:
             "zones": [self.tiling.name(z) for z in sorted(self.owner.tokens)],
             "unowned": self.mirror.unowned(), "instance": self.instance,
         }  # fmt: skip
-
-
-def _text(v) -> str:
-    return v.decode() if isinstance(v, bytes) else v
 
 
 async def serve_socket(svc: ZonedService, uav_id: str, who: Principal, scope, receive, send) -> None:
