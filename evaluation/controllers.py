@@ -126,6 +126,29 @@ def fear_weighted_policy(policy, weight: float) -> Controller:
     return control
 
 
+def route_controller(weight: float, sharpness: float, policy=None, temper: float = 1.0) -> Controller:
+    """Shield preferences from ``airspace.route.FearRoutes`` (each move costs a cell plus
+    ``weight`` · its fear) through ``route_preferences``, times the policy's probabilities
+    raised to ``temper`` where a policy is given (``pharos:route=W:sharp=S:temper=T``;
+    ``route:route=W`` alone)."""
+    from airspace.route import FearRoutes, route_preferences
+
+    def control(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
+        probs = None if policy is None else policy(obs, mask).astype(np.float64)
+        prefs = np.zeros(mask.shape)
+        for e in range(env.num_envs):
+            world = env.world.worlds[e]
+            routes = FearRoutes(world, weight, env.params)
+            costs = routes.costs(
+                world.key(env.cells[e]), world.key(env.dest_cells[e]), env.human_pos[e], env.human_vel[e]
+            )
+            prior = np.where(mask[e], 1.0, 0.0) if probs is None else probs[e] ** temper
+            prefs[e] = route_preferences(costs, sharpness, prior)
+        return prefs
+
+    return control
+
+
 def _options(text: str) -> dict[str, float]:
     """ "key=value:key=value" → {key: value}."""
     options = {}
@@ -150,10 +173,15 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         policy = load_policy(path)
         control = policy_controller(policy)
         if options:
-            unknown = options.keys() - {"fear"}
-            if unknown:
-                raise ValueError(f"pharos options: fear=W (got {', '.join(sorted(unknown))})")
-            control = fear_weighted_policy(policy, options["fear"])
+            unknown = options.keys() - {"fear", "route", "sharp", "temper"}
+            if unknown or ("fear" in options) == ("route" in options):
+                raise ValueError(f"pharos options: fear=W or route=W[:sharp=S] (got {rest!r})")
+            if "route" in options:
+                control = route_controller(
+                    options["route"], options.get("sharp", 10.0), policy, options.get("temper", 1.0)
+                )
+            else:
+                control = fear_weighted_policy(policy, options["fear"])
         return ControllerSpec(name, control, True, policy.spec, policy.fleet_size, model=path)
     pibt_named = {
         "pibt": PibtOptions(),
@@ -168,6 +196,12 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         typed = {k: bool(v) if k == "high" else v for k, v in options.items()}
         opts = replace(pibt_named[base], **typed, model=str(model) if model else None)
         return ControllerSpec(name, pibt_controller(options=opts), False)
+    if base == "route":
+        unknown = options.keys() - {"route", "sharp"}
+        if unknown:
+            raise ValueError(f"route options: route=W[:sharp=S] (got {rest!r})")
+        control = route_controller(options.get("route", 10.0), options.get("sharp", 10.0))
+        return ControllerSpec(name, control, True)
     builders: dict[str, Callable[[], Controller]] = {
         "greedy": lambda: greedy,
         "hover": lambda: hover_all,

@@ -20,6 +20,7 @@ from airspace import ACTIONS, HOVER, VectorEnv, World
 from airspace.controllers import Controller
 from airspace.fear import human_context
 from airspace.params import DEFAULT_PARAMS
+from airspace.route import FearRoutes
 
 #: Worlds with at most this many padded cells get exact (BFS) distances to each destination;
 #: larger ones start from the Manhattan distance and learn around obstacles (LRTA*).
@@ -54,6 +55,11 @@ class PibtOptions:
     fear_field: float = 0.0
     """Distances to go by Dijkstra, entering a cell costing 1 + fear_field · Σ_h 1/d over the
     humans within r̄ (recomputed every step; small worlds only): a path around people."""
+    fear_edges: float = 0.0
+    """Distances to go by ``airspace.route.FearRoutes``: each move costs 1 + fear_edges · P^f of
+    that move (Eq. 2 at its end cell and velocity, against the humans' current positions;
+    recomputed every step; small worlds only), the move itself included: unlike ``fear_field``,
+    a move away from or alongside a person costs just its cell."""
     policy: float = 0.0
     """Add policy · (−log p) of the shipped policy's probability of each move (policy-guided)."""
     model: str | None = None
@@ -143,6 +149,11 @@ class _Pibt:
         if self.options.fear_field and world.npad <= EXACT_DISTANCE_LIMIT:
             env = self.env
             h = _fear_fields(world, goals, targets, env.human_pos[e], self.options.fear_field, env.params)
+        elif self.options.fear_edges and world.npad <= EXACT_DISTANCE_LIMIT:
+            env = self.env
+            routes = FearRoutes(world, self.options.fear_edges, env.params)
+            h = routes.costs(targets[:, HOVER], goals, env.human_pos[e], env.human_vel[e])
+            h = np.minimum(h, UNREACHABLE)
         elif world.npad <= EXACT_DISTANCE_LIMIT:
             fields = self.fields[e]
             for g in set(goals.tolist()) - fields.keys():
