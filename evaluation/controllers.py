@@ -19,6 +19,7 @@ from airspace import HOVER, VectorEnv
 from airspace.controllers import Controller, greedy, hover_all, policy_controller
 from airspace.fear import human_context
 from airspace.params import DEFAULT_PARAMS
+from airspace.route import RouteSettings
 
 from .pibt import PibtOptions, pibt_controller
 
@@ -126,27 +127,49 @@ def fear_weighted_policy(policy, weight: float) -> Controller:
     return control
 
 
-def route_controller(weight: float, sharpness: float, policy=None, temper: float = 1.0) -> Controller:
-    """Shield preferences from ``airspace.route.FearRoutes`` (each move costs a cell plus
-    ``weight`` · its fear) through ``route_preferences``, times the policy's probabilities
-    raised to ``temper`` where a policy is given (``pharos:route=W:sharp=S:temper=T``;
+def route_controller(route: RouteSettings, policy=None) -> Controller:
+    """Shield preferences from ``airspace.route.FearRoutes`` through ``route_preferences``, times
+    the policy's probabilities raised to ``route.temper`` where a policy is given: what the service
+    does with its ``route_*`` settings (``pharos``, ``pharos:route=W:sharp=S:temper=T:age=A``;
     ``route:route=W`` alone)."""
     from airspace.route import FearRoutes, route_preferences
 
+    routes: list[FearRoutes] = []
+    current: list[VectorEnv] = []
+
     def control(obs: np.ndarray, mask: np.ndarray, env: VectorEnv) -> np.ndarray:
+        if not current or current[0] is not env or env.t == 0:  # a new episode: fields afresh
+            current[:] = [env]
+            routes[:] = [
+                FearRoutes(w, route.fear, env.params, route.max_age, route.rebuild_limit)
+                for w in env.world.worlds
+            ]
         probs = None if policy is None else policy(obs, mask).astype(np.float64)
         prefs = np.zeros(mask.shape)
-        for e in range(env.num_envs):
-            world = env.world.worlds[e]
-            routes = FearRoutes(world, weight, env.params)
-            costs = routes.costs(
+        for e, world in enumerate(env.world.worlds):
+            if not routes[e].available:  # as in the service: the policy alone
+                prefs[e] = probs[e] if probs is not None else np.where(mask[e], 1.0, 0.0)
+                continue
+            costs = routes[e].costs(
                 world.key(env.cells[e]), world.key(env.dest_cells[e]), env.human_pos[e], env.human_vel[e]
             )
-            prior = np.where(mask[e], 1.0, 0.0) if probs is None else probs[e] ** temper
-            prefs[e] = route_preferences(costs, sharpness, prior)
+            prior = np.where(mask[e], 1.0, 0.0) if probs is None else probs[e] ** route.temper
+            prefs[e] = route_preferences(costs, route.sharpness, prior)
         return prefs
 
     return control
+
+
+def _route_settings(options: dict[str, float]) -> RouteSettings:
+    """``route=W:sharp=S:temper=T:age=A:rebuild=R`` on top of the service's defaults."""
+    d = RouteSettings()
+    return RouteSettings(
+        options.get("route", d.fear),
+        options.get("sharp", d.sharpness),
+        options.get("temper", d.temper),
+        int(options.get("age", d.max_age)),
+        int(options.get("rebuild", d.rebuild_limit)),
+    )
 
 
 def _options(text: str) -> dict[str, float]:
@@ -161,9 +184,12 @@ def _options(text: str) -> dict[str, float]:
 
 
 def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> ControllerSpec:
-    """``pharos`` (ONNX model + shield), ``astar``, ``ipopt``, ``greedy``, ``hover``, ``pibt``,
-    ``pibt-fear`` or ``pibt-high``. ``pibt…:key=value:…`` sets ``PibtOptions`` fields on top of the
-    named one (``pibt:high=1:fear=1``); ``pharos:fear=W`` is ``fear_weighted_policy``."""
+    """``pharos`` (ONNX model + fear-aware routes + shield, as the service runs it), ``route``
+    (the routes alone), ``astar``, ``ipopt``, ``greedy``, ``hover``, ``pibt``, ``pibt-fear`` or
+    ``pibt-high``. ``pharos:route=W:sharp=S:temper=T:age=A:rebuild=R`` changes the service's
+    ``RouteSettings`` (``pharos:route=0``: the policy alone); ``pharos:fear=W`` is
+    ``fear_weighted_policy``; ``pibt…:key=value:…`` sets ``PibtOptions`` fields on top of the
+    named one (``pibt:high=1:fear=1``)."""
     base, _, rest = name.partition(":")
     options = _options(rest)
     if base == "pharos":
@@ -172,21 +198,22 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         path = str(model or DEFAULT_MODEL)
         policy = load_policy(path)
         control = policy_controller(policy)
-        if options:
-            unknown = options.keys() - {"fear", "route", "sharp", "temper"}
-            if unknown or ("fear" in options) == ("route" in options):
-                raise ValueError(f"pharos options: fear=W or route=W[:sharp=S] (got {rest!r})")
-            if "route" in options:
-                control = route_controller(
-                    options["route"], options.get("sharp", 10.0), policy, options.get("temper", 1.0)
-                )
-            else:
-                control = fear_weighted_policy(policy, options["fear"])
+        known = {"fear", "route", "sharp", "temper", "age", "rebuild"}
+        if options.keys() - known or ("fear" in options and "route" in options):
+            raise ValueError(
+                f"pharos options: fear=W or route=W:sharp=S:temper=T:age=A:rebuild=R (got {rest!r})"
+            )
+        route = _route_settings(options)
+        if "fear" in options:  # the policy alone, reweighted by the fear of each move
+            control = fear_weighted_policy(policy, options["fear"])
+        elif route.fear > 0:  # what the service does (on worlds too large for routes: the policy alone)
+            control = route_controller(route, policy)
         return ControllerSpec(name, control, True, policy.spec, policy.fleet_size, model=path)
     pibt_named = {
         "pibt": PibtOptions(),
         "pibt-fear": PibtOptions(fear=DEFAULT_PARAMS.beta_f / DEFAULT_PARAMS.alpha_g),
         "pibt-high": PibtOptions(high=True),
+        "pibt-route": PibtOptions(fear_edges=RouteSettings.fear),
     }
     if base in pibt_named:
         known = {f.name for f in fields(PibtOptions)} - {"model"}
@@ -197,11 +224,9 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         opts = replace(pibt_named[base], **typed, model=str(model) if model else None)
         return ControllerSpec(name, pibt_controller(options=opts), False)
     if base == "route":
-        unknown = options.keys() - {"route", "sharp"}
-        if unknown:
-            raise ValueError(f"route options: route=W[:sharp=S] (got {rest!r})")
-        control = route_controller(options.get("route", 10.0), options.get("sharp", 10.0))
-        return ControllerSpec(name, control, True)
+        if options.keys() - {"route", "sharp", "age", "rebuild"}:
+            raise ValueError(f"route options: route=W:sharp=S:age=A:rebuild=R (got {rest!r})")
+        return ControllerSpec(name, route_controller(_route_settings(options)), True)
     builders: dict[str, Callable[[], Controller]] = {
         "greedy": lambda: greedy,
         "hover": lambda: hover_all,
@@ -222,4 +247,5 @@ CONTROLLERS: tuple[str, ...] = (
     "pibt",
     "pibt-fear",
     "pibt-high",
+    "pibt-route",
 )

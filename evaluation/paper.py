@@ -50,6 +50,9 @@ NAMES = {
     "pibt": "PIBT",
     "pibt-fear": "PIBT-fear",
     "pibt-high": "PIBT-high",
+    "pibt-route": "PIBT-route",
+    "pharos:route=0": "Pharos, policy alone",
+    "route": "routes alone",
 }
 
 

@@ -60,6 +60,7 @@ from airspace.leases.zones import Frontier, ZoneSnapshot
 from airspace.observation import Neighbours, observe, repulsion_update
 from airspace.params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS
 from airspace.policy import Policy
+from airspace.route import FearRoutes, RouteSettings, route_preferences
 from airspace.shield import shield
 from airspace.world import World, WorldBatch
 
@@ -263,6 +264,7 @@ class Engine:
         max_pedestrians: int = 20_000,
         pedestrian_ttl_max: float = 60.0,
         window_ticks: int = 600,
+        route: RouteSettings | None = None,
     ):
         self.world = world
         self.batch = WorldBatch.of(world)
@@ -324,6 +326,16 @@ class Engine:
         self.zones: ZoneLink | None = None
         #: with zones: slots whose fields changed since the last ``zone_fields``
         self._changed: set[int] = set()
+        #: fear-aware routes (``airspace.route``) weighting the policy's preferences; None: off
+        #: (the setting is 0, or the map is too large for a field per destination)
+        self.route = route if route is not None and route.fear > 0 else None
+        self.routes = (
+            FearRoutes(world, route.fear, max_age=route.max_age, rebuild_limit=route.rebuild_limit)
+            if self.route
+            else None
+        )
+        if self.routes is not None and not self.routes.available:
+            self.route = self.routes = None
 
     # --- slots -------------------------------------------------------------------------------
 
@@ -799,6 +811,13 @@ class Engine:
                 )
             if len(chosen):
                 prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
+            if len(chosen) and self.routes is not None:  # the fear-aware route, the policy's ranking under it
+                goals = world.key(world.cell_index(dest[chosen]))
+                costs = self.routes.costs(
+                    keys[chosen], goals, hpos, hvel, closures.closed_grid if len(closures.keys) else None
+                )
+                prior = prefs[chosen].astype(np.float64) ** self.route.temper
+                prefs[chosen] = route_preferences(costs, self.route.sharpness, prior)
             age = np.minimum(tick - self.mission_tick[ids] + 1, PRIORITY_STEP - 1).astype(np.float64)
             # (priority counts for every UAV that may move, on a mission or not; age only on one)
             priority = np.where(movable, self.priority[ids] * PRIORITY_STEP + np.where(plan, age, 0.0), 0.0)

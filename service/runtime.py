@@ -49,6 +49,7 @@ class Service:
             max_uavs=settings.max_uavs,
             max_pedestrians=settings.max_pedestrians,
             pedestrian_ttl_max=settings.pedestrian_ttl_max,
+            route=settings.route,
         )
         self.constraints = ConstraintBook(self.world)
         self.engine.constraint_book = self.constraints

@@ -8,6 +8,8 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from airspace.route import ROUTE_CELL_LIMIT, RouteSettings
+
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MAP = ROOT / "maps" / "helsinki-block.json"
 DEFAULT_MODEL = ROOT / "models" / "pharos-mappo.onnx"
@@ -85,6 +87,32 @@ class Settings(BaseSettings):
     max_uavs: int = Field(10_000, ge=1)
     max_pedestrians: int = Field(20_000, ge=0)
     intra_op_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads for the policy")
+    route_fear: float = Field(
+        RouteSettings.fear,
+        ge=0,
+        le=1000,
+        description="fear-aware routes: a move costs a cell plus this times the fear it causes (Eq. 2), and "
+        "the policy's preferences are ranked under each UAV's cheapest way to its destination; 0 = the "
+        f"policy alone. Maps of over {ROUTE_CELL_LIMIT:,} free cells get no routes",
+    )
+    route_sharpness: float = Field(
+        RouteSettings.sharpness, gt=0, le=100, description="how strongly a cheaper route outranks the policy"
+    )
+    route_temper: float = Field(
+        RouteSettings.temper,
+        ge=0,
+        le=1,
+        description="exponent on the policy's probabilities under the route (below 1 it breaks near-ties)",
+    )
+    route_max_age: int = Field(
+        RouteSettings.max_age, ge=1, le=100, description="ticks a destination's route field is kept"
+    )
+    route_rebuild_limit: int = Field(
+        RouteSettings.rebuild_limit,
+        ge=1,
+        le=10_000,
+        description="old route fields rebuilt per tick at most, the oldest first (bounds a tick's cost)",
+    )
 
     replay: list[Path] = Field(
         default_factory=list, description="pharos.trajectory/1 files the dashboard can replay by URL"
@@ -123,3 +151,14 @@ class Settings(BaseSettings):
         description="connections open at once from one remote address; more are refused with 429 "
         "(0 = no cap)",
     )
+
+    @property
+    def route(self) -> RouteSettings:
+        """The ``route_*`` settings as the engine takes them."""
+        return RouteSettings(
+            self.route_fear,
+            self.route_sharpness,
+            self.route_temper,
+            self.route_max_age,
+            self.route_rebuild_limit,
+        )

@@ -126,6 +126,7 @@ class ZonedService:
             self.node_store, ttl_ms=ttl, tick_ms=s.tick_ms, lease_ticks=s.lease_ticks,
             stale_ticks=s.stale_ticks, contingency_margin=s.contingency_margin, max_speed=s.max_speed,
             max_uavs=s.max_uavs, max_pedestrians=s.max_pedestrians, pedestrian_ttl_max=s.pedestrian_ttl_max,
+            route=s.route,
         )  # fmt: skip
         #: position checks only (world and buildings): its state is the tick thread's
         self.engine = self.owner.engine

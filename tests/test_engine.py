@@ -614,3 +614,51 @@ def test_a_report_naming_a_lease_never_issued_to_its_uav_is_refused():
     assert e.telemetry_rejected == before + 1
     e.ingest("a", centre(c), [0, 0, 0], now + 0.02, now=now + 0.02, lease_version=seen["a"][0])
     assert e.violations_total == 0
+
+
+@pytest.mark.parametrize("walking", [-1.3, 1.3, 0.0], ids=["towards", "away", "standing-in-the-way"])
+def test_fear_aware_routes_fly_over_a_person_walking_towards_the_uav(walking):
+    """A corridor 3 m wide and 10 m high; a UAV at 1.5 m flies 11 m along x with a person a
+    metre beside its way. With routes (the service's default) it spares one walking towards it
+    (over the top) at a few more moves; one walking its way it passes at no cost either way.
+    Someone standing right in its way it goes round (the shield keeps their cell clear; a route
+    that ignored that would hover before them for good). Every step's fear is Eq. 2 of the flown
+    move against the person."""
+    from airspace.fear import fear
+    from airspace.route import RouteSettings
+    from airspace.world import World
+
+    world = World([0, 0, 0], [12, 3, 10], 1.0)
+    person = (6.5, 0.5 if walking else 1.5, walking, 0.0)  # a metre beside the straight way, or on it
+
+    def flight(route):
+        e = Engine(world, POLICY, route=route)
+        now, pos = 1000.0, [0.5, 1.5, 1.5]
+        e.register("u")
+        e.set_destination("u", [11.5, 1.5, 1.5])
+        total, moves = 0.0, 0
+        for _ in range(60):
+            e.add_pedestrians("feed", [("p", *person)], ttl=5.0, now=now)
+            e.ingest("u", pos, [0.0, 0.0, 0.0], now, now=now)
+            e.step(now)
+            target = e.lease_dict(e.slot_of["u"])["target"]
+            velocity = (np.array(target) - pos) / DT
+            moves += bool(np.any(velocity))
+            total += float(fear(np.array([[target]]), velocity[None, None], np.array([[person[:2]]]),
+                                np.array([[person[2:]]]))[0, 0])  # fmt: skip
+            pos, now = target, now + DT
+            if np.allclose(pos, [11.5, 1.5, 1.5]):
+                return total, moves
+        raise AssertionError(f"not there after 60 ticks: {pos}")
+
+    routed = flight(RouteSettings())
+    if not walking:
+        assert routed[1] <= 11 + 12, routed  # round them or over the top, whichever scares less
+        return
+    alone = flight(None)
+    assert routed[1] >= 11 and alone[1] >= 11
+    if walking < 0:
+        assert alone[0] > 0.5 and routed[0] < 0.3 * alone[0], (alone, routed)
+        assert routed[1] <= 11 + 12  # over the top: at most up and down again
+    else:
+        assert routed == (0.0, 11)  # from behind: nobody scared, the shortest way

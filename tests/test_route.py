@@ -13,7 +13,7 @@ import pytest
 from airspace import ACTIONS, HOVER, World
 from airspace.fear import fear
 from airspace.params import DEFAULT_PARAMS
-from airspace.route import PREFERENCE_SPAN, UNREACHABLE, FearRoutes, route_preferences
+from airspace.route import HUMAN_CELL_COST, PREFERENCE_SPAN, UNREACHABLE, FearRoutes, route_preferences
 
 
 def _reference_costs(world, weight, keys, goals, human_pos, human_vel, blocked):
@@ -22,10 +22,17 @@ def _reference_costs(world, weight, keys, goals, human_pos, human_vel, blocked):
     closed = world.blocked | blocked
     dt, cell = DEFAULT_PARAMS.dt, world.cell
 
+    predicted = np.concatenate(
+        [human_pos + human_vel * dt, np.full((len(human_pos), 1), DEFAULT_PARAMS.human_height)], axis=1
+    )
+
     def move_cost(k: int, a: int) -> float:
+        """weight · fear of the move, + HUMAN_CELL_COST / weight into a cell the shield keeps clear"""
         p = world.cell_centre(world.key_to_index(np.array(k))) + ACTIONS[a] * cell
         v = ACTIONS[a] * cell / dt
-        return float(fear(p[None, None], v[None, None], human_pos[None], human_vel[None])[0, 0])
+        f = float(fear(p[None, None], v[None, None], human_pos[None], human_vel[None])[0, 0])
+        near = any(np.linalg.norm(p - c) <= DEFAULT_PARAMS.human_clearance for c in predicted)
+        return f + (HUMAN_CELL_COST / weight if near else 0.0)
 
     def cost_to_go(start: int, goal: int) -> float:
         best, heap = {start: 0.0}, [(0.0, start)]
@@ -99,11 +106,15 @@ def test_a_route_leaves_the_shortest_path_only_to_spare_a_person():
     # so the route costs more than the path's length, and less than its fear: over the top
     assert 11 < costs[HOVER] < 11 + 10.0 * straight.sum() - 5
     assert costs[2] == np.inf  # (−x leaves the world)
-    # the same person walking the UAV's way (cos θ = 1) is passed from behind at no cost
-    along = np.array([[6.5, 1.5]]), np.array([[1.3, 0.0]])
+    # someone walking the UAV's way (cos θ = 1) a metre to its side is passed at no cost
+    along = np.array([[6.5, 0.5]]), np.array([[1.3, 0.0]])
     np.testing.assert_array_equal(FearRoutes(world, 10.0).costs(keys, goals, *along)[0], alone)
-    # weight 0 ignores everyone
-    np.testing.assert_array_equal(FearRoutes(world, 0.0).costs(keys, goals, *towards)[0], alone)
+    # weight 0 ignores everyone's fear, but not where someone stands: round them
+    standing = np.array([[6.5, 1.5]]), np.zeros((1, 2))
+    costs = FearRoutes(world, 0.0).costs(keys, goals, *standing)[0]
+    assert costs[HOVER] == 13  # a sidestep and back
+    beside = np.array([[6.5, 0.5]]), np.zeros((1, 2))
+    np.testing.assert_array_equal(FearRoutes(world, 0.0).costs(keys, goals, *beside)[0], alone)
 
 
 def test_preferences_keep_the_route_ranking_in_float32_and_respect_the_prior():
@@ -127,6 +138,8 @@ def test_large_worlds_get_no_field(monkeypatch):
     routes = FearRoutes(world, 1.0)
     assert not routes.available
     with pytest.raises(ValueError, match="ROUTE_CELL_LIMIT"):
-        routes.costs(np.array([world.free_keys[0]]), np.array([world.free_keys[1]]), np.zeros((0, 2)), np.zeros((0, 2)))
+        routes.costs(
+            np.array([world.free_keys[0]]), np.array([world.free_keys[1]]), np.zeros((0, 2)), np.zeros((0, 2))
+        )
     with pytest.raises(ValueError, match="≥ 0"):
         FearRoutes(world, float("nan"))
