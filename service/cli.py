@@ -75,6 +75,7 @@ def register(app: typer.Typer) -> None:
         port: Annotated[int | None, _opt("port", "TCP port")] = None,
         tick_ms: Annotated[float | None, _opt("tick_ms", "tick period in ms")] = None,
         release_after: Annotated[float | None, _opt("release_after")] = None,
+        route_fear: Annotated[float | None, _opt("route_fear")] = None,
         admin_token_file: Annotated[
             Path | None, _opt("admin_token_file", "the admin token's file (read, or written when missing)")
         ] = None,
@@ -106,6 +107,7 @@ def register(app: typer.Typer) -> None:
                 port=port,
                 tick_ms=tick_ms,
                 release_after=release_after,
+                route_fear=route_fear,
                 admin_token_file=admin_token_file,
                 insecure_no_auth=insecure_no_auth,
                 supervise=supervise,
