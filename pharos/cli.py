@@ -60,7 +60,8 @@ def bench_decision(
     ticks: int = typer.Option(200, help="ticks to time per fleet size"),
     seed: int = typer.Option(900001, help="paper scenario seed (held out from training)"),
 ) -> None:
-    """The service's decision path with the shipped policy: observe + ONNX + shield, 10/20/30 UAVs."""
+    """The service's decision path with the shipped policy: observe + ONNX (+ fear-aware routes) + shield,
+    10/20/30/100 UAVs."""
     from evaluation.bench import run_decision_benchmark
 
     run_decision_benchmark(model, ticks, seed)
