@@ -72,6 +72,12 @@ def paper(
     scenario_seeds: Annotated[
         str, typer.Option(help="other scenario seeds instead of the held-out ones (development)")
     ] = "",
+    jobs: Annotated[
+        int,
+        typer.Option(
+            min=1, help="processes for the (controller, fleet) cases; times per step then share the cores"
+        ),
+    ] = 1,
 ) -> None:
     """The paper's setting (30×30×10 m, 10 buildings, 10 humans; 10/20/30 UAVs) with every
     controller → a table in the shape of Table 2, as Markdown and CSV, and the plots."""
@@ -92,6 +98,7 @@ def paper(
         steps=steps,
         echo=typer.echo,
         scenario_seeds=other,
+        jobs=jobs,
     )
     typer.echo(table)
 

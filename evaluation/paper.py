@@ -204,33 +204,41 @@ def run_paper(
     steps: int = 200,
     echo: Callable[[str], None] = print,
     scenario_seeds: Sequence[int] | None = None,
+    jobs: int = 1,
 ) -> str:
     """Every controller × fleet size × held-out scenario seed → out/{table.md, table.csv,
     runs.json, reward.png, fear_entropy.png, hf_arrivals.png}; returns the Markdown table.
     ``scenario_seeds`` replaces the held-out seeds (development runs: compare candidates there,
-    not on the held-out seeds)."""
+    not on the held-out seeds). ``jobs`` > 1 runs the (controller, fleet size) cases in that many
+    processes: the same numbers, except the times per step, which then share the cores."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(controllers or CONTROLLERS)
-    specs = {name: make_controller(name, model) for name in names}
+    for name in names:  # a bad name or option fails here, before any episode runs
+        make_controller(name, model)
+    seed_list = list(EVAL_SEEDS[:seeds] if scenario_seeds is None else scenario_seeds)
+    cases = [(name, n) for name in names for n in fleets]
+    args = [(name, model, n, seed_list, steps) for name, n in cases]
+    if jobs > 1:  # each case in a process of its own; the results are the same, the times slower
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            done = list(pool.map(_case, *zip(*args, strict=True)))
+    else:
+        done = [_case(*a) for a in args]
     runs: list[dict[str, Any]] = []
-    summary: dict[str, dict[int, dict[str, float]]] = {}
-    series: dict[str, dict[int, np.ndarray]] = {}
-    for name, spec in specs.items():
-        summary[name], series[name] = {}, {}
-        for n in fleets:
-            results = []
-            for seed in EVAL_SEEDS[:seeds] if scenario_seeds is None else scenario_seeds:
-                r = run(paper_scenario(n, seed), spec, steps, scenario_name=f"paper_scenario({n}, {seed})")
-                results.append(r)
-                runs.append(r.metrics)
-            summary[name][n] = summarise([r.metrics for r in results])
-            series[name][n] = np.mean([r.reward for r in results], axis=0)
-            s = summary[name][n]
-            echo(
-                f"{name:7s} {n:3d} UAVs: h.f. {s['hf']:.4f} s.e. {s['spatial_entropy']:.2f} "
-                f"reward {s['reward']:.2f} executed {s['executed']:.1f} {s['step_ms']:.2f} ms/step"
-            )
+    summary: dict[str, dict[int, dict[str, float]]] = {name: {} for name in names}
+    series: dict[str, dict[int, np.ndarray]] = {name: {} for name in names}
+    for (name, n), (metrics, reward) in zip(cases, done, strict=True):
+        runs.extend(metrics)
+        summary[name][n] = summarise(metrics)
+        series[name][n] = reward
+        s = summary[name][n]
+        echo(
+            f"{name:7s} {n:3d} UAVs: h.f. {s['hf']:.4f} s.e. {s['spatial_entropy']:.2f} "
+            f"reward {s['reward']:.2f} executed {s['executed']:.1f} {s['step_ms']:.2f} ms/step"
+        )
     table = markdown_table(summary)
     (out / "table.md").write_text(table + "\n", encoding="utf-8")
     with (out / "table.csv").open("w", newline="", encoding="utf-8") as f:
@@ -240,6 +248,17 @@ def run_paper(
     (out / "runs.json").write_text(json.dumps(runs, indent=1) + "\n", encoding="utf-8")
     plot(out, summary, series)
     return table
+
+
+def _case(name: str, model, n: int, seeds: list[int], steps: int) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """One controller at one fleet size over the scenario seeds: each episode's metrics and the
+    mean reward per step."""
+    spec = make_controller(name, model)
+    results = [
+        run(paper_scenario(n, seed), spec, steps, scenario_name=f"paper_scenario({n}, {seed})")
+        for seed in seeds
+    ]
+    return [r.metrics for r in results], np.mean([r.reward for r in results], axis=0)
 
 
 def run_scale(
