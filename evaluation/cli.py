@@ -25,7 +25,8 @@ def evaluate(
     controller: Annotated[
         str,
         typer.Option(
-            help="pharos, astar, ipopt, greedy, hover, pibt, pibt-fear, pibt-high (+ :key=value options)"
+            help="pharos, route, astar, ipopt, greedy, hover, pibt, pibt-fear, pibt-high, pibt-route "
+            "(+ :key=value options)"
         ),
     ] = "pharos",
     model: Annotated[Path | None, typer.Option(help="ONNX model (pharos) (default: the shipped one)")] = None,

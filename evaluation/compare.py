@@ -1,6 +1,7 @@
 """``pharos evaluate compare``: do two models differ, and by at most how much? Both on the same
-held-out scenarios of the paper's setting (shield on, as in ``pharos evaluate paper``), many more
-of them than Table 2's five, and per metric the paired difference with its confidence intervals.
+held-out scenarios of the paper's setting (the policies alone through the shield, without the
+service's fear-aware routes: the models are what differs), many more of them than Table 2's five,
+and per metric the paired difference with its confidence intervals.
 
 The five scenarios of Table 2 give means whose run-to-run spread (a few arrivals, a few tenths of
 spatial entropy) is as large as the differences between two trained models, so "no worse than
@@ -84,7 +85,7 @@ def compare(
     seeds = held_out_seeds(scenarios)
     values: dict[str, dict[str, dict[str, list[float]]]] = {}
     for model in models:
-        spec = make_controller("pharos", model)
+        spec = make_controller("pharos:route=0", model)  # the policies themselves, not under the routes
         values[str(model)] = {}
         for n in fleets:
             rows = [episode_values(run(paper_scenario(n, seed), spec, steps).metrics) for seed in seeds]
