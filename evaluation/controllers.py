@@ -240,6 +240,8 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
 
 CONTROLLERS: tuple[str, ...] = (
     "pharos",
+    "pharos:route=0",
+    "route",
     "astar",
     "ipopt",
     "greedy",
