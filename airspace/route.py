@@ -4,7 +4,8 @@ causes (Eq. 2), for the shield's preferences (``route_preferences``) and the PIB
 A move from cell c along unit step u_k costs ``1 + weight · P^f(c + e·u_k, e·u_k/Δt)``: the fear it
 causes at its end cell with its velocity, against the humans where they are now (the same number
 as the observation's fear feature F_i[k] for a UAV at c). Humans walk at about a tenth of a cell per
-step, so the field is recomputed each step and each UAV follows the first move of its cheapest path.
+step, so the fields are rebuilt as they age (``FearRoutes``) and each UAV follows the first move
+of its cheapest path.
 Unlike a cost per cell, a move away from a person or alongside one costs just its cell, so the
 route keeps to the shortest path wherever it scares nobody and leaves it only where it would.
 
@@ -23,9 +24,11 @@ from .fear import human_context, human_pairs
 from .params import DEFAULT_PARAMS, HOVER, Params
 from .world import World
 
-#: Worlds with more free cells than this get no route field: each step builds the move graph
-#: (about 10 ms for the paper's 8,203 free cells) and runs a Dijkstra per destination (about 1.3 ms).
-ROUTE_CELL_LIMIT = 30_000
+#: Worlds with more free cells than this get no route field: a step that rebuilds fields builds
+#: the move graph (about 10 ms for the paper's 8,203 free cells) and runs a Dijkstra per field
+#: (about 1.3 ms there), both growing with the cells: at this limit, 16 rebuilt fields take about
+#: 60 ms of the 100 ms tick.
+ROUTE_CELL_LIMIT = 15_000
 #: Cost to go of a cell from which the destination cannot be reached.
 UNREACHABLE = float(1 << 20)
 #: Extra cost of a move into a cell the shield keeps clear of a person (``Params.human_clearance``
@@ -49,7 +52,8 @@ class RouteSettings:
     temper: float = 0.1
     """Exponent on the policy's probabilities: below 1 the policy only breaks the route's near-ties."""
     max_age: int = 1
-    """Steps a destination's field is kept before it is rebuilt against the humans of the day."""
+    """Steps a destination's field is kept before it is rebuilt against the humans of the day
+    (steps that ask for routes: a tick with no UAV on a mission ages nothing)."""
     rebuild_limit: int = 16
     """At most this many old fields are rebuilt in a step, the oldest first (a new destination's
     is always built): it bounds a step's cost for large fleets, whose fields then age a little."""
@@ -100,6 +104,8 @@ class FearRoutes:
         closed cell."""
         if not self.available:
             raise ValueError("route fields are built for worlds of at most ROUTE_CELL_LIMIT free cells")
+        if not len(keys):
+            return np.zeros((0, 7))
         world = self.world
         closed = world.blocked if blocked is None else (world.blocked | blocked)
         if self._closed is None or not np.array_equal(closed, self._closed):
@@ -182,12 +188,19 @@ class FearRoutes:
         return np.where(np.isfinite(dist), dist, UNREACHABLE)
 
 
-def route_preferences(costs: np.ndarray, sharpness: float, prior: np.ndarray | None = None) -> np.ndarray:
+def route_preferences(
+    costs: np.ndarray, sharpness: float, prior: np.ndarray | None = None, temper: float = 1.0
+) -> np.ndarray:
     """Shield preferences (N, 7) from route costs: exp(−sharpness · (cost − cheapest)), times
-    ``prior`` (e.g. the policy's probabilities) where given; 0 for a move into a blocked cell.
-    Large ``sharpness`` follows the route's ranking and leaves the prior to break near-ties."""
+    ``prior`` ** ``temper`` (e.g. the policy's probabilities) where given; 0 for a move into a
+    closed cell, and for one the prior gives 0 (masked). Large ``sharpness`` follows the route's
+    ranking and a small ``temper`` leaves the prior only its near-ties."""
     rel = costs - np.min(costs, axis=1, keepdims=True)
     # capped so that float32 keeps every finite one above zero (beyond the cap the prior decides)
     prefs = np.where(np.isfinite(rel), np.exp(-np.minimum(sharpness * rel, PREFERENCE_SPAN)), 0.0)
-    prefs[:, HOVER] = np.maximum(prefs[:, HOVER], 1e-12)  # hover stays possible, last at worst
-    return prefs if prior is None else prefs * prior
+    # hover is never refused (it may then rank above a move dearer by more than 60 / sharpness)
+    prefs[:, HOVER] = np.maximum(prefs[:, HOVER], 1e-12)
+    if prior is None:
+        return prefs
+    prior = np.asarray(prior, dtype=np.float64)
+    return prefs * np.where(prior > 0, prior**temper, 0.0)

@@ -52,7 +52,7 @@ def decision_times(
                 costs = routes.costs(
                     world.key(env.cells[0]), world.key(env.dest_cells[0]), env.human_pos[0], env.human_vel[0]
                 )
-                prefs[0] = route_preferences(costs, route.sharpness, prefs[0] ** route.temper)
+                prefs[0] = route_preferences(costs, route.sharpness, prefs[0], route.temper)
                 route_times.append(time.perf_counter() - mid)
             shield(
                 env.world,

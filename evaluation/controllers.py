@@ -153,8 +153,8 @@ def route_controller(route: RouteSettings, policy=None) -> Controller:
             costs = routes[e].costs(
                 world.key(env.cells[e]), world.key(env.dest_cells[e]), env.human_pos[e], env.human_vel[e]
             )
-            prior = np.where(mask[e], 1.0, 0.0) if probs is None else probs[e] ** route.temper
-            prefs[e] = route_preferences(costs, route.sharpness, prior)
+            prior = np.where(mask[e], 1.0, 0.0) if probs is None else probs[e]
+            prefs[e] = route_preferences(costs, route.sharpness, prior, route.temper)
         return prefs
 
     return control
@@ -199,7 +199,7 @@ def make_controller(name: str, model: str | os.PathLike[str] | None = None) -> C
         policy = load_policy(path)
         control = policy_controller(policy)
         known = {"fear", "route", "sharp", "temper", "age", "rebuild"}
-        if options.keys() - known or ("fear" in options and "route" in options):
+        if options.keys() - known or ("fear" in options and len(options) > 1):
             raise ValueError(
                 f"pharos options: fear=W or route=W:sharp=S:temper=T:age=A:rebuild=R (got {rest!r})"
             )

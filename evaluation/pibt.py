@@ -149,11 +149,12 @@ class _Pibt:
         if self.options.fear_field and world.npad <= EXACT_DISTANCE_LIMIT:
             env = self.env
             h = _fear_fields(world, goals, targets, env.human_pos[e], self.options.fear_field, env.params)
-        elif self.options.fear_edges and world.npad <= EXACT_DISTANCE_LIMIT:
-            env = self.env
-            routes = FearRoutes(world, self.options.fear_edges, env.params)
-            h = routes.costs(targets[:, HOVER], goals, env.human_pos[e], env.human_vel[e])
-            h = np.minimum(h, UNREACHABLE)
+        elif (
+            self.options.fear_edges
+            and (routes := FearRoutes(world, self.options.fear_edges, self.env.params)).available
+        ):
+            h = routes.costs(targets[:, HOVER], goals, self.env.human_pos[e], self.env.human_vel[e])
+            h = np.minimum(h, UNREACHABLE)  # (a larger world: the distances below, without fear)
         elif world.npad <= EXACT_DISTANCE_LIMIT:
             fields = self.fields[e]
             for g in set(goals.tolist()) - fields.keys():

@@ -1,7 +1,8 @@
 """The tick engine: the live airspace's slot registry and the 10 Hz decision over the lease protocol.
 
 Every tick: the UAVs with telemetry → ``airspace.observe`` for all of them → one batched
-onnxruntime call for those on a mission → ``airspace.shield`` → one lease per UAV. The hot state
+onnxruntime call for those on a mission → the fear-aware routes (``airspace.route``, where the
+map is small enough) → ``airspace.shield`` → one lease per UAV. The hot state
 lives in arrays indexed by slot; the store is where it survives a restart.
 
 The rules of a lease are not here: they are ``airspace.leases`` (the lease table, reservation,
@@ -60,7 +61,7 @@ from airspace.leases.zones import Frontier, ZoneSnapshot
 from airspace.observation import Neighbours, observe, repulsion_update
 from airspace.params import ACTIONS, DEFAULT_PARAMS, HOVER, NUM_ACTIONS
 from airspace.policy import Policy
-from airspace.route import FearRoutes, RouteSettings, route_preferences
+from airspace.route import ROUTE_CELL_LIMIT, FearRoutes, RouteSettings, route_preferences
 from airspace.shield import shield
 from airspace.world import World, WorldBatch
 
@@ -335,6 +336,10 @@ class Engine:
             else None
         )
         if self.routes is not None and not self.routes.available:
+            log.info(
+                "fear-aware routes off: the map has %d free cells, more than the %d routes are built for",
+                len(world.free_keys), ROUTE_CELL_LIMIT,
+            )  # fmt: skip
             self.route = self.routes = None
 
     # --- slots -------------------------------------------------------------------------------
@@ -811,13 +816,16 @@ class Engine:
                 )
             if len(chosen):
                 prefs[chosen] = self.policy(obs.obs[0, chosen], mask[chosen])
-            if len(chosen) and self.routes is not None:  # the fear-aware route, the policy's ranking under it
-                goals = world.key(world.cell_index(dest[chosen]))
-                costs = self.routes.costs(
-                    keys[chosen], goals, hpos, hvel, closures.closed_grid if len(closures.keys) else None
+            routed = np.setdiff1d(chosen, leaving) if len(leaving) else chosen  # (led out: below)
+            if (
+                len(routed) and self.routes is not None
+            ):  # the fear-aware routes, the policy's ranking under them
+                goals = world.key(world.cell_index(dest[routed]))
+                closed = closures.closed_grid if len(closures.keys) else None
+                costs = self.routes.costs(keys[routed], goals, hpos, hvel, closed)
+                prefs[routed] = route_preferences(
+                    costs, self.route.sharpness, prefs[routed], self.route.temper
                 )
-                prior = prefs[chosen].astype(np.float64) ** self.route.temper
-                prefs[chosen] = route_preferences(costs, self.route.sharpness, prior)
             age = np.minimum(tick - self.mission_tick[ids] + 1, PRIORITY_STEP - 1).astype(np.float64)
             # (priority counts for every UAV that may move, on a mission or not; age only on one)
             priority = np.where(movable, self.priority[ids] * PRIORITY_STEP + np.where(plan, age, 0.0), 0.0)

@@ -15,7 +15,6 @@ import time
 
 from airspace.geodesy import EnuFrame
 from airspace.policy import load_policy
-from airspace.route import ROUTE_CELL_LIMIT
 from airspace.world import World
 
 from . import actions, startup
@@ -52,11 +51,6 @@ class Service:
             pedestrian_ttl_max=settings.pedestrian_ttl_max,
             route=settings.route,
         )
-        if settings.route_fear > 0 and self.engine.route is None:
-            log.info(
-                "fear-aware routes off: the map has %d free cells, more than the %d routes are built for",
-                len(self.world.free_keys), ROUTE_CELL_LIMIT,
-            )  # fmt: skip
         self.constraints = ConstraintBook(self.world)
         self.engine.constraint_book = self.constraints
         self.store: Store = open_store(

@@ -93,7 +93,8 @@ class Settings(BaseSettings):
         le=1000,
         description="fear-aware routes: a move costs a cell plus this times the fear it causes (Eq. 2), and "
         "the policy's preferences are ranked under each UAV's cheapest way to its destination; 0 = the "
-        f"policy alone. Maps of over {ROUTE_CELL_LIMIT:,} free cells get no routes",
+        f"policy alone. Maps of over {ROUTE_CELL_LIMIT:,} free cells get no routes (the default Helsinki "
+        "block has 458,718)",
     )
     route_sharpness: float = Field(
         RouteSettings.sharpness, gt=0, le=100, description="how strongly a cheaper route outranks the policy"
@@ -102,10 +103,14 @@ class Settings(BaseSettings):
         RouteSettings.temper,
         ge=0,
         le=1,
-        description="exponent on the policy's probabilities under the route (below 1 it breaks near-ties)",
+        description="exponent on the policy's probabilities under the route (below 1 it breaks near-ties; "
+        "0: the routes alone)",
     )
     route_max_age: int = Field(
-        RouteSettings.max_age, ge=1, le=100, description="ticks a destination's route field is kept"
+        RouteSettings.max_age,
+        ge=1,
+        le=100,
+        description="ticks a destination's route field is kept (ticks with a UAV on a mission)",
     )
     route_rebuild_limit: int = Field(
         RouteSettings.rebuild_limit,

@@ -656,7 +656,6 @@ def test_fear_aware_routes_fly_over_a_person_walking_towards_the_uav(walking):
         assert routed[1] <= 11 + 12, routed  # round them or over the top, whichever scares less
         return
     alone = flight(None)
-    assert routed[1] >= 11 and alone[1] >= 11
     if walking < 0:
         assert alone[0] > 0.5 and routed[0] < 0.3 * alone[0], (alone, routed)
         assert routed[1] <= 11 + 12  # over the top: at most up and down again

@@ -130,6 +130,39 @@ def test_preferences_keep_the_route_ranking_in_float32_and_respect_the_prior():
     assert both[0, 6] == 0 and both[0, 4] > both[0, 1]  # the prior outweighs half a cell at sharpness 1
 
 
+def test_fields_age_are_rebuilt_oldest_first_and_afresh_when_cells_close():
+    world = World([0, 0, 0], [8, 6, 4], 1.0)
+    rng = np.random.default_rng(3)
+    free = world.free_keys.astype(np.int64)
+    keys, goals = rng.choice(free, 3, replace=False), rng.choice(free, 3, replace=False)
+    walks = [(rng.uniform(0, 6, (3, 2)), rng.normal(0, 1.3, (3, 2))) for _ in range(6)]
+
+    def built(routes):
+        return [routes._fields[int(g)][0] for g in goals]
+
+    aged = FearRoutes(world, 10.0, max_age=3)
+    for step, humans in enumerate(walks[:5], start=1):
+        got = aged.costs(keys, goals, *humans)
+        assert built(aged) == [1 if step < 4 else 4] * 3
+        if step in (1, 4):  # just rebuilt: the same as a field made afresh for these humans
+            np.testing.assert_array_equal(got, FearRoutes(world, 10.0).costs(keys, goals, *humans))
+    # at most one old field a step, the oldest first; a new destination is built at once
+    limited = FearRoutes(world, 10.0, rebuild_limit=1)
+    limited.costs(keys, goals, *walks[0])
+    assert built(limited) == [1, 1, 1]
+    limited.costs(keys, goals, *walks[1])
+    assert sorted(built(limited)) == [1, 1, 2]
+    limited.costs(keys, goals, *walks[2])
+    assert sorted(built(limited)) == [1, 2, 3]
+    # a cell closing (a constraint) makes every field anew, against the closed cell
+    blocked = np.zeros(world.npad, dtype=bool)
+    blocked[free[~np.isin(free, np.concatenate([keys, goals]))][:5]] = True
+    got = limited.costs(keys, goals, *walks[3], blocked)
+    assert built(limited) == [4, 4, 4]
+    np.testing.assert_array_equal(got, FearRoutes(world, 10.0).costs(keys, goals, *walks[3], blocked))
+    assert FearRoutes(world, 1.0).costs(keys[:0], goals[:0], *walks[0]).shape == (0, 7)
+
+
 def test_large_worlds_get_no_field(monkeypatch):
     import airspace.route as route
 
