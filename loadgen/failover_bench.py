@@ -33,8 +33,8 @@ from service.runtime import load_world
 from service.store.zones import RedisZones
 from service.zone_node import leases_channel
 
-from .processes import MAP, ROOT, RedisProcess
-from .redis_cluster import local_cluster
+from .processes import MAP, ROOT
+from .redis_cluster import throwaway_redis
 
 MODEL = ROOT / "models" / "pharos-mappo.onnx"
 
@@ -214,13 +214,7 @@ def zoned_airspace(nodes: int, uavs: int, cluster: bool, ttl_ms: int, zone_size:
     prefix = f"bench-{uuid4().hex[:8]}:"
     with tempfile.TemporaryDirectory(prefix="pharos-zones-") as tmp, contextlib.ExitStack() as stack:
         workdir = Path(tmp)
-        if cluster:
-            url = stack.enter_context(local_cluster(3)).url
-        else:
-            redis = RedisProcess(workdir)
-            redis.start()
-            stack.callback(redis.stop)
-            url = redis.url
+        url = throwaway_redis(stack, workdir, cluster)
         store = RedisZones.from_url(url, prefix)
         fleet = Fleet(world, tiling, store, uavs, seed)
         stop = threading.Event()

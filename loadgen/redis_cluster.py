@@ -22,7 +22,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from loadgen.processes import find_redis_server
+from loadgen.processes import RedisProcess, find_redis_server
 
 HOST = "127.0.0.1"
 SLOTS = 16384
@@ -240,6 +240,17 @@ def local_cluster(
             for node in nodes:
                 with contextlib.suppress(OSError):
                     node.stop()
+
+
+def throwaway_redis(stack: contextlib.ExitStack, workdir: Path, cluster: bool) -> str:
+    """The URL of a throwaway store for a benchmark: a 3-master local Cluster, or one
+    ``redis-server`` in ``workdir``; stopped when ``stack`` closes."""
+    if cluster:
+        return stack.enter_context(local_cluster(3)).url
+    redis = RedisProcess(workdir)
+    redis.start()
+    stack.callback(redis.stop)
+    return redis.url
 
 
 def main() -> None:

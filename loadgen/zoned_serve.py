@@ -33,8 +33,8 @@ from airspace.leases.check import shared_cells
 from airspace.world import World
 from service.runtime import load_world
 
-from .processes import MAP, RedisProcess, ServerProcess
-from .redis_cluster import local_cluster
+from .processes import MAP, ServerProcess
+from .redis_cluster import throwaway_redis
 
 ADMIN = "bench-admin-" + secrets.token_hex(8)
 #: the first seconds of flight are left out of the delivery and missed-lease figures
@@ -203,13 +203,7 @@ async def run_zoned_serve(
         if city is not None:
             say(f"generated a {city[0]}×{city[1]}×{city[2]} m city: {len(world.buildings)} buildings, "
                 f"{world.npad:,} cells")  # fmt: skip
-        if cluster:
-            url = stack.enter_context(local_cluster(3)).url
-        else:
-            redis = RedisProcess(work)
-            redis.start()
-            stack.callback(redis.stop)
-            url = redis.url
+        url = throwaway_redis(stack, work, cluster)
         prefix = f"zs-{secrets.token_hex(4)}:"
         zoned = {"zone_size": zone_size, "zone_ttl_ms": ttl_ms, "redis_prefix": prefix, "supervise": "false",
                  "log_level": "warning"}  # fmt: skip
